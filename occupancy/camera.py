@@ -1,0 +1,279 @@
+"""Pinhole cameras in the OpenCV optical frame (x right, y down, z forward), metres.
+
+All camera and frame math of the project lives here: projection, back-projection, rays, resizing, pose validation,
+and the torch helpers the network uses to sample images at projected points.
+
+Conventions (see CONVENTIONS.md): pixel (0, 0) is the centre of the top-left pixel, so u = fx * x / z + cx;
+`T_world_cam` maps camera coordinates to world coordinates, `p_world = T_world_cam @ p_cam`.
+Distortion follows OpenCV's order (k1, k2, p1, p2[, k3[, k4, k5, k6]]).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+ORTHONORMAL_TOL = 1e-4
+
+
+class CameraError(ValueError):
+    """An invalid camera description; `field` names the offending input (e.g. ``"T_world_cam"``)."""
+
+    def __init__(self, field_name: str, problem: str):
+        super().__init__(f"{field_name}: {problem}")
+        self.field = field_name
+        self.problem = problem
+
+
+def validate_pose(T: np.ndarray, field_name: str = "T_world_cam") -> np.ndarray:
+    """Check that `T` (4, 4) is a finite rigid transform with det R = +1 and bottom row [0, 0, 0, 1].
+
+    Returns the pose as float64; raises `CameraError` naming `field_name` otherwise.
+    """
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise CameraError(field_name, f"must be a 4x4 matrix, got shape {list(T.shape)}")
+    if not np.all(np.isfinite(T)):
+        raise CameraError(field_name, "contains non-finite values")
+    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
+        raise CameraError(field_name, f"bottom row must be [0, 0, 0, 1], got {T[3].tolist()}")
+    R = T[:3, :3]
+    err = float(np.linalg.norm(R.T @ R - np.eye(3)))
+    if err >= ORTHONORMAL_TOL:
+        raise CameraError(field_name, f"rotation is not orthonormal (|R^T R - I| = {err:.3g})")
+    if np.linalg.det(R) <= 0:
+        raise CameraError(field_name, "rotation has det -1 (a reflection, not a rigid pose)")
+    return T
+
+
+def invert_pose(T: np.ndarray) -> np.ndarray:
+    """Invert a rigid transform (4, 4): `T_cam_world = invert_pose(T_world_cam)` and back."""
+    R, t = T[:3, :3], T[:3, 3]
+    out = np.eye(4)
+    out[:3, :3] = R.T
+    out[:3, 3] = -R.T @ t
+    return out
+
+
+def validate_intrinsics(K: np.ndarray, width: int, height: int, field_name: str = "K") -> np.ndarray:
+    """Check K (3, 3): finite, fx, fy > 0, zero skew row layout [[fx, s, cx], [0, fy, cy], [0, 0, 1]]."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise CameraError(field_name, f"must be a 3x3 matrix, got shape {list(K.shape)}")
+    if not np.all(np.isfinite(K)):
+        raise CameraError(field_name, "contains non-finite values")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise CameraError(field_name, f"focal lengths must be > 0, got fx={K[0, 0]}, fy={K[1, 1]}")
+    if not np.allclose(K[2], [0.0, 0.0, 1.0]) or K[1, 0] != 0:
+        raise CameraError(field_name, "must have the form [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
+    if int(width) <= 0 or int(height) <= 0:
+        raise CameraError("width" if int(width) <= 0 else "height", "must be a positive integer")
+    return K
+
+
+def _distort_normalized(xy: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Apply OpenCV's radial-tangential model to normalised coordinates (N, 2)."""
+    k = np.zeros(8)
+    k[: len(dist)] = dist
+    k1, k2, p1, p2, k3, k4, k5, k6 = k
+    x, y = xy[:, 0], xy[:, 1]
+    r2 = x * x + y * y
+    radial = (1 + k1 * r2 + k2 * r2**2 + k3 * r2**3) / (1 + k4 * r2 + k5 * r2**2 + k6 * r2**3)
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    return np.stack([xd, yd], axis=1)
+
+
+def _undistort_normalized(xy_d: np.ndarray, dist: np.ndarray, iterations: int = 30) -> np.ndarray:
+    """Invert `_distort_normalized` by fixed-point iteration, as cv2.undistortPoints does."""
+    xy = xy_d.copy()
+    for _ in range(iterations):
+        delta = _distort_normalized(xy, dist) - xy
+        xy = xy_d - delta
+    return xy
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A posed pinhole camera.
+
+    K: (3, 3) intrinsics in pixels; width, height: image size in pixels;
+    T_world_cam: (4, 4) pose of the optical frame in the world frame;
+    distortion: None or (4|5|8,) OpenCV coefficients.
+    """
+
+    K: np.ndarray
+    width: int
+    height: int
+    T_world_cam: np.ndarray
+    distortion: np.ndarray | None = None
+    name: str = field(default="", compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "K", validate_intrinsics(self.K, self.width, self.height))
+        object.__setattr__(self, "T_world_cam", validate_pose(self.T_world_cam))
+        object.__setattr__(self, "width", int(self.width))
+        object.__setattr__(self, "height", int(self.height))
+        if self.distortion is not None:
+            d = np.asarray(self.distortion, dtype=np.float64).reshape(-1)
+            if d.size not in (4, 5, 8) or not np.all(np.isfinite(d)):
+                raise CameraError("distortion", "must hold 4, 5 or 8 finite OpenCV coefficients")
+            object.__setattr__(self, "distortion", None if not np.any(d) else d)
+
+    @classmethod
+    def from_T_cam_world(cls, K, width, height, T_cam_world, distortion=None, name="") -> Camera:
+        """Build from the inverse pose (COLMAP/Open3D "extrinsic")."""
+        T_cam_world = validate_pose(T_cam_world, "T_cam_world")
+        return cls(K, width, height, invert_pose(T_cam_world), distortion, name)
+
+    @property
+    def T_cam_world(self) -> np.ndarray:
+        return invert_pose(self.T_world_cam)
+
+    @property
+    def center_world(self) -> np.ndarray:
+        """Optical centre (3,) in the world frame, metres."""
+        return self.T_world_cam[:3, 3].copy()
+
+    @property
+    def projection_matrix(self) -> np.ndarray:
+        """P = K [R | t] (3, 4), mapping homogeneous world points to homogeneous pixels (no distortion)."""
+        return self.K @ self.T_cam_world[:3]
+
+    def project(self, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World points (N, 3) -> pixels uv (N, 2) and z-depth (N,) in metres, distortion applied.
+
+        Points with z <= 0 get NaN pixels.
+        """
+        points_world = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
+        T = self.T_cam_world
+        p_cam = points_world @ T[:3, :3].T + T[:3, 3]
+        z = p_cam[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xy = p_cam[:, :2] / z[:, None]
+        if self.distortion is not None:
+            xy = _distort_normalized(xy, self.distortion)
+        uv = xy @ self.K[:2, :2].T + self.K[:2, 2]
+        uv[z <= 0] = np.nan
+        return uv, z
+
+    def pixels_to_normalized(self, uv: np.ndarray) -> np.ndarray:
+        """Pixels (N, 2) -> undistorted normalised image coordinates (N, 2) (x/z, y/z)."""
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        fx, fy, cx, cy, s = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2], self.K[0, 1]
+        y = (uv[:, 1] - cy) / fy
+        x = (uv[:, 0] - cx - s * y) / fx
+        xy = np.stack([x, y], axis=1)
+        if self.distortion is not None:
+            xy = _undistort_normalized(xy, self.distortion)
+        return xy
+
+    def backproject(self, uv: np.ndarray, depth_m: np.ndarray) -> np.ndarray:
+        """Pixels (N, 2) with z-depth (N,) metres -> world points (N, 3)."""
+        xy = self.pixels_to_normalized(uv)
+        z = np.asarray(depth_m, dtype=np.float64).reshape(-1)
+        p_cam = np.concatenate([xy * z[:, None], z[:, None]], axis=1)
+        return p_cam @ self.T_world_cam[:3, :3].T + self.T_world_cam[:3, 3]
+
+    def pixel_grid(self) -> np.ndarray:
+        """Centres of all pixels (H*W, 2), row-major (v outer, u inner)."""
+        v, u = np.mgrid[0 : self.height, 0 : self.width]
+        return np.stack([u.reshape(-1), v.reshape(-1)], axis=1).astype(np.float64)
+
+    def rays(self, uv: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Rays through pixels uv (N, 2) (default: all pixels, row-major).
+
+        Returns origins (N, 3) world, unit directions (N, 3) world, and z_scale (N,): the z-depth of the point
+        at distance t along the ray is t * z_scale.
+        """
+        uv = self.pixel_grid() if uv is None else uv
+        xy = self.pixels_to_normalized(uv)
+        d_cam = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
+        norm = np.linalg.norm(d_cam, axis=1)
+        d_cam /= norm[:, None]
+        dirs = d_cam @ self.T_world_cam[:3, :3].T
+        origins = np.broadcast_to(self.center_world, dirs.shape).copy()
+        return origins, dirs, 1.0 / norm
+
+    def resized(self, width: int, height: int) -> Camera:
+        """The same camera for an image resized to (width, height), half-pixel rule: cx' = (cx + .5) W'/W - .5."""
+        sx, sy = width / self.width, height / self.height
+        K = self.K.copy()
+        K[0, 0] *= sx
+        K[0, 1] *= sx
+        K[1, 1] *= sy
+        K[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+        K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+        return Camera(K, width, height, self.T_world_cam, self.distortion, self.name)
+
+    def undistorted(self) -> Camera:
+        """The camera after `undistort_image`: same K and pose, no distortion."""
+        return Camera(self.K, self.width, self.height, self.T_world_cam, None, self.name)
+
+    def undistort_image(self, image: np.ndarray) -> np.ndarray:
+        """Remove lens distortion from an image (H, W[, C]) keeping K, with cv2."""
+        import cv2
+
+        if self.distortion is None:
+            return image
+        return cv2.undistort(image, self.K, self.distortion)
+
+    def to_dict(self) -> dict:
+        out = {
+            "name": self.name,
+            "K": self.K.tolist(),
+            "width": self.width,
+            "height": self.height,
+            "T_world_cam": self.T_world_cam.tolist(),
+        }
+        if self.distortion is not None:
+            out["distortion"] = self.distortion.tolist()
+        return out
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray | tuple = (0.0, 0.0, 1.0)) -> np.ndarray:
+    """`T_world_cam` (4, 4) of an optical frame at `eye` whose z axis points at `target`, x right, y down."""
+    z = np.asarray(target, float) - np.asarray(eye, float)
+    z /= np.linalg.norm(z)
+    x = np.cross(z, np.asarray(up, float))
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, eye
+    return T
+
+
+def intrinsics_from_fov(width: int, height: int, hfov_deg: float, cx: float, cy: float) -> np.ndarray:
+    """K (3, 3) with square pixels and the given horizontal field of view."""
+    f = 0.5 * width / np.tan(np.deg2rad(hfov_deg) / 2)
+    return np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
+
+
+# ---- torch helpers used by the network (no distortion: images are undistorted before the model sees them) ----
+
+
+def project_points_torch(points_world: torch.Tensor, projection: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Project world points (N, 3) with P (V, 3, 4) -> pixels uv (V, N, 2) and z-depth (V, N)."""
+    homo = torch.cat([points_world, torch.ones_like(points_world[:, :1])], dim=1)
+    p = torch.einsum("vij,nj->vni", projection, homo)
+    z = p[..., 2]
+    uv = p[..., :2] / z.clamp(min=1e-6).unsqueeze(-1)
+    return uv, z
+
+
+def pixels_to_grid_sample(uv: torch.Tensor, image_size: torch.Tensor) -> torch.Tensor:
+    """Pixels uv (V, N, 2) -> grid_sample(align_corners=False) coordinates (2u + 1) / W - 1.
+
+    image_size: (V, 2) as (width, height) in pixels of the image the pixels refer to.
+    """
+    wh = image_size.to(uv.dtype).unsqueeze(1)
+    return (2.0 * uv + 1.0) / wh - 1.0
+
+
+def in_image_mask(uv: torch.Tensor, z: torch.Tensor, image_size: torch.Tensor) -> torch.Tensor:
+    """(V, N) bool: in front of the camera and inside the image area [-0.5, W - 0.5] x [-0.5, H - 0.5]."""
+    wh = image_size.to(uv.dtype).unsqueeze(1)
+    inside = (uv >= -0.5) & (uv <= wh - 0.5)
+    return (z > 1e-6) & inside[..., 0] & inside[..., 1]

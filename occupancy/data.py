@@ -1,0 +1,241 @@
+"""The on-disk scene and dataset format (see README "Data format").
+
+A scene folder holds:
+    cameras.json             workspace box, cameras (name, role, head_pose, K, width, height, T_world_cam, distortion)
+    rgb/<camera>.png         8-bit RGB
+    empty/<camera>.png       the same camera's empty-scene image
+    depth/<camera>.png       16-bit z-depth in millimetres, 0 = invalid (required for *_rgbd roles)
+    seg/<camera>.png         optional 8-bit object labels (0 background, k = objects[k-1])
+    occupancy.npz            optional (sim): ground-truth `labels` (nx, ny, nz) uint8, `origin`, `voxel_size`
+A dataset folder holds scene folders plus split.json {"train": [...], "eval": [...]}.
+
+Loading validates every file and raises `DataError` naming the file and the problem.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from occupancy.camera import Camera, CameraError
+from occupancy.grid import WorkspaceGrid
+
+ROLES = ("eye_left", "eye_right", "head_rgbd", "static_rgbd")
+RGBD_ROLES = ("head_rgbd", "static_rgbd")
+
+
+class DataError(ValueError):
+    """A broken scene or dataset file; the message starts with the file's path."""
+
+    def __init__(self, path: Path | str, problem: str):
+        super().__init__(f"{path}: {problem}")
+        self.path = str(path)
+
+
+@dataclass(frozen=True)
+class SceneCamera:
+    camera: Camera
+    role: str
+    head_pose: int | None
+
+    @property
+    def name(self) -> str:
+        return self.camera.name
+
+
+def read_rgb(path: Path) -> np.ndarray:
+    """8-bit RGB image (H, W, 3) uint8."""
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise DataError(path, "missing or not a decodable image")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def write_rgb(path: Path, rgb: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), cv2.cvtColor(np.ascontiguousarray(rgb[..., :3]), cv2.COLOR_RGB2BGR))
+
+
+def read_depth(path: Path) -> np.ndarray:
+    """z-depth (H, W) float32 metres from a 16-bit millimetre PNG; 0 -> NaN."""
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise DataError(path, "missing or not a decodable image")
+    if raw.dtype != np.uint16 or raw.ndim != 2:
+        raise DataError(path, f"depth must be a single-channel 16-bit PNG, got {raw.dtype} with shape {raw.shape}")
+    depth = raw.astype(np.float32) / 1000.0
+    depth[raw == 0] = np.nan
+    return depth
+
+
+def write_depth(path: Path, depth_m: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    mm = np.where(np.isfinite(depth_m), np.round(depth_m * 1000.0), 0)
+    cv2.imwrite(str(path), np.clip(mm, 0, 65535).astype(np.uint16))
+
+
+def write_labels(path: Path, labels: np.ndarray) -> None:
+    """8-bit single-channel label image (H, W) (0 background, k = object k), as read by `read_labels`."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), np.ascontiguousarray(labels, dtype=np.uint8))
+
+
+def read_labels(path: Path) -> np.ndarray:
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None or raw.ndim != 2:
+        raise DataError(path, "missing or not a single-channel label PNG")
+    return raw
+
+
+@dataclass
+class Scene:
+    """One scene folder. Images are read lazily and cached."""
+
+    root: Path
+    grid: WorkspaceGrid
+    cameras: dict[str, SceneCamera]
+    objects: list[dict] = field(default_factory=list)
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    @classmethod
+    def load(cls, root: Path | str, check_images: bool = True) -> Scene:
+        """Parse cameras.json and validate every referenced file (sizes, dtypes); raises DataError."""
+        root = Path(root)
+        meta_path = root / "cameras.json"
+        try:
+            meta = json.loads(meta_path.read_text())
+        except FileNotFoundError:
+            raise DataError(meta_path, "missing") from None
+        except json.JSONDecodeError as e:
+            raise DataError(meta_path, f"invalid JSON ({e})") from None
+        try:
+            ws = meta["workspace"]
+            grid = WorkspaceGrid(tuple(ws["bounds_min"]), tuple(ws["bounds_max"]), float(ws.get("voxel_size", 0.01)))
+        except (KeyError, TypeError, ValueError) as e:
+            raise DataError(meta_path, f"bad 'workspace' entry ({e})") from None
+        cameras: dict[str, SceneCamera] = {}
+        for i, c in enumerate(meta.get("cameras", [])):
+            where = f"cameras[{i}]"
+            try:
+                name = str(c["name"])
+                cam = Camera(
+                    np.array(c["K"]),
+                    c["width"],
+                    c["height"],
+                    np.array(c["T_world_cam"]),
+                    None if c.get("distortion") is None else np.array(c["distortion"]),
+                    name,
+                )
+                role = c["role"]
+            except CameraError as e:
+                raise DataError(meta_path, f"{where}.{e}") from None
+            except (KeyError, TypeError, ValueError) as e:
+                raise DataError(meta_path, f"{where}: malformed camera entry ({e})") from None
+            if role not in ROLES:
+                raise DataError(meta_path, f"{where}.role: {role!r} is not one of {ROLES}")
+            cameras[name] = SceneCamera(cam, role, c.get("head_pose"))
+        if not cameras:
+            raise DataError(meta_path, "no cameras")
+        scene = cls(root, grid, cameras, meta.get("objects", []))
+        if check_images:
+            scene.validate_files()
+        return scene
+
+    def validate_files(self) -> None:
+        for name, sc in self.cameras.items():
+            expected = (sc.camera.height, sc.camera.width)
+            paths = [self.root / "rgb" / f"{name}.png", self.root / "empty" / f"{name}.png"]
+            if sc.role in RGBD_ROLES:
+                paths.append(self.root / "depth" / f"{name}.png")
+            for p in paths:
+                if not p.exists():
+                    raise DataError(p, "missing")
+                img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+                if img is None:
+                    raise DataError(p, "not a decodable image")
+                if img.shape[:2] != expected:
+                    raise DataError(
+                        p,
+                        f"image is {img.shape[1]}x{img.shape[0]}, cameras.json says {expected[1]}x{expected[0]}",
+                    )
+        occ = self.root / "occupancy.npz"
+        if occ.exists():
+            try:
+                with np.load(occ) as z:
+                    labels = z["labels"]
+            except Exception as e:  # noqa: BLE001 - any unreadable npz is a data error
+                raise DataError(occ, f"unreadable ({e})") from None
+            if labels.ndim != 3:
+                raise DataError(occ, f"labels must be 3-D, got shape {labels.shape}")
+
+    def _cached(self, key, loader):
+        if key not in self._cache:
+            self._cache[key] = loader()
+        return self._cache[key]
+
+    def rgb(self, name: str) -> np.ndarray:
+        return self._cached(("rgb", name), lambda: read_rgb(self.root / "rgb" / f"{name}.png"))
+
+    def empty(self, name: str) -> np.ndarray:
+        return self._cached(("empty", name), lambda: read_rgb(self.root / "empty" / f"{name}.png"))
+
+    def depth(self, name: str) -> np.ndarray:
+        return self._cached(("depth", name), lambda: read_depth(self.root / "depth" / f"{name}.png"))
+
+    def seg(self, name: str) -> np.ndarray:
+        return self._cached(("seg", name), lambda: read_labels(self.root / "seg" / f"{name}.png"))
+
+    def camera(self, name: str) -> Camera:
+        return self.cameras[name].camera
+
+    def find(self, role: str, head_pose: int | None = None) -> list[str]:
+        """Camera names with `role` (and `head_pose` when given), in file order."""
+        return [
+            n for n, c in self.cameras.items() if c.role == role and (head_pose is None or c.head_pose == head_pose)
+        ]
+
+    @cached_property
+    def num_head_poses(self) -> int:
+        poses = [c.head_pose for c in self.cameras.values() if c.head_pose is not None]
+        return max(poses) + 1 if poses else 0
+
+    def gt_labels(self) -> tuple[np.ndarray, WorkspaceGrid]:
+        """Ground-truth object labels (nx, ny, nz) uint8 (0 free) and their grid."""
+        path = self.root / "occupancy.npz"
+        if not path.exists():
+            raise DataError(path, "missing (only simulated scenes carry ground truth)")
+        with np.load(path) as z:
+            labels = z["labels"]
+            origin = z["origin"]
+            size = float(z["voxel_size"])
+        grid = WorkspaceGrid(tuple(origin), tuple(origin + np.asarray(labels.shape) * size), size)
+        return labels, grid
+
+
+def load_split(root: Path | str) -> dict[str, list[str]]:
+    path = Path(root) / "split.json"
+    try:
+        split = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise DataError(path, "missing") from None
+    except json.JSONDecodeError as e:
+        raise DataError(path, f"invalid JSON ({e})") from None
+    for key, names in split.items():
+        for n in names:
+            if not (Path(root) / n / "cameras.json").exists():
+                raise DataError(Path(root) / n, f"listed in split.json[{key!r}] but has no cameras.json")
+    return split
+
+
+def load_dataset(root: Path | str, split: str, limit: int | None = None, check_images: bool = True) -> list[Scene]:
+    """Scenes of `split` ("train" / "eval"), the first `limit` of them if given, validated."""
+    names = load_split(root).get(split)
+    if names is None:
+        raise DataError(Path(root) / "split.json", f"has no split {split!r}")
+    names = names if limit is None else names[:limit]
+    return [Scene.load(Path(root) / n, check_images=check_images) for n in names]

@@ -1,0 +1,412 @@
+"""The inference engine: encoder + cost-volume U-Net in onnxruntime, renderer MLP in torch.
+
+It knows nothing of HTTP. A request encodes its source views once (`encode`), then asks any mix of voxels, depth
+maps, point queries and a mesh from the returned `EncodedScene`. Errors a caller can cause raise `EngineError`
+with the offending field, never a crash or a wrongly shaped result.
+
+Fast paths (the reference path, MLP at every voxel and every ray sample, stays available for tests and benchmarks):
+  * voxels: alpha on a 2x coarser grid, MLP re-evaluated only in coarse cells whose neighbourhood is not clearly
+    free or clearly occupied; voxels outside every source frustum are skipped (alpha 0, state unknown);
+  * depth: ray-march an alpha grid at the model's sample spacing (computed once per request, coarse to fine)
+    with trilinear lookups, instead of running the MLP at every ray sample;
+  * the MLP runs under bf16 autocast where the CPU computes bf16 natively.
+"""
+
+from __future__ import annotations
+
+import io
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from occupancy.camera import Camera, CameraError, in_image_mask, project_points_torch
+from occupancy.grid import GridError, WorkspaceGrid
+from occupancy.model.network import prepare_views
+from occupancy.model.renderer import NeuralField
+from occupancy.model_files import DEFAULT_MODEL_DIR, load_manifest
+from occupancy.precision import autocast, resolve_precision
+from occupancy.render import depth_rule, march_alpha_grid, sample_rays
+
+ENCODINGS = ("alpha_f16", "state_u8", "visibility_u8", "occupied_points")
+STATE_FREE, STATE_OCCUPIED, STATE_UNKNOWN = 0, 1, 255
+CERTAIN_FREE, CERTAIN_OCCUPIED = 0.05, 0.95
+MLP_CHUNK = 131072
+VISIBILITY_DOWNSCALE = 4
+
+
+class EngineError(ValueError):
+    """Invalid input; `field` names it (e.g. ``views[2].T_world_cam``) and `problem` says what is wrong."""
+
+    def __init__(self, field_name: str, problem: str):
+        super().__init__(f"{field_name}: {problem}")
+        self.field = field_name
+        self.problem = problem
+
+
+@dataclass(frozen=True)
+class EngineLimits:
+    max_views: int = 8
+    max_image_pixels: int = 4096 * 3072
+    max_voxels: int = 2_000_000
+    max_points: int = 1_000_000
+    max_depth_pixels: int = 4 * 1280 * 1024
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass
+class SourceView:
+    """One posed source image: RGB uint8 (H, W, 3) and its camera (any size, optional distortion)."""
+
+    image_rgb: np.ndarray
+    camera: Camera
+
+
+@dataclass
+class VoxelResult:
+    grid: WorkspaceGrid
+    alpha: np.ndarray | None = None  # (nx, ny, nz) float16
+    state: np.ndarray | None = None  # (nx, ny, nz) uint8
+    visibility: np.ndarray | None = None  # (nx, ny, nz) uint8
+    occupied_points: np.ndarray | None = None  # (N, 3) float32 world
+
+
+@dataclass
+class DepthResult:
+    depth_m: np.ndarray  # (H, W) float32 z-depth, NaN where D never reaches 0.5
+    rgb: np.ndarray | None = None  # (H, W, 3) uint8
+
+
+@dataclass
+class EncodedScene:
+    """The neural volume of one request plus what later outputs reuse."""
+
+    volume: torch.Tensor
+    cameras: list[Camera]
+    timing_ms: dict[str, float] = field(default_factory=dict)
+    cache: dict = field(default_factory=dict)
+
+
+def decode_image(data: bytes, field_name: str) -> np.ndarray:
+    """PNG/JPEG bytes -> RGB uint8 (H, W, 3); EngineError for empty or undecodable bytes."""
+    if not data:
+        raise EngineError(field_name, "image is empty")
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise EngineError(field_name, "image bytes are not a decodable PNG or JPEG")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+class _Timer:
+    def __init__(self, timing: dict, key: str):
+        self.timing, self.key = timing, key
+
+    def __enter__(self):
+        self.t0 = time.perf_counter()
+
+    def __exit__(self, *exc):
+        self.timing[self.key] = self.timing.get(self.key, 0.0) + 1000.0 * (time.perf_counter() - self.t0)
+
+
+class OccupancyEngine:
+    """Loads a model folder (manifest checked) and answers occupancy queries."""
+
+    def __init__(self, model_dir: Path | str | None = None, threads: int | None = None, precision: str = "auto",
+                 limits: EngineLimits | None = None):
+        import onnxruntime as ort
+
+        self.model_dir = Path(model_dir) if model_dir else DEFAULT_MODEL_DIR
+        self.manifest = load_manifest(self.model_dir)
+        self.limits = limits or EngineLimits()
+        if threads:
+            torch.set_num_threads(threads)
+        self.threads = torch.get_num_threads()
+        opts = ort.SessionOptions()
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        opts.intra_op_num_threads = self.threads
+        opts.inter_op_num_threads = 1
+        self.encoder = ort.InferenceSession(str(self.model_dir / "encoder.onnx"), opts, providers=["CPUExecutionProvider"])
+        self.volume_net = ort.InferenceSession(str(self.model_dir / "volume.onnx"), opts,
+                                               providers=["CPUExecutionProvider"])
+        mcfg = self.manifest["model_config"]
+        ws = self.manifest["workspace"]
+        self.workspace = WorkspaceGrid(tuple(ws["bounds_min"]), tuple(ws["bounds_max"]),
+                                       self.manifest["cost_volume_voxel_size"])
+        extent = tuple(float(e) for e in np.asarray(self.workspace.shape) * self.workspace.voxel_size)
+        self.field = NeuralField(tuple(self.workspace.origin), extent, mcfg["volume_channels"], mcfg["mlp_width"])
+        self.field.load_state_dict(torch.load(self.model_dir / "renderer.pt", weights_only=True))
+        self.field.eval()
+        self.precision = resolve_precision(precision, torch.device("cpu"))
+        self.image_width = int(self.manifest["image"]["width"])
+        self.image_height = int(self.manifest["image"]["height"])
+        self.mean = np.asarray(self.manifest["image"]["mean"], np.float32).reshape(1, 3, 1, 1)
+        self.std = np.asarray(self.manifest["image"]["std"], np.float32).reshape(1, 3, 1, 1)
+        self.sample_spacing = float(self.manifest["sample_spacing"])
+        self.default_voxel_size = 0.01
+
+    # ---- source views ----
+
+    def encode(self, views: list[SourceView], timing: dict | None = None) -> EncodedScene:
+        """Undistort/resize the views to the model size, run encoder.onnx and volume.onnx once."""
+        timing = {} if timing is None else timing
+        if not 1 <= len(views) <= self.limits.max_views:
+            raise EngineError("views", f"must hold 1..{self.limits.max_views} views, got {len(views)}")
+        for i, v in enumerate(views):
+            img = v.image_rgb
+            if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+                raise EngineError(f"views[{i}].image", f"must be RGB uint8 (H, W, 3), got {img.dtype} {img.shape}")
+            if (img.shape[1], img.shape[0]) != (v.camera.width, v.camera.height):
+                raise EngineError(f"views[{i}].image", f"is {img.shape[1]}x{img.shape[0]} but the view declares "
+                                                       f"width={v.camera.width}, height={v.camera.height}")
+            if img.shape[0] * img.shape[1] > self.limits.max_image_pixels:
+                raise EngineError(f"views[{i}].image", f"has {img.shape[0] * img.shape[1]} pixels, over the limit "
+                                                       f"of {self.limits.max_image_pixels}")
+        with _Timer(timing, "preprocess"):
+            sv = prepare_views([v.camera for v in views], [v.image_rgb for v in views], self.image_width,
+                               self.image_height)
+            images = sv.images.numpy()
+        with _Timer(timing, "encoder"):
+            features = self.encoder.run(None, {"images": (images - self.mean) / self.std})[0]
+        with _Timer(timing, "volume"):
+            volume = self.volume_net.run(None, {"features": features, "images": images,
+                                                "projection": sv.projection.numpy(),
+                                                "image_size": sv.image_size.numpy()})[0]
+        return EncodedScene(torch.from_numpy(volume), sv.cameras, timing)
+
+    # ---- alpha evaluation ----
+
+    @torch.inference_mode()
+    def alpha_at(self, scene: EncodedScene, points_world: torch.Tensor) -> torch.Tensor:
+        """MLP alpha (N,) float32 at world points (N, 3), batched, in the engine's precision."""
+        out = torch.empty(len(points_world), dtype=torch.float32)
+        volume = scene.volume if self.precision == "fp32" else scene.volume.to(torch.bfloat16)
+        with autocast(self.precision, torch.device("cpu")):
+            for s in range(0, len(points_world), MLP_CHUNK):
+                out[s : s + MLP_CHUNK] = self.field.alpha(volume, points_world[s : s + MLP_CHUNK]).float()
+        return out
+
+    def view_count(self, scene: EncodedScene, points_world: torch.Tensor) -> torch.Tensor:
+        """(N,) int: number of source frusta containing each point."""
+        proj = torch.stack([torch.from_numpy(c.projection_matrix).float() for c in scene.cameras])
+        size = torch.tensor([[c.width, c.height] for c in scene.cameras], dtype=torch.float32)
+        uv, z = project_points_torch(points_world, proj)
+        return in_image_mask(uv, z, size).sum(0)
+
+    def alpha_grid_reference(self, scene: EncodedScene, grid: WorkspaceGrid) -> torch.Tensor:
+        """Reference: the MLP at every voxel centre -> alpha (nx, ny, nz) float32."""
+        return self.alpha_at(scene, torch.from_numpy(grid.centers()).float()).view(grid.shape)
+
+    def alpha_grid(self, scene: EncodedScene, grid: WorkspaceGrid) -> tuple[torch.Tensor, torch.Tensor]:
+        """Fast alpha (nx, ny, nz) float32 and frustum view count (nx, ny, nz) int on `grid`, coarse to fine."""
+        centers = torch.from_numpy(grid.centers()).float()
+        seen_count = self.view_count(scene, centers).view(grid.shape)
+        coarse = WorkspaceGrid(grid.bounds_min, tuple(grid.origin + np.asarray(grid.shape) * grid.voxel_size),
+                               2 * grid.voxel_size)
+        c_centers = torch.from_numpy(coarse.centers()).float()
+        c_seen = self.view_count(scene, c_centers) > 0
+        c_alpha = torch.zeros(len(c_centers))
+        c_alpha[c_seen] = self.alpha_at(scene, c_centers[c_seen])
+        c_alpha = c_alpha.view(1, 1, *coarse.shape)
+        hi = F.max_pool3d(c_alpha, 3, 1, 1)
+        lo = -F.max_pool3d(-c_alpha, 3, 1, 1)
+        certain = ((hi < CERTAIN_FREE) | (lo > CERTAIN_OCCUPIED))[0, 0]
+        # fine voxel (i, j, k) lies in coarse cell (i // 2, j // 2, k // 2)
+        nx, ny, nz = grid.shape
+        cert_fine = certain.repeat_interleave(2, 0).repeat_interleave(2, 1).repeat_interleave(2, 2)[:nx, :ny, :nz]
+        pos = (centers - torch.tensor(coarse.origin).float()) / torch.tensor(
+            np.asarray(coarse.shape) * coarse.voxel_size).float() * 2 - 1
+        upsampled = NeuralField.sample_volume(c_alpha, pos).view(grid.shape)
+        alpha = upsampled.clone()
+        refine = (~cert_fine) & (seen_count > 0)
+        alpha[refine] = self.alpha_at(scene, centers.view(*grid.shape, 3)[refine])
+        alpha[seen_count == 0] = 0.0
+        return alpha, seen_count
+
+    # ---- outputs ----
+
+    def voxel_grid(self, bounds_min=None, bounds_max=None, voxel_size: float | None = None) -> WorkspaceGrid:
+        """Validate a sub-box request against the workspace and the voxel limit."""
+        size = self.default_voxel_size if voxel_size is None else voxel_size
+        if not (np.isfinite(size) and size > 0):
+            raise EngineError("voxel_size", f"must be a positive number of metres, got {size}")
+        if size < 0.002:
+            raise EngineError("voxel_size", f"must be >= 0.002 m, got {size}")
+        try:
+            grid = self.workspace.sub_grid(bounds_min, bounds_max, size)
+        except GridError as e:
+            raise EngineError(e.field, e.problem) from None
+        if grid.num_voxels > self.limits.max_voxels:
+            raise EngineError("voxel_size", f"the request covers {grid.num_voxels} voxels, over the limit of "
+                                            f"{self.limits.max_voxels}; use a coarser voxel_size or a smaller box")
+        return grid
+
+    def voxels(self, scene: EncodedScene, bounds_min=None, bounds_max=None, voxel_size: float | None = None,
+               threshold: float = 0.5, encodings=("state_u8",), reference: bool = False) -> VoxelResult:
+        """Alpha / state / visibility / occupied centres on a (sub-)grid of the workspace."""
+        unknown = [e for e in encodings if e not in ENCODINGS]
+        if unknown:
+            raise EngineError("encoding", f"unknown encoding {unknown[0]!r}; choose from {list(ENCODINGS)}")
+        if not (np.isfinite(threshold) and 0.0 < threshold <= 1.0):
+            raise EngineError("threshold", f"must be in (0, 1], got {threshold}")
+        grid = self.voxel_grid(bounds_min, bounds_max, voxel_size)
+        timing = scene.timing_ms
+        with _Timer(timing, "voxels"):
+            if reference:
+                alpha = self.alpha_grid_reference(scene, grid)
+                seen = self.view_count(scene, torch.from_numpy(grid.centers()).float()).view(grid.shape)
+            else:
+                alpha, seen = self.alpha_grid(scene, grid)
+            occupied = alpha >= threshold
+            out = VoxelResult(grid)
+            if "alpha_f16" in encodings:
+                out.alpha = alpha.numpy().astype(np.float16)
+            if "state_u8" in encodings:
+                state = np.where(occupied.numpy(), STATE_OCCUPIED, STATE_FREE).astype(np.uint8)
+                state[(seen == 0).numpy()] = STATE_UNKNOWN
+                out.state = state
+            if "occupied_points" in encodings:
+                out.occupied_points = grid.index_to_world(np.argwhere(occupied.numpy())).astype(np.float32)
+        if "visibility_u8" in encodings:
+            with _Timer(timing, "visibility"):
+                out.visibility = self.visibility(scene, grid).astype(np.uint8)
+        return out
+
+    def visibility(self, scene: EncodedScene, grid: WorkspaceGrid) -> np.ndarray:
+        """(nx, ny, nz) int: source views whose frustum holds the voxel centre and whose predicted surface
+        (D rule, on the full-workspace alpha grid) does not lie in front of it by more than one voxel."""
+        alpha, spacing_grid = self.depth_alpha_grid(scene)
+        centers = grid.centers()
+        count = np.zeros(len(centers), np.int64)
+        for cam in scene.cameras:
+            small = cam.resized(max(cam.width // VISIBILITY_DOWNSCALE, 1), max(cam.height // VISIBILITY_DOWNSCALE, 1))
+            origins, dirs, z_scale = small.rays()
+            t_hit, _, _ = march_alpha_grid(alpha, spacing_grid, origins, dirs, self.sample_spacing)
+            surface = np.where(np.isfinite(t_hit.numpy()), t_hit.numpy() * z_scale, np.inf).reshape(small.height,
+                                                                                                      small.width)
+            uv, z = small.project(centers)
+            ok = np.isfinite(uv).all(1) & (z > 0)
+            ui = np.clip(np.round(np.nan_to_num(uv[:, 0])), 0, small.width - 1).astype(np.int64)
+            vi = np.clip(np.round(np.nan_to_num(uv[:, 1])), 0, small.height - 1).astype(np.int64)
+            ok &= (uv[:, 0] >= -0.5) & (uv[:, 0] <= small.width - 0.5) & (uv[:, 1] >= -0.5) & (
+                uv[:, 1] <= small.height - 0.5)
+            count += ok & (z <= surface[vi, ui] + grid.voxel_size + self.sample_spacing)
+        return count.reshape(grid.shape)
+
+    def depth_alpha_grid(self, scene: EncodedScene) -> tuple[torch.Tensor, WorkspaceGrid]:
+        """The full-workspace alpha grid at the sample spacing that depth marching reads (computed once)."""
+        if "depth_alpha" not in scene.cache:
+            grid = self.workspace.sub_grid(voxel_size=self.sample_spacing)
+            alpha, _ = self.alpha_grid(scene, grid)
+            scene.cache["depth_alpha"] = (alpha, grid)
+        return scene.cache["depth_alpha"]
+
+    def validate_depth_cameras(self, cameras: list[Camera]) -> None:
+        pixels = sum(c.width * c.height for c in cameras)
+        if pixels > self.limits.max_depth_pixels:
+            raise EngineError("outputs.depth", f"{pixels} depth pixels requested, over the limit of "
+                                               f"{self.limits.max_depth_pixels}")
+
+    def depth(self, scene: EncodedScene, camera: Camera, rgb: bool = False, reference: bool = False) -> DepthResult:
+        """z-depth (H, W) float32 of `camera` by the D rule at the model's sample spacing (NaN: no hit)."""
+        self.validate_depth_cameras([camera])
+        timing = scene.timing_ms
+        cam = camera
+        origins, dirs, z_scale = cam.rays()
+        with _Timer(timing, "depth"):
+            if reference:
+                t_hit = self._depth_reference(scene, origins, dirs)
+            else:
+                alpha, grid = self.depth_alpha_grid(scene)
+                t_hit, _, _ = march_alpha_grid(alpha, grid, origins, dirs, self.sample_spacing)
+            depth = (t_hit.numpy() * z_scale).astype(np.float32).reshape(cam.height, cam.width)
+        out = DepthResult(depth)
+        if rgb:
+            with _Timer(timing, "render_rgb"):
+                out.rgb = self._render_rgb(scene, origins, dirs).reshape(cam.height, cam.width, 3)
+        return out
+
+    @torch.inference_mode()
+    def _depth_reference(self, scene: EncodedScene, origins: np.ndarray, dirs: np.ndarray, chunk: int = 8192):
+        """Reference: the MLP at every ray sample, then the D rule."""
+        hits = []
+        for s in range(0, len(origins), chunk):
+            samples = sample_rays(origins[s : s + chunk], dirs[s : s + chunk], self.workspace, self.sample_spacing)
+            alpha = torch.zeros(samples.valid.shape)
+            alpha[samples.valid] = self.alpha_at(scene, samples.points[samples.valid])
+            hits.append(depth_rule(alpha, samples.t)[0])
+        return torch.cat(hits)
+
+    @torch.inference_mode()
+    def _render_rgb(self, scene: EncodedScene, origins: np.ndarray, dirs: np.ndarray, chunk: int = 8192):
+        """Rendered colour (N, 3) uint8 of the changed scene content over a black background."""
+        from occupancy.render import composite
+
+        out = []
+        volume = scene.volume if self.precision == "fp32" else scene.volume.to(torch.bfloat16)
+        for s in range(0, len(origins), chunk):
+            samples = sample_rays(origins[s : s + chunk], dirs[s : s + chunk], self.workspace, self.sample_spacing)
+            d = torch.from_numpy(dirs[s : s + chunk]).float()[:, None].expand_as(samples.points)
+            alpha = torch.zeros(samples.valid.shape)
+            color = torch.zeros(*samples.valid.shape, 3)
+            with autocast(self.precision, torch.device("cpu")):
+                sigma, rgb = self.field.radiance(volume, samples.points[samples.valid], d[samples.valid])
+            alpha[samples.valid] = 1.0 - torch.exp(-sigma.float())
+            color[samples.valid] = rgb.float()
+            pixel, _ = composite(alpha, color, torch.zeros(len(alpha), 3))
+            out.append(pixel)
+        return (torch.cat(out).clamp(0, 1) * 255).round().to(torch.uint8).numpy()
+
+    def query(self, scene: EncodedScene, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """alpha (N,) float32 at world points (N, 3); points outside the workspace get 0 and inside=False."""
+        pts = np.asarray(points_world)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise EngineError("outputs.points", f"must be an N x 3 array, got shape {list(pts.shape)}")
+        if len(pts) > self.limits.max_points:
+            raise EngineError("outputs.points", f"{len(pts)} points, over the limit of {self.limits.max_points}")
+        if not np.all(np.isfinite(pts)):
+            raise EngineError("outputs.points", "contains non-finite values")
+        with _Timer(scene.timing_ms, "queries"):
+            inside = self.workspace.contains(pts)
+            alpha = np.zeros(len(pts), np.float32)
+            if inside.any():
+                alpha[inside] = self.alpha_at(scene, torch.from_numpy(pts[inside]).float()).numpy()
+        return alpha, inside
+
+    def mesh_ply(self, scene: EncodedScene, threshold: float = 0.5, voxel_size: float | None = None) -> bytes:
+        """Marching cubes of alpha at `threshold` over the workspace, world-frame vertices, binary PLY bytes."""
+        import trimesh
+        from skimage.measure import marching_cubes
+
+        grid = self.voxel_grid(voxel_size=voxel_size)
+        with _Timer(scene.timing_ms, "mesh"):
+            alpha, _ = self.alpha_grid(scene, grid)
+            a = np.pad(alpha.numpy(), 1)  # closed surfaces at the workspace walls
+            if a.max() < threshold:
+                mesh = trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64))
+            else:
+                verts, faces, _, _ = marching_cubes(a, level=threshold, spacing=(grid.voxel_size,) * 3)
+                verts = verts + grid.origin + (0.5 - 1.0) * grid.voxel_size
+                mesh = trimesh.Trimesh(verts, faces, process=False)
+            buf = io.BytesIO()
+            mesh.export(buf, file_type="ply")
+        return buf.getvalue()
+
+
+def camera_from_request(K, width, height, T_world_cam=None, T_cam_world=None, distortion=None,
+                        field_prefix: str = "") -> Camera:
+    """Build a Camera from request fields, exactly one of the two poses; EngineError names the field."""
+    if (T_world_cam is None) == (T_cam_world is None):
+        which = "both" if T_world_cam is not None else "neither"
+        raise EngineError(f"{field_prefix}T_world_cam", f"give exactly one of T_world_cam or T_cam_world, got {which}")
+    try:
+        if T_world_cam is not None:
+            return Camera(np.asarray(K, float), width, height, np.asarray(T_world_cam, float), distortion)
+        return Camera.from_T_cam_world(np.asarray(K, float), width, height, np.asarray(T_cam_world, float), distortion)
+    except CameraError as e:
+        raise EngineError(f"{field_prefix}{e.field}", e.problem) from None

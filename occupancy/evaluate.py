@@ -1,0 +1,279 @@
+"""`occupancy eval`: the paper's depth protocol and simulation-only 3-D metrics for the model and baselines.
+
+Every predictor produces an alpha grid over the workspace; depth maps for the target cameras come from the same
+ray-marching code (D rule, fixed sample spacing = the model config's `sample_spacing`), so the rows of the table
+differ only in their predictions.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from occupancy import metrics
+from occupancy.camera import Camera
+from occupancy.data import Scene, load_dataset
+from occupancy.grid import WorkspaceGrid
+from occupancy.model import load_checkpoint
+from occupancy.model.network import OccupancyNet, prepare_views
+from occupancy.precision import autocast, resolve_precision
+from occupancy.render import march_alpha_grid, render_rays, sample_rays
+from occupancy.train import EVAL_SOURCE_SETTINGS, head_pose_index, setting_cameras
+
+METRIC_VOXEL_SIZE = 0.01  # 3-D metrics are computed on the 1 cm ground-truth grid
+DEPTH_GRID_VOXEL_SIZE = 0.005  # the model's alpha is tabulated at 5 mm for ray marching
+OCCLUSION_TOL_M = 0.01
+PSNR_PIXEL_STRIDE = 2
+
+
+@dataclass
+class Prediction:
+    """alpha (nx, ny, nz) float on `grid` for depth marching; occupied (1 cm metric grid) bool."""
+
+    alpha: torch.Tensor
+    grid: WorkspaceGrid
+    occupied: np.ndarray
+    render_rgb: object = None  # callable(camera, uv, background) -> (N, 3) rgb, or None
+
+
+@dataclass
+class Totals:
+    """Pooled sums over pixels/voxels of all evaluated scenes."""
+
+    sums: dict = field(default_factory=dict)
+
+    def add(self, key: str, value: float, count: float = 1.0) -> None:
+        s, n = self.sums.get(key, (0.0, 0.0))
+        self.sums[key] = (s + value, n + count)
+
+    def mean(self, key: str) -> float:
+        s, n = self.sums.get(key, (0.0, 0.0))
+        return s / n if n else float("nan")
+
+
+class ModelPredictor:
+    name = "model"
+
+    def __init__(self, net: OccupancyNet, precision: str):
+        self.net = net
+        self.precision = precision
+
+    @torch.inference_mode()
+    def predict(self, scene: Scene, sources: list[str], metric_grid: WorkspaceGrid) -> Prediction:
+        cfg = self.net.config
+        views = prepare_views([scene.camera(n) for n in sources], [scene.rgb(n) for n in sources],
+                              cfg.image_width, cfg.image_height)
+        device = torch.device("cpu")
+        with autocast(self.precision, device):
+            volume = self.net.encode_volume(views)
+            depth_grid = metric_grid.sub_grid(voxel_size=DEPTH_GRID_VOXEL_SIZE)
+            alpha = self._alpha_at(volume, depth_grid)
+            occupied = self._alpha_at(volume, metric_grid).numpy() >= 0.5
+
+        def render_rgb(camera: Camera, uv: np.ndarray, background: torch.Tensor) -> np.ndarray:
+            origins, dirs, _ = camera.rays(uv)
+            samples = sample_rays(origins, dirs, self.net.grid, cfg.sample_spacing)
+            with torch.inference_mode(), autocast(self.precision, device):
+                return render_rays(self.net, volume, samples, dirs, background)["rgb"].float().numpy()
+
+        return Prediction(alpha, depth_grid, occupied, render_rgb)
+
+    def _alpha_at(self, volume: torch.Tensor, grid: WorkspaceGrid, chunk: int = 262144) -> torch.Tensor:
+        pts = torch.from_numpy(grid.centers()).float()
+        out = torch.cat([self.net.alpha(volume, pts[s : s + chunk]).float() for s in range(0, len(pts), chunk)])
+        return out.view(grid.shape)
+
+
+class OccupancyGridPredictor:
+    """Shared by the baselines: a boolean 1 cm grid used directly as alpha."""
+
+    @staticmethod
+    def from_occupied(occupied: np.ndarray, grid: WorkspaceGrid) -> Prediction:
+        return Prediction(torch.from_numpy(occupied.astype(np.float32)), grid, occupied)
+
+
+class EmptyPredictor(OccupancyGridPredictor):
+    name = "empty workspace"
+
+    def predict(self, scene, sources, metric_grid):
+        return self.from_occupied(np.zeros(metric_grid.shape, bool), metric_grid)
+
+
+class OraclePredictor(OccupancyGridPredictor):
+    name = "GT occupancy (oracle)"
+
+    def predict(self, scene, sources, metric_grid):
+        labels, _ = scene.gt_labels()
+        return self.from_occupied(labels > 0, metric_grid)
+
+
+class StereoSGBMPredictor(OccupancyGridPredictor):
+    """OpenCV StereoSGBM on the rectified eye pair at the mid head pose, voxelised at 1 cm.
+
+    Points below 1 cm (the table, background by construction for every predictor) are dropped.
+    """
+
+    name = "OpenCV StereoSGBM (eye pair, mid)"
+
+    def predict(self, scene, sources, metric_grid):
+        mid = head_pose_index(scene, "mid")
+        left, right = scene.find("eye_left", mid)[0], scene.find("eye_right", mid)[0]
+        pts = stereo_points(scene.camera(left), scene.rgb(left), scene.camera(right), scene.rgb(right))
+        pts = pts[metric_grid.contains(pts) & (pts[:, 2] >= metrics.OBJECT_MIN_HEIGHT_M)]
+        occupied = np.zeros(metric_grid.shape, bool)
+        idx, inside = metric_grid.world_to_index(pts)
+        occupied[tuple(idx[inside].T)] = True
+        return self.from_occupied(occupied, metric_grid)
+
+
+def stereo_points(cam_l: Camera, rgb_l: np.ndarray, cam_r: Camera, rgb_r: np.ndarray) -> np.ndarray:
+    """World points (N, 3) from SGBM disparity of a rectified stereo pair."""
+    size = (cam_l.width, cam_l.height)
+    T_r_l = cam_r.T_cam_world @ cam_l.T_world_cam
+    dist_l = np.zeros(5) if cam_l.distortion is None else cam_l.distortion
+    dist_r = np.zeros(5) if cam_r.distortion is None else cam_r.distortion
+    R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(cam_l.K, dist_l, cam_r.K, dist_r, size, T_r_l[:3, :3],
+                                                T_r_l[:3, 3], alpha=0)
+    maps_l = cv2.initUndistortRectifyMap(cam_l.K, dist_l, R1, P1, size, cv2.CV_32FC1)
+    maps_r = cv2.initUndistortRectifyMap(cam_r.K, dist_r, R2, P2, size, cv2.CV_32FC1)
+    gray_l = cv2.remap(cv2.cvtColor(rgb_l, cv2.COLOR_RGB2GRAY), *maps_l, cv2.INTER_LINEAR)
+    gray_r = cv2.remap(cv2.cvtColor(rgb_r, cv2.COLOR_RGB2GRAY), *maps_r, cv2.INTER_LINEAR)
+    block = 5
+    sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=96, blockSize=block, P1=8 * block * block,
+                                 P2=32 * block * block, uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
+                                 disp12MaxDiff=1, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    disparity = sgbm.compute(gray_l, gray_r).astype(np.float32) / 16.0
+    points_rect = cv2.reprojectImageTo3D(disparity, Q)
+    valid = (disparity > 0) & np.isfinite(points_rect).all(-1)
+    p_rect = points_rect[valid].astype(np.float64)
+    p_cam = p_rect @ R1  # rectified -> original left camera frame (R1 maps original -> rectified)
+    T = cam_l.T_world_cam
+    return p_cam @ T[:3, :3].T + T[:3, 3]
+
+
+def target_cameras(scene: Scene) -> list[str]:
+    """The paper's 4 target viewpoints: the static cameras and the head RGB-D camera at the middle head pose."""
+    return scene.find("static_rgbd") + scene.find("head_rgbd", head_pose_index(scene, "mid"))
+
+
+def evaluate_prediction(scene: Scene, sources: list[str], pred: Prediction, metric_grid: WorkspaceGrid,
+                        spacing: float, totals: Totals) -> dict:
+    """Add this scene's figures to `totals`; returns per-scene depth maps for figures."""
+    src = [(scene.camera(n), scene.depth(n)) for n in sources]
+    labels, _ = scene.gt_labels()
+    gt = labels > 0
+    totals.add("iou", metrics.iou(pred.occupied, gt))
+    cd = metrics.chamfer_distance(pred.occupied, gt, metric_grid)
+    if np.isfinite(cd):
+        totals.add("chamfer_m", cd)
+    totals.add("completeness", metrics.completeness(pred.occupied, gt))
+    surf = metrics.surface_voxels(gt)
+    surf_pts = metric_grid.index_to_world(np.argwhere(surf))
+    hidden = ~metrics.visible_from_sources(surf_pts, src, OCCLUSION_TOL_M)
+    hidden_idx = np.argwhere(surf)[hidden]
+    totals.add("occluded_voxel_recall", float(pred.occupied[tuple(hidden_idx.T)].sum()), float(len(hidden_idx)))
+    depth_maps = {}
+    for name in target_cameras(scene):
+        cam = scene.camera(name)
+        sensor = scene.depth(name)
+        masks = metrics.sensor_masks(cam, sensor, metric_grid)
+        origins, dirs, z_scale = cam.rays()
+        t_hit, _, t_exit = march_alpha_grid(pred.alpha, pred.grid, origins, dirs, spacing)
+        pred_depth = (t_hit.numpy() * z_scale).reshape(sensor.shape)
+        exit_depth = (t_exit.numpy() * z_scale).reshape(sensor.shape)
+        depth_maps[name] = pred_depth
+        obj = masks["object"]
+        filled = metrics.depth_with_no_hit_rule(pred_depth, exit_depth)
+        err = np.abs(filled - sensor)
+        totals.add("mae_depth_m", float(err[obj].sum()), float(obj.sum()))
+        occluded = obj.copy()
+        obj_pts = masks["points"][obj]
+        occluded[obj] = ~metrics.visible_from_sources(obj_pts, src, OCCLUSION_TOL_M)
+        totals.add("mae_occluded_m", float(err[occluded].sum()), float(occluded.sum()))
+        totals.add("coverage", float(np.isfinite(pred_depth[obj]).sum()), float(obj.sum()))
+        table = masks["table"]
+        fp = metrics.free_space_false_positive_rate(cam, pred_depth, table)
+        if np.isfinite(fp):
+            totals.add("free_space_fp", fp * table.sum(), float(table.sum()))
+        if pred.render_rgb is not None:
+            uv = cam.pixel_grid().reshape(cam.height, cam.width, 2)[::PSNR_PIXEL_STRIDE, ::PSNR_PIXEL_STRIDE]
+            uv = uv.reshape(-1, 2)
+            ui, vi = uv[:, 0].astype(int), uv[:, 1].astype(int)
+            bg = torch.from_numpy(scene.empty(name)[vi, ui]).float() / 255.0
+            rgb = pred.render_rgb(cam, uv, bg)
+            totals.add("psnr", metrics.psnr(rgb, scene.rgb(name)[vi, ui] / 255.0))
+    return depth_maps
+
+
+def summarize(totals: Totals) -> dict:
+    keys = ["mae_depth_m", "mae_occluded_m", "free_space_fp", "coverage", "psnr", "iou", "chamfer_m",
+            "completeness", "occluded_voxel_recall"]
+    return {k: totals.mean(k) for k in keys}
+
+
+def run_eval(model_path: str | None, data: str, split: str = "eval", limit: int | None = None,
+             baselines: bool = True, settings: list[str] | None = None, progress: bool = True) -> dict:
+    """Evaluate the model (if given) on every source setting, plus the baselines; returns the result rows."""
+    scenes = load_dataset(data, split, limit=limit)
+    rows = []
+    spacing = None
+    predictors: list[tuple[object, list[str]]] = []
+    if model_path is not None:
+        net, ckpt = load_checkpoint(model_path)
+        precision = resolve_precision("auto", torch.device("cpu"))
+        spacing = net.config.sample_spacing
+        predictors += [(ModelPredictor(net, precision), settings or list(EVAL_SOURCE_SETTINGS))]
+    spacing = spacing or 0.005
+    if baselines:
+        predictors += [(StereoSGBMPredictor(), ["stereo_mid"]), (EmptyPredictor(), ["left_mid"]),
+                       (OraclePredictor(), ["left_lmr"])]
+    metric_grid = scenes[0].grid.sub_grid(voxel_size=METRIC_VOXEL_SIZE)
+    for predictor, setting_names in predictors:
+        for setting in setting_names:
+            totals = Totals()
+            for scene in tqdm(scenes, desc=f"{predictor.name} / {setting}", disable=not progress):
+                sources = setting_cameras(scene, setting)
+                pred = predictor.predict(scene, sources, metric_grid)
+                evaluate_prediction(scene, sources, pred, metric_grid, spacing, totals)
+            rows.append({"predictor": predictor.name, "sources": setting, "scenes": len(scenes),
+                         "sample_spacing_m": spacing, **summarize(totals)})
+    return {"rows": rows, "sample_spacing_m": spacing, "metric_voxel_size_m": METRIC_VOXEL_SIZE}
+
+
+SETTING_LABELS = {"left_mid": ("Left eye", "Mid"), "stereo_mid": ("Left + right eye", "Mid"),
+                  "left_lmr": ("Left eye", "Left+Mid+Right")}
+
+
+def results_markdown(results: dict) -> str:
+    """The analogue of the paper's Table 1 as markdown."""
+    head = ("| predictor | source cameras | head pose | N_train | MAE_depth (mm) | MAE occluded (mm) | "
+            "free-space FP | PSNR (dB) | IoU | Chamfer (mm) | completeness | occluded-voxel recall |")
+    lines = [head, "|" + "---|" * 12]
+    for r in results["rows"]:
+        cams, pose = SETTING_LABELS[r["sources"]]
+        if r["predictor"] != "model":
+            cams, pose = {"stereo_mid": ("Left + right eye", "Mid")}.get(r["sources"], ("-", "-"))
+        psnr = "-" if not np.isfinite(r["psnr"]) else f"{r['psnr']:.2f}"
+        lines.append(
+            f"| {r['predictor']} | {cams} | {pose} | {r.get('n_train', '-')} | {1000 * r['mae_depth_m']:.1f} | "
+            f"{1000 * r['mae_occluded_m']:.1f} | {100 * r['free_space_fp']:.1f} % | "
+            f"{psnr} | "
+            f"{r['iou']:.3f} | {1000 * r['chamfer_m']:.1f} | {100 * r['completeness']:.1f} % | "
+            f"{100 * r['occluded_voxel_recall']:.1f} % |"
+        )
+    lines.append("")
+    lines.append(f"Depth: D rule (cumulative alpha >= 0.5) at a fixed {1000 * results['sample_spacing_m']:.0f} mm "
+                 f"sample spacing; 3-D metrics on the {100 * results['metric_voxel_size_m']:.0f} cm GT grid.")
+    return "\n".join(lines) + "\n"
+
+
+def write_results(results: dict, out: Path) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(results, indent=2))
+    (out / "results.md").write_text(results_markdown(results))

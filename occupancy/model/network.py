@@ -1,0 +1,121 @@
+"""The occupancy network: encode source views once, build the world-frame neural volume, answer point queries.
+
+Shape of use (as pixelNeRF): `volume = net.encode_volume(views)`, then `net.query(volume, points_world, ...)`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+
+from occupancy.camera import Camera
+from occupancy.config import ModelConfig
+from occupancy.grid import WorkspaceGrid
+from occupancy.model.cost_volume import CostVolume, cost_volume_channels
+from occupancy.model.encoder import FeatureEncoder
+from occupancy.model.renderer import NeuralField
+from occupancy.model.unet import UNet3D
+
+
+@dataclass
+class SourceViews:
+    """Source views at the model's image size.
+
+    images: (V, 3, H, W) float in [0, 1]; projection: (V, 3, 4) world -> model-image pixels;
+    image_size: (V, 2) (W, H); cameras: the resized, undistorted cameras.
+    """
+
+    images: torch.Tensor
+    projection: torch.Tensor
+    image_size: torch.Tensor
+    cameras: list[Camera]
+
+
+def prepare_views(
+    cameras: list[Camera], images_rgb: list[np.ndarray], width: int, height: int
+) -> SourceViews:
+    """Undistort (cv2) and resize RGB uint8 images (H, W, 3) to (width, height), adjusting K by the half-pixel rule."""
+    tensors, projections, model_cams = [], [], []
+    for cam, rgb in zip(cameras, images_rgb, strict=True):
+        rgb = cam.undistort_image(rgb)
+        cam = cam.undistorted()
+        if (cam.width, cam.height) != (width, height):
+            interp = cv2.INTER_AREA if width < cam.width else cv2.INTER_LINEAR
+            rgb = cv2.resize(rgb, (width, height), interpolation=interp)
+            cam = cam.resized(width, height)
+        tensors.append(torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float() / 255.0)
+        projections.append(torch.from_numpy(cam.projection_matrix).float())
+        model_cams.append(cam)
+    size = torch.tensor([[width, height]] * len(cameras), dtype=torch.float32)
+    return SourceViews(torch.stack(tensors), torch.stack(projections), size, model_cams)
+
+
+class OccupancyNet(nn.Module):
+    """Encoder + world-frame cost volume + 3-D U-Net + renderer MLP.
+
+    The cost volume spans `config.bounds_*` at `config.cost_volume_voxel_size`; queries interpolate the neural
+    volume trilinearly (voxel centres at origin + (i + 0.5) * s, as the workspace grid).
+    """
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        self.config = config
+        self.grid = WorkspaceGrid(config.bounds_min, config.bounds_max, config.cost_volume_voxel_size)
+        self.register_buffer("image_mean", torch.tensor(config.image_mean).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("image_std", torch.tensor(config.image_std).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer(
+            "volume_origin", torch.tensor(self.grid.origin, dtype=torch.float32), persistent=False
+        )
+        self.register_buffer(
+            "volume_extent",
+            torch.tensor(np.asarray(self.grid.shape) * self.grid.voxel_size, dtype=torch.float32),
+            persistent=False,
+        )
+        self.encoder = FeatureEncoder(config.feature_channels)
+        self.cost_volume = CostVolume(
+            torch.from_numpy(self.grid.centers()), self.grid.shape, config.max_views
+        )
+        self.unet = UNet3D(
+            cost_volume_channels(config.feature_channels), config.volume_channels, config.unet_channels
+        )
+        extent = tuple(float(e) for e in np.asarray(self.grid.shape) * self.grid.voxel_size)
+        self.field = NeuralField(tuple(self.grid.origin), extent, config.volume_channels, config.mlp_width)
+
+    def normalize(self, images: torch.Tensor) -> torch.Tensor:
+        """images (V, 3, H, W) in [0, 1] -> the encoder's input normalisation."""
+        return (images - self.image_mean) / self.image_std
+
+    def encode_volume(self, views: SourceViews) -> torch.Tensor:
+        """Source views -> neural volume (1, 8, nx, ny, nz)."""
+        features = self.encoder(self.normalize(views.images))
+        cost = self.cost_volume(features.float(), views.images, views.projection, views.image_size)
+        return self.unet(cost)
+
+    def alpha(self, volume: torch.Tensor, points_world: torch.Tensor) -> torch.Tensor:
+        """Occupancy alpha (N,) at world points (N, 3)."""
+        return self.field.alpha(volume, points_world)
+
+    def radiance(self, volume: torch.Tensor, points_world: torch.Tensor, view_dirs: torch.Tensor):
+        """sigma (N,), rgb (N, 3) at world points (N, 3) seen along unit directions (N, 3)."""
+        return self.field.radiance(volume, points_world, view_dirs)
+
+
+def build_model(config: ModelConfig) -> OccupancyNet:
+    return OccupancyNet(config)
+
+
+def load_checkpoint(path: str | Path, map_location: str = "cpu") -> tuple[OccupancyNet, dict]:
+    """Load a training checkpoint or shipped model file -> (model in eval mode, metadata dict)."""
+    ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    config = ModelConfig(
+        **{k: tuple(v) if isinstance(v, list) else v for k, v in ckpt["model_config"].items()}
+    )
+    model = build_model(config)
+    model.load_state_dict(ckpt["model"])
+    model.eval()
+    return model, ckpt

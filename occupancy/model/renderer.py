@@ -1,0 +1,84 @@
+"""Renderer MLP: trilinear volume features + position (+ view direction for colour) -> sigma, RGB."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+SIGMA_BIAS_INIT = -5.0
+
+
+class RendererMLP(nn.Module):
+    """Six 128-wide layers: five trunk layers on (volume features, position) and a colour layer on
+    (trunk, view direction); density comes from the trunk only, so occupancy does not depend on the view.
+    """
+
+    def __init__(self, volume_channels: int = 8, width: int = 128):
+        super().__init__()
+        self.in_channels = volume_channels + 3
+        layers: list[nn.Module] = [nn.Linear(self.in_channels, width), nn.ReLU(inplace=True)]
+        for _ in range(4):
+            layers += [nn.Linear(width, width), nn.ReLU(inplace=True)]
+        self.trunk = nn.Sequential(*layers)
+        self.sigma = nn.Linear(width, 1)
+        self.color = nn.Sequential(nn.Linear(width + 3, width), nn.ReLU(inplace=True), nn.Linear(width, 3))
+        nn.init.constant_(self.sigma.bias, SIGMA_BIAS_INIT)
+
+    def trunk_features(self, features: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
+        return self.trunk(torch.cat([features, position], dim=-1))
+
+    def density(self, features: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
+        """features (N, 8), position (N, 3) in [-1, 1] -> sigma (N,) >= 0."""
+        return F.softplus(self.sigma(self.trunk_features(features, position)).squeeze(-1).float())
+
+    def forward(
+        self, features: torch.Tensor, position: torch.Tensor, view_dir: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """features (N, 8), position (N, 3) in [-1, 1], view_dir (N, 3) unit -> sigma (N,), rgb (N, 3) in [0, 1]."""
+        h = self.trunk_features(features, position)
+        sigma = F.softplus(self.sigma(h).squeeze(-1).float())
+        rgb = torch.sigmoid(self.color(torch.cat([h, view_dir.to(h.dtype)], dim=-1)).float())
+        return sigma, rgb
+
+
+class NeuralField(nn.Module):
+    """The renderer MLP plus the geometry of the neural volume it reads (no learnable state besides the MLP).
+
+    Used by the training network and, loaded from renderer.pt, by the serving engine.
+    """
+
+    def __init__(self, origin: tuple[float, float, float], extent: tuple[float, float, float],
+                 volume_channels: int = 8, width: int = 128):
+        super().__init__()
+        self.mlp = RendererMLP(volume_channels, width)
+        self.register_buffer("volume_origin", torch.tensor(origin, dtype=torch.float32), persistent=False)
+        self.register_buffer("volume_extent", torch.tensor(extent, dtype=torch.float32), persistent=False)
+
+    def normalized_position(self, points_world: torch.Tensor) -> torch.Tensor:
+        """World points (N, 3) -> [-1, 1] over the volume's extent (align_corners=False convention)."""
+        return (points_world - self.volume_origin) / self.volume_extent * 2.0 - 1.0
+
+    @staticmethod
+    def sample_volume(volume: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
+        """Trilinear features (N, C) of volume (1, C, nx, ny, nz) at normalised positions (N, 3).
+
+        The volume's axes (x, y, z) are grid_sample's (D, H, W), so the coordinates are passed as (z, y, x).
+        """
+        grid = position.flip(-1).view(1, -1, 1, 1, 3).to(volume.dtype)
+        f = F.grid_sample(volume, grid, mode="bilinear", padding_mode="border", align_corners=False)
+        return f.view(volume.shape[1], -1).t()
+
+    def density(self, volume: torch.Tensor, points_world: torch.Tensor) -> torch.Tensor:
+        """sigma (N,) at world points (N, 3)."""
+        pos = self.normalized_position(points_world)
+        return self.mlp.density(self.sample_volume(volume, pos), pos)
+
+    def alpha(self, volume: torch.Tensor, points_world: torch.Tensor) -> torch.Tensor:
+        """Occupancy alpha = 1 - exp(-sigma) (N,) at world points (N, 3)."""
+        return 1.0 - torch.exp(-self.density(volume, points_world))
+
+    def radiance(self, volume: torch.Tensor, points_world: torch.Tensor, view_dirs: torch.Tensor):
+        """sigma (N,), rgb (N, 3) at world points (N, 3) seen along unit directions (N, 3)."""
+        pos = self.normalized_position(points_world)
+        return self.mlp(self.sample_volume(volume, pos), pos, view_dirs)

@@ -1,0 +1,53 @@
+"""The serving model folder: encoder.onnx, volume.onnx, renderer.pt and manifest.json with sha256 of each.
+
+`load_manifest` verifies every checksum and refuses a corrupted, missing or mismatched file with a message naming it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+MODEL_FILES = ("encoder.onnx", "volume.onnx", "renderer.pt")
+DEFAULT_MODEL_DIR = Path(__file__).resolve().parent.parent / "models" / "default"
+
+
+class ModelFileError(RuntimeError):
+    """A model folder that cannot be served; the message names the file."""
+
+    def __init__(self, path: Path | str, problem: str):
+        super().__init__(f"{path}: {problem}")
+        self.path = str(path)
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def load_manifest(model_dir: Path | str) -> dict:
+    """Read manifest.json and verify the sha256 of every listed file."""
+    model_dir = Path(model_dir)
+    path = model_dir / "manifest.json"
+    try:
+        manifest = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ModelFileError(path, "missing: not a model folder (expected manifest.json)") from None
+    except json.JSONDecodeError as e:
+        raise ModelFileError(path, f"invalid JSON ({e})") from None
+    files = manifest.get("files", {})
+    for name in MODEL_FILES:
+        if name not in files:
+            raise ModelFileError(path, f"lists no sha256 for {name}")
+    for name, entry in files.items():
+        f = model_dir / name
+        if not f.exists():
+            raise ModelFileError(f, "missing")
+        digest = sha256_file(f)
+        if digest != entry["sha256"]:
+            raise ModelFileError(f, f"corrupted or mismatched: sha256 {digest[:12]}... != manifest {entry['sha256'][:12]}...")
+    return manifest

@@ -1,0 +1,279 @@
+"""Training: random source eye views, one random RGB-D target camera per step, MSE + 0.1 beta loss.
+
+Run single-process with `occupancy train --config cpu --data DIR --out RUN`, or distributed with
+`torchrun --nproc_per_node=N -m occupancy.cli train ...` (gloo on CPU, nccl on GPU).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+from tqdm import tqdm
+
+from occupancy.config import ModelConfig, load_config
+from occupancy.data import Scene, load_dataset
+from occupancy.model import build_model
+from occupancy.model.network import OccupancyNet, prepare_views
+from occupancy.precision import autocast, resolve_precision
+from occupancy.render import render_rays, sample_rays
+
+CHANGE_THRESHOLD = 8  # grey levels (0..255) of |rgb - empty| that count as "changed"
+CHANGE_DILATE_PX = 5
+EVAL_SOURCE_SETTINGS = {
+    "left_mid": (("eye_left", "mid"),),
+    "stereo_mid": (("eye_left", "mid"), ("eye_right", "mid")),
+    "left_lmr": (("eye_left", "left"), ("eye_left", "mid"), ("eye_left", "right")),
+}
+EVAL_SETTING_PROBABILITY = 0.15  # each of the three; the rest are random 1..max_source_views eye views
+
+
+def head_pose_index(scene: Scene, which: str) -> int:
+    """'right' -> 0, 'mid' -> middle, 'left' -> last head pose (the head pans right to left)."""
+    n = scene.num_head_poses
+    return {"right": 0, "mid": n // 2, "left": n - 1}[which]
+
+
+def setting_cameras(scene: Scene, setting: str) -> list[str]:
+    """Camera names of one of the evaluation's source settings."""
+    return [scene.find(role, head_pose_index(scene, pose))[0] for role, pose in EVAL_SOURCE_SETTINGS[setting]]
+
+
+def changed_mask(rgb: np.ndarray, empty: np.ndarray) -> np.ndarray:
+    """(H, W) bool: pixels that differ from the empty-scene image, dilated."""
+    diff = np.abs(rgb.astype(np.int16) - empty.astype(np.int16)).max(-1) > CHANGE_THRESHOLD
+    kernel = np.ones((2 * CHANGE_DILATE_PX + 1,) * 2, np.uint8)
+    return cv2.dilate(diff.astype(np.uint8), kernel) > 0
+
+
+@dataclass
+class TrainBatch:
+    source_names: list[str]
+    target_name: str
+    scene: Scene
+
+
+class TrainSampler:
+    """Draws (scene, source views, target camera, rays) per step from its own RNG."""
+
+    def __init__(self, scenes: list[Scene], max_source_views: int, seed: int):
+        self.scenes = scenes
+        self.max_source_views = max_source_views
+        self.rng = np.random.default_rng(seed)
+        self.masks: dict[tuple[str, str], np.ndarray] = {}
+
+    def draw(self) -> TrainBatch:
+        scene = self.scenes[self.rng.integers(len(self.scenes))]
+        r = self.rng.random()
+        settings = list(EVAL_SOURCE_SETTINGS)
+        if r < EVAL_SETTING_PROBABILITY * len(settings):
+            sources = setting_cameras(scene, settings[int(r / EVAL_SETTING_PROBABILITY)])
+        else:
+            eyes = scene.find("eye_left") + scene.find("eye_right")
+            k = int(self.rng.integers(1, self.max_source_views + 1))
+            sources = [eyes[i] for i in self.rng.choice(len(eyes), size=k, replace=False)]
+        rgbd = ["head"] + scene.find("static_rgbd")
+        pick = rgbd[self.rng.integers(len(rgbd))]
+        target = self.rng.choice(scene.find("head_rgbd")) if pick == "head" else pick
+        return TrainBatch(sources, str(target), scene)
+
+    def rays(self, batch: TrainBatch, count: int, changed_fraction: float) -> np.ndarray:
+        """Pixel centres (count, 2) of the target camera: `changed_fraction` from changed pixels, rest uniform."""
+        key = (str(batch.scene.root), batch.target_name)
+        if key not in self.masks:
+            self.masks[key] = changed_mask(
+                batch.scene.rgb(batch.target_name), batch.scene.empty(batch.target_name)
+            )
+        mask = self.masks[key]
+        h, w = mask.shape
+        n_changed = int(round(count * changed_fraction))
+        changed = np.flatnonzero(mask)
+        if len(changed) == 0:
+            n_changed = 0
+        idx = np.concatenate(
+            [
+                self.rng.choice(changed, n_changed) if n_changed else np.empty(0, np.int64),
+                self.rng.integers(0, h * w, count - n_changed),
+            ]
+        )
+        return np.stack([idx % w, idx // w], axis=1).astype(np.float64)
+
+
+class RenderLoss(nn.Module):
+    """Wraps the network so DistributedDataParallel sees one forward: views + rays -> loss terms."""
+
+    def __init__(self, net: OccupancyNet, beta_weight: float):
+        super().__init__()
+        self.net = net
+        self.beta_weight = beta_weight
+
+    def forward(self, views, samples, dirs, background, target):
+        volume = self.net.encode_volume(views)
+        out = render_rays(self.net, volume, samples, dirs, background)
+        mse = torch.mean((out["rgb"] - target) ** 2)
+        a = out["alpha"][samples.valid]
+        beta = torch.mean(a * (1.0 - a)) if a.numel() else mse * 0.0
+        return mse + self.beta_weight * beta, mse, beta
+
+
+def prepare_batch(
+    batch: TrainBatch, sampler: TrainSampler, cfg: dict, net: OccupancyNet, gen: torch.Generator
+):
+    """Source views, ray samples, ray directions, background and target colours (R, 3) of one step."""
+    mcfg = net.config
+    scene = batch.scene
+    views = prepare_views(
+        [scene.camera(n) for n in batch.source_names],
+        [scene.rgb(n) for n in batch.source_names],
+        mcfg.image_width,
+        mcfg.image_height,
+    )
+    uv = sampler.rays(batch, cfg["rays_per_step"], cfg["changed_ray_fraction"])
+    cam = scene.camera(batch.target_name)
+    origins, dirs, _ = cam.rays(uv)
+    samples = sample_rays(origins, dirs, net.grid, mcfg.sample_spacing, jitter=gen)
+    ui, vi = uv[:, 0].astype(int), uv[:, 1].astype(int)
+    target = torch.from_numpy(scene.rgb(batch.target_name)[vi, ui]).float() / 255.0
+    background = torch.from_numpy(scene.empty(batch.target_name)[vi, ui]).float() / 255.0
+    return views, samples, dirs, background, target
+
+
+def lr_at(step: int, cfg: dict) -> float:
+    """Cosine decay from lr to lr * lr_final_fraction over cfg['steps']."""
+    frac = min(step / max(cfg["steps"], 1), 1.0)
+    lo = cfg["lr"] * cfg["lr_final_fraction"]
+    return lo + 0.5 * (cfg["lr"] - lo) * (1 + math.cos(math.pi * frac))
+
+
+def _dist_setup() -> tuple[int, int, torch.device]:
+    if "RANK" not in os.environ:
+        return 0, 1, torch.device("cpu")
+    backend = "nccl" if torch.cuda.is_available() else "gloo"
+    dist.init_process_group(backend)
+    rank, world = dist.get_rank(), dist.get_world_size()
+    device = (
+        torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}")
+        if backend == "nccl"
+        else torch.device("cpu")
+    )
+    return rank, world, device
+
+
+def save_checkpoint(
+    path: Path, net: OccupancyNet, opt, step: int, cfg: dict, extra: dict | None = None
+) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save(
+        {
+            "model": net.state_dict(),
+            "optimizer": opt.state_dict() if opt is not None else None,
+            "step": step,
+            "model_config": net.config.to_dict(),
+            "config": cfg,
+            **(extra or {}),
+        },
+        tmp,
+    )
+    tmp.replace(path)
+
+
+def train(
+    config: str,
+    data: str,
+    out: str,
+    steps: int | None = None,
+    train_scenes: int | None = None,
+    precision: str | None = None,
+    threads: int | None = None,
+    progress: bool = True,
+) -> Path:
+    """Train (or resume) a model; returns the path of the final checkpoint RUN/model.pt."""
+    cfg = load_config(config)
+    if steps is not None:
+        cfg["train"]["steps"] = steps
+    if precision is not None:
+        cfg["train"]["precision"] = precision
+    if threads is not None:
+        cfg["train"]["threads"] = threads
+    tcfg = cfg["train"]
+    rank, world, device = _dist_setup()
+    if tcfg.get("threads"):
+        torch.set_num_threads(int(tcfg["threads"]))
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(tcfg["seed"])
+    mcfg = ModelConfig.from_config(cfg)
+    net = build_model(mcfg).to(device)
+    opt = torch.optim.Adam(net.parameters(), lr=tcfg["lr"])
+    ckpt_path = out_dir / "checkpoint.pt"
+    start = 0
+    if ckpt_path.exists():
+        ckpt = torch.load(ckpt_path, map_location=device, weights_only=True)
+        net.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        start = ckpt["step"]
+    prec = resolve_precision(tcfg["precision"], device)
+    model = RenderLoss(net, tcfg["beta_weight"])
+    if world > 1:
+        model = nn.parallel.DistributedDataParallel(model)
+    scenes = load_dataset(data, "train", limit=train_scenes or cfg.get("train_scenes"))
+    sampler = TrainSampler(scenes, tcfg["max_source_views"], seed=tcfg["seed"] * 1000 + rank + 7919 * start)
+    gen = torch.Generator().manual_seed(tcfg["seed"] * 1000 + rank + 7919 * start)
+    if rank == 0:
+        (out_dir / "config.json").write_text(
+            json.dumps({**cfg, "resolved_precision": prec, "train_scene_count": len(scenes)}, indent=2)
+        )
+    log = open(out_dir / "log.jsonl", "a") if rank == 0 else None  # noqa: SIM115 - closed below
+    bar = tqdm(
+        range(start, tcfg["steps"]), initial=start, total=tcfg["steps"], disable=rank != 0 or not progress
+    )
+    t0 = time.time()
+    for step in bar:
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step, tcfg)
+        views, samples, dirs, background, target = prepare_batch(sampler.draw(), sampler, tcfg, net, gen)
+        with autocast(prec, device):
+            loss, mse, beta = model(views, samples, dirs, background, target)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        psnr = -10.0 * math.log10(max(mse.item(), 1e-10))
+        if rank == 0:
+            bar.set_postfix(loss=f"{loss.item():.4f}", psnr=f"{psnr:.2f}")
+            if (step + 1) % tcfg["log_every"] == 0 or step + 1 == tcfg["steps"]:
+                log.write(
+                    json.dumps(
+                        {
+                            "step": step + 1,
+                            "loss": loss.item(),
+                            "mse": mse.item(),
+                            "beta": beta.item(),
+                            "psnr": psnr,
+                            "lr": opt.param_groups[0]["lr"],
+                            "views": len(views.cameras),
+                            "elapsed_s": time.time() - t0,
+                        }
+                    )
+                    + "\n"
+                )
+                log.flush()
+            if (step + 1) % tcfg["checkpoint_every"] == 0:
+                save_checkpoint(ckpt_path, net, opt, step + 1, cfg)
+    if rank == 0:
+        save_checkpoint(ckpt_path, net, opt, tcfg["steps"], cfg)
+        save_checkpoint(out_dir / "model.pt", net, None, tcfg["steps"], cfg,
+                        {"precision": prec, "train_scene_count": len(scenes)})
+        log.close()
+    if world > 1:
+        dist.barrier()
+        dist.destroy_process_group()
+    return out_dir / "model.pt"

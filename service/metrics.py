@@ -1,0 +1,46 @@
+"""Prometheus metrics of one app instance (its own registry, so several apps can live in one process)."""
+
+from __future__ import annotations
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from prometheus_client.exposition import CONTENT_TYPE_LATEST
+
+LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0)
+ROUTES = ("/occupancy", "/model", "/healthz", "/readyz", "/metrics", "/docs", "/openapi.json", "/redoc")
+
+
+class ServiceMetrics:
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry()
+        r = self.registry
+        self.requests = Counter("occupancy_http_requests", "HTTP requests by route, method and status",
+                                ["route", "method", "status"], registry=r)
+        self.latency = Histogram("occupancy_http_request_duration_seconds", "HTTP request latency by route and status",
+                                 ["route", "status"], buckets=LATENCY_BUCKETS, registry=r)
+        self.stage = Histogram("occupancy_stage_duration_seconds", "Inference stage latency (timing_ms stages)",
+                               ["stage"], buckets=LATENCY_BUCKETS, registry=r)
+        self.in_flight = Gauge("occupancy_http_requests_in_flight", "HTTP requests being served", registry=r)
+        self.inferences_running = Gauge("occupancy_inferences_running", "Inferences computing now", registry=r)
+        self.inferences_waiting = Gauge("occupancy_inferences_waiting", "Inferences waiting for a slot", registry=r)
+        self.rejected = Counter("occupancy_rejected_requests", "Requests refused, by reason", ["reason"], registry=r)
+        self.ready = Gauge("occupancy_ready", "1 when the model is loaded and warmed up", registry=r)
+        for reason in ("invalid_input", "unauthorized", "body_too_large", "unsupported_media_type", "at_capacity",
+                       "not_ready"):
+            self.rejected.labels(reason)
+
+    @staticmethod
+    def route_label(path: str) -> str:
+        return path if path in ROUTES else "other"
+
+    def observe_request(self, path: str, method: str, status: int, seconds: float) -> None:
+        route = self.route_label(path)
+        self.requests.labels(route, method, str(status)).inc()
+        self.latency.labels(route, str(status)).observe(seconds)
+
+    def observe_stages(self, timing_ms: dict[str, float]) -> None:
+        for stage, ms in timing_ms.items():
+            if ms > 0:
+                self.stage.labels(stage).observe(ms / 1000.0)
+
+    def render(self) -> tuple[bytes, str]:
+        return generate_latest(self.registry), CONTENT_TYPE_LATEST

@@ -1,0 +1,254 @@
+"""HTTP routes: parse and authenticate, hand validated models to the engine adapter, send what it returns."""
+
+from __future__ import annotations
+
+import hmac
+import logging
+import time
+
+from fastapi import APIRouter, Depends, Request
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from pydantic import ValidationError
+from starlette.datastructures import UploadFile
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.responses import JSONResponse, Response
+
+from service.engine_adapter import InputError
+from service.errors import ApiError, request_id_of, validation_items
+from service.limiter import AtCapacity
+from service.responses import NPZ_MEDIA_TYPE, render_json, render_npz, wants_npz
+from service.schemas import (
+    MAX_VIEWS,
+    ErrorResponse,
+    HealthResponse,
+    ModelInfo,
+    OccupancyMultipartRequest,
+    OccupancyRequest,
+    OccupancyResponse,
+)
+from service.state import ServiceState
+
+log = logging.getLogger("occupancy.service")
+router = APIRouter()
+bearer = HTTPBearer(
+    auto_error=False,
+    description="`Authorization: Bearer <key>`; enforced on /occupancy, /model and /metrics only when the server "
+    "has a key (OCCUPANCY_API_KEY or OCCUPANCY_API_KEY_FILE)",
+)
+
+JSON_TYPES = ("application/json",)
+MULTIPART_TYPES = ("multipart/form-data",)
+
+
+def service(request: Request) -> ServiceState:
+    return request.app.state.service
+
+
+async def require_api_key(request: Request, creds: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:
+    key = service(request).api_key
+    if key is None:
+        return
+    given = creds.credentials if creds is not None and creds.scheme.lower() == "bearer" else None
+    if given is None or not hmac.compare_digest(given.encode("utf-8", "replace"), key.encode("utf-8")):
+        raise ApiError(401, "Authorization", "missing or wrong API key; send `Authorization: Bearer <key>`",
+                       "unauthorized", {"WWW-Authenticate": "Bearer"})
+
+
+def _errors(*codes: int) -> dict:
+    text = {
+        401: "missing or wrong API key (only when the server has one)",
+        413: "body over the size limit",
+        415: "unsupported Content-Type",
+        422: "invalid input; `detail` names each offending field",
+        500: "server fault (never caused by client input); the request id is in the log",
+        503: "at capacity or not ready yet; retry after `Retry-After` seconds",
+    }
+    return {c: {"model": ErrorResponse, "description": text[c]} for c in codes}
+
+
+def _multipart_schema() -> dict:
+    props = {"request": {"$ref": "#/components/schemas/OccupancyMultipartRequest"}}
+    for i in range(MAX_VIEWS):
+        props[f"image_{i}"] = {"type": "string", "format": "binary",
+                               "description": f"PNG or JPEG of views[{i}] (a file part)"}
+    return {"type": "object", "required": ["request", "image_0"], "properties": props}
+
+
+OCCUPANCY_BODY = {
+    "requestBody": {
+        "required": True,
+        "description": "JSON, or multipart/form-data with one JSON part `request` (views without `image`) and one "
+        "file part per view, `image_0`, `image_1`, ... in the order of `views`.",
+        "content": {
+            "application/json": {"schema": {"$ref": "#/components/schemas/OccupancyRequest"}},
+            "multipart/form-data": {"schema": _multipart_schema(),
+                                    "encoding": {"request": {"contentType": "application/json"}}},
+        },
+    }
+}
+
+
+@router.get("/healthz", response_model=HealthResponse, tags=["health"], summary="Liveness: 200 while the process runs")
+async def healthz() -> HealthResponse:
+    return HealthResponse(status="alive")
+
+
+@router.get(
+    "/readyz",
+    response_model=HealthResponse,
+    tags=["health"],
+    summary="Readiness: 200 once the model is loaded, verified and warmed up",
+    responses={503: {"model": HealthResponse, "description": "loading, warming up or failed"}},
+)
+async def readyz(request: Request):
+    svc = service(request)
+    if svc.ready:
+        return HealthResponse(status="ready")
+    return JSONResponse({"status": svc.status}, status_code=503, headers={"Retry-After": str(svc.retry_after)})
+
+
+@router.get(
+    "/model",
+    response_model=ModelInfo,
+    tags=["model"],
+    summary="The served model's manifest, the enforced limits, precision and threads",
+    dependencies=[Depends(require_api_key)],
+    responses=_errors(401, 503),
+)
+async def model(request: Request):
+    svc = service(request)
+    if not svc.ready:
+        raise _not_ready(svc)
+    return JSONResponse({**svc.adapter.model_info(), "limits": svc.settings.limits_dict()})
+
+
+@router.get(
+    "/metrics",
+    tags=["health"],
+    summary="Prometheus metrics (text exposition format)",
+    dependencies=[Depends(require_api_key)],
+    responses={200: {"content": {"text/plain": {"schema": {"type": "string"}}}, "description": "metrics"},
+               **_errors(401)},
+)
+async def metrics(request: Request):
+    body, content_type = service(request).metrics.render()
+    return Response(body, media_type=content_type)
+
+
+def _not_ready(svc: ServiceState) -> ApiError:
+    return ApiError(503, "server", f"not ready ({svc.status}); retry later", "not_ready",
+                    {"Retry-After": str(svc.retry_after)})
+
+
+@router.post(
+    "/occupancy",
+    tags=["inference"],
+    summary="Occupancy, depth, point queries and a mesh from 1..8 posed RGB views",
+    description="Encodes the views once, then computes the requested outputs. Arrays come in the array form "
+    "`{dtype, shape, data}` (base64 of little-endian C-order bytes); send `Accept: application/x-npz` for the same "
+    "arrays as one .npz (keys voxels_state, voxels_alpha, voxels_visibility, voxels_occupied_points, depth_<j>, "
+    "depth_<j>_rgb, points_alpha, points_inside, mesh_ply, and `meta`, a JSON string with everything else).",
+    response_model=OccupancyResponse,
+    responses={200: {"content": {NPZ_MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"}}},
+                     "description": "the outputs"},
+               **_errors(401, 413, 415, 422, 500, 503)},
+    dependencies=[Depends(require_api_key)],
+    openapi_extra=OCCUPANCY_BODY,
+)
+async def occupancy(request: Request):
+    svc = service(request)
+    t_arrival = request.scope.get("state", {}).get("t0", time.perf_counter())
+    media = (request.headers.get("content-type") or "").split(";")[0].strip().lower()
+    if media not in JSON_TYPES + MULTIPART_TYPES:
+        raise ApiError(415, "Content-Type", f"must be application/json or multipart/form-data, got {media or 'none'!r}",
+                       "unsupported_media_type")
+    if not svc.ready:
+        raise _not_ready(svc)
+    t0 = time.perf_counter()
+    if media in JSON_TYPES:
+        body = await request.body()
+        try:
+            req = OccupancyRequest.model_validate_json(body)
+        except ValidationError as e:
+            raise _validation(e, "body") from None
+        images = None
+    else:
+        req, images = await _parse_multipart(request, svc)
+    parse_ms = 1000.0 * (time.perf_counter() - t0)
+    prepared = svc.adapter.prepare(req, images)
+    request_id = request_id_of(request)
+    npz = wants_npz(request.headers.get("accept"))
+    model_ref = svc.model_ref
+    t_queued = time.perf_counter()
+
+    def job():
+        t_start = time.perf_counter()
+        result = svc.adapter.run(prepared)
+        result.timing_ms["parse"] = parse_ms
+        result.timing_ms["queue"] = 1000.0 * (t_start - t_queued)
+        result.timing_ms["total"] = 1000.0 * (time.perf_counter() - t_arrival)
+        return result, (render_npz if npz else render_json)(result, request_id, model_ref)
+
+    try:
+        (result, payload), _ = await svc.limiter.run(job)
+    except AtCapacity:
+        lim = svc.limiter
+        raise ApiError(503, "server", f"at capacity ({lim.concurrency} inferences running, {lim.queue} waiting); "
+                                      "retry later", "at_capacity", {"Retry-After": str(svc.retry_after)}) from None
+    except InputError:
+        raise
+    except Exception:
+        log.exception("inference failed", extra={"fields": {"request_id": request_id}})
+        raise ApiError(500, "server", "internal error; the request id is in the server log", "internal") from None
+    request.scope["state"]["timing_ms"] = result.timing_ms
+    svc.metrics.observe_stages(result.timing_ms)
+    if npz:
+        return Response(payload, media_type=NPZ_MEDIA_TYPE,
+                        headers={"Content-Disposition": f'attachment; filename="occupancy-{request_id}.npz"'})
+    return Response(payload, media_type="application/json")
+
+
+def _validation(e: ValidationError, where: str) -> ApiError:
+    items = validation_items(e)
+    items = [(where if f == "body" else f, p) for f, p in items]
+    err = ApiError(422, items[0][0], items[0][1], "invalid_input")
+    err.errors = items
+    return err
+
+
+async def _parse_multipart(request: Request, svc: ServiceState):
+    limit = svc.settings.max_body_bytes
+    try:
+        form = await request.form(max_files=MAX_VIEWS + 1, max_fields=MAX_VIEWS + 2, max_part_size=limit)
+    except StarletteHTTPException as e:
+        raise ApiError(422, "body", f"malformed multipart/form-data ({e.detail})", "invalid_input") from None
+    try:
+        parts = {}
+        for name, value in form.multi_items():
+            if name in parts:
+                raise ApiError(422, name, "part given more than once", "invalid_input")
+            parts[name] = value
+        if "request" not in parts:
+            raise ApiError(422, "request", "missing: the JSON part describing the views", "invalid_input")
+        raw = parts.pop("request")
+        text = await raw.read() if isinstance(raw, UploadFile) else raw.encode("utf-8")
+        try:
+            req = OccupancyMultipartRequest.model_validate_json(text)
+        except ValidationError as e:
+            raise _validation(e, "request") from None
+        images = []
+        for i in range(len(req.views)):
+            part = parts.pop(f"image_{i}", None)
+            if part is None:
+                raise ApiError(422, f"image_{i}", f"missing: the image of views[{i}]", "invalid_input")
+            if not isinstance(part, UploadFile):
+                raise ApiError(422, f"image_{i}", "must be a file part (with a filename), not a text field",
+                               "invalid_input")
+            images.append(await part.read())
+        if parts:
+            name = sorted(parts)[0]
+            raise ApiError(422, name, f"unexpected part (the request has {len(req.views)} views: image_0.."
+                                      f"image_{len(req.views) - 1})", "invalid_input")
+        return req, images
+    finally:
+        await form.close()

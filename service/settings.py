@@ -1,0 +1,137 @@
+"""Service settings: environment variables `OCCUPANCY_*` (the CLI's `serve` flags write the same variables).
+
+Every limit here is enforced by the service and reported by `GET /model`.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+from occupancy.engine import EngineLimits
+
+ENV_PREFIX = "OCCUPANCY_"
+MiB = 1024 * 1024
+
+
+class SettingsError(ValueError):
+    """A bad setting; the message names the environment variable."""
+
+
+def cpu_count() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def _default_concurrency() -> int:
+    return max(1, cpu_count() // 2)
+
+
+@dataclass
+class Settings:
+    """All knobs of the service. Field `x` is read from `OCCUPANCY_X` (e.g. `max_voxels` <- `OCCUPANCY_MAX_VOXELS`)."""
+
+    model_dir: str | None = None  # None: the shipped models/default
+    host: str = "127.0.0.1"
+    port: int = 8000
+    workers: int = 1
+    threads: int | None = None  # torch / onnxruntime threads per inference; None: cores // concurrency
+    precision: str = "auto"  # auto | bf16 | fp32
+    api_key: str | None = field(default=None, repr=False)
+    api_key_file: str | None = None
+    max_body_bytes: int = 32 * MiB
+    max_views: int = EngineLimits.max_views
+    max_image_pixels: int = EngineLimits.max_image_pixels
+    max_voxels: int = EngineLimits.max_voxels
+    max_points: int = EngineLimits.max_points
+    max_depth_pixels: int = EngineLimits.max_depth_pixels
+    concurrency: int = field(default_factory=_default_concurrency)  # inferences computed at once
+    queue: int | None = None  # requests waiting for a compute slot; None: 2 * concurrency
+    retry_after_s: int = 1
+    warmup: bool = True
+    log_level: str = "info"
+    graceful_timeout_s: int = 30
+
+    def __post_init__(self) -> None:
+        if self.queue is None:
+            self.queue = 2 * self.concurrency
+        if self.threads is None:
+            self.threads = max(1, cpu_count() // self.concurrency)
+        for name in ("port", "workers", "threads", "max_body_bytes", "max_views", "max_image_pixels", "max_voxels",
+                     "max_depth_pixels", "concurrency", "retry_after_s"):
+            if getattr(self, name) < 1:
+                raise SettingsError(f"{ENV_PREFIX}{name.upper()} must be >= 1, got {getattr(self, name)}")
+        for name in ("queue", "max_points", "graceful_timeout_s"):
+            if getattr(self, name) < 0:
+                raise SettingsError(f"{ENV_PREFIX}{name.upper()} must be >= 0, got {getattr(self, name)}")
+        if self.max_views > EngineLimits.max_views:
+            raise SettingsError(f"{ENV_PREFIX}MAX_VIEWS must be <= {EngineLimits.max_views} (the model's maximum)")
+        if self.precision not in ("auto", "bf16", "fp32"):
+            raise SettingsError(f"{ENV_PREFIX}PRECISION must be auto, bf16 or fp32, got {self.precision!r}")
+        if self.api_key is not None and not self.api_key.strip():
+            raise SettingsError(f"{ENV_PREFIX}API_KEY is set but empty")
+
+    @classmethod
+    def from_env(cls, environ: Mapping[str, str] | None = None, **overrides) -> Settings:
+        environ = os.environ if environ is None else environ
+        values: dict = {}
+        for f in fields(cls):
+            raw = environ.get(ENV_PREFIX + f.name.upper())
+            if raw is None or raw == "":
+                continue
+            values[f.name] = _parse(f, raw)
+        values.update({k: v for k, v in overrides.items() if v is not None})
+        return cls(**values)
+
+    def to_env(self) -> dict[str, str]:
+        """The environment that reproduces these settings (for uvicorn worker processes)."""
+        out = {}
+        for k, v in asdict(self).items():
+            if v is not None:
+                out[ENV_PREFIX + k.upper()] = str(v).lower() if isinstance(v, bool) else str(v)
+        return out
+
+    def engine_limits(self) -> EngineLimits:
+        return EngineLimits(max_views=self.max_views, max_image_pixels=self.max_image_pixels,
+                            max_voxels=self.max_voxels, max_points=self.max_points,
+                            max_depth_pixels=self.max_depth_pixels)
+
+    def resolved_api_key(self) -> str | None:
+        """The key from OCCUPANCY_API_KEY, else the file OCCUPANCY_API_KEY_FILE (stripped), else None."""
+        if self.api_key:
+            return self.api_key.strip()
+        if self.api_key_file:
+            try:
+                key = Path(self.api_key_file).read_text().strip()
+            except OSError as e:
+                raise SettingsError(f"{ENV_PREFIX}API_KEY_FILE: cannot read {self.api_key_file} ({e})") from None
+            if not key:
+                raise SettingsError(f"{ENV_PREFIX}API_KEY_FILE: {self.api_key_file} is empty")
+            return key
+        return None
+
+    def limits_dict(self) -> dict:
+        return {"max_body_bytes": self.max_body_bytes, **self.engine_limits().to_dict(),
+                "concurrency": self.concurrency, "queue": self.queue}
+
+
+def _parse(f, raw: str):
+    name = ENV_PREFIX + f.name.upper()
+    kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+    try:
+        if kind.startswith("int"):
+            return int(raw)
+        if kind.startswith("bool"):
+            low = raw.strip().lower()
+            if low in ("1", "true", "yes", "on"):
+                return True
+            if low in ("0", "false", "no", "off"):
+                return False
+            raise ValueError(raw)
+    except ValueError:
+        raise SettingsError(f"{name}: cannot parse {raw!r} as {kind.split(' ')[0]}") from None
+    return raw

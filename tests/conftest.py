@@ -1,0 +1,21 @@
+"""Shared fixtures. `sim_dataset`: three simulated scenes (seed 0), generated once per test session."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+SIM_SEED = 0
+SIM_SCENES = 3
+
+
+@pytest.fixture(scope="session")
+def sim_dataset(tmp_path_factory) -> Path:
+    """A small simulated dataset folder (scene_0000..scene_0002, split.json), seed 0, two worker processes."""
+    pytest.importorskip("pybullet")
+    from occupancy.sim.generate import generate_dataset
+
+    out = tmp_path_factory.mktemp("sim") / "dataset"
+    generate_dataset(out, SIM_SCENES, SIM_SEED, workers=2)
+    return out

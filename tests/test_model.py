@@ -1,0 +1,123 @@
+"""Network shapes, gradients, view-count and view-order behaviour, and the rendering rules."""
+
+import numpy as np
+import pytest
+import torch
+
+from occupancy.camera import Camera, intrinsics_from_fov, look_at
+from occupancy.config import ModelConfig, load_config
+from occupancy.model import build_model
+from occupancy.model.network import prepare_views
+from occupancy.render import composite, depth_rule, march_alpha_grid, sample_rays
+
+
+@pytest.fixture(scope="module")
+def tiny_net():
+    torch.manual_seed(0)
+    return build_model(ModelConfig.from_config(load_config("tiny"))).eval()
+
+
+def _views(net, count, seed=0):
+    rng = np.random.default_rng(seed)
+    cfg = net.config
+    K = intrinsics_from_fov(cfg.image_width, cfg.image_height, 65.0, cfg.image_width / 2, cfg.image_height / 2 - 1)
+    cams, imgs = [], []
+    for i in range(count):
+        eye = np.array([-0.55, -0.2 + 0.4 * i / max(count - 1, 1), 0.5])
+        cams.append(Camera(K, cfg.image_width, cfg.image_height, look_at(eye, np.array([0.0, 0.0, 0.05]))))
+        imgs.append(rng.integers(0, 256, (cfg.image_height, cfg.image_width, 3), dtype=np.uint8))
+    return prepare_views(cams, imgs, cfg.image_width, cfg.image_height)
+
+
+def test_shapes_and_gradients(tiny_net):
+    views = _views(tiny_net, 3)
+    cfg = tiny_net.config
+    features = tiny_net.encoder(tiny_net.normalize(views.images))
+    assert features.shape == (3, 32, cfg.image_height // 4, cfg.image_width // 4)
+    volume = tiny_net.encode_volume(views)
+    assert volume.shape == (1, 8, *tiny_net.grid.shape)
+    pts = torch.rand(100, 3) * 0.3
+    sigma, rgb = tiny_net.radiance(volume, pts, torch.nn.functional.normalize(torch.randn(100, 3), dim=1))
+    assert sigma.shape == (100,) and rgb.shape == (100, 3)
+    assert torch.all(sigma >= 0) and torch.all((rgb >= 0) & (rgb <= 1))
+    (sigma.sum() + rgb.sum()).backward()
+    for name, p in tiny_net.named_parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all(), name
+    tiny_net.zero_grad(set_to_none=True)
+
+
+def test_one_and_five_views_same_weights(tiny_net):
+    with torch.no_grad():
+        for v in (1, 5):
+            volume = tiny_net.encode_volume(_views(tiny_net, v))
+            assert volume.shape == (1, 8, *tiny_net.grid.shape)
+            assert torch.isfinite(volume).all()
+
+
+def test_aggregation_invariant_to_view_order(tiny_net):
+    views = _views(tiny_net, 4)
+    perm = [2, 0, 3, 1]
+    with torch.no_grad():
+        features = tiny_net.encoder(tiny_net.normalize(views.images))
+        a = tiny_net.cost_volume(features, views.images, views.projection, views.image_size)
+        b = tiny_net.cost_volume(features[perm], views.images[perm], views.projection[perm], views.image_size[perm])
+    assert torch.allclose(a, b, atol=1e-5)
+
+
+def test_density_does_not_depend_on_view_direction(tiny_net):
+    volume = tiny_net.encode_volume(_views(tiny_net, 2)).detach()
+    pts = torch.rand(50, 3) * 0.3
+    s1, _ = tiny_net.radiance(volume, pts, torch.tensor([[1.0, 0, 0]]).expand(50, 3))
+    s2, _ = tiny_net.radiance(volume, pts, torch.tensor([[0, 0, -1.0]]).expand(50, 3))
+    assert torch.equal(s1, s2)
+
+
+def test_depth_rule_on_hand_made_profiles():
+    t = torch.arange(6, dtype=torch.float32)[None].repeat(4, 1) * 0.01
+    alpha = torch.tensor(
+        [
+            [0, 0, 1.0, 1, 0, 0],  # sharp surface at sample 2
+            [0, 0.2, 0.2, 0.2, 0, 0],  # cumulative 0.6 reached at sample 3
+            [0.1, 0.1, 0.1, 0.1, 0.05, 0.0],  # never reaches 0.5 (0.45)
+            [0.5, 0, 0, 0, 0, 0],  # exactly 0.5 at the first sample
+        ]
+    )
+    t_hit, hit = depth_rule(alpha, t)
+    assert hit.tolist() == [True, True, False, True]
+    assert t_hit[0] == pytest.approx(0.02) and t_hit[1] == pytest.approx(0.03) and t_hit[3] == 0.0
+    assert torch.isnan(t_hit[2])
+
+
+def test_composite_uses_background_for_remaining_transmittance():
+    alpha = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.5, 0.0]])
+    rgb = torch.ones(3, 2, 3)
+    bg = torch.zeros(3, 3)
+    color, opacity = composite(alpha, rgb, bg)
+    assert torch.allclose(opacity, torch.tensor([0.0, 1.0, 0.5]))
+    assert torch.allclose(color[:, 0], torch.tensor([0.0, 1.0, 0.5]))
+
+
+def test_samples_use_fixed_spacing_inside_the_box(tiny_net):
+    grid = tiny_net.grid
+    origins = np.array([[-1.0, 0.0, 0.1], [-1.0, 0.0, 5.0]])
+    dirs = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    s = sample_rays(origins, dirs, grid, 0.01)
+    t = s.t[0][s.valid[0]]
+    assert torch.allclose(t[1:] - t[:-1], torch.full_like(t[1:], 0.01), atol=1e-5)
+    assert t[0] == pytest.approx(0.7 + 0.005, abs=1e-5)  # enters at x = -0.3
+    assert not s.valid[1].any()
+
+
+def test_march_alpha_grid_finds_a_wall():
+    from occupancy.grid import WorkspaceGrid
+
+    grid = WorkspaceGrid((-0.3, -0.4, 0.0), (0.3, 0.4, 0.3), 0.01)
+    alpha = torch.zeros(grid.shape)
+    alpha[40:, :, :] = 1.0  # occupied for x >= 0.1
+    origins = np.array([[-1.0, 0.0, 0.15]])
+    dirs = np.array([[1.0, 0.0, 0.0]])
+    t_hit, hit, t_exit = march_alpha_grid(alpha, grid, origins, dirs, 0.005)
+    assert hit.all()
+    # alpha crosses 0.5 at the wall x = 0.1 (t = 1.1); the D rule hits within one sample past it
+    assert 1.1 - 0.005 <= float(t_hit[0]) <= 1.1 + 0.0075
+    assert float(t_exit[0]) == pytest.approx(1.3, abs=1e-5)

@@ -1,0 +1,186 @@
+"""The simulated dataset: layout, geometric consistency between cameras, depth vs ground truth,
+empty-scene compositing, determinism, bad-input errors and the GT depth oracle."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from occupancy.data import DataError, Scene, load_dataset, load_split
+from occupancy.sim.generate import generate_dataset, split_names
+from occupancy.sim.oracle import render_depth_from_labels
+from occupancy.sim.rig import load_rig, rig_cameras
+
+pytest.importorskip("pybullet")
+
+RGBD_TARGETS = ("head_rgbd_07", "static_0", "static_1", "static_2")
+
+
+@pytest.fixture(scope="module")
+def scenes(sim_dataset) -> list[Scene]:
+    split = load_split(sim_dataset)
+    return [Scene.load(sim_dataset / n) for n in split["train"] + split["eval"]]
+
+
+def test_layout_and_split(sim_dataset, scenes):
+    split = json.loads((sim_dataset / "split.json").read_text())
+    assert split == {"train": ["scene_0000", "scene_0001"], "eval": ["scene_0002"]}
+    assert split_names([f"s{i}" for i in range(60)])["train"] == [f"s{i}" for i in range(40)]
+    assert len(load_dataset(sim_dataset, "train")) == 2
+    rig = load_rig()
+    for scene in scenes:
+        assert list(scene.cameras) == [sc.name for sc in rig_cameras(rig)]
+        assert len(scene.cameras) == 48 and scene.num_head_poses == 15
+        assert scene.find("static_rgbd") == ["static_0", "static_1", "static_2"]
+        assert scene.cameras["eye_left_03"].role == "eye_left" and scene.cameras["eye_left_03"].head_pose == 3
+        assert scene.cameras["static_1"].head_pose is None
+        labels, grid = scene.gt_labels()
+        assert labels.shape == (60, 80, 30) and labels.dtype == np.uint8
+        assert grid.bounds_min == scene.grid.bounds_min and grid.voxel_size == 0.01
+        assert len(scene.objects) == 5
+        assert set(np.unique(labels)) <= set(range(len(scene.objects) + 1))
+        for name in scene.cameras:
+            assert (scene.root / "seg" / f"{name}.png").exists() and (scene.root / "depth" / f"{name}.png").exists()
+        for k, obj in enumerate(scene.objects, start=1):
+            assert obj["label"] == k and (labels == k).sum() > 0, obj
+
+
+def test_cross_camera_depth_consistency(scenes):
+    """head_rgbd_07 depth, back-projected and projected into each static camera, agrees where visible there."""
+    for scene in scenes:
+        src = scene.camera("head_rgbd_07")
+        d = scene.depth("head_rgbd_07").reshape(-1)
+        uv = src.pixel_grid()
+        ok = np.isfinite(d)
+        pts = src.backproject(uv[ok], d[ok])
+        for name in ("static_0", "static_1", "static_2"):
+            cam = scene.camera(name)
+            zs = scene.depth(name)
+            puv, z = cam.project(pts)
+            iu, iv = np.round(puv[:, 0]), np.round(puv[:, 1])
+            inb = (z > 0) & (iu >= 0) & (iu < cam.width) & (iv >= 0) & (iv < cam.height)
+            z_static = zs[iv[inb].astype(int), iu[inb].astype(int)]
+            zp = z[inb]
+            visible = np.isfinite(z_static) & (zp <= z_static + 0.01)
+            agree = np.abs(zp - z_static) < 0.01
+            frac = (agree & visible).sum() / visible.sum()
+            assert visible.sum() > 10000, (scene.root, name)
+            assert frac >= 0.95, (scene.root, name, frac)
+
+
+def test_depth_of_object_pixels_lies_in_gt(scenes):
+    """Back-projected object pixels (by seg) fall in, or within one voxel of, that object's GT voxels."""
+    for scene in scenes:
+        labels, grid = scene.gt_labels()
+        dilated = {
+            k: ndimage.binary_dilation(labels == k, np.ones((3, 3, 3), bool)) for k in range(1, len(scene.objects) + 1)
+        }
+        for name in RGBD_TARGETS + ("eye_left_07", "eye_right_00"):
+            cam, d, seg = scene.camera(name), scene.depth(name).reshape(-1), scene.seg(name).reshape(-1)
+            m = (seg > 0) & np.isfinite(d)
+            pts = cam.backproject(cam.pixel_grid()[m], d[m])
+            idx, inside = grid.world_to_index(pts)
+            hits = np.zeros(len(pts), bool)
+            for k, dil in dilated.items():
+                sel = inside & (seg[m] == k)
+                i = idx[sel]
+                hits[sel] = dil[i[:, 0], i[:, 1], i[:, 2]]
+            assert m.sum() > 500, (scene.root, name)
+            assert hits.mean() >= 0.95, (scene.root, name, hits.mean())
+
+
+def test_empty_image_equals_scene_image_off_objects(scenes):
+    """Exact equality (no tolerance): without cast shadows objects change no table pixel."""
+    for scene in scenes:
+        for name in scene.cameras:
+            off = scene.seg(name) == 0
+            rgb, empty = scene.rgb(name), scene.empty(name)
+            assert np.array_equal(rgb[off], empty[off]), (scene.root, name)
+            assert (~off).sum() > 0, (scene.root, name)
+            assert np.any(rgb[~off] != empty[~off]), (scene.root, name)
+
+
+def _files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_deterministic(sim_dataset, tmp_path):
+    """Same seed -> byte-identical files; also independent of the scene count and the worker processes."""
+    generate_dataset(tmp_path / "again", 1, 0, workers=1)
+    again = _files(tmp_path / "again" / "scene_0000")
+    first = _files(sim_dataset / "scene_0000")
+    assert len(first) == 4 * 48 + 2
+    assert again.keys() == first.keys()
+    assert [k for k in first if first[k] != again[k]] == []
+
+
+def test_bad_input_names_the_file(sim_dataset, tmp_path):
+    src = sim_dataset / "scene_0001"
+
+    broken = shutil.copytree(src, tmp_path / "missing_rgb")
+    (broken / "rgb" / "eye_left_04.png").unlink()
+    with pytest.raises(DataError, match="missing_rgb/rgb/eye_left_04.png"):
+        Scene.load(broken)
+
+    broken = shutil.copytree(src, tmp_path / "wrong_size")
+    img = cv2.imread(str(broken / "depth" / "static_2.png"), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(broken / "depth" / "static_2.png"), cv2.resize(img, (160, 120)))
+    with pytest.raises(DataError, match="wrong_size/depth/static_2.png.*160x120"):
+        Scene.load(broken)
+
+    broken = shutil.copytree(src, tmp_path / "non_rigid")
+    meta = json.loads((broken / "cameras.json").read_text())
+    T = np.array(meta["cameras"][5]["T_world_cam"])
+    T[:3, :3] *= 1.05
+    meta["cameras"][5]["T_world_cam"] = T.tolist()
+    (broken / "cameras.json").write_text(json.dumps(meta))
+    with pytest.raises(DataError, match=r"non_rigid/cameras.json: cameras\[5\]\.T_world_cam.*orthonormal"):
+        Scene.load(broken)
+
+
+ORACLE_MAE_MM = 8.0  # measured 5.5 mm over 10 scenes of data/sim (median 3.9 mm; 96% of object pixels hit)
+
+
+def test_gt_oracle_depth_matches_sensor(scenes):
+    """Depth rendered from the GT label grid (nearest voxel, 5 mm steps, D rule) vs rendered sensor depth
+    on object pixels of the RGB-D targets."""
+    errs = []
+    for scene in scenes:
+        labels, grid = scene.gt_labels()
+        for name in RGBD_TARGETS:
+            cam = scene.camera(name)
+            d_gt = render_depth_from_labels(labels, grid, cam, step=0.005)
+            d, seg = scene.depth(name), scene.seg(name)
+            m = (seg > 0) & np.isfinite(d) & np.isfinite(d_gt)
+            assert m.sum() > 0.9 * ((seg > 0) & np.isfinite(d)).sum(), (scene.root, name)  # rims: 1 cm voxels
+            errs.append(np.abs(d_gt[m] - d[m]))
+    mae_mm = 1000 * float(np.mean(np.concatenate(errs)))
+    print(f"GT oracle depth MAE on object pixels: {mae_mm:.2f} mm")
+    assert mae_mm < ORACLE_MAE_MM
+
+
+def test_mug_interior_stays_free():
+    from occupancy.sim import objects as so
+    from occupancy.sim.rig import load_rig, workspace_grid
+
+    grid = workspace_grid(load_rig())
+    spec = so.ObjectSpec("mug", "mesh", {"extent": 0.12}, (1, 0, 0), (0, 1, 0), None, 0, 0.12, "objects/mug.obj")
+    md = so.object_mesh(spec)
+    # the normalised mug's opening faces +z; stand it on the table with its cup centred on a voxel column
+    lo = md.vertices.min(0) * spec.scale
+    cup_xy = np.array([0.0, lo[1] + 0.041])  # the mug body (radius 4.1 cm) sits at the -y end, handle at +y
+    pos = np.array([0.005, 0.005, 0.0]) - np.array([*cup_xy, lo[2]])
+    occ = so.voxelize_object(spec, pos, [0, 0, 0, 1], grid)
+    centres = grid.centers().reshape(*grid.shape, 3)
+    r = np.hypot(centres[..., 0] - 0.005, centres[..., 1] - 0.005)
+    z = centres[..., 2]
+    assert not occ[(r < 0.025) & (z > 0.02) & (z < 0.1)].any()  # the inside of the cup is empty
+    assert occ[(r < 0.025) & (z < 0.01)].all()  # its bottom is solid
+    wall = (r > 0.034) & (r < 0.04) & (z > 0.02) & (z < 0.09)
+    assert occ[wall].mean() > 0.5
