@@ -10,7 +10,7 @@ STAMP := $(VENV)/.installed
 TORCH_INDEX_URL ?=
 CLIENT := clients/python
 
-.PHONY: venv lint format test serve
+.PHONY: venv lint format test serve openapi
 
 venv: $(STAMP)
 
@@ -35,5 +35,11 @@ format: venv
 test: venv lint
 	$(BIN)/pytest
 
+# e.g. make serve SERVE_ARGS="--model runs/x/export --port 8080"
+SERVE_ARGS ?=
 serve: venv
-	$(BIN)/occupancy serve
+	$(BIN)/occupancy serve $(SERVE_ARGS)
+
+# Regenerate the committed OpenAPI document (tests/test_service_ops.py fails when it is stale).
+openapi: venv
+	$(BIN)/occupancy openapi > openapi/openapi.json

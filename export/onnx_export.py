@@ -1,8 +1,12 @@
-"""`occupancy export`: encoder.onnx + volume.onnx (opset 20, dynamic view count), renderer.pt, manifest.json."""
+"""`occupancy export`: encoder.onnx + volume.onnx (opset 20, dynamic view count), renderer.pt, manifest.json.
+
+The folder also keeps the training checkpoint (model.pt) it came from; the service does not read it.
+"""
 
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import torch
@@ -13,6 +17,7 @@ from occupancy.model.network import OccupancyNet
 from occupancy.model_files import MODEL_FILES, sha256_file
 
 OPSET = 20
+CHECKPOINT_FILE = "model.pt"
 MAX_VIEWS = 8
 
 
@@ -61,15 +66,26 @@ def export_model(model_path: str | Path, out: str | Path, eval_results: str | Pa
     with torch.no_grad():
         features, images, projection, size = example_inputs(net)
         torch.onnx.export(
-            EncoderGraph(net).eval(), (net.normalize(images),), dynamo=True, opset_version=OPSET,
-            input_names=["images"], output_names=["features"], dynamic_shapes=({0: views},),
+            EncoderGraph(net).eval(),
+            (net.normalize(images),),
+            dynamo=True,
+            opset_version=OPSET,
+            input_names=["images"],
+            output_names=["features"],
+            dynamic_shapes=({0: views},),
         ).save(str(out / "encoder.onnx"))
         torch.onnx.export(
-            VolumeGraph(net).eval(), (features, images, projection, size), dynamo=True, opset_version=OPSET,
-            input_names=["features", "images", "projection", "image_size"], output_names=["volume"],
+            VolumeGraph(net).eval(),
+            (features, images, projection, size),
+            dynamo=True,
+            opset_version=OPSET,
+            input_names=["features", "images", "projection", "image_size"],
+            output_names=["volume"],
             dynamic_shapes=({0: views}, {0: views}, {0: views}, {0: views}),
         ).save(str(out / "volume.onnx"))
     torch.save({k: v.clone() for k, v in net.field.state_dict().items()}, out / "renderer.pt")
+    if Path(model_path).resolve() != (out / CHECKPOINT_FILE).resolve():
+        shutil.copyfile(model_path, out / CHECKPOINT_FILE)  # the torch model, for parity checks and benchmarks
     train_cfg = ckpt.get("config", {})
     manifest = {
         "name": train_cfg.get("name", "workspace-occupancy"),
@@ -78,18 +94,28 @@ def export_model(model_path: str | Path, out: str | Path, eval_results: str | Pa
         "workspace": {"bounds_min": list(cfg.bounds_min), "bounds_max": list(cfg.bounds_max)},
         "cost_volume_voxel_size": cfg.cost_volume_voxel_size,
         "sample_spacing": cfg.sample_spacing,
-        "image": {"width": cfg.image_width, "height": cfg.image_height, "mean": list(cfg.image_mean),
-                  "std": list(cfg.image_std), "range": "RGB in [0, 1] before normalisation"},
+        "image": {
+            "width": cfg.image_width,
+            "height": cfg.image_height,
+            "mean": list(cfg.image_mean),
+            "std": list(cfg.image_std),
+            "range": "RGB in [0, 1] before normalisation",
+        },
         "model_config": cfg.to_dict(),
         "max_views": MAX_VIEWS,
         "opset": OPSET,
         "torch_version": torch.__version__,
         "onnxruntime_version": onnxruntime.__version__,
-        "training": {"steps": ckpt.get("step"), "precision": ckpt.get("precision"),
-                     "train_scenes": ckpt.get("train_scene_count")},
+        "training": {
+            "steps": ckpt.get("step"),
+            "precision": ckpt.get("precision"),
+            "train_scenes": ckpt.get("train_scene_count"),
+        },
         "eval": json.loads(Path(eval_results).read_text()) if eval_results else None,
-        "files": {name: {"sha256": sha256_file(out / name), "bytes": (out / name).stat().st_size}
-                  for name in MODEL_FILES},
+        "files": {
+            name: {"sha256": sha256_file(out / name), "bytes": (out / name).stat().st_size}
+            for name in (*MODEL_FILES, CHECKPOINT_FILE)
+        },
     }
     path = out / "manifest.json"
     path.write_text(json.dumps(manifest, indent=2) + "\n")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -22,6 +23,9 @@ def _simulate(args: argparse.Namespace) -> None:
 
 
 def _train(args: argparse.Namespace) -> None:
+    if args.threads:
+        # before torch loads: an OpenMP pool wider than set_num_threads() spin-waits on the training core
+        os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
     from occupancy.train import train
 
     path = train(
@@ -37,12 +41,26 @@ def _train(args: argparse.Namespace) -> None:
 
 
 def _eval(args: argparse.Namespace) -> None:
-    from occupancy.evaluate import results_markdown, run_eval, write_results
+    import json
 
-    results = run_eval(args.model, args.data, args.split, limit=args.limit, baselines=not args.no_baselines,
-                       progress=not args.no_progress)
+    from occupancy.evaluate import merge_results, results_markdown, run_eval, write_results
+
+    results = run_eval(
+        args.model,
+        args.data,
+        args.split,
+        limit=args.limit,
+        baselines=not args.no_baselines,
+        settings=args.settings,
+        progress=not args.no_progress,
+    )
+    results = merge_results(results, [json.loads(Path(f).read_text()) for f in args.include])
     if args.out:
         write_results(results, Path(args.out))
+        if args.figures and args.model:
+            from occupancy.figures import write_figures
+
+            write_figures(args.model, args.data, args.split, args.figures, Path(args.out) / "figures")
     print(results_markdown(results))
 
 
@@ -50,6 +68,82 @@ def _export(args: argparse.Namespace) -> None:
     from export.onnx_export import export_model
 
     print(export_model(args.model, args.out, eval_results=args.eval))
+
+
+def _serve(args: argparse.Namespace) -> None:
+    import os
+
+    from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError, load_manifest
+
+    try:
+        from service.settings import Settings, SettingsError
+    except ImportError as e:  # the service extra is not installed
+        sys.exit(
+            f"occupancy serve: the service dependencies are missing ({e}); pip install 'workspace-occupancy[service]'"
+        )
+    model_dir = Path(args.model) if args.model else Path(os.environ.get("OCCUPANCY_MODEL_DIR") or DEFAULT_MODEL_DIR)
+    overrides = {
+        "model_dir": str(model_dir.resolve()),
+        "host": args.host,
+        "port": args.port,
+        "workers": args.workers,
+        "threads": args.threads,
+        "precision": args.precision,
+        "concurrency": args.concurrency,
+        "queue": args.queue,
+        "max_body_bytes": args.max_body_bytes,
+        "max_image_pixels": args.max_image_pixels,
+        "max_voxels": args.max_voxels,
+        "max_points": args.max_points,
+        "max_depth_pixels": args.max_depth_pixels,
+        "max_views": args.max_views,
+        "api_key_file": args.api_key_file,
+        "log_level": args.log_level,
+    }
+    if args.no_warmup:
+        overrides["warmup"] = False
+    try:
+        settings = Settings.from_env(**overrides)
+        settings.resolved_api_key()
+    except SettingsError as e:
+        sys.exit(f"occupancy serve: {e}")
+    try:  # refuse to start on a corrupted model, naming the file, before any worker starts
+        load_manifest(model_dir)
+    except ModelFileError as e:
+        sys.exit(f"occupancy serve: cannot serve the model: {e}")
+    import uvicorn
+
+    from service.logs import logging_config
+
+    os.environ.update(settings.to_env())  # workers build their app from the environment
+    uvicorn.run(
+        "service.app:app_from_env",
+        factory=True,
+        host=settings.host,
+        port=settings.port,
+        workers=settings.workers,
+        log_config=logging_config(settings.log_level),
+        access_log=False,
+        timeout_graceful_shutdown=settings.graceful_timeout_s,
+        server_header=False,
+    )
+
+
+def _openapi(args: argparse.Namespace) -> None:
+    from service.openapi import openapi_json
+
+    text = openapi_json()
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(text)
+    else:
+        sys.stdout.write(text)
+
+
+def _bench(args: argparse.Namespace) -> None:
+    from occupancy.bench import run_bench
+
+    run_bench(args.model, args.data, runs=args.runs, threads=args.threads)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -69,9 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train", help="train (or resume) a model; torchrun-compatible")
     p.add_argument("--config", default="cpu", help="config file or shipped name (cpu, paper, tiny)")
     p.add_argument("--data", required=True, help="dataset folder (with split.json)")
-    p.add_argument(
-        "--out", required=True, help="run folder: checkpoint.pt (resumed if present), log.jsonl, model.pt"
-    )
+    p.add_argument("--out", required=True, help="run folder: checkpoint.pt (resumed if present), log.jsonl, model.pt")
     p.add_argument("--steps", type=int, default=None, help="override the config's step count")
     p.add_argument("--train-scenes", type=int, default=None, help="use only the first N train scenes")
     p.add_argument("--precision", choices=["auto", "bf16", "fp32"], default=None)
@@ -86,6 +178,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--limit", type=int, default=None, help="only the first N scenes of the split")
     p.add_argument("--out", default=None, help="folder for results.json and results.md")
     p.add_argument("--no-baselines", action="store_true")
+    p.add_argument(
+        "--settings",
+        nargs="+",
+        default=None,
+        choices=["left_mid", "stereo_mid", "left_lmr"],
+        help="source settings to evaluate (default: all three)",
+    )
+    p.add_argument("--include", nargs="*", default=[], help="results.json files whose rows are appended")
+    p.add_argument("--figures", type=int, default=0, help="write figures for the first N scenes into OUT/figures")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_eval)
 
@@ -94,6 +195,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output model folder")
     p.add_argument("--eval", default=None, help="results.json of `occupancy eval` to embed in the manifest")
     p.set_defaults(func=_export)
+
+    p = sub.add_parser("bench", help="engine latency, speed-up over the reference path, onnxruntime vs torch")
+    p.add_argument("--model", default=None, help="model folder (default: the shipped model)")
+    p.add_argument("--data", default="data/sim", help="dataset folder; the first eval scene is used")
+    p.add_argument("--runs", type=int, default=10)
+    p.add_argument("--threads", type=int, default=None)
+    p.set_defaults(func=_bench)
+
+    p = sub.add_parser("serve", help="serve the HTTP API (uvicorn); settings also from OCCUPANCY_* variables")
+    p.add_argument("--model", default=None, help="model folder (default: OCCUPANCY_MODEL_DIR or models/default)")
+    p.add_argument("--host", default=None, help="bind address (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=None, help="port (default 8000)")
+    p.add_argument("--workers", type=int, default=None, help="worker processes (default 1)")
+    p.add_argument("--threads", type=int, default=None, help="threads per inference (default cores // concurrency)")
+    p.add_argument("--precision", choices=["auto", "bf16", "fp32"], default=None)
+    p.add_argument("--concurrency", type=int, default=None, help="inferences at once (default max(1, cores // 2))")
+    p.add_argument("--queue", type=int, default=None, help="requests waiting for a slot (default 2 * concurrency)")
+    p.add_argument("--max-body-bytes", type=int, default=None, help="default 32 MiB")
+    p.add_argument("--max-views", type=int, default=None)
+    p.add_argument("--max-image-pixels", type=int, default=None)
+    p.add_argument("--max-voxels", type=int, default=None)
+    p.add_argument("--max-points", type=int, default=None)
+    p.add_argument("--max-depth-pixels", type=int, default=None)
+    p.add_argument("--api-key-file", default=None, help="file holding the API key (or set OCCUPANCY_API_KEY)")
+    p.add_argument("--no-warmup", action="store_true", help="report ready without the warm-up inference")
+    p.add_argument("--log-level", default=None, choices=["debug", "info", "warning", "error"])
+    p.set_defaults(func=_serve)
+
+    p = sub.add_parser("openapi", help="print the OpenAPI document (as committed to openapi/openapi.json)")
+    p.add_argument("--out", default=None, help="write to this file instead of stdout")
+    p.set_defaults(func=_openapi)
     return parser
 
 

@@ -34,7 +34,7 @@ from occupancy.render import depth_rule, march_alpha_grid, sample_rays
 
 ENCODINGS = ("alpha_f16", "state_u8", "visibility_u8", "occupied_points")
 STATE_FREE, STATE_OCCUPIED, STATE_UNKNOWN = 0, 1, 255
-CERTAIN_FREE, CERTAIN_OCCUPIED = 0.05, 0.95
+CERTAIN_FREE, CERTAIN_OCCUPIED = 1e-3, 0.95
 MLP_CHUNK = 131072
 VISIBILITY_DOWNSCALE = 4
 
@@ -117,8 +117,13 @@ class _Timer:
 class OccupancyEngine:
     """Loads a model folder (manifest checked) and answers occupancy queries."""
 
-    def __init__(self, model_dir: Path | str | None = None, threads: int | None = None, precision: str = "auto",
-                 limits: EngineLimits | None = None):
+    def __init__(
+        self,
+        model_dir: Path | str | None = None,
+        threads: int | None = None,
+        precision: str = "auto",
+        limits: EngineLimits | None = None,
+    ):
         import onnxruntime as ort
 
         self.model_dir = Path(model_dir) if model_dir else DEFAULT_MODEL_DIR
@@ -131,13 +136,17 @@ class OccupancyEngine:
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         opts.intra_op_num_threads = self.threads
         opts.inter_op_num_threads = 1
-        self.encoder = ort.InferenceSession(str(self.model_dir / "encoder.onnx"), opts, providers=["CPUExecutionProvider"])
-        self.volume_net = ort.InferenceSession(str(self.model_dir / "volume.onnx"), opts,
-                                               providers=["CPUExecutionProvider"])
+        self.encoder = ort.InferenceSession(
+            str(self.model_dir / "encoder.onnx"), opts, providers=["CPUExecutionProvider"]
+        )
+        self.volume_net = ort.InferenceSession(
+            str(self.model_dir / "volume.onnx"), opts, providers=["CPUExecutionProvider"]
+        )
         mcfg = self.manifest["model_config"]
         ws = self.manifest["workspace"]
-        self.workspace = WorkspaceGrid(tuple(ws["bounds_min"]), tuple(ws["bounds_max"]),
-                                       self.manifest["cost_volume_voxel_size"])
+        self.workspace = WorkspaceGrid(
+            tuple(ws["bounds_min"]), tuple(ws["bounds_max"]), self.manifest["cost_volume_voxel_size"]
+        )
         extent = tuple(float(e) for e in np.asarray(self.workspace.shape) * self.workspace.voxel_size)
         self.field = NeuralField(tuple(self.workspace.origin), extent, mcfg["volume_channels"], mcfg["mlp_width"])
         self.field.load_state_dict(torch.load(self.model_dir / "renderer.pt", weights_only=True))
@@ -162,21 +171,40 @@ class OccupancyEngine:
             if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
                 raise EngineError(f"views[{i}].image", f"must be RGB uint8 (H, W, 3), got {img.dtype} {img.shape}")
             if (img.shape[1], img.shape[0]) != (v.camera.width, v.camera.height):
-                raise EngineError(f"views[{i}].image", f"is {img.shape[1]}x{img.shape[0]} but the view declares "
-                                                       f"width={v.camera.width}, height={v.camera.height}")
+                raise EngineError(
+                    f"views[{i}].image",
+                    f"is {img.shape[1]}x{img.shape[0]} but the view declares "
+                    f"width={v.camera.width}, height={v.camera.height}",
+                )
             if img.shape[0] * img.shape[1] > self.limits.max_image_pixels:
-                raise EngineError(f"views[{i}].image", f"has {img.shape[0] * img.shape[1]} pixels, over the limit "
-                                                       f"of {self.limits.max_image_pixels}")
+                raise EngineError(
+                    f"views[{i}].image",
+                    f"has {img.shape[0] * img.shape[1]} pixels, over the limit of {self.limits.max_image_pixels}",
+                )
+            try:
+                v.camera.resized(self.image_width, self.image_height)
+            except CameraError as e:
+                raise EngineError(
+                    f"views[{i}].{e.field}",
+                    f"{e.problem} after resizing to the model's {self.image_width}x{self.image_height}",
+                ) from None
         with _Timer(timing, "preprocess"):
-            sv = prepare_views([v.camera for v in views], [v.image_rgb for v in views], self.image_width,
-                               self.image_height)
+            sv = prepare_views(
+                [v.camera for v in views], [v.image_rgb for v in views], self.image_width, self.image_height
+            )
             images = sv.images.numpy()
         with _Timer(timing, "encoder"):
             features = self.encoder.run(None, {"images": (images - self.mean) / self.std})[0]
         with _Timer(timing, "volume"):
-            volume = self.volume_net.run(None, {"features": features, "images": images,
-                                                "projection": sv.projection.numpy(),
-                                                "image_size": sv.image_size.numpy()})[0]
+            volume = self.volume_net.run(
+                None,
+                {
+                    "features": features,
+                    "images": images,
+                    "projection": sv.projection.numpy(),
+                    "image_size": sv.image_size.numpy(),
+                },
+            )[0]
         return EncodedScene(torch.from_numpy(volume), sv.cameras, timing)
 
     # ---- alpha evaluation ----
@@ -206,8 +234,9 @@ class OccupancyEngine:
         """Fast alpha (nx, ny, nz) float32 and frustum view count (nx, ny, nz) int on `grid`, coarse to fine."""
         centers = torch.from_numpy(grid.centers()).float()
         seen_count = self.view_count(scene, centers).view(grid.shape)
-        coarse = WorkspaceGrid(grid.bounds_min, tuple(grid.origin + np.asarray(grid.shape) * grid.voxel_size),
-                               2 * grid.voxel_size)
+        coarse = WorkspaceGrid(
+            grid.bounds_min, tuple(grid.origin + np.asarray(grid.shape) * grid.voxel_size), 2 * grid.voxel_size
+        )
         c_centers = torch.from_numpy(coarse.centers()).float()
         c_seen = self.view_count(scene, c_centers) > 0
         c_alpha = torch.zeros(len(c_centers))
@@ -220,7 +249,8 @@ class OccupancyEngine:
         nx, ny, nz = grid.shape
         cert_fine = certain.repeat_interleave(2, 0).repeat_interleave(2, 1).repeat_interleave(2, 2)[:nx, :ny, :nz]
         pos = (centers - torch.tensor(coarse.origin).float()) / torch.tensor(
-            np.asarray(coarse.shape) * coarse.voxel_size).float() * 2 - 1
+            np.asarray(coarse.shape) * coarse.voxel_size
+        ).float() * 2 - 1
         upsampled = NeuralField.sample_volume(c_alpha, pos).view(grid.shape)
         alpha = upsampled.clone()
         refine = (~cert_fine) & (seen_count > 0)
@@ -242,12 +272,23 @@ class OccupancyEngine:
         except GridError as e:
             raise EngineError(e.field, e.problem) from None
         if grid.num_voxels > self.limits.max_voxels:
-            raise EngineError("voxel_size", f"the request covers {grid.num_voxels} voxels, over the limit of "
-                                            f"{self.limits.max_voxels}; use a coarser voxel_size or a smaller box")
+            raise EngineError(
+                "voxel_size",
+                f"the request covers {grid.num_voxels} voxels, over the limit of "
+                f"{self.limits.max_voxels}; use a coarser voxel_size or a smaller box",
+            )
         return grid
 
-    def voxels(self, scene: EncodedScene, bounds_min=None, bounds_max=None, voxel_size: float | None = None,
-               threshold: float = 0.5, encodings=("state_u8",), reference: bool = False) -> VoxelResult:
+    def voxels(
+        self,
+        scene: EncodedScene,
+        bounds_min=None,
+        bounds_max=None,
+        voxel_size: float | None = None,
+        threshold: float = 0.5,
+        encodings=("state_u8",),
+        reference: bool = False,
+    ) -> VoxelResult:
         """Alpha / state / visibility / occupied centres on a (sub-)grid of the workspace."""
         unknown = [e for e in encodings if e not in ENCODINGS]
         if unknown:
@@ -287,14 +328,19 @@ class OccupancyEngine:
             small = cam.resized(max(cam.width // VISIBILITY_DOWNSCALE, 1), max(cam.height // VISIBILITY_DOWNSCALE, 1))
             origins, dirs, z_scale = small.rays()
             t_hit, _, _ = march_alpha_grid(alpha, spacing_grid, origins, dirs, self.sample_spacing)
-            surface = np.where(np.isfinite(t_hit.numpy()), t_hit.numpy() * z_scale, np.inf).reshape(small.height,
-                                                                                                      small.width)
+            surface = np.where(np.isfinite(t_hit.numpy()), t_hit.numpy() * z_scale, np.inf).reshape(
+                small.height, small.width
+            )
             uv, z = small.project(centers)
             ok = np.isfinite(uv).all(1) & (z > 0)
             ui = np.clip(np.round(np.nan_to_num(uv[:, 0])), 0, small.width - 1).astype(np.int64)
             vi = np.clip(np.round(np.nan_to_num(uv[:, 1])), 0, small.height - 1).astype(np.int64)
-            ok &= (uv[:, 0] >= -0.5) & (uv[:, 0] <= small.width - 0.5) & (uv[:, 1] >= -0.5) & (
-                uv[:, 1] <= small.height - 0.5)
+            ok &= (
+                (uv[:, 0] >= -0.5)
+                & (uv[:, 0] <= small.width - 0.5)
+                & (uv[:, 1] >= -0.5)
+                & (uv[:, 1] <= small.height - 0.5)
+            )
             count += ok & (z <= surface[vi, ui] + grid.voxel_size + self.sample_spacing)
         return count.reshape(grid.shape)
 
@@ -309,8 +355,9 @@ class OccupancyEngine:
     def validate_depth_cameras(self, cameras: list[Camera]) -> None:
         pixels = sum(c.width * c.height for c in cameras)
         if pixels > self.limits.max_depth_pixels:
-            raise EngineError("outputs.depth", f"{pixels} depth pixels requested, over the limit of "
-                                               f"{self.limits.max_depth_pixels}")
+            raise EngineError(
+                "outputs.depth", f"{pixels} depth pixels requested, over the limit of {self.limits.max_depth_pixels}"
+            )
 
     def depth(self, scene: EncodedScene, camera: Camera, rgb: bool = False, reference: bool = False) -> DepthResult:
         """z-depth (H, W) float32 of `camera` by the D rule at the model's sample spacing (NaN: no hit)."""
@@ -398,8 +445,9 @@ class OccupancyEngine:
         return buf.getvalue()
 
 
-def camera_from_request(K, width, height, T_world_cam=None, T_cam_world=None, distortion=None,
-                        field_prefix: str = "") -> Camera:
+def camera_from_request(
+    K, width, height, T_world_cam=None, T_cam_world=None, distortion=None, field_prefix: str = ""
+) -> Camera:
     """Build a Camera from request fields, exactly one of the two poses; EngineError names the field."""
     if (T_world_cam is None) == (T_cam_world is None):
         which = "both" if T_world_cam is not None else "neither"

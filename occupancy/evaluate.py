@@ -67,8 +67,9 @@ class ModelPredictor:
     @torch.inference_mode()
     def predict(self, scene: Scene, sources: list[str], metric_grid: WorkspaceGrid) -> Prediction:
         cfg = self.net.config
-        views = prepare_views([scene.camera(n) for n in sources], [scene.rgb(n) for n in sources],
-                              cfg.image_width, cfg.image_height)
+        views = prepare_views(
+            [scene.camera(n) for n in sources], [scene.rgb(n) for n in sources], cfg.image_width, cfg.image_height
+        )
         device = torch.device("cpu")
         with autocast(self.precision, device):
             volume = self.net.encode_volume(views)
@@ -138,16 +139,26 @@ def stereo_points(cam_l: Camera, rgb_l: np.ndarray, cam_r: Camera, rgb_r: np.nda
     T_r_l = cam_r.T_cam_world @ cam_l.T_world_cam
     dist_l = np.zeros(5) if cam_l.distortion is None else cam_l.distortion
     dist_r = np.zeros(5) if cam_r.distortion is None else cam_r.distortion
-    R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(cam_l.K, dist_l, cam_r.K, dist_r, size, T_r_l[:3, :3],
-                                                T_r_l[:3, 3], alpha=0)
+    R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(
+        cam_l.K, dist_l, cam_r.K, dist_r, size, T_r_l[:3, :3], T_r_l[:3, 3].reshape(3, 1).copy(), alpha=0
+    )
     maps_l = cv2.initUndistortRectifyMap(cam_l.K, dist_l, R1, P1, size, cv2.CV_32FC1)
     maps_r = cv2.initUndistortRectifyMap(cam_r.K, dist_r, R2, P2, size, cv2.CV_32FC1)
     gray_l = cv2.remap(cv2.cvtColor(rgb_l, cv2.COLOR_RGB2GRAY), *maps_l, cv2.INTER_LINEAR)
     gray_r = cv2.remap(cv2.cvtColor(rgb_r, cv2.COLOR_RGB2GRAY), *maps_r, cv2.INTER_LINEAR)
     block = 5
-    sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=96, blockSize=block, P1=8 * block * block,
-                                 P2=32 * block * block, uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
-                                 disp12MaxDiff=1, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    sgbm = cv2.StereoSGBM_create(
+        minDisparity=0,
+        numDisparities=96,
+        blockSize=block,
+        P1=8 * block * block,
+        P2=32 * block * block,
+        uniquenessRatio=10,
+        speckleWindowSize=100,
+        speckleRange=2,
+        disp12MaxDiff=1,
+        mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+    )
     disparity = sgbm.compute(gray_l, gray_r).astype(np.float32) / 16.0
     points_rect = cv2.reprojectImageTo3D(disparity, Q)
     valid = (disparity > 0) & np.isfinite(points_rect).all(-1)
@@ -162,8 +173,9 @@ def target_cameras(scene: Scene) -> list[str]:
     return scene.find("static_rgbd") + scene.find("head_rgbd", head_pose_index(scene, "mid"))
 
 
-def evaluate_prediction(scene: Scene, sources: list[str], pred: Prediction, metric_grid: WorkspaceGrid,
-                        spacing: float, totals: Totals) -> dict:
+def evaluate_prediction(
+    scene: Scene, sources: list[str], pred: Prediction, metric_grid: WorkspaceGrid, spacing: float, totals: Totals
+) -> dict:
     """Add this scene's figures to `totals`; returns per-scene depth maps for figures."""
     src = [(scene.camera(n), scene.depth(n)) for n in sources]
     labels, _ = scene.gt_labels()
@@ -212,64 +224,107 @@ def evaluate_prediction(scene: Scene, sources: list[str], pred: Prediction, metr
 
 
 def summarize(totals: Totals) -> dict:
-    keys = ["mae_depth_m", "mae_occluded_m", "free_space_fp", "coverage", "psnr", "iou", "chamfer_m",
-            "completeness", "occluded_voxel_recall"]
+    keys = [
+        "mae_depth_m",
+        "mae_occluded_m",
+        "free_space_fp",
+        "coverage",
+        "psnr",
+        "iou",
+        "chamfer_m",
+        "completeness",
+        "occluded_voxel_recall",
+    ]
     return {k: totals.mean(k) for k in keys}
 
 
-def run_eval(model_path: str | None, data: str, split: str = "eval", limit: int | None = None,
-             baselines: bool = True, settings: list[str] | None = None, progress: bool = True) -> dict:
-    """Evaluate the model (if given) on every source setting, plus the baselines; returns the result rows."""
+def run_eval(
+    model_path: str | None,
+    data: str,
+    split: str = "eval",
+    limit: int | None = None,
+    baselines: bool = True,
+    settings: list[str] | None = None,
+    progress: bool = True,
+) -> dict:
+    """Evaluate the model (if given) and the baselines under every source setting; returns the result rows.
+
+    A setting fixes the source views: the model's input, and for every predictor the views that define
+    "occluded" (hidden from all of them). SGBM always reads the mid-pose eye pair; empty and oracle read nothing.
+    """
     scenes = load_dataset(data, split, limit=limit)
+    settings = settings or list(EVAL_SOURCE_SETTINGS)
     rows = []
-    spacing = None
-    predictors: list[tuple[object, list[str]]] = []
+    spacing = 0.005
+    predictors: list[tuple[object, dict]] = []
     if model_path is not None:
         net, ckpt = load_checkpoint(model_path)
-        precision = resolve_precision("auto", torch.device("cpu"))
         spacing = net.config.sample_spacing
-        predictors += [(ModelPredictor(net, precision), settings or list(EVAL_SOURCE_SETTINGS))]
-    spacing = spacing or 0.005
+        info = {"n_train": ckpt.get("train_scene_count"), "steps": ckpt.get("step"), "model_path": str(model_path)}
+        predictors.append((ModelPredictor(net, resolve_precision("auto", torch.device("cpu"))), info))
     if baselines:
-        predictors += [(StereoSGBMPredictor(), ["stereo_mid"]), (EmptyPredictor(), ["left_mid"]),
-                       (OraclePredictor(), ["left_lmr"])]
+        predictors += [(StereoSGBMPredictor(), {}), (EmptyPredictor(), {}), (OraclePredictor(), {})]
     metric_grid = scenes[0].grid.sub_grid(voxel_size=METRIC_VOXEL_SIZE)
-    for predictor, setting_names in predictors:
-        for setting in setting_names:
+    for setting in settings:
+        for predictor, info in predictors:
             totals = Totals()
             for scene in tqdm(scenes, desc=f"{predictor.name} / {setting}", disable=not progress):
                 sources = setting_cameras(scene, setting)
                 pred = predictor.predict(scene, sources, metric_grid)
                 evaluate_prediction(scene, sources, pred, metric_grid, spacing, totals)
-            rows.append({"predictor": predictor.name, "sources": setting, "scenes": len(scenes),
-                         "sample_spacing_m": spacing, **summarize(totals)})
-    return {"rows": rows, "sample_spacing_m": spacing, "metric_voxel_size_m": METRIC_VOXEL_SIZE}
+            rows.append(
+                {
+                    "predictor": predictor.name,
+                    "setting": setting,
+                    "scenes": len(scenes),
+                    "sample_spacing_m": spacing,
+                    **info,
+                    **summarize(totals),
+                }
+            )
+    return {"rows": rows, "sample_spacing_m": spacing, "metric_voxel_size_m": METRIC_VOXEL_SIZE, "split": split}
 
 
-SETTING_LABELS = {"left_mid": ("Left eye", "Mid"), "stereo_mid": ("Left + right eye", "Mid"),
-                  "left_lmr": ("Left eye", "Left+Mid+Right")}
+SETTING_LABELS = {
+    "left_mid": "Left eye, mid pose",
+    "stereo_mid": "Left + right eye, mid pose",
+    "left_lmr": "Left eye, Left+Mid+Right poses",
+}
+
+
+def merge_results(results: dict, others: list[dict]) -> dict:
+    """Rows of earlier runs (e.g. the N_train ablation) appended after `results`' rows."""
+    merged = dict(results)
+    merged["rows"] = list(results["rows"]) + [r for o in others for r in o["rows"]]
+    return merged
 
 
 def results_markdown(results: dict) -> str:
     """The analogue of the paper's Table 1 as markdown."""
-    head = ("| predictor | source cameras | head pose | N_train | MAE_depth (mm) | MAE occluded (mm) | "
-            "free-space FP | PSNR (dB) | IoU | Chamfer (mm) | completeness | occluded-voxel recall |")
+    head = (
+        "| predictor | source views (setting) | N_train | steps | MAE_depth (mm) | MAE occluded (mm) | "
+        "free-space FP | PSNR (dB) | IoU | Chamfer (mm) | completeness | occluded-voxel recall |"
+    )
     lines = [head, "|" + "---|" * 12]
+
+    def num(v, scale=1.0, fmt=".1f", unit=""):
+        return "-" if v is None or not np.isfinite(v) else f"{scale * v:{fmt}}{unit}"
+
     for r in results["rows"]:
-        cams, pose = SETTING_LABELS[r["sources"]]
-        if r["predictor"] != "model":
-            cams, pose = {"stereo_mid": ("Left + right eye", "Mid")}.get(r["sources"], ("-", "-"))
-        psnr = "-" if not np.isfinite(r["psnr"]) else f"{r['psnr']:.2f}"
         lines.append(
-            f"| {r['predictor']} | {cams} | {pose} | {r.get('n_train', '-')} | {1000 * r['mae_depth_m']:.1f} | "
-            f"{1000 * r['mae_occluded_m']:.1f} | {100 * r['free_space_fp']:.1f} % | "
-            f"{psnr} | "
-            f"{r['iou']:.3f} | {1000 * r['chamfer_m']:.1f} | {100 * r['completeness']:.1f} % | "
-            f"{100 * r['occluded_voxel_recall']:.1f} % |"
+            f"| {r['predictor']} | {SETTING_LABELS[r['setting']]} | {r.get('n_train') or '-'} | "
+            f"{r.get('steps') or '-'} | {num(r['mae_depth_m'], 1000)} | {num(r['mae_occluded_m'], 1000)} | "
+            f"{num(r['free_space_fp'], 100, unit=' %')} | {num(r['psnr'], fmt='.2f')} | {num(r['iou'], fmt='.3f')} | "
+            f"{num(r['chamfer_m'], 1000)} | {num(r['completeness'], 100, unit=' %')} | "
+            f"{num(r['occluded_voxel_recall'], 100, unit=' %')} |"
         )
-    lines.append("")
-    lines.append(f"Depth: D rule (cumulative alpha >= 0.5) at a fixed {1000 * results['sample_spacing_m']:.0f} mm "
-                 f"sample spacing; 3-D metrics on the {100 * results['metric_voxel_size_m']:.0f} cm GT grid.")
+    lines += [
+        "",
+        f"Depth: D rule (cumulative alpha >= 0.5) at a fixed {1000 * results['sample_spacing_m']:.0f} mm "
+        f"sample spacing, no-hit pixels scored at the workspace exit depth; 3-D metrics on the "
+        f"{100 * results['metric_voxel_size_m']:.0f} cm GT grid. Occlusion is with respect to the setting's "
+        "source views (SGBM always reads the mid-pose eye pair).",
+    ]
     return "\n".join(lines) + "\n"
 
 

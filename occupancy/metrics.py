@@ -63,7 +63,9 @@ def free_space_false_positive_rate(camera: Camera, pred_depth_m: np.ndarray, tab
     return float(np.sum(pts[:, 2] >= OBJECT_MIN_HEIGHT_M) / table_mask.sum())
 
 
-def visible_from_sources(points_world: np.ndarray, sources: list[tuple[Camera, np.ndarray]], tol_m: float) -> np.ndarray:
+def visible_from_sources(
+    points_world: np.ndarray, sources: list[tuple[Camera, np.ndarray]], tol_m: float
+) -> np.ndarray:
     """(N,) bool: the point is seen by at least one source view (in the image and not behind its depth + tol).
 
     sources: (camera, sensor z-depth (H, W)) pairs.

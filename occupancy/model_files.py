@@ -49,5 +49,7 @@ def load_manifest(model_dir: Path | str) -> dict:
             raise ModelFileError(f, "missing")
         digest = sha256_file(f)
         if digest != entry["sha256"]:
-            raise ModelFileError(f, f"corrupted or mismatched: sha256 {digest[:12]}... != manifest {entry['sha256'][:12]}...")
+            raise ModelFileError(
+                f, f"corrupted or mismatched: sha256 {digest[:12]}... != manifest {entry['sha256'][:12]}..."
+            )
     return manifest

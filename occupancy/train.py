@@ -6,6 +6,8 @@ Run single-process with `occupancy train --config cpu --data DIR --out RUN`, or 
 
 from __future__ import annotations
 
+import ctypes
+import hashlib
 import json
 import math
 import os
@@ -90,9 +92,7 @@ class TrainSampler:
         """Pixel centres (count, 2) of the target camera: `changed_fraction` from changed pixels, rest uniform."""
         key = (str(batch.scene.root), batch.target_name)
         if key not in self.masks:
-            self.masks[key] = changed_mask(
-                batch.scene.rgb(batch.target_name), batch.scene.empty(batch.target_name)
-            )
+            self.masks[key] = changed_mask(batch.scene.rgb(batch.target_name), batch.scene.empty(batch.target_name))
         mask = self.masks[key]
         h, w = mask.shape
         n_changed = int(round(count * changed_fraction))
@@ -125,9 +125,7 @@ class RenderLoss(nn.Module):
         return mse + self.beta_weight * beta, mse, beta
 
 
-def prepare_batch(
-    batch: TrainBatch, sampler: TrainSampler, cfg: dict, net: OccupancyNet, gen: torch.Generator
-):
+def prepare_batch(batch: TrainBatch, sampler: TrainSampler, cfg: dict, net: OccupancyNet, gen: torch.Generator):
     """Source views, ray samples, ray directions, background and target colours (R, 3) of one step."""
     mcfg = net.config
     scene = batch.scene
@@ -160,17 +158,31 @@ def _dist_setup() -> tuple[int, int, torch.device]:
     backend = "nccl" if torch.cuda.is_available() else "gloo"
     dist.init_process_group(backend)
     rank, world = dist.get_rank(), dist.get_world_size()
-    device = (
-        torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}")
-        if backend == "nccl"
-        else torch.device("cpu")
-    )
+    device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}") if backend == "nccl" else torch.device("cpu")
     return rank, world, device
 
 
-def save_checkpoint(
-    path: Path, net: OccupancyNet, opt, step: int, cfg: dict, extra: dict | None = None
-) -> None:
+TRIM_EVERY = 50
+
+
+def release_free_memory() -> None:
+    """Return freed heap pages to the OS (glibc): without it, tensors of a different size every step fragment the
+    heap and the resident size grows by megabytes per step."""
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except OSError:
+        pass
+
+
+def weights_digest(net: nn.Module) -> str:
+    """sha256 of all parameters' bytes: equal on every rank after a correct DDP run."""
+    h = hashlib.sha256()
+    for p in net.state_dict().values():
+        h.update(p.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def save_checkpoint(path: Path, net: OccupancyNet, opt, step: int, cfg: dict, extra: dict | None = None) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save(
         {
@@ -211,9 +223,10 @@ def train(
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(tcfg["seed"])
+    torch.set_flush_denormal(True)  # denormal floats make CPU kernels many times slower late in training
     mcfg = ModelConfig.from_config(cfg)
     net = build_model(mcfg).to(device)
-    opt = torch.optim.Adam(net.parameters(), lr=tcfg["lr"])
+    opt = torch.optim.Adam(net.parameters(), lr=tcfg["lr"], fused=True)
     ckpt_path = out_dir / "checkpoint.pt"
     start = 0
     if ckpt_path.exists():
@@ -233,9 +246,7 @@ def train(
             json.dumps({**cfg, "resolved_precision": prec, "train_scene_count": len(scenes)}, indent=2)
         )
     log = open(out_dir / "log.jsonl", "a") if rank == 0 else None  # noqa: SIM115 - closed below
-    bar = tqdm(
-        range(start, tcfg["steps"]), initial=start, total=tcfg["steps"], disable=rank != 0 or not progress
-    )
+    bar = tqdm(range(start, tcfg["steps"]), initial=start, total=tcfg["steps"], disable=rank != 0 or not progress)
     t0 = time.time()
     for step in bar:
         for g in opt.param_groups:
@@ -246,6 +257,8 @@ def train(
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        if (step + 1) % TRIM_EVERY == 0:
+            release_free_memory()
         psnr = -10.0 * math.log10(max(mse.item(), 1e-10))
         if rank == 0:
             bar.set_postfix(loss=f"{loss.item():.4f}", psnr=f"{psnr:.2f}")
@@ -270,10 +283,17 @@ def train(
                 save_checkpoint(ckpt_path, net, opt, step + 1, cfg)
     if rank == 0:
         save_checkpoint(ckpt_path, net, opt, tcfg["steps"], cfg)
-        save_checkpoint(out_dir / "model.pt", net, None, tcfg["steps"], cfg,
-                        {"precision": prec, "train_scene_count": len(scenes)})
+        save_checkpoint(
+            out_dir / "model.pt", net, None, tcfg["steps"], cfg, {"precision": prec, "train_scene_count": len(scenes)}
+        )
         log.close()
     if world > 1:
-        dist.barrier()
+        digests = [None] * world
+        dist.all_gather_object(digests, weights_digest(net))
+        if rank == 0:
+            with open(out_dir / "log.jsonl", "a") as f:
+                f.write(json.dumps({"event": "ddp_weight_check", "sha256_per_rank": digests}) + "\n")
         dist.destroy_process_group()
+        if len(set(digests)) != 1:
+            raise RuntimeError(f"ranks ended with different weights: {digests}")
     return out_dir / "model.pt"

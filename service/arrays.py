@@ -1,4 +1,5 @@
-"""The JSON array form of the API: {"dtype": "float32", "shape": [..], "data": base64 of little-endian C-order bytes}."""
+"""The JSON array form of the API: {"dtype": "float32", "shape": [..], "data": base64 of the little-endian C-order
+bytes}."""
 
 from __future__ import annotations
 
@@ -55,6 +56,7 @@ def decode_array(dtype: str, shape: list[int], data: str) -> np.ndarray:
     for n in shape:
         count *= int(n)
     if count * dt.itemsize != len(raw):
-        raise ArrayError("data", f"holds {len(raw)} bytes, but dtype {dtype} with shape {list(shape)} needs "
-                                 f"{count * dt.itemsize}")
+        raise ArrayError(
+            "data", f"holds {len(raw)} bytes, but dtype {dtype} with shape {list(shape)} needs {count * dt.itemsize}"
+        )
     return np.frombuffer(raw, dt).reshape([int(n) for n in shape]).astype(dt.newbyteorder("="))

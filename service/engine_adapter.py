@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from occupancy.camera import Camera, look_at
+from occupancy.camera import Camera, CameraError, look_at
 from occupancy.engine import EngineError, EngineLimits, OccupancyEngine, SourceView, camera_from_request, decode_image
-from occupancy.grid import WorkspaceGrid
+from occupancy.grid import GridError, WorkspaceGrid
 from occupancy.model_files import DEFAULT_MODEL_DIR, load_manifest
 from service.arrays import ArrayError, b64decode, decode_array
 from service.images import header_size, image_format
@@ -24,8 +24,18 @@ from service.schemas import DepthSpec, OccupancyMultipartRequest, OccupancyReque
 
 log = logging.getLogger("occupancy.service")
 
-TIMING_STAGES = ("decode", "preprocess", "encoder", "volume", "voxels", "visibility", "depth", "render_rgb",
-                 "queries", "mesh")
+TIMING_STAGES = (
+    "decode",
+    "preprocess",
+    "encoder",
+    "volume",
+    "voxels",
+    "visibility",
+    "depth",
+    "render_rgb",
+    "queries",
+    "mesh",
+)
 
 
 class InputError(ValueError):
@@ -102,13 +112,16 @@ class EngineAdapter:
 
     # ---------------------------------------------------------------- checks before compute
 
-    def prepare(self, req: OccupancyRequest | OccupancyMultipartRequest,
-                images: list[bytes] | None = None) -> PreparedRequest:
+    def prepare(
+        self, req: OccupancyRequest | OccupancyMultipartRequest, images: list[bytes] | None = None
+    ) -> PreparedRequest:
         """Validate everything but the pixels. `images`: raw bytes per view (multipart); None for JSON (base64)."""
         t0 = time.perf_counter()
         if req.frame_id != self.frame_id:
-            raise InputError("frame_id", f"must be {self.frame_id!r}, the frame the model's workspace is defined in; "
-                                         f"got {req.frame_id!r}")
+            raise InputError(
+                "frame_id",
+                f"must be {self.frame_id!r}, the frame the model's workspace is defined in; got {req.frame_id!r}",
+            )
         if not 1 <= len(req.views) <= self.limits.max_views:
             raise InputError("views", f"must hold 1..{self.limits.max_views} views, got {len(req.views)}")
         views = []
@@ -116,8 +129,11 @@ class EngineAdapter:
             cam, given = self._camera(v, f"views[{i}].")
             where = f"views[{i}].image"
             if v.width * v.height > self.limits.max_image_pixels:
-                raise InputError(where, f"{v.width}x{v.height} = {v.width * v.height} pixels, over the limit of "
-                                        f"{self.limits.max_image_pixels}")
+                raise InputError(
+                    where,
+                    f"{v.width}x{v.height} = {v.width * v.height} pixels, over the limit of "
+                    f"{self.limits.max_image_pixels}",
+                )
             if images is None:
                 try:
                     data = b64decode(v.image, where)
@@ -127,14 +143,23 @@ class EngineAdapter:
                 data = images[i]
                 where = f"image_{i}"
             self._check_image_header(data, v, where)
+            try:  # the engine rescales every view to the model's image size: the result must stay finite
+                cam.resized(self.engine.image_width, self.engine.image_height)
+            except CameraError as e:
+                raise InputError(
+                    f"views[{i}].{e.field}",
+                    f"{e.problem} once scaled to the model's image size "
+                    f"(the intrinsics are out of any plausible range)",
+                ) from None
             views.append(PreparedView(i, v.name, data, cam, given))
         out = PreparedRequest(req.frame_id, views)
         out.timing_ms["decode"] = 1000.0 * (time.perf_counter() - t0)
 
         outputs = req.outputs
         if outputs is None:  # the default: a state grid of the whole workspace at the native resolution
-            out.voxels = VoxelPlan(self._grid(None, None, self.native_voxel_size, "outputs.voxels."), 0.5,
-                                   ("state_u8",))
+            out.voxels = VoxelPlan(
+                self._grid(None, None, self.native_voxel_size, "outputs.voxels."), 0.5, ("state_u8",)
+            )
             return out
         if outputs.voxels is not None:
             vx = outputs.voxels
@@ -158,8 +183,15 @@ class EngineAdapter:
 
     def _camera(self, spec: ViewSpec | DepthSpec, prefix: str) -> tuple[Camera, str]:
         try:
-            cam = camera_from_request(spec.K, spec.width, spec.height, spec.T_world_cam, spec.T_cam_world,
-                                      spec.distortion, field_prefix=prefix)
+            cam = camera_from_request(
+                spec.K,
+                spec.width,
+                spec.height,
+                spec.T_world_cam,
+                spec.T_cam_world,
+                spec.distortion,
+                field_prefix=prefix,
+            )
         except EngineError as e:
             raise InputError(e.field, e.problem) from None
         return cam, ("T_world_cam" if spec.T_world_cam is not None else "T_cam_world")
@@ -174,8 +206,7 @@ class EngineAdapter:
         if size is None:
             raise InputError(where, "image header is truncated or unreadable")
         if size != (v.width, v.height):
-            raise InputError(where, f"is {size[0]}x{size[1]} but the view declares width={v.width}, "
-                                    f"height={v.height}")
+            raise InputError(where, f"is {size[0]}x{size[1]} but the view declares width={v.width}, height={v.height}")
 
     def _grid(self, bounds_min, bounds_max, voxel_size, prefix: str) -> WorkspaceGrid:
         try:
@@ -219,8 +250,11 @@ class EngineAdapter:
             except EngineError as e:
                 raise InputError(e.field, e.problem) from None
             if (rgb.shape[1], rgb.shape[0]) != (v.camera.width, v.camera.height):
-                raise InputError(where, f"decodes to {rgb.shape[1]}x{rgb.shape[0]} but the view declares "
-                                        f"width={v.camera.width}, height={v.camera.height}")
+                raise InputError(
+                    where,
+                    f"decodes to {rgb.shape[1]}x{rgb.shape[0]} but the view declares "
+                    f"width={v.camera.width}, height={v.camera.height}",
+                )
             sources.append(SourceView(rgb, v.camera))
         timing["decode"] = timing.get("decode", 0.0) + 1000.0 * (time.perf_counter() - t0)
         try:
@@ -230,8 +264,14 @@ class EngineAdapter:
                 p = req.voxels
                 g = p.grid
                 vr = eng.voxels(scene, g.bounds_min, g.bounds_max, g.voxel_size, p.threshold, p.encodings)
-                result.voxels = {"grid": vr.grid, "threshold": p.threshold, "state": vr.state, "alpha": vr.alpha,
-                                 "visibility": vr.visibility, "occupied_points": vr.occupied_points}
+                result.voxels = {
+                    "grid": vr.grid,
+                    "threshold": p.threshold,
+                    "state": vr.state,
+                    "alpha": vr.alpha,
+                    "visibility": vr.visibility,
+                    "occupied_points": vr.occupied_points,
+                }
             for j, (cam, rgb) in enumerate(req.depth):
                 d = eng.depth(scene, cam, rgb=rgb)
                 result.depth.append({"index": j, "camera": cam, "depth": d.depth_m, "rgb": d.rgb})
@@ -241,6 +281,9 @@ class EngineAdapter:
                 result.mesh_ply = eng.mesh_ply(scene)
         except EngineError as e:  # the checks in `prepare` should make this unreachable; still a client error
             raise InputError(e.field, e.problem) from None
+        except (CameraError, GridError) as e:  # geometry the checks in `prepare` did not foresee
+            log.warning("engine rejected geometry after prepare", extra={"fields": {"error": str(e)}})
+            raise InputError("views", f"{e.field}: {e.problem}") from None
         for stage in TIMING_STAGES:
             timing.setdefault(stage, 0.0)
         timing["compute"] = 1000.0 * (time.perf_counter() - t_start)
@@ -248,8 +291,13 @@ class EngineAdapter:
 
     @staticmethod
     def _echo(v: PreparedView) -> dict:
-        return {"index": v.index, "name": v.name, "center_world": v.camera.center_world.tolist(),
-                "T_world_cam": v.camera.T_world_cam.tolist(), "pose_given": v.pose_given}
+        return {
+            "index": v.index,
+            "name": v.name,
+            "center_world": v.camera.center_world.tolist(),
+            "T_world_cam": v.camera.T_world_cam.tolist(),
+            "pose_given": v.pose_given,
+        }
 
     # ---------------------------------------------------------------- start-up
 
@@ -278,8 +326,10 @@ class EngineAdapter:
             "name": m["name"],
             "version": m["version"],
             "frame_id": self.frame_id,
-            "workspace": {"bounds_min": list(m["workspace"]["bounds_min"]),
-                          "bounds_max": list(m["workspace"]["bounds_max"])},
+            "workspace": {
+                "bounds_min": list(m["workspace"]["bounds_min"]),
+                "bounds_max": list(m["workspace"]["bounds_max"]),
+            },
             "native_voxel_size": self.native_voxel_size,
             "sample_spacing": float(m["sample_spacing"]),
             "image": {"width": self.engine.image_width, "height": self.engine.image_height},

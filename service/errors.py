@@ -63,8 +63,14 @@ def request_id_of(request: Request) -> str:
     return getattr(request.state, "request_id", "") or ""
 
 
-def error_response(request_id: str, status: int, items: list[tuple[str, str]], headers: dict | None = None,
-                   reason: str | None = None, scope: dict | None = None) -> Response:
+def error_response(
+    request_id: str,
+    status: int,
+    items: list[tuple[str, str]],
+    headers: dict | None = None,
+    reason: str | None = None,
+    scope: dict | None = None,
+) -> Response:
     body = {"detail": [{"field": f, "problem": p} for f, p in items], "request_id": request_id}
     if scope is not None:
         state = scope.setdefault("state", {})
@@ -82,13 +88,15 @@ def install_handlers(app: FastAPI) -> None:
         return error_response(request_id_of(request), 422, exc.errors, reason="invalid_input", scope=request.scope)
 
     async def pydantic_error(request: Request, exc: ValidationError | RequestValidationError):
-        return error_response(request_id_of(request), 422, validation_items(exc), reason="invalid_input",
-                              scope=request.scope)
+        return error_response(
+            request_id_of(request), 422, validation_items(exc), reason="invalid_input", scope=request.scope
+        )
 
     async def http_error(request: Request, exc: StarletteHTTPException):
         items = [("path" if exc.status_code in (404, 405) else "request", str(exc.detail))]
-        return error_response(request_id_of(request), exc.status_code, items, getattr(exc, "headers", None),
-                              scope=request.scope)
+        return error_response(
+            request_id_of(request), exc.status_code, items, getattr(exc, "headers", None), scope=request.scope
+        )
 
     app.add_exception_handler(ApiError, api_error)
     app.add_exception_handler(InputError, input_error)

@@ -13,19 +13,39 @@ class ServiceMetrics:
     def __init__(self) -> None:
         self.registry = CollectorRegistry()
         r = self.registry
-        self.requests = Counter("occupancy_http_requests", "HTTP requests by route, method and status",
-                                ["route", "method", "status"], registry=r)
-        self.latency = Histogram("occupancy_http_request_duration_seconds", "HTTP request latency by route and status",
-                                 ["route", "status"], buckets=LATENCY_BUCKETS, registry=r)
-        self.stage = Histogram("occupancy_stage_duration_seconds", "Inference stage latency (timing_ms stages)",
-                               ["stage"], buckets=LATENCY_BUCKETS, registry=r)
+        self.requests = Counter(
+            "occupancy_http_requests",
+            "HTTP requests by route, method and status",
+            ["route", "method", "status"],
+            registry=r,
+        )
+        self.latency = Histogram(
+            "occupancy_http_request_duration_seconds",
+            "HTTP request latency by route and status",
+            ["route", "status"],
+            buckets=LATENCY_BUCKETS,
+            registry=r,
+        )
+        self.stage = Histogram(
+            "occupancy_stage_duration_seconds",
+            "Inference stage latency (timing_ms stages)",
+            ["stage"],
+            buckets=LATENCY_BUCKETS,
+            registry=r,
+        )
         self.in_flight = Gauge("occupancy_http_requests_in_flight", "HTTP requests being served", registry=r)
         self.inferences_running = Gauge("occupancy_inferences_running", "Inferences computing now", registry=r)
         self.inferences_waiting = Gauge("occupancy_inferences_waiting", "Inferences waiting for a slot", registry=r)
         self.rejected = Counter("occupancy_rejected_requests", "Requests refused, by reason", ["reason"], registry=r)
         self.ready = Gauge("occupancy_ready", "1 when the model is loaded and warmed up", registry=r)
-        for reason in ("invalid_input", "unauthorized", "body_too_large", "unsupported_media_type", "at_capacity",
-                       "not_ready"):
+        for reason in (
+            "invalid_input",
+            "unauthorized",
+            "body_too_large",
+            "unsupported_media_type",
+            "at_capacity",
+            "not_ready",
+        ):
             self.rejected.labels(reason)
 
     @staticmethod

@@ -39,6 +39,7 @@ class RequestContextMiddleware:
         request_id = given if _REQUEST_ID_OK.match(given) else uuid.uuid4().hex
         state = scope.setdefault("state", {})
         state["request_id"] = request_id
+        state["t0"] = t0
         status = {"code": 0, "started": False}
         received = {"bytes": 0}
         limit = self.max_body_bytes
@@ -64,18 +65,35 @@ class RequestContextMiddleware:
             length = headers.get("content-length")
             if length is not None and (not length.isdigit() or int(length) > limit):
                 bad = not length.isdigit()
-                problem = "Content-Length is not a number" if bad else (
-                    f"Content-Length {length} is over the limit of {limit} bytes")
-                await self._send_error(send_wrapper, request_id, 400 if bad else 413, "body", problem,
-                                       None if bad else "body_too_large", state)
+                problem = (
+                    "Content-Length is not a number"
+                    if bad
+                    else (f"Content-Length {length} is over the limit of {limit} bytes")
+                )
+                await self._send_error(
+                    send_wrapper,
+                    request_id,
+                    400 if bad else 413,
+                    "body",
+                    problem,
+                    None if bad else "body_too_large",
+                    state,
+                )
             else:
                 await self.app(scope, receive_wrapper, send_wrapper)
         except Exception as exc:  # noqa: BLE001 - the last resort: never leak a traceback to the client
             error_log.exception("unhandled error", extra={"fields": {"request_id": request_id}})
             state["error"] = ("server", f"{type(exc).__name__}")
             if not status["started"]:
-                await self._send_error(send_wrapper, request_id, 500, "server",
-                                       "internal error; the request id is in the server log", None, state)
+                await self._send_error(
+                    send_wrapper,
+                    request_id,
+                    500,
+                    "server",
+                    "internal error; the request id is in the server log",
+                    None,
+                    state,
+                )
         finally:
             self.metrics.in_flight.dec()
             seconds = time.perf_counter() - t0
@@ -92,9 +110,17 @@ class RequestContextMiddleware:
             state["reject_reason"] = reason
         state["error"] = (field_name, problem)
         body = json.dumps({"detail": [{"field": field_name, "problem": problem}], "request_id": request_id}).encode()
-        await send({"type": "http.response.start", "status": code,
-                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
-                                (b"connection", b"close")]})
+        await send(
+            {
+                "type": "http.response.start",
+                "status": code,
+                "headers": [
+                    (b"content-type", b"application/json"),
+                    (b"content-length", str(len(body)).encode()),
+                    (b"connection", b"close"),
+                ],
+            }
+        )
         await send({"type": "http.response.body", "body": body})
 
     @staticmethod

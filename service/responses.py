@@ -28,8 +28,9 @@ def _meta(result: InferenceResult, request_id: str, model: dict) -> dict:
         out["voxels"] = {"grid": result.voxels["grid"].to_dict(), "threshold": result.voxels["threshold"]}
     for d in result.depth:
         cam = d["camera"]
-        out["depth"].append({"index": d["index"], "width": cam.width, "height": cam.height,
-                             "center_world": cam.center_world.tolist()})
+        out["depth"].append(
+            {"index": d["index"], "width": cam.width, "height": cam.height, "center_world": cam.center_world.tolist()}
+        )
     return out
 
 
@@ -44,11 +45,16 @@ def render_json(result: InferenceResult, request_id: str, model: dict) -> bytes:
         if d["rgb"] is not None:
             entry["rgb"] = encode_array(d["rgb"].astype(np.uint8))
     if result.points_alpha is not None:
-        out["points"] = {"alpha": encode_array(result.points_alpha.astype(np.float32)),
-                         "inside": encode_array(result.points_inside.astype(bool))}
+        out["points"] = {
+            "alpha": encode_array(result.points_alpha.astype(np.float32)),
+            "inside": encode_array(result.points_inside.astype(bool)),
+        }
     if result.mesh_ply is not None:
-        out["mesh"] = {"format": "ply", "data": base64.b64encode(result.mesh_ply).decode(),
-                       "bytes": len(result.mesh_ply)}
+        out["mesh"] = {
+            "format": "ply",
+            "data": base64.b64encode(result.mesh_ply).decode(),
+            "bytes": len(result.mesh_ply),
+        }
     return json.dumps(out, separators=(",", ":")).encode()
 
 

@@ -5,10 +5,12 @@ from __future__ import annotations
 import hmac
 import logging
 import time
+from typing import Annotated
 
 from fastapi import APIRouter, Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import JSONResponse, Response
@@ -44,14 +46,21 @@ def service(request: Request) -> ServiceState:
     return request.app.state.service
 
 
-async def require_api_key(request: Request, creds: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:
+async def require_api_key(
+    request: Request, creds: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]
+) -> None:
     key = service(request).api_key
     if key is None:
         return
     given = creds.credentials if creds is not None and creds.scheme.lower() == "bearer" else None
     if given is None or not hmac.compare_digest(given.encode("utf-8", "replace"), key.encode("utf-8")):
-        raise ApiError(401, "Authorization", "missing or wrong API key; send `Authorization: Bearer <key>`",
-                       "unauthorized", {"WWW-Authenticate": "Bearer"})
+        raise ApiError(
+            401,
+            "Authorization",
+            "missing or wrong API key; send `Authorization: Bearer <key>`",
+            "unauthorized",
+            {"WWW-Authenticate": "Bearer"},
+        )
 
 
 def _errors(*codes: int) -> dict:
@@ -69,8 +78,11 @@ def _errors(*codes: int) -> dict:
 def _multipart_schema() -> dict:
     props = {"request": {"$ref": "#/components/schemas/OccupancyMultipartRequest"}}
     for i in range(MAX_VIEWS):
-        props[f"image_{i}"] = {"type": "string", "format": "binary",
-                               "description": f"PNG or JPEG of views[{i}] (a file part)"}
+        props[f"image_{i}"] = {
+            "type": "string",
+            "format": "binary",
+            "description": f"PNG or JPEG of views[{i}] (a file part)",
+        }
     return {"type": "object", "required": ["request", "image_0"], "properties": props}
 
 
@@ -81,8 +93,10 @@ OCCUPANCY_BODY = {
         "file part per view, `image_0`, `image_1`, ... in the order of `views`.",
         "content": {
             "application/json": {"schema": {"$ref": "#/components/schemas/OccupancyRequest"}},
-            "multipart/form-data": {"schema": _multipart_schema(),
-                                    "encoding": {"request": {"contentType": "application/json"}}},
+            "multipart/form-data": {
+                "schema": _multipart_schema(),
+                "encoding": {"request": {"contentType": "application/json"}},
+            },
         },
     }
 }
@@ -127,17 +141,23 @@ async def model(request: Request):
     tags=["health"],
     summary="Prometheus metrics (text exposition format)",
     dependencies=[Depends(require_api_key)],
-    responses={200: {"content": {"text/plain": {"schema": {"type": "string"}}}, "description": "metrics"},
-               **_errors(401)},
+    responses={
+        200: {"content": {"text/plain": {"schema": {"type": "string"}}}, "description": "metrics"},
+        **_errors(401),
+    },
 )
 async def metrics(request: Request):
-    body, content_type = service(request).metrics.render()
+    svc = service(request)
+    svc.metrics.inferences_running.set(svc.limiter.running)
+    svc.metrics.inferences_waiting.set(svc.limiter.waiting)
+    body, content_type = svc.metrics.render()
     return Response(body, media_type=content_type)
 
 
 def _not_ready(svc: ServiceState) -> ApiError:
-    return ApiError(503, "server", f"not ready ({svc.status}); retry later", "not_ready",
-                    {"Retry-After": str(svc.retry_after)})
+    return ApiError(
+        503, "server", f"not ready ({svc.status}); retry later", "not_ready", {"Retry-After": str(svc.retry_after)}
+    )
 
 
 @router.post(
@@ -149,9 +169,13 @@ def _not_ready(svc: ServiceState) -> ApiError:
     "arrays as one .npz (keys voxels_state, voxels_alpha, voxels_visibility, voxels_occupied_points, depth_<j>, "
     "depth_<j>_rgb, points_alpha, points_inside, mesh_ply, and `meta`, a JSON string with everything else).",
     response_model=OccupancyResponse,
-    responses={200: {"content": {NPZ_MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"}}},
-                     "description": "the outputs"},
-               **_errors(401, 413, 415, 422, 500, 503)},
+    responses={
+        200: {
+            "content": {NPZ_MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"}}},
+            "description": "the outputs",
+        },
+        **_errors(401, 413, 415, 422, 500, 503),
+    },
     dependencies=[Depends(require_api_key)],
     openapi_extra=OCCUPANCY_BODY,
 )
@@ -160,22 +184,26 @@ async def occupancy(request: Request):
     t_arrival = request.scope.get("state", {}).get("t0", time.perf_counter())
     media = (request.headers.get("content-type") or "").split(";")[0].strip().lower()
     if media not in JSON_TYPES + MULTIPART_TYPES:
-        raise ApiError(415, "Content-Type", f"must be application/json or multipart/form-data, got {media or 'none'!r}",
-                       "unsupported_media_type")
+        raise ApiError(
+            415,
+            "Content-Type",
+            f"must be application/json or multipart/form-data, got {media or 'none'!r}",
+            "unsupported_media_type",
+        )
     if not svc.ready:
         raise _not_ready(svc)
     t0 = time.perf_counter()
     if media in JSON_TYPES:
         body = await request.body()
-        try:
-            req = OccupancyRequest.model_validate_json(body)
+        try:  # off the event loop: a big body takes a while to validate, /healthz must not wait for it
+            req = await run_in_threadpool(OccupancyRequest.model_validate_json, body)
         except ValidationError as e:
             raise _validation(e, "body") from None
         images = None
     else:
         req, images = await _parse_multipart(request, svc)
     parse_ms = 1000.0 * (time.perf_counter() - t0)
-    prepared = svc.adapter.prepare(req, images)
+    prepared = await run_in_threadpool(svc.adapter.prepare, req, images)
     request_id = request_id_of(request)
     npz = wants_npz(request.headers.get("accept"))
     model_ref = svc.model_ref
@@ -193,8 +221,13 @@ async def occupancy(request: Request):
         (result, payload), _ = await svc.limiter.run(job)
     except AtCapacity:
         lim = svc.limiter
-        raise ApiError(503, "server", f"at capacity ({lim.concurrency} inferences running, {lim.queue} waiting); "
-                                      "retry later", "at_capacity", {"Retry-After": str(svc.retry_after)}) from None
+        raise ApiError(
+            503,
+            "server",
+            f"at capacity ({lim.concurrency} inferences running, {lim.queue} waiting); retry later",
+            "at_capacity",
+            {"Retry-After": str(svc.retry_after)},
+        ) from None
     except InputError:
         raise
     except Exception:
@@ -203,8 +236,11 @@ async def occupancy(request: Request):
     request.scope["state"]["timing_ms"] = result.timing_ms
     svc.metrics.observe_stages(result.timing_ms)
     if npz:
-        return Response(payload, media_type=NPZ_MEDIA_TYPE,
-                        headers={"Content-Disposition": f'attachment; filename="occupancy-{request_id}.npz"'})
+        return Response(
+            payload,
+            media_type=NPZ_MEDIA_TYPE,
+            headers={"Content-Disposition": f'attachment; filename="occupancy-{request_id}.npz"'},
+        )
     return Response(payload, media_type="application/json")
 
 
@@ -233,7 +269,7 @@ async def _parse_multipart(request: Request, svc: ServiceState):
         raw = parts.pop("request")
         text = await raw.read() if isinstance(raw, UploadFile) else raw.encode("utf-8")
         try:
-            req = OccupancyMultipartRequest.model_validate_json(text)
+            req = await run_in_threadpool(OccupancyMultipartRequest.model_validate_json, text)
         except ValidationError as e:
             raise _validation(e, "request") from None
         images = []
@@ -242,13 +278,18 @@ async def _parse_multipart(request: Request, svc: ServiceState):
             if part is None:
                 raise ApiError(422, f"image_{i}", f"missing: the image of views[{i}]", "invalid_input")
             if not isinstance(part, UploadFile):
-                raise ApiError(422, f"image_{i}", "must be a file part (with a filename), not a text field",
-                               "invalid_input")
+                raise ApiError(
+                    422, f"image_{i}", "must be a file part (with a filename), not a text field", "invalid_input"
+                )
             images.append(await part.read())
         if parts:
             name = sorted(parts)[0]
-            raise ApiError(422, name, f"unexpected part (the request has {len(req.views)} views: image_0.."
-                                      f"image_{len(req.views) - 1})", "invalid_input")
+            raise ApiError(
+                422,
+                name,
+                f"unexpected part (the request has {len(req.views)} views: image_0..image_{len(req.views) - 1})",
+                "invalid_input",
+            )
         return req, images
     finally:
         await form.close()

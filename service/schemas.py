@@ -76,7 +76,8 @@ class CameraSpec(ApiModel):
         examples=[EXAMPLE_T_WORLD_CAM],
     )
     T_cam_world: Matrix4 | None = Field(
-        default=None, description="4x4 row-major inverse pose (COLMAP / Open3D 'extrinsic'): p_cam = T_cam_world @ p_world"
+        default=None,
+        description="4x4 row-major inverse pose (COLMAP / Open3D 'extrinsic'): p_cam = T_cam_world @ p_world",
     )
     distortion: list[FiniteFloat] | None = Field(
         default=None,

@@ -57,12 +57,24 @@ class Settings:
     graceful_timeout_s: int = 30
 
     def __post_init__(self) -> None:
+        if self.concurrency < 1:
+            raise SettingsError(f"{ENV_PREFIX}CONCURRENCY must be >= 1, got {self.concurrency}")
         if self.queue is None:
             self.queue = 2 * self.concurrency
         if self.threads is None:
             self.threads = max(1, cpu_count() // self.concurrency)
-        for name in ("port", "workers", "threads", "max_body_bytes", "max_views", "max_image_pixels", "max_voxels",
-                     "max_depth_pixels", "concurrency", "retry_after_s"):
+        for name in (
+            "port",
+            "workers",
+            "threads",
+            "max_body_bytes",
+            "max_views",
+            "max_image_pixels",
+            "max_voxels",
+            "max_depth_pixels",
+            "concurrency",
+            "retry_after_s",
+        ):
             if getattr(self, name) < 1:
                 raise SettingsError(f"{ENV_PREFIX}{name.upper()} must be >= 1, got {getattr(self, name)}")
         for name in ("queue", "max_points", "graceful_timeout_s"):
@@ -96,9 +108,13 @@ class Settings:
         return out
 
     def engine_limits(self) -> EngineLimits:
-        return EngineLimits(max_views=self.max_views, max_image_pixels=self.max_image_pixels,
-                            max_voxels=self.max_voxels, max_points=self.max_points,
-                            max_depth_pixels=self.max_depth_pixels)
+        return EngineLimits(
+            max_views=self.max_views,
+            max_image_pixels=self.max_image_pixels,
+            max_voxels=self.max_voxels,
+            max_points=self.max_points,
+            max_depth_pixels=self.max_depth_pixels,
+        )
 
     def resolved_api_key(self) -> str | None:
         """The key from OCCUPANCY_API_KEY, else the file OCCUPANCY_API_KEY_FILE (stripped), else None."""
@@ -115,8 +131,12 @@ class Settings:
         return None
 
     def limits_dict(self) -> dict:
-        return {"max_body_bytes": self.max_body_bytes, **self.engine_limits().to_dict(),
-                "concurrency": self.concurrency, "queue": self.queue}
+        return {
+            "max_body_bytes": self.max_body_bytes,
+            **self.engine_limits().to_dict(),
+            "concurrency": self.concurrency,
+            "queue": self.queue,
+        }
 
 
 def _parse(f, raw: str):

@@ -1,10 +1,13 @@
-"""Shared fixtures. `sim_dataset`: three simulated scenes (seed 0), generated once per test session."""
+"""Shared fixtures. The HTTP service's fixtures (real uvicorn subprocesses) live in tests/service_fixtures.py.
 
-from __future__ import annotations
+`sim_dataset`: three simulated scenes (seed 0), generated once per test session.
+"""
 
 from pathlib import Path
 
 import pytest
+
+pytest_plugins = ["service_fixtures"]
 
 SIM_SEED = 0
 SIM_SCENES = 3

@@ -13,7 +13,7 @@ import pytest
 from scipy import ndimage
 
 from occupancy.data import DataError, Scene, load_dataset, load_split
-from occupancy.sim.generate import generate_dataset, split_names
+from occupancy.sim.generate import generate_scene, split_names
 from occupancy.sim.oracle import render_depth_from_labels
 from occupancy.sim.rig import load_rig, rig_cameras
 
@@ -111,10 +111,12 @@ def _files(root: Path) -> dict[str, bytes]:
 
 
 def test_deterministic(sim_dataset, tmp_path):
-    """Same seed -> byte-identical files; also independent of the scene count and the worker processes."""
-    generate_dataset(tmp_path / "again", 1, 0, workers=1)
-    again = _files(tmp_path / "again" / "scene_0000")
-    first = _files(sim_dataset / "scene_0000")
+    """Same seed -> byte-identical files, whatever the process, scene count or worker count.
+
+    Scene 2 is rendered again in this process (the fixture rendered it in a worker process, alongside others)."""
+    generate_scene(tmp_path, 2, 0, load_rig(), preview=False)
+    again = _files(tmp_path / "scene_0002")
+    first = _files(sim_dataset / "scene_0002")
     assert len(first) == 4 * 48 + 2
     assert again.keys() == first.keys()
     assert [k for k in first if first[k] != again[k]] == []

@@ -17,8 +17,8 @@ def cost_volume_channels(feature_channels: int) -> int:
 class CostVolume(nn.Module):
     """Aggregates V source views at the voxel centres of a fixed world grid.
 
-    Written with masked sums and counts (two-pass variance, no torch.var), so any V >= 1 runs with the same weights and the graph
-    exports to ONNX with a dynamic view count; the result is invariant to view order.
+    Written with masked sums and counts (two-pass variance, no torch.var), so any V >= 1 runs with the same
+    weights, the graph exports to ONNX with a dynamic view count, and the result is invariant to view order.
     """
 
     def __init__(self, centers_world: torch.Tensor, grid_shape: tuple[int, int, int], max_views: int):
@@ -52,7 +52,5 @@ class CostVolume(nn.Module):
         centred = (samples - mean.unsqueeze(0)) * m
         var = (centred * centred).sum(0) / denom
         seen = (count > 0).to(mean.dtype)
-        volume = torch.cat(
-            [mean * seen, var, seen.unsqueeze(0), (count / self.max_views).unsqueeze(0)], dim=0
-        )
+        volume = torch.cat([mean * seen, var, seen.unsqueeze(0), (count / self.max_views).unsqueeze(0)], dim=0)
         return volume.reshape(1, -1, *self.grid_shape)

@@ -36,9 +36,7 @@ class SourceViews:
     cameras: list[Camera]
 
 
-def prepare_views(
-    cameras: list[Camera], images_rgb: list[np.ndarray], width: int, height: int
-) -> SourceViews:
+def prepare_views(cameras: list[Camera], images_rgb: list[np.ndarray], width: int, height: int) -> SourceViews:
     """Undistort (cv2) and resize RGB uint8 images (H, W, 3) to (width, height), adjusting K by the half-pixel rule."""
     tensors, projections, model_cams = [], [], []
     for cam, rgb in zip(cameras, images_rgb, strict=True):
@@ -68,21 +66,15 @@ class OccupancyNet(nn.Module):
         self.grid = WorkspaceGrid(config.bounds_min, config.bounds_max, config.cost_volume_voxel_size)
         self.register_buffer("image_mean", torch.tensor(config.image_mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("image_std", torch.tensor(config.image_std).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer(
-            "volume_origin", torch.tensor(self.grid.origin, dtype=torch.float32), persistent=False
-        )
+        self.register_buffer("volume_origin", torch.tensor(self.grid.origin, dtype=torch.float32), persistent=False)
         self.register_buffer(
             "volume_extent",
             torch.tensor(np.asarray(self.grid.shape) * self.grid.voxel_size, dtype=torch.float32),
             persistent=False,
         )
         self.encoder = FeatureEncoder(config.feature_channels)
-        self.cost_volume = CostVolume(
-            torch.from_numpy(self.grid.centers()), self.grid.shape, config.max_views
-        )
-        self.unet = UNet3D(
-            cost_volume_channels(config.feature_channels), config.volume_channels, config.unet_channels
-        )
+        self.cost_volume = CostVolume(torch.from_numpy(self.grid.centers()), self.grid.shape, config.max_views)
+        self.unet = UNet3D(cost_volume_channels(config.feature_channels), config.volume_channels, config.unet_channels)
         extent = tuple(float(e) for e in np.asarray(self.grid.shape) * self.grid.voxel_size)
         self.field = NeuralField(tuple(self.grid.origin), extent, config.volume_channels, config.mlp_width)
 
@@ -112,9 +104,7 @@ def build_model(config: ModelConfig) -> OccupancyNet:
 def load_checkpoint(path: str | Path, map_location: str = "cpu") -> tuple[OccupancyNet, dict]:
     """Load a training checkpoint or shipped model file -> (model in eval mode, metadata dict)."""
     ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    config = ModelConfig(
-        **{k: tuple(v) if isinstance(v, list) else v for k, v in ckpt["model_config"].items()}
-    )
+    config = ModelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in ckpt["model_config"].items()})
     model = build_model(config)
     model.load_state_dict(ckpt["model"])
     model.eval()

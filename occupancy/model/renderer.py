@@ -48,8 +48,13 @@ class NeuralField(nn.Module):
     Used by the training network and, loaded from renderer.pt, by the serving engine.
     """
 
-    def __init__(self, origin: tuple[float, float, float], extent: tuple[float, float, float],
-                 volume_channels: int = 8, width: int = 128):
+    def __init__(
+        self,
+        origin: tuple[float, float, float],
+        extent: tuple[float, float, float],
+        volume_channels: int = 8,
+        width: int = 128,
+    ):
         super().__init__()
         self.mlp = RendererMLP(volume_channels, width)
         self.register_buffer("volume_origin", torch.tensor(origin, dtype=torch.float32), persistent=False)

@@ -9,7 +9,7 @@ bounding-box centre is the origin and their largest extent is 1, then scaled uni
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 
 import cv2
@@ -304,7 +304,7 @@ def sphere_mesh(radius: float, n_lat: int = 16, n_lon: int = 32) -> MeshData:
     return MeshData(np.array(verts, float), np.array(norms, float), np.array(uvs, float), np.array(faces))
 
 
-@lru_cache(maxsize=None)
+@cache
 def mesh_asset(mesh_file: str) -> MeshData:
     """A pybullet_data mesh normalised to bounding-box centre 0 and largest extent 1, with UVs (spherical
     projection when the file has none). Cached per process."""
@@ -337,38 +337,20 @@ def object_mesh(spec: ObjectSpec) -> MeshData:
 # ---------------------------------------------------------------- ground truth
 
 
-def _surface_samples(vertices: np.ndarray, faces: np.ndarray, spacing: float) -> np.ndarray:
-    """Points (N, 3) on every triangle on a barycentric lattice whose spacing along the edges is <= `spacing`."""
-    tri = vertices[faces]  # (F, 3, 3)
-    edge = np.max(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2), axis=1)
-    n_per = np.maximum(np.ceil(edge / spacing).astype(np.int64), 1)
-    out = []
-    for n in np.unique(n_per):
-        i, j = np.nonzero(np.add.outer(np.arange(n + 1), np.arange(n + 1)) <= n)
-        b = np.stack([i, j, n - i - j], axis=1) / n  # (S, 3) barycentric
-        t = tri[n_per == n]
-        out.append(np.einsum("sk,fkd->fsd", b, t).reshape(-1, 3))
-    return np.concatenate(out)
-
-
-@lru_cache(maxsize=None)
+@cache
 def mesh_fine_occupancy(mesh_file: str) -> tuple[np.ndarray, np.ndarray, float]:
     """Solid occupancy of a normalised mesh asset: (matrix (a, b, c) bool, centre of voxel [0,0,0] (3,), pitch).
 
-    Surface voxels (every voxel hit by a dense lattice of surface points) at `1 / MESH_VOXELS_PER_EXTENT`, then
-    scipy's binary_fill_holes: only cavities enclosed by the surface are filled, so a mug's open interior stays
-    free. Cached per process.
+    trimesh's surface voxelisation at `1 / MESH_VOXELS_PER_EXTENT`, then fill(): only cavities enclosed by the
+    surface are filled, so a mug's open interior stays free. Cached per process (a few seconds per asset).
     """
-    from scipy import ndimage
+    import trimesh
 
     md = mesh_asset(mesh_file)
+    m = trimesh.Trimesh(md.vertices, md.faces, process=True)
     pitch = 1.0 / MESH_VOXELS_PER_EXTENT
-    pts = _surface_samples(md.vertices, md.faces, pitch / 2)
-    origin = md.vertices.min(0) - pitch  # one free voxel of margin around the mesh
-    idx = np.floor((pts - origin) / pitch).astype(np.int64)
-    surface = np.zeros(tuple(idx.max(0) + 2), bool)
-    surface[idx[:, 0], idx[:, 1], idx[:, 2]] = True
-    return ndimage.binary_fill_holes(surface), origin + pitch / 2, float(pitch)
+    vox = m.voxelized(pitch).fill()
+    return np.asarray(vox.matrix, bool), np.asarray(vox.transform[:3, 3], float), float(pitch)
 
 
 def inside_object(spec: ObjectSpec, points_obj: np.ndarray) -> np.ndarray:

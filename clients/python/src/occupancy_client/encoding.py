@@ -42,8 +42,10 @@ def decode_array(obj: dict) -> np.ndarray:
         raise ValueError(f"not an encoded array ({e}): keys {sorted(obj) if isinstance(obj, dict) else obj!r}") from e
     count = int(np.prod(shape, dtype=np.int64))
     if len(raw) != count * dtype.itemsize:
-        raise ValueError(f"array data holds {len(raw)} bytes, dtype {dtype.name} x shape {list(shape)} needs "
-                         f"{count * dtype.itemsize}")
+        raise ValueError(
+            f"array data holds {len(raw)} bytes, dtype {dtype.name} x shape {list(shape)} needs "
+            f"{count * dtype.itemsize}"
+        )
     return np.frombuffer(raw, dtype=dtype).reshape(shape).astype(dtype.newbyteorder("="))
 
 
@@ -88,7 +90,7 @@ def encode_png(image: np.ndarray, level: int = 6) -> bytes:
 
 
 def encode_jpeg(image: np.ndarray, quality: int = 90) -> bytes:
-    """RGB (H, W, 3) or gray (H, W) uint8 -> JPEG bytes; needs Pillow (``pip install workspace-occupancy-client[jpeg]``)."""
+    """RGB (H, W, 3) or gray (H, W) uint8 -> JPEG bytes; needs Pillow (the ``jpeg`` extra of the client)."""
     try:
         from PIL import Image
     except ImportError:

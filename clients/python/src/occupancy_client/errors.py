@@ -20,8 +20,15 @@ class FieldError:
 class OccupancyError(Exception):
     """Base class of everything this client raises about a call."""
 
-    def __init__(self, message: str, *, status_code: int | None = None, request_id: str | None = None,
-                 errors: list[FieldError] | None = None, detail=None):
+    def __init__(
+        self,
+        message: str,
+        *,
+        status_code: int | None = None,
+        request_id: str | None = None,
+        errors: list[FieldError] | None = None,
+        detail=None,
+    ):
         self.message = message
         self.status_code = status_code
         self.request_id = request_id
@@ -62,7 +69,11 @@ class ServerError(OccupancyError):
 
 
 class TransportError(OccupancyError):
-    """No HTTP response: connection refused or reset, DNS failure, timeout."""
+    """No HTTP response: connection refused or reset, DNS failure, timeout. `retryable`: worth another try."""
+
+    def __init__(self, message: str, *, retryable: bool = False, **kw):
+        self.retryable = retryable
+        super().__init__(message, **kw)
 
 
 class ProtocolError(OccupancyError):

@@ -66,18 +66,41 @@ def _plausible(T_world_cam, center, bounds_min, max_distance: float) -> bool:
     return bool(np.linalg.norm(c - center) <= max_distance and c[2] >= bounds_min[2] and looks_at(T, center))
 
 
-def pose_warnings(poses_world_cam, camera_centers, bounds_min, bounds_max, max_distance: float = 1.5,
-                  names=None) -> list[str]:
+def level(T_world_cam, max_roll_deg: float = 20.0) -> bool:
+    """Whether the camera is held the usual way up: the image's down axis (camera +y) points downwards in the
+    world and the image's x axis is within `max_roll_deg` of horizontal."""
+    T = np.asarray(T_world_cam, dtype=np.float64)
+    return bool(T[2, 1] < -0.2 and abs(T[2, 0]) <= np.sin(np.deg2rad(max_roll_deg)))
+
+
+INVERTED = (
+    "the pose looks inverted: T_cam_world (an 'extrinsic', e.g. from COLMAP, Open3D or cv2.solvePnP) was "
+    "sent as T_world_cam; send it as T_cam_world instead"
+)
+OPENGL = (
+    "the pose looks like it uses OpenGL camera axes (y up, z backwards, as nerfstudio/Blender); convert with "
+    "T_world_cam @ diag(1, -1, -1, 1)"
+)
+BOTH = "the pose looks both inverted and in OpenGL camera axes"
+
+
+def pose_warnings(
+    poses_world_cam, camera_centers, bounds_min, bounds_max, max_distance: float = 1.5, names=None
+) -> list[str]:
     """Check that cameras sit near the workspace, above the table, and look at it; diagnose the likely mix-up.
 
-    :param poses_world_cam (V, 4, 4): the T_world_cam each view was sent with (as the server understood it).
+    :param poses_world_cam (V, 4, 4): the T_world_cam of each view as the server understood it.
     :param camera_centers (V, 3): the camera centres the server echoed (world frame).
     :param bounds_min, bounds_max (3,): the workspace box.
-    A camera is suspicious when its centre is more than `max_distance` m from the workspace centre, below the
-    workspace floor (the table top), or when its optical axis points away from the workspace. The diagnosis tries
-    the two classic mistakes: the inverted pose (``T_cam_world`` sent as ``T_world_cam``) and OpenGL camera axes
-    (y up, z backwards: nerfstudio / Blender / three.js); whichever makes the camera plausible is named.
-    Returns one warning string per suspicious view (empty list: all fine).
+    A camera is wrong when its centre is more than `max_distance` m from the workspace centre, below the workspace
+    floor (the table top), or when its optical axis points away from the workspace. The diagnosis tries the two
+    classic mistakes, the inverted pose (``T_cam_world`` sent as ``T_world_cam``) and OpenGL camera axes (y up,
+    z backwards: nerfstudio, Blender, three.js), and names the one that makes the camera plausible (level ones
+    first, see `level`). The inverse of a camera looking down at a table can itself look at the table, but then
+    its image is rolled by tens of degrees or upside down: such a rolled camera is reported too, though only when
+    the inverted or flipped pose is a plausible, level camera (a camera really mounted rolled stays silent unless
+    its inverse happens to be a plausible level camera).
+    Returns one warning per suspicious view (empty: all fine).
     """
     lo, hi = np.asarray(bounds_min, float), np.asarray(bounds_max, float)
     center = 0.5 * (lo + hi)
@@ -95,17 +118,21 @@ def pose_warnings(poses_world_cam, camera_centers, bounds_min, bounds_max, max_d
             problems.append(f"its centre is below the table (z = {c[2]:.3f} m)")
         if not looks_at(T, center):
             problems.append("it does not look at the workspace")
-        if not problems:
-            continue
-        inverted = ("the pose looks inverted: T_cam_world (an 'extrinsic', e.g. from COLMAP, Open3D or "
-                    "cv2.solvePnP) was sent as T_world_cam; send it as T_cam_world instead")
-        opengl = ("the pose looks like it uses OpenGL camera axes (y up, z backwards, as nerfstudio/Blender); "
-                  "convert with T_world_cam @ diag(1, -1, -1, 1)")
-        candidates = [(invert_pose(T), inverted), (T @ OPENGL_TO_OPENCV, opengl)]
+        candidates = [(invert_pose(T), INVERTED), (T @ OPENGL_TO_OPENCV, OPENGL)]
         if dist <= max_distance and c[2] >= lo[2]:
             candidates.reverse()  # a flip of the camera axes leaves the centre alone: try it first
-        candidates.append((invert_pose(T) @ OPENGL_TO_OPENCV, "the pose looks both inverted and in OpenGL axes"))
-        cause = next((why for cand, why in candidates if _plausible(cand, center, lo, max_distance)),
-                     "neither inverting it nor flipping OpenGL axes explains it; check the frame and units (metres)")
+        candidates.append((invert_pose(T) @ OPENGL_TO_OPENCV, BOTH))
+        good = [why for cand, why in candidates if _plausible(cand, center, lo, max_distance) and level(cand)]
+        if not problems:
+            if level(T) or not good:
+                continue
+            roll = np.degrees(np.arctan2(T[2, 0], -T[2, 1]))
+            problems.append(f"its image is rolled by {roll:+.0f} deg (the image's down axis is not the world's down)")
+        fair = [why for cand, why in candidates if _plausible(cand, center, lo, max_distance)]
+        cause = (
+            good
+            or fair
+            or ["neither inverting it nor flipping OpenGL axes explains it; check the frame and units (metres)"]
+        )[0]
         out.append(f"{label}: {'; '.join(problems)} - {cause}")
     return out

@@ -9,7 +9,7 @@ keyword: ``T_world_cam`` (camera -> world, ``p_world = T_world_cam @ p_cam``) or
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -116,24 +116,51 @@ class View(Camera):
     # ---- constructors
 
     @classmethod
-    def from_bytes(cls, data: bytes, K, *, T_world_cam=None, T_cam_world=None, distortion=None,
-                   name: str | None = None) -> View:
+    def from_bytes(
+        cls, data: bytes, K, *, T_world_cam=None, T_cam_world=None, distortion=None, name: str | None = None
+    ) -> View:
         """PNG/JPEG bytes, sent as they are; width and height are read from the image header."""
         _, w, h = image_info(bytes(data))
-        return cls(image=bytes(data), K=K, width=w, height=h, T_world_cam=T_world_cam, T_cam_world=T_cam_world,
-                   distortion=distortion, name=name)
+        return cls(
+            image=bytes(data),
+            K=K,
+            width=w,
+            height=h,
+            T_world_cam=T_world_cam,
+            T_cam_world=T_cam_world,
+            distortion=distortion,
+            name=name,
+        )
 
     @classmethod
-    def from_file(cls, path, K, *, T_world_cam=None, T_cam_world=None, distortion=None,
-                  name: str | None = None) -> View:
+    def from_file(
+        cls, path, K, *, T_world_cam=None, T_cam_world=None, distortion=None, name: str | None = None
+    ) -> View:
         """A PNG or JPEG file, sent byte for byte (no re-encoding)."""
         path = Path(path)
-        return cls.from_bytes(path.read_bytes(), K, T_world_cam=T_world_cam, T_cam_world=T_cam_world,
-                              distortion=distortion, name=name or path.stem)
+        return cls.from_bytes(
+            path.read_bytes(),
+            K,
+            T_world_cam=T_world_cam,
+            T_cam_world=T_cam_world,
+            distortion=distortion,
+            name=name or path.stem,
+        )
 
     @classmethod
-    def from_array(cls, rgb: np.ndarray, K, *, T_world_cam=None, T_cam_world=None, distortion=None,
-                   format: str = "png", quality: int = 90, bgr: bool = False, name: str | None = None) -> View:
+    def from_array(
+        cls,
+        rgb: np.ndarray,
+        K,
+        *,
+        T_world_cam=None,
+        T_cam_world=None,
+        distortion=None,
+        format: str = "png",
+        quality: int = 90,
+        bgr: bool = False,
+        name: str | None = None,
+    ) -> View:
         """An RGB image (H, W, 3) uint8 (``bgr=True`` for arrays from ``cv2.imread``), encoded as PNG (lossless,
         no extra dependency) or JPEG at `quality` (smaller; needs Pillow)."""
         a = np.asarray(rgb)
@@ -147,12 +174,31 @@ class View(Camera):
             data = encode_jpeg(a, quality)
         else:
             raise ValueError(f"format must be 'png' or 'jpeg', got {format!r}")
-        return cls(image=data, K=K, width=a.shape[1], height=a.shape[0], T_world_cam=T_world_cam,
-                   T_cam_world=T_cam_world, distortion=distortion, name=name)
+        return cls(
+            image=data,
+            K=K,
+            width=a.shape[1],
+            height=a.shape[0],
+            T_world_cam=T_world_cam,
+            T_cam_world=T_cam_world,
+            distortion=distortion,
+            name=name,
+        )
 
     @classmethod
-    def from_opencv(cls, image, K, dist, rvec, tvec, *, bgr: bool = False, format: str = "png", quality: int = 90,
-                    name: str | None = None) -> View:
+    def from_opencv(
+        cls,
+        image,
+        K,
+        dist,
+        rvec,
+        tvec,
+        *,
+        bgr: bool = False,
+        format: str = "png",
+        quality: int = 90,
+        name: str | None = None,
+    ) -> View:
         """A view from OpenCV calibration results.
 
         :param image: RGB array (H, W, 3) uint8 (``bgr=True`` if it came from ``cv2.imread``), or a file path, or
@@ -168,8 +214,9 @@ class View(Camera):
             return cls.from_bytes(image, K, T_cam_world=T_cam_world, distortion=dist, name=name)
         if isinstance(image, str | Path):
             return cls.from_file(image, K, T_cam_world=T_cam_world, distortion=dist, name=name)
-        return cls.from_array(image, K, T_cam_world=T_cam_world, distortion=dist, bgr=bgr, format=format,
-                              quality=quality, name=name)
+        return cls.from_array(
+            image, K, T_cam_world=T_cam_world, distortion=dist, bgr=bgr, format=format, quality=quality, name=name
+        )
 
     @classmethod
     def from_scene(cls, folder, camera_name: str) -> View:
@@ -178,8 +225,10 @@ class View(Camera):
 
     def __repr__(self) -> str:
         pose = "T_world_cam" if self.T_world_cam is not None else "T_cam_world"
-        return (f"View(name={self.name!r}, {self.width}x{self.height}, {self.media_type}, {len(self.image)} bytes, "
-                f"{pose}, centre={np.round(self.pose_world_cam[:3, 3], 3).tolist()})")
+        return (
+            f"View(name={self.name!r}, {self.width}x{self.height}, {self.media_type}, {len(self.image)} bytes, "
+            f"{pose}, centre={np.round(self.pose_world_cam[:3, 3], 3).tolist()})"
+        )
 
 
 # ---------------------------------------------------------------- scene folders
@@ -198,14 +247,24 @@ class SceneInfo:
 
     def find(self, role: str, head_pose: int | None = None) -> list[str]:
         """Camera names with `role` (eye_left, eye_right, head_rgbd, static_rgbd), optionally at `head_pose`."""
-        return [n for n, c in self.cameras.items()
-                if c.get("role") == role and (head_pose is None or c.get("head_pose") == head_pose)]
+        return [
+            n
+            for n, c in self.cameras.items()
+            if c.get("role") == role and (head_pose is None or c.get("head_pose") == head_pose)
+        ]
 
     def camera(self, name: str, rgb: bool = False) -> Camera:
         """The camera `name` as a depth-render camera (no image)."""
         c = self._record(name)
-        return Camera(K=c["K"], width=c["width"], height=c["height"], T_world_cam=c["T_world_cam"],
-                      distortion=c.get("distortion"), rgb=rgb, name=name)
+        return Camera(
+            K=c["K"],
+            width=c["width"],
+            height=c["height"],
+            T_world_cam=c["T_world_cam"],
+            distortion=c.get("distortion"),
+            rgb=rgb,
+            name=name,
+        )
 
     def _record(self, name: str) -> dict:
         try:
@@ -222,9 +281,14 @@ def read_scene(folder) -> SceneInfo:
         meta = json.loads(path.read_text())
         ws = meta["workspace"]
         cams = {str(c["name"]): c for c in meta["cameras"]}
-        return SceneInfo(root, tuple(float(v) for v in ws["bounds_min"]), tuple(float(v) for v in ws["bounds_max"]),
-                         float(ws["voxel_size"]) if ws.get("voxel_size") is not None else None,
-                         str(meta.get("frame_id", "world")), cams)
+        return SceneInfo(
+            root,
+            tuple(float(v) for v in ws["bounds_min"]),
+            tuple(float(v) for v in ws["bounds_max"]),
+            float(ws["voxel_size"]) if ws.get("voxel_size") is not None else None,
+            str(meta.get("frame_id", "world")),
+            cams,
+        )
     except FileNotFoundError:
         raise ValueError(f"{path}: missing (not a scene folder)") from None
     except (json.JSONDecodeError, KeyError, TypeError) as e:
@@ -243,8 +307,17 @@ def views_from_scene(folder, names: Sequence[str] | str | None = None) -> list[V
         if not path.exists():
             raise ValueError(f"{path}: missing")
         try:
-            out.append(View(image=path.read_bytes(), K=c["K"], width=c["width"], height=c["height"],
-                            T_world_cam=c["T_world_cam"], distortion=c.get("distortion"), name=name))
+            out.append(
+                View(
+                    image=path.read_bytes(),
+                    K=c["K"],
+                    width=c["width"],
+                    height=c["height"],
+                    T_world_cam=c["T_world_cam"],
+                    distortion=c.get("distortion"),
+                    name=name,
+                )
+            )
         except (ValueError, KeyError) as e:
             raise ValueError(f"{path}: {e}") from None
     return out
@@ -259,7 +332,3 @@ def default_cameras(scene: SceneInfo) -> list[str]:
         first = scene.cameras[eyes[0]].get("head_pose")
         return [n for n in eyes if scene.cameras[n].get("head_pose") == first]
     return [next(iter(scene.cameras))]
-
-
-def as_cameras(items: Iterable[Camera] | None) -> list[Camera]:
-    return [] if items is None else list(items)

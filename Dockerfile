@@ -1,0 +1,41 @@
+# The occupancy HTTP service, CPU only.
+#   docker build -t workspace-occupancy .   (or: podman build ...)
+#   docker run -p 8000:8000 workspace-occupancy
+# Settings come from OCCUPANCY_* variables (see service/settings.py), e.g. -e OCCUPANCY_API_KEY=... ;
+# mount another model folder with -v /path/model:/app/models/default:ro (it is verified at start).
+ARG BASE=python:3.11-slim
+FROM ${BASE}
+
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
+
+# CPU-only torch; a torch 2.13.0 already in the base image satisfies the pin and nothing is downloaded.
+RUN python -m pip install "torch==2.13.0" --extra-index-url https://download.pytorch.org/whl/cpu
+
+WORKDIR /app
+# Dependencies first (cached while only the code changes): the project's metadata with empty packages.
+COPY pyproject.toml ./
+RUN mkdir -p occupancy service export \
+    && touch occupancy/__init__.py service/__init__.py export/__init__.py \
+    && python -m pip install ".[service]" \
+    && python -m pip uninstall -y workspace-occupancy \
+    && rm -rf occupancy service export build *.egg-info
+
+COPY occupancy ./occupancy
+COPY service ./service
+COPY export ./export
+RUN python -m pip install --no-deps . && rm -rf build *.egg-info
+
+COPY models/default ./models/default
+RUN useradd --system --uid 10001 --home-dir /app --shell /usr/sbin/nologin occupancy
+USER 10001
+
+ENV OCCUPANCY_MODEL_DIR=/app/models/default \
+    OCCUPANCY_HOST=0.0.0.0 \
+    OCCUPANCY_PORT=8000
+EXPOSE 8000
+HEALTHCHECK --interval=30s --timeout=5s --start-period=60s --retries=3 \
+    CMD ["python", "-c", "import sys, urllib.request; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=4).status == 200 else 1)"]
+CMD ["occupancy", "serve", "--host", "0.0.0.0", "--port", "8000", "--model", "/app/models/default"]

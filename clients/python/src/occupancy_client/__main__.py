@@ -1,0 +1,5 @@
+import sys
+
+from occupancy_client.cli import main
+
+sys.exit(main())

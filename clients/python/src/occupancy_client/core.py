@@ -1,0 +1,400 @@
+"""The client logic, written once for both the sync and the asyncio client (sans-I/O).
+
+Each call is a generator "flow" that yields `Send(request)` and `Sleep(seconds)` operations and returns the
+decoded result; `OccupancyClient` and `AsyncOccupancyClient` only differ in how they run those operations
+(blocking httpx vs. awaited httpx, `time.sleep` vs. `asyncio.sleep`). Building requests, choosing the body and
+response variants, mapping errors and the retry policy all live here.
+"""
+
+from __future__ import annotations
+
+import email.utils
+import json
+import time
+import uuid
+from collections.abc import Generator, Iterable, Sequence
+from dataclasses import dataclass
+from datetime import UTC, datetime
+
+import httpx
+import numpy as np
+
+from occupancy_client._version import __version__
+from occupancy_client.encoding import b64encode, encode_array
+from occupancy_client.errors import (
+    FieldError,
+    InvalidRequest,
+    OccupancyError,
+    Overloaded,
+    ProtocolError,
+    ServerError,
+    TransportError,
+    Unauthorized,
+)
+from occupancy_client.results import ModelInfo, OccupancyResult, parse_json_result, parse_npz_result
+from occupancy_client.views import Camera, View
+
+JSON = "application/json"
+NPZ = "application/x-npz"
+ENCODINGS = ("alpha_f16", "state_u8", "visibility_u8", "occupied_points")
+GRIDS = ("state_u8", "alpha_f16", "visibility_u8")  # voxels="all"
+MULTIPART_THRESHOLD_BYTES = 1 << 20  # upload="auto": multipart once the images add up to 1 MiB
+
+
+@dataclass(frozen=True)
+class Voxels:
+    """``outputs.voxels``: a grid over the model's workspace box or a sub-box of it.
+
+    :param encoding: any of alpha_f16, state_u8, visibility_u8, occupied_points.
+    :param bounds_min, bounds_max: sub-box corners (m); None: the workspace's.
+    :param voxel_size: edge (m), >= 0.002; None: the model's native resolution.
+    :param threshold: alpha at or above which a voxel counts as occupied; None: the server's default (0.5).
+    """
+
+    encoding: tuple[str, ...] = ("state_u8", "alpha_f16")
+    bounds_min: tuple[float, float, float] | None = None
+    bounds_max: tuple[float, float, float] | None = None
+    voxel_size: float | None = None
+    threshold: float | None = None
+
+    def __post_init__(self):
+        enc = (self.encoding,) if isinstance(self.encoding, str) else tuple(self.encoding)
+        bad = [e for e in enc if e not in ENCODINGS]
+        if bad or not enc:
+            raise ValueError(f"unknown voxel encoding {bad[0] if bad else '(none)'!r}; choose from {list(ENCODINGS)}")
+        object.__setattr__(self, "encoding", enc)
+
+    def to_json(self) -> dict:
+        out: dict = {"encoding": list(self.encoding)}
+        for name in ("bounds_min", "bounds_max"):
+            v = getattr(self, name)
+            if v is not None:
+                out[name] = [float(x) for x in np.asarray(v, dtype=np.float64).reshape(3)]
+        if self.voxel_size is not None:
+            out["voxel_size"] = float(self.voxel_size)
+        if self.threshold is not None:
+            out["threshold"] = float(self.threshold)
+        return out
+
+
+def as_voxels(voxels) -> Voxels | None:
+    """None/False: no grid; True: state + alpha; "all": state + alpha + visibility; an encoding name or a list of
+    them; a dict of Voxels fields; or a Voxels."""
+    if voxels is None or voxels is False:
+        return None
+    if voxels is True:
+        return Voxels()
+    if isinstance(voxels, Voxels):
+        return voxels
+    if voxels == "all":
+        return Voxels(encoding=GRIDS)
+    if isinstance(voxels, str | list | tuple):
+        return Voxels(encoding=voxels)
+    if isinstance(voxels, dict):
+        return Voxels(**voxels)
+    raise TypeError(f"voxels must be a bool, 'all', encoding name(s), a dict or a Voxels, got {type(voxels).__name__}")
+
+
+# ---------------------------------------------------------------- operations the drivers run
+
+
+@dataclass(frozen=True)
+class Send:
+    request: httpx.Request
+
+
+@dataclass(frozen=True)
+class Sleep:
+    seconds: float
+
+
+Flow = Generator[Send | Sleep, object, object]
+
+
+# ---------------------------------------------------------------- retries
+
+
+@dataclass(frozen=True)
+class RetryPolicy:
+    """Retry on 503 (honouring Retry-After) and on connection errors / timeouts, never on anything else.
+
+    Attempt k (0-based) waits ``backoff * 2**k`` seconds, at most `max_backoff`; a 503's Retry-After replaces that
+    wait (at most `max_retry_after`). `retries` is the number of retries after the first try.
+    """
+
+    retries: int = 3
+    backoff: float = 0.5
+    max_backoff: float = 8.0
+    max_retry_after: float = 60.0
+
+    def delay(self, attempt: int, error: OccupancyError) -> float | None:
+        if attempt >= self.retries:
+            return None
+        wait = min(self.backoff * 2.0**attempt, self.max_backoff)
+        if isinstance(error, Overloaded):
+            return min(error.retry_after, self.max_retry_after) if error.retry_after is not None else wait
+        if isinstance(error, TransportError) and error.retryable:
+            return wait
+        return None
+
+
+def parse_retry_after(value: str | None) -> float | None:
+    """Retry-After as delta-seconds or an HTTP date -> seconds from now (>= 0); None if absent or unreadable."""
+    if not value:
+        return None
+    value = value.strip()
+    try:
+        return max(0.0, float(value))
+    except ValueError:
+        pass
+    try:
+        when = email.utils.parsedate_to_datetime(value)
+    except (TypeError, ValueError):
+        return None
+    if when.tzinfo is None:
+        when = when.replace(tzinfo=UTC)
+    return max(0.0, (when - datetime.now(UTC)).total_seconds())
+
+
+# ---------------------------------------------------------------- errors
+
+
+def _field_errors(detail) -> list[FieldError]:
+    if isinstance(detail, str):
+        return [FieldError("", detail)]
+    if isinstance(detail, dict):
+        detail = [detail]
+    out = []
+    for item in detail or []:
+        if isinstance(item, dict):
+            name = item.get("field")
+            if name is None and item.get("loc") is not None:  # FastAPI's default shape
+                name = ".".join(str(p) for p in item["loc"] if p != "body")
+            out.append(FieldError(str(name or ""), str(item.get("problem", item.get("msg", item)))))
+        else:
+            out.append(FieldError("", str(item)))
+    return out
+
+
+def error_from_response(response: httpx.Response) -> OccupancyError | None:
+    """The typed error for a non-2xx response (None for 2xx)."""
+    status = response.status_code
+    if status < 400:
+        return None
+    request_id = response.headers.get("x-request-id")
+    detail = None
+    try:
+        body = json.loads(response.content)
+    except (ValueError, UnicodeDecodeError):
+        body = None
+    if isinstance(body, dict):
+        detail = body.get("detail")
+        request_id = body.get("request_id") or request_id
+    errors = _field_errors(detail) if detail is not None else []
+    text = response.text[:300] if body is None else ""
+    message = "; ".join(str(e) for e in errors) or text or response.reason_phrase or f"HTTP {status}"
+    kw = {"status_code": status, "request_id": request_id, "errors": errors, "detail": detail}
+    if status in (400, 413, 415, 422):
+        return InvalidRequest(message, **kw)
+    if status in (401, 403):
+        return Unauthorized(message, **kw)
+    if status == 503:
+        return Overloaded(message, retry_after=parse_retry_after(response.headers.get("retry-after")), **kw)
+    if status >= 500:
+        return ServerError(message, **kw)
+    return ProtocolError(f"unexpected HTTP {status}: {message}", **kw)
+
+
+_RETRYABLE = (httpx.NetworkError, httpx.TimeoutException, httpx.RemoteProtocolError)
+
+
+def transport_error(exc: Exception, request: httpx.Request) -> TransportError:
+    err = TransportError(
+        f"{type(exc).__name__} on {request.method} {request.url}: {exc}",
+        request_id=request.headers.get("x-request-id"),
+        retryable=isinstance(exc, _RETRYABLE),
+    )
+    err.__cause__ = exc
+    return err
+
+
+# ---------------------------------------------------------------- the shared client core
+
+
+def _multipart(meta: dict, views: Sequence[View]) -> tuple[bytes, str]:
+    boundary = uuid.uuid4().hex
+    parts = [
+        (f'Content-Disposition: form-data; name="request"\r\nContent-Type: {JSON}\r\n\r\n', json.dumps(meta).encode())
+    ]
+    for i, v in enumerate(views):
+        ext = "jpg" if v.media_type == "image/jpeg" else "png"
+        parts.append(
+            (
+                f'Content-Disposition: form-data; name="image_{i}"; filename="image_{i}.{ext}"\r\n'
+                f"Content-Type: {v.media_type}\r\n\r\n",
+                v.image,
+            )
+        )
+    body = b"".join(f"--{boundary}\r\n".encode() + head.encode() + data + b"\r\n" for head, data in parts)
+    return body + f"--{boundary}--\r\n".encode(), f"multipart/form-data; boundary={boundary}"
+
+
+class ClientCore:
+    """Everything but the I/O: request building, response decoding, errors and retries."""
+
+    def __init__(
+        self,
+        base_url: str,
+        api_key: str | None = None,
+        retries: int = 3,
+        backoff: float = 0.5,
+        multipart_threshold: int = MULTIPART_THRESHOLD_BYTES,
+        clock=time.monotonic,
+    ):
+        self.base_url = httpx.URL(base_url.rstrip("/") + "/")
+        self.api_key = api_key
+        self.retry = RetryPolicy(retries=retries, backoff=backoff)
+        self.multipart_threshold = multipart_threshold
+        self.clock = clock
+
+    # ---- requests
+
+    def headers(self, accept: str = JSON, request_id: str | None = None) -> dict[str, str]:
+        h = {"Accept": accept, "User-Agent": f"workspace-occupancy-client/{__version__}"}
+        if self.api_key:
+            h["Authorization"] = f"Bearer {self.api_key}"
+        if request_id:
+            h["X-Request-ID"] = request_id
+        return h
+
+    def url(self, path: str) -> httpx.URL:
+        return self.base_url.join(path.lstrip("/"))
+
+    def occupancy_request(
+        self,
+        views: Sequence[View] | View,
+        voxels=True,
+        depth: Iterable[Camera] | None = None,
+        points=None,
+        mesh: bool = False,
+        frame_id: str = "world",
+        upload: str = "auto",
+        response_format: str = "auto",
+        request_id: str | None = None,
+    ) -> httpx.Request:
+        """Build POST /occupancy.
+
+        Body: JSON with base64 images, or multipart/form-data (a "request" JSON part plus raw "image_<i>" parts) when
+        ``upload="multipart"``, or with ``upload="auto"`` once the encoded images add up to 1 MiB.
+        Response: npz when ``response_format="npz"``, or with ``"auto"`` whenever a voxel grid or a depth map is
+        requested (no base64 inflation, no JSON parsing of megabytes); JSON otherwise.
+        """
+        views = [views] if isinstance(views, View) else list(views)
+        if not views:
+            raise ValueError("give at least one View")
+        for i, v in enumerate(views):
+            if not isinstance(v, View):
+                raise TypeError(
+                    f"views[{i}] must be a View (see View.from_array / from_file / from_scene), got {type(v).__name__}"
+                )
+        vox = as_voxels(voxels)
+        cams = [depth] if isinstance(depth, Camera) else list(depth or [])
+        outputs: dict = {"mesh": bool(mesh)}
+        if vox is not None:
+            outputs["voxels"] = vox.to_json()
+        if cams:
+            outputs["depth"] = [c.depth_fields() for c in cams]
+        if points is not None:
+            pts = np.asarray(points)
+            if pts.ndim != 2 or pts.shape[1] != 3:
+                raise ValueError(f"points must be an (N, 3) array, got shape {list(pts.shape)}")
+            outputs["points"] = encode_array(pts.astype(np.float32 if pts.dtype == np.float32 else np.float64))
+        if response_format not in ("auto", "json", "npz"):
+            raise ValueError(f"response_format must be 'auto', 'json' or 'npz', got {response_format!r}")
+        if upload not in ("auto", "json", "multipart"):
+            raise ValueError(f"upload must be 'auto', 'json' or 'multipart', got {upload!r}")
+        want_npz = response_format == "npz" or (response_format == "auto" and (vox is not None or bool(cams)))
+        multipart = upload == "multipart" or (
+            upload == "auto" and sum(len(v.image) for v in views) >= self.multipart_threshold
+        )
+        specs = []
+        for v in views:
+            spec = v.camera_fields()
+            if v.name is not None:
+                spec["name"] = v.name
+            if not multipart:
+                spec["image"] = b64encode(v.image)
+            specs.append(spec)
+        meta = {"views": specs, "frame_id": frame_id, "outputs": outputs}
+        headers = self.headers(NPZ if want_npz else JSON, request_id or uuid.uuid4().hex)
+        if multipart:
+            body, content_type = _multipart(meta, views)
+        else:
+            body, content_type = json.dumps(meta, separators=(",", ":")).encode(), JSON
+        headers["Content-Type"] = content_type
+        return httpx.Request("POST", self.url("occupancy"), content=body, headers=headers)
+
+    # ---- responses
+
+    @staticmethod
+    def parse_occupancy(response: httpx.Response) -> OccupancyResult:
+        media = response.headers.get("content-type", "").split(";")[0].strip().lower()
+        try:
+            if media == NPZ:
+                result = parse_npz_result(response.content)
+            else:
+                result = parse_json_result(response.json())
+        except (ValueError, KeyError, TypeError) as e:
+            raise ProtocolError(
+                f"cannot read the {media or 'untyped'} response: {e}",
+                status_code=response.status_code,
+                request_id=response.headers.get("x-request-id"),
+            ) from e
+        result.request_id = result.request_id or response.headers.get("x-request-id")
+        return result
+
+    # ---- flows
+
+    def exchange(self, request: httpx.Request, retry: bool = True) -> Flow:
+        """Send with retries; returns the 2xx response or raises the typed error of the last try."""
+        attempt = 0
+        while True:
+            outcome = yield Send(request)
+            if isinstance(outcome, httpx.Response):
+                error = error_from_response(outcome)
+                if error is None:
+                    return outcome
+            else:
+                error = transport_error(outcome, request)
+            delay = self.retry.delay(attempt, error) if retry else None
+            if delay is None:
+                raise error
+            attempt += 1
+            yield Sleep(delay)
+
+    def occupancy_flow(self, views, **kw) -> Flow:
+        response = yield from self.exchange(self.occupancy_request(views, **kw))
+        return self.parse_occupancy(response)
+
+    def model_flow(self) -> Flow:
+        response = yield from self.exchange(httpx.Request("GET", self.url("model"), headers=self.headers()))
+        try:
+            return ModelInfo.from_json(response.json())
+        except (ValueError, KeyError, TypeError) as e:
+            raise ProtocolError(f"cannot read GET /model: {e}", status_code=response.status_code) from e
+
+    def probe_flow(self, path: str) -> Flow:
+        """GET /readyz or /healthz once: True on 200, False on any error response or no connection."""
+        outcome = yield Send(httpx.Request("GET", self.url(path), headers=self.headers()))
+        return isinstance(outcome, httpx.Response) and outcome.status_code == 200
+
+    def wait_flow(self, timeout: float, interval: float = 0.5) -> Flow:
+        deadline = self.clock() + timeout
+        while True:
+            ready = yield from self.probe_flow("readyz")
+            if ready:
+                return True
+            left = deadline - self.clock()
+            if left <= 0:
+                raise TransportError(f"the server at {self.base_url} was not ready within {timeout:g} s")
+            yield Sleep(min(interval, left))

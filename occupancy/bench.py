@@ -1,0 +1,139 @@
+"""`occupancy bench`: latency of the engine's standard request, its speed-up over the reference path, ONNX vs torch.
+
+A benchmark prints figures; it asserts nothing. The standard request: 3 source views (left eye at the right, mid and
+left head poses) at the model size, the full workspace at 1 cm with state, alpha and visibility, one 320x240 depth
+map (head RGB-D camera, mid pose) and 10k query points.
+"""
+
+from __future__ import annotations
+
+import resource
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from occupancy.data import load_dataset
+from occupancy.engine import OccupancyEngine, SourceView
+from occupancy.model_files import DEFAULT_MODEL_DIR
+from occupancy.train import head_pose_index, setting_cameras
+
+STAGES = ("preprocess", "encoder", "volume", "voxels", "visibility", "depth", "queries")
+
+
+def _stats(values: list[float]) -> str:
+    a = np.asarray(values)
+    return f"median {np.median(a):8.1f} ms   p95 {np.percentile(a, 95):8.1f} ms"
+
+
+def standard_request(engine: OccupancyEngine, views, depth_cam, points, reference: bool = False) -> dict:
+    """Run the standard request once; returns timing_ms per stage plus 'total'."""
+    t0 = time.perf_counter()
+    scene = engine.encode(views)
+    engine.voxels(scene, voxel_size=0.01, encodings=("state_u8", "alpha_f16", "visibility_u8"), reference=reference)
+    engine.depth(scene, depth_cam, reference=reference)
+    if reference:
+        with torch.inference_mode():
+            timing = scene.timing_ms
+            t = time.perf_counter()
+            engine.alpha_at(scene, torch.from_numpy(points).float())
+            timing["queries"] = 1000 * (time.perf_counter() - t)
+    else:
+        engine.query(scene, points)
+    timing = dict(scene.timing_ms)
+    timing["total"] = 1000 * (time.perf_counter() - t0)
+    return timing
+
+
+def run_bench(model_dir: str | None, data: str, runs: int = 10, threads: int | None = None) -> None:
+    model_dir = Path(model_dir) if model_dir else DEFAULT_MODEL_DIR
+    engine = OccupancyEngine(model_dir, threads=threads)
+    scene = load_dataset(data, "eval", limit=1)[0]
+    names = setting_cameras(scene, "left_lmr")
+    views = [SourceView(scene.rgb(n), scene.camera(n)) for n in names]
+    depth_cam = scene.camera(scene.find("head_rgbd", head_pose_index(scene, "mid"))[0])
+    rng = np.random.default_rng(0)
+    lo, hi = np.asarray(engine.workspace.bounds_min), np.asarray(engine.workspace.bounds_max)
+    points = rng.uniform(lo, hi, (10_000, 3))
+    print(f"model {engine.manifest['name']} {engine.manifest['version']} from {model_dir}")
+    print(
+        f"precision of the renderer MLP: {engine.precision}; threads: {engine.threads}; "
+        f"sample spacing {1000 * engine.sample_spacing:.0f} mm; scene {scene.root.name}"
+    )
+
+    standard_request(engine, views, depth_cam, points)  # warm-up
+    fast = [standard_request(engine, views, depth_cam, points) for _ in range(runs)]
+    rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"\nstandard request, fast path ({runs} runs):")
+    for stage in (*STAGES, "total"):
+        print(f"  {stage:11s} {_stats([t.get(stage, 0.0) for t in fast])}")
+    print(f"  peak RSS    {rss_mb:.0f} MiB")
+
+    ref_runs = max(2, runs // 5)
+    ref = [standard_request(engine, views, depth_cam, points, reference=True) for _ in range(ref_runs)]
+    fast_total = np.median([t["total"] for t in fast])
+    ref_total = np.median([t["total"] for t in ref])
+    print(f"\nreference path (MLP at every voxel and every ray sample, {ref_runs} runs):")
+    for stage in ("voxels", "depth", "queries", "total"):
+        print(f"  {stage:11s} {_stats([t.get(stage, 0.0) for t in ref])}")
+    print(f"  speed-up of the standard request: {ref_total / fast_total:.1f}x")
+    print(
+        f"  speed-up of the voxel output alone (fast vs dense MLP at every 1 cm voxel): "
+        f"{np.median([t['voxels'] for t in ref]) / np.median([t['voxels'] for t in fast]):.1f}x"
+    )
+
+    _onnx_vs_torch(engine, model_dir, views, runs)
+
+    print("\nlatency vs number of views (encode + 1 cm state grid):")
+    all_eyes = scene.find("eye_left") + scene.find("eye_right")
+    for v in (1, 2, 3, 5, 8):
+        vs = [SourceView(scene.rgb(n), scene.camera(n)) for n in all_eyes[:: max(len(all_eyes) // v, 1)][:v]]
+        times = []
+        for _ in range(max(3, runs // 2)):
+            t0 = time.perf_counter()
+            engine.voxels(engine.encode(vs), voxel_size=0.01)
+            times.append(1000 * (time.perf_counter() - t0))
+        print(f"  V={v}: {_stats(times)}")
+    print("\nlatency vs resolution (3 views, encode + state grid):")
+    for size in (0.02, 0.01, 0.005):
+        times = []
+        for _ in range(max(3, runs // 2)):
+            t0 = time.perf_counter()
+            g = engine.voxels(engine.encode(views), voxel_size=size)
+            times.append(1000 * (time.perf_counter() - t0))
+        print(f"  {100 * size:.1f} cm ({np.prod(g.grid.shape)} voxels): {_stats(times)}")
+
+
+def _onnx_vs_torch(engine: OccupancyEngine, model_dir: Path, views, runs: int) -> None:
+    from occupancy.model import load_checkpoint
+    from occupancy.model.network import prepare_views
+
+    ckpt = model_dir / "model.pt"
+    if not ckpt.exists():
+        print(f"\n(no {ckpt}: skipping onnxruntime vs torch)")
+        return
+    net, _ = load_checkpoint(ckpt)
+    cfg = net.config
+    sv = prepare_views([v.camera for v in views], [v.image_rgb for v in views], cfg.image_width, cfg.image_height)
+    norm = net.normalize(sv.images)
+    inputs = {"images": sv.images.numpy(), "projection": sv.projection.numpy(), "image_size": sv.image_size.numpy()}
+
+    def timed(fn):
+        fn()
+        out = []
+        for _ in range(runs):
+            t0 = time.perf_counter()
+            fn()
+            out.append(1000 * (time.perf_counter() - t0))
+        return out
+
+    with torch.inference_mode():
+        feats = net.encoder(norm)
+        t_enc = timed(lambda: net.encoder(norm))
+        t_vol = timed(lambda: net.unet(net.cost_volume(feats, sv.images, sv.projection, sv.image_size)))
+    o_enc = timed(lambda: engine.encoder.run(None, {"images": norm.numpy()}))
+    o_vol = timed(lambda: engine.volume_net.run(None, {"features": feats.numpy(), **inputs}))
+    print("\nexported parts, 3 views (fp32):")
+    print(f"  encoder  onnxruntime {_stats(o_enc)} | torch {_stats(t_enc)}")
+    print(f"  volume   onnxruntime {_stats(o_vol)} | torch {_stats(t_vol)}")

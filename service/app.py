@@ -1,0 +1,77 @@
+"""The FastAPI application: `create_app(settings)`; `app_from_env` is uvicorn's factory (`occupancy serve`)."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+
+from occupancy import __version__
+from occupancy.model_files import ModelFileError
+from service.engine_adapter import EngineAdapter
+from service.errors import install_handlers
+from service.middleware import RequestContextMiddleware
+from service.openapi import build_openapi
+from service.routes import router
+from service.settings import Settings
+from service.state import ServiceState
+
+log = logging.getLogger("occupancy.service")
+
+DESCRIPTION = """World-frame occupancy of a robot workspace from 1..8 posed RGB views.
+
+* Frames and units follow the project's conventions: world frame (x forward, y left, z up, metres), OpenCV optical
+  camera frame, `T_world_cam` maps camera to world coordinates, 3x3 / 4x4 matrices are row-major nested lists.
+* Arrays come as `{"dtype", "shape", "data"}` with `data` the base64 of little-endian C-order bytes, or, with
+  `Accept: application/x-npz`, as one .npz file.
+* Errors: 422 names the offending field (`views[2].T_world_cam`), 401 missing or wrong key (when one is set), 413 body
+  too large, 415 unsupported Content-Type, 503 + `Retry-After` at capacity. Every answer carries `X-Request-ID`.
+* The model represents only what differs from the empty scene: the table itself is not occupied.
+"""
+
+
+@asynccontextmanager
+async def lifespan(app: FastAPI):
+    state: ServiceState = app.state.service
+    try:
+        EngineAdapter.verify(state.settings.model_dir)
+    except ModelFileError as e:
+        log.error(
+            "refusing to start: corrupted or missing model file", extra={"fields": {"file": e.path, "problem": str(e)}}
+        )
+        raise
+    loader = asyncio.create_task(state.load())
+    try:
+        yield
+    finally:
+        if not loader.done():
+            await asyncio.wait([loader])
+        state.limiter.shutdown()
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings.from_env()
+    state = ServiceState(settings)
+    app = FastAPI(
+        title="workspace-occupancy",
+        version=__version__,
+        description=DESCRIPTION,
+        lifespan=lifespan,
+        openapi_tags=[
+            {"name": "inference", "description": "occupancy, depth, queries, mesh"},
+            {"name": "model", "description": "the served model and limits"},
+            {"name": "health", "description": "liveness, readiness, metrics"},
+        ],
+    )
+    app.state.service = state
+    install_handlers(app)
+    app.include_router(router)
+    app.add_middleware(RequestContextMiddleware, metrics=state.metrics, max_body_bytes=settings.max_body_bytes)
+    app.openapi = lambda: build_openapi(app)
+    return app
+
+
+def app_from_env() -> FastAPI:
+    return create_app(Settings.from_env())

@@ -1,0 +1,68 @@
+"""The per-app service state: settings, metrics, limiter and (once loaded) the engine adapter."""
+
+from __future__ import annotations
+
+import logging
+import time
+
+from service.engine_adapter import EngineAdapter
+from service.limiter import InferenceLimiter
+from service.metrics import ServiceMetrics
+from service.settings import Settings
+
+log = logging.getLogger("occupancy.service")
+
+
+class ServiceState:
+    def __init__(self, settings: Settings):
+        self.settings = settings
+        self.api_key = settings.resolved_api_key()
+        self.metrics = ServiceMetrics()
+        self.limiter = InferenceLimiter(settings.concurrency, settings.queue)
+        self.adapter: EngineAdapter | None = None
+        self.ready = False
+        self.status = "starting"
+        self.retry_after = settings.retry_after_s
+
+    @property
+    def model_ref(self) -> dict:
+        m = self.adapter.manifest
+        return {"name": str(m["name"]), "version": str(m["version"])}
+
+    async def load(self) -> None:
+        """Build the engine and run one warm-up inference in the inference pool; then report ready."""
+        s = self.settings
+        try:
+            self.status = "loading model"
+            t0 = time.perf_counter()
+            adapter = await self.limiter.run_unlimited(
+                lambda: EngineAdapter(s.model_dir, s.threads, s.precision, s.engine_limits())
+            )
+            load_ms = 1000.0 * (time.perf_counter() - t0)
+            warm_ms = 0.0
+            if s.warmup:
+                self.status = "warming up"
+                t0 = time.perf_counter()
+                await self.limiter.run_unlimited(adapter.warmup)
+                warm_ms = 1000.0 * (time.perf_counter() - t0)
+            self.adapter = adapter
+            self.ready = True
+            self.status = "ready"
+            self.metrics.ready.set(1)
+            log.info(
+                "ready",
+                extra={
+                    "fields": {
+                        "model_dir": str(adapter.model_dir),
+                        "model": self.model_ref,
+                        "precision": adapter.engine.precision,
+                        "threads": adapter.engine.threads,
+                        "load_ms": round(load_ms, 1),
+                        "warmup_ms": round(warm_ms, 1),
+                        "limits": s.limits_dict(),
+                    }
+                },
+            )
+        except Exception as e:  # noqa: BLE001 - reported by /readyz and the log
+            self.status = f"failed: {e}"
+            log.exception("model load or warm-up failed")

@@ -1,0 +1,147 @@
+"""Fixtures that run the HTTP service as a real subprocess (`python -m occupancy.cli serve`) on a free loopback port.
+
+Loaded from tests/conftest.py via `pytest_plugins`. Servers start lazily, on the first test that asks for them.
+"""
+
+from __future__ import annotations
+
+import base64
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import httpx
+import numpy as np
+import pytest
+
+from occupancy.camera import look_at
+
+REPO = Path(__file__).resolve().parent.parent
+MODEL_DIR = REPO / "models" / "default"
+TEST_API_KEY = "test-key-0123456789"
+START_TIMEOUT_S = float(os.environ.get("OCCUPANCY_TEST_START_TIMEOUT", "180"))
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def clean_env(**extra: str) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("OCCUPANCY_")}
+    env.update(extra)
+    return env
+
+
+class ServerProcess:
+    """`occupancy serve` in a subprocess; `url` once ready; JSON-lines log in `log_path`."""
+
+    def __init__(self, log_dir: Path, args: list[str], env: dict[str, str] | None = None, name: str = "server"):
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.log_path = log_dir / f"{name}-{self.port}.log"
+        self.args = args
+        self.env = clean_env(**(env or {}))
+        self.proc: subprocess.Popen | None = None
+
+    def start(self, wait: bool = True) -> ServerProcess:
+        cmd = [sys.executable, "-m", "occupancy.cli", "serve", "--port", str(self.port), *self.args]
+        self._log = open(self.log_path, "wb")  # noqa: SIM115 - closed in stop()
+        self.proc = subprocess.Popen(cmd, cwd=REPO, env=self.env, stdout=self._log, stderr=subprocess.STDOUT)
+        if wait:
+            self.wait_ready()
+        return self
+
+    def log_text(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+    def wait_ready(self, timeout: float = START_TIMEOUT_S) -> None:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"server exited with {self.proc.returncode}:\n{self.log_text()[-3000:]}")
+            try:
+                if httpx.get(self.url + "/readyz", timeout=2).status_code == 200:
+                    return
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.25)
+        self.stop()
+        raise RuntimeError(f"server not ready within {timeout}s:\n{self.log_text()[-3000:]}")
+
+    def stop(self, timeout: float = 30) -> int | None:
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._log.close()
+        return self.proc.returncode
+
+
+@pytest.fixture(scope="session")
+def service_logs(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("service-logs")
+
+
+@pytest.fixture(scope="session")
+def service_server(service_logs):
+    """Default limits (8 MiB body), no key: the end-to-end tests."""
+    server = ServerProcess(service_logs, ["--max-body-bytes", str(8 * 1024 * 1024)], name="main").start()
+    yield server
+    server.stop()
+
+
+@pytest.fixture(scope="session")
+def service_url(service_server) -> str:
+    return service_server.url
+
+
+STRICT_LIMITS = {
+    "--max-body-bytes": 1024 * 1024,
+    "--max-image-pixels": 100_000,
+    "--max-voxels": 20_000,
+    "--max-points": 1000,
+    "--max-depth-pixels": 20_000,
+}
+
+
+@pytest.fixture(scope="session")
+def strict_server(service_logs):
+    """Low limits and an API key: the bad-input matrix, auth and schemathesis (generated requests stay cheap)."""
+    args = [a for k, v in STRICT_LIMITS.items() for a in (k, str(v))]
+    server = ServerProcess(service_logs, args, {"OCCUPANCY_API_KEY": TEST_API_KEY}, name="strict").start()
+    yield server
+    server.stop()
+
+
+# ---------------------------------------------------------------- request helpers
+
+
+def png_bytes(rgb: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    assert ok
+    return buf.tobytes()
+
+
+def synthetic_view(width: int = 64, height: int = 36, seed: int = 0, eye=(-0.7, 0.0, 0.55)) -> tuple[bytes, dict]:
+    """A noise PNG and a camera dict (K, width, height, T_world_cam) looking at the workspace centre."""
+    rgb = np.random.default_rng(seed).integers(0, 256, (height, width, 3), dtype=np.uint8)
+    f = 0.5 * width / np.tan(np.deg2rad(30))
+    K = [[f, 0.0, width / 2], [0.0, f, height / 2], [0.0, 0.0, 1.0]]
+    T = look_at(np.asarray(eye, float), np.array([0.0, 0.0, 0.1]))
+    return png_bytes(rgb), {"K": K, "width": width, "height": height, "T_world_cam": T.tolist()}
+
+
+def json_view(png: bytes, cam: dict) -> dict:
+    return {"image": base64.b64encode(png).decode(), **cam}

@@ -1,0 +1,120 @@
+"""Container smoke check: POST one real /occupancy request to $SMOKE_URL and check the answer.
+
+Needs only httpx and numpy (the PNG is written with zlib). Exit 0 on success; run by .ci/run through
+container-smoke, or by hand: SMOKE_URL=http://127.0.0.1:8000 python tests/smoke_request.py
+"""
+
+from __future__ import annotations
+
+import base64
+import os
+import struct
+import sys
+import time
+import zlib
+
+import httpx
+import numpy as np
+
+
+def png(rgb: np.ndarray) -> bytes:
+    h, w, _ = rgb.shape
+    raw = b"".join(b"\x00" + rgb[y].tobytes() for y in range(h))
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    ihdr = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b"")
+
+
+def look_at(eye, target) -> list[list[float]]:
+    eye, target = np.asarray(eye, float), np.asarray(target, float)
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, eye
+    return T.tolist()
+
+
+def camera(w: int, h: int, eye) -> dict:
+    f = 0.5 * w / np.tan(np.deg2rad(30))
+    return {
+        "K": [[f, 0, w / 2], [0, f, h / 2], [0, 0, 1]],
+        "width": w,
+        "height": h,
+        "T_world_cam": look_at(eye, (0.0, 0.0, 0.1)),
+    }
+
+
+def decode(a: dict) -> np.ndarray:
+    return np.frombuffer(base64.b64decode(a["data"]), np.dtype(a["dtype"]).newbyteorder("<")).reshape(a["shape"])
+
+
+def main() -> int:
+    url = os.environ.get("SMOKE_URL", "http://127.0.0.1:8000").rstrip("/")
+    headers = {"Authorization": f"Bearer {os.environ['SMOKE_API_KEY']}"} if os.environ.get("SMOKE_API_KEY") else {}
+    deadline = time.monotonic() + float(os.environ.get("SMOKE_READY_TIMEOUT", "180"))
+    while True:  # /healthz answers before the model is loaded; wait for readiness
+        try:
+            if httpx.get(url + "/readyz", timeout=5).status_code == 200:
+                break
+        except httpx.HTTPError:
+            pass
+        if time.monotonic() > deadline:
+            print("smoke: server never became ready", file=sys.stderr)
+            return 1
+        time.sleep(1)
+    info = httpx.get(url + "/model", headers=headers, timeout=30).json()
+    rng = np.random.default_rng(0)
+    w, h = 128, 72
+    views = []
+    for eye in ((-0.7, 0.0, 0.55), (-0.6, 0.3, 0.55)):
+        image = base64.b64encode(png(rng.integers(0, 256, (h, w, 3), dtype=np.uint8))).decode()
+        views.append({"image": image, **camera(w, h, eye)})
+    points = rng.uniform(info["workspace"]["bounds_min"], info["workspace"]["bounds_max"], (100, 3))
+    body = {
+        "views": views,
+        "frame_id": "world",
+        "outputs": {
+            "voxels": {"voxel_size": 0.02, "encoding": ["state_u8", "alpha_f16"]},
+            "depth": [camera(64, 48, (-0.7, 0.0, 0.55))],
+            "points": points.tolist(),
+        },
+    }
+    t0 = time.perf_counter()
+    r = httpx.post(url + "/occupancy", json=body, headers={**headers, "X-Request-ID": "smoke-1"}, timeout=300)
+    ms = 1000 * (time.perf_counter() - t0)
+    if r.status_code != 200:
+        print(f"smoke: /occupancy answered {r.status_code}: {r.text[:500]}", file=sys.stderr)
+        return 1
+    j = r.json()
+    grid = j["voxels"]["grid"]
+    extent = np.asarray(info["workspace"]["bounds_max"]) - np.asarray(info["workspace"]["bounds_min"])
+    checks = {
+        "request id echoed": j["request_id"] == "smoke-1" == r.headers.get("x-request-id"),
+        "grid origin": np.allclose(grid["origin"], info["workspace"]["bounds_min"]),
+        "grid shape": grid["shape"] == [int(round(e / 0.02)) for e in extent],
+        "state array": decode(j["voxels"]["state"]).shape == tuple(grid["shape"]),
+        "state values": set(np.unique(decode(j["voxels"]["state"])).tolist()) <= {0, 1, 255},
+        "alpha range": bool(np.all((decode(j["voxels"]["alpha"]) >= 0) & (decode(j["voxels"]["alpha"]) <= 1))),
+        "depth map": decode(j["depth"][0]["depth"]).shape == (48, 64),
+        "points": decode(j["points"]["alpha"]).shape == (100,),
+        "camera echo": np.allclose(j["cameras"][1]["center_world"], (-0.6, 0.3, 0.55)),
+        "timing": j["timing_ms"]["total"] > 0,
+    }
+    bad = httpx.post(url + "/occupancy", json={"views": []}, headers=headers, timeout=30)
+    checks["422 names the field"] = bad.status_code == 422 and bad.json()["detail"][0]["field"] == "views"
+    failed = [k for k, ok in checks.items() if not ok]
+    if failed:
+        print(f"smoke: failed checks: {failed}", file=sys.stderr)
+        return 1
+    print(f"smoke: ok ({ms:.0f} ms for 2 views, grid {grid['shape']}, model {j['model']})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,216 @@
+"""ONNX export parity, the checked model loader, the engine's fast paths against its reference path, bad input."""
+
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+
+from occupancy.camera import Camera
+from occupancy.data import Scene
+from occupancy.engine import EngineError, EngineLimits, OccupancyEngine, SourceView, camera_from_request, decode_image
+from occupancy.model import load_checkpoint
+from occupancy.model.network import prepare_views
+from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError, load_manifest
+
+SOURCE_POSES = (0, 7, 14, 3, 10)
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    """The shipped default model: torch checkpoint + its ONNX export."""
+    net, _ = load_checkpoint(DEFAULT_MODEL_DIR / "model.pt")
+    return net, OccupancyEngine(DEFAULT_MODEL_DIR, precision="fp32")
+
+
+@pytest.fixture(scope="module")
+def scene(sim_dataset):
+    return Scene.load(sim_dataset / "scene_0002")
+
+
+def _sources(scene, count):
+    names = [scene.find("eye_left", p)[0] for p in SOURCE_POSES[:count]]
+    return [SourceView(scene.rgb(n), scene.camera(n)) for n in names]
+
+
+@pytest.mark.parametrize("views", [1, 3, 5])
+def test_onnx_matches_torch(shipped, scene, views):
+    net, engine = shipped
+    sources = _sources(scene, views)
+    cfg = net.config
+    sv = prepare_views([s.camera for s in sources], [s.image_rgb for s in sources], cfg.image_width, cfg.image_height)
+    with torch.no_grad():
+        feats_t = net.encoder(net.normalize(sv.images))
+        vol_t = net.unet(net.cost_volume(feats_t, sv.images, sv.projection, sv.image_size))
+    feats_o = engine.encoder.run(None, {"images": net.normalize(sv.images).numpy()})[0]
+    assert np.abs(feats_o - feats_t.numpy()).max() <= 1e-4
+    encoded = engine.encode(sources)
+    assert np.abs(encoded.volume.numpy() - vol_t.numpy()).max() <= 1e-4
+    rng = np.random.default_rng(views)
+    lo, hi = np.asarray(engine.workspace.bounds_min), np.asarray(engine.workspace.bounds_max)
+    pts = torch.from_numpy(rng.uniform(lo, hi, (10_000, 3))).float()
+    with torch.no_grad():
+        alpha_t = net.alpha(vol_t, pts)
+    assert np.abs(engine.alpha_at(encoded, pts).numpy() - alpha_t.numpy()).max() <= 1e-3
+
+
+def test_manifest_describes_the_files(shipped):
+    manifest = load_manifest(DEFAULT_MODEL_DIR)
+    assert manifest["opset"] == 20
+    assert set(manifest["files"]) >= {"encoder.onnx", "volume.onnx", "renderer.pt"}
+    assert manifest["sample_spacing"] > 0 and manifest["workspace"]["bounds_min"]
+    for f in ("encoder.onnx", "volume.onnx"):
+        dims = ort.InferenceSession(str(DEFAULT_MODEL_DIR / f)).get_inputs()[0].shape
+        assert isinstance(dims[0], str), f"{f}: the view count must be a dynamic axis, got {dims}"
+    total = sum((DEFAULT_MODEL_DIR / f).stat().st_size for f in manifest["files"])
+    assert total <= 20 * 2**20
+
+
+@pytest.mark.parametrize("victim", ["encoder.onnx", "volume.onnx", "renderer.pt"])
+def test_loader_refuses_corrupted_files(tmp_path, victim):
+    model = tmp_path / "model"
+    shutil.copytree(DEFAULT_MODEL_DIR, model)
+    data = bytearray((model / victim).read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (model / victim).write_bytes(bytes(data))
+    with pytest.raises(ModelFileError, match=victim):
+        OccupancyEngine(model)
+    (model / victim).unlink()
+    with pytest.raises(ModelFileError, match=f"{victim}: missing"):
+        load_manifest(model)
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_fast_paths_agree_with_the_reference(shipped, scene, precision):
+    engine = OccupancyEngine(DEFAULT_MODEL_DIR, precision=precision)
+    encoded = engine.encode(_sources(scene, 3))
+    fast = engine.voxels(encoded, encodings=("state_u8",))
+    ref = engine.voxels(encoded, encodings=("state_u8",), reference=True)
+    occ_f, occ_r = fast.state == 1, ref.state == 1
+    union = np.logical_or(occ_f, occ_r).sum()
+    assert union > 0, "the shipped model predicts nothing on an eval scene"
+    assert np.logical_and(occ_f, occ_r).sum() / union >= 0.98
+    cam = scene.camera(scene.find("head_rgbd", 7)[0])
+    d_fast = engine.depth(encoded, cam).depth_m
+    d_ref = engine.depth(encoded, cam, reference=True).depth_m
+    both = np.isfinite(d_fast) & np.isfinite(d_ref)
+    assert both.sum() > 100
+    assert np.abs(d_fast[both] - d_ref[both]).mean() <= 0.002
+
+
+def test_outputs_have_the_requested_shapes(shipped, scene):
+    _, engine = shipped
+    encoded = engine.encode(_sources(scene, 2))
+    sub = engine.voxels(
+        encoded,
+        bounds_min=(-0.1, -0.1, 0.0),
+        bounds_max=(0.1, 0.2, 0.1),
+        voxel_size=0.02,
+        encodings=("alpha_f16", "state_u8", "visibility_u8", "occupied_points"),
+    )
+    assert sub.grid.shape == (10, 15, 5)
+    assert sub.alpha.shape == sub.state.shape == sub.visibility.shape == (10, 15, 5)
+    assert sub.alpha.dtype == np.float16 and sub.state.dtype == np.uint8
+    assert set(np.unique(sub.state)) <= {0, 1, 255}
+    assert sub.visibility.max() <= 2
+    assert sub.occupied_points.shape == ((sub.state == 1).sum(), 3)
+    alpha, inside = engine.query(encoded, np.array([[0.0, 0.0, 0.05], [5.0, 0.0, 0.0]]))
+    assert inside.tolist() == [True, False] and alpha[1] == 0.0
+    ply = engine.mesh_ply(encoded)
+    assert ply.startswith(b"ply")
+
+
+def _bad(engine, encoded, scene, what):
+    good = _sources(scene, 1)[0]
+    cam = good.camera
+    if what == "no views":
+        engine.encode([])
+    elif what == "nine views":
+        engine.encode([good] * 9)
+    elif what == "empty image":
+        decode_image(b"", "views[0].image")
+    elif what == "corrupt image":
+        decode_image(b"\x89PNG\r\n\x1a\nnot really", "views[0].image")
+    elif what == "wrong image size":
+        engine.encode([SourceView(good.image_rgb[:100], cam)])
+    elif what == "non-finite pose":
+        T = cam.T_world_cam.copy()
+        T[0, 3] = np.nan
+        camera_from_request(cam.K, cam.width, cam.height, T_world_cam=T, field_prefix="views[0].")
+    elif what == "non-rigid pose":
+        T = cam.T_world_cam.copy()
+        T[:3, :3] *= 1.1
+        camera_from_request(cam.K, cam.width, cam.height, T_world_cam=T, field_prefix="views[0].")
+    elif what == "both poses":
+        camera_from_request(cam.K, cam.width, cam.height, cam.T_world_cam, cam.T_cam_world, field_prefix="views[0].")
+    elif what == "zero focal length":
+        K = cam.K.copy()
+        K[0, 0] = 0
+        camera_from_request(K, cam.width, cam.height, T_world_cam=cam.T_world_cam, field_prefix="views[0].")
+    elif what == "sub-box outside":
+        engine.voxels(encoded, bounds_min=(-1.0, 0.0, 0.0), bounds_max=(0.0, 0.1, 0.1))
+    elif what == "inverted sub-box":
+        engine.voxels(encoded, bounds_min=(0.1, 0.0, 0.0), bounds_max=(0.0, 0.1, 0.1))
+    elif what == "too many voxels":
+        engine.voxels(encoded, voxel_size=0.002)
+    elif what == "points not Nx3":
+        engine.query(encoded, np.zeros((10, 2)))
+    elif what == "unknown encoding":
+        engine.voxels(encoded, encodings=("alpha_f64",))
+
+
+BAD = [
+    "no views",
+    "nine views",
+    "empty image",
+    "corrupt image",
+    "wrong image size",
+    "non-finite pose",
+    "non-rigid pose",
+    "both poses",
+    "zero focal length",
+    "sub-box outside",
+    "inverted sub-box",
+    "too many voxels",
+    "points not Nx3",
+    "unknown encoding",
+]
+
+
+@pytest.mark.parametrize("what", BAD)
+def test_engine_raises_typed_errors(scene, what):
+    engine = OccupancyEngine(DEFAULT_MODEL_DIR, limits=EngineLimits(max_voxels=200_000))
+    encoded = engine.encode(_sources(scene, 1))
+    with pytest.raises(EngineError) as err:
+        _bad(engine, encoded, scene, what)
+    assert err.value.field and err.value.problem
+
+
+def test_export_cli_writes_a_loadable_model(tmp_path):
+    """`occupancy export` on a random tiny-config checkpoint: loadable, checksummed, dynamic view count 1..8."""
+    from occupancy.config import ModelConfig, load_config
+    from occupancy.model import build_model
+    from occupancy.train import save_checkpoint
+
+    cfg = load_config("tiny")
+    torch.manual_seed(0)
+    save_checkpoint(tmp_path / "model.pt", build_model(ModelConfig.from_config(cfg)), None, 0, cfg)
+    out = tmp_path / "export"
+    subprocess.run(
+        [sys.executable, "-m", "occupancy.cli", "export", "--model", str(tmp_path / "model.pt"), "--out", str(out)],
+        check=True,
+        timeout=300,
+        capture_output=True,
+    )
+    engine = OccupancyEngine(out)
+    K = np.array([[200.0, 0, 96], [0, 200.0, 53], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, 3] = (-0.6, 0, 0.3)
+    T[:3, :3] = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]]).T.T @ np.eye(3)
+    cam = Camera(K, 192, 108, np.array([[0, 0, 1, -0.6], [-1, 0, 0, 0], [0, -1, 0, 0.3], [0, 0, 0, 1.0]]))
+    for v in (1, 8):
+        views = [SourceView(np.zeros((108, 192, 3), np.uint8), cam)] * v
+        assert engine.encode(views).volume.shape[:2] == (1, 8)

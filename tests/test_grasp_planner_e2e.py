@@ -1,0 +1,171 @@
+"""The grasp-planner example (clients/examples/grasp_planner.py) end to end against the real service.
+
+With an untrained model the service may find no objects; the test then still checks that the pipeline runs and
+writes its list and top view. The planner's collision claims are checked independently (every obstacle voxel
+against the gripper boxes) on the grid the planner used, and on the ground-truth grid of the scene, which always
+has objects, so the check is never vacuous.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from service_fixtures import REPO
+
+pytest.importorskip("occupancy_client", reason="the client is not installed: pip install -e clients/python")
+pytest.importorskip("scipy")
+sys.path.insert(0, str(REPO / "clients" / "examples"))
+import grasp_planner as gp  # noqa: E402
+from occupancy_client import OccupancyClient  # noqa: E402
+
+
+def _synthetic_scene(root: Path) -> Path:
+    """A scene folder in the project's format with the rig's eye cameras (noise images) and GT boxes."""
+    from occupancy.data import write_rgb
+    from occupancy.sim.generate import camera_record
+    from occupancy.sim.rig import head_camera, load_rig, workspace_grid
+
+    rig = load_rig()
+    grid = workspace_grid(rig)
+    rng = np.random.default_rng(0)
+    cams = []
+    for pose in (0, 7, 14):
+        for kind in ("eye_left", "eye_right"):
+            sc = head_camera(rig, kind, pose)
+            img = rng.integers(0, 256, (sc.camera.height, sc.camera.width, 3), dtype=np.uint8)
+            write_rgb(root / "rgb" / f"{sc.name}.png", img)
+            write_rgb(root / "empty" / f"{sc.name}.png", img)
+            cams.append(camera_record(sc))
+    labels = np.zeros(grid.shape, np.uint8)
+    c = grid.centers().reshape(*grid.shape, 3)
+    x, y, z = c[..., 0], c[..., 1], c[..., 2]
+    labels[(x > 0.0) & (x < 0.06) & (y > -0.1) & (y < -0.04) & (z < 0.08)] = 1  # a box
+    labels[(x > -0.15) & (x < -0.11) & (y > 0.05) & (y < 0.2) & (z < 0.05)] = 2  # a bar
+    np.savez(root / "occupancy.npz", labels=labels, origin=grid.origin, voxel_size=grid.voxel_size)
+    ws = {"bounds_min": list(grid.bounds_min), "bounds_max": list(grid.bounds_max), "voxel_size": grid.voxel_size}
+    (root / "cameras.json").write_text(
+        json.dumps({"scene": root.name, "frame_id": "world", "workspace": ws, "cameras": cams, "objects": []})
+    )
+    (root.parent / "split.json").write_text(json.dumps({"train": [], "eval": [root.name]}))
+    return root
+
+
+@pytest.fixture(scope="module")
+def scene(request, tmp_path_factory) -> Path:
+    """An eval scene: of the suite's `sim_dataset` when it has one, else of data/sim, else a synthetic one."""
+    try:
+        ds = Path(request.getfixturevalue("sim_dataset"))
+    except pytest.FixtureLookupError:
+        ds = REPO / "data" / "sim"
+    split = ds / "split.json"
+    if split.exists():
+        names = json.loads(split.read_text()).get("eval") or []
+        if names and (ds / names[0] / "occupancy.npz").exists():
+            return ds / names[0]
+    return _synthetic_scene(tmp_path_factory.mktemp("planner") / "scene_0000")
+
+
+def _boxes(g: gp.Grasp, gr: gp.Gripper, z_top: float) -> list[tuple]:
+    """Independent of the planner: (centre xy, closing axis u, jaw axis v, half_u, half_v, z0, z1) per part."""
+    yaw = math.radians(g.yaw_deg)
+    u, v = np.array([math.cos(yaw), math.sin(yaw)]), np.array([-math.sin(yaw), math.cos(yaw)])
+    c = np.array([g.x, g.y])
+    d = g.opening / 2 + gr.finger_thickness / 2
+    palm_z = g.z + gr.finger_length
+    return [
+        (c - d * u, u, v, gr.finger_thickness / 2, gr.finger_width / 2, g.z, z_top),
+        (c + d * u, u, v, gr.finger_thickness / 2, gr.finger_width / 2, g.z, z_top),
+        (c, u, v, g.opening / 2 + gr.finger_thickness, gr.palm_width / 2, palm_z, z_top),
+    ]
+
+
+def _hits(g: gp.Grasp, gr: gp.Gripper, grid, obstacles: np.ndarray) -> int:
+    """Obstacle voxels whose centre lies in a gripper part grown by half a voxel (the planner's stated rule)."""
+    p = grid.index_to_world(np.argwhere(obstacles))
+    h = grid.voxel_size / 2
+    z_top = float(grid.bounds_max[2])
+    n = 0
+    for c, u, v, hu, hv, z0, z1 in _boxes(g, gr, z_top):
+        d = p[:, :2] - c
+        n += int(
+            ((np.abs(d @ u) <= hu + h) & (np.abs(d @ v) <= hv + h) & (p[:, 2] >= z0 - h) & (p[:, 2] <= z1 + h)).sum()
+        )
+    return n
+
+
+def _check_claims(grasps, grid, gripper):
+    obstacles = (grid.state == 1) | (grid.state == 255)
+    for g in grasps:
+        n = _hits(g, gripper, grid, obstacles)
+        if g.collision_free:
+            assert n == 0, f"grasp {g} reported collision-free but touches {n} obstacle voxels"
+            assert g.clearance > 0 and g.score > 0
+        else:
+            assert n > 0 and g.clearance == 0, f"grasp {g} reported in collision but touches nothing"
+
+
+def test_planner_cli_end_to_end(service_url, scene, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert gp.main([str(scene), "--url", service_url, "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert printed.splitlines()[0].split()[:3] == ["#", "obj", "x"]
+    img = cv2.imread(str(out / "topview.png"))
+    assert img is not None and img.shape[0] > 100 and img.shape[1] > 100
+    data = json.loads((out / "grasps.json").read_text())
+    assert set(data) == {"gripper", "grid", "grasps"} and data["gripper"]["max_opening"] > 0
+    assert data["grid"]["voxel_size"] == gp.VOXEL_SIZE
+    for g in data["grasps"]:
+        assert set(g) >= {"object_id", "x", "y", "z", "yaw_deg", "opening", "collision_free", "clearance", "score"}
+        assert -90 < g["yaw_deg"] <= 90 and 0 < g["opening"] <= data["gripper"]["max_opening"]
+
+
+@pytest.mark.parametrize("poses", [1, 3])
+def test_collision_claims_hold_on_the_planners_grid(service_url, scene, poses):
+    gripper = gp.Gripper()
+    with OccupancyClient(service_url, timeout=300) as client:
+        grid = gp.request_grid(client, scene, poses)
+    assert grid.state is not None and grid.visibility is not None and grid.alpha is not None
+    assert grid.voxel_size == gp.VOXEL_SIZE
+    grasps, labels = gp.plan(grid, gripper)
+    assert labels.shape == grid.shape
+    ranks = [(not g.collision_free, -g.score) for g in grasps]
+    assert ranks == sorted(ranks)
+    _check_claims(grasps, grid, gripper)
+
+
+def test_collision_claims_hold_on_ground_truth_with_unknown_space(scene, tmp_path):
+    gripper = gp.Gripper()
+    gt = gp.load_gt(scene)
+    state = (gt.state > 0).astype(np.uint8)
+    state[:, -8:, :] = 255  # a band of unknown space on the +y side: an obstacle for the gripper too
+    grid = replace(gt, state=state, visibility=np.ones(gt.shape, np.uint8))
+    grasps, labels = gp.plan(grid, gripper)
+    assert grasps, "the ground-truth scene has objects, so the planner must propose grasps"
+    assert any(g.collision_free for g in grasps)
+    _check_claims(grasps, grid, gripper)
+    rows = gp.evaluate(grasps, labels, grid, gp.resample_labels(gt, grid), gripper)["rows"]
+    assert len(rows) == len(grasps)
+    # on the ground truth itself the planner's own check and the GT check agree wherever there is no unknown space
+    gp.draw_top_view(grid, labels, grasps, gripper, tmp_path / "gt.png")
+    assert cv2.imread(str(tmp_path / "gt.png")) is not None
+
+
+def test_eval_mode_runs(service_url, scene, capsys):
+    with OccupancyClient(service_url, timeout=300) as client:
+        report = gp.run_eval(client, scene.parent, [1, 3], gp.Gripper(), limit=1)
+    for poses in (1, 3):
+        r = report[poses]
+        assert r["scenes"] == 1 and r["feasible"] <= r["proposals"]
+        for key in ("gt_collision_free", "on_object"):
+            assert r[key] is None or 0.0 <= r[key] <= 1.0
+    out = capsys.readouterr().out
+    assert "GT collision-free" in out and "on the intended object" in out
+    oracle = gp.run_eval(None, scene.parent, [1], gp.Gripper(), source="gt", limit=1)[1]
+    assert oracle["proposals"] > 0 and oracle["gt_collision_free"] == 1.0

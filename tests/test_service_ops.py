@@ -1,0 +1,261 @@
+"""Operational behaviour over real HTTP: auth, backpressure, graceful shutdown, corrupted model, OpenAPI freshness,
+request ids, structured logs and metrics."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import httpx
+import pytest
+from service_fixtures import (
+    MODEL_DIR,
+    REPO,
+    TEST_API_KEY,
+    ServerProcess,
+    clean_env,
+    free_port,
+    json_view,
+    synthetic_view,
+)
+
+PNG, CAM = synthetic_view(96, 54, seed=2)
+
+
+def small_request(voxel_size: float = 0.02) -> dict:
+    return {"views": [json_view(PNG, CAM)], "outputs": {"voxels": {"voxel_size": voxel_size}}}
+
+
+# ---------------------------------------------------------------- auth
+
+
+@pytest.mark.parametrize("path", ["/model", "/metrics"])
+def test_auth_get(strict_server, path):
+    url = strict_server.url + path
+    assert httpx.get(url).status_code == 401
+    r = httpx.get(url, headers={"Authorization": "Bearer wrong-key"})
+    assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer"
+    assert r.json()["detail"][0]["field"] == "Authorization"
+    assert httpx.get(url, headers={"Authorization": f"Basic {TEST_API_KEY}"}).status_code == 401
+    assert httpx.get(url, headers={"Authorization": f"Bearer {TEST_API_KEY}"}).status_code == 200
+
+
+def test_auth_post(strict_server):
+    url = strict_server.url + "/occupancy"
+    assert httpx.post(url, json=small_request(0.05), timeout=60).status_code == 401
+    assert (
+        httpx.post(url, json=small_request(0.05), headers={"Authorization": "Bearer nope"}, timeout=60).status_code
+        == 401
+    )
+    r = httpx.post(url, json=small_request(0.05), headers={"Authorization": f"Bearer {TEST_API_KEY}"}, timeout=60)
+    assert r.status_code == 200, r.text[:500]
+
+
+def test_health_stays_open(strict_server):
+    assert httpx.get(strict_server.url + "/healthz").status_code == 200
+    assert httpx.get(strict_server.url + "/readyz").status_code == 200
+
+
+def test_model_reports_limits(strict_server):
+    info = httpx.get(strict_server.url + "/model", headers={"Authorization": f"Bearer {TEST_API_KEY}"}).json()
+    assert info["limits"]["max_voxels"] == 20_000 and info["limits"]["max_body_bytes"] == 1024 * 1024
+    assert info["limits"]["max_points"] == 1000 and info["limits"]["max_depth_pixels"] == 20_000
+    assert info["limits"]["max_image_pixels"] == 100_000 and info["limits"]["max_views"] == 8
+    assert info["precision"] in ("bf16", "fp32") and info["threads"] >= 1
+    for name in ("encoder.onnx", "volume.onnx", "renderer.pt"):
+        assert len(info["files"][name]["sha256"]) == 64
+    assert info["workspace"]["bounds_min"] and info["native_voxel_size"] > 0
+
+
+def test_api_key_file(tmp_path, service_logs):
+    key = tmp_path / "key"
+    key.write_text("file-key-42\n")
+    server = ServerProcess(service_logs, ["--no-warmup"], {"OCCUPANCY_API_KEY_FILE": str(key)}, name="keyfile")
+    server.start()
+    try:
+        assert httpx.get(server.url + "/model").status_code == 401
+        assert httpx.get(server.url + "/model", headers={"Authorization": "Bearer file-key-42"}).status_code == 200
+    finally:
+        server.stop()
+
+
+# ---------------------------------------------------------------- backpressure and shutdown
+
+
+@pytest.fixture(scope="module")
+def overload_server(service_logs):
+    server = ServerProcess(service_logs, ["--concurrency", "1", "--queue", "1"], name="overload").start()
+    yield server
+    server.stop()
+
+
+def test_overload_burst(overload_server):
+    url = overload_server.url + "/occupancy"
+    body = small_request(0.01)
+    barrier = threading.Barrier(8)
+
+    def one(_):
+        with httpx.Client(timeout=300) as c:
+            barrier.wait()
+            return c.post(url, json=body)
+
+    with ThreadPoolExecutor(8) as pool:
+        answers = list(pool.map(one, range(8)))
+    codes = sorted(r.status_code for r in answers)
+    print(f"\nburst of 8 at concurrency 1, queue 1: {codes}")
+    assert set(codes) <= {200, 503}
+    assert 200 in codes and 503 in codes
+    assert codes.count(200) <= 2 + 6  # at least the two admitted ones succeed
+    for r in answers:
+        if r.status_code == 503:
+            assert int(r.headers["retry-after"]) >= 1
+            assert r.json()["detail"][0]["field"] == "server"
+    assert httpx.get(overload_server.url + "/readyz").status_code == 200
+    metrics = httpx.get(overload_server.url + "/metrics").text
+    assert 'occupancy_rejected_requests_total{reason="at_capacity"}' in metrics
+
+
+def _running(url: str) -> float:
+    m = re.search(r"^occupancy_inferences_running (\S+)$", httpx.get(url + "/metrics", timeout=10).text, re.M)
+    return float(m.group(1)) if m else 0.0
+
+
+def _wait_running(url: str, fut, timeout: float = 60) -> None:
+    t0 = time.monotonic()
+    while _running(url) < 1:
+        assert not fut.done(), fut.result().text[:500]
+        assert time.monotonic() - t0 < timeout, "the request never started computing"
+        time.sleep(0.02)
+
+
+def heavy_request() -> dict:
+    body = small_request(0.01)
+    body["outputs"]["voxels"]["encoding"] = ["state_u8", "visibility_u8"]
+    body["outputs"]["depth"] = [{**{k: CAM[k] for k in ("K", "width", "height", "T_world_cam")}}]
+    return body
+
+
+def test_healthz_answers_during_compute(overload_server):
+    url = overload_server.url
+    with ThreadPoolExecutor(1) as pool:
+        fut = pool.submit(httpx.post, url + "/occupancy", json=heavy_request(), timeout=300)
+        _wait_running(url, fut)
+        assert httpx.get(url + "/healthz", timeout=30).status_code == 200
+        assert httpx.get(url + "/readyz", timeout=30).status_code == 200
+        still_computing = _running(url) >= 1
+        assert fut.result().status_code == 200
+    assert still_computing, "the inference finished before /healthz answered"
+
+
+def test_graceful_shutdown_finishes_in_flight(service_logs):
+    server = ServerProcess(service_logs, [], name="shutdown").start()
+    with ThreadPoolExecutor(1) as pool:
+        fut = pool.submit(httpx.post, server.url + "/occupancy", json=heavy_request(), timeout=300)
+        _wait_running(server.url, fut)  # the request is computing
+        server.proc.send_signal(signal.SIGTERM)
+        r = fut.result()
+    assert r.status_code == 200
+    assert server.proc.wait(60) in (0, -signal.SIGTERM)  # uvicorn re-raises the signal once it has drained
+    server.stop()
+    assert "Finished server process" in server.log_text()
+
+
+# ---------------------------------------------------------------- start-up
+
+
+def _corrupted_model(tmp_path):
+    bad = tmp_path / "model"
+    shutil.copytree(MODEL_DIR, bad)
+    data = bytearray((bad / "volume.onnx").read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (bad / "volume.onnx").write_bytes(bytes(data))
+    return bad
+
+
+def test_refuses_corrupted_model(tmp_path):
+    bad = _corrupted_model(tmp_path)
+    cmd = [sys.executable, "-m", "occupancy.cli", "serve", "--model", str(bad), "--port", str(free_port())]
+    proc = subprocess.run(cmd, cwd=REPO, env=clean_env(), capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0
+    assert str(bad / "volume.onnx") in proc.stderr and "corrupted" in proc.stderr
+
+
+def test_refuses_corrupted_model_in_app_startup(tmp_path):
+    """Started by uvicorn directly (no CLI pre-check): the app's start-up refuses and logs the file."""
+    bad = _corrupted_model(tmp_path)
+    cmd = [sys.executable, "-m", "uvicorn", "service.app:app_from_env", "--factory", "--port", str(free_port())]
+    proc = subprocess.run(
+        cmd, cwd=REPO, env=clean_env(OCCUPANCY_MODEL_DIR=str(bad)), capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode != 0
+    assert "volume.onnx" in proc.stderr
+
+
+def test_missing_model_folder(tmp_path):
+    cmd = [sys.executable, "-m", "occupancy.cli", "serve", "--model", str(tmp_path / "nope")]
+    proc = subprocess.run(cmd, cwd=REPO, env=clean_env(), capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "manifest.json" in proc.stderr
+
+
+def test_openapi_is_fresh():
+    from service.openapi import openapi_json
+
+    committed = (REPO / "openapi" / "openapi.json").read_text()
+    assert json.loads(committed) == json.loads(openapi_json()), "openapi/openapi.json is stale: run `make openapi`"
+
+
+def test_openapi_cli_matches_file():
+    proc = subprocess.run(
+        [sys.executable, "-m", "occupancy.cli", "openapi"], cwd=REPO, capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode == 0
+    assert proc.stdout == (REPO / "openapi" / "openapi.json").read_text()
+
+
+# ---------------------------------------------------------------- request ids, logs, metrics
+
+
+def test_request_id_and_logs(service_server):
+    url = service_server.url
+    r = httpx.get(url + "/healthz", headers={"X-Request-ID": "abc-123"})
+    assert r.headers["x-request-id"] == "abc-123"
+    generated = httpx.get(url + "/healthz").headers["x-request-id"]
+    assert len(generated) == 32
+    assert httpx.get(url + "/healthz", headers={"X-Request-ID": "bad id\twith spaces"}).headers["x-request-id"] != ""
+    r = httpx.post(url + "/occupancy", json=small_request(), headers={"X-Request-ID": "log-me-1"}, timeout=300)
+    assert r.status_code == 200 and r.json()["request_id"] == "log-me-1"
+    bad = httpx.post(url + "/occupancy", json={"views": []}, headers={"X-Request-ID": "log-me-2"})
+    assert bad.status_code == 422 and bad.json()["request_id"] == "log-me-2"
+    time.sleep(0.2)
+    lines = [json.loads(x) for x in service_server.log_text().splitlines() if x.startswith("{")]
+    mine = [x for x in lines if x.get("request_id") == "log-me-1" and x.get("logger") == "occupancy.access"]
+    assert len(mine) == 1
+    assert mine[0]["status"] == 200 and mine[0]["timing_ms"]["encoder"] > 0 and mine[0]["duration_ms"] > 0
+    err = [x for x in lines if x.get("request_id") == "log-me-2"]
+    assert err and err[0]["status"] == 422 and err[0]["error"]["field"] == "views"
+
+
+def test_metrics(service_server):
+    url = service_server.url
+    httpx.post(url + "/occupancy", json=small_request(), timeout=300)
+    text = httpx.get(url + "/metrics").text
+    assert 'occupancy_http_requests_total{method="POST",route="/occupancy",status="200"}' in text
+    assert 'occupancy_http_request_duration_seconds_bucket{le="0.005",route="/occupancy",status="200"}' in text
+    assert 'occupancy_stage_duration_seconds_count{stage="encoder"}' in text
+    assert "occupancy_http_requests_in_flight" in text
+    assert "occupancy_rejected_requests_total" in text
+    assert "occupancy_ready 1.0" in text
+
+
+def test_unknown_route_and_method(service_server):
+    r = httpx.get(service_server.url + "/nope")
+    assert r.status_code == 404 and r.json()["request_id"]
+    r = httpx.get(service_server.url + "/occupancy")
+    assert r.status_code == 405
