@@ -1,6 +1,6 @@
 """`occupancy export`: encoder.onnx + volume.onnx (opset 20, dynamic view count), renderer.pt, manifest.json.
 
-The folder also keeps the training checkpoint (model.pt) it came from; the service does not read it.
+The folder also keeps the training checkpoint (model.pt) and config it came from; the service reads neither.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ from occupancy.model_files import MODEL_FILES, sha256_file
 
 OPSET = 20
 CHECKPOINT_FILE = "model.pt"
+CONFIG_FILE = "training_config.json"
 MAX_VIEWS = 8
 
 
@@ -86,6 +87,7 @@ def export_model(model_path: str | Path, out: str | Path, eval_results: str | Pa
     torch.save({k: v.clone() for k, v in net.field.state_dict().items()}, out / "renderer.pt")
     if Path(model_path).resolve() != (out / CHECKPOINT_FILE).resolve():
         shutil.copyfile(model_path, out / CHECKPOINT_FILE)  # the torch model, for parity checks and benchmarks
+    (out / CONFIG_FILE).write_text(json.dumps(ckpt.get("config", {}), indent=2) + "\n")
     train_cfg = ckpt.get("config", {})
     manifest = {
         "name": train_cfg.get("name", "workspace-occupancy"),
@@ -114,7 +116,7 @@ def export_model(model_path: str | Path, out: str | Path, eval_results: str | Pa
         "eval": json.loads(Path(eval_results).read_text()) if eval_results else None,
         "files": {
             name: {"sha256": sha256_file(out / name), "bytes": (out / name).stat().st_size}
-            for name in (*MODEL_FILES, CHECKPOINT_FILE)
+            for name in (*MODEL_FILES, CHECKPOINT_FILE, CONFIG_FILE)
         },
     }
     path = out / "manifest.json"
