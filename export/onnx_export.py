@@ -12,6 +12,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from occupancy.evaluate import json_safe
 from occupancy.model import load_checkpoint
 from occupancy.model.network import OccupancyNet
 from occupancy.model_files import MODEL_FILES, sha256_file
@@ -113,12 +114,12 @@ def export_model(model_path: str | Path, out: str | Path, eval_results: str | Pa
             "precision": ckpt.get("precision"),
             "train_scenes": ckpt.get("train_scene_count"),
         },
-        "eval": json.loads(Path(eval_results).read_text()) if eval_results else None,
+        "eval": json_safe(json.loads(Path(eval_results).read_text())) if eval_results else None,
         "files": {
             name: {"sha256": sha256_file(out / name), "bytes": (out / name).stat().st_size}
             for name in (*MODEL_FILES, CHECKPOINT_FILE, CONFIG_FILE)
         },
     }
     path = out / "manifest.json"
-    path.write_text(json.dumps(manifest, indent=2) + "\n")
+    path.write_text(json.dumps(manifest, indent=2, allow_nan=False) + "\n")
     return path

@@ -328,7 +328,18 @@ def results_markdown(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def json_safe(value):
+    """The same structure with non-finite floats as None: strict JSON (no NaN), as HTTP clients expect."""
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    if isinstance(value, float | np.floating):
+        return float(value) if np.isfinite(value) else None
+    return value
+
+
 def write_results(results: dict, out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
-    (out / "results.json").write_text(json.dumps(results, indent=2))
+    (out / "results.json").write_text(json.dumps(json_safe(results), indent=2, allow_nan=False))
     (out / "results.md").write_text(results_markdown(results))
