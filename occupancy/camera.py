@@ -177,6 +177,27 @@ class Camera:
         p_cam = np.concatenate([xy * z[:, None], z[:, None]], axis=1)
         return p_cam @ self.T_world_cam[:3, :3].T + self.T_world_cam[:3, 3]
 
+    def sample_nearest(self, image: np.ndarray, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Values of `image` (H, W) at the nearest pixel of each projected world point (N, 3).
+
+        Returns values (N,) float (NaN where not in the image), z-depth (N,) of the points, and in_image (N,) bool
+        (in front of the camera and inside [-0.5, W - 0.5] x [-0.5, H - 0.5]).
+        """
+        uv, z = self.project(points_world)
+        with np.errstate(invalid="ignore"):
+            inside = (
+                np.isfinite(uv).all(1)
+                & (z > 0)
+                & (uv[:, 0] >= -0.5)
+                & (uv[:, 0] <= self.width - 0.5)
+                & (uv[:, 1] >= -0.5)
+                & (uv[:, 1] <= self.height - 0.5)
+            )
+        ui = np.clip(np.round(np.nan_to_num(uv[:, 0])), 0, self.width - 1).astype(np.int64)
+        vi = np.clip(np.round(np.nan_to_num(uv[:, 1])), 0, self.height - 1).astype(np.int64)
+        values = np.where(inside, image[vi, ui], np.nan)
+        return values, z, inside
+
     def pixel_grid(self) -> np.ndarray:
         """Centres of all pixels (H*W, 2), row-major (v outer, u inner)."""
         v, u = np.mgrid[0 : self.height, 0 : self.width]

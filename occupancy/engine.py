@@ -30,7 +30,7 @@ from occupancy.model.network import prepare_views
 from occupancy.model.renderer import NeuralField
 from occupancy.model_files import DEFAULT_MODEL_DIR, load_manifest
 from occupancy.precision import autocast, resolve_precision
-from occupancy.render import depth_rule, march_alpha_grid, sample_rays
+from occupancy.render import composite, depth_rule, march_alpha_grid, sample_rays
 
 ENCODINGS = ("alpha_f16", "state_u8", "visibility_u8", "occupied_points")
 STATE_FREE, STATE_OCCUPIED, STATE_UNKNOWN = 0, 1, 255
@@ -331,17 +331,8 @@ class OccupancyEngine:
             surface = np.where(np.isfinite(t_hit.numpy()), t_hit.numpy() * z_scale, np.inf).reshape(
                 small.height, small.width
             )
-            uv, z = small.project(centers)
-            ok = np.isfinite(uv).all(1) & (z > 0)
-            ui = np.clip(np.round(np.nan_to_num(uv[:, 0])), 0, small.width - 1).astype(np.int64)
-            vi = np.clip(np.round(np.nan_to_num(uv[:, 1])), 0, small.height - 1).astype(np.int64)
-            ok &= (
-                (uv[:, 0] >= -0.5)
-                & (uv[:, 0] <= small.width - 0.5)
-                & (uv[:, 1] >= -0.5)
-                & (uv[:, 1] <= small.height - 0.5)
-            )
-            count += ok & (z <= surface[vi, ui] + grid.voxel_size + self.sample_spacing)
+            d, z, inside = small.sample_nearest(surface, centers)
+            count += inside & (z <= d + grid.voxel_size + self.sample_spacing)
         return count.reshape(grid.shape)
 
     def depth_alpha_grid(self, scene: EncodedScene) -> tuple[torch.Tensor, WorkspaceGrid]:
@@ -392,8 +383,6 @@ class OccupancyEngine:
     @torch.inference_mode()
     def _render_rgb(self, scene: EncodedScene, origins: np.ndarray, dirs: np.ndarray, chunk: int = 8192):
         """Rendered colour (N, 3) uint8 of the changed scene content over a black background."""
-        from occupancy.render import composite
-
         out = []
         volume = scene.volume if self.precision == "fp32" else scene.volume.to(torch.bfloat16)
         for s in range(0, len(origins), chunk):

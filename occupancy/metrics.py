@@ -72,15 +72,8 @@ def visible_from_sources(
     """
     seen = np.zeros(len(points_world), bool)
     for cam, depth in sources:
-        uv, z = cam.project(points_world)
-        ok = np.isfinite(uv).all(1) & (z > 0)
-        ui = np.round(uv[:, 0]).astype(np.int64, copy=False) if ok.any() else np.zeros(len(uv), np.int64)
-        vi = np.round(uv[:, 1]).astype(np.int64, copy=False) if ok.any() else np.zeros(len(uv), np.int64)
-        ok &= (ui >= 0) & (ui < cam.width) & (vi >= 0) & (vi < cam.height)
-        d = np.full(len(points_world), np.nan)
-        d[ok] = depth[vi[ok], ui[ok]]
-        surface = np.where(np.isfinite(d), d, np.inf)
-        seen |= ok & (z <= surface + tol_m)
+        d, z, inside = cam.sample_nearest(depth, points_world)
+        seen |= inside & (z <= np.where(np.isfinite(d), d, np.inf) + tol_m)
     return seen
 
 
