@@ -21,6 +21,24 @@ OVERFIT_STEPS = 60
 OVERFIT_MIN_GAIN_DB = 3.0
 
 
+def _train_args(data: Path, run: Path) -> list[str]:
+    """`-m occupancy.cli train` arguments for the tiny config, quiet and single-threaded."""
+    return [
+        "-m",
+        "occupancy.cli",
+        "train",
+        "--config",
+        "tiny",
+        "--data",
+        str(data),
+        "--out",
+        str(run),
+        "--no-progress",
+        "--threads",
+        "1",
+    ]
+
+
 def test_tiny_model_overfits_one_scene(sim_dataset):
     """Same sources, target and rays every step: PSNR must rise by >= 3 dB within 60 steps."""
     torch.manual_seed(0)
@@ -54,21 +72,7 @@ def test_cosine_schedule():
 def test_train_resume_and_cli(sim_dataset, tmp_path):
     """`occupancy train` runs, checkpoints, and resumes from checkpoint.pt up to the new step count."""
     run = tmp_path / "run"
-    cmd = [
-        sys.executable,
-        "-m",
-        "occupancy.cli",
-        "train",
-        "--config",
-        "tiny",
-        "--data",
-        str(sim_dataset),
-        "--out",
-        str(run),
-        "--no-progress",
-        "--threads",
-        "1",
-    ]
+    cmd = [sys.executable, *_train_args(sim_dataset, run)]
     subprocess.run([*cmd, "--steps", "2"], check=True, timeout=300)
     assert (run / "model.pt").exists() and (run / "checkpoint.pt").exists()
     subprocess.run([*cmd, "--steps", "3"], check=True, timeout=300)
@@ -87,25 +91,7 @@ def test_ddp_two_ranks_end_with_identical_weights(sim_dataset, tmp_path):
         port = sock.getsockname()[1]
     run = tmp_path / "ddp"
     subprocess.run(
-        [
-            torchrun,
-            "--nproc_per_node=2",
-            f"--master_port={port}",
-            "-m",
-            "occupancy.cli",
-            "train",
-            "--config",
-            "tiny",
-            "--data",
-            str(sim_dataset),
-            "--out",
-            str(run),
-            "--steps",
-            "2",
-            "--no-progress",
-            "--threads",
-            "1",
-        ],
+        [torchrun, "--nproc_per_node=2", f"--master_port={port}", *_train_args(sim_dataset, run), "--steps", "2"],
         check=True,
         timeout=300,
         env=env,
