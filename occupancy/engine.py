@@ -354,19 +354,18 @@ class OccupancyEngine:
         """z-depth (H, W) float32 of `camera` by the D rule at the model's sample spacing (NaN: no hit)."""
         self.validate_depth_cameras([camera])
         timing = scene.timing_ms
-        cam = camera
-        origins, dirs, z_scale = cam.rays()
+        origins, dirs, z_scale = camera.rays()
         with _Timer(timing, "depth"):
             if reference:
                 t_hit = self._depth_reference(scene, origins, dirs)
             else:
                 alpha, grid = self.depth_alpha_grid(scene)
                 t_hit, _, _ = march_alpha_grid(alpha, grid, origins, dirs, self.sample_spacing)
-            depth = (t_hit.numpy() * z_scale).astype(np.float32).reshape(cam.height, cam.width)
+            depth = (t_hit.numpy() * z_scale).astype(np.float32).reshape(camera.height, camera.width)
         out = DepthResult(depth)
         if rgb:
             with _Timer(timing, "render_rgb"):
-                out.rgb = self._render_rgb(scene, origins, dirs).reshape(cam.height, cam.width, 3)
+                out.rgb = self._render_rgb(scene, origins, dirs).reshape(camera.height, camera.width, 3)
         return out
 
     @torch.inference_mode()

@@ -30,29 +30,15 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+from occupancy.camera import intrinsics_from_fov, look_at
+
 REPO = Path(__file__).resolve().parent.parent
 
 
-def _look_at(eye, target):
-    eye, target = np.asarray(eye, float), np.asarray(target, float)
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, eye
-    return T.tolist()
-
-
 def _cam(w, h, eye):
-    f = 0.5 * w / np.tan(np.deg2rad(30))
-    return {
-        "K": [[f, 0, w / 2], [0, f, h / 2], [0, 0, 1]],
-        "width": w,
-        "height": h,
-        "T_world_cam": _look_at(eye, (0.0, 0.0, 0.1)),
-    }
+    K = intrinsics_from_fov(w, h, 60.0, w / 2, h / 2)
+    T = look_at(np.asarray(eye, float), np.array([0.0, 0.0, 0.1]))
+    return {"K": K.tolist(), "width": w, "height": h, "T_world_cam": T.tolist()}
 
 
 def _png(rgb: np.ndarray) -> bytes:
