@@ -35,6 +35,7 @@ def _train(args: argparse.Namespace) -> None:
         steps=args.steps,
         train_scenes=args.train_scenes,
         precision=args.precision,
+        threads=args.threads,
         progress=not args.no_progress,
     )
     print(path)

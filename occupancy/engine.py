@@ -7,8 +7,9 @@ with the offending field, never a crash or a wrongly shaped result.
 Fast paths (the reference path, MLP at every voxel and every ray sample, stays available for tests and benchmarks):
   * voxels: alpha on a 2x coarser grid, MLP re-evaluated only in coarse cells whose neighbourhood is not clearly
     free or clearly occupied; voxels outside every source frustum are skipped (alpha 0, state unknown);
-  * depth: ray-march an alpha grid at the model's sample spacing (computed once per request, coarse to fine)
-    with trilinear lookups, instead of running the MLP at every ray sample;
+  * depth: ray-march the 1 cm alpha grid (computed once per request, coarse to fine) at the model's sample
+    spacing with trilinear lookups, running the MLP only at samples near voxels that are not clearly free or
+    clearly occupied, and stopping each ray at its hit;
   * the MLP runs under bf16 autocast where the CPU computes bf16 natively.
 """
 
@@ -22,7 +23,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from occupancy.camera import Camera, CameraError, in_image_mask, project_points_torch
 from occupancy.grid import GridError, WorkspaceGrid
@@ -30,13 +30,15 @@ from occupancy.model.network import prepare_views
 from occupancy.model.renderer import NeuralField
 from occupancy.model_files import DEFAULT_MODEL_DIR, load_manifest
 from occupancy.precision import autocast, resolve_precision
-from occupancy.render import composite, depth_rule, march_alpha_grid, sample_rays
+from occupancy.render import ExactAlpha, composite, depth_rule, march_alpha_grid, sample_rays, uncertain_cells
 
 ENCODINGS = ("alpha_f16", "state_u8", "visibility_u8", "occupied_points")
 STATE_FREE, STATE_OCCUPIED, STATE_UNKNOWN = 0, 1, 255
-CERTAIN_FREE, CERTAIN_OCCUPIED = 1e-3, 0.95
 MLP_CHUNK = 131072
 VISIBILITY_DOWNSCALE = 4
+VISIBILITY_VOXEL_SIZE = 0.01
+DEPTH_GRID_VOXEL_SIZE = 0.01
+WORKSPACE_LEVELS = (0.04, 0.02, 0.01, 0.005)  # cached full-workspace alpha grids, each refined from the next coarser
 
 
 class EngineError(ValueError):
@@ -230,33 +232,61 @@ class OccupancyEngine:
         """Reference: the MLP at every voxel centre -> alpha (nx, ny, nz) float32."""
         return self.alpha_at(scene, torch.from_numpy(grid.centers()).float()).view(grid.shape)
 
-    def alpha_grid(self, scene: EncodedScene, grid: WorkspaceGrid) -> tuple[torch.Tensor, torch.Tensor]:
-        """Fast alpha (nx, ny, nz) float32 and frustum view count (nx, ny, nz) int on `grid`, coarse to fine."""
+    def alpha_grid(
+        self, scene: EncodedScene, grid: WorkspaceGrid, coarse_alpha: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Fast alpha (nx, ny, nz) float32 and frustum view count (nx, ny, nz) int on `grid`, coarse to fine.
+
+        coarse_alpha: alpha on the 2x coarser grid with the same origin, when already known (else computed with
+        the MLP at its seen voxel centres).
+        """
         centers = torch.from_numpy(grid.centers()).float()
         seen_count = self.view_count(scene, centers).view(grid.shape)
-        coarse = WorkspaceGrid(
-            grid.bounds_min, tuple(grid.origin + np.asarray(grid.shape) * grid.voxel_size), 2 * grid.voxel_size
-        )
-        c_centers = torch.from_numpy(coarse.centers()).float()
-        c_seen = self.view_count(scene, c_centers) > 0
-        c_alpha = torch.zeros(len(c_centers))
-        c_alpha[c_seen] = self.alpha_at(scene, c_centers[c_seen])
-        c_alpha = c_alpha.view(1, 1, *coarse.shape)
-        hi = F.max_pool3d(c_alpha, 3, 1, 1)
-        lo = -F.max_pool3d(-c_alpha, 3, 1, 1)
-        certain = ((hi < CERTAIN_FREE) | (lo > CERTAIN_OCCUPIED))[0, 0]
+        coarse = WorkspaceGrid(grid.bounds_min, tuple(grid.extent_max), 2 * grid.voxel_size)
+        if coarse_alpha is None:
+            c_centers = torch.from_numpy(coarse.centers()).float()
+            c_seen = self.view_count(scene, c_centers) > 0
+            coarse_alpha = torch.zeros(len(c_centers))
+            coarse_alpha[c_seen] = self.alpha_at(scene, c_centers[c_seen])
+        c_alpha = coarse_alpha.reshape(1, 1, *coarse.shape)
+        certain = ~uncertain_cells(c_alpha[0, 0])
         # fine voxel (i, j, k) lies in coarse cell (i // 2, j // 2, k // 2)
         nx, ny, nz = grid.shape
         cert_fine = certain.repeat_interleave(2, 0).repeat_interleave(2, 1).repeat_interleave(2, 2)[:nx, :ny, :nz]
         pos = (centers - torch.tensor(coarse.origin).float()) / torch.tensor(
             np.asarray(coarse.shape) * coarse.voxel_size
         ).float() * 2 - 1
-        upsampled = NeuralField.sample_volume(c_alpha, pos).view(grid.shape)
-        alpha = upsampled.clone()
+        alpha = NeuralField.sample_volume(c_alpha, pos).view(grid.shape)
         refine = (~cert_fine) & (seen_count > 0)
         alpha[refine] = self.alpha_at(scene, centers.view(*grid.shape, 3)[refine])
         alpha[seen_count == 0] = 0.0
         return alpha, seen_count
+
+    def workspace_alpha(
+        self, scene: EncodedScene, voxel_size: float
+    ) -> tuple[torch.Tensor, torch.Tensor, WorkspaceGrid]:
+        """Alpha and view count over the whole workspace at one of WORKSPACE_LEVELS, cached per request.
+
+        Each level refines the next coarser one, so the 1 cm voxels, the visibility and the depth grid share work.
+        """
+        key = ("workspace_alpha", voxel_size)
+        if key not in scene.cache:
+            grid = self.workspace.sub_grid(voxel_size=voxel_size)
+            coarser = 2 * voxel_size
+            coarse_alpha = None
+            if any(np.isclose(coarser, level) for level in WORKSPACE_LEVELS):
+                coarse_alpha = self.workspace_alpha(scene, coarser)[0]
+            alpha, seen = self.alpha_grid(scene, grid, coarse_alpha)
+            scene.cache[key] = (alpha, seen, grid)
+        return scene.cache[key]
+
+    def fast_alpha(self, scene: EncodedScene, grid: WorkspaceGrid) -> tuple[torch.Tensor, torch.Tensor]:
+        """alpha_grid on `grid`, from the request's cache when it is the whole workspace at a cached level."""
+        is_level = any(np.isclose(grid.voxel_size, level) for level in WORKSPACE_LEVELS)
+        if is_level and grid == self.workspace.sub_grid(voxel_size=grid.voxel_size):
+            alpha, seen, _ = self.workspace_alpha(scene, grid.voxel_size)
+            return alpha, seen
+        return self.alpha_grid(scene, grid)
 
     # ---- outputs ----
 
@@ -302,7 +332,7 @@ class OccupancyEngine:
                 alpha = self.alpha_grid_reference(scene, grid)
                 seen = self.view_count(scene, torch.from_numpy(grid.centers()).float()).view(grid.shape)
             else:
-                alpha, seen = self.alpha_grid(scene, grid)
+                alpha, seen = self.fast_alpha(scene, grid)
             occupied = alpha >= threshold
             out = VoxelResult(grid)
             if "alpha_f16" in encodings:
@@ -320,28 +350,30 @@ class OccupancyEngine:
 
     def visibility(self, scene: EncodedScene, grid: WorkspaceGrid) -> np.ndarray:
         """(nx, ny, nz) int: source views whose frustum holds the voxel centre and whose predicted surface
-        (D rule, on the full-workspace alpha grid) does not lie in front of it by more than one voxel."""
-        alpha, spacing_grid = self.depth_alpha_grid(scene)
+        (D rule at the sample spacing, marched through the 1 cm workspace alpha grid) does not lie in front of
+        it by more than one voxel."""
+        alpha, _, level_grid = self.workspace_alpha(scene, VISIBILITY_VOXEL_SIZE)
         centers = grid.centers()
         count = np.zeros(len(centers), np.int64)
         for cam in scene.cameras:
             small = cam.resized(max(cam.width // VISIBILITY_DOWNSCALE, 1), max(cam.height // VISIBILITY_DOWNSCALE, 1))
             origins, dirs, z_scale = small.rays()
-            t_hit, _, _ = march_alpha_grid(alpha, spacing_grid, origins, dirs, self.sample_spacing)
+            t_hit, _, _ = march_alpha_grid(alpha, level_grid, origins, dirs, self.sample_spacing)
             surface = np.where(np.isfinite(t_hit.numpy()), t_hit.numpy() * z_scale, np.inf).reshape(
                 small.height, small.width
             )
             d, z, inside = small.sample_nearest(surface, centers)
-            count += inside & (z <= d + grid.voxel_size + self.sample_spacing)
+            count += inside & (z <= d + max(grid.voxel_size, VISIBILITY_VOXEL_SIZE) + self.sample_spacing)
         return count.reshape(grid.shape)
 
-    def depth_alpha_grid(self, scene: EncodedScene) -> tuple[torch.Tensor, WorkspaceGrid]:
-        """The full-workspace alpha grid at the sample spacing that depth marching reads (computed once)."""
-        if "depth_alpha" not in scene.cache:
-            grid = self.workspace.sub_grid(voxel_size=self.sample_spacing)
-            alpha, _ = self.alpha_grid(scene, grid)
-            scene.cache["depth_alpha"] = (alpha, grid)
-        return scene.cache["depth_alpha"]
+    def depth_field(self, scene: EncodedScene) -> tuple[torch.Tensor, WorkspaceGrid, ExactAlpha]:
+        """What depth marching reads: the 1 cm workspace alpha grid, and the MLP itself at samples near its
+        uncertain voxels, so D is the reference's D wherever the grid could be off (computed once per request)."""
+        if "depth_field" not in scene.cache:
+            alpha, _, grid = self.workspace_alpha(scene, DEPTH_GRID_VOXEL_SIZE)
+            exact = ExactAlpha(uncertain_cells(alpha), lambda p: self.alpha_at(scene, p))
+            scene.cache["depth_field"] = (alpha, grid, exact)
+        return scene.cache["depth_field"]
 
     def validate_depth_cameras(self, cameras: list[Camera]) -> None:
         pixels = sum(c.width * c.height for c in cameras)
@@ -359,8 +391,8 @@ class OccupancyEngine:
             if reference:
                 t_hit = self._depth_reference(scene, origins, dirs)
             else:
-                alpha, grid = self.depth_alpha_grid(scene)
-                t_hit, _, _ = march_alpha_grid(alpha, grid, origins, dirs, self.sample_spacing)
+                alpha, grid, exact = self.depth_field(scene)
+                t_hit, _, _ = march_alpha_grid(alpha, grid, origins, dirs, self.sample_spacing, exact)
             depth = (t_hit.numpy() * z_scale).astype(np.float32).reshape(camera.height, camera.width)
         out = DepthResult(depth)
         if rgb:
@@ -420,7 +452,7 @@ class OccupancyEngine:
 
         grid = self.voxel_grid(voxel_size=voxel_size)
         with _Timer(scene.timing_ms, "mesh"):
-            alpha, _ = self.alpha_grid(scene, grid)
+            alpha, _ = self.fast_alpha(scene, grid)
             a = np.pad(alpha.numpy(), 1)  # closed surfaces at the workspace walls
             if a.max() < threshold:
                 mesh = trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64))

@@ -23,11 +23,10 @@ from occupancy.grid import WorkspaceGrid
 from occupancy.model import load_checkpoint
 from occupancy.model.network import OccupancyNet, prepare_views
 from occupancy.precision import autocast, resolve_precision
-from occupancy.render import march_alpha_grid, render_rays, sample_rays
+from occupancy.render import ExactAlpha, march_alpha_grid, render_rays, sample_rays, uncertain_cells
 from occupancy.train import EVAL_SOURCE_SETTINGS, head_pose_index, setting_cameras
 
 METRIC_VOXEL_SIZE = 0.01  # 3-D metrics are computed on the 1 cm ground-truth grid
-DEPTH_GRID_VOXEL_SIZE = 0.005  # the model's alpha is tabulated at 5 mm for ray marching
 OCCLUSION_TOL_M = 0.01
 PSNR_PIXEL_STRIDE = 2
 
@@ -40,6 +39,7 @@ class Prediction:
     grid: WorkspaceGrid
     occupied: np.ndarray
     render_rgb: object = None  # callable(camera, uv, background) -> (N, 3) rgb, or None
+    exact: ExactAlpha | None = None  # the field itself, where marching the grid could miss D
 
 
 @dataclass
@@ -73,9 +73,13 @@ class ModelPredictor:
         device = torch.device("cpu")
         with autocast(self.precision, device):
             volume = self.net.encode_volume(views)
-            depth_grid = metric_grid.sub_grid(voxel_size=DEPTH_GRID_VOXEL_SIZE)
-            alpha = self._alpha_at(volume, depth_grid)
-            occupied = self._alpha_at(volume, metric_grid).numpy() >= 0.5
+            alpha = self._alpha_at(volume, metric_grid)
+        occupied = alpha.numpy() >= 0.5
+
+        @torch.inference_mode()
+        def field_alpha(points_world: torch.Tensor) -> torch.Tensor:
+            with autocast(self.precision, device):
+                return self.net.alpha(volume, points_world).float()
 
         def render_rgb(camera: Camera, uv: np.ndarray, background: torch.Tensor) -> np.ndarray:
             origins, dirs, _ = camera.rays(uv)
@@ -83,7 +87,7 @@ class ModelPredictor:
             with torch.inference_mode(), autocast(self.precision, device):
                 return render_rays(self.net, volume, samples, dirs, background)["rgb"].float().numpy()
 
-        return Prediction(alpha, depth_grid, occupied, render_rgb)
+        return Prediction(alpha, metric_grid, occupied, render_rgb, ExactAlpha(uncertain_cells(alpha), field_alpha))
 
     def _alpha_at(self, volume: torch.Tensor, grid: WorkspaceGrid, chunk: int = 262144) -> torch.Tensor:
         pts = torch.from_numpy(grid.centers()).float()
@@ -196,7 +200,7 @@ def evaluate_prediction(
         sensor = scene.depth(name)
         masks = metrics.sensor_masks(cam, sensor, metric_grid)
         origins, dirs, z_scale = cam.rays()
-        t_hit, _, t_exit = march_alpha_grid(pred.alpha, pred.grid, origins, dirs, spacing)
+        t_hit, _, t_exit = march_alpha_grid(pred.alpha, pred.grid, origins, dirs, spacing, pred.exact)
         pred_depth = (t_hit.numpy() * z_scale).reshape(sensor.shape)
         exit_depth = (t_exit.numpy() * z_scale).reshape(sensor.shape)
         depth_maps[name] = pred_depth

@@ -68,7 +68,9 @@ def scene_figure(
     target = target_cameras(scene)[-1]
     cam = scene.camera(target)
     origins, dirs, z_scale = cam.rays()
-    t_hit, _, _ = march_alpha_grid(pred.alpha, pred.grid, origins, dirs, predictor.net.config.sample_spacing)
+    t_hit, _, _ = march_alpha_grid(
+        pred.alpha, pred.grid, origins, dirs, predictor.net.config.sample_spacing, pred.exact
+    )
     depth = (t_hit.numpy() * z_scale).reshape(cam.height, cam.width)
     bg = torch.from_numpy(scene.empty(target).reshape(-1, 3)).float() / 255.0
     rendering = (pred.render_rgb(cam, cam.pixel_grid(), bg).reshape(cam.height, cam.width, 3) * 255).clip(0, 255)

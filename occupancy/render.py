@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from occupancy.grid import WorkspaceGrid
 
@@ -92,23 +93,23 @@ def depth_rule(
 def render_rays(net, volume: torch.Tensor, samples: RaySamples, dirs: np.ndarray, background: torch.Tensor) -> dict:
     """Run the renderer MLP at the valid samples of `samples` and composite.
 
-    Returns rgb (R, 3), opacity (R,), alpha (R, S) (0 at invalid samples).
+    Returns rgb (R, 3), opacity (R,), alpha and sigma (R, S) (0 at invalid samples).
     """
     flat_valid = samples.valid.reshape(-1)
     pts = samples.points.reshape(-1, 3)[flat_valid]
     d = torch.from_numpy(dirs).float()[:, None, :].expand_as(samples.points).reshape(-1, 3)[flat_valid]
     sigma, rgb = net.radiance(volume, pts, d)
     R, S = samples.valid.shape
-    alpha = torch.zeros(R * S, dtype=torch.float32)
+    sigma = torch.zeros(R * S, dtype=torch.float32).masked_scatter(flat_valid, sigma).view(R, S)
     color = torch.zeros(R * S, 3, dtype=torch.float32)
-    alpha = alpha.masked_scatter(flat_valid, 1.0 - torch.exp(-sigma))
-    color = color.masked_scatter(flat_valid[:, None].expand(-1, 3), rgb)
-    alpha, color = alpha.view(R, S), color.view(R, S, 3)
+    color = color.masked_scatter(flat_valid[:, None].expand(-1, 3), rgb).view(R, S, 3)
+    alpha = 1.0 - torch.exp(-sigma)
     pixel, opacity = composite(alpha, color, background)
-    return {"rgb": pixel, "opacity": opacity, "alpha": alpha}
+    return {"rgb": pixel, "opacity": opacity, "alpha": alpha, "sigma": sigma}
 
 
 ALPHA_SKIP = 1e-4  # ray marching skips space whose alpha stays below this
+CERTAIN_FREE, CERTAIN_OCCUPIED = 1e-3, 0.95  # coarse-to-fine: neighbourhoods entirely below / above are settled
 
 
 def occupied_box(alpha_grid: torch.Tensor, grid: WorkspaceGrid) -> WorkspaceGrid | None:
@@ -123,43 +124,92 @@ def occupied_box(alpha_grid: torch.Tensor, grid: WorkspaceGrid) -> WorkspaceGrid
     )
 
 
+def uncertain_cells(alpha_grid: torch.Tensor) -> torch.Tensor:
+    """(nx, ny, nz) bool: voxels whose 3x3x3 neighbourhood is neither all below CERTAIN_FREE nor all above
+    CERTAIN_OCCUPIED. A point's trilinear lookup reads only voxels within one voxel of the one containing it, so
+    where that voxel is not flagged the lookup is as good as the field itself."""
+    a = alpha_grid.float()[None, None]
+    hi = F.max_pool3d(a, 3, 1, 1)
+    lo = -F.max_pool3d(-a, 3, 1, 1)
+    return ~((hi < CERTAIN_FREE) | (lo > CERTAIN_OCCUPIED))[0, 0]
+
+
+@dataclass
+class ExactAlpha:
+    """Where ray marching asks the field itself: samples inside `uncertain` voxels (bool, the alpha grid's shape)
+    take `alpha_fn(points_world (M, 3)) -> (M,)` instead of the trilinear lookup."""
+
+    uncertain: torch.Tensor
+    alpha_fn: object
+
+
 def march_alpha_grid(
     alpha_grid: torch.Tensor,
     grid: WorkspaceGrid,
     origins: np.ndarray,
     dirs: np.ndarray,
     spacing: float,
-    chunk: int = 16384,
+    exact: ExactAlpha | None = None,
+    window: int = 24,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Depth by ray-marching a precomputed alpha grid (nx, ny, nz) with trilinear lookups and the D rule.
 
     origins, dirs: (R, 3) world, unit dirs; samples sit where `sample_rays` puts them in the grid's box, but only
-    those inside the box around alpha > ALPHA_SKIP are looked up (space outside it is treated as alpha 0).
+    those inside the box around alpha > ALPHA_SKIP are looked up (space outside it counts as alpha 0). With
+    `exact`, samples in its uncertain voxels take the field's own alpha. Rays march `window` samples at a time and
+    stop once they hit.
     Returns t_hit (R,) (NaN where D never reaches 0.5), hit (R,) bool, t_exit (R,) where rays leave the box.
     """
     volume = alpha_grid.float()[None, None]
-    extent = torch.tensor(np.asarray(grid.shape) * grid.voxel_size, dtype=torch.float32)
-    origin = torch.tensor(grid.origin, dtype=torch.float32)
+    flags = None if exact is None else exact.uncertain.float()[None, None]
+    extent = np.asarray(grid.shape) * grid.voxel_size
     box = occupied_box(alpha_grid, grid)
     t_near, t_exit, hit_box = grid.ray_intersect(origins, dirs)
-    t_exit = torch.from_numpy(np.where(hit_box, t_exit, 0.0)).float()
+    t_exit_out = torch.from_numpy(np.where(hit_box, t_exit, 0.0)).float()
     t_hit = torch.full((len(origins),), float("nan"))
     hit = torch.zeros(len(origins), dtype=torch.bool)
     if box is None:
-        return t_hit, hit, t_exit
-    todo = np.flatnonzero(box.ray_intersect(origins, dirs)[2])
-    for s in range(0, len(todo), chunk):
-        rays = todo[s : s + chunk]
-        samples = sample_rays(origins[rays], dirs[rays], grid, spacing, clip=box)
-        pos = (samples.points - origin) / extent * 2.0 - 1.0
-        look = torch.nn.functional.grid_sample(
-            volume,
-            pos.flip(-1).view(1, -1, 1, 1, 3),
-            mode="bilinear",
-            padding_mode="border",
-            align_corners=False,
-        ).view(samples.valid.shape)
-        th, h = depth_rule(look * samples.valid, samples.t)
-        t_hit[rays] = th
-        hit[rays] = h
-    return t_hit, hit, t_exit
+        return t_hit, hit, t_exit_out
+    c_near, c_far, c_hit = box.ray_intersect(origins, dirs)
+    r = np.flatnonzero(hit_box & c_hit)
+    if len(r) == 0:
+        return t_hit, hit, t_exit_out
+    k0 = np.floor(np.maximum(c_near[r] - t_near[r], 0.0) / spacing)
+    t_start = t_near[r] + (k0 + 0.5) * spacing  # the first sample inside the occupied box
+    t_end = torch.from_numpy(np.minimum(t_exit[r], c_far[r] + spacing)).float()
+    # sample positions in grid_sample's [-1, 1] coordinates, (z, y, x) order: start + k * step
+    scale = 2.0 / extent
+    start = torch.from_numpy(((origins[r] + t_start[:, None] * dirs[r] - grid.origin) * scale - 1.0)[:, ::-1].copy())
+    step = torch.from_numpy((dirs[r] * spacing * scale)[:, ::-1].copy())
+    start, step = start.float(), step.float()
+    to_world_scale = torch.from_numpy(1.0 / scale[::-1].copy()).float()
+    to_world_origin = torch.from_numpy(grid.origin[::-1].copy()).float()
+    t0 = torch.from_numpy(t_start).float()
+    rays = torch.from_numpy(r)
+    cum = torch.zeros(len(r))
+    w = 0
+    while len(rays):
+        k = torch.arange(w, w + window, dtype=torch.float32)
+        t = t0[:, None] + k[None] * spacing  # (R, window)
+        valid = t < t_end[:, None]
+        pos = torch.addcmul(start[:, None, :], k[None, :, None], step[:, None, :]).view(1, -1, 1, 1, 3)
+        a = F.grid_sample(volume, pos, mode="bilinear", padding_mode="border", align_corners=False).view(t.shape)
+        if flags is not None:
+            ask = valid & (
+                F.grid_sample(flags, pos, mode="nearest", padding_mode="border", align_corners=False).view(t.shape)
+                > 0.5
+            )
+            if ask.any():
+                zyx = (pos.view(*t.shape, 3)[ask] + 1.0) * to_world_scale + to_world_origin
+                a[ask] = exact.alpha_fn(zyx.flip(-1)).float()
+        running = cum[:, None] + torch.cumsum(a * valid, dim=1)
+        reached = (running >= DEPTH_THRESHOLD) & valid
+        done = reached.any(dim=1)
+        first = torch.argmax(reached.to(torch.uint8), dim=1)
+        t_hit[rays[done]] = t[done, first[done]]
+        hit[rays[done]] = True
+        keep = ~done & valid[:, -1]
+        rays, t0, t_end, start, step = rays[keep], t0[keep], t_end[keep], start[keep], step[keep]
+        cum = running[keep, -1]
+        w += window
+    return t_hit, hit, t_exit_out

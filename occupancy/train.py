@@ -24,10 +24,11 @@ from tqdm import tqdm
 
 from occupancy.config import ModelConfig, load_config
 from occupancy.data import Scene, load_dataset
+from occupancy.metrics import OBJECT_MIN_HEIGHT_M
 from occupancy.model import build_model
 from occupancy.model.network import OccupancyNet, prepare_views
 from occupancy.precision import autocast, resolve_precision
-from occupancy.render import render_rays, sample_rays
+from occupancy.render import RaySamples, render_rays, sample_rays
 
 CHANGE_THRESHOLD = 8  # grey levels (0..255) of |rgb - empty| that count as "changed"
 CHANGE_DILATE_PX = 5
@@ -37,6 +38,8 @@ EVAL_SOURCE_SETTINGS = {
     "left_lmr": (("eye_left", "left"), ("eye_left", "mid"), ("eye_left", "right")),
 }
 EVAL_SETTING_PROBABILITY = 0.15  # each of the three; the rest are random 1..max_source_views eye views
+FREE_MARGIN_M = 0.01  # ray samples this far in front of the sensor surface are labelled free
+SURFACE_SHELL_M = 0.01  # ray samples this far behind an object surface are labelled occupied
 
 
 def head_pose_index(scene: Scene, which: str) -> int:
@@ -108,25 +111,54 @@ class TrainSampler:
         return np.stack([idx % w, idx // w], axis=1).astype(np.float64)
 
 
-class RenderLoss(nn.Module):
-    """Wraps the network so DistributedDataParallel sees one forward: views + rays -> loss terms."""
+def depth_labels(
+    samples: RaySamples, t_surface: np.ndarray, surface_z: np.ndarray, object_min_z: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Free / occupied labels (R, S) bool of the ray samples from the target's sensor depth.
 
-    def __init__(self, net: OccupancyNet, beta_weight: float):
+    t_surface (R,): distance (m) along each ray to the sensor's surface point, NaN where the sensor has none;
+    surface_z (R,): its world height. Samples more than FREE_MARGIN_M in front of the surface are free; samples
+    within SURFACE_SHELL_M behind it are occupied where the surface is an object (z >= object_min_z), not the table.
+    Space further behind a surface is unseen by the target and gets no label.
+    """
+    t_s = torch.from_numpy(np.nan_to_num(t_surface, nan=-np.inf)).float()[:, None]
+    has_object = torch.from_numpy(np.isfinite(t_surface) & (np.nan_to_num(surface_z) >= object_min_z))[:, None]
+    free = samples.valid & (samples.t < t_s - FREE_MARGIN_M)
+    occupied = samples.valid & has_object & (samples.t >= t_s) & (samples.t < t_s + SURFACE_SHELL_M)
+    return free, occupied
+
+
+class RenderLoss(nn.Module):
+    """Wraps the network so DistributedDataParallel sees one forward: views + rays -> loss terms.
+
+    loss = MSE(rgb) + beta_weight * mean(alpha (1 - alpha)) + depth_weight * depth term, where the depth term is
+    the binary cross-entropy of alpha against `depth_labels`: mean sigma (= -log(1 - alpha)) over free samples
+    plus mean -log(alpha) over occupied ones. depth_weight 0 is the paper's RGB-only loss.
+    """
+
+    def __init__(self, net: OccupancyNet, beta_weight: float, depth_weight: float):
         super().__init__()
         self.net = net
         self.beta_weight = beta_weight
+        self.depth_weight = depth_weight
 
-    def forward(self, views, samples, dirs, background, target):
+    def forward(self, views, samples, dirs, background, target, free, occupied):
         volume = self.net.encode_volume(views)
         out = render_rays(self.net, volume, samples, dirs, background)
         mse = torch.mean((out["rgb"] - target) ** 2)
         a = out["alpha"][samples.valid]
         beta = torch.mean(a * (1.0 - a)) if a.numel() else mse * 0.0
-        return mse + self.beta_weight * beta, mse, beta
+        depth = mse * 0.0
+        if free.any():
+            depth = depth + out["sigma"][free].mean()
+        if occupied.any():
+            depth = depth - torch.log(out["alpha"][occupied] + 1e-6).mean()
+        return mse + self.beta_weight * beta + self.depth_weight * depth, mse, beta, depth
 
 
 def prepare_batch(batch: TrainBatch, sampler: TrainSampler, cfg: dict, net: OccupancyNet, gen: torch.Generator):
-    """Source views, ray samples, ray directions, background and target colours (R, 3) of one step."""
+    """Source views, ray samples, ray directions, background and target colours (R, 3) and the free / occupied
+    sample labels (R, S) of one step."""
     mcfg = net.config
     scene = batch.scene
     views = prepare_views(
@@ -137,12 +169,15 @@ def prepare_batch(batch: TrainBatch, sampler: TrainSampler, cfg: dict, net: Occu
     )
     uv = sampler.rays(batch, cfg["rays_per_step"], cfg["changed_ray_fraction"])
     cam = scene.camera(batch.target_name)
-    origins, dirs, _ = cam.rays(uv)
+    origins, dirs, z_scale = cam.rays(uv)
     samples = sample_rays(origins, dirs, net.grid, mcfg.sample_spacing, jitter=gen)
     ui, vi = uv[:, 0].astype(int), uv[:, 1].astype(int)
     target = torch.from_numpy(scene.rgb(batch.target_name)[vi, ui]).float() / 255.0
     background = torch.from_numpy(scene.empty(batch.target_name)[vi, ui]).float() / 255.0
-    return views, samples, dirs, background, target
+    t_surface = scene.depth(batch.target_name)[vi, ui].astype(np.float64) / z_scale
+    surface_z = origins[:, 2] + np.nan_to_num(t_surface) * dirs[:, 2]
+    free, occupied = depth_labels(samples, t_surface, surface_z, OBJECT_MIN_HEIGHT_M)
+    return views, samples, dirs, background, target, free, occupied
 
 
 def lr_at(step: int, cfg: dict) -> float:
@@ -235,7 +270,7 @@ def train(
         opt.load_state_dict(ckpt["optimizer"])
         start = ckpt["step"]
     prec = resolve_precision(tcfg["precision"], device)
-    model = RenderLoss(net, tcfg["beta_weight"])
+    model = RenderLoss(net, tcfg["beta_weight"], tcfg["depth_weight"])
     if world > 1:
         model = nn.parallel.DistributedDataParallel(model)
     scenes = load_dataset(data, "train", limit=train_scenes or cfg.get("train_scenes"))
@@ -251,9 +286,11 @@ def train(
     for step in bar:
         for g in opt.param_groups:
             g["lr"] = lr_at(step, tcfg)
-        views, samples, dirs, background, target = prepare_batch(sampler.draw(), sampler, tcfg, net, gen)
+        views, samples, dirs, background, target, free, occupied = prepare_batch(
+            sampler.draw(), sampler, tcfg, net, gen
+        )
         with autocast(prec, device):
-            loss, mse, beta = model(views, samples, dirs, background, target)
+            loss, mse, beta, depth = model(views, samples, dirs, background, target, free, occupied)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -270,6 +307,7 @@ def train(
                             "loss": loss.item(),
                             "mse": mse.item(),
                             "beta": beta.item(),
+                            "depth": depth.item(),
                             "psnr": psnr,
                             "lr": opt.param_groups[0]["lr"],
                             "views": len(views.cameras),

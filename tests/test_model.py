@@ -121,3 +121,65 @@ def test_march_alpha_grid_finds_a_wall():
     # alpha crosses 0.5 at the wall x = 0.1 (t = 1.1); the D rule hits within one sample past it
     assert 1.1 - 0.005 <= float(t_hit[0]) <= 1.1 + 0.0075
     assert float(t_exit[0]) == pytest.approx(1.3, abs=1e-5)
+
+
+def _ball_field(points_world: torch.Tensor) -> torch.Tensor:
+    """A sharp analytic alpha field: a 6 cm ball at (0.05, 0, 0.1) with a 4 mm soft rim."""
+    r = torch.linalg.norm(points_world - torch.tensor([0.05, 0.0, 0.1]), dim=-1)
+    return torch.sigmoid((0.06 - r) / 0.002)
+
+
+def _camera_rays(count: int):
+    rng = np.random.default_rng(1)
+    eye = np.array([-0.6, 0.1, 0.5])
+    targets = np.array([0.05, 0.0, 0.1]) + rng.uniform(-0.12, 0.12, (count, 3))
+    dirs = targets - eye
+    return np.broadcast_to(eye, dirs.shape).copy(), dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+
+
+def test_march_with_the_exact_field_gives_the_per_sample_d_rule():
+    """Grid lookups where the grid is settled, the field near the surface: D equals the D rule on the field's
+    alpha at every ray sample, ray by ray; the grid alone (1 cm) is off by millimetres."""
+    from occupancy.grid import WorkspaceGrid
+    from occupancy.render import ExactAlpha, uncertain_cells
+
+    grid = WorkspaceGrid((-0.3, -0.4, 0.0), (0.3, 0.4, 0.3), 0.01)
+    alpha = _ball_field(torch.from_numpy(grid.centers()).float()).view(grid.shape)
+    origins, dirs = _camera_rays(2000)
+    samples = sample_rays(origins, dirs, grid, 0.005)
+    ref_alpha = torch.where(samples.valid, _ball_field(samples.points), torch.zeros(()))
+    t_ref, hit_ref = depth_rule(ref_alpha, samples.t)
+    assert 200 < int(hit_ref.sum()) < 2000  # some rays hit the ball, some miss it
+    exact = ExactAlpha(uncertain_cells(alpha), _ball_field)
+    t_hit, hit, _ = march_alpha_grid(alpha, grid, origins, dirs, 0.005, exact)
+    assert torch.equal(hit, hit_ref)
+    assert torch.allclose(t_hit[hit], t_ref[hit_ref], atol=1e-5)
+    t_grid, hit_grid, _ = march_alpha_grid(alpha, grid, origins, dirs, 0.005)
+    both = hit_grid & hit_ref
+    assert (t_grid[both] - t_ref[both]).abs().mean() > 5e-4
+
+
+def test_windowed_march_equals_one_pass_over_all_samples():
+    """Marching a few samples at a time with early stops gives the D rule on all trilinear lookups at once."""
+    from occupancy.grid import WorkspaceGrid
+
+    grid = WorkspaceGrid((-0.3, -0.4, 0.0), (0.3, 0.4, 0.3), 0.01)
+    torch.manual_seed(0)
+    alpha = torch.rand(grid.shape) ** 8 * 0.04  # sparse, low alpha: rays accumulate over many windows
+    origins, dirs = _camera_rays(500)
+    samples = sample_rays(origins, dirs, grid, 0.005)
+    pos = (samples.points - torch.tensor(grid.origin).float()) / torch.tensor(
+        np.asarray(grid.shape) * grid.voxel_size
+    ).float() * 2 - 1
+    look = torch.nn.functional.grid_sample(
+        alpha[None, None],
+        pos.flip(-1).view(1, -1, 1, 1, 3),
+        mode="bilinear",
+        padding_mode="border",
+        align_corners=False,
+    ).view(samples.valid.shape)
+    t_ref, hit_ref = depth_rule(look * samples.valid, samples.t)
+    t_hit, hit, _ = march_alpha_grid(alpha, grid, origins, dirs, 0.005, window=7)
+    assert hit_ref.any() and (~hit_ref).any()
+    assert torch.equal(hit, hit_ref)
+    assert torch.allclose(t_hit[hit], t_ref[hit_ref], atol=1e-5)

@@ -10,12 +10,24 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from occupancy.config import ModelConfig, load_config
 from occupancy.data import Scene
 from occupancy.model import build_model
-from occupancy.train import RenderLoss, TrainBatch, TrainSampler, lr_at, prepare_batch, setting_cameras
+from occupancy.render import RaySamples
+from occupancy.train import (
+    FREE_MARGIN_M,
+    SURFACE_SHELL_M,
+    RenderLoss,
+    TrainBatch,
+    TrainSampler,
+    depth_labels,
+    lr_at,
+    prepare_batch,
+    setting_cameras,
+)
 
 OVERFIT_STEPS = 60
 OVERFIT_MIN_GAIN_DB = 3.0
@@ -39,27 +51,62 @@ def _train_args(data: Path, run: Path) -> list[str]:
     ]
 
 
-def test_tiny_model_overfits_one_scene(sim_dataset):
-    """Same sources, target and rays every step: PSNR must rise by >= 3 dB within 60 steps."""
+@pytest.mark.parametrize("depth_weight", [0.0, None])
+def test_tiny_model_overfits_one_scene(sim_dataset, depth_weight):
+    """Same sources, target and rays every step, 60 steps. With the paper's RGB-only loss (depth weight 0) PSNR
+    must rise by >= 3 dB; with the config's depth weight the depth term must fall below a tenth of its start."""
     torch.manual_seed(0)
     cfg = load_config("tiny")
     net = build_model(ModelConfig.from_config(cfg))
     scene = Scene.load(sim_dataset / "scene_0000")
     sampler = TrainSampler([scene], 4, seed=0)
     batch = TrainBatch(setting_cameras(scene, "left_lmr"), "static_0", scene)
-    views, samples, dirs, background, target = prepare_batch(
+    views, samples, dirs, background, target, free, occupied = prepare_batch(
         batch, sampler, cfg["train"], net, torch.Generator().manual_seed(0)
     )
-    model = RenderLoss(net, 0.1)
+    assert free.any() and occupied.any()
+    weight = cfg["train"]["depth_weight"] if depth_weight is None else depth_weight
+    model = RenderLoss(net, 0.1, weight)
     opt = torch.optim.Adam(net.parameters(), lr=2e-3)
-    psnr = []
+    psnr, depth_terms = [], []
     for _ in range(OVERFIT_STEPS):
-        loss, mse, _ = model(views, samples, dirs, background, target)
+        loss, mse, _, depth = model(views, samples, dirs, background, target, free, occupied)
         opt.zero_grad()
         loss.backward()
         opt.step()
         psnr.append(-10 * math.log10(mse.item()))
-    assert psnr[-1] >= psnr[0] + OVERFIT_MIN_GAIN_DB, psnr
+        depth_terms.append(depth.item())
+    if weight == 0:
+        assert psnr[-1] >= psnr[0] + OVERFIT_MIN_GAIN_DB, psnr
+    else:
+        assert depth_terms[-1] < 0.1 * depth_terms[0], depth_terms
+        assert psnr[-1] > psnr[0], psnr
+
+
+def _one_ray_samples(t: list[float]) -> RaySamples:
+    tt = torch.tensor([t])
+    return RaySamples(tt, torch.ones_like(tt, dtype=torch.bool), torch.zeros(1, len(t), 3), tt[:, -1])
+
+
+def test_depth_labels_free_in_front_occupied_shell_behind_objects_only():
+    t = [0.1025 + 0.005 * k for k in range(40)]  # 0.1025 .. 0.2975 m, off the label boundaries
+    samples = _one_ray_samples(t)
+    t_s = 0.2
+    free, occ = depth_labels(samples, np.array([t_s]), np.array([0.05]), 0.01)
+    tt = np.asarray(t)
+    np.testing.assert_array_equal(free[0].numpy(), tt < t_s - FREE_MARGIN_M)
+    np.testing.assert_array_equal(occ[0].numpy(), (tt >= t_s) & (tt < t_s + SURFACE_SHELL_M))
+    assert occ.sum() == 2 and not (free & occ).any()
+    # a table surface (z below the object height) is free in front and unlabelled behind
+    free_t, occ_t = depth_labels(samples, np.array([t_s]), np.array([0.002]), 0.01)
+    assert torch.equal(free_t, free) and not occ_t.any()
+    # no sensor return: no labels at all
+    free_n, occ_n = depth_labels(samples, np.array([np.nan]), np.array([np.nan]), 0.01)
+    assert not free_n.any() and not occ_n.any()
+    # invalid samples (outside the box) are never labelled
+    samples.valid[0, :10] = False
+    free_v, _ = depth_labels(samples, np.array([t_s]), np.array([0.05]), 0.01)
+    assert not free_v[0, :10].any()
 
 
 def test_cosine_schedule():
