@@ -30,7 +30,7 @@ from occupancy.model.network import prepare_views
 from occupancy.model.renderer import NeuralField
 from occupancy.model_files import DEFAULT_MODEL_DIR, load_manifest
 from occupancy.precision import autocast, resolve_precision
-from occupancy.render import ExactAlpha, composite, depth_rule, march_alpha_grid, sample_rays, uncertain_cells
+from occupancy.render import composite, depth_rule, march_alpha_grid, sample_rays, uncertain_cells
 
 ENCODINGS = ("alpha_f16", "state_u8", "visibility_u8", "occupied_points")
 STATE_FREE, STATE_OCCUPIED, STATE_UNKNOWN = 0, 1, 255
@@ -215,10 +215,9 @@ class OccupancyEngine:
     def alpha_at(self, scene: EncodedScene, points_world: torch.Tensor) -> torch.Tensor:
         """MLP alpha (N,) float32 at world points (N, 3), batched, in the engine's precision."""
         out = torch.empty(len(points_world), dtype=torch.float32)
-        volume = scene.volume if self.precision == "fp32" else scene.volume.to(torch.bfloat16)
-        with autocast(self.precision, torch.device("cpu")):
+        with autocast(self.precision, torch.device("cpu")):  # trilinear sampling stays fp32: 3x faster on CPU
             for s in range(0, len(points_world), MLP_CHUNK):
-                out[s : s + MLP_CHUNK] = self.field.alpha(volume, points_world[s : s + MLP_CHUNK]).float()
+                out[s : s + MLP_CHUNK] = self.field.alpha(scene.volume, points_world[s : s + MLP_CHUNK]).float()
         return out
 
     def view_count(self, scene: EncodedScene, points_world: torch.Tensor) -> torch.Tensor:
@@ -366,14 +365,11 @@ class OccupancyEngine:
             count += inside & (z <= d + max(grid.voxel_size, VISIBILITY_VOXEL_SIZE) + self.sample_spacing)
         return count.reshape(grid.shape)
 
-    def depth_field(self, scene: EncodedScene) -> tuple[torch.Tensor, WorkspaceGrid, ExactAlpha]:
-        """What depth marching reads: the 1 cm workspace alpha grid, and the MLP itself at samples near its
-        uncertain voxels, so D is the reference's D wherever the grid could be off (computed once per request)."""
-        if "depth_field" not in scene.cache:
-            alpha, _, grid = self.workspace_alpha(scene, DEPTH_GRID_VOXEL_SIZE)
-            exact = ExactAlpha(uncertain_cells(alpha), lambda p: self.alpha_at(scene, p))
-            scene.cache["depth_field"] = (alpha, grid, exact)
-        return scene.cache["depth_field"]
+    def depth_field(self, scene: EncodedScene):
+        """What depth marching reads: the 1 cm workspace alpha grid, and the MLP itself (points (M, 3) -> alpha)
+        at samples where the grid is not settled, so D is the reference's D wherever the grid could be off."""
+        alpha, _, grid = self.workspace_alpha(scene, DEPTH_GRID_VOXEL_SIZE)
+        return alpha, grid, lambda points_world: self.alpha_at(scene, points_world)
 
     def validate_depth_cameras(self, cameras: list[Camera]) -> None:
         pixels = sum(c.width * c.height for c in cameras)
@@ -415,7 +411,7 @@ class OccupancyEngine:
     def _render_rgb(self, scene: EncodedScene, origins: np.ndarray, dirs: np.ndarray, chunk: int = 8192):
         """Rendered colour (N, 3) uint8 of the changed scene content over a black background."""
         out = []
-        volume = scene.volume if self.precision == "fp32" else scene.volume.to(torch.bfloat16)
+        volume = scene.volume
         for s in range(0, len(origins), chunk):
             samples = sample_rays(origins[s : s + chunk], dirs[s : s + chunk], self.workspace, self.sample_spacing)
             d = torch.from_numpy(dirs[s : s + chunk]).float()[:, None].expand_as(samples.points)

@@ -23,7 +23,7 @@ from occupancy.grid import WorkspaceGrid
 from occupancy.model import load_checkpoint
 from occupancy.model.network import OccupancyNet, prepare_views
 from occupancy.precision import autocast, resolve_precision
-from occupancy.render import ExactAlpha, march_alpha_grid, render_rays, sample_rays, uncertain_cells
+from occupancy.render import march_alpha_grid, render_rays, sample_rays
 from occupancy.train import EVAL_SOURCE_SETTINGS, head_pose_index, setting_cameras
 
 METRIC_VOXEL_SIZE = 0.01  # 3-D metrics are computed on the 1 cm ground-truth grid
@@ -39,7 +39,7 @@ class Prediction:
     grid: WorkspaceGrid
     occupied: np.ndarray
     render_rgb: object = None  # callable(camera, uv, background) -> (N, 3) rgb, or None
-    exact: ExactAlpha | None = None  # the field itself, where marching the grid could miss D
+    exact_alpha: object = None  # callable points_world (M, 3) -> alpha (M,): the field itself, for exact D
 
 
 @dataclass
@@ -87,7 +87,7 @@ class ModelPredictor:
             with torch.inference_mode(), autocast(self.precision, device):
                 return render_rays(self.net, volume, samples, dirs, background)["rgb"].float().numpy()
 
-        return Prediction(alpha, metric_grid, occupied, render_rgb, ExactAlpha(uncertain_cells(alpha), field_alpha))
+        return Prediction(alpha, metric_grid, occupied, render_rgb, field_alpha)
 
     def _alpha_at(self, volume: torch.Tensor, grid: WorkspaceGrid, chunk: int = 262144) -> torch.Tensor:
         pts = torch.from_numpy(grid.centers()).float()
@@ -200,7 +200,7 @@ def evaluate_prediction(
         sensor = scene.depth(name)
         masks = metrics.sensor_masks(cam, sensor, metric_grid)
         origins, dirs, z_scale = cam.rays()
-        t_hit, _, t_exit = march_alpha_grid(pred.alpha, pred.grid, origins, dirs, spacing, pred.exact)
+        t_hit, _, t_exit = march_alpha_grid(pred.alpha, pred.grid, origins, dirs, spacing, pred.exact_alpha)
         pred_depth = (t_hit.numpy() * z_scale).reshape(sensor.shape)
         exit_depth = (t_exit.numpy() * z_scale).reshape(sensor.shape)
         depth_maps[name] = pred_depth

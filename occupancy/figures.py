@@ -69,7 +69,7 @@ def scene_figure(
     cam = scene.camera(target)
     origins, dirs, z_scale = cam.rays()
     t_hit, _, _ = march_alpha_grid(
-        pred.alpha, pred.grid, origins, dirs, predictor.net.config.sample_spacing, pred.exact
+        pred.alpha, pred.grid, origins, dirs, predictor.net.config.sample_spacing, pred.exact_alpha
     )
     depth = (t_hit.numpy() * z_scale).reshape(cam.height, cam.width)
     bg = torch.from_numpy(scene.empty(target).reshape(-1, 3)).float() / 255.0

@@ -112,35 +112,43 @@ ALPHA_SKIP = 1e-4  # ray marching skips space whose alpha stays below this
 CERTAIN_FREE, CERTAIN_OCCUPIED = 1e-3, 0.95  # coarse-to-fine: neighbourhoods entirely below / above are settled
 
 
-def occupied_box(alpha_grid: torch.Tensor, grid: WorkspaceGrid) -> WorkspaceGrid | None:
-    """The box (one voxel margin, for trilinear support) around all voxels with alpha > ALPHA_SKIP; None if none."""
-    idx = torch.nonzero(alpha_grid > ALPHA_SKIP)
-    if len(idx) == 0:
-        return None
-    lo = np.maximum(idx.min(0).values.numpy() - 1, 0)
-    hi = np.minimum(idx.max(0).values.numpy() + 2, np.asarray(grid.shape))
-    return WorkspaceGrid(
-        tuple(grid.origin + lo * grid.voxel_size), tuple(grid.origin + hi * grid.voxel_size), grid.voxel_size
-    )
-
-
 def uncertain_cells(alpha_grid: torch.Tensor) -> torch.Tensor:
     """(nx, ny, nz) bool: voxels whose 3x3x3 neighbourhood is neither all below CERTAIN_FREE nor all above
-    CERTAIN_OCCUPIED. A point's trilinear lookup reads only voxels within one voxel of the one containing it, so
-    where that voxel is not flagged the lookup is as good as the field itself."""
+    CERTAIN_OCCUPIED. Where none of the 8 voxels a trilinear lookup reads is flagged, they all lie on one settled
+    side, and the lookup is as good as the field itself."""
     a = alpha_grid.float()[None, None]
     hi = F.max_pool3d(a, 3, 1, 1)
     lo = -F.max_pool3d(-a, 3, 1, 1)
     return ~((hi < CERTAIN_FREE) | (lo > CERTAIN_OCCUPIED))[0, 0]
 
 
-@dataclass
-class ExactAlpha:
-    """Where ray marching asks the field itself: samples inside `uncertain` voxels (bool, the alpha grid's shape)
-    take `alpha_fn(points_world (M, 3)) -> (M,)` instead of the trilinear lookup."""
+SKIP_BLOCK = 4  # voxels per side of the blocks whose emptiness lets a ray skip ahead
 
-    uncertain: torch.Tensor
-    alpha_fn: object
+
+def first_active_t(
+    active: torch.Tensor,
+    grid: WorkspaceGrid,
+    origins: np.ndarray,
+    dirs: np.ndarray,
+    t_from: np.ndarray,
+    t_to: np.ndarray,
+) -> np.ndarray:
+    """(R,) distance from which a ray may meet a voxel of `active` (nx, ny, nz) bool, inf if it never does.
+
+    Steps of one block along [t_from, t_to] through blocks of SKIP_BLOCK voxels, dilated by one block, so no step
+    jumps over an active voxel: every point before the returned t is more than a block from any active voxel.
+    """
+    b = F.max_pool3d(active.float()[None, None], SKIP_BLOCK, SKIP_BLOCK, ceil_mode=True)
+    blocks = F.max_pool3d(b, 3, 1, 1)[0, 0] > 0
+    size = SKIP_BLOCK * grid.voxel_size
+    n = int(np.ceil(np.max(t_to - t_from, initial=0.0) / size)) + 1
+    t = t_from[:, None] + np.arange(n)[None] * size  # (R, n)
+    points = origins[:, None, :] + t[..., None] * dirs[:, None, :]
+    idx = np.floor((points - grid.origin) / size).astype(np.int64)
+    idx = np.clip(idx, 0, np.asarray(blocks.shape) - 1)
+    hit = blocks.numpy()[idx[..., 0], idx[..., 1], idx[..., 2]] & (t <= t_to[:, None] + size)
+    first = np.argmax(hit, axis=1)
+    return np.where(hit.any(axis=1), t[np.arange(len(t)), first] - size, np.inf)
 
 
 def march_alpha_grid(
@@ -149,34 +157,38 @@ def march_alpha_grid(
     origins: np.ndarray,
     dirs: np.ndarray,
     spacing: float,
-    exact: ExactAlpha | None = None,
-    window: int = 24,
+    exact_alpha=None,
+    window: int = 8,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Depth by ray-marching a precomputed alpha grid (nx, ny, nz) with trilinear lookups and the D rule.
 
-    origins, dirs: (R, 3) world, unit dirs; samples sit where `sample_rays` puts them in the grid's box, but only
-    those inside the box around alpha > ALPHA_SKIP are looked up (space outside it counts as alpha 0). With
-    `exact`, samples in its uncertain voxels take the field's own alpha. Rays march `window` samples at a time and
-    stop once they hit.
+    origins, dirs: (R, 3) world, unit dirs; samples sit where `sample_rays` puts them in the grid's box. Space more
+    than a voxel from any alpha > ALPHA_SKIP counts as alpha 0 and is skipped (`first_active_t`). With
+    `exact_alpha`, a callable points_world (M, 3) -> alpha (M,), samples whose 8 trilinear neighbours are not all
+    below CERTAIN_FREE or all above CERTAIN_OCCUPIED take the field's own alpha, so D is the D rule on the field
+    wherever the grid could be off. Rays march `window` samples at a time and stop once they hit.
     Returns t_hit (R,) (NaN where D never reaches 0.5), hit (R,) bool, t_exit (R,) where rays leave the box.
     """
-    volume = alpha_grid.float()[None, None]
-    flags = None if exact is None else exact.uncertain.float()[None, None]
+    a_grid = alpha_grid.float()
+    settled = [] if exact_alpha is None else [(a_grid < CERTAIN_FREE).float(), (a_grid > CERTAIN_OCCUPIED).float()]
+    volume = torch.stack([a_grid, *settled])[None]  # (1, C, nx, ny, nz): one lookup reads alpha and the flags
     extent = np.asarray(grid.shape) * grid.voxel_size
-    box = occupied_box(alpha_grid, grid)
+    active = alpha_grid > ALPHA_SKIP
     t_near, t_exit, hit_box = grid.ray_intersect(origins, dirs)
     t_exit_out = torch.from_numpy(np.where(hit_box, t_exit, 0.0)).float()
     t_hit = torch.full((len(origins),), float("nan"))
     hit = torch.zeros(len(origins), dtype=torch.bool)
-    if box is None:
+    r = np.flatnonzero(hit_box)
+    if not active.any() or len(r) == 0:
         return t_hit, hit, t_exit_out
-    c_near, c_far, c_hit = box.ray_intersect(origins, dirs)
-    r = np.flatnonzero(hit_box & c_hit)
+    t_active = first_active_t(active, grid, origins[r], dirs[r], t_near[r], t_exit[r])
+    keep = np.isfinite(t_active)
+    r, t_active = r[keep], t_active[keep]
     if len(r) == 0:
         return t_hit, hit, t_exit_out
-    k0 = np.floor(np.maximum(c_near[r] - t_near[r], 0.0) / spacing)
-    t_start = t_near[r] + (k0 + 0.5) * spacing  # the first sample inside the occupied box
-    t_end = torch.from_numpy(np.minimum(t_exit[r], c_far[r] + spacing)).float()
+    k0 = np.floor(np.maximum(t_active - t_near[r], 0.0) / spacing)
+    t_start = t_near[r] + (k0 + 0.5) * spacing  # the first sample that may see alpha
+    t_end = torch.from_numpy(t_exit[r]).float()
     # sample positions in grid_sample's [-1, 1] coordinates, (z, y, x) order: start + k * step
     scale = 2.0 / extent
     start = torch.from_numpy(((origins[r] + t_start[:, None] * dirs[r] - grid.origin) * scale - 1.0)[:, ::-1].copy())
@@ -193,15 +205,14 @@ def march_alpha_grid(
         t = t0[:, None] + k[None] * spacing  # (R, window)
         valid = t < t_end[:, None]
         pos = torch.addcmul(start[:, None, :], k[None, :, None], step[:, None, :]).view(1, -1, 1, 1, 3)
-        a = F.grid_sample(volume, pos, mode="bilinear", padding_mode="border", align_corners=False).view(t.shape)
-        if flags is not None:
-            ask = valid & (
-                F.grid_sample(flags, pos, mode="nearest", padding_mode="border", align_corners=False).view(t.shape)
-                > 0.5
-            )
+        look = F.grid_sample(volume, pos, mode="bilinear", padding_mode="border", align_corners=False)
+        a = look[0, 0].view(t.shape)
+        if exact_alpha is not None:
+            one_side = (look[0, 1] > 1.0 - 1e-6) | (look[0, 2] > 1.0 - 1e-6)  # all 8 neighbours settled alike
+            ask = valid & ~one_side.view(t.shape)
             if ask.any():
                 zyx = (pos.view(*t.shape, 3)[ask] + 1.0) * to_world_scale + to_world_origin
-                a[ask] = exact.alpha_fn(zyx.flip(-1)).float()
+                a[ask] = exact_alpha(zyx.flip(-1)).float()
         running = cum[:, None] + torch.cumsum(a * valid, dim=1)
         reached = (running >= DEPTH_THRESHOLD) & valid
         done = reached.any(dim=1)

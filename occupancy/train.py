@@ -38,8 +38,8 @@ EVAL_SOURCE_SETTINGS = {
     "left_lmr": (("eye_left", "left"), ("eye_left", "mid"), ("eye_left", "right")),
 }
 EVAL_SETTING_PROBABILITY = 0.15  # each of the three; the rest are random 1..max_source_views eye views
-FREE_MARGIN_M = 0.01  # ray samples this far in front of the sensor surface are labelled free
-SURFACE_SHELL_M = 0.01  # ray samples this far behind an object surface are labelled occupied
+FREE_MARGIN_M = 0.0025  # ray samples this far in front of the sensor surface are labelled free
+SURFACE_SHELL_M = 0.03  # ray samples this far behind an object surface are labelled occupied
 
 
 def head_pose_index(scene: Scene, which: str) -> int:
@@ -132,8 +132,10 @@ class RenderLoss(nn.Module):
     """Wraps the network so DistributedDataParallel sees one forward: views + rays -> loss terms.
 
     loss = MSE(rgb) + beta_weight * mean(alpha (1 - alpha)) + depth_weight * depth term, where the depth term is
-    the binary cross-entropy of alpha against `depth_labels`: mean sigma (= -log(1 - alpha)) over free samples
-    plus mean -log(alpha) over occupied ones. depth_weight 0 is the paper's RGB-only loss.
+    the binary cross-entropy of alpha against `depth_labels`, averaged over all labelled samples: sigma
+    (= -log(1 - alpha)) at free ones, -log(alpha) at occupied ones. One mean over both classes keeps alpha
+    calibrated; a mean per class would weight each rare occupied sample ~50x and inflate the objects.
+    depth_weight 0 is the paper's RGB-only loss.
     """
 
     def __init__(self, net: OccupancyNet, beta_weight: float, depth_weight: float):
@@ -148,11 +150,11 @@ class RenderLoss(nn.Module):
         mse = torch.mean((out["rgb"] - target) ** 2)
         a = out["alpha"][samples.valid]
         beta = torch.mean(a * (1.0 - a)) if a.numel() else mse * 0.0
+        labelled = int(free.sum()) + int(occupied.sum())
         depth = mse * 0.0
-        if free.any():
-            depth = depth + out["sigma"][free].mean()
-        if occupied.any():
-            depth = depth - torch.log(out["alpha"][occupied] + 1e-6).mean()
+        if labelled:
+            bce = out["sigma"][free].sum() - torch.log(out["alpha"][occupied] + 1e-6).sum()
+            depth = bce / labelled
         return mse + self.beta_weight * beta + self.depth_weight * depth, mse, beta, depth
 
 

@@ -141,7 +141,6 @@ def test_march_with_the_exact_field_gives_the_per_sample_d_rule():
     """Grid lookups where the grid is settled, the field near the surface: D equals the D rule on the field's
     alpha at every ray sample, ray by ray; the grid alone (1 cm) is off by millimetres."""
     from occupancy.grid import WorkspaceGrid
-    from occupancy.render import ExactAlpha, uncertain_cells
 
     grid = WorkspaceGrid((-0.3, -0.4, 0.0), (0.3, 0.4, 0.3), 0.01)
     alpha = _ball_field(torch.from_numpy(grid.centers()).float()).view(grid.shape)
@@ -150,8 +149,7 @@ def test_march_with_the_exact_field_gives_the_per_sample_d_rule():
     ref_alpha = torch.where(samples.valid, _ball_field(samples.points), torch.zeros(()))
     t_ref, hit_ref = depth_rule(ref_alpha, samples.t)
     assert 200 < int(hit_ref.sum()) < 2000  # some rays hit the ball, some miss it
-    exact = ExactAlpha(uncertain_cells(alpha), _ball_field)
-    t_hit, hit, _ = march_alpha_grid(alpha, grid, origins, dirs, 0.005, exact)
+    t_hit, hit, _ = march_alpha_grid(alpha, grid, origins, dirs, 0.005, _ball_field)
     assert torch.equal(hit, hit_ref)
     assert torch.allclose(t_hit[hit], t_ref[hit_ref], atol=1e-5)
     t_grid, hit_grid, _ = march_alpha_grid(alpha, grid, origins, dirs, 0.005)

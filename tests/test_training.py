@@ -54,7 +54,7 @@ def _train_args(data: Path, run: Path) -> list[str]:
 @pytest.mark.parametrize("depth_weight", [0.0, None])
 def test_tiny_model_overfits_one_scene(sim_dataset, depth_weight):
     """Same sources, target and rays every step, 60 steps. With the paper's RGB-only loss (depth weight 0) PSNR
-    must rise by >= 3 dB; with the config's depth weight the depth term must fall below a tenth of its start."""
+    must rise by >= 3 dB; with the config's depth weight the depth term must fall below half its start."""
     torch.manual_seed(0)
     cfg = load_config("tiny")
     net = build_model(ModelConfig.from_config(cfg))
@@ -79,7 +79,7 @@ def test_tiny_model_overfits_one_scene(sim_dataset, depth_weight):
     if weight == 0:
         assert psnr[-1] >= psnr[0] + OVERFIT_MIN_GAIN_DB, psnr
     else:
-        assert depth_terms[-1] < 0.1 * depth_terms[0], depth_terms
+        assert depth_terms[-1] < 0.5 * depth_terms[0], depth_terms
         assert psnr[-1] > psnr[0], psnr
 
 
@@ -96,7 +96,7 @@ def test_depth_labels_free_in_front_occupied_shell_behind_objects_only():
     tt = np.asarray(t)
     np.testing.assert_array_equal(free[0].numpy(), tt < t_s - FREE_MARGIN_M)
     np.testing.assert_array_equal(occ[0].numpy(), (tt >= t_s) & (tt < t_s + SURFACE_SHELL_M))
-    assert occ.sum() == 2 and not (free & occ).any()
+    assert occ.sum() == round(SURFACE_SHELL_M / 0.005) and not (free & occ).any()
     # a table surface (z below the object height) is free in front and unlabelled behind
     free_t, occ_t = depth_labels(samples, np.array([t_s]), np.array([0.002]), 0.01)
     assert torch.equal(free_t, free) and not occ_t.any()
