@@ -335,11 +335,12 @@ class OccupancyEngine:
             occupied = alpha >= threshold
             out = VoxelResult(grid)
             if "alpha_f16" in encodings:
-                out.alpha = alpha.numpy().astype(np.float16)
+                out.alpha = alpha.half().numpy()  # torch converts to float16 several times faster than numpy
             if "state_u8" in encodings:
-                state = np.where(occupied.numpy(), STATE_OCCUPIED, STATE_FREE).astype(np.uint8)
-                state[(seen == 0).numpy()] = STATE_UNKNOWN
-                out.state = state
+                state = torch.full(grid.shape, STATE_FREE, dtype=torch.uint8)
+                state[occupied] = STATE_OCCUPIED
+                state[seen == 0] = STATE_UNKNOWN
+                out.state = state.numpy()
             if "occupied_points" in encodings:
                 out.occupied_points = grid.index_to_world(np.argwhere(occupied.numpy())).astype(np.float32)
         if "visibility_u8" in encodings:
