@@ -139,16 +139,19 @@ def first_active_t(
     jumps over an active voxel: every point before the returned t is more than a block from any active voxel.
     """
     b = F.max_pool3d(active.float()[None, None], SKIP_BLOCK, SKIP_BLOCK, ceil_mode=True)
-    blocks = F.max_pool3d(b, 3, 1, 1)[0, 0] > 0
+    blocks = F.max_pool3d(b, 3, 1, 1)
     size = SKIP_BLOCK * grid.voxel_size
     n = int(np.ceil(np.max(t_to - t_from, initial=0.0) / size)) + 1
-    t = t_from[:, None] + np.arange(n)[None] * size  # (R, n)
-    points = origins[:, None, :] + t[..., None] * dirs[:, None, :]
-    idx = np.floor((points - grid.origin) / size).astype(np.int64)
-    idx = np.clip(idx, 0, np.asarray(blocks.shape) - 1)
-    hit = blocks.numpy()[idx[..., 0], idx[..., 1], idx[..., 2]] & (t <= t_to[:, None] + size)
-    first = np.argmax(hit, axis=1)
-    return np.where(hit.any(axis=1), t[np.arange(len(t)), first] - size, np.inf)
+    t = torch.from_numpy(t_from).float()[:, None] + torch.arange(n, dtype=torch.float32)[None] * size  # (R, n)
+    scale = torch.from_numpy(2.0 / (np.asarray(blocks.shape[2:]) * size)[::-1].copy()).float()
+    o = (torch.from_numpy((origins - grid.origin)[:, ::-1].copy()).float() * scale) - 1.0
+    d = torch.from_numpy(dirs[:, ::-1].copy()).float() * scale
+    pos = torch.addcmul(o[:, None, :], t[..., None], d[:, None, :])  # grid_sample's (z, y, x) in [-1, 1]
+    inside = F.grid_sample(blocks, pos.view(1, -1, 1, 1, 3), mode="nearest", padding_mode="border", align_corners=False)
+    hit = (inside.view(t.shape) > 0) & (t <= torch.from_numpy(t_to).float()[:, None] + size)
+    first = torch.argmax(hit.to(torch.uint8), dim=1)
+    t_first = t[torch.arange(len(t)), first] - size
+    return np.where(hit.any(dim=1).numpy(), t_first.double().numpy(), np.inf)
 
 
 def march_alpha_grid(
