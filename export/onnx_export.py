@@ -56,8 +56,12 @@ def example_inputs(net: OccupancyNet, views: int = 2) -> tuple[torch.Tensor, ...
     return features, images, projection, size
 
 
-def export_model(model_path: str | Path, out: str | Path, eval_results: str | Path | None = None) -> Path:
-    """Write the serving folder for the checkpoint at `model_path` into `out`; returns the manifest path."""
+def export_model(
+    model_path: str | Path, out: str | Path, eval_results: str | Path | None = None, version: str | None = None
+) -> Path:
+    """Write the serving folder for the checkpoint at `model_path` into `out`; returns the manifest path.
+
+    `version` overrides the version of the training config (a release number given at export)."""
     import onnxruntime
 
     out = Path(out)
@@ -92,7 +96,7 @@ def export_model(model_path: str | Path, out: str | Path, eval_results: str | Pa
     train_cfg = ckpt.get("config", {})
     manifest = {
         "name": train_cfg.get("name", "workspace-occupancy"),
-        "version": train_cfg.get("version", "0.0.0"),
+        "version": version or train_cfg.get("version", "0.0.0"),
         "frame_id": "world",
         "workspace": {"bounds_min": list(cfg.bounds_min), "bounds_max": list(cfg.bounds_max)},
         "cost_volume_voxel_size": cfg.cost_volume_voxel_size,

@@ -68,7 +68,7 @@ def _eval(args: argparse.Namespace) -> None:
 def _export(args: argparse.Namespace) -> None:
     from export.onnx_export import export_model
 
-    print(export_model(args.model, args.out, eval_results=args.eval))
+    print(export_model(args.model, args.out, eval_results=args.eval, version=args.version))
 
 
 def _serve(args: argparse.Namespace) -> None:
@@ -195,6 +195,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", required=True, help="checkpoint (model.pt)")
     p.add_argument("--out", required=True, help="output model folder")
     p.add_argument("--eval", default=None, help="results.json of `occupancy eval` to embed in the manifest")
+    p.add_argument("--version", default=None, help="model version for the manifest (default: the training config's)")
     p.set_defaults(func=_export)
 
     p = sub.add_parser("bench", help="engine latency, speed-up over the reference path, onnxruntime vs torch")

@@ -358,7 +358,7 @@ class OccupancyEngine:
         for cam in scene.cameras:
             small = cam.resized(max(cam.width // VISIBILITY_DOWNSCALE, 1), max(cam.height // VISIBILITY_DOWNSCALE, 1))
             origins, dirs, z_scale = small.rays()
-            t_hit, _, _ = march_alpha_grid(alpha, level_grid, origins, dirs, self.sample_spacing)
+            t_hit, _, _ = march_alpha_grid(alpha, level_grid, origins, dirs, self.sample_spacing, window=32)
             surface = np.where(np.isfinite(t_hit.numpy()), t_hit.numpy() * z_scale, np.inf).reshape(
                 small.height, small.width
             )
