@@ -109,7 +109,7 @@ def render_rays(net, volume: torch.Tensor, samples: RaySamples, dirs: np.ndarray
 
 
 ALPHA_SKIP = 1e-4  # ray marching skips space whose alpha stays below this
-CERTAIN_FREE, CERTAIN_OCCUPIED = 1e-3, 0.95  # coarse-to-fine: neighbourhoods entirely below / above are settled
+CERTAIN_FREE, CERTAIN_OCCUPIED = 1e-2, 0.95  # neighbourhoods entirely below / above are settled: no MLP there
 
 
 def uncertain_cells(alpha_grid: torch.Tensor) -> torch.Tensor:

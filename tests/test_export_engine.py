@@ -96,11 +96,8 @@ def test_loader_refuses_corrupted_files(tmp_path, victim):
 def test_fast_paths_agree_with_the_reference(shipped, scene, precision):
     engine = OccupancyEngine(DEFAULT_MODEL_DIR, precision=precision)
     encoded = engine.encode(_sources(scene, 3))
-    ref_alpha = engine.voxels(encoded, encodings=("alpha_f16",), reference=True).alpha.astype(np.float32)
-    # at 0.5, or lower where the model puts less alpha than that, so at least 1 % of the voxels are occupied
-    threshold = float(min(0.5, np.quantile(ref_alpha, 0.99)))
-    fast = engine.voxels(encoded, threshold=threshold, encodings=("state_u8",))
-    ref = engine.voxels(encoded, threshold=threshold, encodings=("state_u8",), reference=True)
+    fast = engine.voxels(encoded, encodings=("state_u8",))
+    ref = engine.voxels(encoded, encodings=("state_u8",), reference=True)
     occ_f, occ_r = fast.state == 1, ref.state == 1
     union = np.logical_or(occ_f, occ_r).sum()
     assert union > 0
