@@ -38,7 +38,7 @@ MLP_CHUNK = 131072
 VISIBILITY_DOWNSCALE = 4
 VISIBILITY_VOXEL_SIZE = 0.01
 DEPTH_GRID_VOXEL_SIZE = 0.01
-WORKSPACE_LEVELS = (0.04, 0.02, 0.01, 0.005)  # cached full-workspace alpha grids, each refined from the next coarser
+WORKSPACE_LEVELS = (0.02, 0.01, 0.005)  # cached full-workspace alpha grids, each refined from the next coarser
 
 
 class EngineError(ValueError):
@@ -266,16 +266,21 @@ class OccupancyEngine:
     ) -> tuple[torch.Tensor, torch.Tensor, WorkspaceGrid]:
         """Alpha and view count over the whole workspace at one of WORKSPACE_LEVELS, cached per request.
 
-        Each level refines the next coarser one, so the 1 cm voxels, the visibility and the depth grid share work.
+        The coarsest level is the MLP at every seen voxel centre (2 cm: finer than the smallest objects, so none
+        slips between samples); each finer level refines the next coarser one, so the 1 cm voxels, the visibility
+        and the depth grid share the work.
         """
         key = ("workspace_alpha", voxel_size)
         if key not in scene.cache:
             grid = self.workspace.sub_grid(voxel_size=voxel_size)
             coarser = 2 * voxel_size
-            coarse_alpha = None
             if any(np.isclose(coarser, level) for level in WORKSPACE_LEVELS):
-                coarse_alpha = self.workspace_alpha(scene, coarser)[0]
-            alpha, seen = self.alpha_grid(scene, grid, coarse_alpha)
+                alpha, seen = self.alpha_grid(scene, grid, self.workspace_alpha(scene, coarser)[0])
+            else:
+                centers = torch.from_numpy(grid.centers()).float()
+                seen = self.view_count(scene, centers).view(grid.shape)
+                alpha = torch.zeros(grid.shape)
+                alpha[seen > 0] = self.alpha_at(scene, centers.view(*grid.shape, 3)[seen > 0])
             scene.cache[key] = (alpha, seen, grid)
         return scene.cache[key]
 
