@@ -138,6 +138,8 @@ class OccupancyEngine:
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         opts.intra_op_num_threads = self.threads
         opts.inter_op_num_threads = 1
+        # no spin-waiting after a run: spinning onnxruntime threads would compete with the torch stages that follow
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         self.encoder = ort.InferenceSession(
             str(self.model_dir / "encoder.onnx"), opts, providers=["CPUExecutionProvider"]
         )
