@@ -233,6 +233,15 @@ class OccupancyEngine:
         """Reference: the MLP at every voxel centre -> alpha (nx, ny, nz) float32."""
         return self.alpha_at(scene, torch.from_numpy(grid.centers()).float()).view(grid.shape)
 
+    def seen_alpha(self, scene: EncodedScene, grid: WorkspaceGrid) -> tuple[torch.Tensor, torch.Tensor]:
+        """The MLP at every voxel centre a source view sees: alpha (nx, ny, nz) float32 (0 where unseen) and the
+        frustum view count (nx, ny, nz) int."""
+        centers = torch.from_numpy(grid.centers()).float().view(*grid.shape, 3)
+        seen = self.view_count(scene, centers.view(-1, 3)).view(grid.shape)
+        alpha = torch.zeros(grid.shape)
+        alpha[seen > 0] = self.alpha_at(scene, centers[seen > 0])
+        return alpha, seen
+
     def alpha_grid(
         self, scene: EncodedScene, grid: WorkspaceGrid, coarse_alpha: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -245,10 +254,7 @@ class OccupancyEngine:
         seen_count = self.view_count(scene, centers).view(grid.shape)
         coarse = WorkspaceGrid(grid.bounds_min, tuple(grid.extent_max), 2 * grid.voxel_size)
         if coarse_alpha is None:
-            c_centers = torch.from_numpy(coarse.centers()).float()
-            c_seen = self.view_count(scene, c_centers) > 0
-            coarse_alpha = torch.zeros(len(c_centers))
-            coarse_alpha[c_seen] = self.alpha_at(scene, c_centers[c_seen])
+            coarse_alpha = self.seen_alpha(scene, coarse)[0]
         c_alpha = coarse_alpha.reshape(1, 1, *coarse.shape)
         certain = ~uncertain_cells(c_alpha[0, 0])
         # fine voxel (i, j, k) lies in coarse cell (i // 2, j // 2, k // 2)
@@ -279,10 +285,7 @@ class OccupancyEngine:
             if any(np.isclose(coarser, level) for level in WORKSPACE_LEVELS):
                 alpha, seen = self.alpha_grid(scene, grid, self.workspace_alpha(scene, coarser)[0])
             else:
-                centers = torch.from_numpy(grid.centers()).float()
-                seen = self.view_count(scene, centers).view(grid.shape)
-                alpha = torch.zeros(grid.shape)
-                alpha[seen > 0] = self.alpha_at(scene, centers.view(*grid.shape, 3)[seen > 0])
+                alpha, seen = self.seen_alpha(scene, grid)
             scene.cache[key] = (alpha, seen, grid)
         return scene.cache[key]
 
