@@ -14,10 +14,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from occupancy.data import load_dataset
+from occupancy.data import head_pose_index, load_dataset, setting_cameras
 from occupancy.engine import OccupancyEngine, SourceView
 from occupancy.model_files import DEFAULT_MODEL_DIR
-from occupancy.train import head_pose_index, setting_cameras
 
 STAGES = ("preprocess", "encoder", "volume", "voxels", "visibility", "depth", "queries")
 

@@ -229,6 +229,31 @@ class Camera:
         K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
         return Camera(K, width, height, self.T_world_cam, self.distortion, self.name)
 
+    def moved(self, T_new_world: np.ndarray) -> Camera:
+        """The same camera in another world frame: T_new_world (4, 4) rigid maps world points to the new frame."""
+        return Camera(
+            self.K,
+            self.width,
+            self.height,
+            validate_pose(T_new_world, "T_new_world") @ self.T_world_cam,
+            self.distortion,
+            self.name,
+        )
+
+    def mirrored_y(self) -> Camera:
+        """The camera of the world mirrored in its y = 0 plane, seeing its image flipped left-right (u' = W - 1 - u).
+
+        Mirroring the world is improper; flipping the image (x_cam -> -x_cam) makes the pose rigid again:
+        T' = S T_world_cam F with S = diag(1, -1, 1), F = diag(-1, 1, 1). Only for cameras without distortion.
+        """
+        if self.distortion is not None:
+            raise CameraError("distortion", "mirroring is only defined for undistorted cameras")
+        K = self.K.copy()
+        K[0, 1] = -K[0, 1]
+        K[0, 2] = self.width - 1 - K[0, 2]
+        S, F = np.diag([1.0, -1.0, 1.0, 1.0]), np.diag([-1.0, 1.0, 1.0, 1.0])
+        return Camera(K, self.width, self.height, S @ self.T_world_cam @ F, None, self.name)
+
     def undistorted(self) -> Camera:
         """The camera after `undistort_image`: same K and pose, no distortion."""
         return Camera(self.K, self.width, self.height, self.T_world_cam, None, self.name)

@@ -37,6 +37,7 @@ def _train(args: argparse.Namespace) -> None:
         precision=args.precision,
         threads=args.threads,
         progress=not args.no_progress,
+        val=args.val,
     )
     print(path)
 
@@ -167,6 +168,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="run folder: checkpoint.pt (resumed if present), log.jsonl, model.pt")
     p.add_argument("--steps", type=int, default=None, help="override the config's step count")
     p.add_argument("--train-scenes", type=int, default=None, help="use only the first N train scenes")
+    p.add_argument(
+        "--val", default=None, help="separate validation dataset: model.pt is the step with its lowest depth MAE"
+    )
     p.add_argument("--precision", choices=["auto", "bf16", "fp32"], default=None)
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: config, 0 = all)")
     p.add_argument("--no-progress", action="store_true")

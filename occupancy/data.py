@@ -27,6 +27,12 @@ from occupancy.grid import WorkspaceGrid
 
 ROLES = ("eye_left", "eye_right", "head_rgbd", "static_rgbd")
 RGBD_ROLES = ("head_rgbd", "static_rgbd")
+# The evaluation's source settings: (role, head pose) of each source view.
+EVAL_SOURCE_SETTINGS = {
+    "left_mid": (("eye_left", "mid"),),
+    "stereo_mid": (("eye_left", "mid"), ("eye_right", "mid")),
+    "left_lmr": (("eye_left", "left"), ("eye_left", "mid"), ("eye_left", "right")),
+}
 
 
 class DataError(ValueError):
@@ -233,9 +239,21 @@ def load_split(root: Path | str) -> dict[str, list[str]]:
 
 
 def load_dataset(root: Path | str, split: str, limit: int | None = None, check_images: bool = True) -> list[Scene]:
-    """Scenes of `split` ("train" / "eval"), the first `limit` of them if given, validated."""
-    names = load_split(root).get(split)
+    """Scenes of `split` ("train" / "eval", or "all": every listed scene), the first `limit` if given, validated."""
+    splits = load_split(root)
+    names = [n for key in splits for n in splits[key]] if split == "all" else splits.get(split)
     if names is None:
         raise DataError(Path(root) / "split.json", f"has no split {split!r}")
     names = names if limit is None else names[:limit]
     return [Scene.load(Path(root) / n, check_images=check_images) for n in names]
+
+
+def head_pose_index(scene: Scene, which: str) -> int:
+    """'right' -> 0, 'mid' -> middle, 'left' -> last head pose (the head pans right to left)."""
+    n = scene.num_head_poses
+    return {"right": 0, "mid": n // 2, "left": n - 1}[which]
+
+
+def setting_cameras(scene: Scene, setting: str) -> list[str]:
+    """Camera names of one of the evaluation's source settings."""
+    return [scene.find(role, head_pose_index(scene, pose))[0] for role, pose in EVAL_SOURCE_SETTINGS[setting]]

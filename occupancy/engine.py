@@ -8,8 +8,8 @@ Fast paths (the reference path, MLP at every voxel and every ray sample, stays a
   * voxels: alpha on a 2x coarser grid, MLP re-evaluated only in coarse cells whose neighbourhood is not clearly
     free or clearly occupied; voxels outside every source frustum are skipped (alpha 0, state unknown);
   * depth: ray-march the 1 cm alpha grid (computed once per request, coarse to fine) at the model's sample
-    spacing with trilinear lookups, running the MLP only at samples near voxels that are not clearly free or
-    clearly occupied, and stopping each ray at its hit;
+    spacing with trilinear lookups, jumping over samples far from any alpha (a distance transform), running the
+    MLP only at samples near voxels that are not clearly free or clearly occupied, and stopping each ray at its hit;
   * the MLP runs under bf16 autocast where the CPU computes bf16 natively.
 """
 
@@ -363,18 +363,24 @@ class OccupancyEngine:
         (D rule at the sample spacing, marched through the 1 cm workspace alpha grid) does not lie in front of
         it by more than one voxel."""
         alpha, _, level_grid = self.workspace_alpha(scene, VISIBILITY_VOXEL_SIZE)
-        centers = grid.centers()
-        count = np.zeros(len(centers), np.int64)
-        for cam in scene.cameras:
-            small = cam.resized(max(cam.width // VISIBILITY_DOWNSCALE, 1), max(cam.height // VISIBILITY_DOWNSCALE, 1))
-            origins, dirs, z_scale = small.rays()
-            t_hit, _, _ = march_alpha_grid(alpha, level_grid, origins, dirs, self.sample_spacing, window=32)
-            surface = np.where(np.isfinite(t_hit.numpy()), t_hit.numpy() * z_scale, np.inf).reshape(
-                small.height, small.width
-            )
-            d, z, inside = small.sample_nearest(surface, centers)
-            count += inside & (z <= d + max(grid.voxel_size, VISIBILITY_VOXEL_SIZE) + self.sample_spacing)
-        return count.reshape(grid.shape)
+        smalls = [
+            c.resized(max(c.width // VISIBILITY_DOWNSCALE, 1), max(c.height // VISIBILITY_DOWNSCALE, 1))
+            for c in scene.cameras
+        ]
+        proj = torch.stack([torch.from_numpy(c.projection_matrix).float() for c in smalls])
+        size = torch.tensor([[c.width, c.height] for c in smalls], dtype=torch.float32)
+        uv, z = project_points_torch(torch.from_numpy(grid.centers()).float(), proj)
+        inside = in_image_mask(uv, z, size)
+        tol = max(grid.voxel_size, VISIBILITY_VOXEL_SIZE) + self.sample_spacing
+        count = torch.zeros(grid.num_voxels, dtype=torch.int64)
+        for v, cam in enumerate(smalls):
+            origins, dirs, z_scale = cam.rays()
+            t_hit, _, _ = march_alpha_grid(alpha, level_grid, origins, dirs, self.sample_spacing, window=16)
+            surface = torch.from_numpy(np.where(np.isfinite(t_hit.numpy()), t_hit.numpy() * z_scale, np.inf)).float()
+            ui = uv[v, :, 0].round().clamp(0, cam.width - 1).long()
+            vi = uv[v, :, 1].round().clamp(0, cam.height - 1).long()
+            count += inside[v] & (z[v] <= surface[vi * cam.width + ui] + tol)
+        return count.view(grid.shape).numpy()
 
     def depth_field(self, scene: EncodedScene):
         """What depth marching reads: the 1 cm workspace alpha grid, and the MLP itself (points (M, 3) -> alpha)

@@ -18,13 +18,12 @@ from tqdm import tqdm
 
 from occupancy import metrics
 from occupancy.camera import Camera
-from occupancy.data import Scene, load_dataset
+from occupancy.data import EVAL_SOURCE_SETTINGS, Scene, head_pose_index, load_dataset, setting_cameras
 from occupancy.grid import WorkspaceGrid
 from occupancy.model import load_checkpoint
 from occupancy.model.network import OccupancyNet, prepare_views
 from occupancy.precision import autocast, resolve_precision
 from occupancy.render import march_alpha_grid, render_rays, sample_rays
-from occupancy.train import EVAL_SOURCE_SETTINGS, head_pose_index, setting_cameras
 
 METRIC_VOXEL_SIZE = 0.01  # 3-D metrics are computed on the 1 cm ground-truth grid
 OCCLUSION_TOL_M = 0.01
@@ -240,6 +239,20 @@ def summarize(totals: Totals) -> dict:
         "occluded_voxel_recall",
     ]
     return {k: totals.mean(k) for k in keys}
+
+
+def validate(net: OccupancyNet, scenes: list[Scene], precision: str, setting: str = "left_lmr") -> dict:
+    """The figures of `summarize` for `net` on `scenes` under one source setting, without PSNR (no RGB render):
+    the checkpoint selection of training."""
+    metric_grid = scenes[0].grid.sub_grid(voxel_size=METRIC_VOXEL_SIZE)
+    predictor = ModelPredictor(net, precision)
+    totals = Totals()
+    for scene in scenes:
+        sources = setting_cameras(scene, setting)
+        pred = predictor.predict(scene, sources, metric_grid)
+        pred.render_rgb = None
+        evaluate_prediction(scene, sources, pred, metric_grid, net.config.sample_spacing, totals)
+    return summarize(totals)
 
 
 def run_eval(

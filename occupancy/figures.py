@@ -96,11 +96,10 @@ def scene_figure(
 
 def write_figures(model_path: str, data: str, split: str, count: int, out: Path) -> list[Path]:
     """Figures of the first `count` scenes of `split`, one per source setting."""
-    from occupancy.data import load_dataset
+    from occupancy.data import EVAL_SOURCE_SETTINGS, load_dataset, setting_cameras
     from occupancy.evaluate import METRIC_VOXEL_SIZE
     from occupancy.model import load_checkpoint
     from occupancy.precision import resolve_precision
-    from occupancy.train import EVAL_SOURCE_SETTINGS, setting_cameras
 
     net, _ = load_checkpoint(model_path)
     predictor = ModelPredictor(net, resolve_precision("auto", torch.device("cpu")))

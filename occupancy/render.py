@@ -12,8 +12,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import torch.nn.functional as F
+from scipy import ndimage
 
 from occupancy.grid import WorkspaceGrid
+from occupancy.model.renderer import sample_points
 
 DEPTH_THRESHOLD = 0.5
 
@@ -122,36 +124,19 @@ def uncertain_cells(alpha_grid: torch.Tensor) -> torch.Tensor:
     return ~((hi < CERTAIN_FREE) | (lo > CERTAIN_OCCUPIED))[0, 0]
 
 
-SKIP_BLOCK = 4  # voxels per side of the blocks whose emptiness lets a ray skip ahead
+SKIP_MARGIN_VOXELS = 1.5 * np.sqrt(3)  # nearest lookup: within sqrt(3)/2 voxel; trilinear reads within sqrt(3)
 
 
-def first_active_t(
-    active: torch.Tensor,
-    grid: WorkspaceGrid,
-    origins: np.ndarray,
-    dirs: np.ndarray,
-    t_from: np.ndarray,
-    t_to: np.ndarray,
-) -> np.ndarray:
-    """(R,) distance from which a ray may meet a voxel of `active` (nx, ny, nz) bool, inf if it never does.
+def skip_samples(active: torch.Tensor, voxel_size: float, spacing: float) -> torch.Tensor:
+    """(nx, ny, nz) float: ray samples that may be skipped from any point whose nearest voxel is this one.
 
-    Steps of one block along [t_from, t_to] through blocks of SKIP_BLOCK voxels, dilated by one block, so no step
-    jumps over an active voxel: every point before the returned t is more than a block from any active voxel.
+    From the Euclidean distance transform of ~`active` (voxels): every sample skipped lies more than sqrt(3)
+    voxels from any active voxel centre, so all 8 voxels of its trilinear lookup are inactive.
     """
-    b = F.max_pool3d(active.float()[None, None], SKIP_BLOCK, SKIP_BLOCK, ceil_mode=True)
-    blocks = F.max_pool3d(b, 3, 1, 1)
-    size = SKIP_BLOCK * grid.voxel_size
-    n = int(np.ceil(np.max(t_to - t_from, initial=0.0) / size)) + 1
-    t = torch.from_numpy(t_from).float()[:, None] + torch.arange(n, dtype=torch.float32)[None] * size  # (R, n)
-    scale = torch.from_numpy(2.0 / (np.asarray(blocks.shape[2:]) * size)[::-1].copy()).float()
-    o = (torch.from_numpy((origins - grid.origin)[:, ::-1].copy()).float() * scale) - 1.0
-    d = torch.from_numpy(dirs[:, ::-1].copy()).float() * scale
-    pos = torch.addcmul(o[:, None, :], t[..., None], d[:, None, :])  # grid_sample's (z, y, x) in [-1, 1]
-    inside = F.grid_sample(blocks, pos.view(1, -1, 1, 1, 3), mode="nearest", padding_mode="border", align_corners=False)
-    hit = (inside.view(t.shape) > 0) & (t <= torch.from_numpy(t_to).float()[:, None] + size)
-    first = torch.argmax(hit.to(torch.uint8), dim=1)
-    t_first = t[torch.arange(len(t)), first] - size
-    return np.where(hit.any(dim=1).numpy(), t_first.double().numpy(), np.inf)
+    dist = ndimage.distance_transform_edt(~active.numpy())
+    return torch.from_numpy(
+        np.floor(np.maximum(dist - SKIP_MARGIN_VOXELS, 0.0) * (voxel_size / spacing)).astype(np.float32)
+    )
 
 
 def march_alpha_grid(
@@ -166,10 +151,11 @@ def march_alpha_grid(
     """Depth by ray-marching a precomputed alpha grid (nx, ny, nz) with trilinear lookups and the D rule.
 
     origins, dirs: (R, 3) world, unit dirs; samples sit where `sample_rays` puts them in the grid's box. Space more
-    than a voxel from any alpha > ALPHA_SKIP counts as alpha 0 and is skipped (`first_active_t`). With
+    than sqrt(3) voxels from any alpha > ALPHA_SKIP counts as alpha 0: each step first jumps over such samples
+    (`skip_samples`, a distance transform), then looks up `window` samples. With
     `exact_alpha`, a callable points_world (M, 3) -> alpha (M,), samples whose 8 trilinear neighbours are not all
     below CERTAIN_FREE or all above CERTAIN_OCCUPIED take the field's own alpha, so D is the D rule on the field
-    wherever the grid could be off. Rays march `window` samples at a time and stop once they hit.
+    wherever the grid could be off. Rays stop once they hit.
     Returns t_hit (R,) (NaN where D never reaches 0.5), hit (R,) bool, t_exit (R,) where rays leave the box.
     """
     a_grid = alpha_grid.float()
@@ -181,37 +167,36 @@ def march_alpha_grid(
     t_exit_out = torch.from_numpy(np.where(hit_box, t_exit, 0.0)).float()
     t_hit = torch.full((len(origins),), float("nan"))
     hit = torch.zeros(len(origins), dtype=torch.bool)
-    r = np.flatnonzero(hit_box)
-    if not active.any() or len(r) == 0:
+    rays = torch.from_numpy(np.flatnonzero(hit_box))
+    if not active.any() or len(rays) == 0:
         return t_hit, hit, t_exit_out
-    t_active = first_active_t(active, grid, origins[r], dirs[r], t_near[r], t_exit[r])
-    keep = np.isfinite(t_active)
-    r, t_active = r[keep], t_active[keep]
-    if len(r) == 0:
-        return t_hit, hit, t_exit_out
-    k0 = np.floor(np.maximum(t_active - t_near[r], 0.0) / spacing)
-    t_start = t_near[r] + (k0 + 0.5) * spacing  # the first sample that may see alpha
-    t_end = torch.from_numpy(t_exit[r]).float()
-    # sample positions in grid_sample's [-1, 1] coordinates, (z, y, x) order: start + k * step
+    skip = skip_samples(active, grid.voxel_size, spacing)[None, None]
+    r = rays.numpy()
+    # sample k sits at t_near + (k + 0.5) * spacing, as in sample_rays; positions in grid_sample's [-1, 1]
+    # coordinates, (z, y, x) order: start + k * step
     scale = 2.0 / extent
-    start = torch.from_numpy(((origins[r] + t_start[:, None] * dirs[r] - grid.origin) * scale - 1.0)[:, ::-1].copy())
+    t_first = t_near[r] + 0.5 * spacing
+    start = torch.from_numpy(((origins[r] + t_first[:, None] * dirs[r] - grid.origin) * scale - 1.0)[:, ::-1].copy())
     step = torch.from_numpy((dirs[r] * spacing * scale)[:, ::-1].copy())
     start, step = start.float(), step.float()
     to_world_scale = torch.from_numpy(1.0 / scale[::-1].copy()).float()
     to_world_origin = torch.from_numpy(grid.origin[::-1].copy()).float()
-    t0 = torch.from_numpy(t_start).float()
-    rays = torch.from_numpy(r)
+    t0 = torch.from_numpy(t_near[r]).float()
+    t_end = torch.from_numpy(t_exit[r]).float()
+    k_ray = torch.zeros(len(r))
     cum = torch.zeros(len(r))
-    w = 0
+    offsets = torch.arange(window, dtype=torch.float32)
     while len(rays):
-        k = torch.arange(w, w + window, dtype=torch.float32)
-        t = t0[:, None] + k[None] * spacing  # (R, window)
+        here = torch.addcmul(start, k_ray[:, None], step)
+        k_ray = k_ray + sample_points(skip, here, mode="nearest")[:, 0]
+        k = k_ray[:, None] + offsets[None]  # (R, window)
+        t = t0[:, None] + (k + 0.5) * spacing
         valid = t < t_end[:, None]
-        pos = torch.addcmul(start[:, None, :], k[None, :, None], step[:, None, :]).view(1, -1, 1, 1, 3)
-        look = F.grid_sample(volume, pos, mode="bilinear", padding_mode="border", align_corners=False)
-        a = look[0, 0].view(t.shape)
+        pos = torch.addcmul(start[:, None, :], k[..., None], step[:, None, :]).view(-1, 3)
+        look = sample_points(volume, pos)
+        a = look[:, 0].view(t.shape)
         if exact_alpha is not None:
-            one_side = (look[0, 1] > 1.0 - 1e-6) | (look[0, 2] > 1.0 - 1e-6)  # all 8 neighbours settled alike
+            one_side = (look[:, 1] > 1.0 - 1e-6) | (look[:, 2] > 1.0 - 1e-6)  # all 8 neighbours settled alike
             ask = valid & ~one_side.view(t.shape)
             if ask.any():
                 zyx = (pos.view(*t.shape, 3)[ask] + 1.0) * to_world_scale + to_world_origin
@@ -224,6 +209,5 @@ def march_alpha_grid(
         hit[rays[done]] = True
         keep = ~done & valid[:, -1]
         rays, t0, t_end, start, step = rays[keep], t0[keep], t_end[keep], start[keep], step[keep]
-        cum = running[keep, -1]
-        w += window
+        k_ray, cum = k_ray[keep] + window, running[keep, -1]
     return t_hit, hit, t_exit_out

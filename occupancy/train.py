@@ -11,6 +11,7 @@ import hashlib
 import json
 import math
 import os
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,8 +23,10 @@ import torch.distributed as dist
 from torch import nn
 from tqdm import tqdm
 
+from occupancy.camera import Camera
 from occupancy.config import ModelConfig, load_config
-from occupancy.data import Scene, load_dataset
+from occupancy.data import EVAL_SOURCE_SETTINGS, Scene, load_dataset, setting_cameras
+from occupancy.evaluate import json_safe, validate
 from occupancy.metrics import OBJECT_MIN_HEIGHT_M
 from occupancy.model import build_model
 from occupancy.model.network import OccupancyNet, prepare_views
@@ -32,25 +35,9 @@ from occupancy.render import RaySamples, render_rays, sample_rays
 
 CHANGE_THRESHOLD = 8  # grey levels (0..255) of |rgb - empty| that count as "changed"
 CHANGE_DILATE_PX = 5
-EVAL_SOURCE_SETTINGS = {
-    "left_mid": (("eye_left", "mid"),),
-    "stereo_mid": (("eye_left", "mid"), ("eye_right", "mid")),
-    "left_lmr": (("eye_left", "left"), ("eye_left", "mid"), ("eye_left", "right")),
-}
 EVAL_SETTING_PROBABILITY = 0.15  # each of the three; the rest are random 1..max_source_views eye views
 FREE_MARGIN_M = 0.0025  # ray samples this far in front of the sensor surface are labelled free
 SURFACE_SHELL_M = 0.03  # ray samples this far behind an object surface are labelled occupied
-
-
-def head_pose_index(scene: Scene, which: str) -> int:
-    """'right' -> 0, 'mid' -> middle, 'left' -> last head pose (the head pans right to left)."""
-    n = scene.num_head_poses
-    return {"right": 0, "mid": n // 2, "left": n - 1}[which]
-
-
-def setting_cameras(scene: Scene, setting: str) -> list[str]:
-    """Camera names of one of the evaluation's source settings."""
-    return [scene.find(role, head_pose_index(scene, pose))[0] for role, pose in EVAL_SOURCE_SETTINGS[setting]]
 
 
 def changed_mask(rgb: np.ndarray, empty: np.ndarray) -> np.ndarray:
@@ -60,19 +47,67 @@ def changed_mask(rgb: np.ndarray, empty: np.ndarray) -> np.ndarray:
     return cv2.dilate(diff.astype(np.uint8), kernel) > 0
 
 
+@dataclass(frozen=True)
+class Augmentation:
+    """A random variant of one training scene that keeps the rig plausible (robot side, table plane).
+
+    mirror: the world mirrored in its y = 0 plane, every image flipped left-right;
+    shift_m (3,): then the world moved by this x/y translation (z = 0), so objects sit elsewhere in the volume;
+    gain (3,): every image's RGB scaled by these factors (sources, target and empty-scene image alike).
+    """
+
+    mirror: bool = False
+    shift_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gain: tuple[float, float, float] = (1.0, 1.0, 1.0)
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator, cfg: dict, can_mirror: bool) -> Augmentation:
+        """From the train config's augment_* keys; can_mirror False (distorted cameras) keeps the handedness."""
+        mirror = can_mirror and bool(rng.random() < cfg["augment_mirror_probability"])
+        dx, dy = rng.uniform(-cfg["augment_shift_m"], cfg["augment_shift_m"], 2)
+        g = cfg["augment_colour_gain"]
+        return cls(mirror, (float(dx), float(dy), 0.0), tuple(float(x) for x in rng.uniform(1 - g, 1 + g, 3)))
+
+    def camera(self, camera: Camera) -> Camera:
+        cam = camera.mirrored_y() if self.mirror else camera
+        T_new_world = np.eye(4)
+        T_new_world[:3, 3] = self.shift_m
+        return cam.moved(T_new_world)
+
+    def image(self, rgb: np.ndarray) -> np.ndarray:
+        """(H, W, 3) uint8 -> the augmented image, uint8."""
+        rgb = rgb[:, ::-1] if self.mirror else rgb
+        return np.clip(rgb * np.asarray(self.gain, np.float32) + 0.5, 0, 255).astype(np.uint8)
+
+    def colours(self, rgb: torch.Tensor) -> torch.Tensor:
+        """(N, 3) colours in [0, 1] -> scaled by the gain, clamped to [0, 1]."""
+        return torch.clamp(rgb * torch.tensor(self.gain, dtype=rgb.dtype), 0.0, 1.0)
+
+    def pixels(self, uv: np.ndarray, width: int) -> np.ndarray:
+        """Pixel centres (N, 2) of the original image -> the same pixels of the augmented image."""
+        if not self.mirror:
+            return uv
+        out = uv.copy()
+        out[:, 0] = width - 1 - uv[:, 0]
+        return out
+
+
 @dataclass
 class TrainBatch:
     source_names: list[str]
     target_name: str
     scene: Scene
+    augmentation: Augmentation = Augmentation()
 
 
 class TrainSampler:
     """Draws (scene, source views, target camera, rays) per step from its own RNG."""
 
-    def __init__(self, scenes: list[Scene], max_source_views: int, seed: int):
+    def __init__(self, scenes: list[Scene], max_source_views: int, seed: int, augment: dict | None = None):
+        """augment: the train config (its augment_* keys) to draw an Augmentation per step; None for none."""
         self.scenes = scenes
         self.max_source_views = max_source_views
+        self.augment = augment
         self.rng = np.random.default_rng(seed)
         self.masks: dict[tuple[str, str], np.ndarray] = {}
 
@@ -88,8 +123,11 @@ class TrainSampler:
             sources = [eyes[i] for i in self.rng.choice(len(eyes), size=k, replace=False)]
         rgbd = ["head"] + scene.find("static_rgbd")
         pick = rgbd[self.rng.integers(len(rgbd))]
-        target = self.rng.choice(scene.find("head_rgbd")) if pick == "head" else pick
-        return TrainBatch(sources, str(target), scene)
+        target = str(self.rng.choice(scene.find("head_rgbd")) if pick == "head" else pick)
+        if self.augment is None:
+            return TrainBatch(sources, target, scene)
+        undistorted = all(scene.camera(n).distortion is None for n in [*sources, target])
+        return TrainBatch(sources, target, scene, Augmentation.draw(self.rng, self.augment, undistorted))
 
     def rays(self, batch: TrainBatch, count: int, changed_fraction: float) -> np.ndarray:
         """Pixel centres (count, 2) of the target camera: `changed_fraction` from changed pixels, rest uniform."""
@@ -133,16 +171,18 @@ class RenderLoss(nn.Module):
 
     loss = MSE(rgb) + beta_weight * mean(alpha (1 - alpha)) + depth_weight * depth term, where the depth term is
     the binary cross-entropy of alpha against `depth_labels`, averaged over all labelled samples: sigma
-    (= -log(1 - alpha)) at free ones, -log(alpha) at occupied ones. One mean over both classes keeps alpha
-    calibrated; a mean per class would weight each rare occupied sample ~50x and inflate the objects.
-    depth_weight 0 is the paper's RGB-only loss.
+    (= -log(1 - alpha)) at free ones, occupied_weight * -log(alpha) at occupied ones. One mean over both classes
+    keeps alpha close to calibrated; a mean per class would weight each rare occupied sample ~50x and inflate the
+    objects. occupied_weight > 1 tilts uncertain space (silhouettes, hidden backs) towards occupied: alpha
+    settles at w p / (w p + 1 - p) for an occupied share p. depth_weight 0 is the paper's RGB-only loss.
     """
 
-    def __init__(self, net: OccupancyNet, beta_weight: float, depth_weight: float):
+    def __init__(self, net: OccupancyNet, beta_weight: float, depth_weight: float, occupied_weight: float = 1.0):
         super().__init__()
         self.net = net
         self.beta_weight = beta_weight
         self.depth_weight = depth_weight
+        self.occupied_weight = occupied_weight
 
     def forward(self, views, samples, dirs, background, target, free, occupied):
         volume = self.net.encode_volume(views)
@@ -153,7 +193,7 @@ class RenderLoss(nn.Module):
         labelled = int(free.sum()) + int(occupied.sum())
         depth = mse * 0.0
         if labelled:
-            bce = out["sigma"][free].sum() - torch.log(out["alpha"][occupied] + 1e-6).sum()
+            bce = out["sigma"][free].sum() - self.occupied_weight * torch.log(out["alpha"][occupied] + 1e-6).sum()
             depth = bce / labelled
         return mse + self.beta_weight * beta + self.depth_weight * depth, mse, beta, depth
 
@@ -162,20 +202,20 @@ def prepare_batch(batch: TrainBatch, sampler: TrainSampler, cfg: dict, net: Occu
     """Source views, ray samples, ray directions, background and target colours (R, 3) and the free / occupied
     sample labels (R, S) of one step."""
     mcfg = net.config
-    scene = batch.scene
+    scene, aug = batch.scene, batch.augmentation
     views = prepare_views(
-        [scene.camera(n) for n in batch.source_names],
-        [scene.rgb(n) for n in batch.source_names],
+        [aug.camera(scene.camera(n)) for n in batch.source_names],
+        [aug.image(scene.rgb(n)) for n in batch.source_names],
         mcfg.image_width,
         mcfg.image_height,
     )
     uv = sampler.rays(batch, cfg["rays_per_step"], cfg["changed_ray_fraction"])
-    cam = scene.camera(batch.target_name)
-    origins, dirs, z_scale = cam.rays(uv)
+    cam = aug.camera(scene.camera(batch.target_name))
+    origins, dirs, z_scale = cam.rays(aug.pixels(uv, cam.width))
     samples = sample_rays(origins, dirs, net.grid, mcfg.sample_spacing, jitter=gen)
     ui, vi = uv[:, 0].astype(int), uv[:, 1].astype(int)
-    target = torch.from_numpy(scene.rgb(batch.target_name)[vi, ui]).float() / 255.0
-    background = torch.from_numpy(scene.empty(batch.target_name)[vi, ui]).float() / 255.0
+    target = aug.colours(torch.from_numpy(scene.rgb(batch.target_name)[vi, ui]).float() / 255.0)
+    background = aug.colours(torch.from_numpy(scene.empty(batch.target_name)[vi, ui]).float() / 255.0)
     t_surface = scene.depth(batch.target_name)[vi, ui].astype(np.float64) / z_scale
     surface_z = origins[:, 2] + np.nan_to_num(t_surface) * dirs[:, 2]
     free, occupied = depth_labels(samples, t_surface, surface_z, OBJECT_MIN_HEIGHT_M)
@@ -244,8 +284,14 @@ def train(
     precision: str | None = None,
     threads: int | None = None,
     progress: bool = True,
+    val: str | None = None,
 ) -> Path:
-    """Train (or resume) a model; returns the path of the final checkpoint RUN/model.pt."""
+    """Train (or resume) a model; returns the path of RUN/model.pt.
+
+    val: a separate dataset folder (every scene in its split.json). Every `val_every` steps the model's depth MAE
+    on it (left eye, L+M+R poses) is logged, the best checkpoint is kept as RUN/best.pt, and model.pt is that
+    checkpoint. Without it, model.pt is the last step.
+    """
     cfg = load_config(config)
     if steps is not None:
         cfg["train"]["steps"] = steps
@@ -266,22 +312,33 @@ def train(
     opt = torch.optim.Adam(net.parameters(), lr=tcfg["lr"], fused=True)
     ckpt_path = out_dir / "checkpoint.pt"
     start = 0
+    best = {"step": None, "mae_depth_m": math.inf}
     if ckpt_path.exists():
         ckpt = torch.load(ckpt_path, map_location=device, weights_only=True)
         net.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         start = ckpt["step"]
+        best = ckpt.get("best_val", best)
     prec = resolve_precision(tcfg["precision"], device)
-    model = RenderLoss(net, tcfg["beta_weight"], tcfg["depth_weight"])
+    model = RenderLoss(net, tcfg["beta_weight"], tcfg["depth_weight"], tcfg["depth_occupied_weight"])
     if world > 1:
         model = nn.parallel.DistributedDataParallel(model)
     scenes = load_dataset(data, "train", limit=train_scenes or cfg.get("train_scenes"))
-    sampler = TrainSampler(scenes, tcfg["max_source_views"], seed=tcfg["seed"] * 1000 + rank + 7919 * start)
+    if val is not None and Path(val).resolve() == Path(data).resolve():
+        raise ValueError(f"--val {val}: must be a dataset apart from --data, not its own scenes")
+    val_scenes = load_dataset(val, "all") if val is not None and rank == 0 else []
+    sampler = TrainSampler(scenes, tcfg["max_source_views"], tcfg["seed"] * 1000 + rank + 7919 * start, tcfg)
     gen = torch.Generator().manual_seed(tcfg["seed"] * 1000 + rank + 7919 * start)
     if rank == 0:
         (out_dir / "config.json").write_text(
             json.dumps({**cfg, "resolved_precision": prec, "train_scene_count": len(scenes)}, indent=2)
         )
+    info = {
+        "precision": prec,
+        "train_scene_count": len(scenes),
+        "trained_steps": tcfg["steps"],
+        "val_scene_count": len(val_scenes),
+    }
     log = open(out_dir / "log.jsonl", "a") if rank == 0 else None  # noqa: SIM115 - closed below
     bar = tqdm(range(start, tcfg["steps"]), initial=start, total=tcfg["steps"], disable=rank != 0 or not progress)
     t0 = time.time()
@@ -319,13 +376,21 @@ def train(
                     + "\n"
                 )
                 log.flush()
+            if val_scenes and ((step + 1) % tcfg["val_every"] == 0 or step + 1 == tcfg["steps"]):
+                figures = json_safe(validate(net, val_scenes, prec))
+                log.write(json.dumps({"event": "val", "step": step + 1, **figures}) + "\n")
+                log.flush()
+                if figures["mae_depth_m"] is not None and figures["mae_depth_m"] < best["mae_depth_m"]:
+                    best = {"step": step + 1, "mae_depth_m": figures["mae_depth_m"]}
+                    save_checkpoint(out_dir / "best.pt", net, None, step + 1, cfg, {**info, "val": figures})
             if (step + 1) % tcfg["checkpoint_every"] == 0:
-                save_checkpoint(ckpt_path, net, opt, step + 1, cfg)
+                save_checkpoint(ckpt_path, net, opt, step + 1, cfg, {"best_val": best})
     if rank == 0:
-        save_checkpoint(ckpt_path, net, opt, tcfg["steps"], cfg)
-        save_checkpoint(
-            out_dir / "model.pt", net, None, tcfg["steps"], cfg, {"precision": prec, "train_scene_count": len(scenes)}
-        )
+        save_checkpoint(ckpt_path, net, opt, tcfg["steps"], cfg, {"best_val": best})
+        if best["step"] is not None:
+            shutil.copyfile(out_dir / "best.pt", out_dir / "model.pt")
+        else:
+            save_checkpoint(out_dir / "model.pt", net, None, tcfg["steps"], cfg, info)
         log.close()
     if world > 1:
         digests = [None] * world

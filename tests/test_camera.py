@@ -552,3 +552,35 @@ def test_in_image_mask_with_projected_points_behind_camera():
     P = torch.from_numpy(cam.projection_matrix)[None]
     uv, z = project_points_torch(pts, P)
     assert in_image_mask(uv, z, torch.tensor([[W, H]]))[0].tolist() == [True, False, False]
+
+
+# ---------------------------------------------------------------- moved and mirrored worlds
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_moved_camera_sees_moved_points_at_the_same_pixels(seed):
+    rng = np.random.default_rng(seed)
+    cam = make_camera(rng)
+    pts = points_in_view(rng, cam.T_world_cam)
+    T_new_world = random_pose(rng)  # any rigid transform
+    uv, z = cam.project(pts)
+    uv_new, z_new = cam.moved(T_new_world).project(pts @ T_new_world[:3, :3].T + T_new_world[:3, 3])
+    np.testing.assert_allclose(uv_new, uv, atol=1e-8)
+    np.testing.assert_allclose(z_new, z, atol=1e-10)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_mirrored_camera_sees_the_mirrored_world_in_the_flipped_image(seed):
+    """A world point mirrored in y = 0 lands at u' = W - 1 - u, same v and depth, and the pose stays rigid."""
+    rng = np.random.default_rng(seed)
+    cam = Camera(K0 + np.array([[0, 1.5, 0], [0, 0, 0], [0, 0, 0]]), W, H, random_pose(rng))  # with skew
+    pts = points_in_view(rng, cam.T_world_cam)
+    mirrored = cam.mirrored_y()
+    uv, z = cam.project(pts)
+    uv_m, z_m = mirrored.project(pts * np.array([1.0, -1.0, 1.0]))
+    np.testing.assert_allclose(uv_m[:, 0], W - 1 - uv[:, 0], atol=1e-8)
+    np.testing.assert_allclose(uv_m[:, 1], uv[:, 1], atol=1e-8)
+    np.testing.assert_allclose(z_m, z, atol=1e-10)
+    assert np.linalg.det(mirrored.T_world_cam[:3, :3]) == pytest.approx(1.0)
+    with pytest.raises(CameraError, match="distortion"):
+        make_camera(rng, "5").mirrored_y()

@@ -158,6 +158,18 @@ def test_march_with_the_exact_field_gives_the_per_sample_d_rule():
     assert (t_grid[both] - t_ref[both]).abs().mean() > 5e-4
 
 
+def _d_rule_on_all_lookups(alpha, grid, origins, dirs, spacing=0.005):
+    """The D rule on trilinear lookups of `alpha` at every ray sample at once: what marching must reproduce."""
+    samples = sample_rays(origins, dirs, grid, spacing)
+    pos = (samples.points - torch.tensor(grid.origin).float()) / torch.tensor(
+        np.asarray(grid.shape) * grid.voxel_size
+    ).float() * 2 - 1
+    look = torch.nn.functional.grid_sample(
+        alpha[None, None], pos.flip(-1).view(1, -1, 1, 1, 3), padding_mode="border", align_corners=False
+    ).view(samples.valid.shape)
+    return depth_rule(look * samples.valid, samples.t)
+
+
 def test_windowed_march_equals_one_pass_over_all_samples():
     """Marching a few samples at a time with early stops gives the D rule on all trilinear lookups at once."""
     from occupancy.grid import WorkspaceGrid
@@ -166,19 +178,47 @@ def test_windowed_march_equals_one_pass_over_all_samples():
     torch.manual_seed(0)
     alpha = torch.rand(grid.shape) ** 8 * 0.04  # sparse, low alpha: rays accumulate over many windows
     origins, dirs = _camera_rays(500)
-    samples = sample_rays(origins, dirs, grid, 0.005)
-    pos = (samples.points - torch.tensor(grid.origin).float()) / torch.tensor(
-        np.asarray(grid.shape) * grid.voxel_size
-    ).float() * 2 - 1
-    look = torch.nn.functional.grid_sample(
-        alpha[None, None],
-        pos.flip(-1).view(1, -1, 1, 1, 3),
-        mode="bilinear",
-        padding_mode="border",
-        align_corners=False,
-    ).view(samples.valid.shape)
-    t_ref, hit_ref = depth_rule(look * samples.valid, samples.t)
+    t_ref, hit_ref = _d_rule_on_all_lookups(alpha, grid, origins, dirs)
     t_hit, hit, _ = march_alpha_grid(alpha, grid, origins, dirs, 0.005, window=7)
     assert hit_ref.any() and (~hit_ref).any()
     assert torch.equal(hit, hit_ref)
     assert torch.allclose(t_hit[hit], t_ref[hit_ref], atol=1e-5)
+
+
+def test_march_skips_empty_space_without_changing_d():
+    """Sparse blobs in an exactly empty grid: jumping over samples far from every active voxel gives the D rule
+    on all trilinear lookups, and rays that thread between blobs accumulate alpha from several of them."""
+    from occupancy.grid import WorkspaceGrid
+
+    grid = WorkspaceGrid((-0.3, -0.4, 0.0), (0.3, 0.4, 0.3), 0.01)
+    rng = np.random.default_rng(3)
+    alpha = torch.zeros(grid.shape)
+    for c in rng.integers((5, 5, 3), (55, 75, 27), (40, 3)):
+        alpha[c[0] - 2 : c[0] + 2, c[1] - 2 : c[1] + 2, c[2] - 2 : c[2] + 2] = float(rng.uniform(0.05, 0.3))
+    origins, dirs = _camera_rays(1500)
+    t_ref, hit_ref = _d_rule_on_all_lookups(alpha, grid, origins, dirs)
+    assert 100 < int(hit_ref.sum()) < 1400
+    t_hit, hit, _ = march_alpha_grid(alpha, grid, origins, dirs, 0.005, window=4)
+    assert torch.equal(hit, hit_ref)
+    assert torch.allclose(t_hit[hit], t_ref[hit_ref], atol=1e-5)
+
+
+def test_point_sampling_split_over_threads_matches_one_batch():
+    from occupancy.model.renderer import sample_points
+
+    torch.manual_seed(0)
+    volume = torch.randn(1, 8, 15, 20, 9)
+    zyx = torch.rand(10_001, 3) * 2.2 - 1.1  # some outside the volume: border padding
+    one = (
+        torch.nn.functional.grid_sample(volume, zyx.view(1, -1, 1, 1, 3), padding_mode="border", align_corners=False)
+        .view(8, -1)
+        .t()
+    )
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        split = sample_points(volume, zyx)
+    finally:
+        torch.set_num_threads(threads)
+    assert split.shape == (10_001, 8)
+    torch.testing.assert_close(split, one, rtol=0, atol=1e-6)

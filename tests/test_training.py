@@ -14,19 +14,20 @@ import pytest
 import torch
 
 from occupancy.config import ModelConfig, load_config
-from occupancy.data import Scene
+from occupancy.data import Scene, setting_cameras
 from occupancy.model import build_model
+from occupancy.model.network import prepare_views
 from occupancy.render import RaySamples
 from occupancy.train import (
     FREE_MARGIN_M,
     SURFACE_SHELL_M,
+    Augmentation,
     RenderLoss,
     TrainBatch,
     TrainSampler,
     depth_labels,
     lr_at,
     prepare_batch,
-    setting_cameras,
 )
 
 OVERFIT_STEPS = 60
@@ -147,3 +148,73 @@ def test_ddp_two_ranks_end_with_identical_weights(sim_dataset, tmp_path):
     check = [e for e in events if e.get("event") == "ddp_weight_check"]
     assert len(check) == 1 and len(check[0]["sha256_per_rank"]) == 2
     assert len(set(check[0]["sha256_per_rank"])) == 1
+
+
+@pytest.mark.parametrize(
+    "aug", [Augmentation(), Augmentation(True, (0.04, -0.03, 0.0), (0.9, 1.0, 1.1))], ids=["identity", "mirror_shift"]
+)
+def test_augmented_batches_keep_labels_on_the_objects(sim_dataset, aug):
+    """Mapped back to the scene's world, occupied-labelled samples lie in the ground-truth objects and free ones
+    outside them, with and without mirroring and shifting; colours are scaled by the gain."""
+    from scipy import ndimage
+
+    cfg = load_config("tiny")
+    net = build_model(ModelConfig.from_config(cfg))
+    scene = Scene.load(sim_dataset / "scene_0000")
+    labels, gt_grid = scene.gt_labels()
+    sampler = TrainSampler([scene], 4, seed=0)
+    batch = TrainBatch(setting_cameras(scene, "left_lmr"), "static_0", scene, aug)
+    tcfg = {**cfg["train"], "rays_per_step": 2048, "changed_ray_fraction": 1.0}
+    views, samples, _, background, target, free, occupied = prepare_batch(
+        batch, sampler, tcfg, net, torch.Generator().manual_seed(0)
+    )
+    pts = samples.points.numpy().astype(np.float64) - np.asarray(aug.shift_m)
+    if aug.mirror:
+        pts[..., 1] *= -1
+    near_object = ndimage.binary_dilation(labels > 0, iterations=1)
+    idx, inside = gt_grid.world_to_index(pts.reshape(-1, 3))
+    in_object = np.zeros(len(idx), bool)
+    in_object[inside] = near_object[tuple(idx[inside].T)]
+    in_object = in_object.reshape(free.shape)
+    assert occupied.sum() > 200 and free.sum() > 2000
+    assert in_object[occupied.numpy()].mean() > 0.9
+    assert in_object[free.numpy()].mean() < 0.05
+    assert float(target.max()) <= 1.0 and float(background.min()) >= 0.0
+    plain = prepare_views([scene.camera(batch.source_names[0])], [scene.rgb(batch.source_names[0])], 192, 108)
+    expected = plain.images[0].flip(-1) if aug.mirror else plain.images[0]
+    expected = expected * torch.tensor(aug.gain)[:, None, None]
+    off = (views.images[0] - expected.clamp(0, 1)).abs() > 1.5 / 255  # gain before the resize: clipping differs
+    assert off.float().mean() < 0.005
+
+
+def test_train_with_val_keeps_the_best_checkpoint(sim_dataset, tmp_path):
+    """--val logs validation figures and makes model.pt the best validated checkpoint; the training data
+    itself is refused as validation data."""
+    val = tmp_path / "val"
+    shutil.copytree(sim_dataset, val)
+    run = tmp_path / "run"
+    cmd = [sys.executable, *_train_args(sim_dataset, run), "--steps", "2"]
+    subprocess.run([*cmd, "--val", str(val)], check=True, timeout=300)
+    events = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+    vals = [e for e in events if e.get("event") == "val"]
+    assert [e["step"] for e in vals] == [2] and np.isfinite(vals[0]["mae_depth_m"])
+    best = torch.load(run / "best.pt", weights_only=True)
+    model = torch.load(run / "model.pt", weights_only=True)
+    assert model["step"] == 2 and model["val"]["mae_depth_m"] == vals[0]["mae_depth_m"]
+    assert model["val_scene_count"] == 3 and model["trained_steps"] == 2
+    assert all(torch.equal(model["model"][k], best["model"][k]) for k in best["model"])
+    bad = subprocess.run([*cmd, "--val", str(sim_dataset)], capture_output=True, text=True, timeout=300)
+    assert bad.returncode != 0 and "--val" in bad.stderr
+
+
+def test_occupied_weight_scales_only_the_occupied_part_of_the_depth_term(sim_dataset):
+    torch.manual_seed(0)
+    cfg = load_config("tiny")
+    net = build_model(ModelConfig.from_config(cfg))
+    scene = Scene.load(sim_dataset / "scene_0000")
+    batch = TrainBatch(setting_cameras(scene, "left_mid"), "static_1", scene)
+    inputs = prepare_batch(batch, TrainSampler([scene], 4, seed=0), cfg["train"], net, torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        d0, d1, d3 = (RenderLoss(net, 0.1, 1.0, w)(*inputs)[3].item() for w in (0.0, 1.0, 3.0))
+    assert d1 > d0 > 0
+    assert d3 - d0 == pytest.approx(3 * (d1 - d0), rel=1e-4)

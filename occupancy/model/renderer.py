@@ -7,6 +7,21 @@ import torch.nn.functional as F
 from torch import nn
 
 SIGMA_BIAS_INIT = -5.0
+MIN_POINTS_PER_THREAD = 4096
+
+
+def sample_points(volume: torch.Tensor, zyx: torch.Tensor, mode: str = "bilinear") -> torch.Tensor:
+    """Values (P, C) of volume (1, C, D, H, W) at points zyx (P, 3) in grid_sample's [-1, 1] coordinates
+    (border padding, align_corners=False).
+
+    grid_sample on the CPU parallelises over the batch only, so the points are split into one batch per thread.
+    """
+    n, c = zyx.shape[0], volume.shape[1]
+    parts = 1 if volume.is_cuda else max(1, min(torch.get_num_threads(), n // MIN_POINTS_PER_THREAD))
+    per = -(-n // parts)
+    g = F.pad(zyx, (0, 0, 0, per * parts - n)).view(parts, per, 1, 1, 3)
+    out = F.grid_sample(volume.expand(parts, -1, -1, -1, -1), g, mode=mode, padding_mode="border", align_corners=False)
+    return out.view(parts, c, per).permute(0, 2, 1).reshape(parts * per, c)[:n]
 
 
 class RendererMLP(nn.Module):
@@ -70,9 +85,7 @@ class NeuralField(nn.Module):
 
         The volume's axes (x, y, z) are grid_sample's (D, H, W), so the coordinates are passed as (z, y, x).
         """
-        grid = position.flip(-1).view(1, -1, 1, 1, 3).to(volume.dtype)
-        f = F.grid_sample(volume, grid, mode="bilinear", padding_mode="border", align_corners=False)
-        return f.view(volume.shape[1], -1).t()
+        return sample_points(volume, position.flip(-1).to(volume.dtype))
 
     def density(self, volume: torch.Tensor, points_world: torch.Tensor) -> torch.Tensor:
         """sigma (N,) at world points (N, 3)."""
