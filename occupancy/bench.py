@@ -26,12 +26,15 @@ def _stats(values: list[float]) -> str:
     return f"median {np.median(a):8.1f} ms   p95 {np.percentile(a, 95):8.1f} ms"
 
 
-def standard_request(engine: OccupancyEngine, views, depth_cam, points, reference: bool = False) -> dict:
-    """Run the standard request once; returns timing_ms per stage plus 'total'."""
+def standard_request(engine: OccupancyEngine, views, depth_cam, points, reference: bool = False):
+    """Run the standard request once; returns timing_ms per stage plus 'total', the 1 cm state grid and the
+    depth map."""
     t0 = time.perf_counter()
     scene = engine.encode(views)
-    engine.voxels(scene, voxel_size=0.01, encodings=("state_u8", "alpha_f16", "visibility_u8"), reference=reference)
-    engine.depth(scene, depth_cam, reference=reference)
+    vox = engine.voxels(
+        scene, voxel_size=0.01, encodings=("state_u8", "alpha_f16", "visibility_u8"), reference=reference
+    )
+    depth = engine.depth(scene, depth_cam, reference=reference)
     if reference:
         with torch.inference_mode():
             timing = scene.timing_ms
@@ -42,7 +45,7 @@ def standard_request(engine: OccupancyEngine, views, depth_cam, points, referenc
         engine.query(scene, points)
     timing = dict(scene.timing_ms)
     timing["total"] = 1000 * (time.perf_counter() - t0)
-    return timing
+    return timing, vox.state, depth.depth_m
 
 
 def run_bench(model_dir: str | None, data: str, runs: int = 10, threads: int | None = None) -> None:
@@ -62,7 +65,8 @@ def run_bench(model_dir: str | None, data: str, runs: int = 10, threads: int | N
     )
 
     standard_request(engine, views, depth_cam, points)  # warm-up
-    fast = [standard_request(engine, views, depth_cam, points) for _ in range(runs)]
+    fast_runs = [standard_request(engine, views, depth_cam, points) for _ in range(runs)]
+    fast = [r[0] for r in fast_runs]
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\nstandard request, fast path ({runs} runs):")
     for stage in (*STAGES, "total"):
@@ -70,7 +74,8 @@ def run_bench(model_dir: str | None, data: str, runs: int = 10, threads: int | N
     print(f"  peak RSS    {rss_mb:.0f} MiB")
 
     ref_runs = max(2, runs // 5)
-    ref = [standard_request(engine, views, depth_cam, points, reference=True) for _ in range(ref_runs)]
+    ref_runs_out = [standard_request(engine, views, depth_cam, points, reference=True) for _ in range(ref_runs)]
+    ref = [r[0] for r in ref_runs_out]
     fast_total = np.median([t["total"] for t in fast])
     ref_total = np.median([t["total"] for t in ref])
     print(f"\nreference path (MLP at every voxel and every ray sample, {ref_runs} runs):")
@@ -80,6 +85,17 @@ def run_bench(model_dir: str | None, data: str, runs: int = 10, threads: int | N
     print(
         f"  speed-up of the voxel output alone (fast vs dense MLP at every 1 cm voxel): "
         f"{np.median([t['voxels'] for t in ref]) / np.median([t['voxels'] for t in fast]):.1f}x"
+    )
+
+    (_, state_fast, depth_fast), (_, state_ref, depth_ref) = fast_runs[-1], ref_runs_out[-1]
+    occ_fast, occ_ref = state_fast == 1, state_ref == 1
+    union = np.logical_or(occ_fast, occ_ref).sum()
+    both = np.isfinite(depth_fast) & np.isfinite(depth_ref)
+    print(
+        f"  fast vs reference, same request: occupied IoU "
+        f"{np.logical_and(occ_fast, occ_ref).sum() / max(union, 1):.4f}; depth mean |diff| "
+        f"{1000 * np.abs(depth_fast - depth_ref)[both].mean():.3f} mm over {both.sum()} pixels where both hit, "
+        f"hit/no-hit disagreement on {np.mean(np.isfinite(depth_fast) != np.isfinite(depth_ref)):.2%} of pixels"
     )
 
     _onnx_vs_torch(engine, model_dir, views, runs)

@@ -30,7 +30,7 @@ from occupancy.model.network import prepare_views
 from occupancy.model.renderer import NeuralField
 from occupancy.model_files import DEFAULT_MODEL_DIR, load_manifest
 from occupancy.precision import autocast, resolve_precision
-from occupancy.render import composite, depth_rule, march_alpha_grid, sample_rays, uncertain_cells
+from occupancy.render import AlphaGridMarch, composite, depth_rule, sample_rays, uncertain_cells
 
 ENCODINGS = ("alpha_f16", "state_u8", "visibility_u8", "occupied_points")
 STATE_FREE, STATE_OCCUPIED, STATE_UNKNOWN = 0, 1, 255
@@ -362,7 +362,7 @@ class OccupancyEngine:
         """(nx, ny, nz) int: source views whose frustum holds the voxel centre and whose predicted surface
         (D rule at the sample spacing, marched through the 1 cm workspace alpha grid) does not lie in front of
         it by more than one voxel."""
-        alpha, _, level_grid = self.workspace_alpha(scene, VISIBILITY_VOXEL_SIZE)
+        marcher = self.workspace_march(scene, VISIBILITY_VOXEL_SIZE)
         smalls = [
             c.resized(max(c.width // VISIBILITY_DOWNSCALE, 1), max(c.height // VISIBILITY_DOWNSCALE, 1))
             for c in scene.cameras
@@ -372,21 +372,36 @@ class OccupancyEngine:
         uv, z = project_points_torch(torch.from_numpy(grid.centers()).float(), proj)
         inside = in_image_mask(uv, z, size)
         tol = max(grid.voxel_size, VISIBILITY_VOXEL_SIZE) + self.sample_spacing
+        rays = [cam.rays() for cam in smalls]  # one march for all cameras: origins, dirs, z_scale
+        t_hit, _, _ = marcher.march(
+            np.concatenate([r[0] for r in rays]), np.concatenate([r[1] for r in rays]), window=16
+        )
+        z_hit = np.where(np.isfinite(t_hit.numpy()), t_hit.numpy() * np.concatenate([r[2] for r in rays]), np.inf)
         count = torch.zeros(grid.num_voxels, dtype=torch.int64)
+        offset = 0
         for v, cam in enumerate(smalls):
-            origins, dirs, z_scale = cam.rays()
-            t_hit, _, _ = march_alpha_grid(alpha, level_grid, origins, dirs, self.sample_spacing, window=16)
-            surface = torch.from_numpy(np.where(np.isfinite(t_hit.numpy()), t_hit.numpy() * z_scale, np.inf)).float()
+            surface = torch.from_numpy(z_hit[offset : offset + cam.width * cam.height]).float()
+            offset += cam.width * cam.height
             ui = uv[v, :, 0].round().clamp(0, cam.width - 1).long()
             vi = uv[v, :, 1].round().clamp(0, cam.height - 1).long()
             count += inside[v] & (z[v] <= surface[vi * cam.width + ui] + tol)
         return count.view(grid.shape).numpy()
 
+    def workspace_march(self, scene: EncodedScene, voxel_size: float) -> AlphaGridMarch:
+        """The ray-marching structures of the workspace alpha at one of WORKSPACE_LEVELS, cached per request."""
+        key = ("workspace_march", voxel_size)
+        if key not in scene.cache:
+            alpha, _, grid = self.workspace_alpha(scene, voxel_size)
+            scene.cache[key] = AlphaGridMarch(alpha, grid, self.sample_spacing)
+        return scene.cache[key]
+
     def depth_field(self, scene: EncodedScene):
-        """What depth marching reads: the 1 cm workspace alpha grid, and the MLP itself (points (M, 3) -> alpha)
-        at samples where the grid is not settled, so D is the reference's D wherever the grid could be off."""
-        alpha, _, grid = self.workspace_alpha(scene, DEPTH_GRID_VOXEL_SIZE)
-        return alpha, grid, lambda points_world: self.alpha_at(scene, points_world)
+        """What depth marching reads: the 1 cm workspace alpha grid (as an AlphaGridMarch), and the MLP itself
+        (points (M, 3) -> alpha) at samples where the grid is not settled, so D is the reference's D wherever the
+        grid could be off."""
+        return self.workspace_march(scene, DEPTH_GRID_VOXEL_SIZE), lambda points_world: self.alpha_at(
+            scene, points_world
+        )
 
     def validate_depth_cameras(self, cameras: list[Camera]) -> None:
         pixels = sum(c.width * c.height for c in cameras)
@@ -404,8 +419,8 @@ class OccupancyEngine:
             if reference:
                 t_hit = self._depth_reference(scene, origins, dirs)
             else:
-                alpha, grid, exact = self.depth_field(scene)
-                t_hit, _, _ = march_alpha_grid(alpha, grid, origins, dirs, self.sample_spacing, exact)
+                marcher, exact = self.depth_field(scene)
+                t_hit, _, _ = marcher.march(origins, dirs, exact)
             depth = (t_hit.numpy() * z_scale).astype(np.float32).reshape(camera.height, camera.width)
         out = DepthResult(depth)
         if rgb:

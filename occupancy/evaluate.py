@@ -23,7 +23,7 @@ from occupancy.grid import WorkspaceGrid
 from occupancy.model import load_checkpoint
 from occupancy.model.network import OccupancyNet, prepare_views
 from occupancy.precision import autocast, resolve_precision
-from occupancy.render import march_alpha_grid, render_rays, sample_rays
+from occupancy.render import AlphaGridMarch, render_rays, sample_rays
 
 METRIC_VOXEL_SIZE = 0.01  # 3-D metrics are computed on the 1 cm ground-truth grid
 OCCLUSION_TOL_M = 0.01
@@ -194,12 +194,13 @@ def evaluate_prediction(
     hidden_idx = np.argwhere(surf)[hidden]
     totals.add("occluded_voxel_recall", float(pred.occupied[tuple(hidden_idx.T)].sum()), float(len(hidden_idx)))
     depth_maps = {}
+    march = AlphaGridMarch(pred.alpha, pred.grid, spacing)
     for name in target_cameras(scene):
         cam = scene.camera(name)
         sensor = scene.depth(name)
         masks = metrics.sensor_masks(cam, sensor, metric_grid)
         origins, dirs, z_scale = cam.rays()
-        t_hit, _, t_exit = march_alpha_grid(pred.alpha, pred.grid, origins, dirs, spacing, pred.exact_alpha)
+        t_hit, _, t_exit = march.march(origins, dirs, pred.exact_alpha)
         pred_depth = (t_hit.numpy() * z_scale).reshape(sensor.shape)
         exit_depth = (t_exit.numpy() * z_scale).reshape(sensor.shape)
         depth_maps[name] = pred_depth

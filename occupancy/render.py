@@ -15,7 +15,7 @@ import torch.nn.functional as F
 from scipy import ndimage
 
 from occupancy.grid import WorkspaceGrid
-from occupancy.model.renderer import sample_points
+from occupancy.model.renderer import sample_points, thread_batches
 
 DEPTH_THRESHOLD = 0.5
 
@@ -110,7 +110,7 @@ def render_rays(net, volume: torch.Tensor, samples: RaySamples, dirs: np.ndarray
     return {"rgb": pixel, "opacity": opacity, "alpha": alpha, "sigma": sigma}
 
 
-ALPHA_SKIP = 1e-4  # ray marching skips space whose alpha stays below this
+ALPHA_SKIP = 1e-3  # ray marching counts space whose alpha stays below this as empty
 CERTAIN_FREE, CERTAIN_OCCUPIED = 1e-2, 0.95  # neighbourhoods entirely below / above are settled: no MLP there
 
 
@@ -139,6 +139,93 @@ def skip_samples(active: torch.Tensor, voxel_size: float, spacing: float) -> tor
     )
 
 
+class AlphaGridMarch:
+    """What ray marching reads from one alpha grid (nx, ny, nz) on `grid`, built once for any number of cameras.
+
+    A lookup volume holding alpha and a settled flag (+1 where alpha < CERTAIN_FREE, -1 where > CERTAIN_OCCUPIED,
+    0 otherwise: its trilinear lookup is +-1 exactly where all 8 neighbours are settled alike), and the samples a
+    ray may jump over (`skip_samples`: more than sqrt(3) voxels from any alpha > ALPHA_SKIP, so alpha 0), each one
+    copy per thread (`thread_batches`).
+    """
+
+    def __init__(self, alpha_grid: torch.Tensor, grid: WorkspaceGrid, spacing: float):
+        a_grid = alpha_grid.float()
+        settled = (a_grid < CERTAIN_FREE).float() - (a_grid > CERTAIN_OCCUPIED).float()
+        self.grid, self.spacing = grid, spacing
+        self.volume = thread_batches(torch.stack([a_grid, settled])[None])
+        active = a_grid > ALPHA_SKIP
+        self.empty = not bool(active.any())
+        self.skip = None if self.empty else thread_batches(skip_samples(active, grid.voxel_size, spacing)[None, None])
+
+    def march(
+        self, origins: np.ndarray, dirs: np.ndarray, exact_alpha=None, window: int = 8
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Depth by the D rule along rays origins, dirs (R, 3) (world, unit dirs), at the positions where
+        `sample_rays` puts the samples in the grid's box.
+
+        Each step of a ray first jumps over samples that may be skipped, then looks up `window` samples, those
+        near alpha trilinearly (the others are 0). With `exact_alpha`, a callable points_world (M, 3) -> alpha
+        (M,), samples whose 8 trilinear neighbours are not all settled alike take the field's own alpha, so D is
+        the D rule on the field wherever the grid could be off. Rays stop once they hit.
+        Returns t_hit (R,) (NaN where D never reaches 0.5), hit (R,) bool, t_exit (R,) where rays leave the box.
+        """
+        grid, spacing, volume, skip = self.grid, self.spacing, self.volume, self.skip
+        extent = np.asarray(grid.shape) * grid.voxel_size
+        t_near, t_exit, hit_box = grid.ray_intersect(origins, dirs)
+        t_exit_out = torch.from_numpy(np.where(hit_box, t_exit, 0.0)).float()
+        t_hit = torch.full((len(origins),), float("nan"))
+        hit = torch.zeros(len(origins), dtype=torch.bool)
+        rays = torch.from_numpy(np.flatnonzero(hit_box))
+        if self.empty or len(rays) == 0:
+            return t_hit, hit, t_exit_out
+        r = rays.numpy()
+        # sample k sits at t_near + (k + 0.5) * spacing, as in sample_rays; positions in grid_sample's [-1, 1]
+        # coordinates, (z, y, x) order: start + k * step
+        scale = 2.0 / extent
+        t_first = t_near[r] + 0.5 * spacing
+        start = torch.from_numpy(
+            ((origins[r] + t_first[:, None] * dirs[r] - grid.origin) * scale - 1.0)[:, ::-1].copy()
+        )
+        step = torch.from_numpy((dirs[r] * spacing * scale)[:, ::-1].copy())
+        start, step = start.float(), step.float()
+        to_world_scale = torch.from_numpy(1.0 / scale[::-1].copy()).float()
+        to_world_origin = torch.from_numpy(grid.origin[::-1].copy()).float()
+        t0 = torch.from_numpy(t_near[r]).float()
+        t_end = torch.from_numpy(t_exit[r]).float()
+        k_ray = torch.zeros(len(r))
+        cum = torch.zeros(len(r))
+        offsets = torch.arange(window, dtype=torch.float32)
+        while len(rays):
+            here = torch.addcmul(start, k_ray[:, None], step)
+            k_ray = k_ray + sample_points(skip, here, mode="nearest")[:, 0]
+            k = k_ray[:, None] + offsets[None]  # (R, window)
+            t = t0[:, None] + (k + 0.5) * spacing
+            valid = t < t_end[:, None]
+            pos = torch.addcmul(start[:, None, :], k[..., None], step[:, None, :]).view(*t.shape, 3)
+            # samples that may see alpha: those a skip would not jump over; every other one is 0
+            near = valid & (sample_points(skip, pos.view(-1, 3), mode="nearest").view(t.shape) == 0)
+            a = torch.zeros(t.shape)
+            near_pos = pos[near]
+            look = sample_points(volume, near_pos)
+            a_near = look[:, 0]
+            if exact_alpha is not None:
+                ask = look[:, 1].abs() < 1.0 - 1e-6  # not all 8 neighbours settled alike
+                if ask.any():
+                    zyx = (near_pos[ask] + 1.0) * to_world_scale + to_world_origin
+                    a_near[ask] = exact_alpha(zyx.flip(-1)).float()
+            a[near] = a_near
+            running = cum[:, None] + torch.cumsum(a * valid, dim=1)
+            reached = (running >= DEPTH_THRESHOLD) & valid
+            done = reached.any(dim=1)
+            first = torch.argmax(reached.to(torch.uint8), dim=1)
+            t_hit[rays[done]] = t[done, first[done]]
+            hit[rays[done]] = True
+            keep = ~done & valid[:, -1]
+            rays, t0, t_end, start, step = rays[keep], t0[keep], t_end[keep], start[keep], step[keep]
+            k_ray, cum = k_ray[keep] + window, running[keep, -1]
+        return t_hit, hit, t_exit_out
+
+
 def march_alpha_grid(
     alpha_grid: torch.Tensor,
     grid: WorkspaceGrid,
@@ -148,66 +235,5 @@ def march_alpha_grid(
     exact_alpha=None,
     window: int = 8,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Depth by ray-marching a precomputed alpha grid (nx, ny, nz) with trilinear lookups and the D rule.
-
-    origins, dirs: (R, 3) world, unit dirs; samples sit where `sample_rays` puts them in the grid's box. Space more
-    than sqrt(3) voxels from any alpha > ALPHA_SKIP counts as alpha 0: each step first jumps over such samples
-    (`skip_samples`, a distance transform), then looks up `window` samples. With
-    `exact_alpha`, a callable points_world (M, 3) -> alpha (M,), samples whose 8 trilinear neighbours are not all
-    below CERTAIN_FREE or all above CERTAIN_OCCUPIED take the field's own alpha, so D is the D rule on the field
-    wherever the grid could be off. Rays stop once they hit.
-    Returns t_hit (R,) (NaN where D never reaches 0.5), hit (R,) bool, t_exit (R,) where rays leave the box.
-    """
-    a_grid = alpha_grid.float()
-    settled = [] if exact_alpha is None else [(a_grid < CERTAIN_FREE).float(), (a_grid > CERTAIN_OCCUPIED).float()]
-    volume = torch.stack([a_grid, *settled])[None]  # (1, C, nx, ny, nz): one lookup reads alpha and the flags
-    extent = np.asarray(grid.shape) * grid.voxel_size
-    active = alpha_grid > ALPHA_SKIP
-    t_near, t_exit, hit_box = grid.ray_intersect(origins, dirs)
-    t_exit_out = torch.from_numpy(np.where(hit_box, t_exit, 0.0)).float()
-    t_hit = torch.full((len(origins),), float("nan"))
-    hit = torch.zeros(len(origins), dtype=torch.bool)
-    rays = torch.from_numpy(np.flatnonzero(hit_box))
-    if not active.any() or len(rays) == 0:
-        return t_hit, hit, t_exit_out
-    skip = skip_samples(active, grid.voxel_size, spacing)[None, None]
-    r = rays.numpy()
-    # sample k sits at t_near + (k + 0.5) * spacing, as in sample_rays; positions in grid_sample's [-1, 1]
-    # coordinates, (z, y, x) order: start + k * step
-    scale = 2.0 / extent
-    t_first = t_near[r] + 0.5 * spacing
-    start = torch.from_numpy(((origins[r] + t_first[:, None] * dirs[r] - grid.origin) * scale - 1.0)[:, ::-1].copy())
-    step = torch.from_numpy((dirs[r] * spacing * scale)[:, ::-1].copy())
-    start, step = start.float(), step.float()
-    to_world_scale = torch.from_numpy(1.0 / scale[::-1].copy()).float()
-    to_world_origin = torch.from_numpy(grid.origin[::-1].copy()).float()
-    t0 = torch.from_numpy(t_near[r]).float()
-    t_end = torch.from_numpy(t_exit[r]).float()
-    k_ray = torch.zeros(len(r))
-    cum = torch.zeros(len(r))
-    offsets = torch.arange(window, dtype=torch.float32)
-    while len(rays):
-        here = torch.addcmul(start, k_ray[:, None], step)
-        k_ray = k_ray + sample_points(skip, here, mode="nearest")[:, 0]
-        k = k_ray[:, None] + offsets[None]  # (R, window)
-        t = t0[:, None] + (k + 0.5) * spacing
-        valid = t < t_end[:, None]
-        pos = torch.addcmul(start[:, None, :], k[..., None], step[:, None, :]).view(-1, 3)
-        look = sample_points(volume, pos)
-        a = look[:, 0].view(t.shape)
-        if exact_alpha is not None:
-            one_side = (look[:, 1] > 1.0 - 1e-6) | (look[:, 2] > 1.0 - 1e-6)  # all 8 neighbours settled alike
-            ask = valid & ~one_side.view(t.shape)
-            if ask.any():
-                zyx = (pos.view(*t.shape, 3)[ask] + 1.0) * to_world_scale + to_world_origin
-                a[ask] = exact_alpha(zyx.flip(-1)).float()
-        running = cum[:, None] + torch.cumsum(a * valid, dim=1)
-        reached = (running >= DEPTH_THRESHOLD) & valid
-        done = reached.any(dim=1)
-        first = torch.argmax(reached.to(torch.uint8), dim=1)
-        t_hit[rays[done]] = t[done, first[done]]
-        hit[rays[done]] = True
-        keep = ~done & valid[:, -1]
-        rays, t0, t_end, start, step = rays[keep], t0[keep], t_end[keep], start[keep], step[keep]
-        k_ray, cum = k_ray[keep] + window, running[keep, -1]
-    return t_hit, hit, t_exit_out
+    """`AlphaGridMarch(alpha_grid, grid, spacing).march(origins, dirs, exact_alpha, window)` for one camera."""
+    return AlphaGridMarch(alpha_grid, grid, spacing).march(origins, dirs, exact_alpha, window)

@@ -10,17 +10,30 @@ SIGMA_BIAS_INIT = -5.0
 MIN_POINTS_PER_THREAD = 4096
 
 
-def sample_points(volume: torch.Tensor, zyx: torch.Tensor, mode: str = "bilinear") -> torch.Tensor:
-    """Values (P, C) of volume (1, C, D, H, W) at points zyx (P, 3) in grid_sample's [-1, 1] coordinates
-    (border padding, align_corners=False).
+def thread_batches(volume: torch.Tensor) -> torch.Tensor:
+    """volume (1, C, D, H, W) -> one contiguous copy per torch thread (T, C, D, H, W), for `sample_points`:
+    grid_sample on the CPU parallelises over the batch only, and reads a contiguous batch faster than an expanded
+    one. On CUDA, the volume itself."""
+    threads = 1 if volume.is_cuda else torch.get_num_threads()
+    return volume if threads == 1 else volume.expand(threads, -1, -1, -1, -1).contiguous()
 
-    grid_sample on the CPU parallelises over the batch only, so the points are split into one batch per thread.
+
+def sample_points(volume: torch.Tensor, zyx: torch.Tensor, mode: str = "bilinear") -> torch.Tensor:
+    """Values (P, C) of a volume at points zyx (P, 3) in grid_sample's [-1, 1] coordinates (border padding,
+    align_corners=False).
+
+    volume: (1, C, D, H, W), or (T, C, D, H, W) from `thread_batches`: the points are then split into T batches,
+    one per thread. A (1, ...) volume with many points is split the same way, copied per call.
     """
     n, c = zyx.shape[0], volume.shape[1]
-    parts = 1 if volume.is_cuda else max(1, min(torch.get_num_threads(), n // MIN_POINTS_PER_THREAD))
+    if volume.shape[0] == 1 and n >= 2 * MIN_POINTS_PER_THREAD:
+        volume = thread_batches(volume)
+    parts = volume.shape[0]
     per = -(-n // parts)
-    g = F.pad(zyx, (0, 0, 0, per * parts - n)).view(parts, per, 1, 1, 3)
-    out = F.grid_sample(volume.expand(parts, -1, -1, -1, -1), g, mode=mode, padding_mode="border", align_corners=False)
+    g = zyx if per * parts == n else F.pad(zyx, (0, 0, 0, per * parts - n))
+    out = F.grid_sample(volume, g.view(parts, per, 1, 1, 3), mode=mode, padding_mode="border", align_corners=False)
+    if parts == 1:
+        return out.view(c, n).t()
     return out.view(parts, c, per).permute(0, 2, 1).reshape(parts * per, c)[:n]
 
 
