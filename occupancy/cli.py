@@ -236,8 +236,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> None:
+    from occupancy.data import DataError
+
     args = build_parser().parse_args(argv)
-    args.func(args)
+    try:
+        args.func(args)
+    except DataError as e:  # a broken or misnamed dataset: the message names the file, no traceback
+        sys.exit(f"occupancy: error: {e}")
 
 
 if __name__ == "__main__":

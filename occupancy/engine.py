@@ -30,7 +30,7 @@ from occupancy.model.network import prepare_views
 from occupancy.model.renderer import NeuralField
 from occupancy.model_files import DEFAULT_MODEL_DIR, load_manifest
 from occupancy.precision import autocast, resolve_precision
-from occupancy.render import AlphaGridMarch, composite, depth_rule, sample_rays, uncertain_cells
+from occupancy.render import AlphaGridMarch, composite, depth_rule, sample_rays, settled_upsampling
 
 ENCODINGS = ("alpha_f16", "state_u8", "visibility_u8", "occupied_points")
 STATE_FREE, STATE_OCCUPIED, STATE_UNKNOWN = 0, 1, 255
@@ -256,15 +256,12 @@ class OccupancyEngine:
         if coarse_alpha is None:
             coarse_alpha = self.seen_alpha(scene, coarse)[0]
         c_alpha = coarse_alpha.reshape(1, 1, *coarse.shape)
-        certain = ~uncertain_cells(c_alpha[0, 0])
-        # fine voxel (i, j, k) lies in coarse cell (i // 2, j // 2, k // 2)
-        nx, ny, nz = grid.shape
-        cert_fine = certain.repeat_interleave(2, 0).repeat_interleave(2, 1).repeat_interleave(2, 2)[:nx, :ny, :nz]
+        settled = settled_upsampling(coarse_alpha, grid.shape)
         pos = (centers - torch.tensor(coarse.origin).float()) / torch.tensor(
             np.asarray(coarse.shape) * coarse.voxel_size
         ).float() * 2 - 1
         alpha = NeuralField.sample_volume(c_alpha, pos).view(grid.shape)
-        refine = (~cert_fine) & (seen_count > 0)
+        refine = (~settled) & (seen_count > 0)
         alpha[refine] = self.alpha_at(scene, centers.view(*grid.shape, 3)[refine])
         alpha[seen_count == 0] = 0.0
         return alpha, seen_count
@@ -374,7 +371,7 @@ class OccupancyEngine:
         tol = max(grid.voxel_size, VISIBILITY_VOXEL_SIZE) + self.sample_spacing
         rays = [cam.rays() for cam in smalls]  # one march for all cameras: origins, dirs, z_scale
         t_hit, _, _ = marcher.march(
-            np.concatenate([r[0] for r in rays]), np.concatenate([r[1] for r in rays]), window=16
+            np.concatenate([r[0] for r in rays]), np.concatenate([r[1] for r in rays]), window=8
         )
         z_hit = np.where(np.isfinite(t_hit.numpy()), t_hit.numpy() * np.concatenate([r[2] for r in rays]), np.inf)
         count = torch.zeros(grid.num_voxels, dtype=torch.int64)

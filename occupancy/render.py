@@ -114,14 +114,20 @@ ALPHA_SKIP = 1e-3  # ray marching counts space whose alpha stays below this as e
 CERTAIN_FREE, CERTAIN_OCCUPIED = 1e-2, 0.95  # neighbourhoods entirely below / above are settled: no MLP there
 
 
-def uncertain_cells(alpha_grid: torch.Tensor) -> torch.Tensor:
-    """(nx, ny, nz) bool: voxels whose 3x3x3 neighbourhood is neither all below CERTAIN_FREE nor all above
-    CERTAIN_OCCUPIED. Where none of the 8 voxels a trilinear lookup reads is flagged, they all lie on one settled
-    side, and the lookup is as good as the field itself."""
-    a = alpha_grid.float()[None, None]
-    hi = F.max_pool3d(a, 3, 1, 1)
-    lo = -F.max_pool3d(-a, 3, 1, 1)
-    return ~((hi < CERTAIN_FREE) | (lo > CERTAIN_OCCUPIED))[0, 0]
+def settled_upsampling(coarse_alpha: torch.Tensor, fine_shape: tuple[int, int, int]) -> torch.Tensor:
+    """(nx, ny, nz) bool on the 2x finer grid with the same origin: voxels whose trilinear upsampling reads 8
+    coarse values (nx', ny', nz') that are all below CERTAIN_FREE or all above CERTAIN_OCCUPIED.
+
+    A fine voxel i sits at coarse index i / 2 - 0.25, so it reads coarse voxels (i - 1) // 2 and the next one along
+    each axis (clamped at the border, as grid_sample's border padding). There the upsampled alpha is as good as
+    the field; every other fine voxel needs the MLP.
+    """
+    a = F.pad(coarse_alpha.float()[None, None], (1, 1, 1, 1, 1, 1), mode="replicate")
+    hi = F.max_pool3d(a, 2, 1)[0, 0]
+    lo = -F.max_pool3d(-a, 2, 1)[0, 0]
+    block = (hi < CERTAIN_FREE) | (lo > CERTAIN_OCCUPIED)  # block b holds coarse voxels b - 1 and b
+    index = [torch.div(torch.arange(n) - 1, 2, rounding_mode="floor") + 1 for n in fine_shape]
+    return block[index[0][:, None, None], index[1][None, :, None], index[2][None, None, :]]
 
 
 SKIP_MARGIN_VOXELS = 1.5 * np.sqrt(3)  # nearest lookup: within sqrt(3)/2 voxel; trilinear reads within sqrt(3)
@@ -158,7 +164,7 @@ class AlphaGridMarch:
         self.skip = None if self.empty else thread_batches(skip_samples(active, grid.voxel_size, spacing)[None, None])
 
     def march(
-        self, origins: np.ndarray, dirs: np.ndarray, exact_alpha=None, window: int = 8
+        self, origins: np.ndarray, dirs: np.ndarray, exact_alpha=None, window: int = 4
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Depth by the D rule along rays origins, dirs (R, 3) (world, unit dirs), at the positions where
         `sample_rays` puts the samples in the grid's box.
@@ -233,7 +239,7 @@ def march_alpha_grid(
     dirs: np.ndarray,
     spacing: float,
     exact_alpha=None,
-    window: int = 8,
+    window: int = 4,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """`AlphaGridMarch(alpha_grid, grid, spacing).march(origins, dirs, exact_alpha, window)` for one camera."""
     return AlphaGridMarch(alpha_grid, grid, spacing).march(origins, dirs, exact_alpha, window)

@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from occupancy.camera import Camera
 from occupancy.config import ModelConfig, load_config
-from occupancy.data import EVAL_SOURCE_SETTINGS, Scene, load_dataset, setting_cameras
+from occupancy.data import EVAL_SOURCE_SETTINGS, DataError, Scene, load_dataset, setting_cameras
 from occupancy.evaluate import json_safe, validate
 from occupancy.metrics import OBJECT_MIN_HEIGHT_M
 from occupancy.model import build_model
@@ -292,6 +292,8 @@ def train(
     on it (left eye, L+M+R poses) is logged, the best checkpoint is kept as RUN/best.pt, and model.pt is that
     checkpoint. Without it, model.pt is the last step.
     """
+    if val is not None and Path(val).resolve() == Path(data).resolve():
+        raise DataError(val, "--val is the training dataset itself; give a separate validation dataset")
     cfg = load_config(config)
     if steps is not None:
         cfg["train"]["steps"] = steps
@@ -324,8 +326,6 @@ def train(
     if world > 1:
         model = nn.parallel.DistributedDataParallel(model)
     scenes = load_dataset(data, "train", limit=train_scenes or cfg.get("train_scenes"))
-    if val is not None and Path(val).resolve() == Path(data).resolve():
-        raise ValueError(f"--val {val}: must be a dataset apart from --data, not its own scenes")
     val_scenes = load_dataset(val, "all") if val is not None and rank == 0 else []
     sampler = TrainSampler(scenes, tcfg["max_source_views"], tcfg["seed"] * 1000 + rank + 7919 * start, tcfg)
     gen = torch.Generator().manual_seed(tcfg["seed"] * 1000 + rank + 7919 * start)

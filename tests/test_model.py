@@ -222,3 +222,24 @@ def test_point_sampling_split_over_threads_matches_one_batch():
         torch.set_num_threads(threads)
     assert split.shape == (10_001, 8)
     torch.testing.assert_close(split, one, rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("fine_shape", [(10, 8, 6), (9, 7, 5)])
+def test_settled_upsampling_reads_exactly_the_eight_coarse_neighbours(fine_shape):
+    """A fine voxel at coarse index i / 2 - 0.25 reads floor(.) and the next coarse voxel (clamped) per axis;
+    it is settled exactly when those 8 values are all clearly free or all clearly occupied."""
+    from occupancy.render import CERTAIN_FREE, CERTAIN_OCCUPIED, settled_upsampling
+
+    rng = np.random.default_rng(0)
+    coarse_shape = tuple((n + 1) // 2 for n in fine_shape)
+    coarse = torch.from_numpy(rng.choice([0.0, 0.5, 1.0], size=coarse_shape, p=[0.6, 0.1, 0.3])).float()
+    got = settled_upsampling(coarse, fine_shape).numpy()
+    c = coarse.numpy()
+    for idx in np.ndindex(*fine_shape):
+        lo = [int(np.floor(i / 2 - 0.25)) for i in idx]
+        block = c[tuple(slice(None) for _ in idx)]
+        for axis, (first, n) in enumerate(zip(lo, coarse_shape, strict=True)):
+            picks = np.clip([first, first + 1], 0, n - 1)
+            block = np.take(block, picks, axis=axis)
+        want = bool((block < CERTAIN_FREE).all() or (block > CERTAIN_OCCUPIED).all())
+        assert got[idx] == want, idx
