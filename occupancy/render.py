@@ -111,7 +111,7 @@ def render_rays(net, volume: torch.Tensor, samples: RaySamples, dirs: np.ndarray
 
 
 ALPHA_SKIP = 1e-3  # ray marching counts space whose alpha stays below this as empty
-CERTAIN_FREE, CERTAIN_OCCUPIED = 1e-2, 0.95  # neighbourhoods entirely below / above are settled: no MLP there
+CERTAIN_FREE, CERTAIN_OCCUPIED = 3e-2, 0.95  # neighbourhoods entirely below / above are settled: no MLP there
 
 
 def settled_upsampling(coarse_alpha: torch.Tensor, fine_shape: tuple[int, int, int]) -> torch.Tensor:
