@@ -5,8 +5,9 @@ maps, point queries and a mesh from the returned `EncodedScene`. Errors a caller
 with the offending field, never a crash or a wrongly shaped result.
 
 Fast paths (the reference path, MLP at every voxel and every ray sample, stays available for tests and benchmarks):
-  * voxels: alpha on a 2x coarser grid, MLP re-evaluated only in coarse cells whose neighbourhood is not clearly
-    free or clearly occupied; voxels outside every source frustum are skipped (alpha 0, state unknown);
+  * voxels: alpha upsampled from a 2x coarser grid, the MLP re-evaluated only at voxels whose upsampling reads
+    coarse values that are not all clearly free or all clearly occupied; voxels outside every source frustum are
+    skipped (alpha 0, state unknown);
   * depth: ray-march the 1 cm alpha grid (computed once per request, coarse to fine) at the model's sample
     spacing with trilinear lookups, jumping over samples far from any alpha (a distance transform), running the
     MLP only at samples near voxels that are not clearly free or clearly occupied, and stopping each ray at its hit;
