@@ -198,37 +198,42 @@ class AlphaGridMarch:
         to_world_origin = torch.from_numpy(grid.origin[::-1].copy()).float()
         t0 = torch.from_numpy(t_near[r]).float()
         t_end = torch.from_numpy(t_exit[r]).float()
-        k_ray = torch.zeros(len(r))
-        cum = torch.zeros(len(r))
+        # per-ray state, one row per live ray (compacted with one index per step): start (3), step (3), t0,
+        # t_end, k (index of the next sample), cumulative alpha
+        state = torch.cat([start, step, t0[:, None], t_end[:, None], torch.zeros(len(r), 2)], dim=1)
         offsets = torch.arange(window, dtype=torch.float32)
         while len(rays):
-            here = torch.addcmul(start, k_ray[:, None], step)
-            k_ray = k_ray + sample_points(skip, here, mode="nearest")[:, 0]
+            start, step, t0, t_end = state[:, 0:3], state[:, 3:6], state[:, 6], state[:, 7]
+            k_ray, cum = state[:, 8], state[:, 9]
+            k_ray = k_ray + sample_points(skip, torch.addcmul(start, k_ray[:, None], step), mode="nearest")[:, 0]
             k = k_ray[:, None] + offsets[None]  # (R, window)
             t = t0[:, None] + (k + 0.5) * spacing
             valid = t < t_end[:, None]
-            pos = torch.addcmul(start[:, None, :], k[..., None], step[:, None, :]).view(*t.shape, 3)
+            pos = torch.addcmul(start[:, None, :], k[..., None], step[:, None, :]).view(-1, 3)
             # samples that may see alpha: those a skip would not jump over; every other one is 0
-            near = valid & (sample_points(skip, pos.view(-1, 3), mode="nearest").view(t.shape) == 0)
-            a = torch.zeros(t.shape)
-            near_pos = pos[near]
+            near = valid.view(-1) & (sample_points(skip, pos, mode="nearest")[:, 0] == 0)
+            near_idx = near.nonzero().squeeze(1)
+            near_pos = pos.index_select(0, near_idx)
             look = sample_points(volume, near_pos)
-            a_near = look[:, 0]
+            a_near = look[:, 0].contiguous()
             if exact_alpha is not None:
-                ask = look[:, 1].abs() < 1.0 - 1e-6  # not all 8 neighbours settled alike
-                if ask.any():
-                    zyx = (near_pos[ask] + 1.0) * to_world_scale + to_world_origin
-                    a_near[ask] = exact_alpha(zyx.flip(-1)).float()
-            a[near] = a_near
-            running = cum[:, None] + torch.cumsum(a * valid, dim=1)
+                ask = (look[:, 1].abs() < 1.0 - 1e-6).nonzero().squeeze(1)  # not all 8 neighbours settled alike
+                if len(ask):
+                    zyx = (near_pos.index_select(0, ask) + 1.0) * to_world_scale + to_world_origin
+                    a_near.index_copy_(0, ask, exact_alpha(zyx.flip(-1)).float())
+            a = torch.zeros(t.numel()).index_copy_(0, near_idx, a_near).view(t.shape)
+            running = cum[:, None] + torch.cumsum(a, dim=1)
             reached = (running >= DEPTH_THRESHOLD) & valid
             done = reached.any(dim=1)
-            first = torch.argmax(reached.to(torch.uint8), dim=1)
-            t_hit[rays[done]] = t[done, first[done]]
-            hit[rays[done]] = True
-            keep = ~done & valid[:, -1]
-            rays, t0, t_end, start, step = rays[keep], t0[keep], t_end[keep], start[keep], step[keep]
-            k_ray, cum = k_ray[keep] + window, running[keep, -1]
+            d = done.nonzero().squeeze(1)
+            first = torch.argmax(reached.index_select(0, d).to(torch.uint8), dim=1)
+            ray_d = rays.index_select(0, d)
+            t_hit[ray_d] = t.index_select(0, d).gather(1, first[:, None]).squeeze(1)
+            hit[ray_d] = True
+            keep = (~done & valid[:, -1]).nonzero().squeeze(1)
+            state[:, 8] = k_ray + window
+            state[:, 9] = running[:, -1]
+            state, rays = state.index_select(0, keep), rays.index_select(0, keep)
         return t_hit, hit, t_exit_out
 
 
