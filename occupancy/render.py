@@ -188,19 +188,17 @@ class AlphaGridMarch:
         # sample k sits at t_near + (k + 0.5) * spacing, as in sample_rays; positions in grid_sample's [-1, 1]
         # coordinates, (z, y, x) order: start + k * step
         scale = 2.0 / extent
-        t_first = t_near[r] + 0.5 * spacing
-        start = torch.from_numpy(
-            ((origins[r] + t_first[:, None] * dirs[r] - grid.origin) * scale - 1.0)[:, ::-1].copy()
-        )
-        step = torch.from_numpy((dirs[r] * spacing * scale)[:, ::-1].copy())
-        start, step = start.float(), step.float()
+        start = (origins[r] + (t_near[r] + 0.5 * spacing)[:, None] * dirs[r] - grid.origin) * scale - 1.0
+        step = dirs[r] * spacing * scale
         to_world_scale = torch.from_numpy(1.0 / scale[::-1].copy()).float()
         to_world_origin = torch.from_numpy(grid.origin[::-1].copy()).float()
-        t0 = torch.from_numpy(t_near[r]).float()
-        t_end = torch.from_numpy(t_exit[r]).float()
-        # per-ray state, one row per live ray (compacted with one index per step): start (3), step (3), t0,
-        # t_end, k (index of the next sample), cumulative alpha
-        state = torch.cat([start, step, t0[:, None], t_end[:, None], torch.zeros(len(r), 2)], dim=1)
+        # per-ray state, one row per live ray (compacted with one index per step): start (3), step (3), t_near,
+        # t_exit, k (index of the next sample), cumulative alpha
+        state = torch.from_numpy(
+            np.concatenate(
+                [start[:, ::-1], step[:, ::-1], t_near[r, None], t_exit[r, None], np.zeros((len(r), 2))], axis=1
+            )
+        ).float()
         offsets = torch.arange(window, dtype=torch.float32)
         while len(rays):
             start, step, t0, t_end = state[:, 0:3], state[:, 3:6], state[:, 6], state[:, 7]
