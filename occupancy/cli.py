@@ -38,6 +38,7 @@ def _train(args: argparse.Namespace) -> None:
         threads=args.threads,
         progress=not args.no_progress,
         val=args.val,
+        init=args.init,
     )
     print(path)
 
@@ -171,6 +172,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--val", default=None, help="separate validation dataset: model.pt is the step with its lowest depth MAE"
     )
+    p.add_argument("--init", default=None, help="model.pt / checkpoint whose weights start a fresh run (fine-tuning)")
     p.add_argument("--precision", choices=["auto", "bf16", "fp32"], default=None)
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: config, 0 = all)")
     p.add_argument("--no-progress", action="store_true")

@@ -285,8 +285,12 @@ def train(
     threads: int | None = None,
     progress: bool = True,
     val: str | None = None,
+    init: str | None = None,
 ) -> Path:
     """Train (or resume) a model; returns the path of RUN/model.pt.
+
+    init: a model or checkpoint file whose weights start a fresh run (fine-tuning with a new optimiser and
+    schedule); ignored when RUN holds a checkpoint to resume. Its model config must equal this config's.
 
     val: a separate dataset folder (every scene in its split.json). Every `val_every` steps the model's depth MAE
     on it (left eye, L+M+R poses) is logged, the best checkpoint is kept as RUN/best.pt, and model.pt is that
@@ -313,6 +317,14 @@ def train(
     net = build_model(mcfg).to(device)
     opt = torch.optim.Adam(net.parameters(), lr=tcfg["lr"], fused=True)
     ckpt_path = out_dir / "checkpoint.pt"
+    init_info = None
+    if init is not None:
+        if not Path(init).is_file():
+            raise DataError(init, "--init: no such model file")
+        init_ckpt = torch.load(init, map_location=device, weights_only=True)
+        if init_ckpt.get("model_config") != mcfg.to_dict():
+            raise DataError(init, "--init holds a model of another model config than --config's")
+        init_info = {"path": str(init), "trained_steps": init_ckpt.get("trained_steps", init_ckpt.get("step"))}
     start = 0
     best = {"step": None, "mae_depth_m": math.inf}
     if ckpt_path.exists():
@@ -321,6 +333,8 @@ def train(
         opt.load_state_dict(ckpt["optimizer"])
         start = ckpt["step"]
         best = ckpt.get("best_val", best)
+    elif init is not None:
+        net.load_state_dict(init_ckpt["model"])
     prec = resolve_precision(tcfg["precision"], device)
     model = RenderLoss(net, tcfg["beta_weight"], tcfg["depth_weight"], tcfg["depth_occupied_weight"])
     if world > 1:
@@ -331,9 +345,12 @@ def train(
     gen = torch.Generator().manual_seed(tcfg["seed"] * 1000 + rank + 7919 * start)
     if rank == 0:
         (out_dir / "config.json").write_text(
-            json.dumps({**cfg, "resolved_precision": prec, "train_scene_count": len(scenes)}, indent=2)
+            json.dumps(
+                {**cfg, "resolved_precision": prec, "train_scene_count": len(scenes), "init": init_info}, indent=2
+            )
         )
     info = {
+        "init": init_info,
         "precision": prec,
         "train_scene_count": len(scenes),
         "trained_steps": tcfg["steps"],

@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from occupancy.config import ModelConfig, load_config
-from occupancy.data import Scene, setting_cameras
+from occupancy.data import DataError, Scene, setting_cameras
 from occupancy.model import build_model
 from occupancy.model.network import prepare_views
 from occupancy.render import RaySamples
@@ -28,6 +28,7 @@ from occupancy.train import (
     depth_labels,
     lr_at,
     prepare_batch,
+    train,
 )
 
 OVERFIT_STEPS = 60
@@ -129,6 +130,23 @@ def test_train_resume_and_cli(sim_dataset, tmp_path):
     lines = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
     assert [x["step"] for x in lines if "step" in x] == [2, 3]
     assert all(np.isfinite(x["loss"]) for x in lines if "loss" in x)
+
+
+def test_init_starts_a_fresh_run_from_a_model_and_refuses_another_model_config(sim_dataset, tmp_path):
+    base = train("tiny", str(sim_dataset), str(tmp_path / "base"), steps=2, progress=False)
+    tuned = train("tiny", str(sim_dataset), str(tmp_path / "tuned"), steps=0, progress=False, init=str(base))
+    a, b = torch.load(base, weights_only=True), torch.load(tuned, weights_only=True)
+    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+    assert b["init"] == {"path": str(base), "trained_steps": 2}
+    one_step = train("tiny", str(sim_dataset), str(tmp_path / "step"), steps=1, progress=False, init=str(base))
+    moved = torch.load(one_step, weights_only=True)["model"]
+    assert any(not torch.equal(a["model"][k], moved[k]) for k in moved)
+    wide = {**load_config("tiny"), "model": {**load_config("tiny")["model"], "mlp_width": 32}}
+    (tmp_path / "wide.json").write_text(json.dumps(wide))
+    with pytest.raises(DataError, match="--init"):
+        train(str(tmp_path / "wide.json"), str(sim_dataset), str(tmp_path / "wide"), steps=1, init=str(base))
+    with pytest.raises(DataError, match="no such model file"):
+        train("tiny", str(sim_dataset), str(tmp_path / "none"), steps=1, init=str(tmp_path / "missing.pt"))
 
 
 def test_ddp_two_ranks_end_with_identical_weights(sim_dataset, tmp_path):
