@@ -48,9 +48,11 @@ def standard_request(engine: OccupancyEngine, views, depth_cam, points, referenc
     return timing, vox.state, depth.depth_m
 
 
-def run_bench(model_dir: str | None, data: str, runs: int = 10, threads: int | None = None) -> None:
+def run_bench(
+    model_dir: str | None, data: str, runs: int = 10, threads: int | None = None, precision: str = "auto"
+) -> None:
     model_dir = Path(model_dir) if model_dir else DEFAULT_MODEL_DIR
-    engine = OccupancyEngine(model_dir, threads=threads)
+    engine = OccupancyEngine(model_dir, threads=threads, precision=precision)
     scene = load_dataset(data, "eval", limit=1)[0]
     names = setting_cameras(scene, "left_lmr")
     views = [SourceView(scene.rgb(n), scene.camera(n)) for n in names]

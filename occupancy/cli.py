@@ -146,7 +146,7 @@ def _openapi(args: argparse.Namespace) -> None:
 def _bench(args: argparse.Namespace) -> None:
     from occupancy.bench import run_bench
 
-    run_bench(args.model, args.data, runs=args.runs, threads=args.threads)
+    run_bench(args.model, args.data, runs=args.runs, threads=args.threads, precision=args.precision)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -209,6 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", default="data/sim", help="dataset folder; the first eval scene is used")
     p.add_argument("--runs", type=int, default=10)
     p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto", help="of the renderer MLP")
     p.set_defaults(func=_bench)
 
     p = sub.add_parser("serve", help="serve the HTTP API (uvicorn); settings also from OCCUPANCY_* variables")
