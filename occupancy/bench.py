@@ -21,6 +21,17 @@ from occupancy.model_files import DEFAULT_MODEL_DIR
 STAGES = ("preprocess", "encoder", "volume", "voxels", "visibility", "depth", "queries")
 
 
+def _cpu() -> str:
+    """The CPU's model name and its bf16 flags, from /proc/cpuinfo (the MLP's speed rests on them)."""
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return "unknown CPU"
+    name = next((line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")), "?")
+    flags = [f for f in ("amx_bf16", "avx512_bf16") if f in info]
+    return f"{name} ({', '.join(flags) or 'no bf16 flags'})"
+
+
 def _stats(values: list[float]) -> str:
     a = np.asarray(values)
     return f"median {np.median(a):8.1f} ms   p95 {np.percentile(a, 95):8.1f} ms"
@@ -45,6 +56,7 @@ def standard_request(engine: OccupancyEngine, views, depth_cam, points, referenc
         engine.query(scene, points)
     timing = dict(scene.timing_ms)
     timing["total"] = 1000 * (time.perf_counter() - t0)
+    timing["mlp_points"] = scene.mlp_points
     return timing, vox.state, depth.depth_m
 
 
@@ -65,6 +77,7 @@ def run_bench(
         f"precision of the renderer MLP: {engine.precision}; threads: {engine.threads}; "
         f"sample spacing {1000 * engine.sample_spacing:.0f} mm; scene {scene.root.name}"
     )
+    print(f"CPU: {_cpu()}")
 
     standard_request(engine, views, depth_cam, points)  # warm-up
     fast_runs = [standard_request(engine, views, depth_cam, points) for _ in range(runs)]
@@ -84,6 +97,11 @@ def run_bench(
     for stage in ("voxels", "depth", "queries", "total"):
         print(f"  {stage:11s} {_stats([t.get(stage, 0.0) for t in ref])}")
     print(f"  speed-up of the standard request: {ref_total / fast_total:.1f}x")
+    fast_points, ref_points = fast[-1]["mlp_points"], ref[-1]["mlp_points"]
+    print(
+        f"  renderer MLP points per request: reference {ref_points}, fast {fast_points} "
+        f"({ref_points / max(fast_points, 1):.0f}x fewer)"
+    )
     print(
         f"  speed-up of the voxel output alone (fast vs dense MLP at every 1 cm voxel): "
         f"{np.median([t['voxels'] for t in ref]) / np.median([t['voxels'] for t in fast]):.1f}x"

@@ -11,7 +11,8 @@ Fast paths (the reference path, MLP at every voxel and every ray sample, stays a
   * depth: ray-march the 1 cm alpha grid (computed once per request, coarse to fine) at the model's sample
     spacing with trilinear lookups, jumping over samples far from any alpha (a distance transform), running the
     MLP only at samples near voxels that are not clearly free or clearly occupied, and stopping each ray at its hit;
-  * the MLP runs under bf16 autocast where the CPU computes bf16 natively.
+  * the MLP (`FrozenField`: weights cast once, fused linear + ReLU kernels, cache-sized batches) runs in bf16 where
+    the CPU computes bf16 natively, in fp32 elsewhere; the reference path uses the same MLP.
 """
 
 from __future__ import annotations
@@ -28,14 +29,13 @@ import torch
 from occupancy.camera import Camera, CameraError, in_image_mask, project_points_torch
 from occupancy.grid import GridError, WorkspaceGrid
 from occupancy.model.network import prepare_views
-from occupancy.model.renderer import NeuralField
+from occupancy.model.renderer import FrozenField, NeuralField
 from occupancy.model_files import DEFAULT_MODEL_DIR, load_manifest
-from occupancy.precision import autocast, resolve_precision
+from occupancy.precision import autocast, inference_dtype, resolve_precision
 from occupancy.render import AlphaGridMarch, composite, depth_rule, sample_rays, settled_upsampling
 
 ENCODINGS = ("alpha_f16", "state_u8", "visibility_u8", "occupied_points")
 STATE_FREE, STATE_OCCUPIED, STATE_UNKNOWN = 0, 1, 255
-MLP_CHUNK = 131072
 VISIBILITY_DOWNSCALE = 4
 VISIBILITY_VOXEL_SIZE = 0.01
 DEPTH_GRID_VOXEL_SIZE = 0.01
@@ -94,6 +94,7 @@ class EncodedScene:
     cameras: list[Camera]
     timing_ms: dict[str, float] = field(default_factory=dict)
     cache: dict = field(default_factory=dict)
+    mlp_points: int = 0  # points the renderer MLP has evaluated for this request
 
 
 def decode_image(data: bytes, field_name: str) -> np.ndarray:
@@ -157,6 +158,7 @@ class OccupancyEngine:
         self.field.load_state_dict(torch.load(self.model_dir / "renderer.pt", weights_only=True))
         self.field.eval()
         self.precision = resolve_precision(precision, torch.device("cpu"))
+        self.frozen = FrozenField(self.field, inference_dtype(self.precision))
         self.image_width = int(self.manifest["image"]["width"])
         self.image_height = int(self.manifest["image"]["height"])
         self.mean = np.asarray(self.manifest["image"]["mean"], np.float32).reshape(1, 3, 1, 1)
@@ -214,14 +216,10 @@ class OccupancyEngine:
 
     # ---- alpha evaluation ----
 
-    @torch.inference_mode()
     def alpha_at(self, scene: EncodedScene, points_world: torch.Tensor) -> torch.Tensor:
-        """MLP alpha (N,) float32 at world points (N, 3), batched, in the engine's precision."""
-        out = torch.empty(len(points_world), dtype=torch.float32)
-        with autocast(self.precision, torch.device("cpu")):  # trilinear sampling stays fp32: 3x faster on CPU
-            for s in range(0, len(points_world), MLP_CHUNK):
-                out[s : s + MLP_CHUNK] = self.field.alpha(scene.volume, points_world[s : s + MLP_CHUNK]).float()
-        return out
+        """MLP alpha (N,) float32 at world points (N, 3), in the engine's precision (`FrozenField`)."""
+        scene.mlp_points += len(points_world)
+        return self.frozen.alpha(scene.volume, points_world)
 
     def view_count(self, scene: EncodedScene, points_world: torch.Tensor) -> torch.Tensor:
         """(N,) int: number of source frusta containing each point."""

@@ -22,7 +22,8 @@ from occupancy.data import EVAL_SOURCE_SETTINGS, Scene, head_pose_index, load_da
 from occupancy.grid import WorkspaceGrid
 from occupancy.model import load_checkpoint
 from occupancy.model.network import OccupancyNet, prepare_views
-from occupancy.precision import autocast, resolve_precision
+from occupancy.model.renderer import FrozenField
+from occupancy.precision import autocast, inference_dtype, resolve_precision
 from occupancy.render import AlphaGridMarch, render_rays, sample_rays
 
 METRIC_VOXEL_SIZE = 0.01  # 3-D metrics are computed on the 1 cm ground-truth grid
@@ -57,6 +58,9 @@ class Totals:
 
 
 class ModelPredictor:
+    """The model as the engine serves it: encoder and U-Net in fp32 (as exported to ONNX), the renderer MLP in
+    `precision` (`FrozenField`)."""
+
     name = "model"
 
     def __init__(self, net: OccupancyNet, precision: str):
@@ -70,15 +74,10 @@ class ModelPredictor:
             [scene.camera(n) for n in sources], [scene.rgb(n) for n in sources], cfg.image_width, cfg.image_height
         )
         device = torch.device("cpu")
-        with autocast(self.precision, device):
-            volume = self.net.encode_volume(views)
-            alpha = self._alpha_at(volume, metric_grid)
+        volume = self.net.encode_volume(views).float()
+        frozen = FrozenField(self.net.field, inference_dtype(self.precision))
+        alpha = frozen.alpha(volume, torch.from_numpy(metric_grid.centers()).float()).view(metric_grid.shape)
         occupied = alpha.numpy() >= 0.5
-
-        @torch.inference_mode()
-        def field_alpha(points_world: torch.Tensor) -> torch.Tensor:
-            with autocast(self.precision, device):
-                return self.net.alpha(volume, points_world).float()
 
         def render_rgb(camera: Camera, uv: np.ndarray, background: torch.Tensor) -> np.ndarray:
             origins, dirs, _ = camera.rays(uv)
@@ -86,12 +85,7 @@ class ModelPredictor:
             with torch.inference_mode(), autocast(self.precision, device):
                 return render_rays(self.net, volume, samples, dirs, background)["rgb"].float().numpy()
 
-        return Prediction(alpha, metric_grid, occupied, render_rgb, field_alpha)
-
-    def _alpha_at(self, volume: torch.Tensor, grid: WorkspaceGrid, chunk: int = 262144) -> torch.Tensor:
-        pts = torch.from_numpy(grid.centers()).float()
-        out = torch.cat([self.net.alpha(volume, pts[s : s + chunk]).float() for s in range(0, len(pts), chunk)])
-        return out.view(grid.shape)
+        return Prediction(alpha, metric_grid, occupied, render_rgb, lambda points: frozen.alpha(volume, points))
 
 
 class OccupancyGridPredictor:

@@ -33,3 +33,8 @@ def autocast(precision: str, device: torch.device):
     if precision == "bf16":
         return torch.autocast(device.type, dtype=torch.bfloat16)
     return contextlib.nullcontext()
+
+
+def inference_dtype(precision: str) -> torch.dtype:
+    """'bf16' | 'fp32' -> the dtype the renderer MLP's weights take at inference (`FrozenField`)."""
+    return torch.bfloat16 if precision == "bf16" else torch.float32

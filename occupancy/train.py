@@ -166,6 +166,29 @@ def depth_labels(
     return free, occupied
 
 
+def termination_window(
+    samples: RaySamples, t_surface: np.ndarray, surface_z: np.ndarray, object_min_z: float, half_width_m: float
+) -> torch.Tensor:
+    """(R, S) bool: the samples within half_width_m of the sensor's surface along rays whose surface is an object."""
+    t_s = torch.from_numpy(np.nan_to_num(t_surface, nan=-np.inf)).float()[:, None]
+    has_object = torch.from_numpy(np.isfinite(t_surface) & (np.nan_to_num(surface_z) >= object_min_z))[:, None]
+    return samples.valid & has_object & ((samples.t - t_s).abs() <= half_width_m)
+
+
+def termination_nll(alpha: torch.Tensor, window: torch.Tensor) -> torch.Tensor:
+    """-mean log(termination mass in `window`) over the rays (R,) with any window sample.
+
+    alpha, window: (R, S). The termination weights alpha_i T_i (T: transmittance before sample i) say where a ray
+    stops; their sum over the samples near the sensor's surface is the chance that it stops there. Fog in front of
+    the surface lowers it, which the free-space term alone barely charges (sigma ~ alpha for small alpha), and
+    which the D rule (cumulative alpha >= 0.5) turns into depth in front of the surface.
+    """
+    trans = torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1.0 - alpha[:, :-1] + 1e-10], dim=1), dim=1)
+    rays = window.any(dim=1)
+    mass = (alpha * trans * window)[rays].sum(dim=1)
+    return -torch.log(mass + 1e-4).mean()
+
+
 class RenderLoss(nn.Module):
     """Wraps the network so DistributedDataParallel sees one forward: views + rays -> loss terms.
 
@@ -175,16 +198,26 @@ class RenderLoss(nn.Module):
     keeps alpha close to calibrated; a mean per class would weight each rare occupied sample ~50x and inflate the
     objects. occupied_weight > 1 tilts uncertain space (silhouettes, hidden backs) towards occupied: alpha
     settles at w p / (w p + 1 - p) for an occupied share p. depth_weight 0 is the paper's RGB-only loss.
+    termination_weight adds `termination_nll` to the depth term, over the rays whose sensor surface is an object,
+    with `window` (R, S) the samples within termination_window_m of that surface (`termination_window`).
     """
 
-    def __init__(self, net: OccupancyNet, beta_weight: float, depth_weight: float, occupied_weight: float = 1.0):
+    def __init__(
+        self,
+        net: OccupancyNet,
+        beta_weight: float,
+        depth_weight: float,
+        occupied_weight: float = 1.0,
+        termination_weight: float = 0.0,
+    ):
         super().__init__()
         self.net = net
         self.beta_weight = beta_weight
         self.depth_weight = depth_weight
         self.occupied_weight = occupied_weight
+        self.termination_weight = termination_weight
 
-    def forward(self, views, samples, dirs, background, target, free, occupied):
+    def forward(self, views, samples, dirs, background, target, free, occupied, window=None):
         volume = self.net.encode_volume(views)
         out = render_rays(self.net, volume, samples, dirs, background)
         mse = torch.mean((out["rgb"] - target) ** 2)
@@ -195,6 +228,8 @@ class RenderLoss(nn.Module):
         if labelled:
             bce = out["sigma"][free].sum() - self.occupied_weight * torch.log(out["alpha"][occupied] + 1e-6).sum()
             depth = bce / labelled
+        if self.termination_weight and window is not None and bool(window.any()):
+            depth = depth + self.termination_weight * termination_nll(out["alpha"].float(), window)
         return mse + self.beta_weight * beta + self.depth_weight * depth, mse, beta, depth
 
 
@@ -219,7 +254,8 @@ def prepare_batch(batch: TrainBatch, sampler: TrainSampler, cfg: dict, net: Occu
     t_surface = scene.depth(batch.target_name)[vi, ui].astype(np.float64) / z_scale
     surface_z = origins[:, 2] + np.nan_to_num(t_surface) * dirs[:, 2]
     free, occupied = depth_labels(samples, t_surface, surface_z, OBJECT_MIN_HEIGHT_M)
-    return views, samples, dirs, background, target, free, occupied
+    window = termination_window(samples, t_surface, surface_z, OBJECT_MIN_HEIGHT_M, cfg["termination_window_m"])
+    return views, samples, dirs, background, target, free, occupied, window
 
 
 def lr_at(step: int, cfg: dict) -> float:
@@ -240,6 +276,14 @@ def _dist_setup() -> tuple[int, int, torch.device]:
 
 
 TRIM_EVERY = 50
+
+
+def _finite_on_all_ranks(loss: torch.Tensor, world: int, device: torch.device) -> bool:
+    """True when the loss is finite on every rank (one all-reduce under DDP, so all ranks decide alike)."""
+    bad = torch.tensor([0.0 if bool(torch.isfinite(loss.detach())) else 1.0], device=device)
+    if world > 1:
+        dist.all_reduce(bad)
+    return bad.item() == 0.0
 
 
 def release_free_memory() -> None:
@@ -336,7 +380,9 @@ def train(
     elif init is not None:
         net.load_state_dict(init_ckpt["model"])
     prec = resolve_precision(tcfg["precision"], device)
-    model = RenderLoss(net, tcfg["beta_weight"], tcfg["depth_weight"], tcfg["depth_occupied_weight"])
+    model = RenderLoss(
+        net, tcfg["beta_weight"], tcfg["depth_weight"], tcfg["depth_occupied_weight"], tcfg["termination_weight"]
+    )
     if world > 1:
         model = nn.parallel.DistributedDataParallel(model)
     scenes = load_dataset(data, "train", limit=train_scenes or cfg.get("train_scenes"))
@@ -359,14 +405,21 @@ def train(
     log = open(out_dir / "log.jsonl", "a") if rank == 0 else None  # noqa: SIM115 - closed below
     bar = tqdm(range(start, tcfg["steps"]), initial=start, total=tcfg["steps"], disable=rank != 0 or not progress)
     t0 = time.time()
+    fp32_retries = 0
     for step in bar:
         for g in opt.param_groups:
             g["lr"] = lr_at(step, tcfg)
-        views, samples, dirs, background, target, free, occupied = prepare_batch(
+        views, samples, dirs, background, target, free, occupied, window = prepare_batch(
             sampler.draw(), sampler, tcfg, net, gen
         )
+        inputs = (views, samples, dirs, background, target, free, occupied, window)
         with autocast(prec, device):
-            loss, mse, beta, depth = model(views, samples, dirs, background, target, free, occupied)
+            loss, mse, beta, depth = model(*inputs)
+        if prec == "bf16" and not _finite_on_all_ranks(loss, world, device):
+            # torch 2.13's bf16 kernels on AMX CPUs now and then return NaN for a whole U-Net output (a few first
+            # steps of the tiny config); the step is redone in fp32 rather than let NaN into the weights
+            loss, mse, beta, depth = model(*inputs)
+            fp32_retries += 1
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -387,6 +440,7 @@ def train(
                             "psnr": psnr,
                             "lr": opt.param_groups[0]["lr"],
                             "views": len(views.cameras),
+                            "fp32_retries": fp32_retries,
                             "elapsed_s": time.time() - t0,
                         }
                     )

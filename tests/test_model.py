@@ -8,6 +8,7 @@ from occupancy.camera import Camera, intrinsics_from_fov, look_at
 from occupancy.config import ModelConfig, load_config
 from occupancy.model import build_model
 from occupancy.model.network import prepare_views
+from occupancy.model.renderer import FrozenField, linear_relu
 from occupancy.render import composite, depth_rule, march_alpha_grid, sample_rays
 
 
@@ -70,6 +71,26 @@ def test_density_does_not_depend_on_view_direction(tiny_net):
     s1, _ = tiny_net.radiance(volume, pts, torch.tensor([[1.0, 0, 0]]).expand(50, 3))
     s2, _ = tiny_net.radiance(volume, pts, torch.tensor([[0, 0, -1.0]]).expand(50, 3))
     assert torch.equal(s1, s2)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_frozen_field_is_the_field_alpha(tiny_net, dtype):
+    with torch.inference_mode():
+        volume = tiny_net.encode_volume(_views(tiny_net, 2)).float()
+        pts = torch.rand(40000, 3) * torch.tensor([0.6, 0.8, 0.3]) + torch.tensor([-0.3, -0.4, 0.0])
+        frozen = FrozenField(tiny_net.field, dtype).alpha(volume, pts)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype == torch.bfloat16):
+            ref = tiny_net.alpha(volume, pts).float()
+    assert frozen.shape == (40000,) and frozen.dtype == torch.float32
+    assert (frozen - ref).abs().max().item() < (1e-6 if dtype == torch.float32 else 2e-3)
+
+
+def test_fused_linear_relu_matches_linear_then_relu():
+    x, w, b = torch.randn(300, 11), torch.randn(64, 11), torch.randn(64)
+    with torch.inference_mode():
+        torch.testing.assert_close(linear_relu(x, w, b), torch.relu(torch.nn.functional.linear(x, w, b)))
+        xb, wb, bb = x.bfloat16(), w.bfloat16(), b.bfloat16()
+        torch.testing.assert_close(linear_relu(xb, wb, bb), torch.relu(torch.nn.functional.linear(xb, wb, bb)))
 
 
 def test_depth_rule_on_hand_made_profiles():

@@ -28,6 +28,8 @@ from occupancy.train import (
     depth_labels,
     lr_at,
     prepare_batch,
+    termination_nll,
+    termination_window,
     train,
 )
 
@@ -63,7 +65,7 @@ def test_tiny_model_overfits_one_scene(sim_dataset, depth_weight):
     scene = Scene.load(sim_dataset / "scene_0000")
     sampler = TrainSampler([scene], 4, seed=0)
     batch = TrainBatch(setting_cameras(scene, "left_lmr"), "static_0", scene)
-    views, samples, dirs, background, target, free, occupied = prepare_batch(
+    views, samples, dirs, background, target, free, occupied, _ = prepare_batch(
         batch, sampler, cfg["train"], net, torch.Generator().manual_seed(0)
     )
     assert free.any() and occupied.any()
@@ -109,6 +111,32 @@ def test_depth_labels_free_in_front_occupied_shell_behind_objects_only():
     samples.valid[0, :10] = False
     free_v, _ = depth_labels(samples, np.array([t_s]), np.array([0.05]), 0.01)
     assert not free_v[0, :10].any()
+
+
+def test_termination_window_holds_the_samples_near_an_object_surface_only():
+    t = [0.1025 + 0.005 * k for k in range(40)]
+    samples = _one_ray_samples(t)
+    window = termination_window(samples, np.array([0.2]), np.array([0.05]), 0.01, 0.01)
+    np.testing.assert_array_equal(window[0].numpy(), np.abs(np.asarray(t) - 0.2) <= 0.01)
+    assert window.sum() == 4
+    assert not termination_window(samples, np.array([0.2]), np.array([0.002]), 0.01, 0.01).any()  # the table
+    assert not termination_window(samples, np.array([np.nan]), np.array([np.nan]), 0.01, 0.01).any()
+
+
+def test_termination_nll_charges_fog_in_front_of_the_surface_and_ignores_rays_without_a_window():
+    window = torch.zeros(3, 10, dtype=torch.bool)
+    window[:2, 5:7] = True  # the third ray has no object surface
+    sharp = torch.zeros(3, 10)
+    sharp[:2, 5] = 1.0
+    foggy = sharp.clone()
+    foggy[:2, :5] = 0.15  # sums to 0.75: the D rule fires at sample 3, two samples in front of the surface
+    late = torch.zeros(3, 10)
+    late[:2, 8] = 1.0
+    assert termination_nll(sharp, window).item() == pytest.approx(0.0, abs=1e-3)
+    assert termination_nll(foggy, window).item() == pytest.approx(-5 * math.log(0.85), rel=1e-3)  # T = 0.85^5
+    assert termination_nll(late, window).item() > 5.0
+    sharp[2] = 0.5  # whatever the third ray holds
+    assert termination_nll(sharp, window).item() == pytest.approx(0.0, abs=1e-3)
 
 
 def test_cosine_schedule():
@@ -183,7 +211,7 @@ def test_augmented_batches_keep_labels_on_the_objects(sim_dataset, aug):
     sampler = TrainSampler([scene], 4, seed=0)
     batch = TrainBatch(setting_cameras(scene, "left_lmr"), "static_0", scene, aug)
     tcfg = {**cfg["train"], "rays_per_step": 2048, "changed_ray_fraction": 1.0}
-    views, samples, _, background, target, free, occupied = prepare_batch(
+    views, samples, _, background, target, free, occupied, _ = prepare_batch(
         batch, sampler, tcfg, net, torch.Generator().manual_seed(0)
     )
     pts = samples.points.numpy().astype(np.float64) - np.asarray(aug.shift_m)
