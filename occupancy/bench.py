@@ -17,6 +17,7 @@ import torch
 from occupancy.data import head_pose_index, load_dataset, setting_cameras
 from occupancy.engine import OccupancyEngine, SourceView
 from occupancy.model_files import DEFAULT_MODEL_DIR
+from occupancy.precision import autocast
 
 STAGES = ("preprocess", "encoder", "volume", "voxels", "visibility", "depth", "queries")
 
@@ -172,3 +173,8 @@ def _onnx_vs_torch(engine: OccupancyEngine, model_dir: Path, views, runs: int) -
     print("\nexported parts, 3 views (fp32):")
     print(f"  encoder  onnxruntime {_stats(o_enc)} | torch {_stats(t_enc)}")
     print(f"  volume   onnxruntime {_stats(o_vol)} | torch {_stats(t_vol)}")
+    if engine.precision == "bf16":  # what torch's bf16 would give these parts (served in fp32 by onnxruntime)
+        with torch.inference_mode(), autocast("bf16", torch.device("cpu")):
+            b_enc = timed(lambda: net.encoder(norm))
+            b_vol = timed(lambda: net.unet(net.cost_volume(feats, sv.images, sv.projection, sv.image_size)))
+        print(f"  torch under bf16 autocast, not served: encoder {_stats(b_enc)} | volume {_stats(b_vol)}")

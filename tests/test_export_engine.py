@@ -110,6 +110,21 @@ def test_fast_paths_agree_with_the_reference(shipped, scene, precision):
     assert np.abs(d_fast[both] - d_ref[both]).mean() <= 0.002
 
 
+def test_requests_count_their_mlp_points_and_the_fast_path_runs_fewer(shipped, scene):
+    _, engine = shipped
+    cam = scene.camera(scene.find("head_rgbd", 7)[0])
+    counts = []
+    for reference in (False, True):
+        encoded = engine.encode(_sources(scene, 3))
+        assert encoded.mlp_points == 0
+        grid = engine.voxels(encoded, encodings=("state_u8",), reference=reference).grid
+        if reference:
+            assert encoded.mlp_points == grid.num_voxels  # the MLP at every voxel centre
+        engine.depth(encoded, cam, reference=reference)
+        counts.append(encoded.mlp_points)
+    assert 0 < 10 * counts[0] < counts[1]
+
+
 def test_outputs_have_the_requested_shapes(shipped, scene):
     _, engine = shipped
     encoded = engine.encode(_sources(scene, 2))

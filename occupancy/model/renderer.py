@@ -128,7 +128,7 @@ class NeuralField(nn.Module):
 class FrozenField:
     """Inference-only alpha of a NeuralField, its MLP weights snapshotted once in one dtype (bf16 or fp32).
 
-    The same function as `NeuralField.alpha` (under bf16 autocast for bf16), 2-3x faster on the CPU: the weights are
+    The same function as `NeuralField.alpha` (under bf16 autocast for bf16), about 2x faster on the CPU: the weights are
     cast once instead of at every call, each trunk layer is one fused linear + ReLU kernel (`linear_relu`), and the
     points go through in cache-sized batches. The trilinear sampling of the volume stays fp32 (3x faster than bf16
     on the CPU, and bf16 would round the positions).
