@@ -149,6 +149,15 @@ class TrainSampler:
         return np.stack([idx % w, idx // w], axis=1).astype(np.float64)
 
 
+def _sensor_surface(
+    t_surface: np.ndarray, surface_z: np.ndarray, object_min_z: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(R, 1) distance to the sensor's surface (-inf where it has none) and (R, 1) bool: that surface is an object."""
+    t_s = torch.from_numpy(np.nan_to_num(t_surface, nan=-np.inf)).float()[:, None]
+    has_object = torch.from_numpy(np.isfinite(t_surface) & (np.nan_to_num(surface_z) >= object_min_z))[:, None]
+    return t_s, has_object
+
+
 def depth_labels(
     samples: RaySamples, t_surface: np.ndarray, surface_z: np.ndarray, object_min_z: float
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -159,8 +168,7 @@ def depth_labels(
     within SURFACE_SHELL_M behind it are occupied where the surface is an object (z >= object_min_z), not the table.
     Space further behind a surface is unseen by the target and gets no label.
     """
-    t_s = torch.from_numpy(np.nan_to_num(t_surface, nan=-np.inf)).float()[:, None]
-    has_object = torch.from_numpy(np.isfinite(t_surface) & (np.nan_to_num(surface_z) >= object_min_z))[:, None]
+    t_s, has_object = _sensor_surface(t_surface, surface_z, object_min_z)
     free = samples.valid & (samples.t < t_s - FREE_MARGIN_M)
     occupied = samples.valid & has_object & (samples.t >= t_s) & (samples.t < t_s + SURFACE_SHELL_M)
     return free, occupied
@@ -170,8 +178,7 @@ def termination_window(
     samples: RaySamples, t_surface: np.ndarray, surface_z: np.ndarray, object_min_z: float, half_width_m: float
 ) -> torch.Tensor:
     """(R, S) bool: the samples within half_width_m of the sensor's surface along rays whose surface is an object."""
-    t_s = torch.from_numpy(np.nan_to_num(t_surface, nan=-np.inf)).float()[:, None]
-    has_object = torch.from_numpy(np.isfinite(t_surface) & (np.nan_to_num(surface_z) >= object_min_z))[:, None]
+    t_s, has_object = _sensor_surface(t_surface, surface_z, object_min_z)
     return samples.valid & has_object & ((samples.t - t_s).abs() <= half_width_m)
 
 
@@ -254,7 +261,9 @@ def prepare_batch(batch: TrainBatch, sampler: TrainSampler, cfg: dict, net: Occu
     t_surface = scene.depth(batch.target_name)[vi, ui].astype(np.float64) / z_scale
     surface_z = origins[:, 2] + np.nan_to_num(t_surface) * dirs[:, 2]
     free, occupied = depth_labels(samples, t_surface, surface_z, OBJECT_MIN_HEIGHT_M)
-    window = termination_window(samples, t_surface, surface_z, OBJECT_MIN_HEIGHT_M, cfg["termination_window_m"])
+    window = None  # only the termination term reads it
+    if cfg["termination_weight"]:
+        window = termination_window(samples, t_surface, surface_z, OBJECT_MIN_HEIGHT_M, cfg["termination_window_m"])
     return views, samples, dirs, background, target, free, occupied, window
 
 

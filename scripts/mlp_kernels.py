@@ -16,8 +16,8 @@ import time
 import numpy as np
 import torch
 
-from occupancy.model.renderer import FrozenField, NeuralField
-from occupancy.model_files import DEFAULT_MODEL_DIR, load_manifest
+from occupancy.engine import OccupancyEngine
+from occupancy.model.renderer import FrozenField
 
 OLD_BATCH = 131072
 
@@ -38,16 +38,11 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--runs", type=int, default=10)
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
-    manifest = load_manifest(DEFAULT_MODEL_DIR)
-    mcfg, ws = manifest["model_config"], manifest["workspace"]
-    lo, hi = np.asarray(ws["bounds_min"]), np.asarray(ws["bounds_max"])
-    shape = np.round((hi - lo) / manifest["cost_volume_voxel_size"]).astype(int)
-    field = NeuralField(tuple(lo), tuple(hi - lo), mcfg["volume_channels"], mcfg["mlp_width"])
-    field.load_state_dict(torch.load(DEFAULT_MODEL_DIR / "renderer.pt", weights_only=True))
-    field.eval()
+    engine = OccupancyEngine(threads=args.threads)  # the shipped model's renderer, as the engine loads it
+    field, grid = engine.field, engine.workspace
+    lo, hi = np.asarray(grid.bounds_min), np.asarray(grid.bounds_max)
     gen = torch.Generator().manual_seed(0)
-    volume = torch.randn(1, mcfg["volume_channels"], *shape, generator=gen)
+    volume = torch.randn(1, engine.manifest["model_config"]["volume_channels"], *grid.shape, generator=gen)
     points = (
         torch.from_numpy(lo).float() + torch.rand(args.points, 3, generator=gen) * torch.from_numpy(hi - lo).float()
     )

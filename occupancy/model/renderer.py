@@ -153,6 +153,6 @@ class FrozenField:
         out = torch.empty(len(points_world), dtype=torch.float32)
         for s in range(0, len(points_world), INFERENCE_CHUNK):
             pos = self.field.normalized_position(points_world[s : s + INFERENCE_CHUNK].float())
-            sigma = self.density(sample_points(volume, pos.flip(-1)), pos)
+            sigma = self.density(NeuralField.sample_volume(volume, pos), pos)
             out[s : s + INFERENCE_CHUNK] = 1.0 - torch.exp(-sigma)
         return out
