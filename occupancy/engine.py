@@ -9,8 +9,9 @@ Fast paths (the reference path, MLP at every voxel and every ray sample, stays a
     coarse values that are not all clearly free or all clearly occupied; voxels outside every source frustum are
     skipped (alpha 0, state unknown);
   * depth: ray-march the 1 cm alpha grid (computed once per request, coarse to fine) at the model's sample
-    spacing with trilinear lookups, jumping over samples far from any alpha (a distance transform), running the
-    MLP only at samples near voxels that are not clearly free or clearly occupied, and stopping each ray at its hit;
+    spacing with trilinear lookups, in a compiled loop (numba) that jumps over samples far from any alpha (a
+    distance transform) and stops each ray at its hit; the MLP runs only at samples near voxels that are not
+    clearly free or clearly occupied, batched over all rays;
   * the MLP (`FrozenField`: weights cast once, fused linear + ReLU kernels, cache-sized batches) runs in bf16 where
     the CPU computes bf16 natively, in fp32 elsewhere; the reference path uses the same MLP.
 """
@@ -25,6 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from occupancy.camera import Camera, CameraError, in_image_mask, project_points_torch
 from occupancy.grid import GridError, WorkspaceGrid
@@ -32,7 +34,7 @@ from occupancy.model.network import prepare_views
 from occupancy.model.renderer import FrozenField, NeuralField
 from occupancy.model_files import DEFAULT_MODEL_DIR, load_manifest
 from occupancy.precision import autocast, inference_dtype, resolve_precision
-from occupancy.render import AlphaGridMarch, composite, depth_rule, sample_rays, settled_upsampling
+from occupancy.render import AlphaGridMarch, compile_march, composite, depth_rule, sample_rays, settled_upsampling
 
 ENCODINGS = ("alpha_f16", "state_u8", "visibility_u8", "occupied_points")
 STATE_FREE, STATE_OCCUPIED, STATE_UNKNOWN = 0, 1, 255
@@ -165,6 +167,7 @@ class OccupancyEngine:
         self.std = np.asarray(self.manifest["image"]["std"], np.float32).reshape(1, 3, 1, 1)
         self.sample_spacing = float(self.manifest["sample_spacing"])
         self.default_voxel_size = 0.01
+        compile_march()
 
     # ---- source views ----
 
@@ -254,12 +257,11 @@ class OccupancyEngine:
         coarse = WorkspaceGrid(grid.bounds_min, tuple(grid.extent_max), 2 * grid.voxel_size)
         if coarse_alpha is None:
             coarse_alpha = self.seen_alpha(scene, coarse)[0]
-        c_alpha = coarse_alpha.reshape(1, 1, *coarse.shape)
         settled = settled_upsampling(coarse_alpha, grid.shape)
-        pos = (centers - torch.tensor(coarse.origin).float()) / torch.tensor(
-            np.asarray(coarse.shape) * coarse.voxel_size
-        ).float() * 2 - 1
-        alpha = NeuralField.sample_volume(c_alpha, pos).view(grid.shape)
+        # fine voxel i sits at coarse index i / 2 - 0.25: trilinear 2x upsampling, border-clamped, cropped
+        nx, ny, nz = grid.shape
+        up = F.interpolate(coarse_alpha.float()[None, None], scale_factor=2, mode="trilinear", align_corners=False)
+        alpha = up[0, 0, :nx, :ny, :nz].contiguous()
         refine = (~settled) & (seen_count > 0)
         alpha[refine] = self.alpha_at(scene, centers.view(*grid.shape, 3)[refine])
         alpha[seen_count == 0] = 0.0
@@ -369,9 +371,7 @@ class OccupancyEngine:
         inside = in_image_mask(uv, z, size)
         tol = max(grid.voxel_size, VISIBILITY_VOXEL_SIZE) + self.sample_spacing
         rays = [cam.rays() for cam in smalls]  # one march for all cameras: origins, dirs, z_scale
-        t_hit, _, _ = marcher.march(
-            np.concatenate([r[0] for r in rays]), np.concatenate([r[1] for r in rays]), window=8
-        )
+        t_hit, _, _ = marcher.march(np.concatenate([r[0] for r in rays]), np.concatenate([r[1] for r in rays]))
         z_hit = np.where(np.isfinite(t_hit.numpy()), t_hit.numpy() * np.concatenate([r[2] for r in rays]), np.inf)
         count = torch.zeros(grid.num_voxels, dtype=torch.int64)
         offset = 0

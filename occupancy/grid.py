@@ -123,8 +123,9 @@ class WorkspaceGrid:
         in_slab = (origins >= lo) & (origins <= hi)
         tmin = np.where(parallel, np.where(in_slab, -np.inf, np.inf), np.minimum(t0, t1))
         tmax = np.where(parallel, np.where(in_slab, np.inf, -np.inf), np.maximum(t0, t1))
-        t_near = np.maximum(np.max(tmin, axis=1), 0.0)
-        t_far = np.min(tmax, axis=1)
+        # column by column: numpy reduces a short last axis many times slower
+        t_near = np.maximum(np.maximum(np.maximum(tmin[:, 0], tmin[:, 1]), tmin[:, 2]), 0.0)
+        t_far = np.minimum(np.minimum(tmax[:, 0], tmax[:, 1]), tmax[:, 2])
         hit = t_far > t_near
         return t_near, t_far, hit
 

@@ -7,15 +7,16 @@ transmittance takes the empty-scene background. Depth follows the paper: D = min
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import torch
 import torch.nn.functional as F
 from scipy import ndimage
 
 from occupancy.grid import WorkspaceGrid
-from occupancy.model.renderer import sample_points, thread_batches
 
 DEPTH_THRESHOLD = 0.5
 
@@ -145,94 +146,178 @@ def skip_samples(active: torch.Tensor, voxel_size: float, spacing: float) -> tor
     )
 
 
-class AlphaGridMarch:
-    """What ray marching reads from one alpha grid (nx, ny, nz) on `grid`, built once for any number of cameras.
+MARCH_GRID, MARCH_COLLECT, MARCH_EXACT = 0, 1, 2
+EXACT_PAST_ESTIMATE = 2  # unsettled samples collected past where the grid's own alpha crosses, per round
+EXACT_PER_ROUND = 16  # at most this many unsettled samples per ray and round
 
-    A lookup volume holding alpha and a settled flag (+1 where alpha < CERTAIN_FREE, -1 where > CERTAIN_OCCUPIED,
-    0 otherwise: its trilinear lookup is +-1 exactly where all 8 neighbours are settled alike), and the samples a
-    ray may jump over (`skip_samples`: more than sqrt(3) voxels from any alpha > ALPHA_SKIP, so alpha 0), each one
-    copy per thread (`thread_batches`).
+
+@numba.njit(nogil=True)
+def _march_rays(
+    rays, u0, du, t0, t_exit, spacing, alpha, skip, mode, k_state, cum_state, counts, collected, t_hit
+):  # pragma: no cover - compiled; covered through AlphaGridMarch
+    """March each ray r of `rays` from sample k_state[r] with cumulative alpha cum_state[r]. Sample k lies at
+    t0[r] + k * spacing (valid below t_exit[r]) and at index-space position u0[r] + k * du[r] (voxel i's centre
+    at i), with trilinear alpha from `alpha` (nx, ny, nz) float32 (border clamp); a sample jumps `skip` (nx, ny,
+    nz) samples ahead from its nearest voxel. t_hit[r] gets the t of the D-rule hit.
+
+    A sample is settled when its 8 trilinear neighbours are all below CERTAIN_FREE or all above
+    CERTAIN_OCCUPIED; only unsettled samples need the exact field. Per mode:
+      MARCH_GRID: every sample takes the grid's alpha;
+      MARCH_COLLECT: settled samples take the grid's alpha; collected[r, j] = k of the j-th unsettled sample,
+        up to EXACT_PER_ROUND of them, EXACT_PAST_ESTIMATE past where the grid's alpha alone crosses the
+        threshold, or as far as settled samples alone reach it; counts[r] = how many. With some, k_state and
+        cum_state move to the first of them; without, the ray ends here (hit or not);
+      MARCH_EXACT: from there, unsettled samples take collected[r, j] (now their exact alpha) in order; past the
+        last of them, at the next unsettled sample, k_state and cum_state are saved and counts[r] = -1 (live).
+    A ray that leaves the box without a hit keeps t_hit NaN.
+    """
+    nx, ny, nz = alpha.shape
+    for r in rays:
+        k = k_state[r]
+        cum = cum_state[r]
+        est = cum
+        j = 0
+        past = 0
+        live = False
+        while True:
+            t = t0[r] + k * spacing
+            if t >= t_exit[r]:
+                break
+            ux = min(max(u0[r, 0] + k * du[r, 0], 0.0), nx - 1.0)
+            uy = min(max(u0[r, 1] + k * du[r, 1], 0.0), ny - 1.0)
+            uz = min(max(u0[r, 2] + k * du[r, 2], 0.0), nz - 1.0)
+            jump = skip[int(np.rint(ux)), int(np.rint(uy)), int(np.rint(uz))]
+            if jump > 0:
+                k += int(jump)
+                continue
+            x0, y0, z0 = int(ux), int(uy), int(uz)
+            fx, fy, fz = ux - x0, uy - y0, uz - z0
+            x1, y1, z1 = min(x0 + 1, nx - 1), min(y0 + 1, ny - 1), min(z0 + 1, nz - 1)
+            c000, c001 = alpha[x0, y0, z0], alpha[x0, y0, z1]
+            c010, c011 = alpha[x0, y1, z0], alpha[x0, y1, z1]
+            c100, c101 = alpha[x1, y0, z0], alpha[x1, y0, z1]
+            c110, c111 = alpha[x1, y1, z0], alpha[x1, y1, z1]
+            a = (1 - fx) * ((1 - fy) * ((1 - fz) * c000 + fz * c001) + fy * ((1 - fz) * c010 + fz * c011)) + fx * (
+                (1 - fy) * ((1 - fz) * c100 + fz * c101) + fy * ((1 - fz) * c110 + fz * c111)
+            )
+            if mode != MARCH_GRID:
+                hi = max(max(max(c000, c001), max(c010, c011)), max(max(c100, c101), max(c110, c111)))
+                lo = min(min(min(c000, c001), min(c010, c011)), min(min(c100, c101), min(c110, c111)))
+                if not (hi < CERTAIN_FREE or lo > CERTAIN_OCCUPIED):
+                    if mode == MARCH_EXACT:
+                        if j == counts[r]:
+                            live = True
+                            break
+                        a = collected[r, j]
+                        j += 1
+                    else:
+                        if j == 0:
+                            k_state[r] = k
+                            cum_state[r] = cum
+                        collected[r, j] = k
+                        j += 1
+                        est += a
+                        past += est >= DEPTH_THRESHOLD
+                        if j == EXACT_PER_ROUND or past > EXACT_PAST_ESTIMATE:
+                            break
+                        k += 1
+                        continue
+                else:
+                    est += a
+            cum += a
+            if cum >= DEPTH_THRESHOLD:
+                if mode != MARCH_COLLECT or j == 0:
+                    t_hit[r] = t
+                break
+            k += 1
+        if mode == MARCH_COLLECT:
+            counts[r] = j
+        elif mode == MARCH_EXACT and live:
+            k_state[r] = k
+            cum_state[r] = cum
+            counts[r] = -1
+
+
+class AlphaGridMarch:
+    """What ray marching reads from one alpha grid (nx, ny, nz) on `grid`, built once for any number of cameras:
+    the grid as float32 and the samples a ray may jump over (`skip_samples`: more than sqrt(3) voxels from any
+    alpha > ALPHA_SKIP, so alpha 0). Rays run through a compiled loop (`_march_rays`), one ray at a time, in
+    parts on torch's thread count (the loop releases the GIL).
     """
 
     def __init__(self, alpha_grid: torch.Tensor, grid: WorkspaceGrid, spacing: float):
-        a_grid = alpha_grid.float()
-        settled = (a_grid < CERTAIN_FREE).float() - (a_grid > CERTAIN_OCCUPIED).float()
         self.grid, self.spacing = grid, spacing
-        self.volume = thread_batches(torch.stack([a_grid, settled])[None])
-        active = a_grid > ALPHA_SKIP
+        self.alpha = np.ascontiguousarray(alpha_grid.float().numpy())
+        active = alpha_grid > ALPHA_SKIP
         self.empty = not bool(active.any())
-        self.skip = None if self.empty else thread_batches(skip_samples(active, grid.voxel_size, spacing)[None, None])
+        self.skip = None if self.empty else skip_samples(active, grid.voxel_size, spacing).numpy()
+
+    def _run(self, rays: np.ndarray, *args) -> None:
+        parts = np.array_split(rays, max(min(torch.get_num_threads(), len(rays) // 1024), 1))
+        if len(parts) == 1:
+            _march_rays(rays, *args)
+            return
+        with ThreadPoolExecutor(len(parts)) as pool:
+            list(pool.map(lambda part: _march_rays(part, *args), parts))
 
     def march(
-        self, origins: np.ndarray, dirs: np.ndarray, exact_alpha=None, window: int = 4
+        self, origins: np.ndarray, dirs: np.ndarray, exact_alpha=None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Depth by the D rule along rays origins, dirs (R, 3) (world, unit dirs), at the positions where
-        `sample_rays` puts the samples in the grid's box.
+        `sample_rays` puts the samples in the grid's box, with trilinear lookups of the grid.
 
-        Each step of a ray first jumps over samples that may be skipped, then looks up `window` samples, those
-        near alpha trilinearly (the others are 0). With `exact_alpha`, a callable points_world (M, 3) -> alpha
-        (M,), samples whose 8 trilinear neighbours are not all settled alike take the field's own alpha, so D is
-        the D rule on the field wherever the grid could be off. Rays stop once they hit.
+        With `exact_alpha`, a callable points_world (M, 3) float32 -> alpha (M,), samples whose 8 trilinear
+        neighbours are not all settled alike take the field's own alpha, so D is the D rule on the field wherever
+        the grid could be off. The field runs in rounds, each on the unsettled samples of every live ray up to a
+        little past where the grid's alpha would hit; rays the exact alpha does not stop go on next round.
         Returns t_hit (R,) (NaN where D never reaches 0.5), hit (R,) bool, t_exit (R,) where rays leave the box.
         """
-        grid, spacing, volume, skip = self.grid, self.spacing, self.volume, self.skip
-        extent = np.asarray(grid.shape) * grid.voxel_size
-        t_near, t_exit, hit_box = grid.ray_intersect(origins, dirs)
+        origins = np.asarray(origins, np.float64)
+        dirs = np.asarray(dirs, np.float64)
+        t_near, t_exit, hit_box = self.grid.ray_intersect(origins, dirs)
         t_exit_out = torch.from_numpy(np.where(hit_box, t_exit, 0.0)).float()
-        t_hit = torch.full((len(origins),), float("nan"))
-        hit = torch.zeros(len(origins), dtype=torch.bool)
-        rays = torch.from_numpy(np.flatnonzero(hit_box))
+        t_hit = np.full(len(origins), np.nan)
+        rays = np.flatnonzero(hit_box)
         if self.empty or len(rays) == 0:
-            return t_hit, hit, t_exit_out
-        r = rays.numpy()
-        # sample k sits at t_near + (k + 0.5) * spacing, as in sample_rays; positions in grid_sample's [-1, 1]
-        # coordinates, (z, y, x) order: start + k * step
-        scale = 2.0 / extent
-        start = (origins[r] + (t_near[r] + 0.5 * spacing)[:, None] * dirs[r] - grid.origin) * scale - 1.0
-        step = dirs[r] * spacing * scale
-        to_world_scale = torch.from_numpy(1.0 / scale[::-1].copy()).float()
-        to_world_origin = torch.from_numpy(grid.origin[::-1].copy()).float()
-        # per-ray state, one row per live ray (compacted with one index per step): start (3), step (3), t_near,
-        # t_exit, k (index of the next sample), cumulative alpha
-        state = torch.from_numpy(
-            np.concatenate(
-                [start[:, ::-1], step[:, ::-1], t_near[r, None], t_exit[r, None], np.zeros((len(r), 2))], axis=1
-            )
-        ).float()
-        offsets = torch.arange(window, dtype=torch.float32)
-        while len(rays):
-            start, step, t0, t_end = state[:, 0:3], state[:, 3:6], state[:, 6], state[:, 7]
-            k_ray, cum = state[:, 8], state[:, 9]
-            k_ray = k_ray + sample_points(skip, torch.addcmul(start, k_ray[:, None], step), mode="nearest")[:, 0]
-            k = k_ray[:, None] + offsets[None]  # (R, window)
-            t = t0[:, None] + (k + 0.5) * spacing
-            valid = t < t_end[:, None]
-            pos = torch.addcmul(start[:, None, :], k[..., None], step[:, None, :]).view(-1, 3)
-            # samples that may see alpha: those a skip would not jump over; every other one is 0
-            near = valid.view(-1) & (sample_points(skip, pos, mode="nearest")[:, 0] == 0)
-            near_idx = near.nonzero().squeeze(1)
-            near_pos = pos.index_select(0, near_idx)
-            look = sample_points(volume, near_pos)
-            a_near = look[:, 0].contiguous()
-            if exact_alpha is not None:
-                ask = (look[:, 1].abs() < 1.0 - 1e-6).nonzero().squeeze(1)  # not all 8 neighbours settled alike
-                if len(ask):
-                    zyx = (near_pos.index_select(0, ask) + 1.0) * to_world_scale + to_world_origin
-                    a_near.index_copy_(0, ask, exact_alpha(zyx.flip(-1)).float())
-            a = torch.zeros(t.numel()).index_copy_(0, near_idx, a_near).view(t.shape)
-            running = cum[:, None] + torch.cumsum(a, dim=1)
-            reached = (running >= DEPTH_THRESHOLD) & valid
-            done = reached.any(dim=1)
-            d = done.nonzero().squeeze(1)
-            first = torch.argmax(reached.index_select(0, d).to(torch.uint8), dim=1)
-            ray_d = rays.index_select(0, d)
-            t_hit[ray_d] = t.index_select(0, d).gather(1, first[:, None]).squeeze(1)
-            hit[ray_d] = True
-            keep = (~done & valid[:, -1]).nonzero().squeeze(1)
-            state[:, 8] = k_ray + window
-            state[:, 9] = running[:, -1]
-            state, rays = state.index_select(0, keep), rays.index_select(0, keep)
-        return t_hit, hit, t_exit_out
+            return torch.from_numpy(t_hit).float(), torch.zeros(len(origins), dtype=torch.bool), t_exit_out
+        g = self.grid
+        t0 = t_near + 0.5 * self.spacing  # sample k at t0 + k * spacing, as in sample_rays
+        u0 = (origins + t0[:, None] * dirs - g.origin) / g.voxel_size - 0.5
+        du = dirs * (self.spacing / g.voxel_size)
+        k_state = np.zeros(len(origins), np.int64)
+        cum_state = np.zeros(len(origins))
+        counts = np.zeros(len(origins), np.int64)
+        fixed = (u0, du, t0, t_exit, float(self.spacing), self.alpha, self.skip)
+        if exact_alpha is None:
+            self._run(rays, *fixed, MARCH_GRID, k_state, cum_state, counts, np.zeros((1, 1)), t_hit)
+        collected = np.zeros((len(origins), EXACT_PER_ROUND)) if exact_alpha is not None else None
+        while exact_alpha is not None and len(rays):
+            self._run(rays, *fixed, MARCH_COLLECT, k_state, cum_state, counts, collected, t_hit)
+            rays = rays[counts[rays] > 0]
+            if not len(rays):
+                break
+            n = counts[rays]
+            ray_of = np.repeat(rays, n)
+            slot = np.arange(len(ray_of)) - np.repeat(np.cumsum(n) - n, n)
+            t = t0[ray_of] + collected[ray_of, slot] * self.spacing
+            points = torch.from_numpy(origins[ray_of] + t[:, None] * dirs[ray_of]).float()
+            collected[ray_of, slot] = exact_alpha(points).float().numpy()
+            self._run(rays, *fixed, MARCH_EXACT, k_state, cum_state, counts, collected, t_hit)
+            rays = rays[counts[rays] == -1]
+        t_hit = torch.from_numpy(t_hit).float()
+        return t_hit, torch.isfinite(t_hit), t_exit_out
+
+
+def compile_march() -> None:
+    """Compile `_march_rays` (about 2 s, once per process) by marching one ray through a tiny grid, so that a
+    server's first request does not pay for it."""
+    grid = WorkspaceGrid((0.0, 0.0, 0.0), (0.04, 0.04, 0.04), 0.01)
+    alpha = torch.zeros(grid.shape)
+    alpha[2:, :, :] = 0.5
+    march = AlphaGridMarch(alpha, grid, 0.005)
+    origins, dirs = np.array([[-0.1, 0.02, 0.02]]), np.array([[1.0, 0.0, 0.0]])
+    march.march(origins, dirs)
+    march.march(origins, dirs, lambda points: torch.full((len(points),), 0.5))
 
 
 def march_alpha_grid(
@@ -242,7 +327,6 @@ def march_alpha_grid(
     dirs: np.ndarray,
     spacing: float,
     exact_alpha=None,
-    window: int = 4,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """`AlphaGridMarch(alpha_grid, grid, spacing).march(origins, dirs, exact_alpha, window)` for one camera."""
-    return AlphaGridMarch(alpha_grid, grid, spacing).march(origins, dirs, exact_alpha, window)
+    """`AlphaGridMarch(alpha_grid, grid, spacing).march(origins, dirs, exact_alpha)` for one camera."""
+    return AlphaGridMarch(alpha_grid, grid, spacing).march(origins, dirs, exact_alpha)

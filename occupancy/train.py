@@ -312,6 +312,38 @@ def weights_digest(net: nn.Module) -> str:
     return h.hexdigest()
 
 
+class WeightAverage:
+    """Exponential moving average of a network's weights, updated after every optimiser step.
+
+    decay: the weight of the old average per step (0 turns averaging off: `net` is the model that validation and
+    model.pt read). Every DDP rank holds identical weights, so every rank's average is identical too.
+    """
+
+    def __init__(self, net: OccupancyNet, decay: float):
+        self.decay = decay
+        self.net = net
+        self.avg = None
+        if decay:
+            ema = torch.optim.swa_utils.get_ema_multi_avg_fn(decay)
+            self.avg = torch.optim.swa_utils.AveragedModel(net, multi_avg_fn=ema, use_buffers=True)
+
+    def update(self) -> None:
+        if self.avg is not None:
+            self.avg.update_parameters(self.net)
+
+    @property
+    def model(self) -> OccupancyNet:
+        """The network that validation and model.pt read: the average, or the trained weights without one."""
+        return self.avg.module if self.avg is not None else self.net
+
+    def state_dict(self) -> dict | None:
+        return self.avg.state_dict() if self.avg is not None else None
+
+    def load_state_dict(self, state: dict | None) -> None:
+        if self.avg is not None and state is not None:
+            self.avg.load_state_dict(state)
+
+
 def save_checkpoint(path: Path, net: OccupancyNet, opt, step: int, cfg: dict, extra: dict | None = None) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save(
@@ -388,6 +420,9 @@ def train(
         best = ckpt.get("best_val", best)
     elif init is not None:
         net.load_state_dict(init_ckpt["model"])
+    average = WeightAverage(net, tcfg["ema_decay"])
+    if ckpt_path.exists():
+        average.load_state_dict(ckpt.get("weight_average"))
     prec = resolve_precision(tcfg["precision"], device)
     model = RenderLoss(
         net, tcfg["beta_weight"], tcfg["depth_weight"], tcfg["depth_occupied_weight"], tcfg["termination_weight"]
@@ -432,6 +467,7 @@ def train(
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        average.update()
         if (step + 1) % TRIM_EVERY == 0:
             release_free_memory()
         psnr = -10.0 * math.log10(max(mse.item(), 1e-10))
@@ -457,20 +493,24 @@ def train(
                 )
                 log.flush()
             if val_scenes and ((step + 1) % tcfg["val_every"] == 0 or step + 1 == tcfg["steps"]):
-                figures = json_safe(validate(net, val_scenes, prec))
+                figures = json_safe(validate(average.model, val_scenes, prec))
                 log.write(json.dumps({"event": "val", "step": step + 1, **figures}) + "\n")
                 log.flush()
                 if figures["mae_depth_m"] is not None and figures["mae_depth_m"] < best["mae_depth_m"]:
                     best = {"step": step + 1, "mae_depth_m": figures["mae_depth_m"]}
-                    save_checkpoint(out_dir / "best.pt", net, None, step + 1, cfg, {**info, "val": figures})
+                    save_checkpoint(out_dir / "best.pt", average.model, None, step + 1, cfg, {**info, "val": figures})
             if (step + 1) % tcfg["checkpoint_every"] == 0:
-                save_checkpoint(ckpt_path, net, opt, step + 1, cfg, {"best_val": best})
+                save_checkpoint(
+                    ckpt_path, net, opt, step + 1, cfg, {"best_val": best, "weight_average": average.state_dict()}
+                )
     if rank == 0:
-        save_checkpoint(ckpt_path, net, opt, tcfg["steps"], cfg, {"best_val": best})
+        save_checkpoint(
+            ckpt_path, net, opt, tcfg["steps"], cfg, {"best_val": best, "weight_average": average.state_dict()}
+        )
         if best["step"] is not None:
             shutil.copyfile(out_dir / "best.pt", out_dir / "model.pt")
         else:
-            save_checkpoint(out_dir / "model.pt", net, None, tcfg["steps"], cfg, info)
+            save_checkpoint(out_dir / "model.pt", average.model, None, tcfg["steps"], cfg, info)
         log.close()
     if world > 1:
         digests = [None] * world

@@ -200,7 +200,7 @@ def test_windowed_march_equals_one_pass_over_all_samples():
     alpha = torch.rand(grid.shape) ** 8 * 0.04  # sparse, low alpha: rays accumulate over many windows
     origins, dirs = _camera_rays(500)
     t_ref, hit_ref = _d_rule_on_all_lookups(alpha, grid, origins, dirs)
-    t_hit, hit, _ = march_alpha_grid(alpha, grid, origins, dirs, 0.005, window=7)
+    t_hit, hit, _ = march_alpha_grid(alpha, grid, origins, dirs, 0.005)
     assert hit_ref.any() and (~hit_ref).any()
     assert torch.equal(hit, hit_ref)
     assert torch.allclose(t_hit[hit], t_ref[hit_ref], atol=1e-5)
@@ -219,7 +219,7 @@ def test_march_skips_empty_space_without_changing_d():
     origins, dirs = _camera_rays(1500)
     t_ref, hit_ref = _d_rule_on_all_lookups(alpha, grid, origins, dirs)
     assert 100 < int(hit_ref.sum()) < 1400
-    t_hit, hit, _ = march_alpha_grid(alpha, grid, origins, dirs, 0.005, window=4)
+    t_hit, hit, _ = march_alpha_grid(alpha, grid, origins, dirs, 0.005)
     assert torch.equal(hit, hit_ref)
     assert torch.allclose(t_hit[hit], t_ref[hit_ref], atol=1e-5)
 
