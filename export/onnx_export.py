@@ -56,12 +56,91 @@ def example_inputs(net: OccupancyNet, views: int = 2) -> tuple[torch.Tensor, ...
     return features, images, projection, size
 
 
+# Only the U-Net's graph: int8 made it 1.8x faster in onnxruntime, the encoder's not at all (its GroupNorms
+# between convolutions make every layer quantise and dequantise a full-resolution activation); README, Engine.
+INT8_FILES = {"volume.onnx": "volume.int8.onnx"}
+
+
+class _Calibration:
+    """onnxruntime's CalibrationDataReader over a list of input dicts."""
+
+    def __init__(self, feeds: list[dict]):
+        self.feeds = iter(feeds)
+
+    def get_next(self) -> dict | None:
+        return next(self.feeds, None)
+
+
+def quantize_int8(out: Path, net: OccupancyNet, data: str | Path, scenes: int) -> dict:
+    """Write the int8 copies of INT8_FILES next to the fp32 files of `out`: static int8 quantisation (QDQ;
+    per-channel int8 weights, uint8 activations with min/max ranges) of every Conv and ConvTranspose, calibrated
+    on the first `scenes` training scenes of dataset `data` under each of the three evaluation source settings.
+    The cost-volume sampling and aggregation stay fp32. Returns the manifest's description.
+    """
+    import onnxruntime as ort
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    from occupancy.data import EVAL_SOURCE_SETTINGS, load_dataset, setting_cameras
+    from occupancy.model.network import prepare_views
+
+    cfg = net.config
+    feeds = {"encoder.onnx": [], "volume.onnx": []}
+    encoder = ort.InferenceSession(str(out / "encoder.onnx"), providers=["CPUExecutionProvider"])
+    for scene in load_dataset(data, "train", limit=scenes):
+        for setting in EVAL_SOURCE_SETTINGS:
+            names = setting_cameras(scene, setting)
+            sv = prepare_views(
+                [scene.camera(n) for n in names], [scene.rgb(n) for n in names], cfg.image_width, cfg.image_height
+            )
+            normalised = net.normalize(sv.images).numpy()
+            feeds["encoder.onnx"].append({"images": normalised})
+            feeds["volume.onnx"].append(
+                {
+                    "features": encoder.run(None, {"images": normalised})[0],
+                    "images": sv.images.numpy(),
+                    "projection": sv.projection.numpy(),
+                    "image_size": sv.image_size.numpy(),
+                }
+            )
+    for fp32_name, int8_name in INT8_FILES.items():
+        prepared = out / f"{int8_name}.prepared"
+        quant_pre_process(str(out / fp32_name), str(prepared), skip_symbolic_shape=True)
+        quantize_static(
+            str(prepared),
+            str(out / int8_name),
+            _Calibration(feeds[fp32_name]),
+            quant_format=QuantFormat.QDQ,
+            per_channel=True,
+            activation_type=QuantType.QUInt8,
+            weight_type=QuantType.QInt8,
+            op_types_to_quantize=["Conv", "ConvTranspose"],
+            calibrate_method=CalibrationMethod.MinMax,
+        )
+        prepared.unlink()
+    return {
+        "files": dict(INT8_FILES),
+        "method": "onnxruntime static QDQ: per-channel int8 weights, uint8 activations (min/max calibration), "
+        "Conv and ConvTranspose only; the graphs not listed stay fp32",
+        "calibration": {"split": "train", "scenes": scenes, "settings": list(EVAL_SOURCE_SETTINGS)},
+    }
+
+
 def export_model(
-    model_path: str | Path, out: str | Path, eval_results: str | Path | None = None, version: str | None = None
+    model_path: str | Path,
+    out: str | Path,
+    eval_results: str | Path | None = None,
+    version: str | None = None,
+    int8_calibration: str | Path | None = None,
+    calibration_scenes: int = 8,
+    int8_eval_results: str | Path | None = None,
 ) -> Path:
     """Write the serving folder for the checkpoint at `model_path` into `out`; returns the manifest path.
 
-    `version` overrides the version of the training config (a release number given at export)."""
+    `version` overrides the version of the training config (a release number given at export).
+    `int8_calibration`: a dataset folder whose training scenes calibrate an int8 copy of the U-Net's ONNX file
+    (`quantize_int8`); `int8_eval_results` is the eval JSON of the folder served with them
+    (`occupancy eval --served DIR --onnx-precision int8`)."""
     import onnxruntime
 
     out = Path(out)
@@ -93,6 +172,12 @@ def export_model(
     if Path(model_path).resolve() != (out / CHECKPOINT_FILE).resolve():
         shutil.copyfile(model_path, out / CHECKPOINT_FILE)  # the torch model, for parity checks and benchmarks
     (out / CONFIG_FILE).write_text(json.dumps(ckpt.get("config", {}), indent=2) + "\n")
+    int8 = quantize_int8(out, net, int8_calibration, calibration_scenes) if int8_calibration else None
+    if int8 is None:
+        for name in INT8_FILES.values():
+            (out / name).unlink(missing_ok=True)  # stale copies of an earlier export would not match
+    elif int8_eval_results:
+        int8["eval"] = json_safe(json.loads(Path(int8_eval_results).read_text()))
     train_cfg = ckpt.get("config", {})
     manifest = {
         "name": train_cfg.get("name", "workspace-occupancy"),
@@ -119,9 +204,10 @@ def export_model(
             "train_scenes": ckpt.get("train_scene_count"),
         },
         "eval": json_safe(json.loads(Path(eval_results).read_text())) if eval_results else None,
+        "int8": int8,
         "files": {
             name: {"sha256": sha256_file(out / name), "bytes": (out / name).stat().st_size}
-            for name in (*MODEL_FILES, CHECKPOINT_FILE, CONFIG_FILE)
+            for name in (*MODEL_FILES, CHECKPOINT_FILE, CONFIG_FILE, *(int8["files"].values() if int8 else ()))
         },
     }
     path = out / "manifest.json"

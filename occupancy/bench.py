@@ -62,10 +62,15 @@ def standard_request(engine: OccupancyEngine, views, depth_cam, points, referenc
 
 
 def run_bench(
-    model_dir: str | None, data: str, runs: int = 10, threads: int | None = None, precision: str = "auto"
+    model_dir: str | None,
+    data: str,
+    runs: int = 10,
+    threads: int | None = None,
+    precision: str = "auto",
+    onnx_precision: str = "auto",
 ) -> None:
     model_dir = Path(model_dir) if model_dir else DEFAULT_MODEL_DIR
-    engine = OccupancyEngine(model_dir, threads=threads, precision=precision)
+    engine = OccupancyEngine(model_dir, threads=threads, precision=precision, onnx_precision=onnx_precision)
     scene = load_dataset(data, "eval", limit=1)[0]
     names = setting_cameras(scene, "left_lmr")
     views = [SourceView(scene.rgb(n), scene.camera(n)) for n in names]
@@ -75,7 +80,8 @@ def run_bench(
     points = rng.uniform(lo, hi, (10_000, 3))
     print(f"model {engine.manifest['name']} {engine.manifest['version']} from {model_dir}")
     print(
-        f"precision of the renderer MLP: {engine.precision}; threads: {engine.threads}; "
+        f"precision of the renderer MLP: {engine.precision}; encoder and U-Net: onnxruntime "
+        f"{engine.onnx_precision}; threads: {engine.threads}; "
         f"sample spacing {1000 * engine.sample_spacing:.0f} mm; scene {scene.root.name}"
     )
     print(f"CPU: {_cpu()}")
@@ -168,12 +174,17 @@ def _onnx_vs_torch(engine: OccupancyEngine, model_dir: Path, views, runs: int) -
         feats = net.encoder(norm)
         t_enc = timed(lambda: net.encoder(norm))
         t_vol = timed(lambda: net.unet(net.cost_volume(feats, sv.images, sv.projection, sv.image_size)))
-    o_enc = timed(lambda: engine.encoder.run(None, {"images": norm.numpy()}))
-    o_vol = timed(lambda: engine.volume_net.run(None, {"features": feats.numpy(), **inputs}))
-    print("\nexported parts, 3 views (fp32):")
-    print(f"  encoder  onnxruntime {_stats(o_enc)} | torch {_stats(t_enc)}")
-    print(f"  volume   onnxruntime {_stats(o_vol)} | torch {_stats(t_vol)}")
-    if engine.precision == "bf16":  # what torch's bf16 would give these parts (served in fp32 by onnxruntime)
+    print(f"\nexported parts, 3 views (served in onnxruntime {engine.onnx_precision}):")
+    feeds = {"encoder.onnx": {"images": norm.numpy()}, "volume.onnx": {"features": feats.numpy(), **inputs}}
+    int8 = (engine.manifest.get("int8") or {}).get("files", {})
+    for name, feed in feeds.items():
+        for onnx_precision in ("fp32", "int8") if name in int8 else ("fp32",):
+            session = engine.onnx_session(name, onnx_precision)
+            times = timed(lambda s=session, f=feed: s.run(None, f))
+            print(f"  {name:12s} onnxruntime {onnx_precision} {_stats(times)}")
+    print(f"  encoder      torch fp32       {_stats(t_enc)}")
+    print(f"  volume       torch fp32       {_stats(t_vol)}")
+    if engine.precision == "bf16":  # what torch's bf16 would give these parts (served by onnxruntime)
         with torch.inference_mode(), autocast("bf16", torch.device("cpu")):
             b_enc = timed(lambda: net.encoder(norm))
             b_vol = timed(lambda: net.unet(net.cost_volume(feats, sv.images, sv.projection, sv.image_size)))

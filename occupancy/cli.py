@@ -56,6 +56,8 @@ def _eval(args: argparse.Namespace) -> None:
         baselines=not args.no_baselines,
         settings=args.settings,
         progress=not args.no_progress,
+        served=args.served,
+        onnx_precision=args.onnx_precision,
     )
     results = merge_results(results, [json.loads(Path(f).read_text()) for f in args.include])
     if args.out:
@@ -70,15 +72,26 @@ def _eval(args: argparse.Namespace) -> None:
 def _export(args: argparse.Namespace) -> None:
     from export.onnx_export import export_model
 
-    print(export_model(args.model, args.out, eval_results=args.eval, version=args.version))
+    print(
+        export_model(
+            args.model,
+            args.out,
+            eval_results=args.eval,
+            version=args.version,
+            int8_calibration=args.int8_calibration,
+            calibration_scenes=args.calibration_scenes,
+            int8_eval_results=args.int8_eval,
+        )
+    )
 
 
 def _serve(args: argparse.Namespace) -> None:
     import os
 
-    from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError, load_manifest
+    from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError
 
     try:
+        from service.engine_adapter import EngineAdapter
         from service.settings import Settings, SettingsError
     except ImportError as e:  # the service extra is not installed
         sys.exit(
@@ -92,6 +105,7 @@ def _serve(args: argparse.Namespace) -> None:
         "workers": args.workers,
         "threads": args.threads,
         "precision": args.precision,
+        "onnx_precision": args.onnx_precision,
         "concurrency": args.concurrency,
         "queue": args.queue,
         "max_body_bytes": args.max_body_bytes,
@@ -111,7 +125,7 @@ def _serve(args: argparse.Namespace) -> None:
     except SettingsError as e:
         sys.exit(f"occupancy serve: {e}")
     try:  # refuse to start on a corrupted model, naming the file, before any worker starts
-        load_manifest(model_dir)
+        EngineAdapter.verify(model_dir, settings.onnx_precision)
     except ModelFileError as e:
         sys.exit(f"occupancy serve: cannot serve the model: {e}")
     import uvicorn
@@ -146,7 +160,14 @@ def _openapi(args: argparse.Namespace) -> None:
 def _bench(args: argparse.Namespace) -> None:
     from occupancy.bench import run_bench
 
-    run_bench(args.model, args.data, runs=args.runs, threads=args.threads, precision=args.precision)
+    run_bench(
+        args.model,
+        args.data,
+        runs=args.runs,
+        threads=args.threads,
+        precision=args.precision,
+        onnx_precision=args.onnx_precision,
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -180,6 +201,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("eval", help="paper protocol + 3-D metrics for a model and the baselines")
     p.add_argument("--model", default=None, help="checkpoint (model.pt); omit to evaluate the baselines only")
+    p.add_argument("--served", default=None, help="exported model folder, evaluated through the serving engine")
+    p.add_argument("--onnx-precision", choices=["auto", "fp32", "int8"], default="auto", help="with --served")
     p.add_argument("--data", required=True)
     p.add_argument("--split", default="eval")
     p.add_argument("--limit", type=int, default=None, help="only the first N scenes of the split")
@@ -202,6 +225,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output model folder")
     p.add_argument("--eval", default=None, help="results.json of `occupancy eval` to embed in the manifest")
     p.add_argument("--version", default=None, help="model version for the manifest (default: the training config's)")
+    p.add_argument(
+        "--int8-calibration",
+        default=None,
+        metavar="DATA",
+        help="dataset folder: also write encoder.int8.onnx and volume.int8.onnx, calibrated on its training scenes",
+    )
+    p.add_argument("--calibration-scenes", type=int, default=8, help="training scenes that calibrate int8")
+    p.add_argument("--int8-eval", default=None, help="results.json of the folder served in int8, for the manifest")
     p.set_defaults(func=_export)
 
     p = sub.add_parser("bench", help="engine latency, speed-up over the reference path, onnxruntime vs torch")
@@ -210,6 +241,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", type=int, default=10)
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto", help="of the renderer MLP")
+    p.add_argument(
+        "--onnx-precision", choices=["auto", "fp32", "int8"], default="auto", help="of the encoder and U-Net"
+    )
     p.set_defaults(func=_bench)
 
     p = sub.add_parser("serve", help="serve the HTTP API (uvicorn); settings also from OCCUPANCY_* variables")
@@ -218,7 +252,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=None, help="port (default 8000)")
     p.add_argument("--workers", type=int, default=None, help="worker processes (default 1)")
     p.add_argument("--threads", type=int, default=None, help="threads per inference (default cores // concurrency)")
-    p.add_argument("--precision", choices=["auto", "bf16", "fp32"], default=None)
+    p.add_argument("--precision", choices=["auto", "bf16", "fp32"], default=None, help="of the renderer MLP")
+    p.add_argument("--onnx-precision", choices=["auto", "fp32", "int8"], default=None, help="of the encoder and U-Net")
     p.add_argument("--concurrency", type=int, default=None, help="inferences at once (default max(1, cores // 2))")
     p.add_argument("--queue", type=int, default=None, help="requests waiting for a slot (default 2 * concurrency)")
     p.add_argument("--max-body-bytes", type=int, default=None, help="default 32 MiB")

@@ -1,4 +1,5 @@
-"""The inference engine: encoder + cost-volume U-Net in onnxruntime, renderer MLP in torch.
+"""The inference engine: encoder + cost-volume U-Net in onnxruntime (fp32, or their int8 copies), renderer MLP in
+torch.
 
 It knows nothing of HTTP. A request encodes its source views once (`encode`), then asks any mix of voxels, depth
 maps, point queries and a mesh from the returned `EncodedScene`. Errors a caller can cause raise `EngineError`
@@ -129,27 +130,26 @@ class OccupancyEngine:
         threads: int | None = None,
         precision: str = "auto",
         limits: EngineLimits | None = None,
+        onnx_precision: str = "auto",
     ):
-        import onnxruntime as ort
-
+        """precision: of the renderer MLP (auto: bf16 where the CPU computes it natively, else fp32).
+        onnx_precision: of the exported graphs, 'fp32' (parity-tested against torch), 'int8' (the int8 copies
+        the folder has, `occupancy export --int8-calibration`: the U-Net's), or 'auto' (int8 where the folder
+        has it)."""
         self.model_dir = Path(model_dir) if model_dir else DEFAULT_MODEL_DIR
         self.manifest = load_manifest(self.model_dir)
+        int8 = self.manifest.get("int8")
+        if onnx_precision not in ("auto", "fp32", "int8"):
+            raise EngineError("onnx_precision", f"must be auto, fp32 or int8, got {onnx_precision!r}")
+        if onnx_precision == "int8" and not int8:
+            raise EngineError("onnx_precision", f"int8 requested, but {self.model_dir} has no int8 files")
+        self.onnx_precision = "int8" if onnx_precision == "int8" or (onnx_precision == "auto" and int8) else "fp32"
         self.limits = limits or EngineLimits()
         if threads:
             torch.set_num_threads(threads)
         self.threads = torch.get_num_threads()
-        opts = ort.SessionOptions()
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        opts.intra_op_num_threads = self.threads
-        opts.inter_op_num_threads = 1
-        # no spin-waiting after a run: spinning onnxruntime threads would compete with the torch stages that follow
-        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        self.encoder = ort.InferenceSession(
-            str(self.model_dir / "encoder.onnx"), opts, providers=["CPUExecutionProvider"]
-        )
-        self.volume_net = ort.InferenceSession(
-            str(self.model_dir / "volume.onnx"), opts, providers=["CPUExecutionProvider"]
-        )
+        self.encoder = self.onnx_session("encoder.onnx", self.onnx_precision)
+        self.volume_net = self.onnx_session("volume.onnx", self.onnx_precision)
         mcfg = self.manifest["model_config"]
         ws = self.manifest["workspace"]
         self.workspace = WorkspaceGrid(
@@ -168,6 +168,21 @@ class OccupancyEngine:
         self.sample_spacing = float(self.manifest["sample_spacing"])
         self.default_voxel_size = 0.01
         compile_march()
+
+    def onnx_session(self, name: str, onnx_precision: str):
+        """An onnxruntime session of exported graph `name` (encoder.onnx or volume.onnx), or in int8 of its int8
+        copy where the folder has one, tuned for this engine: full graph optimisation, the engine's threads, no
+        spin-waiting."""
+        import onnxruntime as ort
+
+        opts = ort.SessionOptions()
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        opts.intra_op_num_threads = self.threads
+        opts.inter_op_num_threads = 1
+        # no spin-waiting after a run: spinning onnxruntime threads would compete with the torch stages that follow
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        file = self.manifest["int8"]["files"].get(name, name) if onnx_precision == "int8" else name
+        return ort.InferenceSession(str(self.model_dir / file), opts, providers=["CPUExecutionProvider"])
 
     # ---- source views ----
 

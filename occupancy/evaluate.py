@@ -57,6 +57,35 @@ class Totals:
         return s / n if n else float("nan")
 
 
+class ServedPredictor:
+    """An exported model folder as the service serves it (`OccupancyEngine`): encoder and U-Net in onnxruntime, in
+    fp32 or int8, the renderer MLP through the engine's `FrozenField`."""
+
+    name = "model"
+
+    def __init__(self, engine):
+        self.engine = engine
+
+    def predict(self, scene: Scene, sources: list[str], metric_grid: WorkspaceGrid) -> Prediction:
+        from occupancy.engine import SourceView
+
+        engine = self.engine
+        encoded = engine.encode([SourceView(scene.rgb(n), scene.camera(n)) for n in sources])
+        volume = encoded.volume
+        centers = torch.from_numpy(metric_grid.centers()).float()
+        alpha = engine.frozen.alpha(volume, centers).view(metric_grid.shape)
+
+        def render_rgb(camera: Camera, uv: np.ndarray, background: torch.Tensor) -> np.ndarray:
+            origins, dirs, _ = camera.rays(uv)
+            samples = sample_rays(origins, dirs, engine.workspace, engine.sample_spacing)
+            with torch.inference_mode(), autocast(engine.precision, torch.device("cpu")):
+                return render_rays(engine.field, volume, samples, dirs, background)["rgb"].float().numpy()
+
+        return Prediction(
+            alpha, metric_grid, alpha.numpy() >= 0.5, render_rgb, lambda points: engine.frozen.alpha(volume, points)
+        )
+
+
 class ModelPredictor:
     """The model as the engine serves it: encoder and U-Net in fp32 (as exported to ONNX), the renderer MLP in
     `precision` (`FrozenField`)."""
@@ -258,8 +287,13 @@ def run_eval(
     baselines: bool = True,
     settings: list[str] | None = None,
     progress: bool = True,
+    served: str | None = None,
+    onnx_precision: str = "auto",
 ) -> dict:
     """Evaluate the model (if given) and the baselines under every source setting; returns the result rows.
+
+    model_path: a checkpoint, run in torch (encoder and U-Net fp32, MLP as served); or `served`, an exported model
+    folder run through the engine with its ONNX files in `onnx_precision`.
 
     A setting fixes the source views: the model's input, and for every predictor the views that define
     "occluded" (hidden from all of them). SGBM always reads the mid-pose eye pair; empty and oracle read nothing.
@@ -274,6 +308,18 @@ def run_eval(
         spacing = net.config.sample_spacing
         info = {"n_train": ckpt.get("train_scene_count"), "steps": ckpt.get("step"), "model_path": str(model_path)}
         predictors.append((ModelPredictor(net, resolve_precision("auto", torch.device("cpu"))), info))
+    if served is not None:
+        from occupancy.engine import OccupancyEngine
+
+        engine = OccupancyEngine(served, onnx_precision=onnx_precision)
+        spacing = engine.sample_spacing
+        info = {
+            "n_train": engine.manifest["training"].get("train_scenes"),
+            "steps": engine.manifest["training"].get("steps"),
+            "model_path": str(served),
+            "onnx_precision": engine.onnx_precision,
+        }
+        predictors.append((ServedPredictor(engine), info))
     if baselines:
         predictors += [(StereoSGBMPredictor(), {}), (EmptyPredictor(), {}), (OraclePredictor(), {})]
     metric_grid = scenes[0].grid.sub_grid(voxel_size=METRIC_VOXEL_SIZE)

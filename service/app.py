@@ -36,7 +36,7 @@ DESCRIPTION = """World-frame occupancy of a robot workspace from 1..8 posed RGB 
 async def lifespan(app: FastAPI):
     state: ServiceState = app.state.service
     try:
-        EngineAdapter.verify(state.settings.model_dir)
+        EngineAdapter.verify(state.settings.model_dir, state.settings.onnx_precision)
     except ModelFileError as e:
         log.error(
             "refusing to start: corrupted or missing model file", extra={"fields": {"file": e.path, "problem": str(e)}}

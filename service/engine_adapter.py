@@ -17,7 +17,7 @@ import numpy as np
 from occupancy.camera import Camera, CameraError, look_at
 from occupancy.engine import EngineError, EngineLimits, OccupancyEngine, SourceView, camera_from_request, decode_image
 from occupancy.grid import GridError, WorkspaceGrid
-from occupancy.model_files import DEFAULT_MODEL_DIR, load_manifest
+from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError, load_manifest
 from service.arrays import ArrayError, b64decode, decode_array
 from service.images import header_size, image_format
 from service.schemas import DepthSpec, OccupancyMultipartRequest, OccupancyRequest, ViewSpec
@@ -94,17 +94,34 @@ class InferenceResult:
 class EngineAdapter:
     """Owns one OccupancyEngine; thread-safe for concurrent `run` calls (each request has its own scene)."""
 
-    def __init__(self, model_dir: Path | str | None, threads: int, precision: str, limits: EngineLimits):
+    def __init__(
+        self,
+        model_dir: Path | str | None,
+        threads: int,
+        precision: str,
+        limits: EngineLimits,
+        onnx_precision: str = "auto",
+    ):
         self.model_dir = Path(model_dir) if model_dir else DEFAULT_MODEL_DIR
-        self.engine = OccupancyEngine(self.model_dir, threads=threads, precision=precision, limits=limits)
+        self.engine = OccupancyEngine(
+            self.model_dir, threads=threads, precision=precision, limits=limits, onnx_precision=onnx_precision
+        )
         self.manifest = self.engine.manifest
         self.frame_id = str(self.manifest.get("frame_id", "world"))
         self.native_voxel_size = float(self.manifest["cost_volume_voxel_size"])
 
     @staticmethod
-    def verify(model_dir: Path | str | None) -> dict:
-        """Read the manifest and verify every checksum (ModelFileError names the bad file)."""
-        return load_manifest(Path(model_dir) if model_dir else DEFAULT_MODEL_DIR)
+    def verify(model_dir: Path | str | None, onnx_precision: str = "auto") -> dict:
+        """Read the manifest and verify every checksum (ModelFileError names the bad file), and that the folder
+        has the int8 files when `onnx_precision` asks for them."""
+        model_dir = Path(model_dir) if model_dir else DEFAULT_MODEL_DIR
+        manifest = load_manifest(model_dir)
+        if onnx_precision == "int8" and not manifest.get("int8"):
+            raise ModelFileError(
+                model_dir / "manifest.json",
+                "lists no int8 files, but ONNX_PRECISION=int8 asks for them (export with --int8-calibration)",
+            )
+        return manifest
 
     @property
     def limits(self) -> EngineLimits:
@@ -338,6 +355,7 @@ class EngineAdapter:
             "training": m.get("training"),
             "eval": m.get("eval"),
             "precision": self.engine.precision,
+            "onnx_precision": self.engine.onnx_precision,
             "threads": self.engine.threads,
             "manifest": m,
         }

@@ -300,6 +300,9 @@ class ModelInfo(BaseModel):
     training: dict[str, Any] | None = None
     eval: dict[str, Any] | None = None
     limits: dict[str, int] = Field(description="enforced limits (body bytes, views, pixels, voxels, points, ...)")
-    precision: str
+    precision: str = Field(description="of the renderer MLP: bf16 or fp32")
+    onnx_precision: str = Field(
+        description="of the exported graphs in onnxruntime: fp32, or int8 (the model's int8 copy of the U-Net)"
+    )
     threads: int
     manifest: dict[str, Any] = Field(description="the full manifest.json")

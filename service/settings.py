@@ -40,7 +40,8 @@ class Settings:
     port: int = 8000
     workers: int = 1
     threads: int | None = None  # torch / onnxruntime threads per inference; None: cores // concurrency
-    precision: str = "auto"  # auto | bf16 | fp32
+    precision: str = "auto"  # of the renderer MLP: auto | bf16 | fp32
+    onnx_precision: str = "auto"  # of the encoder and U-Net: auto (int8 where the model has it) | fp32 | int8
     api_key: str | None = field(default=None, repr=False)
     api_key_file: str | None = None
     max_body_bytes: int = 32 * MiB
@@ -84,6 +85,8 @@ class Settings:
             raise SettingsError(f"{ENV_PREFIX}MAX_VIEWS must be <= {EngineLimits.max_views} (the model's maximum)")
         if self.precision not in ("auto", "bf16", "fp32"):
             raise SettingsError(f"{ENV_PREFIX}PRECISION must be auto, bf16 or fp32, got {self.precision!r}")
+        if self.onnx_precision not in ("auto", "fp32", "int8"):
+            raise SettingsError(f"{ENV_PREFIX}ONNX_PRECISION must be auto, fp32 or int8, got {self.onnx_precision!r}")
         if self.api_key is not None and not self.api_key.strip():
             raise SettingsError(f"{ENV_PREFIX}API_KEY is set but empty")
 

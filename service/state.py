@@ -36,7 +36,7 @@ class ServiceState:
             self.status = "loading model"
             t0 = time.perf_counter()
             adapter = await self.limiter.run_unlimited(
-                lambda: EngineAdapter(s.model_dir, s.threads, s.precision, s.engine_limits())
+                lambda: EngineAdapter(s.model_dir, s.threads, s.precision, s.engine_limits(), s.onnx_precision)
             )
             load_ms = 1000.0 * (time.perf_counter() - t0)
             warm_ms = 0.0
@@ -56,6 +56,7 @@ class ServiceState:
                         "model_dir": str(adapter.model_dir),
                         "model": self.model_ref,
                         "precision": adapter.engine.precision,
+                        "onnx_precision": adapter.engine.onnx_precision,
                         "threads": adapter.engine.threads,
                         "load_ms": round(load_ms, 1),
                         "warmup_ms": round(warm_ms, 1),

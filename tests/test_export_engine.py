@@ -5,6 +5,7 @@ import subprocess
 import sys
 
 import numpy as np
+import onnx
 import onnxruntime as ort
 import pytest
 import torch
@@ -23,7 +24,7 @@ SOURCE_POSES = (0, 7, 14, 3, 10)
 def shipped():
     """The shipped default model: torch checkpoint + its ONNX export."""
     net, _ = load_checkpoint(DEFAULT_MODEL_DIR / "model.pt")
-    return net, OccupancyEngine(DEFAULT_MODEL_DIR, precision="fp32")
+    return net, OccupancyEngine(DEFAULT_MODEL_DIR, precision="fp32", onnx_precision="fp32")
 
 
 @pytest.fixture(scope="module")
@@ -238,3 +239,47 @@ def test_export_cli_writes_a_loadable_model(tmp_path):
     for v in (1, 8):
         views = [SourceView(np.zeros((108, 192, 3), np.uint8), cam)] * v
         assert engine.encode(views).volume.shape[:2] == (1, 8)
+
+
+def test_int8_export_is_checksummed_close_to_fp32_and_chosen_by_auto(tmp_path, sim_dataset):
+    """`occupancy export --int8-calibration`: an int8 copy of the U-Net's graph, listed with its sha256,
+    calibrated on the training scenes; the engine serves it on request (and by default), close to the fp32 graph;
+    asking int8 of a folder without it is refused, naming the setting."""
+    from occupancy.config import ModelConfig, load_config
+    from occupancy.model import build_model
+    from occupancy.train import save_checkpoint
+
+    cfg = load_config("tiny")
+    torch.manual_seed(0)
+    save_checkpoint(tmp_path / "model.pt", build_model(ModelConfig.from_config(cfg)), None, 0, cfg)
+    export = [sys.executable, "-m", "occupancy.cli", "export", "--model", str(tmp_path / "model.pt")]
+    out = tmp_path / "int8"
+    subprocess.run(
+        [*export, "--out", str(out), "--int8-calibration", str(sim_dataset), "--calibration-scenes", "1"],
+        check=True,
+        timeout=300,
+        capture_output=True,
+    )
+    manifest = load_manifest(out)
+    assert manifest["int8"]["files"] == {"volume.onnx": "volume.int8.onnx"}
+    assert manifest["int8"]["calibration"]["scenes"] == 1
+    assert "volume.int8.onnx" in manifest["files"]
+    scene = Scene.load(sim_dataset / "scene_0002")
+    fp32 = OccupancyEngine(out, onnx_precision="fp32")
+    int8 = OccupancyEngine(out)
+    assert (fp32.onnx_precision, int8.onnx_precision) == ("fp32", "int8")
+    assert {"QuantizeLinear", "DequantizeLinear", "Conv"} <= {
+        n.op_type for n in onnx.load(str(out / "volume.int8.onnx")).graph.node
+    }
+    v32, v8 = (e.encode(_sources(scene, 3)).volume.numpy() for e in (fp32, int8))
+    assert v32.shape == v8.shape and not np.array_equal(v32, v8)
+    # random weights and one calibration scene: 12 % relative RMS (the trained model's int8 eval: README)
+    assert np.sqrt(((v8 - v32) ** 2).mean() / (v32**2).mean()) < 0.25
+    (out / "volume.int8.onnx").write_bytes(b"corrupt")
+    with pytest.raises(ModelFileError, match="volume.int8.onnx"):
+        OccupancyEngine(out)
+    plain = tmp_path / "fp32"
+    subprocess.run([*export, "--out", str(plain)], check=True, timeout=300, capture_output=True)
+    assert OccupancyEngine(plain).onnx_precision == "fp32"
+    with pytest.raises(EngineError, match="onnx_precision"):
+        OccupancyEngine(plain, onnx_precision="int8")

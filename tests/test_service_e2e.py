@@ -122,7 +122,9 @@ def http_answer(service_url, standard):
 @pytest.fixture(scope="module")
 def engine_answer(service_url, standard):
     info = httpx.get(service_url + "/model", timeout=30).json()
-    eng = OccupancyEngine(MODEL_DIR, threads=info["threads"], precision=info["precision"])
+    eng = OccupancyEngine(
+        MODEL_DIR, threads=info["threads"], precision=info["precision"], onnx_precision=info["onnx_precision"]
+    )
     views = [
         SourceView(decode_image(p, "x"), standard["scene"].camera(n))
         for n, p in zip(standard["names"], standard["pngs"], strict=True)

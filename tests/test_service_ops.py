@@ -69,6 +69,7 @@ def test_model_reports_limits(strict_server):
     assert info["limits"]["max_points"] == 1000 and info["limits"]["max_depth_pixels"] == 20_000
     assert info["limits"]["max_image_pixels"] == 100_000 and info["limits"]["max_views"] == 8
     assert info["precision"] in ("bf16", "fp32") and info["threads"] >= 1
+    assert info["onnx_precision"] == ("int8" if info["manifest"].get("int8") else "fp32")  # auto
     for name in ("encoder.onnx", "volume.onnx", "renderer.pt"):
         assert len(info["files"][name]["sha256"]) == 64
     assert info["workspace"]["bounds_min"] and info["native_voxel_size"] > 0
@@ -196,6 +197,19 @@ def test_refuses_corrupted_model_in_app_startup(tmp_path):
     )
     assert proc.returncode != 0
     assert "volume.onnx" in proc.stderr
+
+
+def test_refuses_int8_of_a_model_without_it(tmp_path):
+    plain = tmp_path / "model"
+    shutil.copytree(MODEL_DIR, plain)
+    manifest = json.loads((plain / "manifest.json").read_text())
+    for name in (manifest.pop("int8", None) or {}).get("files", {}).values():
+        del manifest["files"][name]
+        (plain / name).unlink()
+    (plain / "manifest.json").write_text(json.dumps(manifest))
+    cmd = [sys.executable, "-m", "occupancy.cli", "serve", "--model", str(plain), "--onnx-precision", "int8"]
+    proc = subprocess.run(cmd, cwd=REPO, env=clean_env(), capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "lists no int8 files" in proc.stderr and "ONNX_PRECISION" in proc.stderr
 
 
 def test_missing_model_folder(tmp_path):

@@ -77,6 +77,9 @@ def test_settings_from_env():
         Settings.from_env({"OCCUPANCY_CONCURRENCY": "0"})
     with pytest.raises(SettingsError, match="MAX_VIEWS"):
         Settings(max_views=9)
+    assert Settings.from_env({"OCCUPANCY_ONNX_PRECISION": "fp32"}).onnx_precision == "fp32"
+    with pytest.raises(SettingsError, match="OCCUPANCY_ONNX_PRECISION must be auto, fp32 or int8"):
+        Settings.from_env({"OCCUPANCY_ONNX_PRECISION": "fp16"})
 
 
 def test_api_key_file(tmp_path):

@@ -177,6 +177,27 @@ def test_init_starts_a_fresh_run_from_a_model_and_refuses_another_model_config(s
         train("tiny", str(sim_dataset), str(tmp_path / "none"), steps=1, init=str(tmp_path / "missing.pt"))
 
 
+def test_weight_average_is_what_model_pt_holds_and_survives_a_resume(sim_dataset, tmp_path):
+    """With ema_decay, model.pt is the running average (not the trained weights), and a resumed run continues the
+    average of its checkpoint: average_3 = decay * average_2 + (1 - decay) * weights_3."""
+    cfg = {**load_config("tiny"), "train": {**load_config("tiny")["train"], "ema_decay": 0.5}}
+    (tmp_path / "ema.json").write_text(json.dumps(cfg))
+    config, run = str(tmp_path / "ema.json"), tmp_path / "run"
+
+    def average(ckpt):
+        return {k.removeprefix("module."): v for k, v in ckpt["weight_average"].items() if k != "n_averaged"}
+
+    train(config, str(sim_dataset), str(run), steps=2, progress=False, precision="fp32")
+    before = torch.load(run / "checkpoint.pt", weights_only=True)
+    model = torch.load(train(config, str(sim_dataset), str(run), steps=3, progress=False), weights_only=True)
+    after = torch.load(run / "checkpoint.pt", weights_only=True)
+    assert int(before["weight_average"]["n_averaged"]) == 2 and int(after["weight_average"]["n_averaged"]) == 3
+    assert all(torch.equal(model["model"][k], v) for k, v in average(after).items())
+    assert any(not torch.equal(model["model"][k], after["model"][k]) for k in after["model"])  # not the weights
+    for k, v in average(after).items():
+        torch.testing.assert_close(v, 0.5 * average(before)[k] + 0.5 * after["model"][k])
+
+
 def test_ddp_two_ranks_end_with_identical_weights(sim_dataset, tmp_path):
     torchrun = shutil.which("torchrun", path=str(Path(sys.executable).parent))
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
