@@ -148,6 +148,8 @@ class OccupancyEngine:
         if threads:
             torch.set_num_threads(threads)
         self.threads = torch.get_num_threads()
+        int8_files = int8["files"] if self.onnx_precision == "int8" else {}
+        self.onnx_files = {name: int8_files.get(name, name) for name in ("encoder.onnx", "volume.onnx")}  # served
         self.encoder = self.onnx_session("encoder.onnx", self.onnx_precision)
         self.volume_net = self.onnx_session("volume.onnx", self.onnx_precision)
         mcfg = self.manifest["model_config"]
