@@ -56,7 +56,7 @@ def example_inputs(net: OccupancyNet, views: int = 2) -> tuple[torch.Tensor, ...
     return features, images, projection, size
 
 
-# Only the U-Net's graph: int8 made it 1.8x faster in onnxruntime, the encoder's not at all (its GroupNorms
+# Only the U-Net's graph: int8 made it 1.7-1.8x faster in onnxruntime, the encoder's not at all (its GroupNorms
 # between convolutions make every layer quantise and dequantise a full-resolution activation); README, Engine.
 INT8_FILES = {"volume.onnx": "volume.int8.onnx"}
 
@@ -85,7 +85,7 @@ def quantize_int8(out: Path, net: OccupancyNet, data: str | Path, scenes: int) -
     from occupancy.model.network import prepare_views
 
     cfg = net.config
-    feeds = {"encoder.onnx": [], "volume.onnx": []}
+    feeds = {name: [] for name in INT8_FILES}
     encoder = ort.InferenceSession(str(out / "encoder.onnx"), providers=["CPUExecutionProvider"])
     for scene in load_dataset(data, "train", limit=scenes):
         for setting in EVAL_SOURCE_SETTINGS:
@@ -94,15 +94,17 @@ def quantize_int8(out: Path, net: OccupancyNet, data: str | Path, scenes: int) -
                 [scene.camera(n) for n in names], [scene.rgb(n) for n in names], cfg.image_width, cfg.image_height
             )
             normalised = net.normalize(sv.images).numpy()
-            feeds["encoder.onnx"].append({"images": normalised})
-            feeds["volume.onnx"].append(
-                {
+            sample = {
+                "encoder.onnx": {"images": normalised},
+                "volume.onnx": {
                     "features": encoder.run(None, {"images": normalised})[0],
                     "images": sv.images.numpy(),
                     "projection": sv.projection.numpy(),
                     "image_size": sv.image_size.numpy(),
-                }
-            )
+                },
+            }
+            for name in INT8_FILES:
+                feeds[name].append(sample[name])
     for fp32_name, int8_name in INT8_FILES.items():
         prepared = out / f"{int8_name}.prepared"
         quant_pre_process(str(out / fp32_name), str(prepared), skip_symbolic_shape=True)

@@ -148,8 +148,7 @@ class OccupancyEngine:
         if threads:
             torch.set_num_threads(threads)
         self.threads = torch.get_num_threads()
-        int8_files = int8["files"] if self.onnx_precision == "int8" else {}
-        self.onnx_files = {name: int8_files.get(name, name) for name in ("encoder.onnx", "volume.onnx")}  # served
+        self.onnx_files = {n: self.onnx_file(n, self.onnx_precision) for n in ("encoder.onnx", "volume.onnx")}
         self.encoder = self.onnx_session("encoder.onnx", self.onnx_precision)
         self.volume_net = self.onnx_session("volume.onnx", self.onnx_precision)
         mcfg = self.manifest["model_config"]
@@ -171,10 +170,14 @@ class OccupancyEngine:
         self.default_voxel_size = 0.01
         compile_march()
 
+    def onnx_file(self, name: str, onnx_precision: str) -> str:
+        """The file that serves exported graph `name` (encoder.onnx or volume.onnx) in `onnx_precision`: in int8
+        its int8 copy where the folder has one, else the graph itself."""
+        return (self.manifest.get("int8") or {}).get("files", {}).get(name, name) if onnx_precision == "int8" else name
+
     def onnx_session(self, name: str, onnx_precision: str):
-        """An onnxruntime session of exported graph `name` (encoder.onnx or volume.onnx), or in int8 of its int8
-        copy where the folder has one, tuned for this engine: full graph optimisation, the engine's threads, no
-        spin-waiting."""
+        """An onnxruntime session of `onnx_file(name, onnx_precision)`, tuned for this engine: full graph
+        optimisation, the engine's threads, no spin-waiting."""
         import onnxruntime as ort
 
         opts = ort.SessionOptions()
@@ -183,8 +186,8 @@ class OccupancyEngine:
         opts.inter_op_num_threads = 1
         # no spin-waiting after a run: spinning onnxruntime threads would compete with the torch stages that follow
         opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        file = self.manifest["int8"]["files"].get(name, name) if onnx_precision == "int8" else name
-        return ort.InferenceSession(str(self.model_dir / file), opts, providers=["CPUExecutionProvider"])
+        path = self.model_dir / self.onnx_file(name, onnx_precision)
+        return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
 
     # ---- source views ----
 

@@ -290,10 +290,11 @@ class AlphaGridMarch:
         fixed = (u0, du, t0, t_exit, float(self.spacing), self.alpha, self.skip)
         if exact_alpha is None:
             self._run(rays, *fixed, MARCH_GRID, k_state, cum_state, counts, np.zeros((1, 1)), t_hit)
-        collected = np.zeros((len(origins), EXACT_PER_ROUND)) if exact_alpha is not None else None
-        while exact_alpha is not None and len(rays):
+            return torch.from_numpy(t_hit).float(), torch.from_numpy(np.isfinite(t_hit)), t_exit_out
+        collected = np.zeros((len(origins), EXACT_PER_ROUND))
+        while len(rays):  # rays not yet ended
             self._run(rays, *fixed, MARCH_COLLECT, k_state, cum_state, counts, collected, t_hit)
-            rays = rays[counts[rays] > 0]
+            rays = rays[counts[rays] > 0]  # the others ended without needing the field
             if not len(rays):
                 break
             n = counts[rays]
@@ -304,8 +305,7 @@ class AlphaGridMarch:
             collected[ray_of, slot] = exact_alpha(points).float().numpy()
             self._run(rays, *fixed, MARCH_EXACT, k_state, cum_state, counts, collected, t_hit)
             rays = rays[counts[rays] == -1]
-        t_hit = torch.from_numpy(t_hit).float()
-        return t_hit, torch.isfinite(t_hit), t_exit_out
+        return torch.from_numpy(t_hit).float(), torch.from_numpy(np.isfinite(t_hit)), t_exit_out
 
 
 def compile_march() -> None:

@@ -137,9 +137,11 @@ def _wait_running(url: str, fut, timeout: float = 60) -> None:
 
 
 def heavy_request() -> dict:
+    """A request that computes for about a second: rendered colour runs the MLP at every ray sample."""
     body = small_request(0.01)
     body["outputs"]["voxels"]["encoding"] = ["state_u8", "visibility_u8"]
-    body["outputs"]["depth"] = [{**{k: CAM[k] for k in ("K", "width", "height", "T_world_cam")}}]
+    camera = {k: CAM[k] for k in ("K", "width", "height", "T_world_cam")}
+    body["outputs"]["depth"] = [{**camera, "rgb": True}] * 8
     return body
 
 
