@@ -229,7 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--int8-calibration",
         default=None,
         metavar="DATA",
-        help="dataset folder: also write encoder.int8.onnx and volume.int8.onnx, calibrated on its training scenes",
+        help="dataset folder: also write volume.int8.onnx (the U-Net in int8), calibrated on its training scenes",
     )
     p.add_argument("--calibration-scenes", type=int, default=8, help="training scenes that calibrate int8")
     p.add_argument("--int8-eval", default=None, help="results.json of the folder served in int8, for the manifest")
@@ -242,7 +242,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto", help="of the renderer MLP")
     p.add_argument(
-        "--onnx-precision", choices=["auto", "fp32", "int8"], default="auto", help="of the encoder and U-Net"
+        "--onnx-precision",
+        choices=["auto", "fp32", "int8"],
+        default="auto",
+        help="of the ONNX graphs (int8: the U-Net's int8 copy)",
     )
     p.set_defaults(func=_bench)
 
@@ -253,7 +256,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=None, help="worker processes (default 1)")
     p.add_argument("--threads", type=int, default=None, help="threads per inference (default cores // concurrency)")
     p.add_argument("--precision", choices=["auto", "bf16", "fp32"], default=None, help="of the renderer MLP")
-    p.add_argument("--onnx-precision", choices=["auto", "fp32", "int8"], default=None, help="of the encoder and U-Net")
+    p.add_argument(
+        "--onnx-precision",
+        choices=["auto", "fp32", "int8"],
+        default=None,
+        help="of the ONNX graphs (int8: the U-Net's int8 copy)",
+    )
     p.add_argument("--concurrency", type=int, default=None, help="inferences at once (default max(1, cores // 2))")
     p.add_argument("--queue", type=int, default=None, help="requests waiting for a slot (default 2 * concurrency)")
     p.add_argument("--max-body-bytes", type=int, default=None, help="default 32 MiB")

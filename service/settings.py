@@ -41,7 +41,7 @@ class Settings:
     workers: int = 1
     threads: int | None = None  # torch / onnxruntime threads per inference; None: cores // concurrency
     precision: str = "auto"  # of the renderer MLP: auto | bf16 | fp32
-    onnx_precision: str = "auto"  # of the encoder and U-Net: auto (int8 where the model has it) | fp32 | int8
+    onnx_precision: str = "auto"  # of the ONNX graphs: auto (int8 where the model has it: the U-Net) | fp32 | int8
     api_key: str | None = field(default=None, repr=False)
     api_key_file: str | None = None
     max_body_bytes: int = 32 * MiB
