@@ -176,9 +176,8 @@ def _onnx_vs_torch(engine: OccupancyEngine, model_dir: Path, views, runs: int) -
         t_vol = timed(lambda: net.unet(net.cost_volume(feats, sv.images, sv.projection, sv.image_size)))
     print(f"\nexported parts, 3 views (served in onnxruntime {engine.onnx_precision}):")
     feeds = {"encoder.onnx": {"images": norm.numpy()}, "volume.onnx": {"features": feats.numpy(), **inputs}}
-    int8 = (engine.manifest.get("int8") or {}).get("files", {})
     for name, feed in feeds.items():
-        for onnx_precision in ("fp32", "int8") if name in int8 else ("fp32",):
+        for onnx_precision in ("fp32", "int8") if engine.onnx_file(name, "int8") != name else ("fp32",):
             session = engine.onnx_session(name, onnx_precision)
             times = timed(lambda s=session, f=feed: s.run(None, f))
             print(f"  {name:12s} onnxruntime {onnx_precision} {_stats(times)}")

@@ -22,7 +22,7 @@ from occupancy.data import EVAL_SOURCE_SETTINGS, Scene, head_pose_index, load_da
 from occupancy.grid import WorkspaceGrid
 from occupancy.model import load_checkpoint
 from occupancy.model.network import OccupancyNet, prepare_views
-from occupancy.model.renderer import FrozenField
+from occupancy.model.renderer import FrozenField, NeuralField
 from occupancy.precision import autocast, inference_dtype, resolve_precision
 from occupancy.render import AlphaGridMarch, render_rays, sample_rays
 
@@ -57,6 +57,29 @@ class Totals:
         return s / n if n else float("nan")
 
 
+def field_prediction(
+    volume: torch.Tensor,
+    field: NeuralField,
+    frozen: FrozenField,
+    grid: WorkspaceGrid,
+    spacing: float,
+    precision: str,
+    metric_grid: WorkspaceGrid,
+) -> Prediction:
+    """What a model predicts from its neural volume (1, C, nx, ny, nz) on the workspace `grid`: `frozen`'s alpha
+    at the metric grid's voxel centres and at any point (exact D), and colour rendered through `field` at the
+    sample `spacing` under `precision` (for PSNR)."""
+    alpha = frozen.alpha(volume, torch.from_numpy(metric_grid.centers()).float()).view(metric_grid.shape)
+
+    def render_rgb(camera: Camera, uv: np.ndarray, background: torch.Tensor) -> np.ndarray:
+        origins, dirs, _ = camera.rays(uv)
+        samples = sample_rays(origins, dirs, grid, spacing)
+        with torch.inference_mode(), autocast(precision, torch.device("cpu")):
+            return render_rays(field, volume, samples, dirs, background)["rgb"].float().numpy()
+
+    return Prediction(alpha, metric_grid, alpha.numpy() >= 0.5, render_rgb, lambda points: frozen.alpha(volume, points))
+
+
 class ServedPredictor:
     """An exported model folder as the service serves it (`OccupancyEngine`): encoder and U-Net in onnxruntime, in
     fp32 or int8, the renderer MLP through the engine's `FrozenField`."""
@@ -70,19 +93,9 @@ class ServedPredictor:
         from occupancy.engine import SourceView
 
         engine = self.engine
-        encoded = engine.encode([SourceView(scene.rgb(n), scene.camera(n)) for n in sources])
-        volume = encoded.volume
-        centers = torch.from_numpy(metric_grid.centers()).float()
-        alpha = engine.frozen.alpha(volume, centers).view(metric_grid.shape)
-
-        def render_rgb(camera: Camera, uv: np.ndarray, background: torch.Tensor) -> np.ndarray:
-            origins, dirs, _ = camera.rays(uv)
-            samples = sample_rays(origins, dirs, engine.workspace, engine.sample_spacing)
-            with torch.inference_mode(), autocast(engine.precision, torch.device("cpu")):
-                return render_rays(engine.field, volume, samples, dirs, background)["rgb"].float().numpy()
-
-        return Prediction(
-            alpha, metric_grid, alpha.numpy() >= 0.5, render_rgb, lambda points: engine.frozen.alpha(volume, points)
+        volume = engine.encode([SourceView(scene.rgb(n), scene.camera(n)) for n in sources]).volume
+        return field_prediction(
+            volume, engine.field, engine.frozen, engine.workspace, engine.sample_spacing, engine.precision, metric_grid
         )
 
 
@@ -102,19 +115,11 @@ class ModelPredictor:
         views = prepare_views(
             [scene.camera(n) for n in sources], [scene.rgb(n) for n in sources], cfg.image_width, cfg.image_height
         )
-        device = torch.device("cpu")
         volume = self.net.encode_volume(views).float()
         frozen = FrozenField(self.net.field, inference_dtype(self.precision))
-        alpha = frozen.alpha(volume, torch.from_numpy(metric_grid.centers()).float()).view(metric_grid.shape)
-        occupied = alpha.numpy() >= 0.5
-
-        def render_rgb(camera: Camera, uv: np.ndarray, background: torch.Tensor) -> np.ndarray:
-            origins, dirs, _ = camera.rays(uv)
-            samples = sample_rays(origins, dirs, self.net.grid, cfg.sample_spacing)
-            with torch.inference_mode(), autocast(self.precision, device):
-                return render_rays(self.net, volume, samples, dirs, background)["rgb"].float().numpy()
-
-        return Prediction(alpha, metric_grid, occupied, render_rgb, lambda points: frozen.alpha(volume, points))
+        return field_prediction(
+            volume, self.net.field, frozen, self.net.grid, cfg.sample_spacing, self.precision, metric_grid
+        )
 
 
 class OccupancyGridPredictor:
