@@ -23,7 +23,7 @@ import torch.distributed as dist
 from torch import nn
 from tqdm import tqdm
 
-from occupancy.camera import Camera
+from occupancy.camera import Camera, in_image_mask, project_points_torch
 from occupancy.config import ModelConfig, load_config
 from occupancy.data import EVAL_SOURCE_SETTINGS, DataError, Scene, load_dataset, setting_cameras
 from occupancy.evaluate import json_safe, validate
@@ -38,6 +38,7 @@ CHANGE_DILATE_PX = 5
 EVAL_SETTING_PROBABILITY = 0.15  # each of the three; the rest are random 1..max_source_views eye views
 FREE_MARGIN_M = 0.0025  # ray samples this far in front of the sensor surface are labelled free
 SURFACE_SHELL_M = 0.03  # ray samples this far behind an object surface are labelled occupied
+DEPTH_LABEL_SOURCES = ("target", "fused")  # train.depth_labels: depth_labels or fused_depth_labels
 
 
 def changed_mask(rgb: np.ndarray, empty: np.ndarray) -> np.ndarray:
@@ -83,6 +84,11 @@ class Augmentation:
         """(N, 3) colours in [0, 1] -> scaled by the gain, clamped to [0, 1]."""
         return torch.clamp(rgb * torch.tensor(self.gain, dtype=rgb.dtype), 0.0, 1.0)
 
+    def to_original(self, points_world: np.ndarray) -> np.ndarray:
+        """Points (..., 3) of the augmented world -> the same points in the scene's own world frame."""
+        p = np.asarray(points_world, dtype=np.float64) - np.asarray(self.shift_m)
+        return p * np.array([1.0, -1.0, 1.0]) if self.mirror else p
+
     def pixels(self, uv: np.ndarray, width: int) -> np.ndarray:
         """Pixel centres (N, 2) of the original image -> the same pixels of the augmented image."""
         if not self.mirror:
@@ -110,6 +116,15 @@ class TrainSampler:
         self.augment = augment
         self.rng = np.random.default_rng(seed)
         self.masks: dict[tuple[str, str], np.ndarray] = {}
+        self.sensors: dict[str, DepthSensors] = {}
+
+    def depth_sensors(self, scene: Scene) -> DepthSensors:
+        """The scene's RGB-D cameras (head at every pose, static) as `DepthSensors`, built once per scene."""
+        key = str(scene.root)
+        if key not in self.sensors:
+            names = scene.find("head_rgbd") + scene.find("static_rgbd")
+            self.sensors[key] = DepthSensors.from_scene(scene, names, OBJECT_MIN_HEIGHT_M)
+        return self.sensors[key]
 
     def draw(self) -> TrainBatch:
         scene = self.scenes[self.rng.integers(len(self.scenes))]
@@ -196,6 +211,66 @@ def termination_nll(alpha: torch.Tensor, window: torch.Tensor) -> torch.Tensor:
     return -torch.log(mass + 1e-4).mean()
 
 
+@dataclass(frozen=True)
+class DepthSensors:
+    """A scene's C RGB-D cameras, prepared for `fused_depth_labels`; images padded to the largest (H, W).
+
+    projection (C, 3, 4) float32: P = K [R | t]; image_size (C, 2): (width, height) in pixels;
+    depth_m (C, H, W) float32: each sensor's z-depth, inf where it has no return;
+    object_depth_m (C, H, W) float32: the z-depth where the surface is an object (inside the workspace, at least
+    object_min_z above the table), inf elsewhere.
+    """
+
+    projection: torch.Tensor
+    image_size: torch.Tensor
+    depth_m: torch.Tensor
+    object_depth_m: torch.Tensor
+
+    @classmethod
+    def from_scene(cls, scene: Scene, names: list[str], object_min_z: float) -> DepthSensors:
+        cams = [scene.camera(n) for n in names]
+        distorted = [n for n, cam in zip(names, cams, strict=True) if cam.distortion is not None]
+        if distorted:
+            raise DataError(scene.root / "cameras.json", f"{distorted[0]}: fused depth labels need undistorted depth")
+        h, w = max(c.height for c in cams), max(c.width for c in cams)
+        sensed = np.full((len(cams), h, w), np.inf, np.float32)
+        on_object = np.full((len(cams), h, w), np.inf, np.float32)
+        for i, (n, cam) in enumerate(zip(names, cams, strict=True)):
+            depth = scene.depth(n)
+            surface = cam.backproject(cam.pixel_grid(), np.nan_to_num(depth.reshape(-1), nan=0.0))
+            is_object = np.isfinite(depth.reshape(-1)) & scene.grid.contains(surface) & (surface[:, 2] >= object_min_z)
+            sensed[i, : cam.height, : cam.width] = np.where(np.isfinite(depth), depth, np.inf)
+            on_object[i, : cam.height, : cam.width] = np.where(is_object.reshape(depth.shape), depth, np.inf)
+        return cls(
+            torch.from_numpy(np.stack([c.projection_matrix for c in cams]).astype(np.float32)),
+            torch.tensor([[c.width, c.height] for c in cams]),
+            torch.from_numpy(sensed),
+            torch.from_numpy(on_object),
+        )
+
+
+def fused_depth_labels(points_world: torch.Tensor, sensors: DepthSensors) -> tuple[torch.Tensor, torch.Tensor]:
+    """Free / occupied labels (N,) bool of world points (N, 3) float32 from all of a scene's depth sensors at once.
+
+    Free: some sensor sees the point more than FREE_MARGIN_M (in z) in front of its surface at the nearest pixel
+    (a 3x3 minimum of the depth, tried against carving at silhouettes, grew every object by a pixel's halo in
+    every sensor and overruled what the target itself sees free).
+    Occupied: no sensor sees it free, and some sensor sees it behind an object surface: the visual hull of the
+    depth maps, with no limit on the depth behind a surface. Unlike `depth_labels` (one target camera), a point
+    behind an object from one camera but seen free by another is free, so objects do not grow a shell behind
+    their far side.
+    """
+    uv, z = project_points_torch(points_world, sensors.projection)
+    inside = in_image_mask(uv, z, sensors.image_size)
+    c, h, w = sensors.depth_m.shape
+    u = uv[..., 0].round().clamp(0, w - 1).long()
+    v = uv[..., 1].round().clamp(0, h - 1).long()
+    flat = (torch.arange(c)[:, None] * h + v) * w + u
+    free = (inside & (z < sensors.depth_m.reshape(-1)[flat] - FREE_MARGIN_M)).any(0)
+    behind = (inside & (z >= sensors.object_depth_m.reshape(-1)[flat])).any(0)
+    return free, behind & ~free
+
+
 class RenderLoss(nn.Module):
     """Wraps the network so DistributedDataParallel sees one forward: views + rays -> loss terms.
 
@@ -260,7 +335,15 @@ def prepare_batch(batch: TrainBatch, sampler: TrainSampler, cfg: dict, net: Occu
     background = aug.colours(torch.from_numpy(scene.empty(batch.target_name)[vi, ui]).float() / 255.0)
     t_surface = scene.depth(batch.target_name)[vi, ui].astype(np.float64) / z_scale
     surface_z = origins[:, 2] + np.nan_to_num(t_surface) * dirs[:, 2]
-    free, occupied = depth_labels(samples, t_surface, surface_z, OBJECT_MIN_HEIGHT_M)
+    if cfg["depth_labels"] == "fused":
+        points = torch.from_numpy(aug.to_original(samples.points[samples.valid].numpy()).astype(np.float32))
+        free_v, occupied_v = fused_depth_labels(points, sampler.depth_sensors(scene))
+        free = torch.zeros_like(samples.valid)
+        occupied = torch.zeros_like(samples.valid)
+        free[samples.valid] = free_v
+        occupied[samples.valid] = occupied_v
+    else:
+        free, occupied = depth_labels(samples, t_surface, surface_z, OBJECT_MIN_HEIGHT_M)
     window = None  # only the termination term reads it
     if cfg["termination_weight"]:
         window = termination_window(samples, t_surface, surface_z, OBJECT_MIN_HEIGHT_M, cfg["termination_window_m"])
@@ -391,6 +474,8 @@ def train(
     if threads is not None:
         cfg["train"]["threads"] = threads
     tcfg = cfg["train"]
+    if tcfg["depth_labels"] not in DEPTH_LABEL_SOURCES:
+        raise ValueError(f"train.depth_labels: {tcfg['depth_labels']!r} is not one of {DEPTH_LABEL_SOURCES}")
     rank, world, device = _dist_setup()
     if tcfg.get("threads"):
         torch.set_num_threads(int(tcfg["threads"]))

@@ -13,19 +13,23 @@ import numpy as np
 import pytest
 import torch
 
+from occupancy.camera import Camera, intrinsics_from_fov, look_at
 from occupancy.config import ModelConfig, load_config
 from occupancy.data import DataError, Scene, setting_cameras
 from occupancy.model import build_model
 from occupancy.model.network import prepare_views
 from occupancy.render import RaySamples
 from occupancy.train import (
+    DEPTH_LABEL_SOURCES,
     FREE_MARGIN_M,
     SURFACE_SHELL_M,
     Augmentation,
+    DepthSensors,
     RenderLoss,
     TrainBatch,
     TrainSampler,
     depth_labels,
+    fused_depth_labels,
     lr_at,
     prepare_batch,
     termination_nll,
@@ -111,6 +115,69 @@ def test_depth_labels_free_in_front_occupied_shell_behind_objects_only():
     samples.valid[0, :10] = False
     free_v, _ = depth_labels(samples, np.array([t_s]), np.array([0.05]), 0.01)
     assert not free_v[0, :10].any()
+
+
+def _flat_sensors(depth_m: list[float], on_object: list[bool]) -> tuple[list[Camera], DepthSensors]:
+    """Camera 0 at x = -1 looking along +x, camera 1 at z = 1 looking down; each sees a constant depth."""
+    K = intrinsics_from_fov(64, 48, 40.0, 31.5, 23.5)
+    cams = [
+        Camera(K, 64, 48, look_at(np.array([-1.0, 0.0, 0.0]), np.zeros(3))),
+        Camera(K, 64, 48, look_at(np.array([0.0, 0.0, 1.0]), np.zeros(3), up=(1.0, 0.0, 0.0))),
+    ]
+    free = torch.tensor(depth_m, dtype=torch.float32)[:, None, None].expand(2, 48, 64).contiguous()
+    obj = torch.where(torch.tensor(on_object)[:, None, None], free, torch.tensor(float("inf")))
+    P = torch.from_numpy(np.stack([c.projection_matrix for c in cams]).astype(np.float32))
+    return cams, DepthSensors(P, torch.tensor([[64, 48], [64, 48]]), free, obj)
+
+
+def test_fused_depth_labels_free_wins_over_behind_and_the_hull_is_occupied():
+    _, sensors = _flat_sensors([1.0, 1.0], [True, True])
+    points = torch.tensor(
+        [
+            [0.05, 0.0, 0.0],  # behind camera 0's surface (z 1.05), behind camera 1's (z 1.0): inside the hull
+            [0.05, 0.0, 0.1],  # behind camera 0's surface, 10 cm in front of camera 1's: carved free
+            [-0.1, 0.0, 0.0],  # in front of camera 0's surface, on camera 1's: free
+            [0.05, 0.0, 0.0009],  # behind camera 0, within the free margin of camera 1: still occupied
+            [-0.001, 0.0, -0.001],  # within the margin of camera 0 (z 0.999), behind camera 1: occupied
+            [0.05, 3.0, 0.0],  # behind camera 0, outside both images: unseen, no label
+        ]
+    )
+    free, occupied = fused_depth_labels(points, sensors)
+    assert free.tolist() == [False, True, True, False, False, False]
+    assert occupied.tolist() == [True, False, False, True, True, False]
+    # behind a surface that is not an object (the table): no occupied label
+    _, table = _flat_sensors([1.0, 1.0], [True, False])
+    assert fused_depth_labels(points[:1], table)[1].tolist() == [True]
+    _, tables = _flat_sensors([1.0, 1.0], [False, False])
+    free_t, occupied_t = fused_depth_labels(points, tables)
+    assert not occupied_t.any() and torch.equal(free_t, free)
+
+
+def test_fused_depth_labels_of_a_simulated_scene_match_its_ground_truth(sim_dataset):
+    scene = Scene.load(sim_dataset / "scene_0000")
+    labels, grid = scene.gt_labels()
+    sensors = TrainSampler([scene], 4, seed=0).depth_sensors(scene)
+    assert sensors.projection.shape[0] == len(scene.find("head_rgbd") + scene.find("static_rgbd"))
+    centres = torch.from_numpy(grid.centers().reshape(-1, 3).astype(np.float32))
+    free, occupied = fused_depth_labels(centres, sensors)
+    gt = torch.from_numpy(labels.reshape(-1) > 0)
+    assert gt.any()
+    assert occupied[gt].float().mean() > 0.9 and free[gt].float().mean() < 0.05
+    assert free[~gt].float().mean() > 0.9 and occupied[~gt].float().mean() < 0.05
+
+
+def test_augmentation_to_original_inverts_the_camera_move():
+    cam = Camera(
+        intrinsics_from_fov(64, 48, 40.0, 31.5, 23.5), 64, 48, look_at(np.array([-1.0, 0.2, 0.5]), np.zeros(3))
+    )
+    aug = Augmentation(mirror=True, shift_m=(0.03, -0.02, 0.0))
+    points = np.array([[0.1, 0.2, 0.05], [-0.2, -0.1, 0.2]])
+    moved = aug.camera(cam)
+    uv, z = cam.project(points)
+    uv_aug, z_aug = moved.project(points * np.array([1.0, -1.0, 1.0]) + aug.shift_m)
+    np.testing.assert_allclose(aug.pixels(uv, 64), uv_aug, atol=1e-9)
+    np.testing.assert_allclose(z, z_aug, atol=1e-12)
+    np.testing.assert_allclose(aug.to_original(points * np.array([1.0, -1.0, 1.0]) + aug.shift_m), points, atol=1e-12)
 
 
 def test_termination_window_holds_the_samples_near_an_object_surface_only():
@@ -217,12 +284,14 @@ def test_ddp_two_ranks_end_with_identical_weights(sim_dataset, tmp_path):
     assert len(set(check[0]["sha256_per_rank"])) == 1
 
 
+@pytest.mark.parametrize("depth_labels", ["target", "fused"])
 @pytest.mark.parametrize(
     "aug", [Augmentation(), Augmentation(True, (0.04, -0.03, 0.0), (0.9, 1.0, 1.1))], ids=["identity", "mirror_shift"]
 )
-def test_augmented_batches_keep_labels_on_the_objects(sim_dataset, aug):
+def test_augmented_batches_keep_labels_on_the_objects(sim_dataset, aug, depth_labels):
     """Mapped back to the scene's world, occupied-labelled samples lie in the ground-truth objects and free ones
-    outside them, with and without mirroring and shifting; colours are scaled by the gain."""
+    outside them, with and without mirroring and shifting, for every source of depth labels; colours are scaled
+    by the gain."""
     from scipy import ndimage
 
     cfg = load_config("tiny")
@@ -231,7 +300,7 @@ def test_augmented_batches_keep_labels_on_the_objects(sim_dataset, aug):
     labels, gt_grid = scene.gt_labels()
     sampler = TrainSampler([scene], 4, seed=0)
     batch = TrainBatch(setting_cameras(scene, "left_lmr"), "static_0", scene, aug)
-    tcfg = {**cfg["train"], "rays_per_step": 2048, "changed_ray_fraction": 1.0}
+    tcfg = {**cfg["train"], "rays_per_step": 2048, "changed_ray_fraction": 1.0, "depth_labels": depth_labels}
     views, samples, _, background, target, free, occupied, _ = prepare_batch(
         batch, sampler, tcfg, net, torch.Generator().manual_seed(0)
     )
@@ -252,6 +321,34 @@ def test_augmented_batches_keep_labels_on_the_objects(sim_dataset, aug):
     expected = expected * torch.tensor(aug.gain)[:, None, None]
     off = (views.images[0] - expected.clamp(0, 1)).abs() > 1.5 / 255  # gain before the resize: clipping differs
     assert off.float().mean() < 0.005
+
+
+def test_fused_labels_fill_the_objects_where_the_target_labels_a_shell(sim_dataset):
+    """fused labels the objects' whole inside and frees what any sensor sees through; the target's labels stop
+    3 cm behind its surface."""
+    cfg = load_config("tiny")
+    net = build_model(ModelConfig.from_config(cfg))
+    scene = Scene.load(sim_dataset / "scene_0000")
+    batch = TrainBatch(setting_cameras(scene, "left_lmr"), "static_0", scene)
+    labels = {}
+    for mode in DEPTH_LABEL_SOURCES:
+        sampler = TrainSampler([scene], 4, seed=0)  # the same rays for each mode
+        tcfg = {**cfg["train"], "rays_per_step": 2048, "changed_ray_fraction": 1.0, "depth_labels": mode}
+        _, _, _, _, _, free, occupied, _ = prepare_batch(batch, sampler, tcfg, net, torch.Generator().manual_seed(0))
+        assert not (free & occupied).any()
+        labels[mode] = free, occupied
+    (free_t, occ_t), (free_f, occ_f) = labels["target"], labels["fused"]
+    assert occ_f.sum() > occ_t.sum() and free_f.sum() > free_t.sum()
+    assert (free_t & occ_f).float().sum() < 0.01 * occ_f.sum()
+
+
+def test_train_refuses_an_unknown_depth_label_source(sim_dataset, tmp_path):
+    cfg = load_config("tiny")
+    cfg["train"]["depth_labels"] = "lidar"
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match="depth_labels"):
+        train(str(path), str(sim_dataset), str(tmp_path / "run"), steps=1, progress=False)
 
 
 def test_train_with_val_keeps_the_best_checkpoint(sim_dataset, tmp_path):
