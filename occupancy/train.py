@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from occupancy.camera import Camera, in_image_mask, project_points_torch
 from occupancy.config import ModelConfig, load_config
-from occupancy.data import EVAL_SOURCE_SETTINGS, DataError, Scene, load_dataset, setting_cameras
+from occupancy.data import EVAL_SOURCE_SETTINGS, RGBD_ROLES, DataError, Scene, load_dataset, setting_cameras
 from occupancy.evaluate import json_safe, validate
 from occupancy.metrics import OBJECT_MIN_HEIGHT_M
 from occupancy.model import build_model
@@ -122,8 +122,7 @@ class TrainSampler:
         """The scene's RGB-D cameras (head at every pose, static) as `DepthSensors`, built once per scene."""
         key = str(scene.root)
         if key not in self.sensors:
-            names = scene.find("head_rgbd") + scene.find("static_rgbd")
-            self.sensors[key] = DepthSensors.from_scene(scene, names, OBJECT_MIN_HEIGHT_M)
+            self.sensors[key] = DepthSensors.from_scene(scene)
         return self.sensors[key]
 
     def draw(self) -> TrainBatch:
@@ -227,7 +226,9 @@ class DepthSensors:
     object_depth_m: torch.Tensor
 
     @classmethod
-    def from_scene(cls, scene: Scene, names: list[str], object_min_z: float) -> DepthSensors:
+    def from_scene(cls, scene: Scene, object_min_z: float = OBJECT_MIN_HEIGHT_M) -> DepthSensors:
+        """Every RGB-D camera of the scene (head at every pose, static)."""
+        names = [n for n, c in scene.cameras.items() if c.role in RGBD_ROLES]
         cams = [scene.camera(n) for n in names]
         distorted = [n for n, cam in zip(names, cams, strict=True) if cam.distortion is not None]
         if distorted:

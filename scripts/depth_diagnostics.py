@@ -23,7 +23,7 @@ from occupancy.data import load_dataset, setting_cameras
 from occupancy.evaluate import METRIC_VOXEL_SIZE, ModelPredictor, Totals, evaluate_prediction
 from occupancy.model.network import load_checkpoint
 from occupancy.precision import resolve_precision
-from occupancy.train import TrainSampler, fused_depth_labels
+from occupancy.train import DepthSensors, fused_depth_labels
 
 
 def main() -> None:
@@ -58,9 +58,7 @@ def main() -> None:
         points = gt_grid.index_to_world(occupied_idx[rng.integers(len(occupied_idx), size=100_000)])
         points = points + rng.uniform(-0.03, 0.03, points.shape)
         points = points[scene.grid.contains(points)]
-        free, occupied = fused_depth_labels(
-            torch.from_numpy(points.astype(np.float32)), TrainSampler([scene], 1, 0).depth_sensors(scene)
-        )
+        free, occupied = fused_depth_labels(torch.from_numpy(points.astype(np.float32)), DepthSensors.from_scene(scene))
         idx, inside = gt_grid.world_to_index(points)
         gt = np.zeros(len(points), bool)
         gt[inside] = labels[tuple(idx[inside].T)] > 0

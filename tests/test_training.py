@@ -117,7 +117,7 @@ def test_depth_labels_free_in_front_occupied_shell_behind_objects_only():
     assert not free_v[0, :10].any()
 
 
-def _flat_sensors(depth_m: list[float], on_object: list[bool]) -> tuple[list[Camera], DepthSensors]:
+def _flat_sensors(depth_m: list[float], on_object: list[bool]) -> DepthSensors:
     """Camera 0 at x = -1 looking along +x, camera 1 at z = 1 looking down; each sees a constant depth."""
     K = intrinsics_from_fov(64, 48, 40.0, 31.5, 23.5)
     cams = [
@@ -127,11 +127,11 @@ def _flat_sensors(depth_m: list[float], on_object: list[bool]) -> tuple[list[Cam
     free = torch.tensor(depth_m, dtype=torch.float32)[:, None, None].expand(2, 48, 64).contiguous()
     obj = torch.where(torch.tensor(on_object)[:, None, None], free, torch.tensor(float("inf")))
     P = torch.from_numpy(np.stack([c.projection_matrix for c in cams]).astype(np.float32))
-    return cams, DepthSensors(P, torch.tensor([[64, 48], [64, 48]]), free, obj)
+    return DepthSensors(P, torch.tensor([[64, 48], [64, 48]]), free, obj)
 
 
 def test_fused_depth_labels_free_wins_over_behind_and_the_hull_is_occupied():
-    _, sensors = _flat_sensors([1.0, 1.0], [True, True])
+    sensors = _flat_sensors([1.0, 1.0], [True, True])
     points = torch.tensor(
         [
             [0.05, 0.0, 0.0],  # behind camera 0's surface (z 1.05), behind camera 1's (z 1.0): inside the hull
@@ -146,9 +146,9 @@ def test_fused_depth_labels_free_wins_over_behind_and_the_hull_is_occupied():
     assert free.tolist() == [False, True, True, False, False, False]
     assert occupied.tolist() == [True, False, False, True, True, False]
     # behind a surface that is not an object (the table): no occupied label
-    _, table = _flat_sensors([1.0, 1.0], [True, False])
+    table = _flat_sensors([1.0, 1.0], [True, False])
     assert fused_depth_labels(points[:1], table)[1].tolist() == [True]
-    _, tables = _flat_sensors([1.0, 1.0], [False, False])
+    tables = _flat_sensors([1.0, 1.0], [False, False])
     free_t, occupied_t = fused_depth_labels(points, tables)
     assert not occupied_t.any() and torch.equal(free_t, free)
 
