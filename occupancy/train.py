@@ -54,12 +54,15 @@ class Augmentation:
 
     mirror: the world mirrored in its y = 0 plane, every image flipped left-right;
     shift_m (3,): then the world moved by this x/y translation (z = 0), so objects sit elsewhere in the volume;
-    gain (3,): every image's RGB scaled by these factors (sources, target and empty-scene image alike).
+    gain (3,): every image's RGB scaled by these factors (sources, target and empty-scene image alike);
+    yaw_rad: before the shift, the world turned by this angle about the z axis (the table's normal), so the
+    cameras look through the volume at other angles; small angles keep them on the robot's side.
     """
 
     mirror: bool = False
     shift_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     gain: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    yaw_rad: float = 0.0
 
     @classmethod
     def draw(cls, rng: np.random.Generator, cfg: dict, can_mirror: bool) -> Augmentation:
@@ -67,13 +70,22 @@ class Augmentation:
         mirror = can_mirror and bool(rng.random() < cfg["augment_mirror_probability"])
         dx, dy = rng.uniform(-cfg["augment_shift_m"], cfg["augment_shift_m"], 2)
         g = cfg["augment_colour_gain"]
-        return cls(mirror, (float(dx), float(dy), 0.0), tuple(float(x) for x in rng.uniform(1 - g, 1 + g, 3)))
+        gain = tuple(float(x) for x in rng.uniform(1 - g, 1 + g, 3))
+        yaw_deg = cfg.get("augment_yaw_deg", 0.0)  # drawn only when on, so older configs keep their streams
+        yaw = float(np.deg2rad(rng.uniform(-yaw_deg, yaw_deg))) if yaw_deg > 0 else 0.0
+        return cls(mirror, (float(dx), float(dy), 0.0), gain, yaw)
+
+    def T_new_world(self) -> np.ndarray:
+        """(4, 4) rigid: points of the (mirrored) scene world -> the augmented world, the yaw then the shift."""
+        c, s = np.cos(self.yaw_rad), np.sin(self.yaw_rad)
+        T = np.eye(4)
+        T[:2, :2] = [[c, -s], [s, c]]
+        T[:3, 3] = self.shift_m
+        return T
 
     def camera(self, camera: Camera) -> Camera:
         cam = camera.mirrored_y() if self.mirror else camera
-        T_new_world = np.eye(4)
-        T_new_world[:3, 3] = self.shift_m
-        return cam.moved(T_new_world)
+        return cam.moved(self.T_new_world())
 
     def image(self, rgb: np.ndarray) -> np.ndarray:
         """(H, W, 3) uint8 -> the augmented image, uint8."""
@@ -86,7 +98,8 @@ class Augmentation:
 
     def to_original(self, points_world: np.ndarray) -> np.ndarray:
         """Points (..., 3) of the augmented world -> the same points in the scene's own world frame."""
-        p = np.asarray(points_world, dtype=np.float64) - np.asarray(self.shift_m)
+        T = self.T_new_world()
+        p = (np.asarray(points_world, dtype=np.float64) - T[:3, 3]) @ T[:3, :3]
         return p * np.array([1.0, -1.0, 1.0]) if self.mirror else p
 
     def pixels(self, uv: np.ndarray, width: int) -> np.ndarray:

@@ -166,18 +166,38 @@ def test_fused_depth_labels_of_a_simulated_scene_match_its_ground_truth(sim_data
     assert free[~gt].float().mean() > 0.9 and occupied[~gt].float().mean() < 0.05
 
 
-def test_augmentation_to_original_inverts_the_camera_move():
+def _augmented_world(points: np.ndarray, aug: Augmentation) -> np.ndarray:
+    """Scene-world points (N, 3) -> the augmented world, written out by hand: mirror in y, yaw about z, shift."""
+    p = points * np.array([1.0, -1.0, 1.0]) if aug.mirror else np.asarray(points, float)
+    c, s = np.cos(aug.yaw_rad), np.sin(aug.yaw_rad)
+    return np.stack([c * p[:, 0] - s * p[:, 1], s * p[:, 0] + c * p[:, 1], p[:, 2]], 1) + aug.shift_m
+
+
+@pytest.mark.parametrize("yaw_deg", [0.0, 20.0])
+def test_augmentation_to_original_inverts_the_camera_move(yaw_deg):
     cam = Camera(
         intrinsics_from_fov(64, 48, 40.0, 31.5, 23.5), 64, 48, look_at(np.array([-1.0, 0.2, 0.5]), np.zeros(3))
     )
-    aug = Augmentation(mirror=True, shift_m=(0.03, -0.02, 0.0))
+    aug = Augmentation(mirror=True, shift_m=(0.03, -0.02, 0.0), yaw_rad=np.deg2rad(yaw_deg))
     points = np.array([[0.1, 0.2, 0.05], [-0.2, -0.1, 0.2]])
     moved = aug.camera(cam)
     uv, z = cam.project(points)
-    uv_aug, z_aug = moved.project(points * np.array([1.0, -1.0, 1.0]) + aug.shift_m)
+    uv_aug, z_aug = moved.project(_augmented_world(points, aug))
     np.testing.assert_allclose(aug.pixels(uv, 64), uv_aug, atol=1e-9)
     np.testing.assert_allclose(z, z_aug, atol=1e-12)
-    np.testing.assert_allclose(aug.to_original(points * np.array([1.0, -1.0, 1.0]) + aug.shift_m), points, atol=1e-12)
+    np.testing.assert_allclose(aug.to_original(_augmented_world(points, aug)), points, atol=1e-12)
+    assert moved.T_world_cam[2, 3] == pytest.approx(cam.T_world_cam[2, 3])  # the table plane stays z = 0
+
+
+def test_augmentation_draw_turns_only_when_asked_and_within_the_range():
+    cfg = {"augment_mirror_probability": 0.5, "augment_shift_m": 0.05, "augment_colour_gain": 0.1}
+    plain = [Augmentation.draw(np.random.default_rng(3), cfg, True) for _ in range(2)]
+    off = Augmentation.draw(np.random.default_rng(3), {**cfg, "augment_yaw_deg": 0.0}, True)
+    assert off == plain[0] and off.yaw_rad == 0.0  # no draw for the yaw: older configs keep their random streams
+    rng = np.random.default_rng(3)
+    yaws = np.array([Augmentation.draw(rng, {**cfg, "augment_yaw_deg": 15.0}, True).yaw_rad for _ in range(200)])
+    assert np.abs(yaws).max() <= np.deg2rad(15.0) and np.abs(yaws).max() > np.deg2rad(12.0)
+    assert (yaws < 0).any() and (yaws > 0).any()
 
 
 def test_termination_window_holds_the_samples_near_an_object_surface_only():
@@ -286,12 +306,18 @@ def test_ddp_two_ranks_end_with_identical_weights(sim_dataset, tmp_path):
 
 @pytest.mark.parametrize("depth_labels", ["target", "fused"])
 @pytest.mark.parametrize(
-    "aug", [Augmentation(), Augmentation(True, (0.04, -0.03, 0.0), (0.9, 1.0, 1.1))], ids=["identity", "mirror_shift"]
+    "aug",
+    [
+        Augmentation(),
+        Augmentation(True, (0.04, -0.03, 0.0), (0.9, 1.0, 1.1)),
+        Augmentation(True, (0.04, -0.03, 0.0), (0.9, 1.0, 1.1), np.deg2rad(-20.0)),
+    ],
+    ids=["identity", "mirror_shift", "mirror_yaw_shift"],
 )
 def test_augmented_batches_keep_labels_on_the_objects(sim_dataset, aug, depth_labels):
     """Mapped back to the scene's world, occupied-labelled samples lie in the ground-truth objects and free ones
-    outside them, with and without mirroring and shifting, for every source of depth labels; colours are scaled
-    by the gain."""
+    outside them, with and without mirroring, turning and shifting, for every source of depth labels; colours
+    are scaled by the gain."""
     from scipy import ndimage
 
     cfg = load_config("tiny")
@@ -305,16 +331,23 @@ def test_augmented_batches_keep_labels_on_the_objects(sim_dataset, aug, depth_la
         batch, sampler, tcfg, net, torch.Generator().manual_seed(0)
     )
     pts = samples.points.numpy().astype(np.float64) - np.asarray(aug.shift_m)
+    c, s = np.cos(aug.yaw_rad), np.sin(aug.yaw_rad)
+    pts = np.stack([c * pts[..., 0] + s * pts[..., 1], -s * pts[..., 0] + c * pts[..., 1], pts[..., 2]], -1)
     if aug.mirror:
         pts[..., 1] *= -1
-    near_object = ndimage.binary_dilation(labels > 0, iterations=1)
     idx, inside = gt_grid.world_to_index(pts.reshape(-1, 3))
-    in_object = np.zeros(len(idx), bool)
-    in_object[inside] = near_object[tuple(idx[inside].T)]
-    in_object = in_object.reshape(free.shape)
+
+    def within(voxels: np.ndarray) -> np.ndarray:
+        out = np.zeros(len(idx), bool)
+        out[inside] = voxels[tuple(idx[inside].T)]
+        return out.reshape(free.shape)
+
+    in_object = within(ndimage.binary_dilation(labels > 0, iterations=1))
+    in_inner = within(ndimage.binary_erosion(labels > 0, iterations=1))
     assert occupied.sum() > 200 and free.sum() > 2000
     assert in_object[occupied.numpy()].mean() > 0.9
-    assert in_object[free.numpy()].mean() < 0.05
+    assert in_inner[free.numpy()].mean() < 1e-3  # never inside an object
+    assert in_object[free.numpy()].mean() < 0.08  # fused labels free more of the space within 1 cm of objects
     assert float(target.max()) <= 1.0 and float(background.min()) >= 0.0
     plain = prepare_views([scene.camera(batch.source_names[0])], [scene.rgb(batch.source_names[0])], 192, 108)
     expected = plain.images[0].flip(-1) if aug.mirror else plain.images[0]
