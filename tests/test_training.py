@@ -191,9 +191,11 @@ def test_augmentation_to_original_inverts_the_camera_move(yaw_deg):
 
 def test_augmentation_draw_turns_only_when_asked_and_within_the_range():
     cfg = {"augment_mirror_probability": 0.5, "augment_shift_m": 0.05, "augment_colour_gain": 0.1}
-    plain = [Augmentation.draw(np.random.default_rng(3), cfg, True) for _ in range(2)]
-    off = Augmentation.draw(np.random.default_rng(3), {**cfg, "augment_yaw_deg": 0.0}, True)
-    assert off == plain[0] and off.yaw_rad == 0.0  # no draw for the yaw: older configs keep their random streams
+    plain_rng, off_rng = np.random.default_rng(3), np.random.default_rng(3)
+    plain = Augmentation.draw(plain_rng, cfg, True)
+    off = Augmentation.draw(off_rng, {**cfg, "augment_yaw_deg": 0.0}, True)
+    assert off == plain and off.yaw_rad == 0.0
+    assert plain_rng.random() == off_rng.random()  # no draw for the yaw: older configs keep their random streams
     rng = np.random.default_rng(3)
     yaws = np.array([Augmentation.draw(rng, {**cfg, "augment_yaw_deg": 15.0}, True).yaw_rad for _ in range(200)])
     assert np.abs(yaws).max() <= np.deg2rad(15.0) and np.abs(yaws).max() > np.deg2rad(12.0)
