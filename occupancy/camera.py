@@ -301,9 +301,14 @@ def intrinsics_from_fov(width: int, height: int, hfov_deg: float, cx: float, cy:
 
 
 def project_points_torch(points_world: torch.Tensor, projection: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Project world points (N, 3) with P (V, 3, 4) -> pixels uv (V, N, 2) and z-depth (V, N)."""
+    """Project world points (N, 3) with P (V, 3, 4) -> pixels uv (V, N, 2) and z-depth (V, N), in the inputs' dtype.
+
+    Products and sums, not a matrix product: under bf16 autocast (training) a matmul or einsum would run in bf16,
+    whose 8-bit mantissa puts pixels 0.5 px off on average (up to 3.6 px at the model's 384x216), while the
+    exported graphs and the engine project in float32.
+    """
     homo = torch.cat([points_world, torch.ones_like(points_world[:, :1])], dim=1)
-    p = torch.einsum("vij,nj->vni", projection, homo)
+    p = (projection[:, None, :, :] * homo[None, :, None, :]).sum(-1)
     z = p[..., 2]
     uv = p[..., :2] / z.clamp(min=1e-6).unsqueeze(-1)
     return uv, z

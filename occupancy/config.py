@@ -45,6 +45,7 @@ class ModelConfig:
     max_views: int
     cost_volume_voxel_size: float
     sample_spacing: float
+    point_colours: bool = False  # the renderer also reads the source colours' mean and variance at every point
 
     @classmethod
     def from_config(cls, cfg: dict) -> ModelConfig:

@@ -31,7 +31,7 @@ import torch.nn.functional as F
 
 from occupancy.camera import Camera, CameraError, in_image_mask, project_points_torch
 from occupancy.grid import GridError, WorkspaceGrid
-from occupancy.model.network import prepare_views
+from occupancy.model.network import SourceViews, prepare_views
 from occupancy.model.renderer import FrozenField, NeuralField
 from occupancy.model_files import DEFAULT_MODEL_DIR, load_manifest
 from occupancy.precision import autocast, inference_dtype, resolve_precision
@@ -94,10 +94,15 @@ class EncodedScene:
     """The neural volume of one request plus what later outputs reuse."""
 
     volume: torch.Tensor
-    cameras: list[Camera]
+    views: SourceViews  # at the model's image size; the renderer reads their colours where the model has them
     timing_ms: dict[str, float] = field(default_factory=dict)
     cache: dict = field(default_factory=dict)
     mlp_points: int = 0  # points the renderer MLP has evaluated for this request
+
+    @property
+    def cameras(self) -> list[Camera]:
+        """The source cameras at the model's image size (undistorted, resized)."""
+        return self.views.cameras
 
 
 def decode_image(data: bytes, field_name: str) -> np.ndarray:
@@ -157,7 +162,13 @@ class OccupancyEngine:
             tuple(ws["bounds_min"]), tuple(ws["bounds_max"]), self.manifest["cost_volume_voxel_size"]
         )
         extent = tuple(float(e) for e in np.asarray(self.workspace.shape) * self.workspace.voxel_size)
-        self.field = NeuralField(tuple(self.workspace.origin), extent, mcfg["volume_channels"], mcfg["mlp_width"])
+        self.field = NeuralField(
+            tuple(self.workspace.origin),
+            extent,
+            mcfg["volume_channels"],
+            mcfg["mlp_width"],
+            bool(mcfg.get("point_colours", False)),
+        )
         self.field.load_state_dict(torch.load(self.model_dir / "renderer.pt", weights_only=True))
         self.field.eval()
         self.precision = resolve_precision(precision, torch.device("cpu"))
@@ -235,14 +246,14 @@ class OccupancyEngine:
                     "image_size": sv.image_size.numpy(),
                 },
             )[0]
-        return EncodedScene(torch.from_numpy(volume), sv.cameras, timing)
+        return EncodedScene(torch.from_numpy(volume), sv, timing)
 
     # ---- alpha evaluation ----
 
     def alpha_at(self, scene: EncodedScene, points_world: torch.Tensor) -> torch.Tensor:
         """MLP alpha (N,) float32 at world points (N, 3), in the engine's precision (`FrozenField`)."""
         scene.mlp_points += len(points_world)
-        return self.frozen.alpha(scene.volume, points_world)
+        return self.frozen.alpha(scene.volume, points_world, scene.views)
 
     def view_count(self, scene: EncodedScene, points_world: torch.Tensor) -> torch.Tensor:
         """(N,) int: number of source frusta containing each point."""
@@ -466,7 +477,7 @@ class OccupancyEngine:
             alpha = torch.zeros(samples.valid.shape)
             color = torch.zeros(*samples.valid.shape, 3)
             with autocast(self.precision, torch.device("cpu")):
-                sigma, rgb = self.field.radiance(volume, samples.points[samples.valid], d[samples.valid])
+                sigma, rgb = self.field.radiance(volume, samples.points[samples.valid], d[samples.valid], scene.views)
             alpha[samples.valid] = 1.0 - torch.exp(-sigma.float())
             color[samples.valid] = rgb.float()
             pixel, _ = composite(alpha, color, torch.zeros(len(alpha), 3))

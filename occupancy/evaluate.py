@@ -21,7 +21,7 @@ from occupancy.camera import Camera
 from occupancy.data import EVAL_SOURCE_SETTINGS, Scene, head_pose_index, load_dataset, setting_cameras
 from occupancy.grid import WorkspaceGrid
 from occupancy.model import load_checkpoint
-from occupancy.model.network import OccupancyNet, prepare_views
+from occupancy.model.network import OccupancyNet, SourceViews, prepare_views
 from occupancy.model.renderer import FrozenField, NeuralField
 from occupancy.precision import autocast, inference_dtype, resolve_precision
 from occupancy.render import AlphaGridMarch, render_rays, sample_rays
@@ -65,19 +65,23 @@ def field_prediction(
     spacing: float,
     precision: str,
     metric_grid: WorkspaceGrid,
+    views: SourceViews,
 ) -> Prediction:
-    """What a model predicts from its neural volume (1, C, nx, ny, nz) on the workspace `grid`: `frozen`'s alpha
-    at the metric grid's voxel centres and at any point (exact D), and colour rendered through `field` at the
-    sample `spacing` under `precision` (for PSNR)."""
-    alpha = frozen.alpha(volume, torch.from_numpy(metric_grid.centers()).float()).view(metric_grid.shape)
+    """What a model predicts from its neural volume (1, C, nx, ny, nz) and source `views` on the workspace `grid`:
+    `frozen`'s alpha at the metric grid's voxel centres and at any point (exact D), and colour rendered through
+    `field` at the sample `spacing` under `precision` (for PSNR)."""
+    alpha = frozen.alpha(volume, torch.from_numpy(metric_grid.centers()).float(), views).view(metric_grid.shape)
 
     def render_rgb(camera: Camera, uv: np.ndarray, background: torch.Tensor) -> np.ndarray:
         origins, dirs, _ = camera.rays(uv)
         samples = sample_rays(origins, dirs, grid, spacing)
         with torch.inference_mode(), autocast(precision, torch.device("cpu")):
-            return render_rays(field, volume, samples, dirs, background)["rgb"].float().numpy()
+            return render_rays(field, volume, samples, dirs, background, views)["rgb"].float().numpy()
 
-    return Prediction(alpha, metric_grid, alpha.numpy() >= 0.5, render_rgb, lambda points: frozen.alpha(volume, points))
+    def exact_alpha(points: torch.Tensor) -> torch.Tensor:
+        return frozen.alpha(volume, points, views)
+
+    return Prediction(alpha, metric_grid, alpha.numpy() >= 0.5, render_rgb, exact_alpha)
 
 
 class ServedPredictor:
@@ -93,9 +97,16 @@ class ServedPredictor:
         from occupancy.engine import SourceView
 
         engine = self.engine
-        volume = engine.encode([SourceView(scene.rgb(n), scene.camera(n)) for n in sources]).volume
+        encoded = engine.encode([SourceView(scene.rgb(n), scene.camera(n)) for n in sources])
         return field_prediction(
-            volume, engine.field, engine.frozen, engine.workspace, engine.sample_spacing, engine.precision, metric_grid
+            encoded.volume,
+            engine.field,
+            engine.frozen,
+            engine.workspace,
+            engine.sample_spacing,
+            engine.precision,
+            metric_grid,
+            encoded.views,
         )
 
 
@@ -118,7 +129,7 @@ class ModelPredictor:
         volume = self.net.encode_volume(views).float()
         frozen = FrozenField(self.net.field, inference_dtype(self.precision))
         return field_prediction(
-            volume, self.net.field, frozen, self.net.grid, cfg.sample_spacing, self.precision, metric_grid
+            volume, self.net.field, frozen, self.net.grid, cfg.sample_spacing, self.precision, metric_grid, views
         )
 
 

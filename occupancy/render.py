@@ -93,15 +93,18 @@ def depth_rule(
     return torch.where(hit, t_hit, torch.full_like(t_hit, float("nan"))), hit
 
 
-def render_rays(net, volume: torch.Tensor, samples: RaySamples, dirs: np.ndarray, background: torch.Tensor) -> dict:
-    """Run the renderer MLP at the valid samples of `samples` and composite.
+def render_rays(
+    net, volume: torch.Tensor, samples: RaySamples, dirs: np.ndarray, background: torch.Tensor, views=None
+) -> dict:
+    """Run the renderer MLP (`net.radiance`, given the source `views` where it reads their colours) at the valid
+    samples of `samples` and composite.
 
     Returns rgb (R, 3), opacity (R,), alpha and sigma (R, S) (0 at invalid samples).
     """
     flat_valid = samples.valid.reshape(-1)
     pts = samples.points.reshape(-1, 3)[flat_valid]
     d = torch.from_numpy(dirs).float()[:, None, :].expand_as(samples.points).reshape(-1, 3)[flat_valid]
-    sigma, rgb = net.radiance(volume, pts, d)
+    sigma, rgb = net.radiance(volume, pts, d, views)
     R, S = samples.valid.shape
     sigma = torch.zeros(R * S, dtype=torch.float32).masked_scatter(flat_valid, sigma).view(R, S)
     color = torch.zeros(R * S, 3, dtype=torch.float32)

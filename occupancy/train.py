@@ -315,7 +315,7 @@ class RenderLoss(nn.Module):
 
     def forward(self, views, samples, dirs, background, target, free, occupied, window=None):
         volume = self.net.encode_volume(views)
-        out = render_rays(self.net, volume, samples, dirs, background)
+        out = render_rays(self.net, volume, samples, dirs, background, views)
         mse = torch.mean((out["rgb"] - target) ** 2)
         a = out["alpha"][samples.valid]
         beta = torch.mean(a * (1.0 - a)) if a.numel() else mse * 0.0

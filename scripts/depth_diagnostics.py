@@ -4,7 +4,8 @@
 
 For the first `--scenes` scenes (all of the dataset's scenes count, as in training's validation):
 * hits: the signed error (predicted minus sensor z-depth) of the object pixels where D fires, at the 4 paper
-  viewpoints with the left eye at the L+M+R poses as sources, and the share of object pixels without a hit;
+  viewpoints with the left eye at the L+M+R poses as sources, and the share of object pixels without a hit, over
+  all viewpoints and per viewpoint (head RGB-D at the mid pose, each static camera);
 * labels: `train.fused_depth_labels` against the ground-truth grid at points drawn within 3 cm of the objects: the
   share of points in occupied voxels labelled occupied, and of free points more than 2 cm from any object
   labelled occupied.
@@ -40,7 +41,7 @@ def main() -> None:
     grid = scenes[0].grid.sub_grid(voxel_size=METRIC_VOXEL_SIZE)
     predictor = ModelPredictor(net, resolve_precision("auto", torch.device("cpu")))
     rng = np.random.default_rng(0)
-    errors, no_hit, n_object = [], 0, 0
+    errors, no_hit, n_object = {}, {}, {}
     for scene in scenes:
         sources = setting_cameras(scene, "left_lmr")
         pred = predictor.predict(scene, sources, grid)
@@ -49,9 +50,10 @@ def main() -> None:
             sensor = scene.depth(name)
             obj = metrics.sensor_masks(scene.camera(name), sensor, grid)["object"]
             hit = obj & np.isfinite(depth)
-            errors.append((depth - sensor)[hit])
-            no_hit += int((obj & ~hit).sum())
-            n_object += int(obj.sum())
+            viewpoint = "head_rgbd" if name.startswith("head_rgbd") else name
+            errors.setdefault(viewpoint, []).append((depth - sensor)[hit])
+            no_hit[viewpoint] = no_hit.get(viewpoint, 0) + int((obj & ~hit).sum())
+            n_object[viewpoint] = n_object.get(viewpoint, 0) + int(obj.sum())
 
         labels, gt_grid = scene.gt_labels()
         occupied_idx = np.argwhere(labels > 0)
@@ -69,11 +71,16 @@ def main() -> None:
             f"free there {free.numpy()[gt].mean():.3f}; occupied at free points > 2 cm from objects "
             f"{occupied.numpy()[far].mean():.4f}"
         )
-    e = 1000 * np.concatenate(errors)
-    p5, p25, p50, p75, p95 = np.percentile(e, [5, 25, 50, 75, 95])
-    print(f"hits: {len(e)} pixels, mean |error| {np.abs(e).mean():.1f} mm, signed mean {e.mean():.1f} mm")
-    print(f"  percentiles 5/25/50/75/95: {p5:.1f} / {p25:.1f} / {p50:.1f} / {p75:.1f} / {p95:.1f} mm")
-    print(f"object pixels without a hit: {no_hit / n_object:.3f}")
+    for viewpoint in [None, *sorted(errors)]:
+        names = sorted(errors) if viewpoint is None else [viewpoint]
+        e = 1000 * np.concatenate([x for n in names for x in errors[n]])
+        p5, p25, p50, p75, p95 = np.percentile(e, [5, 25, 50, 75, 95])
+        missed = sum(no_hit[n] for n in names) / sum(n_object[n] for n in names)
+        print(
+            f"{viewpoint or 'all viewpoints'}: hits {len(e)} pixels, mean |error| {np.abs(e).mean():.1f} mm, signed "
+            f"mean {e.mean():.1f} mm, percentiles 5/25/50/75/95 {p5:.1f} / {p25:.1f} / {p50:.1f} / {p75:.1f} / "
+            f"{p95:.1f} mm; object pixels without a hit {missed:.3f}"
+        )
 
 
 if __name__ == "__main__":

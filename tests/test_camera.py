@@ -467,6 +467,20 @@ def test_project_points_torch_matches_camera_project():
         np.testing.assert_allclose(z_t[v].numpy(), z, rtol=0, atol=1e-9)
 
 
+def test_project_points_torch_stays_float32_under_bf16_autocast():
+    """Training runs under bf16 autocast; the projection of voxel centres and ray samples into the source views
+    must not round to bf16 there (0.5 px off on average), since the exported graphs project in float32."""
+    rng = np.random.default_rng(12)
+    cams = [make_camera(rng) for _ in range(3)]
+    pts = torch.from_numpy(np.concatenate([points_in_view(rng, c.T_world_cam, 200) for c in cams])).float()
+    P = torch.from_numpy(np.stack([c.projection_matrix for c in cams])).float()
+    uv, z = project_points_torch(pts, P)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        uv_a, z_a = project_points_torch(pts, P)
+    assert uv_a.dtype == torch.float32 and z_a.dtype == torch.float32
+    assert torch.equal(uv_a, uv) and torch.equal(z_a, z)
+
+
 def _sample(image: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     """Bilinear grid_sample of image (1, C, H, W) at pixels uv (N, 2) -> (C, N)."""
     size = torch.tensor([[image.shape[-1], image.shape[-2]]])

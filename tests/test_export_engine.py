@@ -63,7 +63,7 @@ def test_onnx_matches_torch(shipped, scene, views):
     lo, hi = np.asarray(engine.workspace.bounds_min), np.asarray(engine.workspace.bounds_max)
     pts = torch.from_numpy(rng.uniform(lo, hi, (10_000, 3))).float()
     with torch.no_grad():
-        alpha_t = net.alpha(vol_t, pts)
+        alpha_t = net.alpha(vol_t, pts, sv)
     assert np.abs(engine.alpha_at(encoded, pts).numpy() - alpha_t.numpy()).max() <= 1e-3
 
 
@@ -239,6 +239,35 @@ def test_export_cli_writes_a_loadable_model(tmp_path):
     for v in (1, 8):
         views = [SourceView(np.zeros((108, 192, 3), np.uint8), cam)] * v
         assert engine.encode(views).volume.shape[:2] == (1, 8)
+
+
+def test_engine_serves_a_model_that_reads_the_source_colours(tmp_path, scene):
+    """A `point_colours` model (tiny config, random weights) exported and served: the engine hands the field the
+    source views, so its alpha is the torch model's, and its outputs run."""
+    from occupancy.config import ModelConfig, load_config
+    from occupancy.model import build_model
+    from occupancy.train import save_checkpoint
+
+    cfg = load_config("tiny")
+    cfg["model"]["point_colours"] = True
+    torch.manual_seed(0)
+    net = build_model(ModelConfig.from_config(cfg)).eval()
+    save_checkpoint(tmp_path / "model.pt", net, None, 0, cfg)
+    out = tmp_path / "export"
+    export = [sys.executable, "-m", "occupancy.cli", "export", "--model", str(tmp_path / "model.pt"), "--out", str(out)]
+    subprocess.run(export, check=True, timeout=300, capture_output=True)
+    assert load_manifest(out)["model_config"]["point_colours"] is True
+    engine = OccupancyEngine(out, precision="fp32", onnx_precision="fp32")
+    sources = _sources(scene, 3)
+    encoded = engine.encode(sources)
+    sv = prepare_views([s.camera for s in sources], [s.image_rgb for s in sources], 192, 108)
+    pts = torch.from_numpy(np.random.default_rng(0).uniform((-0.3, -0.4, 0), (0.3, 0.4, 0.3), (5000, 3))).float()
+    with torch.no_grad():
+        alpha_t = net.alpha(net.encode_volume(sv), pts, sv)
+    assert np.abs(engine.alpha_at(encoded, pts).numpy() - alpha_t.numpy()).max() <= 1e-3
+    cam = scene.camera(scene.find("head_rgbd", 7)[0]).resized(80, 60)
+    assert engine.depth(encoded, cam, rgb=True).depth_m.shape == (60, 80)
+    assert engine.voxels(encoded, encodings=("state_u8",), voxel_size=0.02).state.shape == (30, 40, 15)
 
 
 def test_int8_export_is_checksummed_close_to_fp32_and_chosen_by_auto(tmp_path, sim_dataset):

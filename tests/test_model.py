@@ -7,6 +7,7 @@ import torch
 from occupancy.camera import Camera, intrinsics_from_fov, look_at
 from occupancy.config import ModelConfig, load_config
 from occupancy.model import build_model
+from occupancy.model.cost_volume import point_colour_stats
 from occupancy.model.network import prepare_views
 from occupancy.model.renderer import FrozenField, linear_relu
 from occupancy.render import composite, depth_rule, march_alpha_grid, sample_rays
@@ -16,6 +17,15 @@ from occupancy.render import composite, depth_rule, march_alpha_grid, sample_ray
 def tiny_net():
     torch.manual_seed(0)
     return build_model(ModelConfig.from_config(load_config("tiny"))).eval()
+
+
+@pytest.fixture(scope="module")
+def tiny_colour_net():
+    """The tiny config whose renderer also reads the source colours at every point (`point_colours`)."""
+    cfg = load_config("tiny")
+    cfg["model"]["point_colours"] = True
+    torch.manual_seed(0)
+    return build_model(ModelConfig.from_config(cfg)).eval()
 
 
 def _views(net, count, seed=0):
@@ -73,16 +83,85 @@ def test_density_does_not_depend_on_view_direction(tiny_net):
     assert torch.equal(s1, s2)
 
 
+@pytest.mark.parametrize("colours", [False, True])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
-def test_frozen_field_is_the_field_alpha(tiny_net, dtype):
+def test_frozen_field_is_the_field_alpha(tiny_net, tiny_colour_net, dtype, colours):
+    net = tiny_colour_net if colours else tiny_net
     with torch.inference_mode():
-        volume = tiny_net.encode_volume(_views(tiny_net, 2)).float()
+        views = _views(net, 2)
+        volume = net.encode_volume(views).float()
         pts = torch.rand(40000, 3) * torch.tensor([0.6, 0.8, 0.3]) + torch.tensor([-0.3, -0.4, 0.0])
-        frozen = FrozenField(tiny_net.field, dtype).alpha(volume, pts)
+        frozen = FrozenField(net.field, dtype).alpha(volume, pts, views)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype == torch.bfloat16):
-            ref = tiny_net.alpha(volume, pts).float()
+            ref = net.alpha(volume, pts, views).float()
     assert frozen.shape == (40000,) and frozen.dtype == torch.float32
     assert (frozen - ref).abs().max().item() < (1e-6 if dtype == torch.float32 else 2e-3)
+
+
+def _uniform_views(colours_rgb: list[tuple[int, int, int]], width: int = 64, height: int = 48):
+    """Views from x = -1 m looking along +x at (0, 0, 0), one uniformly coloured image each, side by side in y."""
+    K = intrinsics_from_fov(width, height, 40.0, width / 2, height / 2)
+    cams, imgs = [], []
+    for i, rgb in enumerate(colours_rgb):
+        eye = np.array([-1.0, 0.1 * i, 0.0])
+        cams.append(Camera(K, width, height, look_at(eye, eye + np.array([1.0, 0, 0]), up=np.array([0, 0, 1.0]))))
+        imgs.append(np.full((height, width, 3), rgb, np.uint8))
+    return prepare_views(cams, imgs, width, height)
+
+
+def test_point_colour_stats_on_hand_made_views():
+    views = _uniform_views([(51, 102, 153), (102, 102, 153)])
+    points = torch.tensor([[0.0, 0.05, 0.0], [0.0, -0.30, 0.0], [-2.0, 0.0, 0.0]])  # both views; the first; none
+    stats = point_colour_stats(points, views.images, views.projection, views.image_size)
+    assert stats.shape == (3, 6)
+    torch.testing.assert_close(stats[0], torch.tensor([0.3, 0.4, 0.6, 0.01, 0.0, 0.0]), atol=1e-5, rtol=0)
+    torch.testing.assert_close(stats[1], torch.tensor([0.2, 0.4, 0.6, 0.0, 0.0, 0.0]), atol=1e-5, rtol=0)
+    assert torch.equal(stats[2], torch.zeros(6))
+
+
+def test_colour_field_is_invariant_to_view_order_and_runs_one_to_five_views(tiny_colour_net):
+    net = tiny_colour_net
+    pts = torch.rand(500, 3) * torch.tensor([0.6, 0.8, 0.3]) + torch.tensor([-0.3, -0.4, 0.0])
+    with torch.no_grad():
+        for v in (1, 5):
+            views = _views(net, v)
+            assert torch.isfinite(net.alpha(net.encode_volume(views), pts, views)).all()
+        views = _views(net, 4)
+        perm = [2, 0, 3, 1]
+        shuffled = type(views)(
+            views.images[perm], views.projection[perm], views.image_size[perm], [views.cameras[i] for i in perm]
+        )
+        a = net.alpha(net.encode_volume(views), pts, views)
+        b = net.alpha(net.encode_volume(shuffled), pts, shuffled)
+    assert torch.allclose(a, b, atol=1e-5)
+
+
+def test_colour_field_needs_the_views_and_trains_through_them(tiny_colour_net):
+    net = tiny_colour_net
+    views = _views(net, 2)
+    volume = net.encode_volume(views)
+    pts = torch.rand(100, 3) * 0.3
+    with pytest.raises(ValueError, match="source views"):
+        net.alpha(volume, pts)
+    sigma, rgb = net.radiance(volume, pts, torch.nn.functional.normalize(torch.randn(100, 3), dim=1), views)
+    (sigma.sum() + rgb.sum()).backward()
+    first = net.field.mlp.trunk[0]
+    assert first.in_features == 8 + 6 + 3
+    assert torch.isfinite(first.weight.grad).all() and first.weight.grad[:, 8:14].abs().sum() > 0
+    net.zero_grad(set_to_none=True)
+
+
+def test_volume_lookups_stay_float32_under_bf16_autocast(tiny_net):
+    """Under bf16 autocast (training) the U-Net's volume is bf16; its trilinear lookup must not round the positions
+    to bf16, so training reads the volume where inference does."""
+    volume = torch.randn(1, 8, *tiny_net.grid.shape)
+    pts = torch.rand(2000, 3) * torch.tensor([0.6, 0.8, 0.3]) + torch.tensor([-0.3, -0.4, 0.0])
+    pos = tiny_net.field.normalized_position(pts)
+    exact = tiny_net.field.sample_volume(volume.bfloat16().float(), pos)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        looked_up = tiny_net.field.sample_volume(volume.bfloat16(), pos)
+    assert looked_up.dtype == torch.float32
+    torch.testing.assert_close(looked_up, exact, atol=1e-6, rtol=0)
 
 
 def test_fused_linear_relu_matches_linear_then_relu():

@@ -8,10 +8,39 @@ from torch import nn
 
 from occupancy.camera import in_image_mask, pixels_to_grid_sample, project_points_torch
 
+POINT_COLOUR_CHANNELS = 6  # masked mean and variance of the source views' RGB at a point
+
 
 def cost_volume_channels(feature_channels: int) -> int:
     """mean and variance of (features + RGB), plus 'seen by any view' and 'view count / max_views'."""
     return 2 * (feature_channels + 3) + 2
+
+
+def masked_mean_var(samples: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per-view samples (V, C, N) and visibility mask (V, N) float -> masked mean (C, N), variance (C, N) and view
+    count (N,), with sums and counts (two-pass variance, no torch.var): any V >= 1, invariant to view order.
+    Mean and variance are 0 where no view sees the point."""
+    m = mask.unsqueeze(1)
+    count = mask.sum(0)
+    denom = count.clamp(min=1.0)
+    mean = (samples * m).sum(0) / denom
+    centred = (samples - mean.unsqueeze(0)) * m
+    return mean, (centred * centred).sum(0) / denom, count
+
+
+def point_colour_stats(
+    points_world: torch.Tensor, images: torch.Tensor, projection: torch.Tensor, image_size: torch.Tensor
+) -> torch.Tensor:
+    """Masked mean and variance of the source views' RGB at world points (N, 3) -> (N, 6), as MVSNeRF's renderer
+    reads the source colours at each sample: photo-consistency at the point itself, finer than the cost volume.
+
+    images (V, 3, H, W) in [0, 1], projection (V, 3, 4) in pixels of those images, image_size (V, 2) as (W, H).
+    """
+    uv, z = project_points_torch(points_world, projection)
+    grid = pixels_to_grid_sample(uv, image_size).unsqueeze(1)  # (V, 1, N, 2)
+    colours = F.grid_sample(images, grid, mode="bilinear", padding_mode="zeros", align_corners=False).squeeze(2)
+    mean, var, _ = masked_mean_var(colours, in_image_mask(uv, z, image_size).to(colours.dtype))
+    return torch.cat([mean, var], dim=0).t()
 
 
 class CostVolume(nn.Module):
@@ -45,12 +74,7 @@ class CostVolume(nn.Module):
         """features (V, C, h, w), images (V, 3, H, W) in [0, 1], projection (V, 3, 4) in pixels of the (W, H)
         images, image_size (V, 2) as (W, H) -> cost volume (1, 2(C+3)+2, nx, ny, nz)."""
         samples, mask = self.sample_views(features, images, projection, image_size)
-        m = mask.unsqueeze(1)
-        count = mask.sum(0)  # (N,)
-        denom = count.clamp(min=1.0)
-        mean = (samples * m).sum(0) / denom
-        centred = (samples - mean.unsqueeze(0)) * m
-        var = (centred * centred).sum(0) / denom
+        mean, var, count = masked_mean_var(samples, mask)
         seen = (count > 0).to(mean.dtype)
         volume = torch.cat([mean * seen, var, seen.unsqueeze(0), (count / self.max_views).unsqueeze(0)], dim=0)
         return volume.reshape(1, -1, *self.grid_shape)

@@ -76,7 +76,9 @@ class OccupancyNet(nn.Module):
         self.cost_volume = CostVolume(torch.from_numpy(self.grid.centers()), self.grid.shape, config.max_views)
         self.unet = UNet3D(cost_volume_channels(config.feature_channels), config.volume_channels, config.unet_channels)
         extent = tuple(float(e) for e in np.asarray(self.grid.shape) * self.grid.voxel_size)
-        self.field = NeuralField(tuple(self.grid.origin), extent, config.volume_channels, config.mlp_width)
+        self.field = NeuralField(
+            tuple(self.grid.origin), extent, config.volume_channels, config.mlp_width, config.point_colours
+        )
 
     def normalize(self, images: torch.Tensor) -> torch.Tensor:
         """images (V, 3, H, W) in [0, 1] -> the encoder's input normalisation."""
@@ -88,13 +90,19 @@ class OccupancyNet(nn.Module):
         cost = self.cost_volume(features.float(), views.images, views.projection, views.image_size)
         return self.unet(cost)
 
-    def alpha(self, volume: torch.Tensor, points_world: torch.Tensor) -> torch.Tensor:
-        """Occupancy alpha (N,) at world points (N, 3)."""
-        return self.field.alpha(volume, points_world)
+    def alpha(self, volume: torch.Tensor, points_world: torch.Tensor, views: SourceViews | None = None) -> torch.Tensor:
+        """Occupancy alpha (N,) at world points (N, 3); `views` are needed where `config.point_colours`."""
+        return self.field.alpha(volume, points_world, views)
 
-    def radiance(self, volume: torch.Tensor, points_world: torch.Tensor, view_dirs: torch.Tensor):
+    def radiance(
+        self,
+        volume: torch.Tensor,
+        points_world: torch.Tensor,
+        view_dirs: torch.Tensor,
+        views: SourceViews | None = None,
+    ):
         """sigma (N,), rgb (N, 3) at world points (N, 3) seen along unit directions (N, 3)."""
-        return self.field.radiance(volume, points_world, view_dirs)
+        return self.field.radiance(volume, points_world, view_dirs, views)
 
 
 def build_model(config: ModelConfig) -> OccupancyNet:

@@ -1,10 +1,13 @@
-"""Renderer MLP: trilinear volume features + position (+ view direction for colour) -> sigma, RGB."""
+"""Renderer MLP: trilinear volume features (+ the source views' colour statistics at the point, where the model has
+them) + position (+ view direction for colour) -> sigma, RGB."""
 
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from occupancy.model.cost_volume import POINT_COLOUR_CHANNELS, point_colour_stats
 
 SIGMA_BIAS_INIT = -5.0
 MIN_POINTS_PER_THREAD = 4096
@@ -40,13 +43,15 @@ def sample_points(volume: torch.Tensor, zyx: torch.Tensor, mode: str = "bilinear
 
 
 class RendererMLP(nn.Module):
-    """Six 128-wide layers: five trunk layers on (volume features, position) and a colour layer on
+    """Six 128-wide layers: five trunk layers on (point features, position) and a colour layer on
     (trunk, view direction); density comes from the trunk only, so occupancy does not depend on the view.
+
+    Point features are the volume's channels plus `point_channels` more (the source colour statistics, or none).
     """
 
-    def __init__(self, volume_channels: int = 8, width: int = 128):
+    def __init__(self, volume_channels: int = 8, width: int = 128, point_channels: int = 0):
         super().__init__()
-        self.in_channels = volume_channels + 3
+        self.in_channels = volume_channels + point_channels + 3
         layers: list[nn.Module] = [nn.Linear(self.in_channels, width), nn.ReLU(inplace=True)]
         for _ in range(4):
             layers += [nn.Linear(width, width), nn.ReLU(inplace=True)]
@@ -59,13 +64,14 @@ class RendererMLP(nn.Module):
         return self.trunk(torch.cat([features, position], dim=-1))
 
     def density(self, features: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
-        """features (N, 8), position (N, 3) in [-1, 1] -> sigma (N,) >= 0."""
+        """features (N, in_channels - 3), position (N, 3) in [-1, 1] -> sigma (N,) >= 0."""
         return F.softplus(self.sigma(self.trunk_features(features, position)).squeeze(-1).float())
 
     def forward(
         self, features: torch.Tensor, position: torch.Tensor, view_dir: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """features (N, 8), position (N, 3) in [-1, 1], view_dir (N, 3) unit -> sigma (N,), rgb (N, 3) in [0, 1]."""
+        """features (N, in_channels - 3), position (N, 3) in [-1, 1], view_dir (N, 3) unit -> sigma (N,), rgb (N, 3)
+        in [0, 1]."""
         h = self.trunk_features(features, position)
         sigma = F.softplus(self.sigma(h).squeeze(-1).float())
         rgb = torch.sigmoid(self.color(torch.cat([h, view_dir.to(h.dtype)], dim=-1)).float())
@@ -83,7 +89,9 @@ def linear_relu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> to
 class NeuralField(nn.Module):
     """The renderer MLP plus the geometry of the neural volume it reads (no learnable state besides the MLP).
 
-    Used by the training network and, loaded from renderer.pt, by the serving engine.
+    Used by the training network and, loaded from renderer.pt, by the serving engine. With `point_colours` the MLP
+    also reads `point_colour_stats` of the source views at every point, so every call needs those `views` (an
+    object with images (V, 3, H, W), projection (V, 3, 4) and image_size (V, 2), as `network.SourceViews`).
     """
 
     def __init__(
@@ -92,9 +100,11 @@ class NeuralField(nn.Module):
         extent: tuple[float, float, float],
         volume_channels: int = 8,
         width: int = 128,
+        point_colours: bool = False,
     ):
         super().__init__()
-        self.mlp = RendererMLP(volume_channels, width)
+        self.point_colours = point_colours
+        self.mlp = RendererMLP(volume_channels, width, POINT_COLOUR_CHANNELS if point_colours else 0)
         self.register_buffer("volume_origin", torch.tensor(origin, dtype=torch.float32), persistent=False)
         self.register_buffer("volume_extent", torch.tensor(extent, dtype=torch.float32), persistent=False)
 
@@ -106,23 +116,38 @@ class NeuralField(nn.Module):
     def sample_volume(volume: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
         """Trilinear features (N, C) of volume (1, C, nx, ny, nz) at normalised positions (N, 3).
 
-        The volume's axes (x, y, z) are grid_sample's (D, H, W), so the coordinates are passed as (z, y, x).
+        The volume's axes (x, y, z) are grid_sample's (D, H, W), so the coordinates are passed as (z, y, x). In
+        float32 always: under bf16 autocast (training) the volume is bf16, and bf16 positions would be rounded to
+        0.4-0.8 % of the volume's extent.
         """
-        return sample_points(volume, position.flip(-1).to(volume.dtype))
+        return sample_points(volume.float(), position.flip(-1).float())
 
-    def density(self, volume: torch.Tensor, points_world: torch.Tensor) -> torch.Tensor:
+    def point_features(
+        self, volume: torch.Tensor, position: torch.Tensor, points_world: torch.Tensor, views=None
+    ) -> torch.Tensor:
+        """The MLP's point features (N, in_channels - 3): trilinear volume features at normalised `position` (N, 3)
+        and, with `point_colours`, the source colour statistics at `points_world` (N, 3)."""
+        features = self.sample_volume(volume, position)
+        if not self.point_colours:
+            return features
+        if views is None:
+            raise ValueError("this field reads the source views' colours at every point: pass the source views")
+        stats = point_colour_stats(points_world.float(), views.images, views.projection, views.image_size)
+        return torch.cat([features, stats.to(features.dtype)], dim=-1)
+
+    def density(self, volume: torch.Tensor, points_world: torch.Tensor, views=None) -> torch.Tensor:
         """sigma (N,) at world points (N, 3)."""
         pos = self.normalized_position(points_world)
-        return self.mlp.density(self.sample_volume(volume, pos), pos)
+        return self.mlp.density(self.point_features(volume, pos, points_world, views), pos)
 
-    def alpha(self, volume: torch.Tensor, points_world: torch.Tensor) -> torch.Tensor:
+    def alpha(self, volume: torch.Tensor, points_world: torch.Tensor, views=None) -> torch.Tensor:
         """Occupancy alpha = 1 - exp(-sigma) (N,) at world points (N, 3)."""
-        return 1.0 - torch.exp(-self.density(volume, points_world))
+        return 1.0 - torch.exp(-self.density(volume, points_world, views))
 
-    def radiance(self, volume: torch.Tensor, points_world: torch.Tensor, view_dirs: torch.Tensor):
+    def radiance(self, volume: torch.Tensor, points_world: torch.Tensor, view_dirs: torch.Tensor, views=None):
         """sigma (N,), rgb (N, 3) at world points (N, 3) seen along unit directions (N, 3)."""
         pos = self.normalized_position(points_world)
-        return self.mlp(self.sample_volume(volume, pos), pos, view_dirs)
+        return self.mlp(self.point_features(volume, pos, points_world, views), pos, view_dirs)
 
 
 class FrozenField:
@@ -148,11 +173,13 @@ class FrozenField:
         return F.softplus(F.linear(h, *self.sigma).squeeze(-1).float())
 
     @torch.inference_mode()
-    def alpha(self, volume: torch.Tensor, points_world: torch.Tensor) -> torch.Tensor:
-        """alpha (N,) float32 at world points (N, 3) of a float32 volume (1, C, nx, ny, nz)."""
+    def alpha(self, volume: torch.Tensor, points_world: torch.Tensor, views=None) -> torch.Tensor:
+        """alpha (N,) float32 at world points (N, 3) of a float32 volume (1, C, nx, ny, nz) (and the source `views`
+        where the field reads their colours)."""
         out = torch.empty(len(points_world), dtype=torch.float32)
         for s in range(0, len(points_world), INFERENCE_CHUNK):
-            pos = self.field.normalized_position(points_world[s : s + INFERENCE_CHUNK].float())
-            sigma = self.density(NeuralField.sample_volume(volume, pos), pos)
+            chunk = points_world[s : s + INFERENCE_CHUNK].float()
+            pos = self.field.normalized_position(chunk)
+            sigma = self.density(self.field.point_features(volume, pos, chunk, views), pos)
             out[s : s + INFERENCE_CHUNK] = 1.0 - torch.exp(-sigma)
         return out
