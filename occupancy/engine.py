@@ -257,10 +257,8 @@ class OccupancyEngine:
 
     def view_count(self, scene: EncodedScene, points_world: torch.Tensor) -> torch.Tensor:
         """(N,) int: number of source frusta containing each point."""
-        proj = torch.stack([torch.from_numpy(c.projection_matrix).float() for c in scene.cameras])
-        size = torch.tensor([[c.width, c.height] for c in scene.cameras], dtype=torch.float32)
-        uv, z = project_points_torch(points_world, proj)
-        return in_image_mask(uv, z, size).sum(0)
+        uv, z = project_points_torch(points_world, scene.views.projection)
+        return in_image_mask(uv, z, scene.views.image_size).sum(0)
 
     def alpha_grid_reference(self, scene: EncodedScene, grid: WorkspaceGrid) -> torch.Tensor:
         """Reference: the MLP at every voxel centre -> alpha (nx, ny, nz) float32."""

@@ -28,6 +28,22 @@ def masked_mean_var(samples: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Te
     return mean, (centred * centred).sum(0) / denom, count
 
 
+def sample_views(
+    points_world: torch.Tensor, maps: list[torch.Tensor], projection: torch.Tensor, image_size: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Project world points (N, 3) into V views and sample each view's maps there bilinearly (half-pixel rule,
+    zeros outside) -> samples (V, sum of the maps' channels, N) and the visibility mask (V, N) float.
+
+    maps: (V, C_k, h_k, w_k) per map, any resolution (the grid is normalised); projection (V, 3, 4) in pixels of the
+    (W, H) images of image_size (V, 2).
+    """
+    uv, z = project_points_torch(points_world, projection)
+    grid = pixels_to_grid_sample(uv, image_size).unsqueeze(1)  # (V, 1, N, 2)
+    sampled = [F.grid_sample(m, grid, mode="bilinear", padding_mode="zeros", align_corners=False) for m in maps]
+    samples = torch.cat(sampled, dim=1).squeeze(2)
+    return samples, in_image_mask(uv, z, image_size).to(samples.dtype)
+
+
 def point_colour_stats(
     points_world: torch.Tensor, images: torch.Tensor, projection: torch.Tensor, image_size: torch.Tensor
 ) -> torch.Tensor:
@@ -36,10 +52,7 @@ def point_colour_stats(
 
     images (V, 3, H, W) in [0, 1], projection (V, 3, 4) in pixels of those images, image_size (V, 2) as (W, H).
     """
-    uv, z = project_points_torch(points_world, projection)
-    grid = pixels_to_grid_sample(uv, image_size).unsqueeze(1)  # (V, 1, N, 2)
-    colours = F.grid_sample(images, grid, mode="bilinear", padding_mode="zeros", align_corners=False).squeeze(2)
-    mean, var, _ = masked_mean_var(colours, in_image_mask(uv, z, image_size).to(colours.dtype))
+    mean, var, _ = masked_mean_var(*sample_views(points_world, [images], projection, image_size))
     return torch.cat([mean, var], dim=0).t()
 
 
@@ -56,24 +69,12 @@ class CostVolume(nn.Module):
         self.grid_shape = tuple(grid_shape)
         self.max_views = max_views
 
-    def sample_views(
-        self, features: torch.Tensor, images: torch.Tensor, projection: torch.Tensor, image_size: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per-view samples (V, C + 3, N) at the voxel centres and the visibility mask (V, N) float."""
-        uv, z = project_points_torch(self.centers_world, projection)
-        grid = pixels_to_grid_sample(uv, image_size).unsqueeze(1)  # (V, 1, N, 2)
-        f = F.grid_sample(features, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-        c = F.grid_sample(images, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-        samples = torch.cat([f, c], dim=1).squeeze(2)
-        mask = in_image_mask(uv, z, image_size).to(samples.dtype)
-        return samples, mask
-
     def forward(
         self, features: torch.Tensor, images: torch.Tensor, projection: torch.Tensor, image_size: torch.Tensor
     ) -> torch.Tensor:
         """features (V, C, h, w), images (V, 3, H, W) in [0, 1], projection (V, 3, 4) in pixels of the (W, H)
         images, image_size (V, 2) as (W, H) -> cost volume (1, 2(C+3)+2, nx, ny, nz)."""
-        samples, mask = self.sample_views(features, images, projection, image_size)
+        samples, mask = sample_views(self.centers_world, [features, images], projection, image_size)
         mean, var, count = masked_mean_var(samples, mask)
         seen = (count > 0).to(mean.dtype)
         volume = torch.cat([mean * seen, var, seen.unsqueeze(0), (count / self.max_views).unsqueeze(0)], dim=0)
