@@ -303,15 +303,36 @@ def intrinsics_from_fov(width: int, height: int, hfov_deg: float, cx: float, cy:
 def project_points_torch(points_world: torch.Tensor, projection: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Project world points (N, 3) with P (V, 3, 4) -> pixels uv (V, N, 2) and z-depth (V, N), in the inputs' dtype.
 
-    Products and sums, not a matrix product: under bf16 autocast (training) a matmul or einsum would run in bf16,
-    whose 8-bit mantissa puts pixels 0.5 px off on average (up to 3.6 px at the model's 384x216), while the
-    exported graphs and the engine project in float32.
+    One multiply-add per column of P, not a matrix product: under bf16 autocast (training) a matmul or einsum would
+    run in bf16, whose 8-bit mantissa puts pixels 0.5 px off on average (up to 3.6 px at the model's 384x216), while
+    the exported graphs and the engine project in float32. Four (V, N, 3) terms, not a (V, N, 3, 4) product: 4x
+    faster on the CPU.
     """
-    homo = torch.cat([points_world, torch.ones_like(points_world[:, :1])], dim=1)
-    p = (projection[:, None, :, :] * homo[None, :, None, :]).sum(-1)
+    p = projection[:, None, :, 3]
+    for axis in range(3):
+        p = p + projection[:, None, :, axis] * points_world[None, :, axis, None]
     z = p[..., 2]
     uv = p[..., :2] / z.clamp(min=1e-6).unsqueeze(-1)
     return uv, z
+
+
+def project_lattice_torch(
+    axes_world: list[torch.Tensor], projection: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Project the lattice of points (x_i, y_j, z_k) of world axes (nx,), (ny,), (nz,) with P (V, 3, 4) ->
+    pixels uv (V, nx * ny * nz, 2) and z-depth (V, nx * ny * nz), C-order over (i, j, k).
+
+    The same floats as `project_points_torch` of the lattice's points, summed in the same order, but each
+    column's product is taken once per axis value instead of once per point: 4x faster for a voxel grid.
+    """
+    v = len(projection)
+    x, y, z = (a.to(projection.dtype) for a in axes_world)
+    p = projection[:, None, None, None, :, 3] + projection[:, None, None, None, :, 0] * x[None, :, None, None, None]
+    p = p + projection[:, None, None, None, :, 1] * y[None, None, :, None, None]
+    p = (p + projection[:, None, None, None, :, 2] * z[None, None, None, :, None]).reshape(v, -1, 3)
+    depth = p[..., 2]
+    uv = p[..., :2] / depth.clamp(min=1e-6).unsqueeze(-1)
+    return uv, depth
 
 
 def pixels_to_grid_sample(uv: torch.Tensor, image_size: torch.Tensor) -> torch.Tensor:

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from occupancy.camera import Camera, CameraError, in_image_mask, project_points_torch
+from occupancy.camera import Camera, CameraError, in_image_mask, project_lattice_torch
 from occupancy.grid import GridError, WorkspaceGrid
 from occupancy.model.network import SourceViews, prepare_views
 from occupancy.model.renderer import FrozenField, NeuralField
@@ -113,6 +113,11 @@ def decode_image(data: bytes, field_name: str) -> np.ndarray:
     if img is None:
         raise EngineError(field_name, "image bytes are not a decodable PNG or JPEG")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def _axes(grid: WorkspaceGrid) -> list[torch.Tensor]:
+    """The voxel centres' x, y, z coordinates of `grid` as float32 tensors, for `project_lattice_torch`."""
+    return [torch.from_numpy(a).float() for a in grid.axis_centers()]
 
 
 class _Timer:
@@ -255,10 +260,10 @@ class OccupancyEngine:
         scene.mlp_points += len(points_world)
         return self.frozen.alpha(scene.volume, points_world, scene.views)
 
-    def view_count(self, scene: EncodedScene, points_world: torch.Tensor) -> torch.Tensor:
-        """(N,) int: number of source frusta containing each point."""
-        uv, z = project_points_torch(points_world, scene.views.projection)
-        return in_image_mask(uv, z, scene.views.image_size).sum(0)
+    def view_count(self, scene: EncodedScene, grid: WorkspaceGrid) -> torch.Tensor:
+        """(nx, ny, nz) int: number of source frusta containing each voxel centre of `grid`."""
+        uv, z = project_lattice_torch(_axes(grid), scene.views.projection)
+        return in_image_mask(uv, z, scene.views.image_size).sum(0).view(grid.shape)
 
     def alpha_grid_reference(self, scene: EncodedScene, grid: WorkspaceGrid) -> torch.Tensor:
         """Reference: the MLP at every voxel centre -> alpha (nx, ny, nz) float32."""
@@ -268,7 +273,7 @@ class OccupancyEngine:
         """The MLP at every voxel centre a source view sees: alpha (nx, ny, nz) float32 (0 where unseen) and the
         frustum view count (nx, ny, nz) int."""
         centers = torch.from_numpy(grid.centers()).float().view(*grid.shape, 3)
-        seen = self.view_count(scene, centers.view(-1, 3)).view(grid.shape)
+        seen = self.view_count(scene, grid)
         alpha = torch.zeros(grid.shape)
         alpha[seen > 0] = self.alpha_at(scene, centers[seen > 0])
         return alpha, seen
@@ -281,8 +286,7 @@ class OccupancyEngine:
         coarse_alpha: alpha on the 2x coarser grid with the same origin, when already known (else computed with
         the MLP at its seen voxel centres).
         """
-        centers = torch.from_numpy(grid.centers()).float()
-        seen_count = self.view_count(scene, centers).view(grid.shape)
+        seen_count = self.view_count(scene, grid)
         coarse = WorkspaceGrid(grid.bounds_min, tuple(grid.extent_max), 2 * grid.voxel_size)
         if coarse_alpha is None:
             coarse_alpha = self.seen_alpha(scene, coarse)[0]
@@ -292,7 +296,8 @@ class OccupancyEngine:
         up = F.interpolate(coarse_alpha.float()[None, None], scale_factor=2, mode="trilinear", align_corners=False)
         alpha = up[0, 0, :nx, :ny, :nz].contiguous()
         refine = (~settled) & (seen_count > 0)
-        alpha[refine] = self.alpha_at(scene, centers.view(*grid.shape, 3)[refine])
+        centers = torch.from_numpy(grid.centers()).float().view(*grid.shape, 3)
+        alpha[refine] = self.alpha_at(scene, centers[refine])
         alpha[seen_count == 0] = 0.0
         return alpha, seen_count
 
@@ -366,7 +371,7 @@ class OccupancyEngine:
         with _Timer(timing, "voxels"):
             if reference:
                 alpha = self.alpha_grid_reference(scene, grid)
-                seen = self.view_count(scene, torch.from_numpy(grid.centers()).float()).view(grid.shape)
+                seen = self.view_count(scene, grid)
             else:
                 alpha, seen = self.fast_alpha(scene, grid)
             occupied = alpha >= threshold
@@ -396,7 +401,7 @@ class OccupancyEngine:
         ]
         proj = torch.stack([torch.from_numpy(c.projection_matrix).float() for c in smalls])
         size = torch.tensor([[c.width, c.height] for c in smalls], dtype=torch.float32)
-        uv, z = project_points_torch(torch.from_numpy(grid.centers()).float(), proj)
+        uv, z = project_lattice_torch(_axes(grid), proj)
         inside = in_image_mask(uv, z, size)
         tol = max(grid.voxel_size, VISIBILITY_VOXEL_SIZE) + self.sample_spacing
         rays = [cam.rays() for cam in smalls]  # one march for all cameras: origins, dirs, z_scale

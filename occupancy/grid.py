@@ -65,10 +65,13 @@ class WorkspaceGrid:
         """Max corner (3,) of the last voxel (>= bounds_max)."""
         return self.origin + np.asarray(self.shape) * self.voxel_size
 
+    def axis_centers(self) -> list[np.ndarray]:
+        """The voxel centres' coordinates along x, y and z: arrays (nx,), (ny,), (nz,) in metres."""
+        return [self.origin[a] + (np.arange(n) + 0.5) * self.voxel_size for a, n in enumerate(self.shape)]
+
     def centers(self) -> np.ndarray:
         """All voxel centres (nx * ny * nz, 3), C-order over (x, y, z)."""
-        axes = [self.origin[a] + (np.arange(n) + 0.5) * self.voxel_size for a, n in enumerate(self.shape)]
-        gx, gy, gz = np.meshgrid(*axes, indexing="ij")
+        gx, gy, gz = np.meshgrid(*self.axis_centers(), indexing="ij")
         return np.stack([gx.reshape(-1), gy.reshape(-1), gz.reshape(-1)], axis=1)
 
     def index_to_world(self, index: np.ndarray) -> np.ndarray:

@@ -16,6 +16,7 @@ from occupancy.camera import (
     invert_pose,
     look_at,
     pixels_to_grid_sample,
+    project_lattice_torch,
     project_points_torch,
     validate_intrinsics,
     validate_pose,
@@ -479,6 +480,23 @@ def test_project_points_torch_stays_float32_under_bf16_autocast():
         uv_a, z_a = project_points_torch(pts, P)
     assert uv_a.dtype == torch.float32 and z_a.dtype == torch.float32
     assert torch.equal(uv_a, uv) and torch.equal(z_a, z)
+
+
+def test_project_lattice_torch_is_project_points_torch_of_the_lattice():
+    """The voxel-grid projection the engine counts frusta with gives the very floats of projecting every voxel
+    centre, in C order over (x, y, z), under bf16 autocast too."""
+    from occupancy.grid import WorkspaceGrid
+
+    rng = np.random.default_rng(13)
+    cams = [make_camera(rng) for _ in range(3)]
+    grid = WorkspaceGrid((-0.3, -0.4, 0.0), (0.3, 0.4, 0.3), 0.03)
+    P = torch.from_numpy(np.stack([c.projection_matrix for c in cams])).float()
+    axes = [torch.from_numpy(a).float() for a in grid.axis_centers()]
+    uv, z = project_points_torch(torch.from_numpy(grid.centers()).float(), P)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        uv_l, z_l = project_lattice_torch(axes, P)
+    assert uv_l.shape == (3, grid.num_voxels, 2) and z_l.shape == (3, grid.num_voxels)
+    assert torch.equal(uv_l, uv) and torch.equal(z_l, z)
 
 
 def _sample(image: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
