@@ -120,6 +120,11 @@ def _axes(grid: WorkspaceGrid) -> list[torch.Tensor]:
     return [torch.from_numpy(a).float() for a in grid.axis_centers()]
 
 
+def _centers_where(grid: WorkspaceGrid, mask: torch.Tensor) -> torch.Tensor:
+    """Centres (M, 3) float32 of the voxels where mask (nx, ny, nz) bool is set, in C order (as mask indexing)."""
+    return torch.from_numpy(grid.index_to_world(mask.nonzero().numpy())).float()
+
+
 class _Timer:
     def __init__(self, timing: dict, key: str):
         self.timing, self.key = timing, key
@@ -272,10 +277,9 @@ class OccupancyEngine:
     def seen_alpha(self, scene: EncodedScene, grid: WorkspaceGrid) -> tuple[torch.Tensor, torch.Tensor]:
         """The MLP at every voxel centre a source view sees: alpha (nx, ny, nz) float32 (0 where unseen) and the
         frustum view count (nx, ny, nz) int."""
-        centers = torch.from_numpy(grid.centers()).float().view(*grid.shape, 3)
         seen = self.view_count(scene, grid)
         alpha = torch.zeros(grid.shape)
-        alpha[seen > 0] = self.alpha_at(scene, centers[seen > 0])
+        alpha[seen > 0] = self.alpha_at(scene, _centers_where(grid, seen > 0))
         return alpha, seen
 
     def alpha_grid(
@@ -296,8 +300,7 @@ class OccupancyEngine:
         up = F.interpolate(coarse_alpha.float()[None, None], scale_factor=2, mode="trilinear", align_corners=False)
         alpha = up[0, 0, :nx, :ny, :nz].contiguous()
         refine = (~settled) & (seen_count > 0)
-        centers = torch.from_numpy(grid.centers()).float().view(*grid.shape, 3)
-        alpha[refine] = self.alpha_at(scene, centers[refine])
+        alpha[refine] = self.alpha_at(scene, _centers_where(grid, refine))
         alpha[seen_count == 0] = 0.0
         return alpha, seen_count
 
