@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
+from threadpoolctl import threadpool_limits
 
 from occupancy.camera import Camera, CameraError, in_image_mask, project_lattice_torch
 from occupancy.grid import GridError, WorkspaceGrid
@@ -163,6 +164,10 @@ class OccupancyEngine:
         if threads:
             torch.set_num_threads(threads)
         self.threads = torch.get_num_threads()
+        # numpy's BLAS on one thread, for the whole process: the engine's numpy products are (N, 3) x (3, 3), and
+        # after each threaded call OpenBLAS's workers spin for about 0.1 s, taking the cores from torch's threads
+        # (a 320x240 depth map after Camera.rays: 128 -> 79 ms at 2 threads)
+        threadpool_limits(1, user_api="blas")
         self.onnx_files = {n: self.onnx_file(n, self.onnx_precision) for n in ("encoder.onnx", "volume.onnx")}
         self.encoder = self.onnx_session("encoder.onnx", self.onnx_precision)
         self.volume_net = self.onnx_session("volume.onnx", self.onnx_precision)
