@@ -2,7 +2,8 @@
 
 A benchmark prints figures; it asserts nothing. The standard request: 3 source views (left eye at the right, mid and
 left head poses) at the model size, the full workspace at 1 cm with state, alpha and visibility, one 320x240 depth
-map (head RGB-D camera, mid pose) and 10k query points.
+map (head RGB-D camera, mid pose) and 10k query points. It is timed repeated on one scene, and once each on other
+eval scenes and source settings, as a server sees requests.
 """
 
 from __future__ import annotations
@@ -94,6 +95,11 @@ def run_bench(
     for stage in (*STAGES, "total"):
         print(f"  {stage:11s} {_stats([t.get(stage, 0.0) for t in fast])}")
     print(f"  peak RSS    {rss_mb:.0f} MiB")
+    varied = _varied_requests(engine, data, points)
+    print(
+        f"  the same request shape over {len(varied)} other eval scenes and source settings, each once "
+        f"(as a server sees them): total {_stats(varied)}"
+    )
 
     ref_runs = max(2, runs // 5)
     ref_runs_out = [standard_request(engine, views, depth_cam, points, reference=True) for _ in range(ref_runs)]
@@ -145,6 +151,18 @@ def run_bench(
             g = engine.voxels(engine.encode(views), voxel_size=size)
             times.append(1000 * (time.perf_counter() - t0))
         print(f"  {100 * size:.1f} cm ({np.prod(g.grid.shape)} voxels): {_stats(times)}")
+
+
+def _varied_requests(engine: OccupancyEngine, data: str, points: np.ndarray, scenes: int = 12) -> list[float]:
+    """Total ms of the standard request on eval scenes 2..`scenes`, left eye L+M+R and the eye pair, each once:
+    repeating one request hides the costs of new array sizes (oneDNN builds kernels per size)."""
+    totals = []
+    for scene in load_dataset(data, "eval", limit=scenes)[1:]:
+        depth_cam = scene.camera(scene.find("head_rgbd", head_pose_index(scene, "mid"))[0])
+        for setting in ("left_lmr", "stereo_mid"):
+            views = [SourceView(scene.rgb(n), scene.camera(n)) for n in setting_cameras(scene, setting)]
+            totals.append(standard_request(engine, views, depth_cam, points)[0]["total"])
+    return totals
 
 
 def _onnx_vs_torch(engine: OccupancyEngine, model_dir: Path, views, runs: int) -> None:

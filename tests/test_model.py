@@ -9,7 +9,7 @@ from occupancy.config import ModelConfig, load_config
 from occupancy.model import build_model
 from occupancy.model.cost_volume import point_colour_stats
 from occupancy.model.network import prepare_views
-from occupancy.model.renderer import FrozenField, linear_relu
+from occupancy.model.renderer import FrozenField, linear_relu, padded_rows
 from occupancy.render import composite, depth_rule, march_alpha_grid, sample_rays
 
 
@@ -96,6 +96,32 @@ def test_frozen_field_is_the_field_alpha(tiny_net, tiny_colour_net, dtype, colou
             ref = net.alpha(volume, pts, views).float()
     assert frozen.shape == (40000,) and frozen.dtype == torch.float32
     assert (frozen - ref).abs().max().item() < (1e-6 if dtype == torch.float32 else 2e-3)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_frozen_field_pads_batches_without_changing_alpha(tiny_net, dtype):
+    """Batches are padded to a few row counts (oneDNN builds a kernel per new count); a point's alpha must not
+    depend on the batch it came in."""
+    assert [padded_rows(n) for n in (1, 2, 3, 1000, 1024, 1025, 16383, 16384)] == [
+        1,
+        2,
+        4,
+        1024,
+        1024,
+        2048,
+        16384,
+        16384,
+    ]
+    frozen = FrozenField(tiny_net.field, dtype)
+    with torch.inference_mode():
+        views = _views(tiny_net, 2)
+        volume = tiny_net.encode_volume(views).float()
+        pts = torch.rand(3000, 3) * torch.tensor([0.6, 0.8, 0.3]) + torch.tensor([-0.3, -0.4, 0.0])
+        whole = frozen.alpha(volume, pts, views)
+        for n in (1, 5, 1025):
+            part = frozen.alpha(volume, pts[:n], views)
+            assert part.shape == (n,)
+            assert (part - whole[:n]).abs().max().item() < (1e-6 if dtype == torch.float32 else 2e-3)
 
 
 def _uniform_views(colours_rgb: list[tuple[int, int, int]], width: int = 64, height: int = 48):

@@ -78,6 +78,12 @@ class RendererMLP(nn.Module):
         return sigma, rgb
 
 
+def padded_rows(n: int) -> int:
+    """The row count a batch of n MLP points is padded to: the next power of two up to 1024, else the next multiple
+    of 1024, so that at most 26 sizes occur below INFERENCE_CHUNK."""
+    return 1 << max(n - 1, 0).bit_length() if n <= 1024 else -(-n // 1024) * 1024
+
+
 def linear_relu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
     """relu(x weight^T + bias) without autograd: one oneDNN kernel on the CPU where this torch build has it (the
     kernel torch's own compiler emits), else F.linear + in-place ReLU. Same numbers either way."""
@@ -166,11 +172,17 @@ class FrozenField:
         self.sigma = (field.mlp.sigma.weight.detach().to(dtype).contiguous(), field.mlp.sigma.bias.detach().to(dtype))
 
     def density(self, features: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
-        """features (N, C) float32, position (N, 3) in [-1, 1] -> sigma (N,) float32 >= 0."""
+        """features (N, C) float32, position (N, 3) in [-1, 1] -> sigma (N,) float32 >= 0.
+
+        The rows are padded to `padded_rows(N)`: oneDNN builds a kernel for every new row count (about 0.4 ms per
+        layer), and a request's MLP calls come in ever new sizes.
+        """
+        n = len(features)
         h = torch.cat([features, position], dim=-1).to(self.dtype)
+        h = F.pad(h, (0, 0, 0, padded_rows(n) - n))
         for weight, bias in self.trunk:
             h = linear_relu(h, weight, bias)
-        return F.softplus(F.linear(h, *self.sigma).squeeze(-1).float())
+        return F.softplus(F.linear(h, *self.sigma)[:n].squeeze(-1).float())
 
     @torch.inference_mode()
     def alpha(self, volume: torch.Tensor, points_world: torch.Tensor, views=None) -> torch.Tensor:
