@@ -311,9 +311,7 @@ def project_points_torch(points_world: torch.Tensor, projection: torch.Tensor) -
     p = projection[:, None, :, 3]
     for axis in range(3):
         p = p + projection[:, None, :, axis] * points_world[None, :, axis, None]
-    z = p[..., 2]
-    uv = p[..., :2] / z.clamp(min=1e-6).unsqueeze(-1)
-    return uv, z
+    return _pixels_and_depth(p)
 
 
 def project_lattice_torch(
@@ -329,10 +327,14 @@ def project_lattice_torch(
     x, y, z = (a.to(projection.dtype) for a in axes_world)
     p = projection[:, None, None, None, :, 3] + projection[:, None, None, None, :, 0] * x[None, :, None, None, None]
     p = p + projection[:, None, None, None, :, 1] * y[None, None, :, None, None]
-    p = (p + projection[:, None, None, None, :, 2] * z[None, None, None, :, None]).reshape(v, -1, 3)
-    depth = p[..., 2]
-    uv = p[..., :2] / depth.clamp(min=1e-6).unsqueeze(-1)
-    return uv, depth
+    p = p + projection[:, None, None, None, :, 2] * z[None, None, None, :, None]
+    return _pixels_and_depth(p.reshape(v, -1, 3))
+
+
+def _pixels_and_depth(p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Homogeneous pixels (V, N, 3) -> pixels uv (V, N, 2) and z-depth (V, N)."""
+    z = p[..., 2]
+    return p[..., :2] / z.clamp(min=1e-6).unsqueeze(-1), z
 
 
 def pixels_to_grid_sample(uv: torch.Tensor, image_size: torch.Tensor) -> torch.Tensor:
