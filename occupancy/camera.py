@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 import torch
 
@@ -314,21 +315,72 @@ def project_points_torch(points_world: torch.Tensor, projection: torch.Tensor) -
     return _pixels_and_depth(p)
 
 
-def project_lattice_torch(
-    axes_world: list[torch.Tensor], projection: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Project the lattice of points (x_i, y_j, z_k) of world axes (nx,), (ny,), (nz,) with P (V, 3, 4) ->
-    pixels uv (V, nx * ny * nz, 2) and z-depth (V, nx * ny * nz), C-order over (i, j, k).
+LATTICE_MIN_DEPTH = np.float32(1e-6)  # as _pixels_and_depth's clamp and in_image_mask's z test
 
-    The same floats as `project_points_torch` of the lattice's points, summed in the same order, but each
-    column's product is taken once per axis value instead of once per point: 6x faster for a voxel grid.
+
+@numba.njit(nogil=True)
+def _count_lattice_views(
+    x, y, z, projection, image_size, surface, surface_offset, surface_tol, out
+):  # pragma: no cover - compiled; covered through lattice_view_count
+    """out[i, j, k] += the views v whose image area holds lattice point (x[i], y[j], z[k]), in front of the camera;
+    with a non-empty `surface`, only where the point's z-depth is at most surface[surface_offset[v] + row * W + col]
+    + surface_tol at its nearest pixel. float32 throughout, summed in project_points_torch's order."""
+    half = np.float32(0.5)
+    for v in range(projection.shape[0]):
+        p = projection[v]
+        w, h = image_size[v, 0], image_size[v, 1]
+        u_max, v_max = w - half, h - half
+        for i in range(x.shape[0]):
+            a0 = p[0, 3] + p[0, 0] * x[i]
+            a1 = p[1, 3] + p[1, 0] * x[i]
+            a2 = p[2, 3] + p[2, 0] * x[i]
+            for j in range(y.shape[0]):
+                b0 = a0 + p[0, 1] * y[j]
+                b1 = a1 + p[1, 1] * y[j]
+                b2 = a2 + p[2, 1] * y[j]
+                for k in range(z.shape[0]):
+                    depth = b2 + p[2, 2] * z[k]
+                    if not depth > LATTICE_MIN_DEPTH:
+                        continue
+                    col = (b0 + p[0, 2] * z[k]) / depth
+                    row = (b1 + p[1, 2] * z[k]) / depth
+                    if not (col >= -half and col <= u_max and row >= -half and row <= v_max):
+                        continue
+                    if surface.shape[0]:
+                        ci = min(max(int(np.rint(col)), 0), int(w) - 1)
+                        ri = min(max(int(np.rint(row)), 0), int(h) - 1)
+                        if not depth <= surface[surface_offset[v] + ri * int(w) + ci] + surface_tol:
+                            continue
+                    out[i, j, k] += 1
+
+
+def lattice_view_count(
+    axes_world: list[np.ndarray],
+    projection: np.ndarray,
+    image_size: np.ndarray,
+    surface_depth: list[np.ndarray] | None = None,
+    surface_tol: float = 0.0,
+) -> np.ndarray:
+    """For the lattice of points (x_i, y_j, z_k) of world axes (nx,), (ny,), (nz,): the number of the V views
+    P (V, 3, 4), image_size (V, 2) as (W, H), whose image area holds the point, in front of the camera ->
+    (nx, ny, nz) int32.
+
+    The same float32 arithmetic, in the same order, as `in_image_mask` of `project_points_torch` at every point, in
+    one compiled pass without (V, N) temporaries. With `surface_depth`, V z-depth maps (H_v, W_v) (inf where
+    nothing), a view counts only where the point's z-depth is at most its nearest pixel's depth + surface_tol.
     """
-    v = len(projection)
-    x, y, z = (a.to(projection.dtype) for a in axes_world)
-    p = projection[:, None, None, None, :, 3] + projection[:, None, None, None, :, 0] * x[None, :, None, None, None]
-    p = p + projection[:, None, None, None, :, 1] * y[None, None, :, None, None]
-    p = p + projection[:, None, None, None, :, 2] * z[None, None, None, :, None]
-    return _pixels_and_depth(p.reshape(v, -1, 3))
+    x, y, z = (np.ascontiguousarray(a, np.float32) for a in axes_world)
+    out = np.zeros((len(x), len(y), len(z)), np.int32)
+    sizes = np.ascontiguousarray(image_size, np.float32)
+    if surface_depth is None:
+        surface, offset = np.zeros(0, np.float32), np.zeros(len(sizes), np.int64)
+    else:
+        surface = np.concatenate([np.asarray(d, np.float32).ravel() for d in surface_depth])
+        offset = np.cumsum([0] + [d.size for d in surface_depth[:-1]]).astype(np.int64)
+    _count_lattice_views(
+        x, y, z, np.ascontiguousarray(projection, np.float32), sizes, surface, offset, np.float32(surface_tol), out
+    )
+    return out
 
 
 def _pixels_and_depth(p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

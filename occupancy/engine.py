@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from threadpoolctl import threadpool_limits
 
-from occupancy.camera import Camera, CameraError, in_image_mask, project_lattice_torch
+from occupancy.camera import Camera, CameraError, lattice_view_count
 from occupancy.grid import GridError, WorkspaceGrid
 from occupancy.model.network import SourceViews, prepare_views
 from occupancy.model.renderer import FrozenField, NeuralField
@@ -116,11 +116,6 @@ def decode_image(data: bytes, field_name: str) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def _axes(grid: WorkspaceGrid) -> list[torch.Tensor]:
-    """The voxel centres' x, y, z coordinates of `grid` as float32 tensors, for `project_lattice_torch`."""
-    return [torch.from_numpy(a).float() for a in grid.axis_centers()]
-
-
 def _centers_where(grid: WorkspaceGrid, mask: torch.Tensor) -> torch.Tensor:
     """Centres (M, 3) float32 of the voxels where mask (nx, ny, nz) bool is set, in C order (as mask indexing)."""
     return torch.from_numpy(grid.index_to_world(mask.nonzero().numpy())).float()
@@ -195,6 +190,7 @@ class OccupancyEngine:
         self.sample_spacing = float(self.manifest["sample_spacing"])
         self.default_voxel_size = 0.01
         compile_march()
+        lattice_view_count([np.zeros(1)] * 3, np.zeros((1, 3, 4)), np.ones((1, 2)))  # compile it (0.7 s) now
 
     def onnx_file(self, name: str, onnx_precision: str) -> str:
         """The file that serves exported graph `name` (encoder.onnx or volume.onnx) in `onnx_precision`: in int8
@@ -272,8 +268,10 @@ class OccupancyEngine:
 
     def view_count(self, scene: EncodedScene, grid: WorkspaceGrid) -> torch.Tensor:
         """(nx, ny, nz) int: number of source frusta containing each voxel centre of `grid`."""
-        uv, z = project_lattice_torch(_axes(grid), scene.views.projection)
-        return in_image_mask(uv, z, scene.views.image_size).sum(0).view(grid.shape)
+        views = scene.views
+        return torch.from_numpy(
+            lattice_view_count(grid.axis_centers(), views.projection.numpy(), views.image_size.numpy())
+        )
 
     def alpha_grid_reference(self, scene: EncodedScene, grid: WorkspaceGrid) -> torch.Tensor:
         """Reference: the MLP at every voxel centre -> alpha (nx, ny, nz) float32."""
@@ -407,23 +405,18 @@ class OccupancyEngine:
             c.resized(max(c.width // VISIBILITY_DOWNSCALE, 1), max(c.height // VISIBILITY_DOWNSCALE, 1))
             for c in scene.cameras
         ]
-        proj = torch.stack([torch.from_numpy(c.projection_matrix).float() for c in smalls])
-        size = torch.tensor([[c.width, c.height] for c in smalls], dtype=torch.float32)
-        uv, z = project_lattice_torch(_axes(grid), proj)
-        inside = in_image_mask(uv, z, size)
         tol = max(grid.voxel_size, VISIBILITY_VOXEL_SIZE) + self.sample_spacing
         rays = [cam.rays() for cam in smalls]  # one march for all cameras: origins, dirs, z_scale
         t_hit, _, _ = marcher.march(np.concatenate([r[0] for r in rays]), np.concatenate([r[1] for r in rays]))
         z_hit = np.where(np.isfinite(t_hit.numpy()), t_hit.numpy() * np.concatenate([r[2] for r in rays]), np.inf)
-        count = torch.zeros(grid.num_voxels, dtype=torch.int64)
-        offset = 0
-        for v, cam in enumerate(smalls):
-            surface = torch.from_numpy(z_hit[offset : offset + cam.width * cam.height]).float()
-            offset += cam.width * cam.height
-            ui = uv[v, :, 0].round().clamp(0, cam.width - 1).long()
-            vi = uv[v, :, 1].round().clamp(0, cam.height - 1).long()
-            count += inside[v] & (z[v] <= surface[vi * cam.width + ui] + tol)
-        return count.view(grid.shape).numpy()
+        ends = np.cumsum([cam.width * cam.height for cam in smalls])
+        return lattice_view_count(
+            grid.axis_centers(),
+            np.stack([c.projection_matrix for c in smalls]),
+            np.array([[c.width, c.height] for c in smalls]),
+            np.split(z_hit.astype(np.float32), ends[:-1]),
+            tol,
+        )
 
     def workspace_march(self, scene: EncodedScene, voxel_size: float) -> AlphaGridMarch:
         """The ray-marching structures of the workspace alpha at one of WORKSPACE_LEVELS, cached per request."""

@@ -14,13 +14,14 @@ from occupancy.camera import (
     in_image_mask,
     intrinsics_from_fov,
     invert_pose,
+    lattice_view_count,
     look_at,
     pixels_to_grid_sample,
-    project_lattice_torch,
     project_points_torch,
     validate_intrinsics,
     validate_pose,
 )
+from occupancy.grid import WorkspaceGrid
 
 W, H = 640, 480
 K0 = np.array([[612.3, 0.0, 321.7], [0.0, 608.9, 238.2], [0.0, 0.0, 1.0]])
@@ -482,21 +483,47 @@ def test_project_points_torch_stays_float32_under_bf16_autocast():
     assert torch.equal(uv_a, uv) and torch.equal(z_a, z)
 
 
-def test_project_lattice_torch_is_project_points_torch_of_the_lattice():
-    """The voxel-grid projection the engine counts frusta with gives the very floats of projecting every voxel
-    centre, in C order over (x, y, z), under bf16 autocast too."""
-    from occupancy.grid import WorkspaceGrid
+def _lattice_cameras() -> tuple[WorkspaceGrid, list[Camera]]:
+    """A workspace grid and three cameras: one outside the box, one whose frustum cuts it, one inside it (so some
+    voxels lie behind it)."""
+    grid = WorkspaceGrid((-0.3, -0.4, 0.0), (0.3, 0.4, 0.3), 0.01)
+    eyes = [(0.6, 0.0, 0.5), (0.1, 0.6, 0.15), (0.0, 0.05, 0.12)]
+    return grid, [Camera(K0, W, H, look_at(np.array(e), np.array([0.0, -0.1, 0.1]))) for e in eyes]
 
-    rng = np.random.default_rng(13)
-    cams = [make_camera(rng) for _ in range(3)]
-    grid = WorkspaceGrid((-0.3, -0.4, 0.0), (0.3, 0.4, 0.3), 0.03)
-    P = torch.from_numpy(np.stack([c.projection_matrix for c in cams])).float()
-    axes = [torch.from_numpy(a).float() for a in grid.axis_centers()]
-    uv, z = project_points_torch(torch.from_numpy(grid.centers()).float(), P)
-    with torch.autocast("cpu", dtype=torch.bfloat16):
-        uv_l, z_l = project_lattice_torch(axes, P)
-    assert uv_l.shape == (3, grid.num_voxels, 2) and z_l.shape == (3, grid.num_voxels)
-    assert torch.equal(uv_l, uv) and torch.equal(z_l, z)
+
+def test_lattice_view_count_is_in_image_mask_of_the_projected_centres():
+    """The engine's frustum count of a voxel grid gives, at every centre, the views that in_image_mask of
+    project_points_torch (the cost volume's mask) finds, to the last voxel."""
+    grid, cams = _lattice_cameras()
+    P = np.stack([c.projection_matrix for c in cams])
+    size = np.array([[c.width, c.height] for c in cams])
+    uv, z = project_points_torch(torch.from_numpy(grid.centers()).float(), torch.from_numpy(P).float())
+    inside = in_image_mask(uv, z, torch.from_numpy(size).float())
+    count = lattice_view_count(grid.axis_centers(), P, size)
+    assert count.shape == grid.shape
+    assert np.array_equal(count, inside.sum(0).view(grid.shape).numpy())
+    assert set(np.unique(count)) == {0, 1, 2, 3}
+
+
+def test_lattice_view_count_with_surfaces_keeps_the_views_not_behind_them():
+    """With a depth map per view, a view counts where its nearest pixel's surface (+ tol) is not in front of the
+    voxel centre; inf depth (no surface) keeps every voxel in the frustum."""
+    grid, cams = _lattice_cameras()
+    rng = np.random.default_rng(3)
+    depths = [rng.uniform(0.1, 0.9, (H, W)).astype(np.float32) for _ in cams]
+    depths[2][:, : W // 2] = np.inf
+    P = np.stack([c.projection_matrix for c in cams])
+    size = np.array([[c.width, c.height] for c in cams])
+    uv, z = project_points_torch(torch.from_numpy(grid.centers()).float(), torch.from_numpy(P).float())
+    inside = in_image_mask(uv, z, torch.from_numpy(size).float())
+    expected = torch.zeros(grid.num_voxels, dtype=torch.int64)
+    for v, depth in enumerate(depths):
+        col = uv[v, :, 0].round().clamp(0, W - 1).long()
+        row = uv[v, :, 1].round().clamp(0, H - 1).long()
+        expected += inside[v] & (z[v] <= torch.from_numpy(depth)[row, col] + 0.015)
+    count = lattice_view_count(grid.axis_centers(), P, size, depths, 0.015)
+    assert np.array_equal(count, expected.view(grid.shape).numpy())
+    assert (count < lattice_view_count(grid.axis_centers(), P, size)).any()
 
 
 def _sample(image: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
