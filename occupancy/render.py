@@ -126,12 +126,16 @@ def settled_upsampling(coarse_alpha: torch.Tensor, fine_shape: tuple[int, int, i
     each axis (clamped at the border, as grid_sample's border padding). There the upsampled alpha is as good as
     the field; every other fine voxel needs the MLP.
     """
-    a = F.pad(coarse_alpha.float()[None, None], (1, 1, 1, 1, 1, 1), mode="replicate")
-    hi = F.max_pool3d(a, 2, 1)[0, 0]
-    lo = -F.max_pool3d(-a, 2, 1)[0, 0]
+    hi = lo = F.pad(coarse_alpha.float()[None, None], (1, 1, 1, 1, 1, 1), mode="replicate")[0, 0]
+    for axis in range(3):  # max and min over each 2x2x2 block of neighbours
+        n = hi.shape[axis] - 1
+        hi = torch.maximum(hi.narrow(axis, 0, n), hi.narrow(axis, 1, n))
+        lo = torch.minimum(lo.narrow(axis, 0, n), lo.narrow(axis, 1, n))
     block = (hi < CERTAIN_FREE) | (lo > CERTAIN_OCCUPIED)  # block b holds coarse voxels b - 1 and b
-    index = [torch.div(torch.arange(n) - 1, 2, rounding_mode="floor") + 1 for n in fine_shape]
-    return block[index[0][:, None, None], index[1][None, :, None], index[2][None, None, :]]
+    # fine voxel i reads block (i + 1) // 2: entry i + 1 of the block repeated twice
+    for axis, n in enumerate(fine_shape):
+        block = block.repeat_interleave(2, dim=axis).narrow(axis, 1, n)
+    return block.contiguous()
 
 
 SKIP_MARGIN_VOXELS = 1.5 * np.sqrt(3)  # nearest lookup: within sqrt(3)/2 voxel; trilinear reads within sqrt(3)
