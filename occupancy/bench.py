@@ -3,7 +3,8 @@
 A benchmark prints figures; it asserts nothing. The standard request: 3 source views (left eye at the right, mid and
 left head poses) at the model size, the full workspace at 1 cm with state, alpha and visibility, one 320x240 depth
 map (head RGB-D camera, mid pose) and 10k query points. It is timed repeated on one scene, and once each on other
-eval scenes and source settings, as a server sees requests.
+eval scenes and source settings, as a server sees requests. Each speed-up over the reference path compares a
+reference request with the fast request run just before it.
 """
 
 from __future__ import annotations
@@ -88,8 +89,7 @@ def run_bench(
     print(f"CPU: {_cpu()}")
 
     standard_request(engine, views, depth_cam, points)  # warm-up
-    fast_runs = [standard_request(engine, views, depth_cam, points) for _ in range(runs)]
-    fast = [r[0] for r in fast_runs]
+    fast = [standard_request(engine, views, depth_cam, points)[0] for _ in range(runs)]
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\nstandard request, fast path ({runs} runs):")
     for stage in (*STAGES, "total"):
@@ -101,26 +101,43 @@ def run_bench(
         f"(as a server sees them): total {_stats(varied)}"
     )
 
-    ref_runs = max(2, runs // 5)
-    ref_runs_out = [standard_request(engine, views, depth_cam, points, reference=True) for _ in range(ref_runs)]
-    ref = [r[0] for r in ref_runs_out]
-    fast_total = np.median([t["total"] for t in fast])
-    ref_total = np.median([t["total"] for t in ref])
-    print(f"\nreference path (MLP at every voxel and every ray sample, {ref_runs} runs):")
+    # each reference request right after a fast one, so that every ratio compares two requests seconds apart:
+    # this machine's speed drifts by 20 % and more within minutes
+    pair_count = max(3, runs // 2)
+    pairs = [
+        (
+            standard_request(engine, views, depth_cam, points),
+            standard_request(engine, views, depth_cam, points, reference=True),
+        )
+        for _ in range(pair_count)
+    ]
+    ref = [r[0] for _, r in pairs]
+    print(f"\nreference path (MLP at every voxel and every ray sample, {pair_count} runs):")
     for stage in ("voxels", "depth", "queries", "total"):
         print(f"  {stage:11s} {_stats([t.get(stage, 0.0) for t in ref])}")
-    print(f"  speed-up of the standard request: {ref_total / fast_total:.1f}x")
+
+    def speed_up(stage: str) -> str:
+        ratios = [r[0][stage] / f[0][stage] for f, r in pairs]
+        return f"median {np.median(ratios):.1f}x (pairs: {', '.join(f'{x:.1f}' for x in ratios)})"
+
+    print(
+        f"  speed-up of the standard request, each reference run against the fast run just before it: "
+        f"{speed_up('total')}"
+    )
     fast_points, ref_points = fast[-1]["mlp_points"], ref[-1]["mlp_points"]
     print(
         f"  renderer MLP points per request: reference {ref_points}, fast {fast_points} "
         f"({ref_points / max(fast_points, 1):.0f}x fewer)"
     )
+    print(f"  speed-up of the voxels stage within those requests: {speed_up('voxels')}")
+    fast_vox, ref_vox = _voxels_alone(engine, views, runs)
     print(
-        f"  speed-up of the voxel output alone (fast vs dense MLP at every 1 cm voxel): "
-        f"{np.median([t['voxels'] for t in ref]) / np.median([t['voxels'] for t in fast]):.1f}x"
+        f"  the voxel output alone (1 cm state + alpha of a new request, fast and dense MLP at every voxel in turn, "
+        f"{runs} runs each): fast {_stats(fast_vox)}, dense {_stats(ref_vox)}; speed-up "
+        f"{np.median(ref_vox) / np.median(fast_vox):.1f}x"
     )
 
-    (_, state_fast, depth_fast), (_, state_ref, depth_ref) = fast_runs[-1], ref_runs_out[-1]
+    (_, state_fast, depth_fast), (_, state_ref, depth_ref) = pairs[-1]
     occ_fast, occ_ref = state_fast == 1, state_ref == 1
     union = np.logical_or(occ_fast, occ_ref).sum()
     both = np.isfinite(depth_fast) & np.isfinite(depth_ref)
@@ -151,6 +168,17 @@ def run_bench(
             g = engine.voxels(engine.encode(views), voxel_size=size)
             times.append(1000 * (time.perf_counter() - t0))
         print(f"  {100 * size:.1f} cm ({np.prod(g.grid.shape)} voxels): {_stats(times)}")
+
+
+def _voxels_alone(engine: OccupancyEngine, views, runs: int) -> tuple[list[float], list[float]]:
+    """ms of the 1 cm state + alpha grid of a freshly encoded request, fast and reference in turn, `runs` each."""
+    times: dict[bool, list[float]] = {False: [], True: []}
+    for _ in range(runs):
+        for reference in (False, True):
+            scene = engine.encode(views)
+            engine.voxels(scene, voxel_size=0.01, encodings=("state_u8", "alpha_f16"), reference=reference)
+            times[reference].append(scene.timing_ms["voxels"])
+    return times[False], times[True]
 
 
 def _varied_requests(engine: OccupancyEngine, data: str, points: np.ndarray, scenes: int = 12) -> list[float]:
