@@ -1,7 +1,8 @@
 """Pinhole cameras in the OpenCV optical frame (x right, y down, z forward), metres.
 
 All camera and frame math of the project lives here: projection, back-projection, rays, resizing, pose validation,
-and the torch helpers the network uses to sample images at projected points.
+the torch helpers the network uses to sample images at projected points, and the compiled count of the views that
+see each point of a voxel lattice.
 
 Conventions (see CONVENTIONS.md): pixel (0, 0) is the centre of the top-left pixel, so u = fx * x / z + cx;
 `T_world_cam` maps camera coordinates to world coordinates, `p_world = T_world_cam @ p_cam`.

@@ -267,7 +267,7 @@ class OccupancyEngine:
         return self.frozen.alpha(scene.volume, points_world, scene.views)
 
     def view_count(self, scene: EncodedScene, grid: WorkspaceGrid) -> torch.Tensor:
-        """(nx, ny, nz) int: number of source frusta containing each voxel centre of `grid`."""
+        """(nx, ny, nz) int32: number of source frusta containing each voxel centre of `grid`."""
         views = scene.views
         return torch.from_numpy(
             lattice_view_count(grid.axis_centers(), views.projection.numpy(), views.image_size.numpy())

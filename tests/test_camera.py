@@ -523,7 +523,10 @@ def test_lattice_view_count_with_surfaces_keeps_the_views_not_behind_them():
         expected += inside[v] & (z[v] <= torch.from_numpy(depth)[row, col] + 0.015)
     count = lattice_view_count(grid.axis_centers(), P, size, depths, 0.015)
     assert np.array_equal(count, expected.view(grid.shape).numpy())
-    assert (count < lattice_view_count(grid.axis_centers(), P, size)).any()
+    frustum = lattice_view_count(grid.axis_centers(), P, size)
+    assert (count < frustum).any()
+    no_surface = [np.full((H, W), np.inf, np.float32)] * len(cams)
+    assert np.array_equal(lattice_view_count(grid.axis_centers(), P, size, no_surface, 0.0), frustum)
 
 
 def _sample(image: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
