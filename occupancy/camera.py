@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 ORTHONORMAL_TOL = 1e-4
+MIN_DEPTH_M = 1e-6  # projections count as in front of a camera above this z-depth
 
 
 class CameraError(ValueError):
@@ -313,10 +314,8 @@ def project_points_torch(points_world: torch.Tensor, projection: torch.Tensor) -
     p = projection[:, None, :, 3]
     for axis in range(3):
         p = p + projection[:, None, :, axis] * points_world[None, :, axis, None]
-    return _pixels_and_depth(p)
-
-
-LATTICE_MIN_DEPTH = np.float32(1e-6)  # as _pixels_and_depth's clamp and in_image_mask's z test
+    z = p[..., 2]
+    return p[..., :2] / z.clamp(min=MIN_DEPTH_M).unsqueeze(-1), z
 
 
 @numba.njit(nogil=True)
@@ -326,7 +325,7 @@ def _count_lattice_views(
     """out[i, j, k] += the views v whose image area holds lattice point (x[i], y[j], z[k]), in front of the camera;
     with a non-empty `surface`, only where the point's z-depth is at most surface[surface_offset[v] + row * W + col]
     + surface_tol at its nearest pixel. float32 throughout, summed in project_points_torch's order."""
-    half = np.float32(0.5)
+    half, min_depth = np.float32(0.5), np.float32(MIN_DEPTH_M)
     for v in range(projection.shape[0]):
         p = projection[v]
         w, h = image_size[v, 0], image_size[v, 1]
@@ -341,7 +340,7 @@ def _count_lattice_views(
                 b2 = a2 + p[2, 1] * y[j]
                 for k in range(z.shape[0]):
                     depth = b2 + p[2, 2] * z[k]
-                    if not depth > LATTICE_MIN_DEPTH:
+                    if not depth > min_depth:
                         continue
                     col = (b0 + p[0, 2] * z[k]) / depth
                     row = (b1 + p[1, 2] * z[k]) / depth
@@ -384,12 +383,6 @@ def lattice_view_count(
     return out
 
 
-def _pixels_and_depth(p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Homogeneous pixels (V, N, 3) -> pixels uv (V, N, 2) and z-depth (V, N)."""
-    z = p[..., 2]
-    return p[..., :2] / z.clamp(min=1e-6).unsqueeze(-1), z
-
-
 def pixels_to_grid_sample(uv: torch.Tensor, image_size: torch.Tensor) -> torch.Tensor:
     """Pixels uv (V, N, 2) -> grid_sample(align_corners=False) coordinates (2u + 1) / W - 1.
 
@@ -403,4 +396,4 @@ def in_image_mask(uv: torch.Tensor, z: torch.Tensor, image_size: torch.Tensor) -
     """(V, N) bool: in front of the camera and inside the image area [-0.5, W - 0.5] x [-0.5, H - 0.5]."""
     wh = image_size.to(uv.dtype).unsqueeze(1)
     inside = (uv >= -0.5) & (uv <= wh - 0.5)
-    return (z > 1e-6) & inside[..., 0] & inside[..., 1]
+    return (z > MIN_DEPTH_M) & inside[..., 0] & inside[..., 1]
