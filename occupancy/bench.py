@@ -3,8 +3,10 @@
 A benchmark prints figures; it asserts nothing. The standard request: 3 source views (left eye at the right, mid and
 left head poses) at the model size, the full workspace at 1 cm with state, alpha and visibility, one 320x240 depth
 map (head RGB-D camera, mid pose) and 10k query points. It is timed repeated on one scene, and once each on other
-eval scenes and source settings, as a server sees requests. Each speed-up over the reference path compares a
-reference request with the fast request run just before it.
+eval scenes and source settings, as a server sees requests. Each speed-up over the reference path (the MLP in
+fp32 at every voxel and every ray sample) compares a reference request with the fast request run just before it.
+Where the fast path's MLP runs in bf16, the pairs are repeated against a bf16 reference, which separates the bf16
+lever from the others.
 """
 
 from __future__ import annotations
@@ -53,7 +55,7 @@ def standard_request(engine: OccupancyEngine, views, depth_cam, points, referenc
         with torch.inference_mode():
             timing = scene.timing_ms
             t = time.perf_counter()
-            engine.alpha_at(scene, torch.from_numpy(points).float())
+            engine.alpha_at(scene, torch.from_numpy(points).float(), reference=True)
             timing["queries"] = 1000 * (time.perf_counter() - t)
     else:
         engine.query(scene, points)
@@ -101,9 +103,46 @@ def run_bench(
         f"(as a server sees them): total {_stats(varied)}"
     )
 
+    pair_count = max(3, runs // 2)
+    _speed_ups(engine, views, depth_cam, points, pair_count, runs)
+    if engine.reference_precision != engine.precision:
+        # the same pairs with the reference MLP in the fast path's precision: the levers besides bf16
+        same = OccupancyEngine(
+            model_dir,
+            threads=threads,
+            precision=engine.precision,
+            onnx_precision=onnx_precision,
+            reference_precision=engine.precision,
+        )
+        _speed_ups(same, views, depth_cam, points, pair_count, runs)
+
+    _onnx_vs_torch(engine, model_dir, views, runs)
+
+    print("\nlatency vs number of views (encode + 1 cm state grid):")
+    all_eyes = scene.find("eye_left") + scene.find("eye_right")
+    for v in (1, 2, 3, 5, 8):
+        vs = [SourceView(scene.rgb(n), scene.camera(n)) for n in all_eyes[:: max(len(all_eyes) // v, 1)][:v]]
+        times = []
+        for _ in range(max(3, runs // 2)):
+            t0 = time.perf_counter()
+            engine.voxels(engine.encode(vs), voxel_size=0.01)
+            times.append(1000 * (time.perf_counter() - t0))
+        print(f"  V={v}: {_stats(times)}")
+    print("\nlatency vs resolution (3 views, encode + state grid):")
+    for size in (0.02, 0.01, 0.005):
+        times = []
+        for _ in range(max(3, runs // 2)):
+            t0 = time.perf_counter()
+            g = engine.voxels(engine.encode(views), voxel_size=size)
+            times.append(1000 * (time.perf_counter() - t0))
+        print(f"  {100 * size:.1f} cm ({np.prod(g.grid.shape)} voxels): {_stats(times)}")
+
+
+def _speed_ups(engine: OccupancyEngine, views, depth_cam, points, pair_count: int, runs: int) -> None:
+    """Print the reference path's stage times and its speed-ups against the fast path, and the fast against the
+    reference results of the last pair."""
     # each reference request right after a fast one, so that every ratio compares two requests seconds apart:
     # this machine's speed drifts by 20 % and more within minutes
-    pair_count = max(3, runs // 2)
     pairs = [
         (
             standard_request(engine, views, depth_cam, points),
@@ -112,7 +151,10 @@ def run_bench(
         for _ in range(pair_count)
     ]
     ref = [r[0] for _, r in pairs]
-    print(f"\nreference path (MLP at every voxel and every ray sample, {pair_count} runs):")
+    print(
+        f"\nreference path (MLP in {engine.reference_precision} at every voxel and every ray sample; fast path MLP in "
+        f"{engine.precision}; {pair_count} runs):"
+    )
     for stage in ("voxels", "depth", "queries", "total"):
         print(f"  {stage:11s} {_stats([t.get(stage, 0.0) for t in ref])}")
 
@@ -124,7 +166,7 @@ def run_bench(
         f"  speed-up of the standard request, each reference run against the fast run just before it: "
         f"{speed_up('total')}"
     )
-    fast_points, ref_points = fast[-1]["mlp_points"], ref[-1]["mlp_points"]
+    fast_points, ref_points = pairs[-1][0][0]["mlp_points"], ref[-1]["mlp_points"]
     print(
         f"  renderer MLP points per request: reference {ref_points}, fast {fast_points} "
         f"({ref_points / max(fast_points, 1):.0f}x fewer)"
@@ -147,27 +189,6 @@ def run_bench(
         f"{1000 * np.abs(depth_fast - depth_ref)[both].mean():.3f} mm over {both.sum()} pixels where both hit, "
         f"hit/no-hit disagreement on {np.mean(np.isfinite(depth_fast) != np.isfinite(depth_ref)):.2%} of pixels"
     )
-
-    _onnx_vs_torch(engine, model_dir, views, runs)
-
-    print("\nlatency vs number of views (encode + 1 cm state grid):")
-    all_eyes = scene.find("eye_left") + scene.find("eye_right")
-    for v in (1, 2, 3, 5, 8):
-        vs = [SourceView(scene.rgb(n), scene.camera(n)) for n in all_eyes[:: max(len(all_eyes) // v, 1)][:v]]
-        times = []
-        for _ in range(max(3, runs // 2)):
-            t0 = time.perf_counter()
-            engine.voxels(engine.encode(vs), voxel_size=0.01)
-            times.append(1000 * (time.perf_counter() - t0))
-        print(f"  V={v}: {_stats(times)}")
-    print("\nlatency vs resolution (3 views, encode + state grid):")
-    for size in (0.02, 0.01, 0.005):
-        times = []
-        for _ in range(max(3, runs // 2)):
-            t0 = time.perf_counter()
-            g = engine.voxels(engine.encode(views), voxel_size=size)
-            times.append(1000 * (time.perf_counter() - t0))
-        print(f"  {100 * size:.1f} cm ({np.prod(g.grid.shape)} voxels): {_stats(times)}")
 
 
 def _voxels_alone(engine: OccupancyEngine, views, runs: int) -> tuple[list[float], list[float]]:

@@ -5,7 +5,8 @@ It knows nothing of HTTP. A request encodes its source views once (`encode`), th
 maps, point queries and a mesh from the returned `EncodedScene`. Errors a caller can cause raise `EngineError`
 with the offending field, never a crash or a wrongly shaped result.
 
-Fast paths (the reference path, MLP at every voxel and every ray sample, stays available for tests and benchmarks):
+Fast paths (the reference path, the MLP in fp32 at every voxel and every ray sample, stays available as the
+oracle of tests and the baseline of benchmarks):
   * voxels: alpha upsampled from a 2x coarser grid, the MLP re-evaluated only at voxels whose upsampling reads
     coarse values that are not all clearly free or all clearly occupied; voxels outside every source frustum are
     skipped (alpha 0, state unknown);
@@ -14,7 +15,9 @@ Fast paths (the reference path, MLP at every voxel and every ray sample, stays a
     distance transform) and stops each ray at its hit; the MLP runs only at samples near voxels that are not
     clearly free or clearly occupied, batched over all rays;
   * the MLP (`FrozenField`: weights cast once, fused linear + ReLU kernels, cache-sized batches) runs in bf16 where
-    the CPU computes bf16 natively, in fp32 elsewhere; the reference path uses the same MLP.
+    the CPU computes bf16 natively, in fp32 elsewhere. The reference path runs it in fp32 whatever the fast path
+    runs (`reference_precision`), so that fast against reference measures every lever, bf16 included, against the
+    model's own function.
 """
 
 from __future__ import annotations
@@ -142,8 +145,11 @@ class OccupancyEngine:
         precision: str = "auto",
         limits: EngineLimits | None = None,
         onnx_precision: str = "auto",
+        reference_precision: str = "fp32",
     ):
         """precision: of the renderer MLP (auto: bf16 where the CPU computes it natively, else fp32).
+        reference_precision: of the reference path's MLP, 'fp32' (the oracle) or 'bf16' (for benchmarks that
+        separate the bf16 lever from the others).
         onnx_precision: of the exported graphs, 'fp32' (parity-tested against torch), 'int8' (the int8 copies
         the folder has, `occupancy export --int8-calibration`: the U-Net's), or 'auto' (int8 where the folder
         has it)."""
@@ -183,6 +189,14 @@ class OccupancyEngine:
         self.field.eval()
         self.precision = resolve_precision(precision, torch.device("cpu"))
         self.frozen = FrozenField(self.field, inference_dtype(self.precision))
+        if reference_precision not in ("fp32", "bf16"):
+            raise EngineError("reference_precision", f"must be fp32 or bf16, got {reference_precision!r}")
+        self.reference_precision = reference_precision
+        self.reference_field = (
+            self.frozen
+            if reference_precision == self.precision
+            else FrozenField(self.field, inference_dtype(reference_precision))
+        )
         self.image_width = int(self.manifest["image"]["width"])
         self.image_height = int(self.manifest["image"]["height"])
         self.mean = np.asarray(self.manifest["image"]["mean"], np.float32).reshape(1, 3, 1, 1)
@@ -261,10 +275,12 @@ class OccupancyEngine:
 
     # ---- alpha evaluation ----
 
-    def alpha_at(self, scene: EncodedScene, points_world: torch.Tensor) -> torch.Tensor:
-        """MLP alpha (N,) float32 at world points (N, 3), in the engine's precision (`FrozenField`)."""
+    def alpha_at(self, scene: EncodedScene, points_world: torch.Tensor, reference: bool = False) -> torch.Tensor:
+        """MLP alpha (N,) float32 at world points (N, 3) (`FrozenField`), in the engine's precision, or with
+        `reference` in the reference path's."""
         scene.mlp_points += len(points_world)
-        return self.frozen.alpha(scene.volume, points_world, scene.views)
+        field = self.reference_field if reference else self.frozen
+        return field.alpha(scene.volume, points_world, scene.views)
 
     def view_count(self, scene: EncodedScene, grid: WorkspaceGrid) -> torch.Tensor:
         """(nx, ny, nz) int32: number of source frusta containing each voxel centre of `grid`."""
@@ -275,7 +291,7 @@ class OccupancyEngine:
 
     def alpha_grid_reference(self, scene: EncodedScene, grid: WorkspaceGrid) -> torch.Tensor:
         """Reference: the MLP at every voxel centre -> alpha (nx, ny, nz) float32."""
-        return self.alpha_at(scene, torch.from_numpy(grid.centers()).float()).view(grid.shape)
+        return self.alpha_at(scene, torch.from_numpy(grid.centers()).float(), reference=True).view(grid.shape)
 
     def seen_alpha(self, scene: EncodedScene, grid: WorkspaceGrid) -> tuple[torch.Tensor, torch.Tensor]:
         """The MLP at every voxel centre a source view sees: alpha (nx, ny, nz) float32 (0 where unseen) and the
@@ -466,7 +482,7 @@ class OccupancyEngine:
         for s in range(0, len(origins), chunk):
             samples = sample_rays(origins[s : s + chunk], dirs[s : s + chunk], self.workspace, self.sample_spacing)
             alpha = torch.zeros(samples.valid.shape)
-            alpha[samples.valid] = self.alpha_at(scene, samples.points[samples.valid])
+            alpha[samples.valid] = self.alpha_at(scene, samples.points[samples.valid], reference=True)
             hits.append(depth_rule(alpha, samples.t)[0])
         return torch.cat(hits)
 

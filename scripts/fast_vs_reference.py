@@ -2,8 +2,9 @@
 
 For each of the first `--scenes` eval scenes and each source setting, one request is encoded once; the 1 cm state
 grid and the depth maps of the 4 paper viewpoints (3 static cameras, head RGB-D at the mid pose) are computed by
-the fast and by the reference path. Prints the occupied-voxel IoU and the mean |depth difference| over pixels where
-both hit, per request and over all of them, and the MLP points of the fast voxel grid.
+the fast and by the reference path (the MLP in fp32 at every voxel and every ray sample, whatever the fast path's
+precision). Prints the occupied-voxel IoU and the mean |depth difference| over pixels where both hit, per request
+and over all of them, and the MLP points of the fast voxel grid.
 
     .venv/bin/python scripts/fast_vs_reference.py [--scenes 4] [--precision auto] [--threads 2]
 """
@@ -28,7 +29,10 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=None)
     args = p.parse_args()
     engine = OccupancyEngine(args.model, threads=args.threads, precision=args.precision)
-    print(f"MLP {engine.precision}, onnxruntime serves {', '.join(engine.onnx_files.values())}")
+    print(
+        f"MLP {engine.precision} (reference path {engine.reference_precision}), onnxruntime serves "
+        f"{', '.join(engine.onnx_files.values())}"
+    )
     ious, diffs, disagree = [], [], []
     for scene in load_dataset(args.data, "eval", limit=args.scenes):
         cams = [scene.camera(n) for n in scene.find("static_rgbd")]

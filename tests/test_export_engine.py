@@ -16,6 +16,7 @@ from occupancy.engine import EngineError, EngineLimits, OccupancyEngine, SourceV
 from occupancy.model import load_checkpoint
 from occupancy.model.network import prepare_views
 from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError, load_manifest
+from occupancy.precision import resolve_precision
 
 SOURCE_POSES = (0, 7, 14, 3, 10)
 
@@ -109,6 +110,23 @@ def test_fast_paths_agree_with_the_reference(shipped, scene, precision):
     both = np.isfinite(d_fast) & np.isfinite(d_ref)
     assert both.sum() > 100
     assert np.abs(d_fast[both] - d_ref[both]).mean() <= 0.002
+
+
+@pytest.mark.skipif(resolve_precision("auto", torch.device("cpu")) != "bf16", reason="the CPU has no native bf16")
+def test_the_reference_path_runs_the_mlp_in_fp32_whatever_the_fast_path_runs(shipped, scene):
+    _, fp32 = shipped
+    bf16 = OccupancyEngine(DEFAULT_MODEL_DIR, precision="bf16", onnx_precision="fp32")
+    box = {"bounds_min": (-0.1, -0.1, 0.0), "bounds_max": (0.1, 0.1, 0.1), "encodings": ("alpha_f16",)}
+    sources = _sources(scene, 2)
+    alphas = {}
+    for name, engine in (("fp32", fp32), ("bf16", bf16)):
+        encoded = engine.encode(sources)
+        alphas[name, "reference"] = engine.voxels(encoded, reference=True, **box).alpha
+        alphas[name, "fast"] = engine.voxels(encoded, **box).alpha
+    np.testing.assert_array_equal(alphas["bf16", "reference"], alphas["fp32", "reference"])
+    assert not np.array_equal(alphas["bf16", "fast"], alphas["fp32", "fast"])  # the fast paths differ in precision
+    with pytest.raises(EngineError, match="reference_precision"):
+        OccupancyEngine(DEFAULT_MODEL_DIR, reference_precision="fp16")
 
 
 def test_requests_count_their_mlp_points_and_the_fast_path_runs_fewer(shipped, scene):
