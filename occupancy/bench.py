@@ -1,12 +1,12 @@
 """`occupancy bench`: latency of the engine's standard request, its speed-up over the reference path, ONNX vs torch.
 
-A benchmark prints figures; it asserts nothing. The standard request: 3 source views (left eye at the right, mid and
-left head poses) at the model size, the full workspace at 1 cm with state, alpha and visibility, one 320x240 depth
-map (head RGB-D camera, mid pose) and 10k query points. It is timed repeated on one scene, and once each on other
-eval scenes and source settings, as a server sees requests. Each speed-up over the reference path (the MLP in
-fp32 at every voxel and every ray sample) compares a reference request with the fast request run just before it.
-Where the fast path's MLP runs in bf16, the pairs are repeated against a bf16 reference, which separates the bf16
-lever from the others.
+A benchmark prints figures; it asserts nothing. The standard request: 3 source views as PNG bytes (left eye at the
+right, mid and left head poses) at the model size, the full workspace at 1 cm with state, alpha and visibility,
+one 320x240 depth map (head RGB-D camera, mid pose) and 10k query points. It is timed repeated on one scene, and
+once each on other eval scenes and source settings, as a server sees requests. Each speed-up over the reference
+path (the MLP in fp32 at every voxel and every ray sample) compares a reference request with the fast request run
+just before it. Where the fast path's MLP runs in bf16, the pairs are repeated against a bf16 reference, which
+separates the bf16 lever from the others.
 """
 
 from __future__ import annotations
@@ -15,15 +15,17 @@ import resource
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
+from occupancy.camera import Camera
 from occupancy.data import head_pose_index, load_dataset, setting_cameras
-from occupancy.engine import OccupancyEngine, SourceView
+from occupancy.engine import OccupancyEngine, SourceView, decode_image
 from occupancy.model_files import DEFAULT_MODEL_DIR
 from occupancy.precision import autocast
 
-STAGES = ("preprocess", "encoder", "volume", "voxels", "visibility", "depth", "queries")
+STAGES = ("decode", "preprocess", "encoder", "volume", "voxels", "visibility", "depth", "queries")
 
 
 def _cpu() -> str:
@@ -42,11 +44,26 @@ def _stats(values: list[float]) -> str:
     return f"median {np.median(a):8.1f} ms   p95 {np.percentile(a, 95):8.1f} ms"
 
 
+def png_views(scene, names: list[str]) -> list[tuple[bytes, Camera]]:
+    """The source views of a request as it arrives: PNG bytes and camera, per view."""
+    return [
+        (cv2.imencode(".png", cv2.cvtColor(scene.rgb(n), cv2.COLOR_RGB2BGR))[1].tobytes(), scene.camera(n))
+        for n in names
+    ]
+
+
+def decoded(views: list[tuple[bytes, Camera]]) -> list[SourceView]:
+    return [SourceView(decode_image(data, f"views[{i}].image"), cam) for i, (data, cam) in enumerate(views)]
+
+
 def standard_request(engine: OccupancyEngine, views, depth_cam, points, reference: bool = False):
-    """Run the standard request once; returns timing_ms per stage plus 'total', the 1 cm state grid and the
-    depth map."""
+    """Run the standard request once from PNG views (`png_views`); returns timing_ms per stage plus 'total', the
+    1 cm state grid and the depth map."""
     t0 = time.perf_counter()
-    scene = engine.encode(views)
+    sources = decoded(views)
+    decode_ms = 1000 * (time.perf_counter() - t0)
+    scene = engine.encode(sources)
+    scene.timing_ms["decode"] = decode_ms
     vox = engine.voxels(
         scene, voxel_size=0.01, encodings=("state_u8", "alpha_f16", "visibility_u8"), reference=reference
     )
@@ -76,8 +93,8 @@ def run_bench(
     model_dir = Path(model_dir) if model_dir else DEFAULT_MODEL_DIR
     engine = OccupancyEngine(model_dir, threads=threads, precision=precision, onnx_precision=onnx_precision)
     scene = load_dataset(data, "eval", limit=1)[0]
-    names = setting_cameras(scene, "left_lmr")
-    views = [SourceView(scene.rgb(n), scene.camera(n)) for n in names]
+    request = png_views(scene, setting_cameras(scene, "left_lmr"))
+    views = decoded(request)
     depth_cam = scene.camera(scene.find("head_rgbd", head_pose_index(scene, "mid"))[0])
     rng = np.random.default_rng(0)
     lo, hi = np.asarray(engine.workspace.bounds_min), np.asarray(engine.workspace.bounds_max)
@@ -90,8 +107,8 @@ def run_bench(
     )
     print(f"CPU: {_cpu()}")
 
-    standard_request(engine, views, depth_cam, points)  # warm-up
-    fast = [standard_request(engine, views, depth_cam, points)[0] for _ in range(runs)]
+    standard_request(engine, request, depth_cam, points)  # warm-up
+    fast = [standard_request(engine, request, depth_cam, points)[0] for _ in range(runs)]
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\nstandard request, fast path ({runs} runs):")
     for stage in (*STAGES, "total"):
@@ -104,7 +121,7 @@ def run_bench(
     )
 
     pair_count = max(3, runs // 2)
-    _speed_ups(engine, views, depth_cam, points, pair_count, runs)
+    _speed_ups(engine, request, depth_cam, points, pair_count, runs)
     if engine.reference_precision != engine.precision:
         # the same pairs with the reference MLP in the fast path's precision: the levers besides bf16
         same = OccupancyEngine(
@@ -114,7 +131,7 @@ def run_bench(
             onnx_precision=onnx_precision,
             reference_precision=engine.precision,
         )
-        _speed_ups(same, views, depth_cam, points, pair_count, runs)
+        _speed_ups(same, request, depth_cam, points, pair_count, runs)
 
     _onnx_vs_torch(engine, model_dir, views, runs)
 
@@ -138,15 +155,15 @@ def run_bench(
         print(f"  {100 * size:.1f} cm ({np.prod(g.grid.shape)} voxels): {_stats(times)}")
 
 
-def _speed_ups(engine: OccupancyEngine, views, depth_cam, points, pair_count: int, runs: int) -> None:
+def _speed_ups(engine: OccupancyEngine, request, depth_cam, points, pair_count: int, runs: int) -> None:
     """Print the reference path's stage times and its speed-ups against the fast path, and the fast against the
     reference results of the last pair."""
     # each reference request right after a fast one, so that every ratio compares two requests seconds apart:
     # this machine's speed drifts by 20 % and more within minutes
     pairs = [
         (
-            standard_request(engine, views, depth_cam, points),
-            standard_request(engine, views, depth_cam, points, reference=True),
+            standard_request(engine, request, depth_cam, points),
+            standard_request(engine, request, depth_cam, points, reference=True),
         )
         for _ in range(pair_count)
     ]
@@ -172,7 +189,7 @@ def _speed_ups(engine: OccupancyEngine, views, depth_cam, points, pair_count: in
         f"({ref_points / max(fast_points, 1):.0f}x fewer)"
     )
     print(f"  speed-up of the voxels stage within those requests: {speed_up('voxels')}")
-    fast_vox, ref_vox = _voxels_alone(engine, views, runs)
+    fast_vox, ref_vox = _voxels_alone(engine, decoded(request), runs)
     print(
         f"  the voxel output alone (1 cm state + alpha of a new request, fast and dense MLP at every voxel in turn, "
         f"{runs} runs each): fast {_stats(fast_vox)}, dense {_stats(ref_vox)}; speed-up "
@@ -209,8 +226,8 @@ def _varied_requests(engine: OccupancyEngine, data: str, points: np.ndarray, sce
     for scene in load_dataset(data, "eval", limit=scenes)[1:]:
         depth_cam = scene.camera(scene.find("head_rgbd", head_pose_index(scene, "mid"))[0])
         for setting in ("left_lmr", "stereo_mid"):
-            views = [SourceView(scene.rgb(n), scene.camera(n)) for n in setting_cameras(scene, setting)]
-            totals.append(standard_request(engine, views, depth_cam, points)[0]["total"])
+            request = png_views(scene, setting_cameras(scene, setting))
+            totals.append(standard_request(engine, request, depth_cam, points)[0]["total"])
     return totals
 
 
