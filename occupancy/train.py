@@ -35,7 +35,6 @@ from occupancy.render import RaySamples, render_rays, sample_rays
 
 CHANGE_THRESHOLD = 8  # grey levels (0..255) of |rgb - empty| that count as "changed"
 CHANGE_DILATE_PX = 5
-EVAL_SETTING_PROBABILITY = 0.15  # each of the three; the rest are random 1..max_source_views eye views
 FREE_MARGIN_M = 0.0025  # ray samples this far in front of the sensor surface are labelled free
 SURFACE_SHELL_M = 0.03  # ray samples this far behind an object surface are labelled occupied
 DEPTH_LABEL_SOURCES = ("target", "fused")  # train.depth_labels: depth_labels or fused_depth_labels
@@ -122,8 +121,26 @@ class TrainBatch:
 class TrainSampler:
     """Draws (scene, source views, target camera, rays) per step from its own RNG."""
 
-    def __init__(self, scenes: list[Scene], max_source_views: int, seed: int, augment: dict | None = None):
-        """augment: the train config (its augment_* keys) to draw an Augmentation per step; None for none."""
+    def __init__(
+        self,
+        scenes: list[Scene],
+        max_source_views: int,
+        seed: int,
+        augment: dict | None = None,
+        setting_shares: dict[str, float] | None = None,
+    ):
+        """augment: the train config (its augment_* keys) to draw an Augmentation per step; None for none.
+        setting_shares: the share of steps whose source views are each evaluation setting (EVAL_SOURCE_SETTINGS
+        names); the other steps draw 1..max_source_views eye views at random. None: every step at random."""
+        shares = setting_shares or {}
+        unknown = set(shares) - set(EVAL_SOURCE_SETTINGS)
+        if unknown or any(not 0.0 <= v <= 1.0 for v in shares.values()) or sum(shares.values()) > 1.0:
+            raise ValueError(
+                f"eval_setting_shares: shares in [0, 1] of {sorted(EVAL_SOURCE_SETTINGS)} summing to at most 1, "
+                f"got {shares}"
+            )
+        self.settings = list(shares)
+        self.setting_bounds = np.cumsum(list(shares.values()))
         self.scenes = scenes
         self.max_source_views = max_source_views
         self.augment = augment
@@ -141,9 +158,9 @@ class TrainSampler:
     def draw(self) -> TrainBatch:
         scene = self.scenes[self.rng.integers(len(self.scenes))]
         r = self.rng.random()
-        settings = list(EVAL_SOURCE_SETTINGS)
-        if r < EVAL_SETTING_PROBABILITY * len(settings):
-            sources = setting_cameras(scene, settings[int(r / EVAL_SETTING_PROBABILITY)])
+        setting = int(np.searchsorted(self.setting_bounds, r, side="right"))
+        if setting < len(self.settings):
+            sources = setting_cameras(scene, self.settings[setting])
         else:
             eyes = scene.find("eye_left") + scene.find("eye_right")
             k = int(self.rng.integers(1, self.max_source_views + 1))
@@ -530,7 +547,9 @@ def train(
         model = nn.parallel.DistributedDataParallel(model)
     scenes = load_dataset(data, "train", limit=train_scenes or cfg.get("train_scenes"))
     val_scenes = load_dataset(val, "all") if val is not None and rank == 0 else []
-    sampler = TrainSampler(scenes, tcfg["max_source_views"], tcfg["seed"] * 1000 + rank + 7919 * start, tcfg)
+    sampler = TrainSampler(
+        scenes, tcfg["max_source_views"], tcfg["seed"] * 1000 + rank + 7919 * start, tcfg, tcfg["eval_setting_shares"]
+    )
     gen = torch.Generator().manual_seed(tcfg["seed"] * 1000 + rank + 7919 * start)
     if rank == 0:
         (out_dir / "config.json").write_text(

@@ -417,3 +417,21 @@ def test_occupied_weight_scales_only_the_occupied_part_of_the_depth_term(sim_dat
         d0, d1, d3 = (RenderLoss(net, 0.1, 1.0, w)(*inputs)[3].item() for w in (0.0, 1.0, 3.0))
     assert d1 > d0 > 0
     assert d3 - d0 == pytest.approx(3 * (d1 - d0), rel=1e-4)
+
+
+def test_sampler_draws_the_evaluation_settings_at_their_shares(sim_dataset):
+    scene = Scene.load(sim_dataset / "scene_0000")
+    shares = {"stereo_mid": 0.2, "left_lmr": 0.5}
+    sampler = TrainSampler([scene], 4, seed=0, setting_shares=shares)
+    draws = 2000
+    exact = {name: set(setting_cameras(scene, name)) for name in shares}
+    counts = dict.fromkeys(shares, 0)
+    for _ in range(draws):
+        sources = set(sampler.draw().source_names)
+        for name, cams in exact.items():
+            counts[name] += sources == cams
+    for name, share in shares.items():  # random draws rarely hit a setting exactly, so these are near the shares
+        assert abs(counts[name] / draws - share) < 0.04, counts
+    for bad in ({"left_mid": 0.7, "left_lmr": 0.5}, {"both_eyes": 0.1}, {"left_mid": -0.1}):
+        with pytest.raises(ValueError, match="eval_setting_shares"):
+            TrainSampler([scene], 4, seed=0, setting_shares=bad)
