@@ -53,6 +53,7 @@ def png_views(scene, names: list[str]) -> list[tuple[bytes, Camera]]:
 
 
 def decoded(views: list[tuple[bytes, Camera]]) -> list[SourceView]:
+    """`png_views` decoded as the service decodes a request's images."""
     return [SourceView(decode_image(data, f"views[{i}].image"), cam) for i, (data, cam) in enumerate(views)]
 
 
@@ -121,7 +122,7 @@ def run_bench(
     )
 
     pair_count = max(3, runs // 2)
-    _speed_ups(engine, request, depth_cam, points, pair_count, runs)
+    _speed_ups(engine, request, views, depth_cam, points, pair_count, runs)
     if engine.reference_precision != engine.precision:
         # the same pairs with the reference MLP in the fast path's precision: the levers besides bf16
         same = OccupancyEngine(
@@ -131,7 +132,7 @@ def run_bench(
             onnx_precision=onnx_precision,
             reference_precision=engine.precision,
         )
-        _speed_ups(same, request, depth_cam, points, pair_count, runs)
+        _speed_ups(same, request, views, depth_cam, points, pair_count, runs)
 
     _onnx_vs_torch(engine, model_dir, views, runs)
 
@@ -155,9 +156,9 @@ def run_bench(
         print(f"  {100 * size:.1f} cm ({np.prod(g.grid.shape)} voxels): {_stats(times)}")
 
 
-def _speed_ups(engine: OccupancyEngine, request, depth_cam, points, pair_count: int, runs: int) -> None:
-    """Print the reference path's stage times and its speed-ups against the fast path, and the fast against the
-    reference results of the last pair."""
+def _speed_ups(engine: OccupancyEngine, request, views, depth_cam, points, pair_count: int, runs: int) -> None:
+    """Print the reference path's stage times, its speed-ups against the fast path and the fast against the
+    reference results of the last pair; `request` as PNG views (`png_views`), `views` the same decoded."""
     # each reference request right after a fast one, so that every ratio compares two requests seconds apart:
     # this machine's speed drifts by 20 % and more within minutes
     pairs = [
@@ -189,7 +190,7 @@ def _speed_ups(engine: OccupancyEngine, request, depth_cam, points, pair_count: 
         f"({ref_points / max(fast_points, 1):.0f}x fewer)"
     )
     print(f"  speed-up of the voxels stage within those requests: {speed_up('voxels')}")
-    fast_vox, ref_vox = _voxels_alone(engine, decoded(request), runs)
+    fast_vox, ref_vox = _voxels_alone(engine, views, runs)
     print(
         f"  the voxel output alone (1 cm state + alpha of a new request, fast and dense MLP at every voxel in turn, "
         f"{runs} runs each): fast {_stats(fast_vox)}, dense {_stats(ref_vox)}; speed-up "
