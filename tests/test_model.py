@@ -83,6 +83,30 @@ def test_density_does_not_depend_on_view_direction(tiny_net):
     assert torch.equal(s1, s2)
 
 
+def test_density_logit_scale_keeps_the_occupied_set_and_moves_alpha_away_from_one_half():
+    torch.manual_seed(1)
+    net = build_model(ModelConfig.from_config(load_config("tiny"))).eval()
+    head = net.field.mlp.sigma
+    with torch.no_grad():
+        volume = net.encode_volume(_views(net, 2))
+        pts = torch.rand(4000, 3) * torch.tensor([0.6, 0.8, 0.3]) + torch.tensor([-0.3, -0.4, 0.0])
+        head.bias.zero_()  # then centre and spread the logit: alpha on both sides of 0.5, not the near-empty init
+        logit = torch.log(torch.expm1(-torch.log1p(-net.alpha(volume, pts).double())))
+        head.weight.mul_(3.0 / logit.std().item())
+        head.bias.fill_(-3.0 * logit.median().item() / logit.std().item())
+        before = net.alpha(volume, pts).double()
+        net.field.mlp.scale_density_logit(2.0)
+        after = net.alpha(volume, pts).double()
+    assert (before < 0.45).sum() > 100 and (before > 0.55).sum() > 100
+    assert torch.equal(before >= 0.5, after >= 0.5)
+    faint, strong = before < 0.5, before > 0.5
+    assert torch.all(after[faint] <= before[faint]) and (after[faint] < 0.9 * before[faint]).any()
+    assert torch.all(after[strong] >= before[strong])
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="density logit scale"):
+            net.field.mlp.scale_density_logit(bad)
+
+
 @pytest.mark.parametrize("colours", [False, True])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 def test_frozen_field_is_the_field_alpha(tiny_net, tiny_colour_net, dtype, colours):

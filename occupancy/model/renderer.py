@@ -3,6 +3,8 @@ them) + position (+ view direction for colour) -> sigma, RGB."""
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -62,6 +64,16 @@ class RendererMLP(nn.Module):
 
     def trunk_features(self, features: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
         return self.trunk(torch.cat([features, position], dim=-1))
+
+    @torch.no_grad()
+    def scale_density_logit(self, factor: float) -> None:
+        """In place: sigma = softplus(factor * s) for the density head's output s. alpha >= 0.5 exactly where
+        s >= 0, so the occupied set at 0.5 stays; factor > 1 moves every other alpha away from 0.5 (faint alpha
+        fainter, strong alpha stronger), factor < 1 towards it. Used by scripts/density_logit_scale.py."""
+        if not (math.isfinite(factor) and factor > 0):
+            raise ValueError(f"density logit scale must be a positive finite number, got {factor}")
+        self.sigma.weight.mul_(factor)
+        self.sigma.bias.mul_(factor)
 
     def density(self, features: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
         """features (N, in_channels - 3), position (N, 3) in [-1, 1] -> sigma (N,) >= 0."""

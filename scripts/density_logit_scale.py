@@ -1,0 +1,80 @@
+"""Depth error against a factor on the density logit: a script that prints figures (and can write the checkpoint).
+
+    .venv/bin/python scripts/density_logit_scale.py --model models/default/model.pt --data data/val --split all \
+        [--scales 1.25 1.5 2] [--write-scale 1.5 --out runs/cal/model.pt] [--threads 2]
+
+`RendererMLP.scale_density_logit(f)` makes sigma = softplus(f * s): alpha >= 0.5 where s >= 0 as before, so the
+occupied set (IoU, completeness, Chamfer) stays, while faint alpha in front of surfaces, which makes the depth rule
+fire early, gets fainter for f > 1. For each factor, the depth MAE on the dataset's `--split` (left eye at the
+L+M+R poses, as training's validation), pooled over the object pixels of all scenes, and the per-scene change
+against f = 1: mean, standard deviation, standard error, and in how many scenes it is lower.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+
+import numpy as np
+import torch
+
+from occupancy.data import load_dataset, setting_cameras
+from occupancy.evaluate import METRIC_VOXEL_SIZE, ModelPredictor, Totals, evaluate_prediction
+from occupancy.model.network import load_checkpoint
+from occupancy.precision import resolve_precision
+
+
+def scene_depth_sums(net, scenes, precision: str) -> np.ndarray:
+    """(scenes, 2): summed |depth error| (m) and object pixel count of each scene, left eye at L+M+R."""
+    grid = scenes[0].grid.sub_grid(voxel_size=METRIC_VOXEL_SIZE)
+    predictor = ModelPredictor(net, precision)
+    rows = []
+    for scene in scenes:
+        sources = setting_cameras(scene, "left_lmr")
+        pred = predictor.predict(scene, sources, grid)
+        pred.render_rgb = None
+        totals = Totals()
+        evaluate_prediction(scene, sources, pred, grid, net.config.sample_spacing, totals)
+        rows.append(totals.sums["mae_depth_m"])
+    return np.array(rows)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", required=True)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--split", default="all")
+    ap.add_argument("--scales", type=float, nargs="+", default=[0.75, 1.25, 1.5, 1.75, 2.0, 2.5])
+    ap.add_argument("--write-scale", type=float, default=None, help="write the model scaled by this factor to --out")
+    ap.add_argument("--out", default=None)
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    if (args.write_scale is None) != (args.out is None):
+        ap.error("--write-scale and --out go together")
+    torch.set_num_threads(args.threads)
+    net, ckpt = load_checkpoint(args.model)
+    scenes = load_dataset(args.data, args.split)
+    precision = resolve_precision("auto", torch.device("cpu"))
+    base = scene_depth_sums(net, scenes, precision)
+    base_mae = base[:, 0] / base[:, 1]
+    pooled = base[:, 0].sum() / base[:, 1].sum() * 1000
+    print(f"{len(scenes)} scenes of {args.data} ({args.split}); scale 1: depth MAE {pooled:.2f} mm")
+    for factor in args.scales:
+        scaled = copy.deepcopy(net)
+        scaled.field.mlp.scale_density_logit(factor)
+        sums = scene_depth_sums(scaled, scenes, precision)
+        delta = (sums[:, 0] / sums[:, 1] - base_mae) * 1000
+        sd = delta.std(ddof=1)
+        print(
+            f"scale {factor:5.3f}: depth MAE {sums[:, 0].sum() / sums[:, 1].sum() * 1000:6.2f} mm; per scene against "
+            f"scale 1: mean {delta.mean():+.2f} mm, sd {sd:.2f}, se {sd / np.sqrt(len(delta)):.2f}, lower in "
+            f"{int((delta < 0).sum())} of {len(delta)}"
+        )
+    if args.out:
+        net.field.mlp.scale_density_logit(args.write_scale)
+        torch.save({**ckpt, "model": net.state_dict(), "density_logit_scale": args.write_scale}, args.out)
+        print(args.out)
+
+
+if __name__ == "__main__":
+    main()
