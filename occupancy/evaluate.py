@@ -56,6 +56,10 @@ class Totals:
         s, n = self.sums.get(key, (0.0, 0.0))
         return s / n if n else float("nan")
 
+    def merge(self, other: Totals) -> None:
+        for key, (s, n) in other.sums.items():
+            self.add(key, s, n)
+
 
 def field_prediction(
     volume: torch.Tensor,
@@ -281,17 +285,27 @@ def summarize(totals: Totals) -> dict:
     return {k: totals.mean(k) for k in keys}
 
 
-def validate(net: OccupancyNet, scenes: list[Scene], precision: str, setting: str = "left_lmr") -> dict:
-    """The figures of `summarize` for `net` on `scenes` under one source setting, without PSNR (no RGB render):
-    the checkpoint selection of training."""
+def scene_totals(net: OccupancyNet, scenes: list[Scene], precision: str, setting: str = "left_lmr") -> list[Totals]:
+    """Per scene, the sums behind `validate` for `net` under one source setting, without PSNR (no RGB render)."""
     metric_grid = scenes[0].grid.sub_grid(voxel_size=METRIC_VOXEL_SIZE)
     predictor = ModelPredictor(net, precision)
-    totals = Totals()
+    per_scene = []
     for scene in scenes:
         sources = setting_cameras(scene, setting)
         pred = predictor.predict(scene, sources, metric_grid)
         pred.render_rgb = None
+        totals = Totals()
         evaluate_prediction(scene, sources, pred, metric_grid, net.config.sample_spacing, totals)
+        per_scene.append(totals)
+    return per_scene
+
+
+def validate(net: OccupancyNet, scenes: list[Scene], precision: str, setting: str = "left_lmr") -> dict:
+    """The figures of `summarize` for `net` on `scenes` under one source setting, without PSNR (no RGB render):
+    the checkpoint selection of training."""
+    totals = Totals()
+    for scene in scene_totals(net, scenes, precision, setting):
+        totals.merge(scene)
     return summarize(totals)
 
 

@@ -18,25 +18,15 @@ import copy
 import numpy as np
 import torch
 
-from occupancy.data import load_dataset, setting_cameras
-from occupancy.evaluate import METRIC_VOXEL_SIZE, ModelPredictor, Totals, evaluate_prediction
+from occupancy.data import load_dataset
+from occupancy.evaluate import scene_totals
 from occupancy.model.network import load_checkpoint
 from occupancy.precision import resolve_precision
 
 
 def scene_depth_sums(net, scenes, precision: str) -> np.ndarray:
     """(scenes, 2): summed |depth error| (m) and object pixel count of each scene, left eye at L+M+R."""
-    grid = scenes[0].grid.sub_grid(voxel_size=METRIC_VOXEL_SIZE)
-    predictor = ModelPredictor(net, precision)
-    rows = []
-    for scene in scenes:
-        sources = setting_cameras(scene, "left_lmr")
-        pred = predictor.predict(scene, sources, grid)
-        pred.render_rgb = None
-        totals = Totals()
-        evaluate_prediction(scene, sources, pred, grid, net.config.sample_spacing, totals)
-        rows.append(totals.sums["mae_depth_m"])
-    return np.array(rows)
+    return np.array([totals.sums["mae_depth_m"] for totals in scene_totals(net, scenes, precision)])
 
 
 def main() -> None:
