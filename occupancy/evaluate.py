@@ -300,13 +300,23 @@ def scene_totals(net: OccupancyNet, scenes: list[Scene], precision: str, setting
     return per_scene
 
 
+def pooled(per_scene: list[Totals]) -> Totals:
+    """The sums of all scenes together (pooled over their pixels and voxels)."""
+    totals = Totals()
+    for scene in per_scene:
+        totals.merge(scene)
+    return totals
+
+
+def scene_depth_mae(per_scene: list[Totals]) -> np.ndarray:
+    """(scenes,) depth MAE (m) of each scene's object pixels, from `scene_totals`."""
+    return np.array([totals.mean("mae_depth_m") for totals in per_scene])
+
+
 def validate(net: OccupancyNet, scenes: list[Scene], precision: str, setting: str = "left_lmr") -> dict:
     """The figures of `summarize` for `net` on `scenes` under one source setting, without PSNR (no RGB render):
     the checkpoint selection of training."""
-    totals = Totals()
-    for scene in scene_totals(net, scenes, precision, setting):
-        totals.merge(scene)
-    return summarize(totals)
+    return summarize(pooled(scene_totals(net, scenes, precision, setting)))
 
 
 def run_eval(

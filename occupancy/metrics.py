@@ -5,6 +5,8 @@ Depth maps are z-depth (H, W) float metres; occupancy grids are bool (nx, ny, nz
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
@@ -110,3 +112,36 @@ def psnr(pred_rgb: np.ndarray, target_rgb: np.ndarray) -> float:
     """PSNR (dB) of colours in [0, 1]."""
     mse = float(np.mean((pred_rgb.astype(np.float64) - target_rgb.astype(np.float64)) ** 2))
     return float(-10.0 * np.log10(max(mse, 1e-12)))
+
+
+@dataclass(frozen=True)
+class PairedChange:
+    """Per-scene change of one model's depth MAE against another's on the same scenes (mm)."""
+
+    mean_mm: float
+    sd_mm: float
+    se_mm: float
+    lower: int
+    scenes: int
+
+    def __str__(self) -> str:
+        return (
+            f"mean {self.mean_mm:+.2f} mm, sd {self.sd_mm:.2f}, se {self.se_mm:.2f}, "
+            f"lower in {self.lower} of {self.scenes}"
+        )
+
+
+def paired_change(base_m: np.ndarray, other_m: np.ndarray) -> PairedChange:
+    """`other_m` against `base_m`, both (scenes,) depth MAE in m of the same scenes in the same order: mean,
+    standard deviation and standard error of the differences, and in how many scenes `other_m` is lower."""
+    base_m, other_m = np.asarray(base_m, dtype=np.float64), np.asarray(other_m, dtype=np.float64)
+    if base_m.shape != other_m.shape or base_m.ndim != 1 or len(base_m) < 2:
+        raise ValueError(
+            f"paired_change needs two (scenes,) arrays of the same scenes, at least 2, got {base_m.shape} and "
+            f"{other_m.shape}"
+        )
+    delta_mm = (other_m - base_m) * 1000.0
+    sd = float(delta_mm.std(ddof=1))
+    return PairedChange(
+        float(delta_mm.mean()), sd, sd / float(np.sqrt(len(delta_mm))), int((delta_mm < 0).sum()), len(delta_mm)
+    )

@@ -15,18 +15,13 @@ from __future__ import annotations
 import argparse
 import copy
 
-import numpy as np
 import torch
 
 from occupancy.data import load_dataset
-from occupancy.evaluate import scene_totals
+from occupancy.evaluate import pooled, scene_depth_mae, scene_totals
+from occupancy.metrics import paired_change
 from occupancy.model.network import load_checkpoint
 from occupancy.precision import resolve_precision
-
-
-def scene_depth_sums(net, scenes, precision: str) -> np.ndarray:
-    """(scenes, 2): summed |depth error| (m) and object pixel count of each scene, left eye at L+M+R."""
-    return np.array([totals.sums["mae_depth_m"] for totals in scene_totals(net, scenes, precision)])
 
 
 def main() -> None:
@@ -45,20 +40,17 @@ def main() -> None:
     net, ckpt = load_checkpoint(args.model)
     scenes = load_dataset(args.data, args.split)
     precision = resolve_precision("auto", torch.device("cpu"))
-    base = scene_depth_sums(net, scenes, precision)
-    base_mae = base[:, 0] / base[:, 1]
-    pooled = base[:, 0].sum() / base[:, 1].sum() * 1000
-    print(f"{len(scenes)} scenes of {args.data} ({args.split}); scale 1: depth MAE {pooled:.2f} mm")
+    base = scene_totals(net, scenes, precision)
+    pooled_mm = pooled(base).mean("mae_depth_m") * 1000
+    print(f"{len(scenes)} scenes of {args.data} ({args.split}); scale 1: depth MAE {pooled_mm:.2f} mm")
     for factor in args.scales:
         scaled = copy.deepcopy(net)
         scaled.field.mlp.scale_density_logit(factor)
-        sums = scene_depth_sums(scaled, scenes, precision)
-        delta = (sums[:, 0] / sums[:, 1] - base_mae) * 1000
-        sd = delta.std(ddof=1)
+        per_scene = scene_totals(scaled, scenes, precision)
+        change = paired_change(scene_depth_mae(base), scene_depth_mae(per_scene))
         print(
-            f"scale {factor:5.3f}: depth MAE {sums[:, 0].sum() / sums[:, 1].sum() * 1000:6.2f} mm; per scene against "
-            f"scale 1: mean {delta.mean():+.2f} mm, sd {sd:.2f}, se {sd / np.sqrt(len(delta)):.2f}, lower in "
-            f"{int((delta < 0).sum())} of {len(delta)}"
+            f"scale {factor:5.3f}: depth MAE {pooled(per_scene).mean('mae_depth_m') * 1000:6.2f} mm; per scene "
+            f"against scale 1: {change}"
         )
     if args.out:
         net.field.mlp.scale_density_logit(args.write_scale)

@@ -73,3 +73,18 @@ def test_visibility_from_sources_respects_occlusion():
 
 def test_psnr():
     assert metrics.psnr(np.full(10, 0.5), np.full(10, 0.6)) == pytest.approx(20.0)
+
+
+def test_paired_change_of_depth_mae_per_scene():
+    base = np.array([0.020, 0.030, 0.025, 0.040])
+    other = base + np.array([-0.002, 0.001, -0.003, -0.004])
+    change = metrics.paired_change(base, other)
+    assert change.mean_mm == pytest.approx(-2.0)
+    assert change.sd_mm == pytest.approx(np.std([-2.0, 1.0, -3.0, -4.0], ddof=1))
+    assert change.se_mm == pytest.approx(change.sd_mm / 2.0)
+    assert (change.lower, change.scenes) == (3, 4)
+    assert str(change) == f"mean -2.00 mm, sd {change.sd_mm:.2f}, se {change.se_mm:.2f}, lower in 3 of 4"
+    with pytest.raises(ValueError, match="same scenes"):
+        metrics.paired_change(base, other[:3])
+    with pytest.raises(ValueError, match="at least 2"):
+        metrics.paired_change(base[:1], other[:1])

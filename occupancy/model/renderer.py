@@ -15,6 +15,8 @@ SIGMA_BIAS_INIT = -5.0
 MIN_POINTS_PER_THREAD = 4096
 INFERENCE_CHUNK = 16384  # points per MLP batch at inference: the activations stay in cache (2x faster than 131072)
 FUSED_LINEAR_RELU = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+# oneDNN's bf16 inner product needs avx512_bf16 / AMX; elsewhere it has no kernel for bf16 and raises.
+FUSED_LINEAR_RELU_BF16 = FUSED_LINEAR_RELU and torch.ops.mkldnn._is_mkldnn_bf16_supported()
 
 
 def thread_batches(volume: torch.Tensor) -> torch.Tensor:
@@ -97,9 +99,10 @@ def padded_rows(n: int) -> int:
 
 
 def linear_relu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-    """relu(x weight^T + bias) without autograd: one oneDNN kernel on the CPU where this torch build has it (the
-    kernel torch's own compiler emits), else F.linear + in-place ReLU. Same numbers either way."""
-    if FUSED_LINEAR_RELU and x.device.type == "cpu":
+    """relu(x weight^T + bias) without autograd: one oneDNN kernel on the CPU where this torch build and CPU have it
+    for x's dtype (the kernel torch's own compiler emits), else F.linear + in-place ReLU. Same numbers either way."""
+    fused = FUSED_LINEAR_RELU_BF16 if x.dtype == torch.bfloat16 else FUSED_LINEAR_RELU
+    if fused and x.device.type == "cpu":
         return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "relu", [], "")
     return F.linear(x, weight, bias).relu_()
 
