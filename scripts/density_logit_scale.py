@@ -41,13 +41,14 @@ def main() -> None:
     scenes = load_dataset(args.data, args.split)
     precision = resolve_precision("auto", torch.device("cpu"))
     base = scene_totals(net, scenes, precision)
+    base_mae = scene_depth_mae(base)
     pooled_mm = pooled(base).mean("mae_depth_m") * 1000
     print(f"{len(scenes)} scenes of {args.data} ({args.split}); scale 1: depth MAE {pooled_mm:.2f} mm")
     for factor in args.scales:
         scaled = copy.deepcopy(net)
         scaled.field.mlp.scale_density_logit(factor)
         per_scene = scene_totals(scaled, scenes, precision)
-        change = paired_change(scene_depth_mae(base), scene_depth_mae(per_scene))
+        change = paired_change(base_mae, scene_depth_mae(per_scene))
         print(
             f"scale {factor:5.3f}: depth MAE {pooled(per_scene).mean('mae_depth_m') * 1000:6.2f} mm; per scene "
             f"against scale 1: {change}"
