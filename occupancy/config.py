@@ -46,6 +46,8 @@ class ModelConfig:
     cost_volume_voxel_size: float
     sample_spacing: float
     point_colours: bool = False  # the renderer also reads the source colours' mean and variance at every point
+    point_colour_patch_px: float = 0.0  # > 0: also at the four pixels this far along u and v (a 5-tap cross)
+    point_colour_view_share: bool = False  # also the share of the max_views source views that see the point
 
     @classmethod
     def from_config(cls, cfg: dict) -> ModelConfig:
@@ -59,6 +61,11 @@ class ModelConfig:
             unet_channels=tuple(m.pop("unet_channels")),
             **m,
         )
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ModelConfig:
+        """The inverse of `to_dict` (a checkpoint's or manifest's `model_config`)."""
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in self.__dict__.items()}

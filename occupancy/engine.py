@@ -34,6 +34,7 @@ import torch.nn.functional as F
 from threadpoolctl import threadpool_limits
 
 from occupancy.camera import Camera, CameraError, lattice_view_count
+from occupancy.config import ModelConfig
 from occupancy.grid import GridError, WorkspaceGrid
 from occupancy.model.network import SourceViews, prepare_views
 from occupancy.model.renderer import FrozenField, NeuralField
@@ -172,19 +173,11 @@ class OccupancyEngine:
         self.onnx_files = {n: self.onnx_file(n, self.onnx_precision) for n in ("encoder.onnx", "volume.onnx")}
         self.encoder = self.onnx_session("encoder.onnx", self.onnx_precision)
         self.volume_net = self.onnx_session("volume.onnx", self.onnx_precision)
-        mcfg = self.manifest["model_config"]
         ws = self.manifest["workspace"]
         self.workspace = WorkspaceGrid(
             tuple(ws["bounds_min"]), tuple(ws["bounds_max"]), self.manifest["cost_volume_voxel_size"]
         )
-        extent = tuple(float(e) for e in np.asarray(self.workspace.shape) * self.workspace.voxel_size)
-        self.field = NeuralField(
-            tuple(self.workspace.origin),
-            extent,
-            mcfg["volume_channels"],
-            mcfg["mlp_width"],
-            bool(mcfg.get("point_colours", False)),
-        )
+        self.field = NeuralField.from_config(ModelConfig.from_dict(self.manifest["model_config"]))
         self.field.load_state_dict(torch.load(self.model_dir / "renderer.pt", weights_only=True))
         self.field.eval()
         self.precision = resolve_precision(precision, torch.device("cpu"))

@@ -30,6 +30,7 @@ from occupancy.evaluate import json_safe, validate
 from occupancy.metrics import OBJECT_MIN_HEIGHT_M
 from occupancy.model import build_model
 from occupancy.model.network import OccupancyNet, prepare_views
+from occupancy.model.renderer import NeuralField
 from occupancy.precision import autocast, resolve_precision
 from occupancy.render import RaySamples, render_rays, sample_rays
 
@@ -474,6 +475,34 @@ def save_checkpoint(path: Path, net: OccupancyNet, opt, step: int, cfg: dict, ex
     tmp.replace(path)
 
 
+WIDENABLE_MODEL_KEYS = ("point_colour_patch_px", "point_colour_view_share")
+
+
+def widened_state(init_ckpt: dict, config: ModelConfig, path: str) -> dict:
+    """The state dict of a model file for a model of `config`: as it is where the model configs are equal; where
+    they differ only in the renderer's point colour inputs (`WIDENABLE_MODEL_KEYS`, both with `point_colours`),
+    the first MLP layer's weight columns are moved to their inputs' places (by `NeuralField.mlp_input_names`) and
+    new inputs get zero weights, so the model starts as the same function of its old inputs."""
+    try:
+        src = ModelConfig.from_dict(init_ckpt["model_config"])
+        state = dict(init_ckpt["model"])
+    except (KeyError, TypeError) as err:
+        raise DataError(path, f"--init is not a model file of this project: {err}") from None
+    if src == config:
+        return state
+    same_otherwise = {**src.to_dict(), **{k: getattr(config, k) for k in WIDENABLE_MODEL_KEYS}} == config.to_dict()
+    if not (same_otherwise and src.point_colours and config.point_colours):
+        raise DataError(path, "--init holds a model of another model config than --config's")
+    src_names, dst_names = NeuralField.mlp_input_names(src), NeuralField.mlp_input_names(config)
+    if not set(src_names) <= set(dst_names):
+        raise DataError(path, "--init reads point colours that --config's model does not: it cannot be widened")
+    key = "field.mlp.trunk.0.weight"
+    weight = state[key].new_zeros(state[key].shape[0], len(dst_names))
+    weight[:, [dst_names.index(n) for n in src_names]] = state[key]
+    state[key] = weight
+    return state
+
+
 def train(
     config: str,
     data: str,
@@ -489,7 +518,8 @@ def train(
     """Train (or resume) a model; returns the path of RUN/model.pt.
 
     init: a model or checkpoint file whose weights start a fresh run (fine-tuning with a new optimiser and
-    schedule); ignored when RUN holds a checkpoint to resume. Its model config must equal this config's.
+    schedule); ignored when RUN holds a checkpoint to resume. Its model config must equal this config's, or differ
+    only in the point colours the renderer reads (`widened_state`).
 
     val: a separate dataset folder (every scene in its split.json). Every `val_every` steps the model's depth MAE
     on it (left eye, L+M+R poses) is logged, the best checkpoint is kept as RUN/best.pt, and model.pt is that
@@ -523,8 +553,7 @@ def train(
         if not Path(init).is_file():
             raise DataError(init, "--init: no such model file")
         init_ckpt = torch.load(init, map_location=device, weights_only=True)
-        if init_ckpt.get("model_config") != mcfg.to_dict():
-            raise DataError(init, "--init holds a model of another model config than --config's")
+        init_ckpt["model"] = widened_state(init_ckpt, mcfg, init)
         init_info = {"path": str(init), "trained_steps": init_ckpt.get("trained_steps", init_ckpt.get("step"))}
     start = 0
     best = {"step": None, "mae_depth_m": math.inf}

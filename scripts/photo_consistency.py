@@ -3,10 +3,12 @@
 For the object pixels of the head RGB-D camera at the mid pose, points are placed along each pixel's ray at
 z-depth offsets from the sensor's surface; at each point the RGB of every source view is sampled bilinearly where it
 projects (the views that see it in their image; occlusion ignored) and its variance across the views is taken, as
-`cost_volume.point_colour_stats` does. Prints the mean variance per offset and the share of pixels whose variance at
-the surface is below the variance in front of it.
+`cost_volume.point_colour_stats` does (with `--patch-px`, at its 5-tap cross, the variance averaged over the taps).
+Prints the mean variance per offset and the share of pixels whose variance at the surface is below the variance in
+front of it.
 
-    .venv/bin/python scripts/photo_consistency.py --data data/val [--scenes 6] [--settings left_lmr stereo_mid]
+    .venv/bin/python scripts/photo_consistency.py --data data/val [--scenes 6] [--settings left_lmr stereo_mid] \
+        [--patch-px 1]
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import torch
 from occupancy import metrics
 from occupancy.data import head_pose_index, load_dataset, setting_cameras
 from occupancy.evaluate import METRIC_VOXEL_SIZE
-from occupancy.model.cost_volume import point_colour_stats
+from occupancy.model.cost_volume import point_colour_stats, point_colour_taps
 from occupancy.model.network import prepare_views
 
 OFFSETS_MM = (-40, -30, -20, -10, -5, 0, 5)
@@ -30,7 +32,9 @@ def main() -> None:
     ap.add_argument("--data", default="data/val")
     ap.add_argument("--scenes", type=int, default=6)
     ap.add_argument("--settings", nargs="+", default=["left_lmr", "stereo_mid"])
+    ap.add_argument("--patch-px", type=float, default=0.0, help="0: the point's pixel; r: a 5-tap cross, r px apart")
     args = ap.parse_args()
+    taps = len(point_colour_taps(args.patch_px))
     scenes = load_dataset(args.data, "all")[: args.scenes]
     for setting in args.settings:
         variances = []
@@ -47,13 +51,14 @@ def main() -> None:
             per_offset = []
             for offset_mm in OFFSETS_MM:
                 points = torch.from_numpy(camera.backproject(uv, z + offset_mm / 1000.0)).float()
-                stats = point_colour_stats(points, views.images, views.projection, views.image_size)
-                per_offset.append(stats[:, 3:].mean(dim=1).numpy())
+                stats = point_colour_stats(points, views.images, views.projection, views.image_size, args.patch_px)
+                per_offset.append(stats[:, 3 * taps : 6 * taps].mean(dim=1).numpy())
             variances.append(np.stack(per_offset))
         v = np.concatenate(variances, axis=1)
         at_surface = v[OFFSETS_MM.index(0)]
         means = ", ".join(f"{o} mm {1e4 * v[k].mean():.2f}" for k, o in enumerate(OFFSETS_MM))
-        print(f"{setting}: {v.shape[1]} object pixels; mean RGB variance x 1e4 by z offset from the surface: {means}")
+        print(f"{setting}, patch {args.patch_px:g} px: {v.shape[1]} object pixels")
+        print(f"  mean RGB variance x 1e4 by z offset from the surface: {means}")
         for k, o in enumerate(OFFSETS_MM):
             if o < 0:
                 share = (at_surface < v[k]).mean()

@@ -259,15 +259,17 @@ def test_export_cli_writes_a_loadable_model(tmp_path):
         assert engine.encode(views).volume.shape[:2] == (1, 8)
 
 
-def test_engine_serves_a_model_that_reads_the_source_colours(tmp_path, scene):
-    """A `point_colours` model (tiny config, random weights) exported and served: the engine hands the field the
-    source views, so its alpha is the torch model's, and its outputs run."""
+@pytest.mark.parametrize("colour_options", [{}, {"point_colour_patch_px": 1.0, "point_colour_view_share": True}])
+def test_engine_serves_a_model_that_reads_the_source_colours(tmp_path, scene, colour_options):
+    """A `point_colours` model (tiny config, random weights; at the point's pixel, or at a 5-tap cross with the share
+    of views that see the point) exported and served: the engine hands the field the source views and the model's
+    colour options, so its alpha is the torch model's, and its outputs run."""
     from occupancy.config import ModelConfig, load_config
     from occupancy.model import build_model
     from occupancy.train import save_checkpoint
 
     cfg = load_config("tiny")
-    cfg["model"]["point_colours"] = True
+    cfg["model"].update(point_colours=True, **colour_options)
     torch.manual_seed(0)
     net = build_model(ModelConfig.from_config(cfg)).eval()
     save_checkpoint(tmp_path / "model.pt", net, None, 0, cfg)

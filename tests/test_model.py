@@ -7,7 +7,7 @@ import torch
 from occupancy.camera import Camera, intrinsics_from_fov, look_at
 from occupancy.config import ModelConfig, load_config
 from occupancy.model import build_model
-from occupancy.model.cost_volume import point_colour_stats
+from occupancy.model.cost_volume import point_colour_channels, point_colour_stats
 from occupancy.model.network import prepare_views
 from occupancy.model.renderer import FrozenField, linear_relu, padded_rows
 from occupancy.render import composite, depth_rule, march_alpha_grid, sample_rays
@@ -19,11 +19,12 @@ def tiny_net():
     return build_model(ModelConfig.from_config(load_config("tiny"))).eval()
 
 
-@pytest.fixture(scope="module")
-def tiny_colour_net():
-    """The tiny config whose renderer also reads the source colours at every point (`point_colours`)."""
+@pytest.fixture(scope="module", params=[{}, {"point_colour_patch_px": 1.0, "point_colour_view_share": True}])
+def tiny_colour_net(request):
+    """The tiny config whose renderer also reads the source colours at every point (`point_colours`): at the point's
+    pixel alone, and at a 5-tap cross with the share of views that see the point."""
     cfg = load_config("tiny")
-    cfg["model"]["point_colours"] = True
+    cfg["model"].update(point_colours=True, **request.param)
     torch.manual_seed(0)
     return build_model(ModelConfig.from_config(cfg)).eval()
 
@@ -169,6 +170,29 @@ def test_point_colour_stats_on_hand_made_views():
     assert torch.equal(stats[2], torch.zeros(6))
 
 
+def test_point_colour_stats_at_a_cross_of_taps_with_the_view_share():
+    """Two views of an image whose red channel is column / 10 (the second 0.1 brighter): the 5-tap cross at 1 px reads
+    the neighbouring columns and rows, and the share counts the views whose image holds the point's projection."""
+    width, height = 8, 6
+    red = torch.arange(width, dtype=torch.float32).div(10).expand(height, width)
+    images = torch.zeros(2, 3, height, width)
+    images[0, 0], images[1, 0] = red, red + 0.1
+    projection = torch.tensor([[[10.0, 0, 3, 0], [0, 10.0, 2, 0], [0, 0, 1, 0]]]).repeat(2, 1, 1)
+    projection[1, 0, 2] = 3.5  # the second view sees the point 0.5 px further right
+    size = torch.tensor([[width, height]] * 2, dtype=torch.float32)
+    points = torch.tensor([[0.0, 0.0, 1.0], [0.42, 0.0, 1.0]])  # u = 3 and 3.5; u = 7.2 and 7.7 (off the second)
+    stats = point_colour_stats(points, images, projection, size, patch_px=1.0, share_of_views=4)
+    assert stats.shape == (2, point_colour_channels(1.0, True)) == (2, 31)
+    red_mean, red_var = stats[:, 0:5], stats[:, 15:20]  # taps: centre, +u, -u, +v, -v
+    torch.testing.assert_close(red_mean[0], torch.tensor([0.4, 0.5, 0.3, 0.4, 0.4]) - 0.025, atol=1e-5, rtol=0)
+    torch.testing.assert_close(red_var[0], torch.full((5,), 0.15**2 / 4), atol=1e-6, rtol=0)
+    assert stats[0, -1] == 0.5 and stats[1, -1] == 0.25
+    torch.testing.assert_close(red_mean[1, 0], torch.tensor(0.8 * 0.7), atol=1e-5, rtol=0)  # column 8 reads 0
+    assert stats[1, 15:30].abs().max() == 0  # one view: no variance
+    single = point_colour_stats(points, images, projection, size)
+    torch.testing.assert_close(single, stats[:, [0, 5, 10, 15, 20, 25]], atol=0, rtol=0)
+
+
 def test_colour_field_is_invariant_to_view_order_and_runs_one_to_five_views(tiny_colour_net):
     net = tiny_colour_net
     pts = torch.rand(500, 3) * torch.tensor([0.6, 0.8, 0.3]) + torch.tensor([-0.3, -0.4, 0.0])
@@ -196,8 +220,10 @@ def test_colour_field_needs_the_views_and_trains_through_them(tiny_colour_net):
     sigma, rgb = net.radiance(volume, pts, torch.nn.functional.normalize(torch.randn(100, 3), dim=1), views)
     (sigma.sum() + rgb.sum()).backward()
     first = net.field.mlp.trunk[0]
-    assert first.in_features == 8 + 6 + 3
-    assert torch.isfinite(first.weight.grad).all() and first.weight.grad[:, 8:14].abs().sum() > 0
+    colour = point_colour_channels(net.config.point_colour_patch_px, net.config.point_colour_view_share)
+    assert first.in_features == 8 + colour + 3
+    assert colour == (6 if net.config.point_colour_patch_px == 0 else 31)
+    assert torch.isfinite(first.weight.grad).all() and first.weight.grad[:, 8 : 8 + colour].abs().sum() > 0
     net.zero_grad(set_to_none=True)
 
 

@@ -17,7 +17,7 @@ from occupancy.camera import Camera, intrinsics_from_fov, look_at
 from occupancy.config import ModelConfig, load_config
 from occupancy.data import DataError, Scene, setting_cameras
 from occupancy.model import build_model
-from occupancy.model.network import prepare_views
+from occupancy.model.network import load_checkpoint, prepare_views
 from occupancy.render import RaySamples
 from occupancy.train import (
     DEPTH_LABEL_SOURCES,
@@ -264,6 +264,48 @@ def test_init_starts_a_fresh_run_from_a_model_and_refuses_another_model_config(s
         train(str(tmp_path / "wide.json"), str(sim_dataset), str(tmp_path / "wide"), steps=1, init=str(base))
     with pytest.raises(DataError, match="no such model file"):
         train("tiny", str(sim_dataset), str(tmp_path / "none"), steps=1, init=str(tmp_path / "missing.pt"))
+
+
+def test_init_widens_a_point_colour_model_to_a_cross_of_taps_as_the_same_function(sim_dataset, tmp_path):
+    """--init from a model reading the source colours at the point's pixel into a config that reads them at a 5-tap
+    cross with the view share: new inputs start at zero weight, so alpha is the base model's; the other way is
+    refused, naming --init. A model file saved before the point colour options existed loads as their defaults."""
+    from occupancy.train import save_checkpoint
+
+    colour = load_config("tiny")
+    colour["model"]["point_colours"] = True
+    torch.manual_seed(0)
+    base_net = build_model(ModelConfig.from_config(colour)).eval()
+    save_checkpoint(tmp_path / "base.pt", base_net, None, 0, colour)
+    cross = {**colour, "model": {**colour["model"], "point_colour_patch_px": 1.0, "point_colour_view_share": True}}
+    (tmp_path / "cross.json").write_text(json.dumps(cross))
+    widened = train(
+        str(tmp_path / "cross.json"),
+        str(sim_dataset),
+        str(tmp_path / "w"),
+        steps=0,
+        progress=False,
+        init=str(tmp_path / "base.pt"),
+    )
+    net = load_checkpoint(widened)[0]
+    assert net.field.mlp.trunk[0].in_features == base_net.field.mlp.trunk[0].in_features + 25
+    scene = Scene.load(sim_dataset / "scene_0000")
+    names = setting_cameras(scene, "left_lmr")
+    cams = [scene.camera(n) for n in names]
+    views = prepare_views(cams, [scene.rgb(n) for n in names], net.config.image_width, net.config.image_height)
+    pts = torch.rand(2000, 3) * torch.tensor([0.6, 0.8, 0.3]) + torch.tensor([-0.3, -0.4, 0.0])
+    with torch.no_grad():
+        a = base_net.alpha(base_net.encode_volume(views), pts, views)
+        b = net.alpha(net.encode_volume(views), pts, views)
+    torch.testing.assert_close(a, b, atol=1e-6, rtol=0)
+    (tmp_path / "colour.json").write_text(json.dumps(colour))
+    old = torch.load(tmp_path / "base.pt", weights_only=True)
+    for key in ("point_colour_patch_px", "point_colour_view_share"):
+        del old["model_config"][key]
+    torch.save(old, tmp_path / "old.pt")
+    train(str(tmp_path / "colour.json"), str(sim_dataset), str(tmp_path / "o"), steps=0, init=str(tmp_path / "old.pt"))
+    with pytest.raises(DataError, match="--init .* cannot be widened"):
+        train(str(tmp_path / "colour.json"), str(sim_dataset), str(tmp_path / "n"), steps=0, init=str(widened))
 
 
 def test_weight_average_is_what_model_pt_holds_and_survives_a_resume(sim_dataset, tmp_path):

@@ -8,8 +8,6 @@ from torch import nn
 
 from occupancy.camera import in_image_mask, pixels_to_grid_sample, project_points_torch
 
-POINT_COLOUR_CHANNELS = 6  # masked mean and variance of the source views' RGB at a point
-
 
 def cost_volume_channels(feature_channels: int) -> int:
     """mean and variance of (features + RGB), plus 'seen by any view' and 'view count / max_views'."""
@@ -44,16 +42,49 @@ def sample_views(
     return samples, in_image_mask(uv, z, image_size).to(samples.dtype)
 
 
+def point_colour_taps(patch_px: float) -> list[tuple[float, float]]:
+    """Pixel offsets (du, dv) at which `point_colour_stats` reads each view: the point's own projection, and with
+    patch_px > 0 also the four pixels patch_px away along u and v (a cross, as a small photo-consistency patch)."""
+    if not patch_px >= 0:
+        raise ValueError(f"point_colour_patch_px must be >= 0 pixels, got {patch_px}")
+    if patch_px == 0:
+        return [(0.0, 0.0)]
+    r = float(patch_px)
+    return [(0.0, 0.0), (r, 0.0), (-r, 0.0), (0.0, r), (0.0, -r)]
+
+
+def point_colour_channels(patch_px: float = 0.0, view_share: bool = False) -> int:
+    """Width of `point_colour_stats`: masked mean and variance of RGB at every tap, plus the share of seeing views."""
+    return 6 * len(point_colour_taps(patch_px)) + int(view_share)
+
+
 def point_colour_stats(
-    points_world: torch.Tensor, images: torch.Tensor, projection: torch.Tensor, image_size: torch.Tensor
+    points_world: torch.Tensor,
+    images: torch.Tensor,
+    projection: torch.Tensor,
+    image_size: torch.Tensor,
+    patch_px: float = 0.0,
+    share_of_views: int = 0,
 ) -> torch.Tensor:
-    """Masked mean and variance of the source views' RGB at world points (N, 3) -> (N, 6), as MVSNeRF's renderer
-    reads the source colours at each sample: photo-consistency at the point itself, finer than the cost volume.
+    """Masked mean and variance of the source views' RGB at world points (N, 3) -> (N, point_colour_channels), as
+    MVSNeRF's renderer reads the source colours at each sample: photo-consistency at the point itself, finer than
+    the cost volume.
 
     images (V, 3, H, W) in [0, 1], projection (V, 3, 4) in pixels of those images, image_size (V, 2) as (W, H).
+    Columns: the mean of each channel at each tap of `point_colour_taps(patch_px)` (channel-major, 3K), then their
+    variances (3K); with share_of_views > 0, last the count of views that see the point / share_of_views, which
+    tells a consistent point (variance 0) from one that a single view sees (variance 0 too). A view sees a point
+    where its own projection lies in the image; taps off the image read 0.
     """
-    mean, var, _ = masked_mean_var(*sample_views(points_world, [images], projection, image_size))
-    return torch.cat([mean, var], dim=0).t()
+    uv, z = project_points_torch(points_world, projection)
+    taps = torch.tensor(point_colour_taps(patch_px), dtype=uv.dtype)
+    tap_uv = (uv.unsqueeze(1) + taps[:, None, :]).flatten(1, 2)  # (V, K N, 2)
+    grid = pixels_to_grid_sample(tap_uv, image_size).view(len(uv), len(taps), -1, 2)
+    samples = F.grid_sample(images, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    mask = in_image_mask(uv, z, image_size).to(samples.dtype)
+    mean, var, count = masked_mean_var(samples.flatten(1, 2), mask)
+    columns = [mean, var] + ([(count / share_of_views).unsqueeze(0)] if share_of_views > 0 else [])
+    return torch.cat(columns, dim=0).t()
 
 
 class CostVolume(nn.Module):

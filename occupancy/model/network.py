@@ -75,10 +75,7 @@ class OccupancyNet(nn.Module):
         self.encoder = FeatureEncoder(config.feature_channels)
         self.cost_volume = CostVolume(torch.from_numpy(self.grid.centers()), self.grid.shape, config.max_views)
         self.unet = UNet3D(cost_volume_channels(config.feature_channels), config.volume_channels, config.unet_channels)
-        extent = tuple(float(e) for e in np.asarray(self.grid.shape) * self.grid.voxel_size)
-        self.field = NeuralField(
-            tuple(self.grid.origin), extent, config.volume_channels, config.mlp_width, config.point_colours
-        )
+        self.field = NeuralField.from_config(config)
 
     def normalize(self, images: torch.Tensor) -> torch.Tensor:
         """images (V, 3, H, W) in [0, 1] -> the encoder's input normalisation."""
@@ -112,7 +109,7 @@ def build_model(config: ModelConfig) -> OccupancyNet:
 def load_checkpoint(path: str | Path, map_location: str = "cpu") -> tuple[OccupancyNet, dict]:
     """Load a training checkpoint or shipped model file -> (model in eval mode, metadata dict)."""
     ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    config = ModelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in ckpt["model_config"].items()})
+    config = ModelConfig.from_dict(ckpt["model_config"])
     model = build_model(config)
     model.load_state_dict(ckpt["model"])
     model.eval()

@@ -5,11 +5,14 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from occupancy.model.cost_volume import POINT_COLOUR_CHANNELS, point_colour_stats
+from occupancy.config import ModelConfig
+from occupancy.grid import WorkspaceGrid
+from occupancy.model.cost_volume import point_colour_channels, point_colour_stats, point_colour_taps
 
 SIGMA_BIAS_INIT = -5.0
 MIN_POINTS_PER_THREAD = 4096
@@ -111,8 +114,10 @@ class NeuralField(nn.Module):
     """The renderer MLP plus the geometry of the neural volume it reads (no learnable state besides the MLP).
 
     Used by the training network and, loaded from renderer.pt, by the serving engine. With `point_colours` the MLP
-    also reads `point_colour_stats` of the source views at every point, so every call needs those `views` (an
-    object with images (V, 3, H, W), projection (V, 3, 4) and image_size (V, 2), as `network.SourceViews`).
+    also reads `point_colour_stats` of the source views at every point (at the taps of `point_colour_patch_px`, and
+    with the share of views that see it out of `point_colour_share_of` where that is > 0), so every call needs those
+    `views` (an object with images (V, 3, H, W), projection (V, 3, 4) and image_size (V, 2), as
+    `network.SourceViews`).
     """
 
     def __init__(
@@ -122,12 +127,42 @@ class NeuralField(nn.Module):
         volume_channels: int = 8,
         width: int = 128,
         point_colours: bool = False,
+        point_colour_patch_px: float = 0.0,
+        point_colour_share_of: int = 0,
     ):
         super().__init__()
         self.point_colours = point_colours
-        self.mlp = RendererMLP(volume_channels, width, POINT_COLOUR_CHANNELS if point_colours else 0)
+        self.point_colour_patch_px = point_colour_patch_px
+        self.point_colour_share_of = point_colour_share_of
+        point_channels = point_colour_channels(point_colour_patch_px, point_colour_share_of > 0) if point_colours else 0
+        self.mlp = RendererMLP(volume_channels, width, point_channels)
         self.register_buffer("volume_origin", torch.tensor(origin, dtype=torch.float32), persistent=False)
         self.register_buffer("volume_extent", torch.tensor(extent, dtype=torch.float32), persistent=False)
+
+    @classmethod
+    def from_config(cls, config: ModelConfig) -> NeuralField:
+        """The field of a model config: its volume spans the cost volume's grid over the workspace."""
+        grid = WorkspaceGrid(config.bounds_min, config.bounds_max, config.cost_volume_voxel_size)
+        return cls(
+            tuple(grid.origin),
+            tuple(float(e) for e in np.asarray(grid.shape) * grid.voxel_size),
+            config.volume_channels,
+            config.mlp_width,
+            config.point_colours,
+            config.point_colour_patch_px,
+            config.max_views if config.point_colour_view_share else 0,
+        )
+
+    @staticmethod
+    def mlp_input_names(config: ModelConfig) -> list[str]:
+        """Names of the MLP's input columns for a model config, in order: volume channels, the point colour
+        statistics (`point_colour_stats`' columns), the normalised position."""
+        names = [f"volume_{i}" for i in range(config.volume_channels)]
+        if config.point_colours:
+            taps = point_colour_taps(config.point_colour_patch_px)
+            names += [f"{stat}_{c}_at_{du:g}_{dv:g}" for stat in ("mean", "var") for c in "rgb" for du, dv in taps]
+            names += ["view_share"] if config.point_colour_view_share else []
+        return names + ["x", "y", "z"]
 
     def normalized_position(self, points_world: torch.Tensor) -> torch.Tensor:
         """World points (N, 3) -> [-1, 1] over the volume's extent (align_corners=False convention)."""
@@ -153,7 +188,14 @@ class NeuralField(nn.Module):
             return features
         if views is None:
             raise ValueError("this field reads the source views' colours at every point: pass the source views")
-        stats = point_colour_stats(points_world.float(), views.images, views.projection, views.image_size)
+        stats = point_colour_stats(
+            points_world.float(),
+            views.images,
+            views.projection,
+            views.image_size,
+            self.point_colour_patch_px,
+            self.point_colour_share_of,
+        )
         return torch.cat([features, stats.to(features.dtype)], dim=-1)
 
     def density(self, volume: torch.Tensor, points_world: torch.Tensor, views=None) -> torch.Tensor:
