@@ -27,18 +27,28 @@ def masked_mean_var(samples: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Te
 
 
 def sample_views(
-    points_world: torch.Tensor, maps: list[torch.Tensor], projection: torch.Tensor, image_size: torch.Tensor
+    points_world: torch.Tensor,
+    maps: list[torch.Tensor],
+    projection: torch.Tensor,
+    image_size: torch.Tensor,
+    taps_px: list[tuple[float, float]] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Project world points (N, 3) into V views and sample each view's maps there bilinearly (half-pixel rule,
     zeros outside) -> samples (V, sum of the maps' channels, N) and the visibility mask (V, N) float.
 
     maps: (V, C_k, h_k, w_k) per map, any resolution (the grid is normalised); projection (V, 3, 4) in pixels of the
-    (W, H) images of image_size (V, 2).
+    (W, H) images of image_size (V, 2). With taps_px, K pixel offsets (du, dv) from each projection: every map is
+    sampled at each, samples (V, sum C_k * K, N) channel-major; the mask stays the projection's own.
     """
     uv, z = project_points_torch(points_world, projection)
-    grid = pixels_to_grid_sample(uv, image_size).unsqueeze(1)  # (V, 1, N, 2)
+    if taps_px is None:
+        grid = pixels_to_grid_sample(uv, image_size).unsqueeze(1)  # (V, 1, N, 2)
+    else:
+        taps = torch.tensor(taps_px, dtype=uv.dtype)
+        tap_uv = (uv.unsqueeze(1) + taps[:, None, :]).flatten(1, 2)  # (V, K N, 2)
+        grid = pixels_to_grid_sample(tap_uv, image_size).view(len(uv), len(taps), -1, 2)
     sampled = [F.grid_sample(m, grid, mode="bilinear", padding_mode="zeros", align_corners=False) for m in maps]
-    samples = torch.cat(sampled, dim=1).squeeze(2)
+    samples = torch.cat(sampled, dim=1).flatten(1, 2)
     return samples, in_image_mask(uv, z, image_size).to(samples.dtype)
 
 
@@ -53,9 +63,17 @@ def point_colour_taps(patch_px: float) -> list[tuple[float, float]]:
     return [(0.0, 0.0), (r, 0.0), (-r, 0.0), (0.0, r), (0.0, -r)]
 
 
+def point_colour_names(patch_px: float = 0.0, view_share: bool = False) -> list[str]:
+    """Names of `point_colour_stats`' columns, in order: the mean of each RGB channel at each tap of
+    `point_colour_taps(patch_px)` (channel-major), then their variances, then the view share."""
+    taps = point_colour_taps(patch_px)
+    names = [f"{stat}_{c}_at_{du:g}_{dv:g}" for stat in ("mean", "var") for c in "rgb" for du, dv in taps]
+    return names + (["view_share"] if view_share else [])
+
+
 def point_colour_channels(patch_px: float = 0.0, view_share: bool = False) -> int:
     """Width of `point_colour_stats`: masked mean and variance of RGB at every tap, plus the share of seeing views."""
-    return 6 * len(point_colour_taps(patch_px)) + int(view_share)
+    return len(point_colour_names(patch_px, view_share))
 
 
 def point_colour_stats(
@@ -71,18 +89,14 @@ def point_colour_stats(
     the cost volume.
 
     images (V, 3, H, W) in [0, 1], projection (V, 3, 4) in pixels of those images, image_size (V, 2) as (W, H).
-    Columns: the mean of each channel at each tap of `point_colour_taps(patch_px)` (channel-major, 3K), then their
-    variances (3K); with share_of_views > 0, last the count of views that see the point / share_of_views, which
-    tells a consistent point (variance 0) from one that a single view sees (variance 0 too). A view sees a point
-    where its own projection lies in the image; taps off the image read 0.
+    Columns as `point_colour_names(patch_px, share_of_views > 0)`: the mean of each channel at each tap (3K), their
+    variances (3K), and with share_of_views > 0 the count of views that see the point / share_of_views, which tells
+    a consistent point (variance 0) from one that a single view sees (variance 0 too). A view sees a point where
+    its own projection lies in the image; taps off the image read 0.
     """
-    uv, z = project_points_torch(points_world, projection)
-    taps = torch.tensor(point_colour_taps(patch_px), dtype=uv.dtype)
-    tap_uv = (uv.unsqueeze(1) + taps[:, None, :]).flatten(1, 2)  # (V, K N, 2)
-    grid = pixels_to_grid_sample(tap_uv, image_size).view(len(uv), len(taps), -1, 2)
-    samples = F.grid_sample(images, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-    mask = in_image_mask(uv, z, image_size).to(samples.dtype)
-    mean, var, count = masked_mean_var(samples.flatten(1, 2), mask)
+    taps = point_colour_taps(patch_px)
+    samples, mask = sample_views(points_world, [images], projection, image_size, taps if len(taps) > 1 else None)
+    mean, var, count = masked_mean_var(samples, mask)
     columns = [mean, var] + ([(count / share_of_views).unsqueeze(0)] if share_of_views > 0 else [])
     return torch.cat(columns, dim=0).t()
 

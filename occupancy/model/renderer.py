@@ -12,7 +12,7 @@ from torch import nn
 
 from occupancy.config import ModelConfig
 from occupancy.grid import WorkspaceGrid
-from occupancy.model.cost_volume import point_colour_channels, point_colour_stats, point_colour_taps
+from occupancy.model.cost_volume import point_colour_channels, point_colour_names, point_colour_stats
 
 SIGMA_BIAS_INIT = -5.0
 MIN_POINTS_PER_THREAD = 4096
@@ -159,9 +159,7 @@ class NeuralField(nn.Module):
         statistics (`point_colour_stats`' columns), the normalised position."""
         names = [f"volume_{i}" for i in range(config.volume_channels)]
         if config.point_colours:
-            taps = point_colour_taps(config.point_colour_patch_px)
-            names += [f"{stat}_{c}_at_{du:g}_{dv:g}" for stat in ("mean", "var") for c in "rgb" for du, dv in taps]
-            names += ["view_share"] if config.point_colour_view_share else []
+            names += point_colour_names(config.point_colour_patch_px, config.point_colour_view_share)
         return names + ["x", "y", "z"]
 
     def normalized_position(self, points_world: torch.Tensor) -> torch.Tensor:
