@@ -3,6 +3,10 @@
     .venv/bin/python scripts/compare_models.py --models models/default/model.pt runs/seed5/model.pt \
         --data data/val [--split all] [--setting left_lmr] [--threads 2]
 
+`--data` may instead name one dataset per model, each holding the same scene layouts (e.g. the same seed rendered
+on two rigs: `--models models/default/model.pt runs/neck/model.pt --data data/sim data/neck_sim --split eval`); the
+scenes are paired by folder name.
+
 For each model, the depth MAE on the dataset's `--split` under one source `--setting` (left eye at the L+M+R poses
 by default, as training's validation), pooled over the object pixels of all scenes, and for every model after the
 first its per-scene change against the first: mean, standard deviation, standard error, and in how many scenes it
@@ -26,21 +30,31 @@ from occupancy.precision import resolve_precision
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--models", nargs="+", required=True, help="checkpoints; the first is the base of the pairs")
-    ap.add_argument("--data", required=True)
+    ap.add_argument("--data", nargs="+", required=True, help="one dataset, or one per model (paired by scene name)")
     ap.add_argument("--split", default="all")
     ap.add_argument("--setting", default="left_lmr", choices=sorted(EVAL_SOURCE_SETTINGS))
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    scenes = load_dataset(args.data, args.split)
+    if len(args.data) not in (1, len(args.models)):
+        ap.error(f"--data: give one dataset or one per model ({len(args.models)}), got {len(args.data)}")
+    datasets = [load_dataset(d, args.split) for d in args.data]
+    names = [[scene.root.name for scene in scenes] for scenes in datasets]
+    if any(n != names[0] for n in names):
+        ap.error("--data: the datasets do not hold the same scenes, so they cannot be paired")
     precision = resolve_precision("auto", torch.device("cpu"))
-    print(f"{len(scenes)} scenes of {args.data} ({args.split}), setting {args.setting}, renderer MLP in {precision}")
+    print(
+        f"{len(names[0])} scenes of {' / '.join(args.data)} ({args.split}), setting {args.setting}, "
+        f"renderer MLP in {precision}"
+    )
     base_mae = None
-    for path in args.models:
+    for i, path in enumerate(args.models):
         net, ckpt = load_checkpoint(path)
-        per_scene = scene_totals(net, scenes, precision, args.setting)
+        per_scene = scene_totals(net, datasets[i % len(datasets)], precision, args.setting)
+        on = f" on {args.data[i]}" if len(args.data) > 1 else ""
         line = (
-            f"{path} (step {ckpt.get('step', '?')}): depth MAE {pooled(per_scene).mean('mae_depth_m') * 1000:6.2f} mm"
+            f"{path}{on} (step {ckpt.get('step', '?')}): depth MAE "
+            f"{pooled(per_scene).mean('mae_depth_m') * 1000:6.2f} mm"
         )
         if base_mae is None:
             base_mae = scene_depth_mae(per_scene)
