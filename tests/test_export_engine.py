@@ -38,6 +38,12 @@ def _sources(scene, count):
     return [SourceView(scene.rgb(n), scene.camera(n)) for n in names]
 
 
+def _max_relative_diff(onnx_out: np.ndarray, torch_out: torch.Tensor) -> float:
+    """max |onnx - torch| over the scale of the torch output (at least 1): float32 reorderings grow with it."""
+    ref = torch_out.numpy()
+    return float(np.abs(onnx_out - ref).max() / max(1.0, np.abs(ref).max()))
+
+
 @pytest.mark.parametrize("views", [1, 3, 5])
 def test_onnx_matches_torch(shipped, scene, views):
     net, engine = shipped
@@ -48,7 +54,7 @@ def test_onnx_matches_torch(shipped, scene, views):
         feats_t = net.encoder(net.normalize(sv.images))
         vol_t = net.unet(net.cost_volume(feats_t, sv.images, sv.projection, sv.image_size))
     feats_o = engine.encoder.run(None, {"images": net.normalize(sv.images).numpy()})[0]
-    assert np.abs(feats_o - feats_t.numpy()).max() <= 1e-4
+    assert _max_relative_diff(feats_o, feats_t) <= 1e-4
     vol_o = engine.volume_net.run(
         None,
         {
@@ -58,7 +64,7 @@ def test_onnx_matches_torch(shipped, scene, views):
             "image_size": sv.image_size.numpy(),
         },
     )[0]
-    assert np.abs(vol_o - vol_t.numpy()).max() <= 1e-4  # each exported part against torch on the same input
+    assert _max_relative_diff(vol_o, vol_t) <= 1e-4  # each exported part against torch on the same input
     encoded = engine.encode(sources)  # the serving chain end to end: ONNX features into ONNX volume
     rng = np.random.default_rng(views)
     lo, hi = np.asarray(engine.workspace.bounds_min), np.asarray(engine.workspace.bounds_max)
