@@ -4,8 +4,8 @@
         --data data/val [--split all] [--setting left_lmr] [--threads 2]
 
 `--data` may instead name one dataset per model, each holding the same scene layouts (e.g. the same seed rendered
-on two rigs: `--models models/default/model.pt runs/neck/model.pt --data data/sim data/neck_sim --split eval`); the
-scenes are paired by folder name.
+on two rigs: `--models runs/m041/models/default/model.pt models/default/model.pt --data data/sim_0.4.1 data/sim
+--split eval`, 0.4.1 on its rig against the shipped model); the scenes are paired by folder name.
 
 For each model, the depth MAE on the dataset's `--split` under one source `--setting` (left eye at the L+M+R poses
 by default, as training's validation), pooled over the object pixels of all scenes, and for every model after the

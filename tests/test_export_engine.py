@@ -64,7 +64,7 @@ def test_onnx_matches_torch(shipped, scene, views):
             "image_size": sv.image_size.numpy(),
         },
     )[0]
-    assert _max_relative_diff(vol_o, vol_t) <= 1e-4  # each exported part against torch on the same input
+    assert np.abs(vol_o - vol_t.numpy()).max() <= 1e-4  # each exported part against torch on the same input
     encoded = engine.encode(sources)  # the serving chain end to end: ONNX features into ONNX volume
     rng = np.random.default_rng(views)
     lo, hi = np.asarray(engine.workspace.bounds_min), np.asarray(engine.workspace.bounds_max)
