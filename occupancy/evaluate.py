@@ -8,6 +8,7 @@ differ only in their predictions.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -285,13 +286,21 @@ def summarize(totals: Totals) -> dict:
     return {k: totals.mean(k) for k in keys}
 
 
-def scene_totals(net: OccupancyNet, scenes: list[Scene], precision: str, setting: str = "left_lmr") -> list[Totals]:
-    """Per scene, the sums behind `validate` for `net` under one source setting, without PSNR (no RGB render)."""
+def scene_totals(
+    net: OccupancyNet,
+    scenes: list[Scene],
+    precision: str,
+    setting: str = "left_lmr",
+    sources_of: Callable[[Scene], list[str]] | None = None,
+) -> list[Totals]:
+    """Per scene, the sums behind `validate` for `net` under one source setting, without PSNR (no RGB render).
+
+    sources_of: a scene's source camera names, in place of the named `setting`'s."""
     metric_grid = scenes[0].grid.sub_grid(voxel_size=METRIC_VOXEL_SIZE)
     predictor = ModelPredictor(net, precision)
     per_scene = []
     for scene in scenes:
-        sources = setting_cameras(scene, setting)
+        sources = sources_of(scene) if sources_of is not None else setting_cameras(scene, setting)
         pred = predictor.predict(scene, sources, metric_grid)
         pred.render_rgb = None
         totals = Totals()

@@ -1,7 +1,7 @@
 """Depth error of several models on the same scenes, paired per scene: a script that prints figures.
 
     .venv/bin/python scripts/compare_models.py --models models/default/model.pt runs/seed5/model.pt \
-        --data data/val [--split all] [--setting left_lmr] [--threads 2]
+        --data data/val [--split all] [--setting left_lmr] [--threads 2] [--precision auto]
 
 `--data` may instead name one dataset per model, each holding the same scene layouts (e.g. the same seed rendered
 on two rigs: `--models runs/m041/models/default/model.pt models/default/model.pt --data data/sim_0.4.1 data/sim
@@ -34,6 +34,7 @@ def main() -> None:
     ap.add_argument("--split", default="all")
     ap.add_argument("--setting", default="left_lmr", choices=sorted(EVAL_SOURCE_SETTINGS))
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto", help="of the renderer MLP")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if len(args.data) not in (1, len(args.models)):
@@ -42,7 +43,7 @@ def main() -> None:
     names = [[scene.root.name for scene in scenes] for scenes in datasets]
     if any(n != names[0] for n in names):
         ap.error("--data: the datasets do not hold the same scenes, so they cannot be paired")
-    precision = resolve_precision("auto", torch.device("cpu"))
+    precision = resolve_precision(args.precision, torch.device("cpu"))
     print(
         f"{len(names[0])} scenes of {' / '.join(args.data)} ({args.split}), setting {args.setting}, "
         f"renderer MLP in {precision}"
