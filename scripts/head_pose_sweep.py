@@ -42,14 +42,13 @@ def main() -> None:
         ap.error(f"--offsets: each in 1..{mid} for {scenes[0].num_head_poses} head poses, got {bad}")
     net, ckpt = load_checkpoint(args.model)
     precision = resolve_precision(args.precision, torch.device("cpu"))
-    eye_poses = [scenes[0].cameras[scenes[0].find("eye_left", i)[0]].camera.T_world_cam for i in range(2 * mid + 1)]
+    eye_cams = [scenes[0].cameras[scenes[0].find("eye_left", i)[0]].camera for i in range(2 * mid + 1)]
 
     def turn_and_shift(k: int) -> tuple[float, float]:
         """Angle (deg) between the optical axes, and distance (m) between the centres, of poses mid and mid + k."""
-        cos = float(eye_poses[mid][:3, 2] @ eye_poses[mid + k][:3, 2])
-        return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))), float(
-            np.linalg.norm(eye_poses[mid][:3, 3] - eye_poses[mid + k][:3, 3])
-        )
+        axis_mid, axis_k = eye_cams[mid].T_world_cam[:3, 2], eye_cams[mid + k].T_world_cam[:3, 2]
+        turn_deg = float(np.degrees(np.arccos(np.clip(float(axis_mid @ axis_k), -1.0, 1.0))))
+        return turn_deg, float(np.linalg.norm(eye_cams[mid].center_world - eye_cams[mid + k].center_world))
 
     print(
         f"{args.model} (step {ckpt.get('step', '?')}) on {len(scenes)} scenes of {args.data} ({args.split}), "
