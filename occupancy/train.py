@@ -402,9 +402,12 @@ def _dist_setup() -> tuple[int, int, torch.device]:
 TRIM_EVERY = 50
 
 
-def _finite_on_all_ranks(loss: torch.Tensor, world: int, device: torch.device) -> bool:
-    """True when the loss is finite on every rank (one all-reduce under DDP, so all ranks decide alike)."""
-    bad = torch.tensor([0.0 if bool(torch.isfinite(loss.detach())) else 1.0], device=device)
+def _finite_on_all_ranks(loss: torch.Tensor, params: list[nn.Parameter], world: int, device: torch.device) -> bool:
+    """True when the loss and the gradients of `params` are finite on every rank (one all-reduce under DDP, so all
+    ranks decide alike)."""
+    grads = [p.grad for p in params if p.grad is not None]
+    finite = bool(torch.isfinite(loss.detach())) and bool(torch.isfinite(torch.nn.utils.get_total_norm(grads)))
+    bad = torch.tensor([0.0 if finite else 1.0], device=device)
     if world > 1:
         dist.all_reduce(bad)
     return bad.item() == 0.0
@@ -457,6 +460,18 @@ class WeightAverage:
     def load_state_dict(self, state: dict | None) -> None:
         if self.avg is not None and state is not None:
             self.avg.load_state_dict(state)
+
+
+def rng_states(sampler: TrainSampler, jitter: torch.Generator, world: int) -> list[dict]:
+    """Every rank's training RNG states (batch sampler, ray jitter, torch's global RNG), in rank order. Saved in
+    checkpoint.pt, so that a resumed run draws the batches the unbroken run would have. A collective with world > 1:
+    every rank calls it."""
+    state = {"sampler": sampler.rng.bit_generator.state, "jitter": jitter.get_state(), "torch": torch.get_rng_state()}
+    if world == 1:
+        return [state]
+    states: list[dict | None] = [None] * world
+    dist.all_gather_object(states, state)
+    return states
 
 
 def save_checkpoint(path: Path, net: OccupancyNet, opt, step: int, cfg: dict, extra: dict | None = None) -> None:
@@ -546,7 +561,8 @@ def train(
     torch.set_flush_denormal(True)  # denormal floats make CPU kernels many times slower late in training
     mcfg = ModelConfig.from_config(cfg)
     net = build_model(mcfg).to(device)
-    opt = torch.optim.Adam(net.parameters(), lr=tcfg["lr"], fused=True)
+    params = list(net.parameters())
+    opt = torch.optim.Adam(params, lr=tcfg["lr"], fused=True)
     ckpt_path = out_dir / "checkpoint.pt"
     init_info = None
     if init is not None:
@@ -580,6 +596,12 @@ def train(
         scenes, tcfg["max_source_views"], tcfg["seed"] * 1000 + rank + 7919 * start, tcfg, tcfg["eval_setting_shares"]
     )
     gen = torch.Generator().manual_seed(tcfg["seed"] * 1000 + rank + 7919 * start)
+    saved_rngs = ckpt.get("rng_per_rank") if ckpt_path.exists() else None
+    if saved_rngs is not None and len(saved_rngs) == world:
+        # else (a checkpoint from before these were saved, or another world size) the seeds above, from the step
+        sampler.rng.bit_generator.state = saved_rngs[rank]["sampler"]
+        gen.set_state(saved_rngs[rank]["jitter"])
+        torch.set_rng_state(saved_rngs[rank]["torch"])
     if rank == 0:
         (out_dir / "config.json").write_text(
             json.dumps(
@@ -595,6 +617,14 @@ def train(
     }
     log = open(out_dir / "log.jsonl", "a") if rank == 0 else None  # noqa: SIM115 - closed below
     bar = tqdm(range(start, tcfg["steps"]), initial=start, total=tcfg["steps"], disable=rank != 0 or not progress)
+
+    def save_resume_point(steps_done: int) -> None:
+        """checkpoint.pt after `steps_done` steps: weights, optimiser, best validation, average, RNG states."""
+        rngs = rng_states(sampler, gen, world)
+        if rank == 0:
+            extra = {"best_val": best, "weight_average": average.state_dict(), "rng_per_rank": rngs}
+            save_checkpoint(ckpt_path, net, opt, steps_done, cfg, extra)
+
     t0 = time.time()
     fp32_retries = 0
     for step in bar:
@@ -606,13 +636,17 @@ def train(
         inputs = (views, samples, dirs, background, target, free, occupied, window)
         with autocast(prec, device):
             loss, mse, beta, depth = model(*inputs)
-        if prec == "bf16" and not _finite_on_all_ranks(loss, world, device):
-            # torch 2.13's bf16 kernels on AMX CPUs now and then return NaN for a whole U-Net output (a few first
-            # steps of the tiny config); the step is redone in fp32 rather than let NaN into the weights
-            loss, mse, beta, depth = model(*inputs)
-            fp32_retries += 1
         opt.zero_grad(set_to_none=True)
         loss.backward()
+        if prec == "bf16" and not _finite_on_all_ranks(loss, params, world, device):
+            # torch 2.13's bf16 CPU kernels now and then return NaN, in a U-Net output or only in the backward pass
+            # (a few first steps of the tiny config); the step is redone in fp32 rather than let NaN into the weights
+            opt.zero_grad(set_to_none=True)
+            loss, mse, beta, depth = model(*inputs)
+            loss.backward()
+            fp32_retries += 1
+            if not _finite_on_all_ranks(loss, params, world, device):
+                raise FloatingPointError(f"step {step + 1}: the loss or its gradients are not finite in fp32 either")
         opt.step()
         average.update()
         if (step + 1) % TRIM_EVERY == 0:
@@ -646,14 +680,10 @@ def train(
                 if figures["mae_depth_m"] is not None and figures["mae_depth_m"] < best["mae_depth_m"]:
                     best = {"step": step + 1, "mae_depth_m": figures["mae_depth_m"]}
                     save_checkpoint(out_dir / "best.pt", average.model, None, step + 1, cfg, {**info, "val": figures})
-            if (step + 1) % tcfg["checkpoint_every"] == 0:
-                save_checkpoint(
-                    ckpt_path, net, opt, step + 1, cfg, {"best_val": best, "weight_average": average.state_dict()}
-                )
+        if (step + 1) % tcfg["checkpoint_every"] == 0:
+            save_resume_point(step + 1)
+    save_resume_point(tcfg["steps"])
     if rank == 0:
-        save_checkpoint(
-            ckpt_path, net, opt, tcfg["steps"], cfg, {"best_val": best, "weight_average": average.state_dict()}
-        )
         if best["step"] is not None:
             shutil.copyfile(out_dir / "best.pt", out_dir / "model.pt")
         else:

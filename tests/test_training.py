@@ -249,6 +249,55 @@ def test_train_resume_and_cli(sim_dataset, tmp_path):
     assert all(np.isfinite(x["loss"]) for x in lines if "loss" in x)
 
 
+def test_a_run_resumed_after_a_crash_ends_with_the_unbroken_runs_weights(sim_dataset, tmp_path, monkeypatch):
+    """A run killed right after its step-2 checkpoint and resumed draws the batches, rays and jitter the unbroken run
+    draws at steps 3-4 (their RNG states are in checkpoint.pt), so both end with equal weights and averages."""
+    import occupancy.train as training
+
+    cfg = {**load_config("tiny"), "train": {**load_config("tiny")["train"], "checkpoint_every": 2, "ema_decay": 0.5}}
+    (tmp_path / "c.json").write_text(json.dumps(cfg))
+    config = str(tmp_path / "c.json")
+    train(config, str(sim_dataset), str(tmp_path / "unbroken"), steps=4, progress=False, precision="fp32")
+    save = training.save_checkpoint
+
+    def save_then_crash_at_step_2(path, net, opt, step, *args, **kwargs):
+        save(path, net, opt, step, *args, **kwargs)
+        if path.name == "checkpoint.pt" and step == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(training, "save_checkpoint", save_then_crash_at_step_2)
+    with pytest.raises(KeyboardInterrupt):
+        train(config, str(sim_dataset), str(tmp_path / "resumed"), steps=4, progress=False, precision="fp32")
+    monkeypatch.undo()
+    assert torch.load(tmp_path / "resumed" / "checkpoint.pt", weights_only=True)["step"] == 2
+    train(config, str(sim_dataset), str(tmp_path / "resumed"), steps=4, progress=False, precision="fp32")
+    a, b = (torch.load(tmp_path / r / "checkpoint.pt", weights_only=True) for r in ("unbroken", "resumed"))
+    assert a["step"] == b["step"] == 4
+    for key in ("model", "weight_average"):
+        assert a[key].keys() == b[key].keys()
+        assert all(torch.equal(a[key][k], b[key][k]) for k in a[key]), key
+
+
+def test_a_bf16_step_with_finite_loss_but_nan_gradients_is_redone_in_fp32(sim_dataset, tmp_path, monkeypatch):
+    """Under bf16 autocast the loss gains sqrt(0 * w): 0 forward, NaN gradient (the way torch's bf16 CPU kernels
+    sometimes fail only in the backward pass). Every step is redone in fp32 and the weights stay finite."""
+    import occupancy.train as training
+
+    forward = training.RenderLoss.forward
+
+    def nan_gradients_under_autocast(self, *inputs):
+        loss, mse, beta, depth = forward(self, *inputs)
+        if torch.is_autocast_enabled("cpu"):
+            loss = loss + torch.sqrt(next(self.parameters()).sum() * 0.0)
+        return loss, mse, beta, depth
+
+    monkeypatch.setattr(training.RenderLoss, "forward", nan_gradients_under_autocast)
+    model = train("tiny", str(sim_dataset), str(tmp_path / "run"), steps=3, progress=False, precision="bf16")
+    lines = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert lines[-1]["step"] == 3 and lines[-1]["fp32_retries"] == 3 and np.isfinite(lines[-1]["loss"])
+    assert all(torch.isfinite(v).all() for v in torch.load(model, weights_only=True)["model"].values())
+
+
 def test_init_starts_a_fresh_run_from_a_model_and_refuses_another_model_config(sim_dataset, tmp_path):
     base = train("tiny", str(sim_dataset), str(tmp_path / "base"), steps=2, progress=False)
     tuned = train("tiny", str(sim_dataset), str(tmp_path / "tuned"), steps=0, progress=False, init=str(base))
