@@ -7,6 +7,8 @@ from pathlib import Path
 
 import torch
 
+PRECISIONS = ("auto", "bf16", "fp32")
+
 
 def cpu_has_bf16() -> bool:
     """True when /proc/cpuinfo lists avx512_bf16 or amx_bf16 (x86 CPUs that compute bf16 natively)."""
@@ -19,7 +21,7 @@ def cpu_has_bf16() -> bool:
 
 def resolve_precision(requested: str, device: torch.device) -> str:
     """'auto' | 'bf16' | 'fp32' -> 'bf16' or 'fp32' for `device`."""
-    if requested not in ("auto", "bf16", "fp32"):
+    if requested not in PRECISIONS:
         raise ValueError(f"precision must be auto, bf16 or fp32, got {requested!r}")
     if requested != "auto":
         return requested

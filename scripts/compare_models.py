@@ -24,7 +24,7 @@ from occupancy.data import EVAL_SOURCE_SETTINGS, load_dataset
 from occupancy.evaluate import pooled, scene_depth_mae, scene_totals
 from occupancy.metrics import paired_change
 from occupancy.model.network import load_checkpoint
-from occupancy.precision import resolve_precision
+from occupancy.precision import PRECISIONS, resolve_precision
 
 
 def main() -> None:
@@ -34,7 +34,7 @@ def main() -> None:
     ap.add_argument("--split", default="all")
     ap.add_argument("--setting", default="left_lmr", choices=sorted(EVAL_SOURCE_SETTINGS))
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto", help="of the renderer MLP")
+    ap.add_argument("--precision", choices=PRECISIONS, default="auto", help="of the renderer MLP")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if len(args.data) not in (1, len(args.models)):

@@ -17,6 +17,7 @@ import numpy as np
 
 from occupancy.data import head_pose_index, load_dataset, setting_cameras
 from occupancy.engine import OccupancyEngine, SourceView
+from occupancy.precision import PRECISIONS
 
 
 def main() -> None:
@@ -25,7 +26,7 @@ def main() -> None:
     p.add_argument("--data", default="data/sim")
     p.add_argument("--scenes", type=int, default=4)
     p.add_argument("--settings", nargs="+", default=["left_lmr", "stereo_mid"])
-    p.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto")
+    p.add_argument("--precision", choices=PRECISIONS, default="auto")
     p.add_argument("--threads", type=int, default=None)
     args = p.parse_args()
     engine = OccupancyEngine(args.model, threads=args.threads, precision=args.precision)

@@ -22,7 +22,7 @@ from occupancy.data import load_dataset
 from occupancy.evaluate import pooled, scene_depth_mae, scene_totals, summarize
 from occupancy.metrics import paired_change
 from occupancy.model.network import load_checkpoint
-from occupancy.precision import resolve_precision
+from occupancy.precision import PRECISIONS, resolve_precision
 
 
 def main() -> None:
@@ -32,7 +32,7 @@ def main() -> None:
     ap.add_argument("--split", default="all")
     ap.add_argument("--offsets", type=int, nargs="+", default=[1, 2, 3, 4, 5, 6, 7])
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto", help="of the renderer MLP")
+    ap.add_argument("--precision", choices=PRECISIONS, default="auto", help="of the renderer MLP")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     scenes = load_dataset(args.data, args.split)
@@ -42,7 +42,7 @@ def main() -> None:
         ap.error(f"--offsets: each in 1..{mid} for {scenes[0].num_head_poses} head poses, got {bad}")
     net, ckpt = load_checkpoint(args.model)
     precision = resolve_precision(args.precision, torch.device("cpu"))
-    eye_cams = [scenes[0].cameras[scenes[0].find("eye_left", i)[0]].camera for i in range(2 * mid + 1)]
+    eye_cams = [scenes[0].camera(scenes[0].find("eye_left", i)[0]) for i in range(2 * mid + 1)]
 
     def turn_and_shift(k: int) -> tuple[float, float]:
         """Angle (deg) between the optical axes, and distance (m) between the centres, of poses mid and mid + k."""
