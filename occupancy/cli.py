@@ -186,10 +186,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train", help="train (or resume) a model; torchrun-compatible")
     p.add_argument("--config", default="cpu", help="config file or shipped name (cpu, paper, tiny)")
-    p.add_argument("--data", required=True, help="dataset folder (with split.json)")
+    p.add_argument(
+        "--data",
+        required=True,
+        nargs="+",
+        help="dataset folder(s) with split.json; several: their train splits joined in this order",
+    )
     p.add_argument("--out", required=True, help="run folder: checkpoint.pt (resumed if present), log.jsonl, model.pt")
     p.add_argument("--steps", type=int, default=None, help="override the config's step count")
-    p.add_argument("--train-scenes", type=int, default=None, help="use only the first N train scenes")
+    p.add_argument(
+        "--train-scenes", type=int, default=None, help="use only the first N train scenes (of the joined list)"
+    )
     p.add_argument(
         "--val", default=None, help="separate validation dataset: model.pt is the step with its lowest depth MAE"
     )

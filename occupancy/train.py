@@ -13,6 +13,7 @@ import math
 import os
 import shutil
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -520,7 +521,7 @@ def widened_state(init_ckpt: dict, config: ModelConfig, path: str) -> dict:
 
 def train(
     config: str,
-    data: str,
+    data: str | Sequence[str],
     out: str,
     steps: int | None = None,
     train_scenes: int | None = None,
@@ -532,6 +533,9 @@ def train(
 ) -> Path:
     """Train (or resume) a model; returns the path of RUN/model.pt.
 
+    data: one dataset folder, or several whose train splits are joined in the order given (`train_scenes` then
+    keeps the first N of the joined list).
+
     init: a model or checkpoint file whose weights start a fresh run (fine-tuning with a new optimiser and
     schedule); ignored when RUN holds a checkpoint to resume. Its model config must equal this config's, or differ
     only in the point colours the renderer reads (`widened_state`).
@@ -540,8 +544,15 @@ def train(
     on it (left eye, L+M+R poses) is logged, the best checkpoint is kept as RUN/best.pt, and model.pt is that
     checkpoint. Without it, model.pt is the last step.
     """
-    if val is not None and Path(val).resolve() == Path(data).resolve():
-        raise DataError(val, "--val is the training dataset itself; give a separate validation dataset")
+    data_dirs = [data] if isinstance(data, (str, Path)) else list(data)
+    if not data_dirs:
+        raise ValueError("data: no training dataset given")
+    resolved = [Path(d).resolve() for d in data_dirs]
+    for i, d in enumerate(resolved):
+        if d in resolved[:i]:
+            raise DataError(data_dirs[i], "given twice as a training dataset")
+    if val is not None and Path(val).resolve() in resolved:
+        raise DataError(val, "--val is a training dataset itself; give a separate validation dataset")
     cfg = load_config(config)
     if steps is not None:
         cfg["train"]["steps"] = steps
@@ -590,7 +601,12 @@ def train(
     )
     if world > 1:
         model = nn.parallel.DistributedDataParallel(model)
-    scenes = load_dataset(data, "train", limit=train_scenes or cfg.get("train_scenes"))
+    limit = train_scenes or cfg.get("train_scenes")
+    scenes: list[Scene] = []
+    for d in data_dirs:
+        if limit is not None and len(scenes) >= limit:
+            break
+        scenes += load_dataset(d, "train", limit=None if limit is None else limit - len(scenes))
     val_scenes = load_dataset(val, "all") if val is not None and rank == 0 else []
     sampler = TrainSampler(
         scenes, tcfg["max_source_views"], tcfg["seed"] * 1000 + rank + 7919 * start, tcfg, tcfg["eval_setting_shares"]
@@ -605,7 +621,14 @@ def train(
     if rank == 0:
         (out_dir / "config.json").write_text(
             json.dumps(
-                {**cfg, "resolved_precision": prec, "train_scene_count": len(scenes), "init": init_info}, indent=2
+                {
+                    **cfg,
+                    "resolved_precision": prec,
+                    "train_scene_count": len(scenes),
+                    "train_data": [str(d) for d in data_dirs],
+                    "init": init_info,
+                },
+                indent=2,
             )
         )
     info = {

@@ -15,7 +15,7 @@ import torch
 
 from occupancy.camera import Camera, intrinsics_from_fov, look_at
 from occupancy.config import ModelConfig, load_config
-from occupancy.data import DataError, Scene, setting_cameras
+from occupancy.data import DataError, Scene, load_split, setting_cameras
 from occupancy.model import build_model
 from occupancy.model.network import load_checkpoint, prepare_views
 from occupancy.render import RaySamples
@@ -495,6 +495,25 @@ def test_train_with_val_keeps_the_best_checkpoint(sim_dataset, tmp_path):
     assert all(torch.equal(model["model"][k], best["model"][k]) for k in best["model"])
     bad = subprocess.run([*cmd, "--val", str(sim_dataset)], capture_output=True, text=True, timeout=300)
     assert bad.returncode != 0 and "--val" in bad.stderr
+
+
+def test_train_joins_the_train_splits_of_several_datasets(sim_dataset, tmp_path):
+    """--data A B trains on A's train scenes then B's; --train-scenes keeps the first N of the joined list; a
+    folder given twice is refused."""
+    second = tmp_path / "second"
+    shutil.copytree(sim_dataset, second)
+    per_dataset = len(load_split(sim_dataset)["train"])
+    joined = tmp_path / "joined"
+    cmd = [sys.executable, *_train_args(sim_dataset, joined), "--steps", "0"]
+    subprocess.run([*cmd[: cmd.index("--out")], str(second), *cmd[cmd.index("--out") :]], check=True, timeout=300)
+    written = json.loads((joined / "config.json").read_text())
+    assert written["train_scene_count"] == 2 * per_dataset
+    assert written["train_data"] == [str(sim_dataset), str(second)]
+    limited = tmp_path / "limited"
+    train("tiny", [str(sim_dataset), str(second)], str(limited), steps=0, train_scenes=per_dataset + 1, progress=False)
+    assert json.loads((limited / "config.json").read_text())["train_scene_count"] == per_dataset + 1
+    with pytest.raises(DataError, match="given twice"):
+        train("tiny", [str(second), f"{second}/."], str(tmp_path / "twice"), steps=0, progress=False)
 
 
 def test_occupied_weight_scales_only_the_occupied_part_of_the_depth_term(sim_dataset):
