@@ -12,6 +12,10 @@ by default, as training's validation), pooled over the object pixels of all scen
 first its per-scene change against the first: mean, standard deviation, standard error, and in how many scenes it
 is lower. The standard error says how far a difference between two models stands out from the scene-to-scene
 noise of the set; the pooled MAE is the figure training's validation and `occupancy eval` report.
+
+`--setting` may name several settings (`--setting left_lmr stereo_mid left_mid`): the models are compared under each
+in turn, and then, per model, every later setting against the first, paired per scene: whether the order of the
+settings stands out from the noise.
 """
 
 from __future__ import annotations
@@ -32,7 +36,7 @@ def main() -> None:
     ap.add_argument("--models", nargs="+", required=True, help="checkpoints; the first is the base of the pairs")
     ap.add_argument("--data", nargs="+", required=True, help="one dataset, or one per model (paired by scene name)")
     ap.add_argument("--split", default="all")
-    ap.add_argument("--setting", default="left_lmr", choices=sorted(EVAL_SOURCE_SETTINGS))
+    ap.add_argument("--setting", nargs="+", default=["left_lmr"], choices=sorted(EVAL_SOURCE_SETTINGS))
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--precision", choices=PRECISIONS, default="auto", help="of the renderer MLP")
     args = ap.parse_args()
@@ -43,25 +47,33 @@ def main() -> None:
     names = [[scene.root.name for scene in scenes] for scenes in datasets]
     if any(n != names[0] for n in names):
         ap.error("--data: the datasets do not hold the same scenes, so they cannot be paired")
+    if len(set(args.setting)) != len(args.setting):
+        ap.error(f"--setting: each setting once, got {' '.join(args.setting)}")
     precision = resolve_precision(args.precision, torch.device("cpu"))
-    print(
-        f"{len(names[0])} scenes of {' / '.join(args.data)} ({args.split}), setting {args.setting}, "
-        f"renderer MLP in {precision}"
-    )
-    base_mae = None
-    for i, path in enumerate(args.models):
-        net, ckpt = load_checkpoint(path)
-        per_scene = scene_totals(net, datasets[i % len(datasets)], precision, args.setting)
-        on = f" on {args.data[i]}" if len(args.data) > 1 else ""
-        line = (
-            f"{path}{on} (step {ckpt.get('step', '?')}): depth MAE "
-            f"{pooled(per_scene).mean('mae_depth_m') * 1000:6.2f} mm"
+    checkpoints = [load_checkpoint(path) for path in args.models]
+    scene_mae = {}
+    for setting in args.setting:
+        print(
+            f"{len(names[0])} scenes of {' / '.join(args.data)} ({args.split}), setting {setting}, "
+            f"renderer MLP in {precision}"
         )
-        if base_mae is None:
-            base_mae = scene_depth_mae(per_scene)
-        else:
-            line += f"; per scene against {args.models[0]}: {paired_change(base_mae, scene_depth_mae(per_scene))}"
-        print(line, flush=True)
+        for i, (path, (net, ckpt)) in enumerate(zip(args.models, checkpoints, strict=True)):
+            per_scene = scene_totals(net, datasets[i % len(datasets)], precision, setting)
+            scene_mae[path, setting] = scene_depth_mae(per_scene)
+            on = f" on {args.data[i]}" if len(args.data) > 1 else ""
+            line = (
+                f"{path}{on} (step {ckpt.get('step', '?')}): depth MAE "
+                f"{pooled(per_scene).mean('mae_depth_m') * 1000:6.2f} mm"
+            )
+            if i > 0:
+                change = paired_change(scene_mae[args.models[0], setting], scene_mae[path, setting])
+                line += f"; per scene against {args.models[0]}: {change}"
+            print(line, flush=True)
+    first = args.setting[0]
+    for path in args.models:
+        for setting in args.setting[1:]:
+            change = paired_change(scene_mae[path, first], scene_mae[path, setting])
+            print(f"{path}: {setting} per scene against {first}: {change}", flush=True)
 
 
 if __name__ == "__main__":
