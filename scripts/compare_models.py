@@ -51,7 +51,7 @@ def main() -> None:
         ap.error(f"--setting: each setting once, got {' '.join(args.setting)}")
     precision = resolve_precision(args.precision, torch.device("cpu"))
     checkpoints = [load_checkpoint(path) for path in args.models]
-    scene_mae = {}
+    scene_mae = {}  # (model index, setting) -> (scenes,) depth MAE in m
     for setting in args.setting:
         print(
             f"{len(names[0])} scenes of {' / '.join(args.data)} ({args.split}), setting {setting}, "
@@ -59,21 +59,22 @@ def main() -> None:
         )
         for i, (path, (net, ckpt)) in enumerate(zip(args.models, checkpoints, strict=True)):
             per_scene = scene_totals(net, datasets[i % len(datasets)], precision, setting)
-            scene_mae[path, setting] = scene_depth_mae(per_scene)
+            scene_mae[i, setting] = scene_depth_mae(per_scene)
             on = f" on {args.data[i]}" if len(args.data) > 1 else ""
             line = (
                 f"{path}{on} (step {ckpt.get('step', '?')}): depth MAE "
                 f"{pooled(per_scene).mean('mae_depth_m') * 1000:6.2f} mm"
             )
             if i > 0:
-                change = paired_change(scene_mae[args.models[0], setting], scene_mae[path, setting])
+                change = paired_change(scene_mae[0, setting], scene_mae[i, setting])
                 line += f"; per scene against {args.models[0]}: {change}"
             print(line, flush=True)
     first = args.setting[0]
-    for path in args.models:
+    for i, path in enumerate(args.models):
+        on = f" on {args.data[i]}" if len(args.data) > 1 else ""
         for setting in args.setting[1:]:
-            change = paired_change(scene_mae[path, first], scene_mae[path, setting])
-            print(f"{path}: {setting} per scene against {first}: {change}", flush=True)
+            change = paired_change(scene_mae[i, first], scene_mae[i, setting])
+            print(f"{path}{on}: {setting} per scene against {first}: {change}", flush=True)
 
 
 if __name__ == "__main__":
