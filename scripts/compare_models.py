@@ -51,18 +51,18 @@ def main() -> None:
         ap.error(f"--setting: each setting once, got {' '.join(args.setting)}")
     precision = resolve_precision(args.precision, torch.device("cpu"))
     checkpoints = [load_checkpoint(path) for path in args.models]
+    labels = [f"{path} on {args.data[i]}" if len(args.data) > 1 else path for i, path in enumerate(args.models)]
     scene_mae = {}  # (model index, setting) -> (scenes,) depth MAE in m
     for setting in args.setting:
         print(
             f"{len(names[0])} scenes of {' / '.join(args.data)} ({args.split}), setting {setting}, "
             f"renderer MLP in {precision}"
         )
-        for i, (path, (net, ckpt)) in enumerate(zip(args.models, checkpoints, strict=True)):
+        for i, (net, ckpt) in enumerate(checkpoints):
             per_scene = scene_totals(net, datasets[i % len(datasets)], precision, setting)
             scene_mae[i, setting] = scene_depth_mae(per_scene)
-            on = f" on {args.data[i]}" if len(args.data) > 1 else ""
             line = (
-                f"{path}{on} (step {ckpt.get('step', '?')}): depth MAE "
+                f"{labels[i]} (step {ckpt.get('step', '?')}): depth MAE "
                 f"{pooled(per_scene).mean('mae_depth_m') * 1000:6.2f} mm"
             )
             if i > 0:
@@ -70,11 +70,10 @@ def main() -> None:
                 line += f"; per scene against {args.models[0]}: {change}"
             print(line, flush=True)
     first = args.setting[0]
-    for i, path in enumerate(args.models):
-        on = f" on {args.data[i]}" if len(args.data) > 1 else ""
+    for i, label in enumerate(labels):
         for setting in args.setting[1:]:
             change = paired_change(scene_mae[i, first], scene_mae[i, setting])
-            print(f"{path}{on}: {setting} per scene against {first}: {change}", flush=True)
+            print(f"{label}: {setting} per scene against {first}: {change}", flush=True)
 
 
 if __name__ == "__main__":
