@@ -39,6 +39,7 @@ def _train(args: argparse.Namespace) -> None:
         progress=not args.no_progress,
         val=args.val,
         init=args.init,
+        device=args.device,
     )
     print(path)
 
@@ -202,6 +203,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--init", default=None, help="model.pt / checkpoint whose weights start a fresh run (fine-tuning)")
     p.add_argument("--precision", choices=["auto", "bf16", "fp32"], default=None)
+    p.add_argument(
+        "--device", choices=["auto", "cpu", "cuda"], default=None, help="default: config (auto: CUDA if torch sees it)"
+    )
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: config, 0 = all)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_train)
@@ -289,12 +293,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> None:
+    from occupancy.config import ConfigError
     from occupancy.data import DataError
 
     args = build_parser().parse_args(argv)
     try:
         args.func(args)
-    except DataError as e:  # a broken or misnamed dataset: the message names the file, no traceback
+    except (DataError, ConfigError) as e:  # a broken dataset or an unusable config value: the message names it
         sys.exit(f"occupancy: error: {e}")
 
 

@@ -9,6 +9,10 @@ from pathlib import Path
 CONFIG_DIR = Path(__file__).parent / "configs"
 
 
+class ConfigError(ValueError):
+    """A config value (or the command-line option that overrides it) that cannot be used; the message names it."""
+
+
 def _merge(base: dict, over: dict) -> dict:
     out = dict(base)
     for k, v in over.items():

@@ -30,6 +30,9 @@ class RaySamples:
     points: torch.Tensor
     t_exit: torch.Tensor
 
+    def to(self, device: torch.device) -> RaySamples:
+        return RaySamples(self.t.to(device), self.valid.to(device), self.points.to(device), self.t_exit.to(device))
+
 
 def sample_rays(
     origins: np.ndarray,
@@ -94,20 +97,27 @@ def depth_rule(
 
 
 def render_rays(
-    net, volume: torch.Tensor, samples: RaySamples, dirs: np.ndarray, background: torch.Tensor, views=None
+    net,
+    volume: torch.Tensor,
+    samples: RaySamples,
+    dirs: np.ndarray | torch.Tensor,
+    background: torch.Tensor,
+    views=None,
 ) -> dict:
     """Run the renderer MLP (`net.radiance`, given the source `views` where it reads their colours) at the valid
-    samples of `samples` and composite.
+    samples of `samples` and composite. dirs: (R, 3) unit ray directions, world.
 
-    Returns rgb (R, 3), opacity (R,), alpha and sigma (R, S) (0 at invalid samples).
+    Returns rgb (R, 3), opacity (R,), alpha and sigma (R, S) (0 at invalid samples), on the samples' device.
     """
+    device = samples.points.device
     flat_valid = samples.valid.reshape(-1)
     pts = samples.points.reshape(-1, 3)[flat_valid]
-    d = torch.from_numpy(dirs).float()[:, None, :].expand_as(samples.points).reshape(-1, 3)[flat_valid]
+    d = torch.as_tensor(dirs, dtype=torch.float32, device=device)[:, None, :].expand_as(samples.points)
+    d = d.reshape(-1, 3)[flat_valid]
     sigma, rgb = net.radiance(volume, pts, d, views)
     R, S = samples.valid.shape
-    sigma = torch.zeros(R * S, dtype=torch.float32).masked_scatter(flat_valid, sigma).view(R, S)
-    color = torch.zeros(R * S, 3, dtype=torch.float32)
+    sigma = torch.zeros(R * S, dtype=torch.float32, device=device).masked_scatter(flat_valid, sigma).view(R, S)
+    color = torch.zeros(R * S, 3, dtype=torch.float32, device=device)
     color = color.masked_scatter(flat_valid[:, None].expand(-1, 3), rgb).view(R, S, 3)
     alpha = 1.0 - torch.exp(-sigma)
     pixel, opacity = composite(alpha, color, background)

@@ -6,6 +6,7 @@ Run single-process with `occupancy train --config cpu --data DIR --out RUN`, or 
 
 from __future__ import annotations
 
+import copy
 import ctypes
 import hashlib
 import json
@@ -25,7 +26,7 @@ from torch import nn
 from tqdm import tqdm
 
 from occupancy.camera import Camera, in_image_mask, project_points_torch
-from occupancy.config import ModelConfig, load_config
+from occupancy.config import ConfigError, ModelConfig, load_config
 from occupancy.data import EVAL_SOURCE_SETTINGS, RGBD_ROLES, DataError, Scene, load_dataset, setting_cameras
 from occupancy.evaluate import json_safe, validate
 from occupancy.metrics import OBJECT_MIN_HEIGHT_M
@@ -137,8 +138,8 @@ class TrainSampler:
         shares = setting_shares or {}
         unknown = set(shares) - set(EVAL_SOURCE_SETTINGS)
         if unknown or any(not 0.0 <= v <= 1.0 for v in shares.values()) or sum(shares.values()) > 1.0:
-            raise ValueError(
-                f"eval_setting_shares: shares in [0, 1] of {sorted(EVAL_SOURCE_SETTINGS)} summing to at most 1, "
+            raise ConfigError(
+                f"train.eval_setting_shares: shares in [0, 1] of {sorted(EVAL_SOURCE_SETTINGS)} summing to at most 1, "
                 f"got {shares}"
             )
         self.settings = list(shares)
@@ -383,6 +384,14 @@ def prepare_batch(batch: TrainBatch, sampler: TrainSampler, cfg: dict, net: Occu
     return views, samples, dirs, background, target, free, occupied, window
 
 
+def batch_to(inputs: tuple, device: torch.device) -> tuple:
+    """`prepare_batch`'s tuple with every part on `device` (ray directions as a float32 tensor)."""
+    views, samples, dirs, *tensors = inputs
+    dirs = torch.as_tensor(dirs, dtype=torch.float32)
+    moved = [None if t is None else t.to(device, non_blocking=True) for t in (dirs, *tensors)]
+    return (views.to(device), samples.to(device), *moved)
+
+
 def lr_at(step: int, cfg: dict) -> float:
     """Cosine decay from lr to lr * lr_final_fraction over cfg['steps']."""
     frac = min(step / max(cfg["steps"], 1), 1.0)
@@ -390,14 +399,26 @@ def lr_at(step: int, cfg: dict) -> float:
     return lo + 0.5 * (cfg["lr"] - lo) * (1 + math.cos(math.pi * frac))
 
 
-def _dist_setup() -> tuple[int, int, torch.device]:
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def _dist_setup(requested: str) -> tuple[int, int, torch.device]:
+    """rank, world size and this rank's device for train.device `requested`: auto takes CUDA where torch sees a
+    GPU, else the CPU. Under torchrun, CUDA ranks use nccl on GPU LOCAL_RANK, CPU ranks gloo."""
+    if requested not in DEVICES:
+        raise ConfigError(f"train.device: {requested!r} is not one of {DEVICES}")
+    if requested == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("train.device: cuda was asked for, but torch sees no CUDA device")
+    cuda = requested == "cuda" or (requested == "auto" and torch.cuda.is_available())
+    local_rank = int(os.environ.get("LOCAL_RANK", 0))
+    device = torch.device(f"cuda:{local_rank}") if cuda else torch.device("cpu")
+    if cuda:
+        torch.cuda.set_device(device)
+        torch.backends.cudnn.benchmark = True  # fixed shapes but for the view count (1..max_source_views)
     if "RANK" not in os.environ:
-        return 0, 1, torch.device("cpu")
-    backend = "nccl" if torch.cuda.is_available() else "gloo"
-    dist.init_process_group(backend)
-    rank, world = dist.get_rank(), dist.get_world_size()
-    device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}") if backend == "nccl" else torch.device("cpu")
-    return rank, world, device
+        return 0, 1, device
+    dist.init_process_group("nccl" if cuda else "gloo")
+    return dist.get_rank(), dist.get_world_size(), device
 
 
 TRIM_EVERY = 50
@@ -421,6 +442,15 @@ def release_free_memory() -> None:
         ctypes.CDLL("libc.so.6").malloc_trim(0)
     except OSError:
         pass
+
+
+def validation_model(net: OccupancyNet, precision: str, requested: str) -> tuple[OccupancyNet, str]:
+    """The network and precision that validation runs (the evaluation code runs on the CPU): `net` itself with
+    the training precision on the CPU, else a CPU copy with train.precision (`requested`) resolved for the CPU."""
+    cpu = torch.device("cpu")
+    if next(net.parameters()).device == cpu:
+        return net, precision
+    return copy.deepcopy(net).to(cpu), resolve_precision(requested, cpu)
 
 
 def weights_digest(net: nn.Module) -> str:
@@ -530,6 +560,7 @@ def train(
     progress: bool = True,
     val: str | None = None,
     init: str | None = None,
+    device: str | None = None,
 ) -> Path:
     """Train (or resume) a model; returns the path of RUN/model.pt.
 
@@ -543,6 +574,9 @@ def train(
     val: a separate dataset folder (every scene in its split.json). Every `val_every` steps the model's depth MAE
     on it (left eye, L+M+R poses) is logged, the best checkpoint is kept as RUN/best.pt, and model.pt is that
     checkpoint. Without it, model.pt is the last step.
+
+    device: overrides train.device (auto: CUDA where torch sees a GPU, else the CPU). Batches are drawn on the
+    CPU and moved there; validation runs on the CPU.
     """
     data_dirs = [data] if isinstance(data, (str, Path)) else list(data)
     if not data_dirs:
@@ -560,10 +594,12 @@ def train(
         cfg["train"]["precision"] = precision
     if threads is not None:
         cfg["train"]["threads"] = threads
+    if device is not None:
+        cfg["train"]["device"] = device
     tcfg = cfg["train"]
     if tcfg["depth_labels"] not in DEPTH_LABEL_SOURCES:
-        raise ValueError(f"train.depth_labels: {tcfg['depth_labels']!r} is not one of {DEPTH_LABEL_SOURCES}")
-    rank, world, device = _dist_setup()
+        raise ConfigError(f"train.depth_labels: {tcfg['depth_labels']!r} is not one of {DEPTH_LABEL_SOURCES}")
+    rank, world, device = _dist_setup(tcfg["device"])
     if tcfg.get("threads"):
         torch.set_num_threads(int(tcfg["threads"]))
     out_dir = Path(out)
@@ -653,10 +689,7 @@ def train(
     for step in bar:
         for g in opt.param_groups:
             g["lr"] = lr_at(step, tcfg)
-        views, samples, dirs, background, target, free, occupied, window = prepare_batch(
-            sampler.draw(), sampler, tcfg, net, gen
-        )
-        inputs = (views, samples, dirs, background, target, free, occupied, window)
+        inputs = batch_to(prepare_batch(sampler.draw(), sampler, tcfg, net, gen), device)
         with autocast(prec, device):
             loss, mse, beta, depth = model(*inputs)
         opt.zero_grad(set_to_none=True)
@@ -688,7 +721,7 @@ def train(
                             "depth": depth.item(),
                             "psnr": psnr,
                             "lr": opt.param_groups[0]["lr"],
-                            "views": len(views.cameras),
+                            "views": len(inputs[0].cameras),
                             "fp32_retries": fp32_retries,
                             "elapsed_s": time.time() - t0,
                         }
@@ -697,7 +730,8 @@ def train(
                 )
                 log.flush()
             if val_scenes and ((step + 1) % tcfg["val_every"] == 0 or step + 1 == tcfg["steps"]):
-                figures = json_safe(validate(average.model, val_scenes, prec))
+                val_net, val_precision = validation_model(average.model, prec, tcfg["precision"])
+                figures = json_safe(validate(val_net, val_scenes, val_precision))
                 log.write(json.dumps({"event": "val", "step": step + 1, **figures}) + "\n")
                 log.flush()
                 if figures["mae_depth_m"] is not None and figures["mae_depth_m"] < best["mae_depth_m"]:

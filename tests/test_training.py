@@ -28,6 +28,7 @@ from occupancy.train import (
     RenderLoss,
     TrainBatch,
     TrainSampler,
+    batch_to,
     depth_labels,
     fused_depth_labels,
     lr_at,
@@ -35,6 +36,7 @@ from occupancy.train import (
     termination_nll,
     termination_window,
     train,
+    validation_model,
 )
 
 OVERFIT_STEPS = 60
@@ -545,3 +547,40 @@ def test_sampler_draws_the_evaluation_settings_at_their_shares(sim_dataset):
     for bad in ({"left_mid": 0.7, "left_lmr": 0.5}, {"both_eyes": 0.1}, {"left_mid": -0.1}):
         with pytest.raises(ValueError, match="eval_setting_shares"):
             TrainSampler([scene], 4, seed=0, setting_shares=bad)
+
+
+def test_batch_to_moves_every_part_of_a_batch_and_keeps_its_values(sim_dataset):
+    """Every tensor of a step's inputs goes to the training device; a part left behind would fail on a GPU."""
+    cfg = load_config("tiny")
+    cfg["train"]["termination_weight"] = 0.5  # so the batch holds a termination window too
+    net = build_model(ModelConfig.from_config(cfg))
+    scene = Scene.load(sim_dataset / "scene_0000")
+    batch = TrainBatch(setting_cameras(scene, "stereo_mid"), "static_1", scene)
+    inputs = prepare_batch(batch, TrainSampler([scene], 4, seed=0), cfg["train"], net, torch.Generator().manual_seed(0))
+    meta = batch_to(inputs, torch.device("meta"))
+    views, samples, *rest = meta
+    tensors = [views.images, views.projection, views.image_size, samples.t, samples.valid, samples.points]
+    assert all(t.device.type == "meta" for t in [*tensors, samples.t_exit, *rest])
+    assert rest[0].dtype == torch.float32 and rest[0].shape == inputs[2].shape  # ray directions
+    cpu = batch_to(inputs, torch.device("cpu"))
+    assert torch.equal(cpu[2], torch.from_numpy(inputs[2]).float())
+    assert all(torch.equal(a, b) for a, b in zip(cpu[3:], inputs[3:], strict=True))
+
+
+def test_validation_runs_a_cpu_network_itself_with_the_training_precision():
+    net = build_model(ModelConfig.from_config(load_config("tiny")))
+    assert validation_model(net, "bf16", "auto") == (net, "bf16")
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a CUDA device")
+def test_train_refuses_cuda_without_a_gpu_and_an_unknown_device(sim_dataset, tmp_path):
+    for device, message in (("cuda", "no CUDA device"), ("tpu", "not one of")):
+        with pytest.raises(ValueError, match=f"train.device.*{message}"):
+            train("tiny", str(sim_dataset), str(tmp_path / device), steps=1, progress=False, device=device)
+    bad = subprocess.run(
+        [sys.executable, *_train_args(sim_dataset, tmp_path / "cli"), "--steps", "1", "--device", "cuda"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert bad.returncode != 0 and "no CUDA device" in bad.stderr

@@ -44,7 +44,7 @@ def sample_views(
     if taps_px is None:
         grid = pixels_to_grid_sample(uv, image_size).unsqueeze(1)  # (V, 1, N, 2)
     else:
-        taps = torch.tensor(taps_px, dtype=uv.dtype)
+        taps = torch.tensor(taps_px, dtype=uv.dtype, device=uv.device)
         tap_uv = (uv.unsqueeze(1) + taps[:, None, :]).flatten(1, 2)  # (V, K N, 2)
         grid = pixels_to_grid_sample(tap_uv, image_size).view(len(uv), len(taps), -1, 2)
     sampled = [F.grid_sample(m, grid, mode="bilinear", padding_mode="zeros", align_corners=False) for m in maps]

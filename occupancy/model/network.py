@@ -35,6 +35,9 @@ class SourceViews:
     image_size: torch.Tensor
     cameras: list[Camera]
 
+    def to(self, device: torch.device) -> SourceViews:
+        return SourceViews(self.images.to(device), self.projection.to(device), self.image_size.to(device), self.cameras)
+
 
 def prepare_views(cameras: list[Camera], images_rgb: list[np.ndarray], width: int, height: int) -> SourceViews:
     """Undistort (cv2) and resize RGB uint8 images (H, W, 3) to (width, height), adjusting K by the half-pixel rule."""
