@@ -6,8 +6,8 @@ Run single-process with `occupancy train --config cpu --data DIR --out RUN`, or 
 
 from __future__ import annotations
 
-import copy
 import ctypes
+import datetime
 import hashlib
 import json
 import math
@@ -400,6 +400,7 @@ def lr_at(step: int, cfg: dict) -> float:
 
 
 DEVICES = ("auto", "cpu", "cuda")
+DDP_TIMEOUT = datetime.timedelta(hours=1)
 
 
 def _dist_setup(requested: str) -> tuple[int, int, torch.device]:
@@ -417,7 +418,8 @@ def _dist_setup(requested: str) -> tuple[int, int, torch.device]:
         torch.backends.cudnn.benchmark = True  # fixed shapes but for the view count (1..max_source_views)
     if "RANK" not in os.environ:
         return 0, 1, device
-    dist.init_process_group("nccl" if cuda else "gloo")
+    # rank 0 validates on the CPU while the others wait in their next collective: minutes for a 1 cm model
+    dist.init_process_group("nccl" if cuda else "gloo", timeout=DDP_TIMEOUT)
     return dist.get_rank(), dist.get_world_size(), device
 
 
@@ -450,7 +452,9 @@ def validation_model(net: OccupancyNet, precision: str, requested: str) -> tuple
     cpu = torch.device("cpu")
     if next(net.parameters()).device == cpu:
         return net, precision
-    return copy.deepcopy(net).to(cpu), resolve_precision(requested, cpu)
+    copy = build_model(net.config)
+    copy.load_state_dict({k: v.detach().to(cpu) for k, v in net.state_dict().items()})
+    return copy, resolve_precision(requested, cpu)
 
 
 def weights_digest(net: nn.Module) -> str:
@@ -615,13 +619,14 @@ def train(
     if init is not None:
         if not Path(init).is_file():
             raise DataError(init, "--init: no such model file")
-        init_ckpt = torch.load(init, map_location=device, weights_only=True)
+        init_ckpt = torch.load(init, map_location="cpu", weights_only=True)
         init_ckpt["model"] = widened_state(init_ckpt, mcfg, init)
         init_info = {"path": str(init), "trained_steps": init_ckpt.get("trained_steps", init_ckpt.get("step"))}
     start = 0
     best = {"step": None, "mae_depth_m": math.inf}
     if ckpt_path.exists():
-        ckpt = torch.load(ckpt_path, map_location=device, weights_only=True)
+        # on the CPU: the RNG states must stay CPU tensors; load_state_dict copies weights and Adam's state over
+        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=True)
         net.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         start = ckpt["step"]

@@ -38,7 +38,7 @@ EOF
 ) > "$work/setup_read.log"
 (cd "$src" && $py setup.py build_ext > "$work/build.log" 2>&1) || { tail -50 "$work/build.log"; exit 1; }
 binding=examples/pybullet/pybullet.c
-(cd "$src/build"/temp.* && find . -name '*.o' ! -path "./${binding%.c}.o" -print0 | xargs -0 strip --strip-debug &&
+(cd "$src/build/temp.linux-x86_64-cpython-$($py -c 'import sys; print("%d%d" % sys.version_info[:2])')" && find . -name '*.o' ! -path "./${binding%.c}.o" -print0 | xargs -0 strip --strip-debug &&
   find . -name '*.o' ! -path "./${binding%.c}.o" | tar cf - -T - | tar xf - -C "$out/pybullet/obj")
 # the binding's source and the headers it includes from the source tree
 flags=$($py -c "import json; e = json.load(open('$out/pybullet/ext.json')); print(' '.join(['-I' + d for d in e['include_dirs']] + e['extra_compile_args']))")
@@ -69,7 +69,8 @@ EOF
 $py -m pip download -q --no-deps --only-binary=:all: -d "$out" "trimesh==$($py -c "import importlib.metadata as m; print(m.version('trimesh'))")"
 
 # hashes of the first scene of seed 0, made here with the venv's pybullet
-.venv/bin/occupancy simulate --out "$work/sim" --scenes 1 --seed 0 --workers 1 > /dev/null 2>&1
+.venv/bin/occupancy simulate --out "$work/sim" --scenes 1 --seed 0 --workers 1 > "$work/sim.log" 2>&1 ||
+  { tail -20 "$work/sim.log"; exit 1; }
 (cd "$work/sim/scene_0000" && find . -type f | sort | xargs sha256sum) > "$out/expected.sha256"
 tar cJf "$out/pybullet_data.tar.xz" -C "$out" pybullet_data && rm -r "$out/pybullet_data"
 tar cJf "$out/pybullet.tar.xz" -C "$out" pybullet && rm -r "$out/pybullet"
