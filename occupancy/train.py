@@ -452,9 +452,9 @@ def validation_model(net: OccupancyNet, precision: str, requested: str) -> tuple
     cpu = torch.device("cpu")
     if next(net.parameters()).device == cpu:
         return net, precision
-    copy = build_model(net.config)
-    copy.load_state_dict({k: v.detach().to(cpu) for k, v in net.state_dict().items()})
-    return copy, resolve_precision(requested, cpu)
+    cpu_net = build_model(net.config)
+    cpu_net.load_state_dict({k: v.detach().to(cpu) for k, v in net.state_dict().items()})
+    return cpu_net, resolve_precision(requested, cpu)
 
 
 def weights_digest(net: nn.Module) -> str:
