@@ -220,6 +220,15 @@ def target_cameras(scene: Scene) -> list[str]:
     return scene.find("static_rgbd") + scene.find("head_rgbd", head_pose_index(scene, "mid"))
 
 
+def marched_depth(march: AlphaGridMarch, pred: Prediction, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) z-depth (m) of `camera`'s pixels by the D rule (NaN: no hit), and (H, W) z-depth where each pixel's
+    ray leaves the workspace (the no-hit rule's depth)."""
+    origins, dirs, z_scale = camera.rays()
+    t_hit, _, t_exit = march.march(origins, dirs, pred.exact_alpha)
+    shape = (camera.height, camera.width)
+    return (t_hit.numpy() * z_scale).reshape(shape), (t_exit.numpy() * z_scale).reshape(shape)
+
+
 def evaluate_prediction(
     scene: Scene, sources: list[str], pred: Prediction, metric_grid: WorkspaceGrid, spacing: float, totals: Totals
 ) -> dict:
@@ -243,10 +252,7 @@ def evaluate_prediction(
         cam = scene.camera(name)
         sensor = scene.depth(name)
         masks = metrics.sensor_masks(cam, sensor, metric_grid)
-        origins, dirs, z_scale = cam.rays()
-        t_hit, _, t_exit = march.march(origins, dirs, pred.exact_alpha)
-        pred_depth = (t_hit.numpy() * z_scale).reshape(sensor.shape)
-        exit_depth = (t_exit.numpy() * z_scale).reshape(sensor.shape)
+        pred_depth, exit_depth = marched_depth(march, pred, cam)
         depth_maps[name] = pred_depth
         obj = masks["object"]
         filled = metrics.depth_with_no_hit_rule(pred_depth, exit_depth)

@@ -65,18 +65,23 @@ def free_space_false_positive_rate(camera: Camera, pred_depth_m: np.ndarray, tab
     return float(np.sum(pts[:, 2] >= OBJECT_MIN_HEIGHT_M) / table_mask.sum())
 
 
-def visible_from_sources(
-    points_world: np.ndarray, sources: list[tuple[Camera, np.ndarray]], tol_m: float
-) -> np.ndarray:
-    """(N,) bool: the point is seen by at least one source view (in the image and not behind its depth + tol).
+def source_view_count(points_world: np.ndarray, sources: list[tuple[Camera, np.ndarray]], tol_m: float) -> np.ndarray:
+    """(N,) int: how many source views see each point (in the image and not behind its depth + tol).
 
     sources: (camera, sensor z-depth (H, W)) pairs.
     """
-    seen = np.zeros(len(points_world), bool)
+    count = np.zeros(len(points_world), int)
     for cam, depth in sources:
         d, z, inside = cam.sample_nearest(depth, points_world)
-        seen |= inside & (z <= np.where(np.isfinite(d), d, np.inf) + tol_m)
-    return seen
+        count += inside & (z <= np.where(np.isfinite(d), d, np.inf) + tol_m)
+    return count
+
+
+def visible_from_sources(
+    points_world: np.ndarray, sources: list[tuple[Camera, np.ndarray]], tol_m: float
+) -> np.ndarray:
+    """(N,) bool: the point is seen by at least one source view (`source_view_count` > 0)."""
+    return source_view_count(points_world, sources, tol_m) > 0
 
 
 def iou(pred: np.ndarray, gt: np.ndarray) -> float:

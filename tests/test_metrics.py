@@ -71,6 +71,16 @@ def test_visibility_from_sources_respects_occlusion():
     assert seen.tolist() == [True, False, True]
 
 
+def test_source_view_count_counts_each_view_that_sees_the_point():
+    cam = _down_camera()
+    clear = np.full((101, 101), 1.0)
+    blocked = clear.copy()
+    blocked[45:56, 45:56] = 0.8
+    pts = np.array([[0.0, 0.0, 0.05], [0.2, 0.2, 0.0], [5.0, 5.0, 0.0]])  # under the block, beside it, outside
+    count = metrics.source_view_count(pts, [(cam, clear), (cam, blocked), (cam, clear)], tol_m=0.01)
+    assert count.tolist() == [2, 3, 0]
+
+
 def test_psnr():
     assert metrics.psnr(np.full(10, 0.5), np.full(10, 0.6)) == pytest.approx(20.0)
 
