@@ -57,7 +57,8 @@ def example_inputs(net: OccupancyNet, views: int = 2) -> tuple[torch.Tensor, ...
 
 
 # Only the U-Net's graph: int8 made it 1.7-1.8x faster in onnxruntime, the encoder's not at all (its GroupNorms
-# between convolutions make every layer quantise and dequantise a full-resolution activation); README, Engine.
+# between convolutions make every layer quantise and dequantise a full-resolution activation); README, "The
+# engine's fast paths"; the timings in docs/history.md.
 INT8_FILES = {"volume.onnx": "volume.int8.onnx"}
 
 

@@ -1,4 +1,4 @@
-"""The on-disk scene and dataset format (see README "Data format").
+"""The on-disk scene and dataset format (see README, "The simulated rig and the data format").
 
 A scene folder holds:
     cameras.json             workspace box, cameras (name, role, head_pose, K, width, height, T_world_cam, distortion)
