@@ -1,0 +1,63 @@
+"""The README's commands against the CLI: every `occupancy` command in its bash blocks and inline code names a real
+subcommand and only flags that subcommand accepts, so the documented commands cannot drift from the parser."""
+
+from __future__ import annotations
+
+import argparse
+import re
+import shlex
+from pathlib import Path
+
+from occupancy.cli import build_parser
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def _readme_commands(text: str) -> list[str]:
+    """The lines of the markdown's ```bash blocks that run `occupancy` (directly or as `-m occupancy.cli`), then its
+    inline code spans that do (a span may wrap over lines)."""
+    commands = []
+    for block in re.findall(r"```bash\n(.*?)```", text, flags=re.S):
+        for line in block.splitlines():
+            line = line.split("  #")[0].strip()
+            if line.startswith("occupancy ") or " -m occupancy.cli " in line:
+                commands.append(line)
+    prose = re.sub(r"```.*?```", "", text, flags=re.S)
+    commands += [span.replace("\n", " ") for span in re.findall(r"`(occupancy\s[a-z]+\b[^`]*)`", prose)]
+    return commands
+
+
+def _subcommand_flags(parser: argparse.ArgumentParser) -> dict[str, set[str]]:
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return {name: {opt for action in p._actions for opt in action.option_strings} for name, p in sub.choices.items()}
+
+
+def _flags_of(command: str) -> tuple[str, list[str]]:
+    """(subcommand, --flags) of one command line; brackets of optional parts and `=values` are dropped."""
+    tokens = shlex.split(command.replace("[", " ").replace("]", " ").split(">")[0])
+    start = tokens.index("occupancy.cli") if "occupancy.cli" in tokens else tokens.index("occupancy")
+    flags = [t.split("=")[0] for t in tokens[start + 2 :] if t.startswith("--")]
+    return tokens[start + 1], flags
+
+
+def test_flags_of_reads_optional_parts_and_module_form():
+    assert _flags_of("occupancy eval --model M [--split eval] [--figures N]") == (
+        "eval",
+        ["--model", "--split", "--figures"],
+    )
+    assert _flags_of("torchrun --nproc_per_node=2 -m occupancy.cli train --config tiny") == ("train", ["--config"])
+    assert _flags_of("occupancy openapi > openapi/openapi.json") == ("openapi", [])
+
+
+def test_readme_commands_use_real_subcommands_and_flags():
+    commands = _readme_commands(README.read_text())
+    assert len(commands) >= 20, commands
+    known = _subcommand_flags(build_parser())
+    problems = []
+    for command in commands:
+        name, flags = _flags_of(command)
+        if name not in known:
+            problems.append(f"{command!r}: no subcommand {name!r}")
+            continue
+        problems += [f"{command!r}: {name} has no flag {f}" for f in flags if f not in known[name]]
+    assert not problems, "\n".join(problems)
