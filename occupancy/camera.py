@@ -60,8 +60,19 @@ def invert_pose(T: np.ndarray) -> np.ndarray:
     return out
 
 
+# Physical limits of a camera description; the API documents each number (docs/api.md, "Limits").
+MIN_FOV_DEG = 1.0  # horizontal and vertical field of view, 2 atan(size / 2f)
+MAX_FOV_DEG = 179.0
+PRINCIPAL_POINT_MARGIN = 2.0  # cx in [-m W, (1 + m) W], cy likewise: m image sizes beyond each edge
+MAX_SKEW_RATIO = 1.0  # |s| <= fx
+MAX_RADIAL_COEFF = 100.0  # |k1|..|k6|
+MAX_TANGENTIAL_COEFF = 1.0  # |p1|, |p2|
+
+
 def validate_intrinsics(K: np.ndarray, width: int, height: int, field_name: str = "K") -> np.ndarray:
-    """Check K (3, 3): finite, fx, fy > 0, zero skew row layout [[fx, s, cx], [0, fy, cy], [0, 0, 1]]."""
+    """Check K (3, 3) of a width x height image: finite, of the form [[fx, s, cx], [0, fy, cy], [0, 0, 1]], and
+    physically plausible: both fields of view in [MIN_FOV_DEG, MAX_FOV_DEG], the principal point within
+    PRINCIPAL_POINT_MARGIN image sizes of the image, |s| <= MAX_SKEW_RATIO fx. Returns K as float64."""
     K = np.asarray(K, dtype=np.float64)
     if K.shape != (3, 3):
         raise CameraError(field_name, f"must be a 3x3 matrix, got shape {list(K.shape)}")
@@ -73,7 +84,43 @@ def validate_intrinsics(K: np.ndarray, width: int, height: int, field_name: str 
         raise CameraError(field_name, "must have the form [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
     if int(width) <= 0 or int(height) <= 0:
         raise CameraError("width" if int(width) <= 0 else "height", "must be a positive integer")
+    for axis, (f, size, c) in enumerate(((K[0, 0], width, K[0, 2]), (K[1, 1], height, K[1, 2]))):
+        name = "xy"[axis]
+        fov = float(np.degrees(2.0 * np.arctan(0.5 * size / f)))
+        if not MIN_FOV_DEG <= fov <= MAX_FOV_DEG:
+            raise CameraError(
+                field_name,
+                f"f{name}={f:.6g} px gives a {fov:.3g} deg field of view over {size} px; it must lie in "
+                f"[{MIN_FOV_DEG:g}, {MAX_FOV_DEG:g}] deg",
+            )
+        margin = PRINCIPAL_POINT_MARGIN * size
+        if not -margin <= c <= size + margin:
+            raise CameraError(
+                field_name,
+                f"principal point c{name}={c:.6g} px lies more than {PRINCIPAL_POINT_MARGIN:g} image sizes "
+                f"({margin:g} px) outside the image",
+            )
+    if abs(K[0, 1]) > MAX_SKEW_RATIO * K[0, 0]:
+        raise CameraError(field_name, f"skew s={K[0, 1]:.6g} exceeds fx={K[0, 0]:.6g}")
     return K
+
+
+def validate_distortion(distortion, field_name: str = "distortion") -> np.ndarray | None:
+    """OpenCV coefficients (k1, k2, p1, p2[, k3[, k4, k5, k6]]) -> float64 (4|5|8,), or None when all are zero.
+
+    Radial and rational terms are bounded by MAX_RADIAL_COEFF, tangential ones by MAX_TANGENTIAL_COEFF."""
+    d = np.asarray(distortion, dtype=np.float64).reshape(-1)
+    if d.size not in (4, 5, 8) or not np.all(np.isfinite(d)):
+        raise CameraError(field_name, "must hold 4, 5 or 8 finite OpenCV coefficients")
+    tangential = np.zeros(d.size, bool)
+    tangential[2:4] = True
+    if np.any(np.abs(d[tangential]) > MAX_TANGENTIAL_COEFF) or np.any(np.abs(d[~tangential]) > MAX_RADIAL_COEFF):
+        raise CameraError(
+            field_name,
+            f"coefficients out of range: |k1..k6| <= {MAX_RADIAL_COEFF:g}, |p1|, |p2| <= {MAX_TANGENTIAL_COEFF:g}; "
+            f"got {d.tolist()}",
+        )
+    return d if np.any(d) else None
 
 
 def _distort_normalized(xy: np.ndarray, dist: np.ndarray) -> np.ndarray:
@@ -120,10 +167,7 @@ class Camera:
         object.__setattr__(self, "width", int(self.width))
         object.__setattr__(self, "height", int(self.height))
         if self.distortion is not None:
-            d = np.asarray(self.distortion, dtype=np.float64).reshape(-1)
-            if d.size not in (4, 5, 8) or not np.all(np.isfinite(d)):
-                raise CameraError("distortion", "must hold 4, 5 or 8 finite OpenCV coefficients")
-            object.__setattr__(self, "distortion", None if not np.any(d) else d)
+            object.__setattr__(self, "distortion", validate_distortion(self.distortion))
 
     @classmethod
     def from_T_cam_world(cls, K, width, height, T_cam_world, distortion=None, name="") -> Camera:

@@ -115,6 +115,7 @@ def _serve(args: argparse.Namespace) -> None:
         "max_points": args.max_points,
         "max_depth_pixels": args.max_depth_pixels,
         "max_views": args.max_views,
+        "request_timeout_s": args.request_timeout,
         "api_key_file": args.api_key_file,
         "log_level": args.log_level,
     }
@@ -143,6 +144,8 @@ def _serve(args: argparse.Namespace) -> None:
         log_config=logging_config(settings.log_level),
         access_log=False,
         timeout_graceful_shutdown=settings.graceful_timeout_s,
+        limit_concurrency=settings.max_connections,
+        timeout_keep_alive=settings.keep_alive_s,
         server_header=False,
     )
 
@@ -281,6 +284,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-voxels", type=int, default=None)
     p.add_argument("--max-points", type=int, default=None)
     p.add_argument("--max-depth-pixels", type=int, default=None)
+    p.add_argument(
+        "--request-timeout", type=float, default=None, help="deadline of each request in seconds (default 5)"
+    )
     p.add_argument("--api-key-file", default=None, help="file holding the API key (or set OCCUPANCY_API_KEY)")
     p.add_argument("--no-warmup", action="store_true", help="report ready without the warm-up inference")
     p.add_argument("--log-level", default=None, choices=["debug", "info", "warning", "error"])

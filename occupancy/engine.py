@@ -27,7 +27,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -35,7 +34,9 @@ from threadpoolctl import threadpool_limits
 
 from occupancy.camera import Camera, CameraError, lattice_view_count
 from occupancy.config import ModelConfig
+from occupancy.deadline import NO_DEADLINE, Deadline
 from occupancy.grid import GridError, WorkspaceGrid
+from occupancy.images import ImageError, decode_rgb
 from occupancy.model.network import SourceViews, prepare_views
 from occupancy.model.renderer import FrozenField, NeuralField
 from occupancy.model_files import DEFAULT_MODEL_DIR, load_manifest
@@ -48,6 +49,8 @@ VISIBILITY_DOWNSCALE = 4
 VISIBILITY_VOXEL_SIZE = 0.01
 DEPTH_GRID_VOXEL_SIZE = 0.01
 WORKSPACE_LEVELS = (0.02, 0.01, 0.005)  # cached full-workspace alpha grids, each refined from the next coarser
+MAX_CAMERA_DISTANCE_M = 10.0  # camera centres lie within this distance of the workspace box
+MLP_CHUNK_POINTS = 65536  # the renderer MLP runs in chunks of this many points, checking the deadline between
 
 
 class EngineError(ValueError):
@@ -66,6 +69,7 @@ class EngineLimits:
     max_voxels: int = 2_000_000
     max_points: int = 1_000_000
     max_depth_pixels: int = 4 * 1280 * 1024
+    max_rgb_pixels: int = 320 * 240  # depth pixels with rgb: true (each renders every ray sample)
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -103,6 +107,7 @@ class EncodedScene:
     timing_ms: dict[str, float] = field(default_factory=dict)
     cache: dict = field(default_factory=dict)
     mlp_points: int = 0  # points the renderer MLP has evaluated for this request
+    deadline: Deadline = NO_DEADLINE  # checked at stage and chunk boundaries (DeadlineExceeded)
 
     @property
     def cameras(self) -> list[Camera]:
@@ -110,14 +115,13 @@ class EncodedScene:
         return self.views.cameras
 
 
-def decode_image(data: bytes, field_name: str) -> np.ndarray:
-    """PNG/JPEG bytes -> RGB uint8 (H, W, 3); EngineError for empty or undecodable bytes."""
-    if not data:
-        raise EngineError(field_name, "image is empty")
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    if img is None:
-        raise EngineError(field_name, "image bytes are not a decodable PNG or JPEG")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+def decode_image(data: bytes, field_name: str, max_pixels: int = EngineLimits.max_image_pixels) -> np.ndarray:
+    """PNG/JPEG bytes -> RGB uint8 (H, W, 3), pixels as stored (`occupancy.images.decode_rgb`: size and JPEG scans
+    checked before decoding); EngineError naming `field_name` otherwise."""
+    try:
+        return decode_rgb(data, max_pixels)
+    except ImageError as e:
+        raise EngineError(field_name, e.problem) from None
 
 
 def _centers_where(grid: WorkspaceGrid, mask: torch.Tensor) -> torch.Tensor:
@@ -220,8 +224,23 @@ class OccupancyEngine:
 
     # ---- source views ----
 
-    def encode(self, views: list[SourceView], timing: dict | None = None) -> EncodedScene:
-        """Undistort/resize the views to the model size, run encoder.onnx and volume.onnx once."""
+    def check_camera_placement(self, camera: Camera, field_name: str) -> None:
+        """EngineError naming `field_name` when the camera centre lies over MAX_CAMERA_DISTANCE_M from the box."""
+        lo, hi = np.asarray(self.workspace.bounds_min), np.asarray(self.workspace.bounds_max)
+        centre = camera.center_world
+        distance = float(np.linalg.norm(centre - np.clip(centre, lo, hi)))
+        if distance > MAX_CAMERA_DISTANCE_M:
+            raise EngineError(
+                field_name,
+                f"camera centre {np.round(centre, 3).tolist()} lies {distance:.4g} m from the workspace box; it "
+                f"must be within {MAX_CAMERA_DISTANCE_M:g} m",
+            )
+
+    def encode(
+        self, views: list[SourceView], timing: dict | None = None, deadline: Deadline = NO_DEADLINE
+    ) -> EncodedScene:
+        """Undistort/resize the views to the model size, run encoder.onnx and volume.onnx once. The returned
+        scene carries `deadline` into every later output."""
         timing = {} if timing is None else timing
         if not 1 <= len(views) <= self.limits.max_views:
             raise EngineError("views", f"must hold 1..{self.limits.max_views} views, got {len(views)}")
@@ -240,20 +259,17 @@ class OccupancyEngine:
                     f"views[{i}].image",
                     f"has {img.shape[0] * img.shape[1]} pixels, over the limit of {self.limits.max_image_pixels}",
                 )
-            try:
-                v.camera.resized(self.image_width, self.image_height)
-            except CameraError as e:
-                raise EngineError(
-                    f"views[{i}].{e.field}",
-                    f"{e.problem} after resizing to the model's {self.image_width}x{self.image_height}",
-                ) from None
+            self.check_source_camera(v.camera, f"views[{i}].")
+        deadline.check("preprocess")
         with _Timer(timing, "preprocess"):
             sv = prepare_views(
                 [v.camera for v in views], [v.image_rgb for v in views], self.image_width, self.image_height
             )
             images = sv.images.numpy()
+        deadline.check("encoder")
         with _Timer(timing, "encoder"):
             features = self.encoder.run(None, {"images": (images - self.mean) / self.std})[0]
+        deadline.check("volume")
         with _Timer(timing, "volume"):
             volume = self.volume_net.run(
                 None,
@@ -264,16 +280,33 @@ class OccupancyEngine:
                     "image_size": sv.image_size.numpy(),
                 },
             )[0]
-        return EncodedScene(torch.from_numpy(volume), sv, timing)
+        return EncodedScene(torch.from_numpy(volume), sv, timing, deadline=deadline)
+
+    def check_source_camera(self, camera: Camera, prefix: str) -> None:
+        """EngineError (field under `prefix`) for a source camera the model cannot use: too far from the box, or
+        intrinsics that leave the physical limits once scaled to the model's image size."""
+        self.check_camera_placement(camera, f"{prefix}T_world_cam")
+        try:
+            camera.resized(self.image_width, self.image_height)
+        except CameraError as e:
+            raise EngineError(
+                f"{prefix}{e.field}",
+                f"{e.problem} after resizing to the model's {self.image_width}x{self.image_height}",
+            ) from None
 
     # ---- alpha evaluation ----
 
     def alpha_at(self, scene: EncodedScene, points_world: torch.Tensor, reference: bool = False) -> torch.Tensor:
         """MLP alpha (N,) float32 at world points (N, 3) (`FrozenField`), in the engine's precision, or with
         `reference` in the reference path's."""
-        scene.mlp_points += len(points_world)
         field = self.reference_field if reference else self.frozen
-        return field.alpha(scene.volume, points_world, scene.views)
+        out = []
+        for s in range(0, len(points_world), MLP_CHUNK_POINTS):
+            scene.deadline.check("renderer")
+            chunk = points_world[s : s + MLP_CHUNK_POINTS]
+            scene.mlp_points += len(chunk)
+            out.append(field.alpha(scene.volume, chunk, scene.views))
+        return torch.cat(out) if out else torch.zeros(0)
 
     def view_count(self, scene: EncodedScene, grid: WorkspaceGrid) -> torch.Tensor:
         """(nx, ny, nz) int32: number of source frusta containing each voxel centre of `grid`."""
@@ -382,6 +415,7 @@ class OccupancyEngine:
         if not (np.isfinite(threshold) and 0.0 < threshold <= 1.0):
             raise EngineError("threshold", f"must be in (0, 1], got {threshold}")
         grid = self.voxel_grid(bounds_min, bounds_max, voxel_size)
+        scene.deadline.check("voxels")
         timing = scene.timing_ms
         with _Timer(timing, "voxels"):
             if reference:
@@ -401,6 +435,7 @@ class OccupancyEngine:
             if "occupied_points" in encodings:
                 out.occupied_points = grid.index_to_world(np.argwhere(occupied.numpy())).astype(np.float32)
         if "visibility_u8" in encodings:
+            scene.deadline.check("visibility")
             with _Timer(timing, "visibility"):
                 out.visibility = self.visibility(scene, grid).astype(np.uint8)
         return out
@@ -443,16 +478,27 @@ class OccupancyEngine:
             scene, points_world
         )
 
-    def validate_depth_cameras(self, cameras: list[Camera]) -> None:
+    def validate_depth_cameras(self, cameras: list[Camera], rgb: list[bool] | None = None) -> None:
+        """EngineError for depth cameras over the pixel limits (all of them together; those with rgb against
+        max_rgb_pixels) or too far from the workspace."""
+        for j, c in enumerate(cameras):
+            self.check_camera_placement(c, f"outputs.depth[{j}].T_world_cam")
         pixels = sum(c.width * c.height for c in cameras)
         if pixels > self.limits.max_depth_pixels:
             raise EngineError(
                 "outputs.depth", f"{pixels} depth pixels requested, over the limit of {self.limits.max_depth_pixels}"
             )
+        rgb_pixels = sum(c.width * c.height for c, r in zip(cameras, rgb or [False] * len(cameras), strict=True) if r)
+        if rgb_pixels > self.limits.max_rgb_pixels:
+            raise EngineError(
+                "outputs.depth",
+                f"{rgb_pixels} depth pixels with rgb: true requested, over the limit of {self.limits.max_rgb_pixels}",
+            )
 
     def depth(self, scene: EncodedScene, camera: Camera, rgb: bool = False, reference: bool = False) -> DepthResult:
         """z-depth (H, W) float32 of `camera` by the D rule at the model's sample spacing (NaN: no hit)."""
-        self.validate_depth_cameras([camera])
+        self.validate_depth_cameras([camera], [rgb])
+        scene.deadline.check("depth")
         timing = scene.timing_ms
         origins, dirs, z_scale = camera.rays()
         with _Timer(timing, "depth"):
@@ -473,6 +519,7 @@ class OccupancyEngine:
         """Reference: the MLP at every ray sample, then the D rule."""
         hits = []
         for s in range(0, len(origins), chunk):
+            scene.deadline.check("depth")
             samples = sample_rays(origins[s : s + chunk], dirs[s : s + chunk], self.workspace, self.sample_spacing)
             alpha = torch.zeros(samples.valid.shape)
             alpha[samples.valid] = self.alpha_at(scene, samples.points[samples.valid], reference=True)
@@ -485,6 +532,7 @@ class OccupancyEngine:
         out = []
         volume = scene.volume
         for s in range(0, len(origins), chunk):
+            scene.deadline.check("render_rgb")
             samples = sample_rays(origins[s : s + chunk], dirs[s : s + chunk], self.workspace, self.sample_spacing)
             d = torch.from_numpy(dirs[s : s + chunk]).float()[:, None].expand_as(samples.points)
             alpha = torch.zeros(samples.valid.shape)
@@ -519,6 +567,7 @@ class OccupancyEngine:
         from skimage.measure import marching_cubes
 
         grid = self.voxel_grid(voxel_size=voxel_size)
+        scene.deadline.check("mesh")
         with _Timer(scene.timing_ms, "mesh"):
             alpha, _ = self.fast_alpha(scene, grid)
             a = np.pad(alpha.numpy(), 1)  # closed surfaces at the workspace walls

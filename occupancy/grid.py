@@ -113,6 +113,8 @@ class WorkspaceGrid:
         """Slab test of rays against [bounds_min, bounds_max].
 
         origins, dirs: (N, 3). Returns t_near (N,), t_far (N,) along the ray (t_near >= 0) and hit (N,) bool.
+        A ray with a non-finite origin or a zero or non-finite direction never hits, so every hit has a finite
+        t_far and a march along it ends.
         """
         lo, hi = np.asarray(self.bounds_min), np.asarray(self.bounds_max)
         origins = np.asarray(origins, dtype=np.float64)
@@ -129,7 +131,8 @@ class WorkspaceGrid:
         # column by column: numpy reduces a short last axis many times slower
         t_near = np.maximum(np.maximum(np.maximum(tmin[:, 0], tmin[:, 1]), tmin[:, 2]), 0.0)
         t_far = np.minimum(np.minimum(tmax[:, 0], tmax[:, 1]), tmax[:, 2])
-        hit = t_far > t_near
+        usable = np.all(np.isfinite(origins), axis=1) & np.all(np.isfinite(dirs), axis=1) & np.any(dirs != 0, axis=1)
+        hit = (t_far > t_near) & np.isfinite(t_far) & usable
         return t_near, t_far, hit
 
     def to_dict(self) -> dict:

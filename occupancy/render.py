@@ -34,6 +34,13 @@ class RaySamples:
         return RaySamples(self.t.to(device), self.valid.to(device), self.points.to(device), self.t_exit.to(device))
 
 
+def max_samples_per_ray(grid: WorkspaceGrid, spacing: float) -> int:
+    """The most samples at `spacing` that a straight ray can have inside `grid`'s box (its diagonal), plus one:
+    the bound of every loop along a ray, whatever the camera."""
+    diagonal = float(np.linalg.norm(np.asarray(grid.bounds_max) - np.asarray(grid.bounds_min)))
+    return int(np.ceil(diagonal / spacing)) + 1
+
+
 def sample_rays(
     origins: np.ndarray,
     dirs: np.ndarray,
@@ -59,7 +66,7 @@ def sample_rays(
         k_first = np.where(hit, np.floor(np.maximum(c_near - t_near, 0.0) / spacing), 0.0)
         t_far = np.where(hit, np.minimum(t_far, c_far + spacing), t_near)
     span = np.where(hit, t_far - t_near - k_first * spacing, 0.0)
-    num = max(int(np.ceil(span.max(initial=0.0) / spacing)), 1)
+    num = min(max(int(np.ceil(span.max(initial=0.0) / spacing)), 1), max_samples_per_ray(grid, spacing))
     if jitter is None:
         offset = torch.full((len(origins), 1), 0.5)
     else:
@@ -170,12 +177,13 @@ EXACT_PER_ROUND = 16  # at most this many unsettled samples per ray and round
 
 @numba.njit(nogil=True)
 def _march_rays(
-    rays, u0, du, t0, t_exit, spacing, alpha, skip, mode, k_state, cum_state, counts, collected, t_hit
+    rays, u0, du, t0, t_exit, k_end, spacing, alpha, skip, mode, k_state, cum_state, counts, collected, t_hit
 ):  # pragma: no cover - compiled; covered through AlphaGridMarch
     """March each ray r of `rays` from sample k_state[r] with cumulative alpha cum_state[r]. Sample k lies at
-    t0[r] + k * spacing (valid below t_exit[r]) and at index-space position u0[r] + k * du[r] (voxel i's centre
-    at i), with trilinear alpha from `alpha` (nx, ny, nz) float32 (border clamp); a sample jumps `skip` (nx, ny,
-    nz) samples ahead from its nearest voxel. t_hit[r] gets the t of the D-rule hit.
+    t0[r] + k * spacing (valid below t_exit[r] and k < k_end[r], the bound of the loop) and at index-space
+    position u0[r] + k * du[r] (voxel i's centre at i), with trilinear alpha from `alpha` (nx, ny, nz) float32
+    (border clamp); a sample jumps `skip` (nx, ny, nz) samples ahead from its nearest voxel. t_hit[r] gets the t
+    of the D-rule hit.
 
     A sample is settled when its 8 trilinear neighbours are all below CERTAIN_FREE or all above
     CERTAIN_OCCUPIED; only unsettled samples need the exact field. Per mode:
@@ -198,7 +206,7 @@ def _march_rays(
         live = False
         while True:
             t = t0[r] + k * spacing
-            if t >= t_exit[r]:
+            if k >= k_end[r] or t >= t_exit[r]:
                 break
             ux = min(max(u0[r, 0] + k * du[r, 0], 0.0), nx - 1.0)
             uy = min(max(u0[r, 1] + k * du[r, 1], 0.0), ny - 1.0)
@@ -304,7 +312,11 @@ class AlphaGridMarch:
         k_state = np.zeros(len(origins), np.int64)
         cum_state = np.zeros(len(origins))
         counts = np.zeros(len(origins), np.int64)
-        fixed = (u0, du, t0, t_exit, float(self.spacing), self.alpha, self.skip)
+        # every ray's loop ends: at most the box diagonal in samples, whatever t0 and t_exit hold
+        k_end = np.minimum(
+            np.ceil(np.where(hit_box, t_exit - t0, 0.0) / self.spacing), max_samples_per_ray(g, self.spacing)
+        ).astype(np.int64)
+        fixed = (u0, du, t0, t_exit, k_end, float(self.spacing), self.alpha, self.skip)
         if exact_alpha is None:
             self._run(rays, *fixed, MARCH_GRID, k_state, cum_state, counts, np.zeros((1, 1)), t_hit)
             return torch.from_numpy(t_hit).float(), torch.from_numpy(np.isfinite(t_hit)), t_exit_out

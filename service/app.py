@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import asyncio
+import ipaddress
 import logging
+import os
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
@@ -20,14 +22,19 @@ from service.state import ServiceState
 
 log = logging.getLogger("occupancy.service")
 
+# after SIGTERM and uvicorn's drain (graceful_timeout_s), inference threads get this long to see their cancelled
+# deadlines; a thread still running then is abandoned and the process exits anyway
+THREAD_EXIT_GRACE_S = 2.0
+
 DESCRIPTION = """World-frame occupancy of a robot workspace from 1..8 posed RGB views.
 
 * Frames and units follow the project's conventions: world frame (x forward, y left, z up, metres), OpenCV optical
   camera frame, `T_world_cam` maps camera to world coordinates, 3x3 / 4x4 matrices are row-major nested lists.
 * Arrays come as `{"dtype", "shape", "data"}` with `data` the base64 of little-endian C-order bytes, or, with
   `Accept: application/x-npz`, as one .npz file.
-* Errors: 422 names the offending field (`views[2].T_world_cam`), 401 missing or wrong key (when one is set), 413 body
-  too large, 415 unsupported Content-Type, 503 + `Retry-After` at capacity. Every answer carries `X-Request-ID`.
+* Errors: 422 names the offending field (`views[2].T_world_cam`), 401 missing or wrong key (when one is set), 408 body
+  not received in time, 413 body too large, 415 unsupported Content-Type, 503 + `Retry-After` at capacity, not
+  ready, or past the request deadline (`request_timeout_s`). Every answer carries `X-Request-ID`.
 * The model represents only what differs from the empty scene: the table itself is not occupied.
 """
 
@@ -42,13 +49,35 @@ async def lifespan(app: FastAPI):
             "refusing to start: corrupted or missing model file", extra={"fields": {"file": e.path, "problem": str(e)}}
         )
         raise
+    if state.api_key is None and not is_loopback(state.settings.host):
+        log.warning(
+            "serving without an API key on a non-loopback address: anyone who reaches it can use it; set "
+            "OCCUPANCY_API_KEY or OCCUPANCY_API_KEY_FILE",
+            extra={"fields": {"host": state.settings.host}},
+        )
     loader = asyncio.create_task(state.load())
     try:
         yield
     finally:
         if not loader.done():
             await asyncio.wait([loader])
-        state.limiter.shutdown()
+        if not state.limiter.shutdown(THREAD_EXIT_GRACE_S):
+            log.error(
+                "an inference thread is still running after the shutdown grace; exiting without it",
+                extra={"fields": {"busy_s": round(state.limiter.oldest_busy_s(), 1)}},
+            )
+            logging.shutdown()
+            os._exit(1)
+
+
+def is_loopback(host: str) -> bool:
+    """Whether a bind address only accepts connections from this machine."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:

@@ -15,11 +15,12 @@ from pathlib import Path
 import numpy as np
 
 from occupancy.camera import Camera, CameraError, look_at
+from occupancy.deadline import NO_DEADLINE, Deadline
 from occupancy.engine import EngineError, EngineLimits, OccupancyEngine, SourceView, camera_from_request, decode_image
 from occupancy.grid import GridError, WorkspaceGrid
+from occupancy.images import ImageError, inspect_image
 from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError, load_manifest
 from service.arrays import ArrayError, b64decode, decode_array
-from service.images import header_size, image_format
 from service.schemas import DepthSpec, OccupancyMultipartRequest, OccupancyRequest, ViewSpec
 
 log = logging.getLogger("occupancy.service")
@@ -160,14 +161,10 @@ class EngineAdapter:
                 data = images[i]
                 where = f"image_{i}"
             self._check_image_header(data, v, where)
-            try:  # the engine rescales every view to the model's image size: the result must stay finite
-                cam.resized(self.engine.image_width, self.engine.image_height)
-            except CameraError as e:
-                raise InputError(
-                    f"views[{i}].{e.field}",
-                    f"{e.problem} once scaled to the model's image size "
-                    f"(the intrinsics are out of any plausible range)",
-                ) from None
+            try:
+                self.engine.check_source_camera(cam, f"views[{i}].")
+            except EngineError as e:
+                raise InputError(e.field, e.problem) from None
             views.append(PreparedView(i, v.name, data, cam, given))
         out = PreparedRequest(req.frame_id, views)
         out.timing_ms["decode"] = 1000.0 * (time.perf_counter() - t0)
@@ -188,9 +185,9 @@ class EngineAdapter:
             out.depth.append((cam, d.rgb))
         if out.depth:
             try:
-                self.engine.validate_depth_cameras([c for c, _ in out.depth])
+                self.engine.validate_depth_cameras([c for c, _ in out.depth], [r for _, r in out.depth])
             except EngineError as e:
-                raise InputError("outputs.depth", e.problem) from None
+                raise InputError(e.field, e.problem) from None
         if outputs.points is not None:
             out.points = self._points(outputs.points)
         if outputs.mesh:
@@ -213,15 +210,11 @@ class EngineAdapter:
             raise InputError(e.field, e.problem) from None
         return cam, ("T_world_cam" if spec.T_world_cam is not None else "T_cam_world")
 
-    @staticmethod
-    def _check_image_header(data: bytes, v: ViewSpec, where: str) -> None:
-        if not data:
-            raise InputError(where, "image is empty")
-        if image_format(data) is None:
-            raise InputError(where, "is not a PNG or JPEG image (bad magic bytes)")
-        size = header_size(data)
-        if size is None:
-            raise InputError(where, "image header is truncated or unreadable")
+    def _check_image_header(self, data: bytes, v: ViewSpec, where: str) -> None:
+        try:
+            size = inspect_image(data, self.limits.max_image_pixels)
+        except ImageError as e:
+            raise InputError(where, e.problem) from None
         if size != (v.width, v.height):
             raise InputError(where, f"is {size[0]}x{size[1]} but the view declares width={v.width}, height={v.height}")
 
@@ -253,8 +246,9 @@ class EngineAdapter:
 
     # ---------------------------------------------------------------- compute
 
-    def run(self, req: PreparedRequest) -> InferenceResult:
-        """Decode the images, encode the views once, compute the requested outputs (blocking; call in a thread)."""
+    def run(self, req: PreparedRequest, deadline: Deadline = NO_DEADLINE) -> InferenceResult:
+        """Decode the images, encode the views once, compute the requested outputs (blocking; call in a thread).
+        DeadlineExceeded once `deadline` has passed, at the next stage or chunk boundary."""
         t_start = time.perf_counter()
         timing = dict(req.timing_ms)
         eng = self.engine
@@ -262,8 +256,9 @@ class EngineAdapter:
         sources = []
         for v in req.views:
             where = f"views[{v.index}].image"
+            deadline.check("decode")
             try:
-                rgb = decode_image(v.image, where)
+                rgb = decode_image(v.image, where, self.limits.max_image_pixels)
             except EngineError as e:
                 raise InputError(e.field, e.problem) from None
             if (rgb.shape[1], rgb.shape[0]) != (v.camera.width, v.camera.height):
@@ -275,7 +270,7 @@ class EngineAdapter:
             sources.append(SourceView(rgb, v.camera))
         timing["decode"] = timing.get("decode", 0.0) + 1000.0 * (time.perf_counter() - t0)
         try:
-            scene = eng.encode(sources, timing)
+            scene = eng.encode(sources, timing, deadline)
             result = InferenceResult(req, [self._echo(v) for v in req.views], timing_ms=timing)
             if req.voxels is not None:
                 p = req.voxels

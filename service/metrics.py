@@ -7,6 +7,17 @@ from prometheus_client.exposition import CONTENT_TYPE_LATEST
 
 LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0)
 ROUTES = ("/occupancy", "/model", "/healthz", "/readyz", "/metrics", "/docs", "/openapi.json", "/redoc")
+METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS")
+REJECT_REASONS = (
+    "invalid_input",
+    "unauthorized",
+    "body_too_large",
+    "unsupported_media_type",
+    "at_capacity",
+    "not_ready",
+    "timeout",
+    "deadline",
+)
 
 
 class ServiceMetrics:
@@ -38,26 +49,29 @@ class ServiceMetrics:
         self.inferences_waiting = Gauge("occupancy_inferences_waiting", "Inferences waiting for a slot", registry=r)
         self.rejected = Counter("occupancy_rejected_requests", "Requests refused, by reason", ["reason"], registry=r)
         self.ready = Gauge("occupancy_ready", "1 when the model is loaded and warmed up", registry=r)
-        for reason in (
-            "invalid_input",
-            "unauthorized",
-            "body_too_large",
-            "unsupported_media_type",
-            "at_capacity",
-            "not_ready",
-        ):
+        for reason in REJECT_REASONS:
             self.rejected.labels(reason)
 
     @staticmethod
     def route_label(path: str) -> str:
         return path if path in ROUTES else "other"
 
+    @staticmethod
+    def method_label(method: str) -> str:
+        return method if method in METHODS else "other"
+
+    @staticmethod
+    def status_label(status: int) -> str:
+        return str(status) if 100 <= status <= 599 else "other"
+
     def observe_request(self, path: str, method: str, status: int, seconds: float) -> None:
+        """Count one request; every label comes from a fixed set, so made-up paths or methods add no series."""
         route = self.route_label(path)
-        self.requests.labels(route, method, str(status)).inc()
-        self.latency.labels(route, str(status)).observe(seconds)
+        self.requests.labels(route, self.method_label(method), self.status_label(status)).inc()
+        self.latency.labels(route, self.status_label(status)).observe(seconds)
 
     def observe_stages(self, timing_ms: dict[str, float]) -> None:
+        """Stage names come from the engine's fixed timing keys."""
         for stage, ms in timing_ms.items():
             if ms > 0:
                 self.stage.labels(stage).observe(ms / 1000.0)

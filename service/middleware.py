@@ -10,7 +10,7 @@ import time
 import uuid
 
 from service.errors import ApiError
-from service.metrics import ServiceMetrics
+from service.metrics import REJECT_REASONS, ServiceMetrics
 
 access_log = logging.getLogger("occupancy.access")
 error_log = logging.getLogger("occupancy.service")
@@ -100,7 +100,7 @@ class RequestContextMiddleware:
             path = scope.get("path", "")
             self.metrics.observe_request(path, scope.get("method", ""), status["code"], seconds)
             reason = state.get("reject_reason")
-            if reason:
+            if reason in REJECT_REASONS:
                 self.metrics.rejected.labels(reason).inc()
             self._log(scope, state, request_id, status["code"], seconds, received["bytes"])
 

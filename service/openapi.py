@@ -28,6 +28,7 @@ def build_openapi(app: FastAPI) -> dict:
             raise RuntimeError(f"OpenAPI schema name clash: {name}")
         components[name] = sub
     schema["components"]["schemas"] = dict(sorted(components.items()))
+    _optional_security(schema)
     app.openapi_schema = schema
     return schema
 
@@ -40,3 +41,13 @@ def openapi_json(app: FastAPI | None = None) -> str:
 
         app = create_app(Settings())
     return json.dumps(app.openapi(), indent=2, ensure_ascii=False) + "\n"
+
+
+def _optional_security(schema: dict) -> None:
+    """The bearer key is required only when the server has one: each secured operation also allows no security
+    (`{}`), so one document describes servers with and without a key."""
+    for operations in schema.get("paths", {}).values():
+        for operation in operations.values():
+            security = operation.get("security")
+            if security and {} not in security:
+                operation["security"] = [*security, {}]

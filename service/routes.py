@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import hmac
 import logging
 import time
@@ -15,9 +16,10 @@ from starlette.datastructures import UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import JSONResponse, Response
 
+from occupancy.deadline import Deadline, DeadlineExceeded
 from service.engine_adapter import InputError
 from service.errors import ApiError, request_id_of, validation_items
-from service.limiter import AtCapacity
+from service.limiter import AtCapacity, Ticket
 from service.responses import NPZ_MEDIA_TYPE, render_json, render_npz, wants_npz
 from service.schemas import (
     MAX_VIEWS,
@@ -66,11 +68,13 @@ async def require_api_key(
 def _errors(*codes: int) -> dict:
     text = {
         401: "missing or wrong API key (only when the server has one)",
+        408: "the body did not arrive within the request deadline",
         413: "body over the size limit",
         415: "unsupported Content-Type",
         422: "invalid input; `detail` names each offending field",
         500: "server fault (never caused by client input); the request id is in the log",
-        503: "at capacity or not ready yet; retry after `Retry-After` seconds",
+        503: "at capacity, not ready yet, or past the request deadline (`request_timeout_s`); retry after "
+        "`Retry-After` seconds",
     }
     return {c: {"model": ErrorResponse, "description": text[c]} for c in codes}
 
@@ -81,9 +85,14 @@ def _multipart_schema() -> dict:
         props[f"image_{i}"] = {
             "type": "string",
             "format": "binary",
-            "description": f"PNG or JPEG of views[{i}] (a file part)",
+            "description": f"PNG or JPEG of views[{i}] (a file part); only for i < len(views)",
         }
     return {"type": "object", "required": ["request", "image_0"], "properties": props}
+
+
+def _multipart_encoding() -> dict:
+    images = {f"image_{i}": {"contentType": "image/png, image/jpeg"} for i in range(MAX_VIEWS)}
+    return {"request": {"contentType": "application/json"}, **images}
 
 
 OCCUPANCY_BODY = {
@@ -95,15 +104,26 @@ OCCUPANCY_BODY = {
             "application/json": {"schema": {"$ref": "#/components/schemas/OccupancyRequest"}},
             "multipart/form-data": {
                 "schema": _multipart_schema(),
-                "encoding": {"request": {"contentType": "application/json"}},
+                "encoding": _multipart_encoding(),
             },
         },
     }
 }
 
 
-@router.get("/healthz", response_model=HealthResponse, tags=["health"], summary="Liveness: 200 while the process runs")
-async def healthz() -> HealthResponse:
+@router.get(
+    "/healthz",
+    response_model=HealthResponse,
+    tags=["health"],
+    summary="Liveness: 200 while the process can serve; 503 while a compute slot is stuck past liveness_timeout_s",
+    responses={503: {"model": HealthResponse, "description": "stuck: restart the process"}},
+)
+async def healthz(request: Request):
+    svc = service(request)
+    reason = svc.liveness()
+    svc.log_health("liveness", reason)
+    if reason:
+        return JSONResponse({"status": "unhealthy"}, status_code=503)
     return HealthResponse(status="alive")
 
 
@@ -111,14 +131,16 @@ async def healthz() -> HealthResponse:
     "/readyz",
     response_model=HealthResponse,
     tags=["health"],
-    summary="Readiness: 200 once the model is loaded, verified and warmed up",
-    responses={503: {"model": HealthResponse, "description": "loading, warming up or failed"}},
+    summary="Readiness: 200 once the model is loaded, verified and warmed up, and while no compute slot is stuck",
+    responses={503: {"model": HealthResponse, "description": "not ready (the reason is in the server log)"}},
 )
 async def readyz(request: Request):
     svc = service(request)
-    if svc.ready:
+    reason = svc.readiness()
+    svc.log_health("readiness", reason)
+    if reason is None:
         return HealthResponse(status="ready")
-    return JSONResponse({"status": svc.status}, status_code=503, headers={"Retry-After": str(svc.retry_after)})
+    return JSONResponse({"status": "not ready"}, status_code=503, headers={"Retry-After": str(svc.retry_after)})
 
 
 @router.get(
@@ -155,9 +177,35 @@ async def metrics(request: Request):
 
 
 def _not_ready(svc: ServiceState) -> ApiError:
+    return ApiError(503, "server", "not ready; retry later", "not_ready", {"Retry-After": str(svc.retry_after)})
+
+
+def _at_capacity(svc: ServiceState) -> ApiError:
+    lim = svc.limiter
     return ApiError(
-        503, "server", f"not ready ({svc.status}); retry later", "not_ready", {"Retry-After": str(svc.retry_after)}
+        503,
+        "server",
+        f"at capacity ({lim.concurrency} inferences running, {lim.queue} more admitted); retry later",
+        "at_capacity",
+        {"Retry-After": str(svc.retry_after)},
     )
+
+
+def _past_deadline(svc: ServiceState, e: DeadlineExceeded) -> ApiError:
+    what = "the server is shutting down" if e.cancelled else f"past the deadline of {svc.settings.request_timeout_s} s"
+    return ApiError(
+        503, "server", f"{what} (at {e.stage}); retry later", "deadline", {"Retry-After": str(svc.retry_after)}
+    )
+
+
+async def _within(awaitable, deadline: Deadline, what: str):
+    """Await `awaitable` until `deadline`; 408 naming `what` when it has not finished by then."""
+    try:
+        return await asyncio.wait_for(awaitable, deadline.remaining())
+    except TimeoutError:
+        raise ApiError(
+            408, "body", f"{what} did not arrive within the request deadline", "timeout", {"Connection": "close"}
+        ) from None
 
 
 @router.post(
@@ -181,6 +229,7 @@ def _not_ready(svc: ServiceState) -> ApiError:
 )
 async def occupancy(request: Request):
     svc = service(request)
+    deadline = svc.limiter.deadline(svc.settings.request_timeout_s)
     t_arrival = request.scope.get("state", {}).get("t0", time.perf_counter())
     media = (request.headers.get("content-type") or "").split(";")[0].strip().lower()
     if media not in JSON_TYPES + MULTIPART_TYPES:
@@ -192,18 +241,32 @@ async def occupancy(request: Request):
         )
     if not svc.ready:
         raise _not_ready(svc)
+    try:  # admission before any of the body is read
+        ticket = svc.limiter.admit()
+    except AtCapacity:
+        raise _at_capacity(svc) from None
+    with ticket:
+        try:
+            return await _occupancy(request, svc, ticket, deadline, media, t_arrival)
+        except DeadlineExceeded as e:
+            raise _past_deadline(svc, e) from None
+
+
+async def _occupancy(request: Request, svc: ServiceState, ticket: Ticket, deadline: Deadline, media, t_arrival):
     t0 = time.perf_counter()
     if media in JSON_TYPES:
-        body = await request.body()
+        body = await _within(request.body(), deadline, "the request body")
         try:  # off the event loop: a big body takes a while to validate, /healthz must not wait for it
             req = await run_in_threadpool(OccupancyRequest.model_validate_json, body)
         except ValidationError as e:
             raise _validation(e, "body") from None
+        del body
         images = None
     else:
-        req, images = await _parse_multipart(request, svc)
+        req, images = await _within(_parse_multipart(request, svc), deadline, "the multipart body")
     parse_ms = 1000.0 * (time.perf_counter() - t0)
     prepared = await run_in_threadpool(svc.adapter.prepare, req, images)
+    del req, images
     request_id = request_id_of(request)
     npz = wants_npz(request.headers.get("accept"))
     model_ref = svc.model_ref
@@ -211,24 +274,15 @@ async def occupancy(request: Request):
 
     def job():
         t_start = time.perf_counter()
-        result = svc.adapter.run(prepared)
+        result = svc.adapter.run(prepared, deadline)
         result.timing_ms["parse"] = parse_ms
         result.timing_ms["queue"] = 1000.0 * (t_start - t_queued)
         result.timing_ms["total"] = 1000.0 * (time.perf_counter() - t_arrival)
         return result, (render_npz if npz else render_json)(result, request_id, model_ref)
 
     try:
-        (result, payload), _ = await svc.limiter.run(job)
-    except AtCapacity:
-        lim = svc.limiter
-        raise ApiError(
-            503,
-            "server",
-            f"at capacity ({lim.concurrency} inferences running, {lim.queue} waiting); retry later",
-            "at_capacity",
-            {"Retry-After": str(svc.retry_after)},
-        ) from None
-    except InputError:
+        result, payload = await ticket.run(job, deadline)
+    except (InputError, DeadlineExceeded):
         raise
     except Exception:
         log.exception("inference failed", extra={"fields": {"request_id": request_id}})

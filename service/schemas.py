@@ -12,6 +12,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag
 
+from occupancy.engine import EngineLimits
 from service.arrays import DTYPES
 
 ENCODINGS = ("alpha_f16", "state_u8", "visibility_u8", "occupied_points")
@@ -129,7 +130,8 @@ class DepthSpec(CameraSpec):
 
 
 Points = Annotated[
-    Annotated[list[Vec3], Tag("nested_list")] | Annotated[ArrayInput, Tag("array_form")],
+    Annotated[list[Vec3], Field(max_length=EngineLimits.max_points), Tag("nested_list")]
+    | Annotated[ArrayInput, Tag("array_form")],
     Discriminator(lambda v: "array_form" if isinstance(v, dict) else "nested_list"),
 ]
 
@@ -299,7 +301,9 @@ class ModelInfo(BaseModel):
     files: dict[str, dict[str, Any]] = Field(description="sha256 and size of each model file, verified at start")
     training: dict[str, Any] | None = None
     eval: dict[str, Any] | None = None
-    limits: dict[str, int] = Field(description="enforced limits (body bytes, views, pixels, voxels, points, ...)")
+    limits: dict[str, int | float] = Field(
+        description="enforced limits (body bytes, views, pixels, voxels, points, ..., request_timeout_s)"
+    )
     precision: str = Field(description="of the renderer MLP: bf16 or fp32")
     onnx_precision: str = Field(
         description="of the exported graphs in onnxruntime: fp32, or int8 (the model's int8 copy of the U-Net)"

@@ -50,12 +50,18 @@ class Settings:
     max_voxels: int = EngineLimits.max_voxels
     max_points: int = EngineLimits.max_points
     max_depth_pixels: int = EngineLimits.max_depth_pixels
+    max_rgb_pixels: int = EngineLimits.max_rgb_pixels
     concurrency: int = field(default_factory=_default_concurrency)  # inferences computed at once
     queue: int | None = None  # requests waiting for a compute slot; None: 2 * concurrency
     retry_after_s: int = 1
+    request_timeout_s: float = 5.0  # deadline of a request from arrival: body, queue and compute; then 503
+    stuck_ready_margin_s: float = 2.0  # /readyz answers 503 while a slot is busy past the deadline by this much
+    liveness_timeout_s: float = 60.0  # /healthz answers 503 while a slot has been busy this long
+    max_connections: int = 64  # open connections and requests at once (uvicorn's limit_concurrency); then 503
+    keep_alive_s: int = 5  # idle keep-alive connections are closed after this many seconds
     warmup: bool = True
     log_level: str = "info"
-    graceful_timeout_s: int = 30
+    graceful_timeout_s: int = 30  # on SIGTERM: in-flight requests get this long, then the process exits
 
     def __post_init__(self) -> None:
         if self.concurrency < 1:
@@ -73,14 +79,25 @@ class Settings:
             "max_image_pixels",
             "max_voxels",
             "max_depth_pixels",
+            "max_rgb_pixels",
             "concurrency",
             "retry_after_s",
+            "max_connections",
+            "keep_alive_s",
         ):
             if getattr(self, name) < 1:
                 raise SettingsError(f"{ENV_PREFIX}{name.upper()} must be >= 1, got {getattr(self, name)}")
         for name in ("queue", "max_points", "graceful_timeout_s"):
             if getattr(self, name) < 0:
                 raise SettingsError(f"{ENV_PREFIX}{name.upper()} must be >= 0, got {getattr(self, name)}")
+        for name in ("request_timeout_s", "stuck_ready_margin_s", "liveness_timeout_s"):
+            if not 0 < getattr(self, name) < 86400:
+                raise SettingsError(f"{ENV_PREFIX}{name.upper()} must be in (0, 86400) s, got {getattr(self, name)}")
+        if self.liveness_timeout_s <= self.request_timeout_s + self.stuck_ready_margin_s:
+            raise SettingsError(
+                f"{ENV_PREFIX}LIVENESS_TIMEOUT_S ({self.liveness_timeout_s}) must exceed REQUEST_TIMEOUT_S + "
+                f"STUCK_READY_MARGIN_S ({self.request_timeout_s + self.stuck_ready_margin_s})"
+            )
         if self.max_views > EngineLimits.max_views:
             raise SettingsError(f"{ENV_PREFIX}MAX_VIEWS must be <= {EngineLimits.max_views} (the model's maximum)")
         if self.precision not in ("auto", "bf16", "fp32"):
@@ -96,6 +113,10 @@ class Settings:
         values: dict = {}
         for f in fields(cls):
             raw = environ.get(ENV_PREFIX + f.name.upper())
+            if f.name == "api_key" and raw is not None and not raw.strip():
+                raise SettingsError(
+                    f"{ENV_PREFIX}API_KEY is set but empty: unset it to serve without a key, or give a key"
+                )
             if raw is None or raw == "":
                 continue
             values[f.name] = _parse(f, raw)
@@ -117,6 +138,7 @@ class Settings:
             max_voxels=self.max_voxels,
             max_points=self.max_points,
             max_depth_pixels=self.max_depth_pixels,
+            max_rgb_pixels=self.max_rgb_pixels,
         )
 
     def resolved_api_key(self) -> str | None:
@@ -139,6 +161,7 @@ class Settings:
             **self.engine_limits().to_dict(),
             "concurrency": self.concurrency,
             "queue": self.queue,
+            "request_timeout_s": self.request_timeout_s,
         }
 
 
@@ -148,6 +171,8 @@ def _parse(f, raw: str):
     try:
         if kind.startswith("int"):
             return int(raw)
+        if kind.startswith("float"):
+            return float(raw)
         if kind.startswith("bool"):
             low = raw.strip().lower()
             if low in ("1", "true", "yes", "on"):

@@ -23,6 +23,34 @@ class ServiceState:
         self.ready = False
         self.status = "starting"
         self.retry_after = settings.retry_after_s
+        self._health: dict[str, str] = {}
+
+    def readiness(self) -> str | None:
+        """None when ready for work, else why not (for the log; /readyz tells clients only 'not ready')."""
+        if not self.ready:
+            return self.status
+        busy = self.limiter.oldest_busy_s()
+        limit = self.settings.request_timeout_s + self.settings.stuck_ready_margin_s
+        if busy > limit:
+            deadline = self.settings.request_timeout_s
+            return f"a compute slot has been busy {busy:.1f} s, past the deadline of {deadline} s"
+        return None
+
+    def liveness(self) -> str | None:
+        """None while alive, else why the process should be restarted."""
+        busy = self.limiter.oldest_busy_s()
+        if busy > self.settings.liveness_timeout_s:
+            return f"a compute slot has been busy {busy:.1f} s (liveness timeout {self.settings.liveness_timeout_s} s)"
+        return None
+
+    def log_health(self, probe: str, reason: str | None) -> None:
+        """Log each change of a probe's answer, with the reason."""
+        if self._health.get(probe, "ok") != (reason or "ok"):
+            if reason:
+                log.warning(f"{probe}: failing", extra={"fields": {"reason": reason}})
+            else:
+                log.info(f"{probe}: passing again")
+        self._health[probe] = reason or "ok"
 
     @property
     def model_ref(self) -> dict:

@@ -184,7 +184,7 @@ def test_rays(seed, dist_key):
 
 
 def test_rays_default_covers_all_pixels_row_major():
-    cam = Camera(K0, 8, 6, np.eye(4))
+    cam = Camera(K0, W, H, np.eye(4)).resized(8, 6)
     origins, dirs, z_scale = cam.rays()
     assert dirs.shape == (48, 3)
     uv, _ = cam.project(origins + dirs)

@@ -12,10 +12,10 @@ import pytest
 from fastapi.testclient import TestClient
 from service_fixtures import json_view, synthetic_view
 
+from occupancy.images import header_size, image_format
 from service.app import create_app
 from service.arrays import ArrayError, b64decode, decode_array, encode_array
 from service.errors import format_loc
-from service.images import header_size, image_format
 from service.logs import JsonFormatter
 from service.responses import wants_npz
 from service.settings import Settings, SettingsError

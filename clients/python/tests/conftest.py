@@ -31,12 +31,13 @@ def recorder() -> Recorder:
 
 @pytest.fixture
 def make_client():
-    """make_client(handler, **kw) -> OccupancyClient on a MockTransport; sleeps are recorded in `.slept`, not slept."""
+    """make_client(handler, jitter=..., **kw) -> OccupancyClient on a MockTransport; sleeps are recorded in `.slept`,
+    not slept. `jitter(low, high)` replaces the retry waits' random jitter; the default returns `low` (no jitter)."""
     import httpx
 
     clients = []
 
-    def make(handler, **kw):
+    def make(handler, jitter=lambda low, high: low, **kw):
         c = OccupancyClient("http://test.invalid", transport=httpx.MockTransport(handler), **kw)
         c.slept = []
         now = [0.0]
@@ -47,6 +48,7 @@ def make_client():
 
         c._sleep = fake_sleep
         c.core.clock = lambda: now[0]
+        c.core.jitter = jitter
         clients.append(c)
         return c
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import email.utils
+import random
 import time
 
 import httpx
@@ -15,11 +16,28 @@ from occupancy_client import (
     OccupancyError,
     Overloaded,
     ProtocolError,
+    RetryPolicy,
     ServerError,
     TransportError,
     Unauthorized,
 )
 from occupancy_client.core import parse_retry_after
+
+MODEL = {"name": "m", "version": "1", "workspace": {"bounds_min": [-0.3, -0.4, 0], "bounds_max": [0.3, 0.4, 0.3]}}
+# raised before the request left the client vs. after it may have reached the server
+NEVER_SENT = [httpx.ConnectError("refused"), httpx.ConnectTimeout("connect"), httpx.PoolTimeout("pool")]
+MAYBE_SENT = [
+    httpx.ReadTimeout("slow"),
+    httpx.WriteTimeout("slow upload"),
+    httpx.ReadError("reset"),
+    httpx.WriteError("broken pipe"),
+    httpx.RemoteProtocolError("Server disconnected without sending a response."),
+]
+
+
+def highest(low: float, high: float) -> float:
+    """A jitter source that always draws the largest jitter."""
+    return high
 
 
 @pytest.mark.parametrize(
@@ -115,15 +133,96 @@ def test_retry_after_is_capped(make_client, view):
 
 
 def test_connection_errors_are_retried_then_raised(make_client, view):
-    rec = Recorder(httpx.ConnectError("refused"), httpx.ReadTimeout("slow"), answer)
+    # the old default also retried a ReadTimeout here; a POST is now retried only when it never reached the server
+    rec = Recorder(*NEVER_SENT, answer)
     client = make_client(rec, retries=3, backoff=0.5)
     assert client.occupancy(view).grid is not None
-    assert client.slept == [0.5, 1.0] and len(rec.requests) == 3
+    assert client.slept == [0.5, 1.0, 2.0] and len(rec.requests) == 4
+    assert len({q.headers["x-request-id"] for q in rec.requests}) == 1
     rec = Recorder(*[httpx.ConnectError("refused")] * 3)
     client = make_client(rec, retries=2)
     with pytest.raises(TransportError, match="ConnectError.*refused") as info:
         client.occupancy(view)
     assert isinstance(info.value.__cause__, httpx.ConnectError) and len(rec.requests) == 3
+    assert info.value.may_have_reached_server is False
+
+
+@pytest.mark.parametrize("exc", MAYBE_SENT, ids=lambda e: type(e).__name__)
+def test_post_that_may_have_reached_the_server_is_sent_once_by_default(make_client, view, exc):
+    rec = Recorder(*[exc] * 5)
+    client = make_client(rec, retries=3)
+    with pytest.raises(TransportError, match=type(exc).__name__) as info:
+        client.occupancy(view)
+    assert info.value.__cause__ is exc and info.value.retryable and info.value.may_have_reached_server
+    assert len(rec.requests) == 1 and client.slept == []
+
+
+@pytest.mark.parametrize("exc", MAYBE_SENT, ids=lambda e: type(e).__name__)
+def test_retry_timeouts_opt_in_retries_the_post(make_client, view, exc):
+    rec = Recorder(*[exc] * 5)
+    client = make_client(rec, retries=3, backoff=0.5, retry_timeouts=True)
+    with pytest.raises(TransportError) as info:
+        client.occupancy(view)
+    assert info.value.__cause__ is exc
+    assert len(rec.requests) == 4 and client.slept == [0.5, 1.0, 2.0]
+    rec = Recorder(exc, answer)
+    assert make_client(rec, retry_timeouts=True).occupancy(view).grid is not None and len(rec.requests) == 2
+
+
+def test_get_is_retried_after_a_timeout_by_default(make_client):
+    rec = Recorder(httpx.ReadTimeout("slow"), httpx.RemoteProtocolError("dropped"), httpx.Response(200, json=MODEL))
+    client = make_client(rec, retries=3, backoff=0.5)
+    assert client.model().name == "m"
+    assert [q.method for q in rec.requests] == ["GET"] * 3 and client.slept == [0.5, 1.0]
+
+
+def test_retry_policy_decides_by_method_and_by_whether_the_request_was_sent():
+    sent = TransportError("ReadTimeout", retryable=True)
+    never_sent = TransportError("ConnectError", retryable=True, may_have_reached_server=False)
+    no_jitter = RetryPolicy(jitter_fraction=0.0)
+    assert no_jitter.delay(0, sent, method="POST") is None
+    assert no_jitter.delay(0, sent, method="GET") == 0.5 and no_jitter.delay(1, sent) == 1.0  # GET by default
+    assert no_jitter.delay(0, never_sent, method="POST") == 0.5
+    assert RetryPolicy(jitter_fraction=0.0, retry_timeouts=True).delay(0, sent, method="POST") == 0.5
+    assert no_jitter.delay(3, never_sent, method="POST") is None  # retries used up
+    assert no_jitter.delay(0, TransportError("UnsupportedProtocol"), method="GET") is None
+
+
+def test_503_retry_after_gets_an_added_jitter(make_client, view):
+    rec = Recorder(*[error(503, headers={"Retry-After": "2"})] * 3)
+    client = make_client(rec, retries=3, jitter=highest)
+    assert client.occupancy(view).grid is not None and len(rec.requests) == 4
+    assert client.slept == pytest.approx([2.2] * 3)  # 2 s + min(1 s, 10 % of 2 s)
+    client = make_client(
+        Recorder(*[error(503, headers={"Retry-After": "2"})] * 20), retries=20, jitter=random.Random(7).uniform
+    )
+    client.occupancy(view)
+    assert all(2.0 <= s <= 2.2 for s in client.slept) and len(set(client.slept)) == 20
+
+
+def test_huge_retry_after_is_capped_before_the_jitter(make_client, view):
+    client = make_client(Recorder(error(503, headers={"Retry-After": str(10**6)})), retries=1, jitter=highest)
+    client.occupancy(view)
+    assert client.slept == [61.0]  # max_retry_after 60 s + the jitter's cap, 1 s
+
+
+def test_retry_after_as_an_http_date(make_client, view):
+    when = email.utils.formatdate(time.time() + 30, usegmt=True)  # whole seconds: 29..30 s from now
+    client = make_client(Recorder(error(503, headers={"Retry-After": when})), retries=1, jitter=highest)
+    client.occupancy(view)
+    (slept,) = client.slept
+    assert 28.0 + 1.0 <= slept <= 30.0 + 1.0
+
+
+def test_backoff_jitter_stays_within_max_backoff(make_client, view):
+    client = make_client(Recorder(*[httpx.Response(503)] * 6), retries=6, backoff=1.0, jitter=highest)
+    client.occupancy(view)
+    assert client.slept == pytest.approx([0.9, 1.8, 3.6, 7.2, 7.2, 7.2])  # 1, 2, 4, 8, 8, 8 s less 10 %
+    client = make_client(Recorder(*[httpx.Response(503)] * 8), retries=8, backoff=1.0, jitter=random.Random(3).uniform)
+    client.occupancy(view)
+    bases = [1.0, 2.0, 4.0, 8.0, 8.0, 8.0, 8.0, 8.0]
+    assert all(0.9 * b <= s <= b <= 8.0 for s, b in zip(client.slept, bases, strict=True))
+    assert len(set(client.slept[3:])) == 5  # the capped waits differ: no lockstep at max_backoff
 
 
 def test_unsupported_protocol_is_not_retried(make_client, view):
@@ -178,8 +277,29 @@ def test_async_client_retries_the_same_way(view):
             "http://test.invalid", transport=httpx.MockTransport(rec), retries=5, backoff=0.25
         ) as client:
             client._sleep = fake_sleep
+            client.core.jitter = highest
             await client.occupancy(view)
 
     with pytest.raises(InvalidRequest):
         asyncio.run(go())
-    assert slept == [1.0, 0.5] and len(rec.requests) == 3
+    assert slept == pytest.approx([1.1, 0.45])  # 1 s + 10 %; 0.25 s * 2 - 10 % and len(rec.requests) == 3
+
+
+@pytest.mark.parametrize("retry_timeouts,attempts", [(False, 1), (True, 3)])
+def test_async_client_retries_a_timed_out_post_only_when_asked(view, retry_timeouts, attempts):
+    rec = Recorder(*[httpx.ReadTimeout("slow")] * 5)
+    slept = []
+
+    async def fake_sleep(s):
+        slept.append(s)
+
+    async def go():
+        async with AsyncOccupancyClient(
+            "http://test.invalid", transport=httpx.MockTransport(rec), retries=2, retry_timeouts=retry_timeouts
+        ) as client:
+            client._sleep = fake_sleep
+            await client.occupancy(view)
+
+    with pytest.raises(TransportError, match="ReadTimeout"):
+        asyncio.run(go())
+    assert len(rec.requests) == attempts and len(slept) == attempts - 1

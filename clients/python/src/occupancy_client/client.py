@@ -33,12 +33,18 @@ class _Options:
         timeout,
         retries: int,
         backoff: float,
+        retry_timeouts: bool,
         multipart_threshold: int,
         transport,
         headers: dict | None,
     ):
         self.core = ClientCore(
-            base_url, api_key=api_key, retries=retries, backoff=backoff, multipart_threshold=multipart_threshold
+            base_url,
+            api_key=api_key,
+            retries=retries,
+            backoff=backoff,
+            retry_timeouts=retry_timeouts,
+            multipart_threshold=multipart_threshold,
         )
         self.http_kwargs = {"timeout": _timeout(timeout), "headers": headers or {}}
         if transport is not None:
@@ -51,8 +57,14 @@ class OccupancyClient:
     :param base_url: e.g. ``http://localhost:8000``.
     :param api_key: sent as ``Authorization: Bearer <key>`` when the server requires one.
     :param timeout: seconds per HTTP request (or an ``httpx.Timeout``).
-    :param retries: retries after the first try, only on 503 (after Retry-After) and on connection errors /
-        timeouts, with exponential backoff starting at `backoff` seconds. 4xx answers are never retried.
+    :param retries: retries after the first try, only on 503 and on connection errors / timeouts; 4xx and other
+        5xx answers are never retried. A 503 waits its Retry-After (at most 60 s) plus a jitter of up to 10 % of
+        that, at most 1 s; without Retry-After, and after a connection error, the waits back off exponentially from
+        `backoff` seconds (doubling, at most 8 s, each up to 10 % shorter at random). See `RetryPolicy`.
+    :param retry_timeouts: also retry a POST (``occupancy``) after a read / write timeout or a connection lost
+        once the request was sent, when the server may still be computing it. Off by default: such a retry adds
+        load exactly when the server is slow. Connect errors, connect and pool timeouts (the request never left)
+        are retried for any method, and GETs (``model``) after timeouts too, whatever this flag says.
     :param transport: an httpx transport (e.g. ``httpx.MockTransport`` in tests).
     Use it as a context manager, or call `close()`.
     """
@@ -65,11 +77,14 @@ class OccupancyClient:
         timeout: float | httpx.Timeout = DEFAULT_TIMEOUT,
         retries: int = 3,
         backoff: float = 0.5,
+        retry_timeouts: bool = False,
         multipart_threshold: int = MULTIPART_THRESHOLD_BYTES,
         transport: httpx.BaseTransport | None = None,
         headers: dict | None = None,
     ):
-        opts = _Options(base_url, api_key, timeout, retries, backoff, multipart_threshold, transport, headers)
+        opts = _Options(
+            base_url, api_key, timeout, retries, backoff, retry_timeouts, multipart_threshold, transport, headers
+        )
         self.core = opts.core
         self._http = httpx.Client(**opts.http_kwargs)
         self._sleep = time.sleep
@@ -162,11 +177,14 @@ class AsyncOccupancyClient:
         timeout: float | httpx.Timeout = DEFAULT_TIMEOUT,
         retries: int = 3,
         backoff: float = 0.5,
+        retry_timeouts: bool = False,
         multipart_threshold: int = MULTIPART_THRESHOLD_BYTES,
         transport: httpx.AsyncBaseTransport | None = None,
         headers: dict | None = None,
     ):
-        opts = _Options(base_url, api_key, timeout, retries, backoff, multipart_threshold, transport, headers)
+        opts = _Options(
+            base_url, api_key, timeout, retries, backoff, retry_timeouts, multipart_threshold, transport, headers
+        )
         self.core = opts.core
         self._http = httpx.AsyncClient(**opts.http_kwargs)
         self._sleep = asyncio.sleep

@@ -3,16 +3,18 @@
 Each call is a generator "flow" that yields `Send(request)` and `Sleep(seconds)` operations and returns the
 decoded result; `OccupancyClient` and `AsyncOccupancyClient` only differ in how they run those operations
 (blocking httpx vs. awaited httpx, `time.sleep` vs. `asyncio.sleep`). Building requests, choosing the body and
-response variants, mapping errors and the retry policy all live here.
+response variants, mapping errors and the retry policy all live here. The clock (`ClientCore.clock`) and the
+jitter source (`ClientCore.jitter`) are injectable, so tests run the flows without waiting or randomness.
 """
 
 from __future__ import annotations
 
 import email.utils
 import json
+import random
 import time
 import uuid
-from collections.abc import Generator, Iterable, Sequence
+from collections.abc import Callable, Generator, Iterable, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 
@@ -114,28 +116,68 @@ Flow = Generator[Send | Sleep, object, object]
 # ---------------------------------------------------------------- retries
 
 
+Jitter = Callable[[float, float], float]  # jitter(low, high) -> seconds in [low, high], like random.uniform
+
+# RFC 9110 section 9.2.2: repeating one of these has the effect of sending it once
+IDEMPOTENT_METHODS = frozenset({"GET", "HEAD", "OPTIONS", "PUT", "DELETE", "TRACE"})
+
+
 @dataclass(frozen=True)
 class RetryPolicy:
     """Retry on 503 (honouring Retry-After) and on connection errors / timeouts, never on anything else.
 
-    Attempt k (0-based) waits ``backoff * 2**k`` seconds, at most `max_backoff`; a 503's Retry-After replaces that
-    wait (at most `max_retry_after`). `retries` is the number of retries after the first try.
+    A transport error after which the server may be computing the request (read or write timeout, read or write
+    error, a connection dropped before the answer: `TransportError.may_have_reached_server`) is retried only for
+    idempotent methods (GET: /model), or for any method when `retry_timeouts` is set: retrying a POST
+    /occupancy there would add load exactly when the server is slow. A request that provably never left the client
+    (connect error, connect timeout, pool timeout) is retried for any method.
+
+    The wait in seconds before retry k + 1 (k = 0, 1, ...):
+
+    * 503 with Retry-After: ``w = min(retry_after, max_retry_after)`` plus a jitter drawn uniformly from
+      ``[0, min(max_jitter, jitter_fraction * w)]``, so that clients told the same Retry-After do not come back in
+      the same instant, and none comes back earlier than told.
+    * otherwise: ``b = min(backoff * 2**k, max_backoff)`` minus a jitter drawn uniformly from
+      ``[0, min(max_jitter, jitter_fraction * b)]``; subtracting keeps every wait within `max_backoff`.
+
+    `retries` is the number of retries after the first try.
     """
 
     retries: int = 3
-    backoff: float = 0.5
-    max_backoff: float = 8.0
-    max_retry_after: float = 60.0
+    backoff: float = 0.5  # s, the first wait without Retry-After
+    max_backoff: float = 8.0  # s
+    max_retry_after: float = 60.0  # s
+    retry_timeouts: bool = False
+    jitter_fraction: float = 0.1  # of the wait
+    max_jitter: float = 1.0  # s
 
-    def delay(self, attempt: int, error: OccupancyError) -> float | None:
+    def delay(
+        self, attempt: int, error: OccupancyError, *, method: str = "GET", jitter: Jitter = random.uniform
+    ) -> float | None:
+        """Seconds to wait before retry `attempt` + 1 of a `method` request that failed with `error`; None: give up.
+
+        :param method: the request's HTTP method; idempotent ones are retried after timeouts too.
+        :param jitter: draws the jitter, ``jitter(low, high)`` in seconds (default `random.uniform`).
+        """
         if attempt >= self.retries:
             return None
-        wait = min(self.backoff * 2.0**attempt, self.max_backoff)
         if isinstance(error, Overloaded):
-            return min(error.retry_after, self.max_retry_after) if error.retry_after is not None else wait
-        if isinstance(error, TransportError) and error.retryable:
-            return wait
-        return None
+            if error.retry_after is None:
+                return self._backoff(attempt, jitter)
+            wait = min(error.retry_after, self.max_retry_after)
+            return wait + jitter(0.0, self._jitter_cap(wait))
+        if not (isinstance(error, TransportError) and error.retryable):
+            return None
+        if error.may_have_reached_server and not (self.retry_timeouts or method.upper() in IDEMPOTENT_METHODS):
+            return None
+        return self._backoff(attempt, jitter)
+
+    def _jitter_cap(self, wait: float) -> float:
+        return min(self.max_jitter, self.jitter_fraction * wait)
+
+    def _backoff(self, attempt: int, jitter: Jitter) -> float:
+        wait = min(self.backoff * 2.0**attempt, self.max_backoff)
+        return wait - jitter(0.0, self._jitter_cap(wait))
 
 
 def parse_retry_after(value: str | None) -> float | None:
@@ -206,6 +248,8 @@ def error_from_response(response: httpx.Response) -> OccupancyError | None:
 
 
 _RETRYABLE = (httpx.NetworkError, httpx.TimeoutException, httpx.RemoteProtocolError)
+# raised before a byte of the request was written: no connection, none free in the pool, or a URL httpx cannot send
+_NEVER_SENT = (httpx.ConnectError, httpx.ConnectTimeout, httpx.PoolTimeout, httpx.UnsupportedProtocol)
 
 
 def transport_error(exc: Exception, request: httpx.Request) -> TransportError:
@@ -213,6 +257,7 @@ def transport_error(exc: Exception, request: httpx.Request) -> TransportError:
         f"{type(exc).__name__} on {request.method} {request.url}: {exc}",
         request_id=request.headers.get("x-request-id"),
         retryable=isinstance(exc, _RETRYABLE),
+        may_have_reached_server=not isinstance(exc, _NEVER_SENT),
     )
     err.__cause__ = exc
     return err
@@ -250,12 +295,19 @@ class ClientCore:
         backoff: float = 0.5,
         multipart_threshold: int = MULTIPART_THRESHOLD_BYTES,
         clock=time.monotonic,
+        retry_timeouts: bool = False,
+        jitter: Jitter = random.uniform,
     ):
+        """:param clock: seconds, monotonic (`wait_flow`'s deadline).
+        :param jitter: ``jitter(low, high)`` -> seconds in [low, high], the retry waits' jitter (see `RetryPolicy`);
+            e.g. ``random.Random(seed).uniform`` for a reproducible sequence.
+        """
         self.base_url = httpx.URL(base_url.rstrip("/") + "/")
         self.api_key = api_key
-        self.retry = RetryPolicy(retries=retries, backoff=backoff)
+        self.retry = RetryPolicy(retries=retries, backoff=backoff, retry_timeouts=retry_timeouts)
         self.multipart_threshold = multipart_threshold
         self.clock = clock
+        self.jitter = jitter
 
     # ---- requests
 
@@ -356,7 +408,7 @@ class ClientCore:
     # ---- flows
 
     def exchange(self, request: httpx.Request, retry: bool = True) -> Flow:
-        """Send with retries; returns the 2xx response or raises the typed error of the last try."""
+        """Send with retries (`RetryPolicy`); returns the 2xx response or raises the typed error of the last try."""
         attempt = 0
         while True:
             outcome = yield Send(request)
@@ -366,7 +418,7 @@ class ClientCore:
                     return outcome
             else:
                 error = transport_error(outcome, request)
-            delay = self.retry.delay(attempt, error) if retry else None
+            delay = self.retry.delay(attempt, error, method=request.method, jitter=self.jitter) if retry else None
             if delay is None:
                 raise error
             attempt += 1

@@ -69,10 +69,17 @@ class ServerError(OccupancyError):
 
 
 class TransportError(OccupancyError):
-    """No HTTP response: connection refused or reset, DNS failure, timeout. `retryable`: worth another try."""
+    """No HTTP response: connection refused or reset, DNS failure, timeout. `retryable`: worth another try.
 
-    def __init__(self, message: str, *, retryable: bool = False, **kw):
+    `may_have_reached_server`: False only when the request provably never left the client (connect error, connect
+    timeout, pool timeout); after a read or write timeout, a read or write error or a dropped connection it is True:
+    the server may be computing the answer, so a POST is not retried unless the client was built with
+    ``retry_timeouts=True``.
+    """
+
+    def __init__(self, message: str, *, retryable: bool = False, may_have_reached_server: bool = True, **kw):
         self.retryable = retryable
+        self.may_have_reached_server = may_have_reached_server
         super().__init__(message, **kw)
 
 

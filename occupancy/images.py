@@ -1,0 +1,110 @@
+"""Encoded source images: cheap checks before decoding (format, size in the header, JPEG scan count) and the
+decoder itself.
+
+Reading the size from the header rejects an image whose declared size or pixel count is wrong before memory is
+spent on it (a small PNG can decode to gigabytes). A progressive JPEG may hold any number of scans, each decoded
+over the whole image, so decode time is bounded only with a cap on the scans (MAX_JPEG_SCANS). Pixels are taken as
+stored: an EXIF orientation tag is ignored, since a posed camera's K describes the stored pixel grid.
+"""
+
+from __future__ import annotations
+
+import struct
+
+import cv2
+import numpy as np
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+JPEG_MAGIC = b"\xff\xd8\xff"
+# JPEG start-of-frame markers that carry the image size (not DHT c4, JPG c8, DAC cc)
+MAX_JPEG_SCANS = 64  # a progressive JPEG from libjpeg has 10 scans (6 in grey)
+JPEG_SOS = b"\xff\xda"
+_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def image_format(data: bytes) -> str | None:
+    if data.startswith(PNG_MAGIC):
+        return "png"
+    if data.startswith(JPEG_MAGIC):
+        return "jpeg"
+    return None
+
+
+def header_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from a PNG IHDR or a JPEG SOF segment; None when the header cannot be read."""
+    fmt = image_format(data)
+    if fmt == "png":
+        if len(data) < 24 or data[12:16] != b"IHDR":
+            return None
+        return struct.unpack(">II", data[16:24])
+    if fmt == "jpeg":
+        i = 2
+        n = len(data)
+        while i + 4 <= n:
+            if data[i] != 0xFF:
+                return None
+            marker = data[i + 1]
+            if marker == 0xFF:  # fill byte
+                i += 1
+                continue
+            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:  # markers without a length
+                i += 2
+                continue
+            seg_len = struct.unpack(">H", data[i + 2 : i + 4])[0]
+            if seg_len < 2:
+                return None
+            if marker in _SOF:
+                if i + 9 > n:
+                    return None
+                height, width = struct.unpack(">HH", data[i + 5 : i + 9])
+                return width, height
+            if marker == 0xDA:  # start of scan before any frame header
+                return None
+            i += 2 + seg_len
+        return None
+    return None
+
+
+def jpeg_scan_count(data: bytes) -> int:
+    """Upper bound of the number of scans of a JPEG: its start-of-scan markers (FF DA). In entropy-coded data a
+    0xFF byte is always followed by 0x00 or a marker, so no scan goes uncounted; a thumbnail embedded in an EXIF
+    segment adds its own scans."""
+    return data.count(JPEG_SOS)
+
+
+class ImageError(ValueError):
+    """An image that cannot be used; `problem` says why."""
+
+    def __init__(self, problem: str):
+        super().__init__(problem)
+        self.problem = problem
+
+
+def inspect_image(data: bytes, max_pixels: int) -> tuple[int, int]:
+    """(width, height) of PNG or JPEG bytes from the header, after the checks that need no decoding: the format,
+    the pixel count against `max_pixels` and a JPEG's scans against MAX_JPEG_SCANS. ImageError otherwise."""
+    if not data:
+        raise ImageError("image is empty")
+    fmt = image_format(data)
+    if fmt is None:
+        raise ImageError("is not a PNG or JPEG image (bad magic bytes)")
+    size = header_size(data)
+    if size is None:
+        raise ImageError("image header is truncated or unreadable")
+    if size[0] * size[1] > max_pixels:
+        raise ImageError(f"{size[0]}x{size[1]} = {size[0] * size[1]} pixels, over the limit of {max_pixels}")
+    if fmt == "jpeg" and jpeg_scan_count(data) > MAX_JPEG_SCANS:
+        raise ImageError(f"JPEG has {jpeg_scan_count(data)} scans, over the limit of {MAX_JPEG_SCANS}")
+    return size
+
+
+def decode_rgb(data: bytes, max_pixels: int) -> np.ndarray:
+    """PNG or JPEG bytes -> RGB uint8 (H, W, 3), pixels as stored (EXIF orientation ignored), after the checks of
+    `inspect_image`; ImageError for those and for bytes that do not decode to the header's size."""
+    size = inspect_image(data, max_pixels)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+    if img is None:
+        raise ImageError("image bytes are not a decodable PNG or JPEG")
+    if (img.shape[1], img.shape[0]) != size:
+        raise ImageError(f"decodes to {img.shape[1]}x{img.shape[0]} but its header says {size[0]}x{size[1]}")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
