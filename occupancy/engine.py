@@ -386,6 +386,9 @@ class OccupancyEngine:
             raise EngineError("voxel_size", f"must be a positive number of metres, got {size}")
         if size < 0.002:
             raise EngineError("voxel_size", f"must be >= 0.002 m, got {size}")
+        largest_side = float(np.max(np.subtract(self.workspace.bounds_max, self.workspace.bounds_min)))
+        if size > largest_side:
+            raise EngineError("voxel_size", f"must be <= {largest_side:g} m (the workspace's largest side), got {size}")
         try:
             grid = self.workspace.sub_grid(bounds_min, bounds_max, size)
         except GridError as e:
@@ -527,7 +530,7 @@ class OccupancyEngine:
         return torch.cat(hits)
 
     @torch.inference_mode()
-    def _render_rgb(self, scene: EncodedScene, origins: np.ndarray, dirs: np.ndarray, chunk: int = 8192):
+    def _render_rgb(self, scene: EncodedScene, origins: np.ndarray, dirs: np.ndarray, chunk: int = 1024):
         """Rendered colour (N, 3) uint8 of the changed scene content over a black background."""
         out = []
         volume = scene.volume

@@ -56,7 +56,7 @@ class Settings:
     retry_after_s: int = 1
     request_timeout_s: float = 5.0  # deadline of a request from arrival: body, queue and compute; then 503
     stuck_ready_margin_s: float = 2.0  # /readyz answers 503 while a slot is busy past the deadline by this much
-    liveness_timeout_s: float = 60.0  # /healthz answers 503 while a slot has been busy this long
+    liveness_timeout_s: float | None = None  # /healthz: 503 while a slot is busy this long; None: max(60, 4 x deadline)
     max_connections: int = 64  # open connections and requests at once (uvicorn's limit_concurrency); then 503
     keep_alive_s: int = 5  # idle keep-alive connections are closed after this many seconds
     warmup: bool = True
@@ -90,6 +90,8 @@ class Settings:
         for name in ("queue", "max_points", "graceful_timeout_s"):
             if getattr(self, name) < 0:
                 raise SettingsError(f"{ENV_PREFIX}{name.upper()} must be >= 0, got {getattr(self, name)}")
+        if self.liveness_timeout_s is None:
+            self.liveness_timeout_s = max(60.0, 4 * self.request_timeout_s)
         for name in ("request_timeout_s", "stuck_ready_margin_s", "liveness_timeout_s"):
             if not 0 < getattr(self, name) < 86400:
                 raise SettingsError(f"{ENV_PREFIX}{name.upper()} must be in (0, 86400) s, got {getattr(self, name)}")

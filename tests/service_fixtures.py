@@ -1,11 +1,11 @@
 """Fixtures that run the HTTP service as a real subprocess (`python -m occupancy.cli serve`) on a free loopback port.
 
 Loaded from tests/conftest.py via `pytest_plugins`. Servers start lazily, on the first test that asks for them.
+The request helpers (png_bytes, synthetic_view, json_view) live in tests/request_builders.py, re-exported here.
 """
 
 from __future__ import annotations
 
-import base64
 import os
 import signal
 import socket
@@ -14,12 +14,9 @@ import sys
 import time
 from pathlib import Path
 
-import cv2
 import httpx
-import numpy as np
 import pytest
-
-from occupancy.camera import look_at
+from request_builders import json_view, png_bytes, synthetic_view  # noqa: F401 - re-exported for the tests
 
 REPO = Path(__file__).resolve().parent.parent
 MODEL_DIR = REPO / "models" / "default"
@@ -123,25 +120,3 @@ def strict_server(service_logs):
     server = ServerProcess(service_logs, args, {"OCCUPANCY_API_KEY": TEST_API_KEY}, name="strict").start()
     yield server
     server.stop()
-
-
-# ---------------------------------------------------------------- request helpers
-
-
-def png_bytes(rgb: np.ndarray) -> bytes:
-    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    assert ok
-    return buf.tobytes()
-
-
-def synthetic_view(width: int = 64, height: int = 36, seed: int = 0, eye=(-0.7, 0.0, 0.55)) -> tuple[bytes, dict]:
-    """A noise PNG and a camera dict (K, width, height, T_world_cam) looking at the workspace centre."""
-    rgb = np.random.default_rng(seed).integers(0, 256, (height, width, 3), dtype=np.uint8)
-    f = 0.5 * width / np.tan(np.deg2rad(30))
-    K = [[f, 0.0, width / 2], [0.0, f, height / 2], [0.0, 0.0, 1.0]]
-    T = look_at(np.asarray(eye, float), np.array([0.0, 0.0, 0.1]))
-    return png_bytes(rgb), {"K": K, "width": width, "height": height, "T_world_cam": T.tolist()}
-
-
-def json_view(png: bytes, cam: dict) -> dict:
-    return {"image": base64.b64encode(png).decode(), **cam}

@@ -4,336 +4,26 @@ its documented status (and, for 422, the field) within the deadline; afterwards 
 
 from __future__ import annotations
 
-import base64
-import copy
-import io
-import json
 import re
-import socket
-import threading
 import time
 
-import cv2
 import httpx
-import numpy as np
 import pytest
-from PIL import Image
-from service_fixtures import TEST_API_KEY, ServerProcess, json_view, synthetic_view
+from request_builders import CASES, DEADLINE_S, HOSTILE_SERVER_ARGS, HOSTILE_SERVER_ENV, MAX_BODY, base, send
+from service_fixtures import TEST_API_KEY, ServerProcess
 
-from occupancy.camera import look_at
-
-DEADLINE_S = 3.0
-MAX_IMAGE_PIXELS = 100_000
-MAX_BODY = 2 * 1024 * 1024
-MAX_RGB_PIXELS = 10_000
 AUTH = {"Authorization": f"Bearer {TEST_API_KEY}"}
-PNG, CAM = synthetic_view(64, 36, seed=3)
 
 
 @pytest.fixture(scope="module")
 def hostile_server(service_logs):
-    args = [
-        *("--concurrency", "1", "--queue", "1", "--request-timeout", str(DEADLINE_S)),
-        *("--max-body-bytes", str(MAX_BODY), "--max-image-pixels", str(MAX_IMAGE_PIXELS)),
-        *("--max-voxels", "200000", "--max-points", "1000", "--max-depth-pixels", "40000"),
-    ]
-    env = {"OCCUPANCY_API_KEY": TEST_API_KEY, "OCCUPANCY_MAX_RGB_PIXELS": str(MAX_RGB_PIXELS)}
-    server = ServerProcess(service_logs, args, env, name="hostile").start()
+    env = {"OCCUPANCY_API_KEY": TEST_API_KEY, **HOSTILE_SERVER_ENV}
+    server = ServerProcess(service_logs, HOSTILE_SERVER_ARGS, env, name="hostile").start()
     yield server
     server.stop()
 
 
-# ---------------------------------------------------------------- request builders
-
-
-def b64(data: bytes) -> str:
-    return base64.b64encode(data).decode()
-
-
-def base() -> dict:
-    return {
-        "views": [json_view(PNG, copy.deepcopy(CAM))],
-        "outputs": {"voxels": {"voxel_size": 0.05}, "points": [[0.0, 0.0, 0.1]]},
-    }
-
-
-def with_view(**over) -> dict:
-    r = base()
-    r["views"][0].update(over)
-    return r
-
-
-def K(fx=None, fy=None, cx=None, cy=None, s=0.0, w=64, h=36) -> list:
-    f = CAM["K"][0][0]
-    return [
-        [f if fx is None else fx, s, w / 2 if cx is None else cx],
-        [0, f if fy is None else fy, h / 2 if cy is None else cy],
-        [0, 0, 1],
-    ]
-
-
-def pose_at(eye, target=(0.0, 0.0, 0.1)) -> list:
-    return look_at(np.asarray(eye, float), np.asarray(target, float)).tolist()
-
-
-def translated(t) -> list:
-    T = np.asarray(CAM["T_world_cam"])
-    T[:3, 3] = t
-    return T.tolist()
-
-
-def depth(**over) -> dict:
-    d = {"K": K(w=32, h=18, fx=CAM["K"][0][0] / 2, fy=CAM["K"][0][0] / 2), "width": 32, "height": 18}
-    d["T_world_cam"] = CAM["T_world_cam"]
-    d.update(over)
-    r = base()
-    r["outputs"] = {"depth": [d]}
-    return r
-
-
-def voxels(**over) -> dict:
-    r = base()
-    r["outputs"] = {"voxels": over}
-    return r
-
-
-def with_outputs(**outputs) -> dict:
-    r = base()
-    r["outputs"] = outputs
-    return r
-
-
-def jpeg_bytes(rgb: np.ndarray, **save) -> bytes:
-    buf = io.BytesIO()
-    Image.fromarray(rgb).save(buf, "JPEG", **save)
-    return buf.getvalue()
-
-
-def exif_rotated_jpeg(width: int, height: int) -> bytes:
-    exif = Image.Exif()
-    exif[0x0112] = 6  # orientation: rotate 90 degrees clockwise to display
-    rgb = np.random.default_rng(0).integers(0, 256, (height, width, 3), dtype=np.uint8)
-    return jpeg_bytes(rgb, exif=exif.tobytes())
-
-
-def scan_bomb_jpeg(copies: int) -> bytes:
-    """A progressive JPEG whose last scan is repeated `copies` times (each scan is decoded over the whole image)."""
-    rgb = np.random.default_rng(1).integers(0, 256, (36, 64, 3), dtype=np.uint8)
-    data = jpeg_bytes(rgb, progressive=True, quality=90)
-    last_scan = data.rindex(b"\xff\xda")
-    assert data.endswith(b"\xff\xd9")
-    return data[:-2] + data[last_scan:-2] * copies + b"\xff\xd9"
-
-
-def png_bytes(rgb: np.ndarray) -> bytes:
-    ok, buf = cv2.imencode(".png", rgb)
-    assert ok
-    return buf.tobytes()
-
-
-def view_of(image: bytes, width: int, height: int) -> dict:
-    f = 0.5 * width / np.tan(np.deg2rad(30))
-    r = base()
-    r["views"] = [
-        {"image": b64(image), "K": K(fx=f, fy=f, w=width, h=height), "width": width, "height": height}
-        | {"T_world_cam": CAM["T_world_cam"]}
-    ]
-    return r
-
-
-def png_bomb() -> bytes:
-    """A real 400 x 300 PNG (over the 100,000-pixel limit, size declared truthfully) of a few hundred bytes."""
-    return png_bytes(np.zeros((300, 400, 3), np.uint8))
-
-
-def raw(content: bytes, content_type: str = "application/json", headers: dict | None = None):
-    return ("raw", content, content_type, headers or {})
-
-
-def method(name: str, path: str = "/occupancy"):
-    return ("method", name, path)
-
-
-def socket_case(kind: str):
-    return ("socket", kind)
-
-
-# (id, request, expected status, field regex for 4xx)
-CASES = [
-    # absurd intrinsics of a source view
-    ("src_fx_zero", with_view(K=K(fx=0.0)), 422, r"^views\[0\]\.K$"),
-    ("src_fx_negative", with_view(K=K(fx=-50.0)), 422, r"^views\[0\]\.K$"),
-    ("src_fx_1e-30", with_view(K=K(fx=1e-30)), 422, r"^views\[0\]\.K$"),
-    ("src_fx_1e30", with_view(K=K(fx=1e30)), 422, r"^views\[0\]\.K$"),
-    ("src_fy_1e30", with_view(K=K(fy=1e30)), 422, r"^views\[0\]\.K$"),
-    ("src_fov_over_179", with_view(K=K(fx=0.2)), 422, r"^views\[0\]\.K$"),
-    ("src_fov_under_1", with_view(K=K(fx=4000.0)), 422, r"^views\[0\]\.K$"),
-    ("src_cx_1e200", with_view(K=K(cx=1e200)), 422, r"^views\[0\]\.K$"),
-    ("src_cy_minus_1e200", with_view(K=K(cy=-1e200)), 422, r"^views\[0\]\.K$"),
-    ("src_cx_past_margin", with_view(K=K(cx=64 * 3.2)), 422, r"^views\[0\]\.K$"),
-    ("src_skew_huge", with_view(K=K(s=1e10)), 422, r"^views\[0\]\.K$"),
-    ("src_K_bottom_row", with_view(K=[[50, 0, 32], [0, 50, 18], [0, 1, 1]]), 422, r"^views\[0\]\.K$"),
-    ("src_K_not_3x3", with_view(K=[[50, 0, 32], [0, 50, 18]]), 422, r"^views\[0\]\.K$"),
-    ("src_K_nan_literal", raw(json.dumps(with_view(K=K(fx=float("nan")))).encode()), 422, r"^views\[0\]\.K"),
-    ("src_K_inf_literal", raw(json.dumps(base()).replace('"width": 64', '"width": 1e999').encode()), 422, "width"),
-    ("src_distortion_huge", with_view(distortion=[1e10, 0, 0, 0]), 422, r"^views\[0\]\.distortion$"),
-    ("src_distortion_tangential", with_view(distortion=[0.1, 0, 5.0, 0]), 422, r"^views\[0\]\.distortion$"),
-    ("src_distortion_3", with_view(distortion=[0.1, 0, 0]), 422, r"^views\[0\]\.distortion$"),
-    ("src_width_zero", with_view(width=0), 422, r"^views\[0\]\.width$"),
-    ("src_height_huge", with_view(height=10**9), 422, r"^views\[0\]\.height$"),
-    # poses
-    ("src_pose_1e150", with_view(T_world_cam=translated([1e150, 0, 0])), 422, r"^views\[0\]\.T_world_cam$"),
-    ("src_pose_20m", with_view(T_world_cam=translated([20.0, 0, 0.5])), 422, r"^views\[0\]\.T_world_cam$"),
-    ("src_pose_scaled", with_view(T_world_cam=(np.asarray(CAM["T_world_cam"]) * 1.1).tolist()), 422, "T_world_cam"),
-    ("src_both_poses", with_view(T_cam_world=np.linalg.inv(CAM["T_world_cam"]).tolist()), 422, "T_world_cam"),
-    # depth cameras
-    (
-        "depth_cx_cy_1e200_in_box",
-        depth(K=K(cx=1e200, cy=1e200, w=32, h=18), T_world_cam=pose_at((0.0, 0.0, 0.15), (0.2, 0.0, 0.1))),
-        422,
-        r"^outputs\.depth\[0\]\.K$",
-    ),
-    ("depth_fx_1e-30", depth(K=K(fx=1e-30, w=32, h=18)), 422, r"^outputs\.depth\[0\]\.K$"),
-    ("depth_fx_1e30", depth(K=K(fx=1e30, w=32, h=18)), 422, r"^outputs\.depth\[0\]\.K$"),
-    ("depth_cx_1e200_outside", depth(K=K(cx=1e200, w=32, h=18)), 422, r"^outputs\.depth\[0\]\.K$"),
-    ("depth_pose_1e150", depth(T_world_cam=translated([0, 1e150, 0])), 422, r"^outputs\.depth\[0\]\.T_world_cam$"),
-    ("depth_pixels_over", depth(width=400, height=200, K=K(w=400, h=200, fx=300, fy=300)), 422, r"^outputs\.depth$"),
-    (
-        "depth_rgb_over",
-        depth(width=320, height=125, K=K(w=320, h=125, fx=250, fy=250), rgb=True),
-        422,
-        r"^outputs\.depth$",
-    ),
-    ("depth_17_cameras", with_outputs(depth=[depth()["outputs"]["depth"][0]] * 17), 422, r"^outputs\.depth$"),
-    ("depth_inside_box_ok", depth(T_world_cam=pose_at((0.0, 0.0, 0.15), (0.2, 0.0, 0.1))), 200, None),
-    # grids
-    ("voxels_one_voxel", voxels(bounds_min=[0, 0, 0], bounds_max=[0.01, 0.01, 0.01], voxel_size=0.01), 200, None),
-    ("voxels_1e9", voxels(voxel_size=0.0005), 422, r"^outputs\.voxels\.voxel_size$"),
-    ("voxels_over_limit", voxels(voxel_size=0.004), 422, r"^outputs\.voxels\.voxel_size$"),
-    ("voxels_size_zero", voxels(voxel_size=0.0), 422, r"^outputs\.voxels\.voxel_size$"),
-    ("voxels_outside", voxels(bounds_min=[-5, 0, 0], bounds_max=[0.1, 0.1, 0.1]), 422, "bounds_min"),
-    ("voxels_inverted", voxels(bounds_min=[0.1, 0.1, 0.1], bounds_max=[0, 0, 0]), 422, "bounds_max"),
-    ("voxels_threshold_zero", voxels(threshold=0.0), 422, "threshold"),
-    ("voxels_bad_encoding", voxels(encoding=["jpeg"]), 422, "encoding"),
-    # query points
-    ("points_over_limit", with_outputs(points=[[0.0, 0.0, 0.1]] * 1001), 422, r"^outputs\.points$"),
-    (
-        "points_shape_lies",
-        with_outputs(points={"dtype": "float32", "shape": [2**31, 3], "data": b64(b"\0" * 12)}),
-        422,
-        r"^outputs\.points\.data$",
-    ),
-    (
-        "points_rank_8",
-        with_outputs(points={"dtype": "float32", "shape": [1] * 8, "data": b64(b"\0" * 4)}),
-        422,
-        r"^outputs\.points",
-    ),
-    ("points_row_of_4", with_outputs(points=[[0, 0, 0, 0]]), 422, r"^outputs\.points"),
-    ("points_far_away_ok", with_outputs(points=[[1e300, -1e300, 1e300]]), 200, None),
-    # images
-    ("image_bad_base64", with_view(image="@@@@"), 422, r"^views\[0\]\.image$"),
-    ("image_garbage", with_view(image=b64(b"\x89PNG\r\n\x1a\n" + b"\0" * 40)), 422, r"^views\[0\]\.image$"),
-    ("image_truncated_png", with_view(image=b64(PNG[:60])), 422, r"^views\[0\]\.image$"),
-    ("image_size_mismatch", with_view(width=63, K=K(w=63)), 422, r"^views\[0\]\.image$"),
-    ("image_over_pixel_limit", view_of(png_bomb(), 400, 300), 422, r"^views\[0\]\.image$"),
-    ("image_jpeg_scan_bomb", view_of(scan_bomb_jpeg(400), 64, 36), 422, r"^views\[0\]\.image$"),
-    ("image_jpeg_exif_rotated_ok", view_of(exif_rotated_jpeg(64, 36), 64, 36), 200, None),
-    ("image_jpeg_exif_square_ok", view_of(exif_rotated_jpeg(40, 40), 40, 40), 200, None),
-    ("image_gif", with_view(image=b64(b"GIF89a" + b"\0" * 30)), 422, r"^views\[0\]\.image$"),
-    # request shape
-    ("no_views", with_outputs() | {"views": []}, 422, r"^views$"),
-    ("nine_views", base() | {"views": base()["views"] * 9}, 422, r"^views$"),
-    ("unknown_field", base() | {"outptus": {}}, 422, r"outptus"),
-    ("wrong_frame", base() | {"frame_id": "base_link"}, 422, r"^frame_id$"),
-    ("name_too_long", with_view(name="x" * 201), 422, r"^views\[0\]\.name$"),
-    ("deeply_nested", raw(b'{"views": ' + b"[" * 20000 + b"]" * 20000 + b"}"), 422, r"^body$"),
-    ("not_json", raw(b"{nope"), 422, r"^body$"),
-    ("empty_json", raw(b""), 422, r"^body$"),
-    ("wrong_content_type", raw(b"{}", "text/plain"), 415, r"^Content-Type$"),
-    ("content_length_not_a_number", socket_case("bad_length"), 400, None),  # h11 refuses it before the app
-    ("content_length_over_limit", socket_case("over_length"), 413, r"^body$"),
-    # auth
-    ("no_key", ("auth", None), 401, r"^Authorization$"),
-    ("wrong_key", ("auth", "Bearer not-the-key"), 401, r"^Authorization$"),
-    ("empty_bearer", ("auth", "Bearer"), 401, r"^Authorization$"),
-    ("basic_scheme", ("auth", "Basic dXNlcjpwYXNz"), 401, r"^Authorization$"),
-    # methods
-    ("method_FOO", method("FOO"), 405, r"^path$"),
-    ("method_BAR_healthz", method("BAR", "/healthz"), 405, r"^path$"),
-    ("method_PUT", method("PUT"), 405, r"^path$"),
-    ("unknown_path", method("GET", "/admin"), 404, r"^path$"),
-    # transport
-    ("slow_body", socket_case("slow"), 408, r"^body$"),
-    ("truncated_body", socket_case("truncated"), 408, r"^body$"),
-    ("chunked_over_limit", socket_case("chunked_over"), 413, r"^body$"),
-]
-
-
-def _send(server, request) -> httpx.Response | tuple[int, dict]:
-    url = server.url + "/occupancy"
-    timeout = DEADLINE_S + 30
-    if isinstance(request, dict):
-        return httpx.post(url, json=request, headers=AUTH, timeout=timeout)
-    kind = request[0]
-    if kind == "raw":
-        _, content, content_type, headers = request
-        return httpx.post(
-            url, content=content, headers={**AUTH, "Content-Type": content_type, **headers}, timeout=timeout
-        )
-    if kind == "auth":
-        headers = {} if request[1] is None else {"Authorization": request[1]}
-        return httpx.post(url, json=base(), headers=headers, timeout=timeout)
-    if kind == "method":
-        return httpx.request(request[1], server.url + request[2], headers=AUTH, timeout=timeout)
-    return _socket_request(server.port, request[1])
-
-
-def _socket_request(port: int, kind: str) -> tuple[int, dict]:
-    body = json.dumps(base()).encode()
-    head = {
-        "chunked_over": "Transfer-Encoding: chunked\r\n",
-        "bad_length": "Content-Length: 12abc\r\n",
-        "over_length": f"Content-Length: {10**12}\r\n",
-    }.get(kind, f"Content-Length: {len(body)}\r\n")
-    head = (
-        f"POST /occupancy HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
-        f"Authorization: Bearer {TEST_API_KEY}\r\n{head}\r\n"
-    ).encode()
-    with socket.create_connection(("127.0.0.1", port), timeout=DEADLINE_S + 10) as s:
-        s.sendall(head)
-        stop = threading.Event()
-
-        def drip():
-            try:
-                if kind == "slow":  # one byte every 0.2 s: the whole body would take minutes
-                    for i in range(len(body)):
-                        if stop.wait(0.2):
-                            return
-                        s.sendall(body[i : i + 1])
-                elif kind in ("truncated", "bad_length", "over_length"):
-                    s.sendall(body[: len(body) // 2])
-                else:
-                    block = b"x" * 65536
-                    for _ in range(MAX_BODY // len(block) + 4):
-                        s.sendall(f"{len(block):x}\r\n".encode() + block + b"\r\n")
-            except OSError:
-                pass
-
-        sender = threading.Thread(target=drip, daemon=True)
-        sender.start()
-        data = b""
-        try:
-            while b"\r\n\r\n" not in data or not data.rstrip().endswith(b"}"):
-                block = s.recv(65536)
-                if not block:
-                    break
-                data += block
-        finally:
-            stop.set()
-    status = int(data.split(b" ", 2)[1])
-    payload = data.split(b"\r\n\r\n", 1)[1]
-    return status, json.loads(payload) if payload.startswith(b"{") else {"text": payload.decode(errors="replace")}
+# the request builders and the corpus (CASES) live in tests/request_builders.py (scripts/load_test.py uses them too)
 
 
 def _rss_kib(pid: int) -> int:
@@ -359,10 +49,9 @@ def test_hostile_corpus(hostile_server):
     worst = 0.0
     for name, request, status, field in CASES:
         t0 = time.monotonic()
-        answer = _send(server, request)
+        code, _, payload = send(server.url, request, api_key=TEST_API_KEY, max_body=MAX_BODY)
         elapsed = time.monotonic() - t0
         worst = max(worst, elapsed)
-        code, payload = (answer.status_code, answer.json()) if isinstance(answer, httpx.Response) else answer
         if code != status:
             failures.append(f"{name}: {code} (expected {status}) {str(payload)[:300]}")
         elif field is not None and not re.search(field, payload["detail"][0]["field"]):

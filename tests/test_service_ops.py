@@ -75,6 +75,14 @@ def test_model_reports_limits(strict_server):
     assert info["workspace"]["bounds_min"] and info["native_voxel_size"] > 0
 
 
+def test_serve_refuses_an_empty_api_key():
+    env = clean_env(OCCUPANCY_API_KEY="")
+    cmd = [sys.executable, "-m", "occupancy.cli", "serve", "--port", str(free_port())]
+    proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0
+    assert "OCCUPANCY_API_KEY is set but empty" in proc.stderr
+
+
 def test_api_key_file(tmp_path, service_logs):
     key = tmp_path / "key"
     key.write_text("file-key-42\n")
@@ -112,15 +120,16 @@ def test_overload_burst(overload_server):
     codes = sorted(r.status_code for r in answers)
     print(f"\nburst of 8 at concurrency 1, queue 1: {codes}")
     assert set(codes) <= {200, 503}
-    assert 200 in codes and 503 in codes
-    assert codes.count(200) <= 2 + 6  # at least the two admitted ones succeed
+    assert codes.count(200) >= 2  # the running and the queued request both finish
+    assert codes.count(503) >= 1  # 8 at once cannot all fit in 1 slot + 1 queue place
     for r in answers:
         if r.status_code == 503:
             assert int(r.headers["retry-after"]) >= 1
             assert r.json()["detail"][0]["field"] == "server"
     assert httpx.get(overload_server.url + "/readyz").status_code == 200
     metrics = httpx.get(overload_server.url + "/metrics").text
-    assert 'occupancy_rejected_requests_total{reason="at_capacity"}' in metrics
+    rejected = re.search(r'^occupancy_rejected_requests_total\{reason="at_capacity"\} (\S+)$', metrics, re.M)
+    assert rejected and float(rejected.group(1)) >= codes.count(503)
 
 
 def _running(url: str) -> float:
@@ -258,16 +267,34 @@ def test_request_id_and_logs(service_server):
     assert err and err[0]["status"] == 422 and err[0]["error"]["field"] == "views"
 
 
+def _metric(text: str, name: str) -> float:
+    m = re.search(rf"^{re.escape(name)} (\S+)$", text, re.M)
+    return float(m.group(1)) if m else 0.0
+
+
 def test_metrics(service_server):
     url = service_server.url
-    httpx.post(url + "/occupancy", json=small_request(), timeout=300)
+    ok = 'occupancy_http_requests_total{method="POST",route="/occupancy",status="200"}'
+    bad = 'occupancy_rejected_requests_total{reason="invalid_input"}'
+    encoder = 'occupancy_stage_duration_seconds_count{stage="encoder"}'
+    before = httpx.get(url + "/metrics").text
+    assert httpx.post(url + "/occupancy", json=small_request(), timeout=300).status_code == 200
+    assert httpx.post(url + "/occupancy", json={"views": []}, timeout=300).status_code == 422
+    after = httpx.get(url + "/metrics").text
+    assert _metric(after, ok) == _metric(before, ok) + 1
+    assert _metric(after, bad) == _metric(before, bad) + 1
+    assert _metric(after, encoder) == _metric(before, encoder) + 1
+    assert _metric(after, "occupancy_ready") == 1.0
+    assert _metric(after, "occupancy_http_requests_in_flight") == 1.0  # the /metrics request itself
+
+
+def test_metric_labels_are_bounded(service_server):
+    url = service_server.url
+    for i in range(20):
+        assert httpx.request(f"MADEUP{i}", url + f"/made/up/{i}").status_code in (404, 405)
     text = httpx.get(url + "/metrics").text
-    assert 'occupancy_http_requests_total{method="POST",route="/occupancy",status="200"}' in text
-    assert 'occupancy_http_request_duration_seconds_bucket{le="0.005",route="/occupancy",status="200"}' in text
-    assert 'occupancy_stage_duration_seconds_count{stage="encoder"}' in text
-    assert "occupancy_http_requests_in_flight" in text
-    assert "occupancy_rejected_requests_total" in text
-    assert "occupancy_ready 1.0" in text
+    assert "MADEUP" not in text and "/made/up" not in text
+    assert 'method="other",route="other"' in text
 
 
 def test_unknown_route_and_method(service_server):

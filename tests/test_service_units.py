@@ -144,3 +144,33 @@ def test_json_log_formatter():
     rec.fields = {"request_id": "x", "status": 200}
     out = json.loads(JsonFormatter().format(rec))
     assert out["request_id"] == "x" and out["status"] == 200 and out["level"] == "info"
+
+
+def test_readyz_tells_clients_only_ready_or_not():
+    app = create_app(Settings(warmup=False))
+    with TestClient(app) as c:
+        app.state.service.ready = False
+        app.state.service.status = "failed: secret path /etc/occupancy/model"
+        r = c.get("/readyz")
+        assert r.status_code == 503 and r.json() == {"status": "not ready"}
+
+
+@pytest.mark.parametrize(("host", "warned"), [("0.0.0.0", True), ("127.0.0.1", False), ("::1", False)])
+def test_no_key_on_a_non_loopback_address_is_a_warning_at_start(caplog, host, warned):
+    with caplog.at_level(logging.WARNING, logger="occupancy.service"):
+        with TestClient(create_app(Settings(warmup=False, host=host))):
+            pass
+    assert any("without an API key" in rec.getMessage() for rec in caplog.records) == warned
+
+
+def test_an_empty_api_key_is_an_error():
+    with pytest.raises(SettingsError, match="API_KEY is set but empty"):
+        Settings.from_env({"OCCUPANCY_API_KEY": "  "})
+    assert Settings.from_env({}).resolved_api_key() is None
+
+
+def test_the_liveness_timeout_follows_the_deadline():
+    assert Settings(request_timeout_s=5).liveness_timeout_s == 60
+    assert Settings(request_timeout_s=30).liveness_timeout_s == 120
+    with pytest.raises(SettingsError, match="LIVENESS_TIMEOUT_S"):
+        Settings(request_timeout_s=30, liveness_timeout_s=31)

@@ -140,8 +140,12 @@ CASES = [
     ("image_size_mismatch", _set("views.0.width", 65), 422, r"^views\[0\]\.image$"),
     ("jpeg_size_mismatch", _set("views.0.image", b64(_jpeg(32, 36))), 422, r"^views\[0\]\.image$"),
     (
-        "image_pixels_over_limit",
-        _mut(lambda r: r["views"][0].update(width=400, height=300)),
+        "image_pixels_over_limit",  # a real 400 x 300 PNG, its size declared truthfully: only the pixel limit fails
+        _mut(
+            lambda r: r["views"][0].update(
+                image=json_view(synthetic_view(400, 300)[0], {})["image"], width=400, height=300
+            )
+        ),
         422,
         r"^views\[0\]\.image$",
     ),
@@ -434,30 +438,59 @@ def _depth(**over):
     return {"outputs": {"depth": [_depth_cam(**{"width": 16, "height": 9, **over})]}}
 
 
+F_1PX = CAM["K"][0][0] / CAM["width"]  # the view's focal length for a 1-pixel-wide image
+# (id, request, status, field regex for 422): extreme but well-formed numbers get their exact answer
 EXTREME = [
-    ("fx_tiny", _set("views.0.K.0.0", 1e-300)),
-    ("fx_huge", _set("views.0.K.0.0", 1e300)),
-    ("fx_max", _set("views.0.K.0.0", 1e308)),
-    ("cx_huge", _set("views.0.K.0.2", 1e308)),
-    ("cy_huge", _set("views.0.K.1.2", -1e308)),
-    ("skew_huge", _set("views.0.K.0.1", 1e300)),
-    ("distortion_huge", _set("views.0.distortion", [1e300, -1e300, 1e10, 1e10, 1e300])),
-    ("distortion_8_huge", _set("views.0.distortion", [1e300] * 8)),
-    ("translation_huge", _set("views.0.T_world_cam", _translated([1e300, -1e300, 1e300]))),
-    ("camera_inside_workspace", _set("views.0.T_world_cam", _translated([0.0, 0.0, 0.1]))),
-    ("depth_translation_huge", _mut(lambda r: r.update(_depth(T_world_cam=_translated([1e300, 0, 0]))))),
-    ("depth_cx_huge", _mut(lambda r: r.update(_depth(K=[[10, 0, 1e308], [0, 10, 4], [0, 0, 1]])))),
-    ("depth_f_max", _mut(lambda r: r.update(_depth(K=[[1e308, 1e308, 8], [0, 1e308, 4], [0, 0, 1]])))),
+    ("fx_tiny", _set("views.0.K.0.0", 1e-300), 422, r"^views\[0\]\.K$"),
+    ("fx_huge", _set("views.0.K.0.0", 1e300), 422, r"^views\[0\]\.K$"),
+    ("fx_max", _set("views.0.K.0.0", 1e308), 422, r"^views\[0\]\.K$"),
+    ("cx_huge", _set("views.0.K.0.2", 1e308), 422, r"^views\[0\]\.K$"),
+    ("cy_huge", _set("views.0.K.1.2", -1e308), 422, r"^views\[0\]\.K$"),
+    ("skew_huge", _set("views.0.K.0.1", 1e300), 422, r"^views\[0\]\.K$"),
+    ("distortion_huge", _set("views.0.distortion", [1e300, -1e300, 1e10, 1e10, 1e300]), 422, "distortion"),
+    ("distortion_8_huge", _set("views.0.distortion", [1e300] * 8), 422, r"^views\[0\]\.distortion$"),
+    ("translation_huge", _set("views.0.T_world_cam", _translated([1e300, -1e300, 1e300])), 422, "T_world_cam"),
+    ("camera_inside_workspace", _set("views.0.T_world_cam", _translated([0.0, 0.0, 0.1])), 200, None),
+    (
+        "depth_translation_huge",
+        _mut(lambda r: r.update(_depth(T_world_cam=_translated([1e300, 0, 0])))),
+        422,
+        r"^outputs\.depth\[0\]\.T_world_cam$",
+    ),
+    (
+        "depth_cx_huge",
+        _mut(lambda r: r.update(_depth(K=[[10, 0, 1e308], [0, 10, 4], [0, 0, 1]]))),
+        422,
+        r"^outputs\.depth\[0\]\.K$",
+    ),
+    (
+        "depth_f_max",
+        _mut(lambda r: r.update(_depth(K=[[1e308, 1e308, 8], [0, 1e308, 4], [0, 0, 1]]))),
+        422,
+        r"^outputs\.depth\[0\]\.K$",
+    ),
     (
         "depth_distortion_huge",
         _mut(lambda r: r.update(_depth(K=[[1e-10, 0, 8], [0, 1e-10, 4], [0, 0, 1]], distortion=[1e300] * 8))),
+        422,
+        r"^outputs\.depth\[0\]\.",
     ),
-    ("depth_1x1_rgb", _mut(lambda r: r.update(_depth(width=1, height=1, rgb=True)))),
-    ("voxel_size_huge", _set("outputs.voxels.voxel_size", 1e300)),
-    ("threshold_tiny", _set("outputs.voxels.threshold", 1e-300)),
-    ("points_huge", _set("outputs.points", [[1e308, -1e308, 1e308]])),
-    ("points_empty", _set("outputs.points", [])),
-    ("subbox_tiny", _mut(lambda r: r["outputs"]["voxels"].update(bounds_min=[0, 0, 0], bounds_max=[1e-9] * 3))),
+    (
+        "depth_1x1_rgb",
+        _mut(lambda r: r.update(_depth(width=1, height=1, rgb=True, K=[[F_1PX, 0, 0], [0, F_1PX, 0], [0, 0, 1]]))),
+        200,
+        None,
+    ),
+    ("voxel_size_huge", _set("outputs.voxels.voxel_size", 1e300), 422, r"^outputs\.voxels\.voxel_size$"),
+    ("threshold_tiny", _set("outputs.voxels.threshold", 1e-300), 200, None),
+    ("points_huge", _set("outputs.points", [[1e308, -1e308, 1e308]]), 200, None),
+    ("points_empty", _set("outputs.points", []), 200, None),
+    (
+        "subbox_tiny",
+        _mut(lambda r: r["outputs"]["voxels"].update(bounds_min=[0, 0, 0], bounds_max=[1e-9] * 3)),
+        200,
+        None,
+    ),
     (
         "subbox_corner",
         _mut(
@@ -465,17 +498,20 @@ EXTREME = [
                 bounds_min=[0.3 - 1e-7, 0.4 - 1e-7, 0.3 - 1e-7], bounds_max=[0.3, 0.4, 0.3], voxel_size=0.002
             )
         ),
+        200,
+        None,
     ),
-    ("name_unicode", _set("views.0.name", "\u0000\ud7ff\U0001f600")),
+    ("name_unicode", _set("views.0.name", "\u0000\ud7ff\U0001f600"), 200, None),
 ]
 
 
 @pytest.mark.parametrize("case", EXTREME, ids=[c[0] for c in EXTREME])
-def test_extreme_values_never_500(strict_server, case):
-    r = httpx.post(strict_server.url + "/occupancy", json=case[1](), headers=AUTH, timeout=120)
-    assert r.status_code in (200, 422), r.text[:500]
-    if r.status_code == 422:
-        assert r.json()["detail"][0]["field"].startswith(("views", "outputs"))
+def test_extreme_values_get_their_exact_answer(strict_server, case):
+    _, build, status, field = case
+    r = httpx.post(strict_server.url + "/occupancy", json=build(), headers=AUTH, timeout=120)
+    assert r.status_code == status, r.text[:500]
+    if field is not None:
+        assert re.search(field, r.json()["detail"][0]["field"]), r.text[:500]
 
 
 def test_server_still_ready_and_no_500(strict_server):

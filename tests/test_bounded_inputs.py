@@ -1,0 +1,218 @@
+"""The engine's own bounds, below the HTTP layer: physical camera limits, ray loops that end whatever the camera,
+cooperative deadlines, and image decoding that is bounded and takes pixels as stored."""
+
+from __future__ import annotations
+
+import io
+import threading
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from occupancy.camera import (
+    MAX_FOV_DEG,
+    MIN_FOV_DEG,
+    Camera,
+    CameraError,
+    look_at,
+    validate_distortion,
+    validate_intrinsics,
+)
+from occupancy.deadline import Deadline, DeadlineExceeded
+from occupancy.engine import MAX_CAMERA_DISTANCE_M, EngineError, OccupancyEngine, SourceView
+from occupancy.grid import WorkspaceGrid
+from occupancy.images import MAX_JPEG_SCANS, ImageError, decode_rgb, jpeg_scan_count
+from occupancy.model_files import DEFAULT_MODEL_DIR
+from occupancy.render import AlphaGridMarch, max_samples_per_ray, sample_rays
+
+W, H = 64, 36
+
+
+def _K(fx=50.0, fy=50.0, cx=32.0, cy=18.0, s=0.0):
+    return np.array([[fx, s, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def _focal_for_fov(fov_deg: float, size: int) -> float:
+    return 0.5 * size / np.tan(np.deg2rad(fov_deg) / 2)
+
+
+# ---------------------------------------------------------------- camera limits
+
+
+@pytest.mark.parametrize("fov", [MIN_FOV_DEG + 0.01, 60.0, MAX_FOV_DEG - 0.01])
+def test_fields_of_view_inside_the_limits_are_accepted(fov):
+    validate_intrinsics(_K(fx=_focal_for_fov(fov, W), fy=_focal_for_fov(fov, H)), W, H)
+
+
+@pytest.mark.parametrize("fov", [MIN_FOV_DEG - 0.01, MAX_FOV_DEG + 0.01])
+@pytest.mark.parametrize("axis", ["x", "y"])
+def test_fields_of_view_outside_the_limits_are_refused(fov, axis):
+    K = _K(fx=_focal_for_fov(fov, W)) if axis == "x" else _K(fy=_focal_for_fov(fov, H))
+    with pytest.raises(CameraError, match=f"f{axis}=.*field of view"):
+        validate_intrinsics(K, W, H, "views[0].K")
+
+
+@pytest.mark.parametrize(
+    ("cx", "cy", "ok"),
+    [(-2 * W, 18, True), (3 * W, 18, True), (-2 * W - 1, 18, False), (3 * W + 1, 18, False), (32, 3 * H + 1, False)],
+)
+def test_the_principal_point_may_lie_two_image_sizes_outside_the_image(cx, cy, ok):
+    if ok:
+        validate_intrinsics(_K(cx=cx, cy=cy), W, H)
+    else:
+        with pytest.raises(CameraError, match="principal point"):
+            validate_intrinsics(_K(cx=cx, cy=cy), W, H)
+
+
+def test_skew_larger_than_the_focal_length_is_refused():
+    validate_intrinsics(_K(s=49.0), W, H)
+    with pytest.raises(CameraError, match="skew"):
+        validate_intrinsics(_K(s=51.0), W, H)
+
+
+@pytest.mark.parametrize(
+    ("coeffs", "ok"),
+    [
+        ([0.1, -0.2, 0.001, 0.001], True),
+        ([100.0, -100.0, 1.0, -1.0, 100.0, 100.0, 100.0, 100.0], True),
+        ([100.1, 0, 0, 0], False),
+        ([0, 0, 1.01, 0], False),
+        ([0, 0, 0, 0, 0, 0, 0, -1e6], False),
+    ],
+)
+def test_distortion_coefficients_are_bounded(coeffs, ok):
+    if ok:
+        assert validate_distortion(coeffs) is not None
+    else:
+        with pytest.raises(CameraError, match="out of range"):
+            validate_distortion(coeffs)
+
+
+# ---------------------------------------------------------------- loops along rays end
+
+
+BOX = WorkspaceGrid((-0.3, -0.4, 0.0), (0.3, 0.4, 0.3), 0.01)
+
+
+def test_rays_without_a_usable_direction_never_hit():
+    origins = np.zeros((5, 3))
+    dirs = np.array([[0, 0, 0], [np.nan, 0, 1], [np.inf, 0, 0], [0, 0, 1], [1e-300, 0, 0]], float)
+    _, t_far, hit = BOX.ray_intersect(origins, dirs)
+    assert hit.tolist() == [False, False, False, True, True]
+    assert np.all(np.isfinite(t_far[hit]))
+    samples = sample_rays(origins, dirs, BOX, 0.005)
+    assert samples.t.shape[1] <= max_samples_per_ray(BOX, 0.005)
+
+
+@pytest.mark.parametrize("distance", [1e3, 1e17, 1e150])
+def test_a_march_from_far_away_ends(distance):
+    alpha = torch.zeros(BOX.shape)
+    alpha[20:40, 30:50, 5:15] = 0.9
+    march = AlphaGridMarch(alpha, BOX, 0.005)
+    origins = np.array([[-distance, 0.0, 0.1], [-distance, 0.0, 0.1]])
+    dirs = np.array([[1.0, 0.0, 0.0], [1.0, 1e-18, 0.0]])
+    t_hit, hit, _ = march.march(origins, dirs, lambda points: torch.full((len(points),), 0.9))
+    assert t_hit.shape == (2,)
+    if distance < 1e6:
+        assert hit.all()
+
+
+# ---------------------------------------------------------------- deadlines in the engine
+
+
+@pytest.fixture(scope="module")
+def engine():
+    return OccupancyEngine(DEFAULT_MODEL_DIR, threads=2)
+
+
+def _view(seed: int = 0) -> SourceView:
+    rgb = np.random.default_rng(seed).integers(0, 256, (H, W, 3), dtype=np.uint8)
+    f = _focal_for_fov(60, W)
+    return SourceView(rgb, Camera(_K(fx=f, fy=f), W, H, look_at(np.array([-0.7, 0.0, 0.55]), np.array([0, 0, 0.1]))))
+
+
+def test_an_expired_deadline_stops_encoding(engine):
+    with pytest.raises(DeadlineExceeded) as err:
+        engine.encode([_view()], deadline=Deadline(0.0))
+    assert err.value.stage == "preprocess"
+
+
+def test_a_cancelled_deadline_stops_the_next_output(engine):
+    cancel = threading.Event()
+    scene = engine.encode([_view()], deadline=Deadline(None, cancel))
+    engine.voxels(scene, voxel_size=0.05)
+    cancel.set()
+    with pytest.raises(DeadlineExceeded) as err:
+        engine.voxels(scene, voxel_size=0.02)
+    assert err.value.cancelled
+
+
+def test_a_deadline_passing_inside_the_renderer_stops_it_between_chunks(engine):
+    ticks = iter(range(10**6))
+    clock = lambda: float(next(ticks))  # noqa: E731 - one tick per check
+    scene = engine.encode([_view()])
+    scene.deadline = Deadline(3.0, clock=clock)  # expires at the third check
+    points = torch.zeros((5 * 65536, 3))
+    with pytest.raises(DeadlineExceeded) as err:
+        engine.alpha_at(scene, points)
+    assert err.value.stage == "renderer"
+    assert 0 < scene.mlp_points < len(points)
+
+
+def test_cameras_far_from_the_workspace_are_refused(engine):
+    view = _view()
+    far = look_at(np.array([-(0.3 + MAX_CAMERA_DISTANCE_M + 0.5), 0.0, 0.55]), np.array([0.0, 0.0, 0.1]))
+    with pytest.raises(EngineError) as err:
+        engine.encode([SourceView(view.image_rgb, Camera(view.camera.K, W, H, far))])
+    assert err.value.field == "views[0].T_world_cam" and "must be within" in err.value.problem
+    with pytest.raises(EngineError) as err:
+        engine.validate_depth_cameras([Camera(view.camera.K, W, H, far)])
+    assert err.value.field == "outputs.depth[0].T_world_cam"
+
+
+def test_colour_pixels_have_their_own_limit(engine):
+    cam = _view().camera.resized(320, 241)
+    engine.validate_depth_cameras([cam], [False])
+    with pytest.raises(EngineError, match="rgb: true"):
+        engine.validate_depth_cameras([cam], [True])
+
+
+# ---------------------------------------------------------------- decoding
+
+
+def _jpeg(rgb: np.ndarray, **save) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, "JPEG", quality=95, **save)
+    return buf.getvalue()
+
+
+def test_exif_orientation_is_ignored_pixels_are_taken_as_stored():
+    rgb = np.zeros((36, 64, 3), np.uint8)
+    rgb[:, :32] = 255  # left half white: a rotation would move it
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    plain, rotated = _jpeg(rgb), _jpeg(rgb, exif=exif.tobytes())
+    assert b"Exif" in rotated and b"Exif" not in plain
+    out = decode_rgb(rotated, 10**6)
+    assert out.shape == (36, 64, 3)
+    np.testing.assert_array_equal(out, decode_rgb(plain, 10**6))
+    assert out[:, :30].min() > 200 and out[:, 34:].max() < 50
+
+
+def test_jpeg_scans_are_capped_before_decoding():
+    rgb = np.random.default_rng(0).integers(0, 256, (36, 64, 3), dtype=np.uint8)
+    progressive = _jpeg(rgb, progressive=True)
+    assert 2 <= jpeg_scan_count(progressive) <= MAX_JPEG_SCANS
+    assert decode_rgb(progressive, 10**6).shape == (36, 64, 3)
+    last = progressive.rindex(b"\xff\xda")
+    bomb = progressive[:-2] + progressive[last:-2] * MAX_JPEG_SCANS + b"\xff\xd9"
+    with pytest.raises(ImageError, match="scans, over the limit"):
+        decode_rgb(bomb, 10**6)
+
+
+def test_images_over_the_pixel_limit_are_refused_from_the_header():
+    rgb = np.zeros((300, 400, 3), np.uint8)
+    with pytest.raises(ImageError, match="120000 pixels, over the limit of 100000"):
+        decode_rgb(_jpeg(rgb), 100_000)
