@@ -51,6 +51,20 @@ def validate_pose(T: np.ndarray, field_name: str = "T_world_cam") -> np.ndarray:
     return T
 
 
+def pose_error(rng: np.random.Generator, position_m: float, rotation_deg: float) -> np.ndarray:
+    """A rigid error (4, 4): a rotation of exactly `rotation_deg` about a random axis and a translation of exactly
+    `position_m` in a random direction (Rodrigues' formula)."""
+    axis, direction = rng.normal(size=3), rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    direction /= np.linalg.norm(direction)
+    angle = np.deg2rad(rotation_deg)
+    k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    T = np.eye(4)
+    T[:3, :3] = np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
+    T[:3, 3] = position_m * direction
+    return T
+
+
 def invert_pose(T: np.ndarray) -> np.ndarray:
     """Invert a rigid transform (4, 4): `T_cam_world = invert_pose(T_world_cam)` and back."""
     R, t = T[:3, :3], T[:3, 3]
@@ -58,6 +72,85 @@ def invert_pose(T: np.ndarray) -> np.ndarray:
     out[:3, :3] = R.T
     out[:3, 3] = -R.T @ t
     return out
+
+
+@dataclass(frozen=True)
+class FrameTransform:
+    """The caller's frame: `T_frame_workspace` (4, 4) rigid, the pose of the model's workspace (world) frame in the
+    frame `frame_id` (e.g. base_link): p_frame = T_frame_workspace @ p_workspace. Requests give poses and points in
+    `frame_id`; the service computes in the workspace frame and answers in `frame_id`. The identity (`identity`)
+    is the model's own frame. Every conversion between the two is one of the methods below."""
+
+    frame_id: str
+    T_frame_workspace: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+    @classmethod
+    def identity(cls, frame_id: str = "world") -> FrameTransform:
+        return cls(frame_id, np.eye(4))
+
+    @classmethod
+    def from_request(cls, frame_id: str, T_frame_workspace, field_name: str = "T_frame_workspace") -> FrameTransform:
+        """CameraError naming `field_name` unless the matrix is finite and rigid (`validate_pose`)."""
+        return cls(frame_id, validate_pose(np.asarray(T_frame_workspace, dtype=np.float64), field_name))
+
+    @property
+    def is_identity(self) -> bool:
+        return bool(np.array_equal(self.T_frame_workspace, np.eye(4)))
+
+    @property
+    def T_workspace_frame(self) -> np.ndarray:
+        return invert_pose(self.T_frame_workspace)
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """R (3, 3) of T_frame_workspace: vectors v_frame = R @ v_workspace."""
+        return self.T_frame_workspace[:3, :3]
+
+    def pose_in(self, T_frame_cam) -> np.ndarray:
+        """A camera pose given in the caller's frame (camera -> frame) as T_workspace_cam."""
+        if self.is_identity:
+            return np.asarray(T_frame_cam, dtype=np.float64)
+        return self.T_workspace_frame @ np.asarray(T_frame_cam, dtype=np.float64)
+
+    def inverse_pose_in(self, T_cam_frame) -> np.ndarray:
+        """An inverse pose given in the caller's frame (frame -> camera) as T_cam_workspace."""
+        if self.is_identity:
+            return np.asarray(T_cam_frame, dtype=np.float64)
+        return np.asarray(T_cam_frame, dtype=np.float64) @ self.T_frame_workspace
+
+    def pose_out(self, T_workspace_x: np.ndarray) -> np.ndarray:
+        """A pose in the workspace frame (x -> workspace) as T_frame_x."""
+        return T_workspace_x if self.is_identity else self.T_frame_workspace @ T_workspace_x
+
+    def points_in(self, points_frame: np.ndarray) -> np.ndarray:
+        """(N, 3) points in the caller's frame -> the workspace frame (float64)."""
+        p = np.asarray(points_frame, dtype=np.float64)
+        if self.is_identity:
+            return p
+        T = self.T_workspace_frame
+        return p @ T[:3, :3].T + T[:3, 3]
+
+    def points_out(self, points_workspace: np.ndarray) -> np.ndarray:
+        """(..., 3) workspace points -> the caller's frame, in their own dtype."""
+        p = np.asarray(points_workspace)
+        if self.is_identity:
+            return p
+        T = self.T_frame_workspace
+        return (p.astype(np.float64) @ T[:3, :3].T + T[:3, 3]).astype(p.dtype)
+
+    def vectors_out(self, vectors_workspace: np.ndarray) -> np.ndarray:
+        """(..., 3) directions (e.g. distance gradients) rotated into the caller's frame, in their own dtype."""
+        v = np.asarray(vectors_workspace)
+        if self.is_identity:
+            return v
+        return (v.astype(np.float64) @ self.rotation.T).astype(v.dtype)
+
+    def grid_pose(self, origin_workspace) -> np.ndarray:
+        """T_frame_grid (4, 4): the pose of a grid axis-aligned in the workspace frame, its origin at the min corner
+        of voxel [0, 0, 0], in the caller's frame; a voxel centre is T_frame_grid @ ((index + 0.5) * voxel_size)."""
+        T = np.eye(4)
+        T[:3, 3] = np.asarray(origin_workspace, dtype=np.float64)
+        return self.pose_out(T)
 
 
 # Physical limits of a camera description; the API documents each number (docs/api.md, "Limits").
@@ -275,6 +368,13 @@ class Camera:
         K[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
         K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
         return Camera(K, width, height, self.T_world_cam, self.distortion, self.name)
+
+    def perturbed(self, T_cam_cam_err: np.ndarray) -> Camera:
+        """The same camera with its pose off by a rigid error in its own frame (4, 4): T_world_cam @ T_cam_cam_err,
+        as a calibration error moves a camera's believed pose while its image stays the same."""
+        return Camera(
+            self.K, self.width, self.height, self.T_world_cam @ validate_pose(T_cam_cam_err), self.distortion, self.name
+        )
 
     def moved(self, T_new_world: np.ndarray) -> Camera:
         """The same camera in another world frame: T_new_world (4, 4) rigid maps world points to the new frame."""

@@ -19,6 +19,7 @@ def _simulate(args: argparse.Namespace) -> None:
         preview=args.preview,
         shadows=args.shadows,
         rig_path=args.rig,
+        family_path=args.rig_family,
     )
 
 
@@ -66,7 +67,9 @@ def _eval(args: argparse.Namespace) -> None:
         if args.figures and args.model:
             from occupancy.figures import write_figures
 
-            write_figures(args.model, args.data, args.split, args.figures, Path(args.out) / "figures")
+            for data in args.data:  # several datasets: one figures folder each
+                folder = Path(args.out) / "figures" / (Path(data).name if len(args.data) > 1 else "")
+                write_figures(args.model, data, args.split, args.figures, folder)
     print(results_markdown(results))
 
 
@@ -113,6 +116,7 @@ def _serve(args: argparse.Namespace) -> None:
         "max_image_pixels": args.max_image_pixels,
         "max_voxels": args.max_voxels,
         "max_points": args.max_points,
+        "max_spheres": args.max_spheres,
         "max_depth_pixels": args.max_depth_pixels,
         "max_views": args.max_views,
         "request_timeout_s": args.request_timeout,
@@ -185,7 +189,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=0, help="processes (0: one per CPU core)")
     p.add_argument("--preview", action="store_true", help="also write preview/<scene>.png contact sheets")
     p.add_argument("--shadows", action="store_true", help="render cast shadows (off by default)")
-    p.add_argument("--rig", default=None, help="rig JSON (default: the shipped occupancy/sim/rig.json)")
+    rig = p.add_mutually_exclusive_group()
+    rig.add_argument("--rig", default=None, help="rig JSON (default: the shipped occupancy/sim/rig.json)")
+    rig.add_argument(
+        "--rig-family",
+        default=None,
+        help="rig-family JSON: a new rig drawn per scene, written to the scene's rig.json "
+        "(shipped: occupancy/sim/rig_family.json, occupancy/sim/rig_family_heldout.json)",
+    )
     p.set_defaults(func=_simulate)
 
     p = sub.add_parser("train", help="train (or resume) a model; torchrun-compatible")
@@ -217,17 +228,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", default=None, help="checkpoint (model.pt); omit to evaluate the baselines only")
     p.add_argument("--served", default=None, help="exported model folder, evaluated through the serving engine")
     p.add_argument("--onnx-precision", choices=["auto", "fp32", "int8"], default="auto", help="with --served")
-    p.add_argument("--data", required=True)
+    p.add_argument(
+        "--data",
+        nargs="+",
+        required=True,
+        help="dataset folder(s), each its own block (the first: the in-distribution reference, e.g. the default "
+        "rig's; then held-out rigs')",
+    )
     p.add_argument("--split", default="eval")
-    p.add_argument("--limit", type=int, default=None, help="only the first N scenes of the split")
+    p.add_argument("--limit", type=int, default=None, help="only the first N scenes of the split (of each dataset)")
     p.add_argument("--out", default=None, help="folder for results.json and results.md")
     p.add_argument("--no-baselines", action="store_true")
+    # occupancy.data's EVAL_SETTINGS and EVAL_SETTING_PRESETS, spelled out so that building the parser imports
+    # nothing heavy (tests/test_evaluate.py checks that they agree)
+    views = ["left_n1", "left_n2", "left_n3", "left_n5", "left_n8", "static_only", "left_lmr_pose_error"]
     p.add_argument(
         "--settings",
         nargs="+",
         default=None,
-        choices=["left_mid", "stereo_mid", "left_lmr"],
-        help="source settings to evaluate (default: all three)",
+        choices=["left_mid", "stereo_mid", "left_lmr", *views, "views"],
+        help="source settings to evaluate (default: left_mid stereo_mid left_lmr); the preset views = "
+        + " ".join(views),
     )
     p.add_argument("--include", nargs="*", default=[], help="results.json files whose rows are appended")
     p.add_argument("--figures", type=int, default=0, help="write figures for the first N scenes into OUT/figures")
@@ -283,6 +304,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-image-pixels", type=int, default=None)
     p.add_argument("--max-voxels", type=int, default=None)
     p.add_argument("--max-points", type=int, default=None)
+    p.add_argument("--max-spheres", type=int, default=None, help="collision spheres per request (default 10,000)")
     p.add_argument("--max-depth-pixels", type=int, default=None)
     p.add_argument(
         "--request-timeout", type=float, default=None, help="deadline of each request in seconds (default 5)"
@@ -301,11 +323,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> None:
     from occupancy.config import ConfigError
     from occupancy.data import DataError
+    from occupancy.sim.schema import RigError
 
     args = build_parser().parse_args(argv)
     try:
         args.func(args)
-    except (DataError, ConfigError) as e:  # a broken dataset or an unusable config value: the message names it
+    except (DataError, ConfigError, RigError) as e:  # a broken dataset, config value or rig file: the message names it
         sys.exit(f"occupancy: error: {e}")
 
 

@@ -15,6 +15,7 @@ Loading validates every file and raises `DataError` naming the file and the prob
 from __future__ import annotations
 
 import json
+import zlib
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -22,17 +23,40 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from occupancy.camera import Camera, CameraError
+from occupancy.camera import Camera, CameraError, pose_error
 from occupancy.grid import WorkspaceGrid
 
 ROLES = ("eye_left", "eye_right", "head_rgbd", "static_rgbd")
 RGBD_ROLES = ("head_rgbd", "static_rgbd")
-# The evaluation's source settings: (role, head pose) of each source view.
+# The evaluation's source settings: (role, head pose) of each source view. Training (train.eval_setting_shares),
+# the int8 calibration and the figures draw on these three.
 EVAL_SOURCE_SETTINGS = {
     "left_mid": (("eye_left", "mid"),),
     "stereo_mid": (("eye_left", "mid"), ("eye_right", "mid")),
     "left_lmr": (("eye_left", "left"), ("eye_left", "mid"), ("eye_left", "right")),
 }
+# The evaluation's per-scene settings (`occupancy eval` only), built from each scene's own cameras, so scenes of
+# any rig (any number of head poses, any number of static cameras) have them:
+LEFT_VIEW_COUNTS = (1, 2, 3, 5, 8)
+POSE_ERROR_M = 0.002  # left_lmr_pose_error: every source pose off by exactly 2 mm and 0.3 degrees
+POSE_ERROR_DEG = 0.3
+POSE_ERROR_SEED = 33
+EVAL_VIEW_SETTINGS = {
+    "left_n1": "the left eye at the scene's mid head pose (num_poses // 2)",
+    **{
+        f"left_n{n}": f"the left eye at {n} head poses evenly spaced over the scene's 0..num_poses-1, both ends "
+        f"included (every pose where the scene has fewer than {n})"
+        for n in LEFT_VIEW_COUNTS
+        if n > 1
+    },
+    "static_only": "the colour images of all static cameras; scored at the head RGB-D target only (the static "
+    "cameras are the sources, so they are not targets)",
+    "left_lmr_pose_error": f"left_lmr with every source pose off by exactly {1000 * POSE_ERROR_M:g} mm and "
+    f"{POSE_ERROR_DEG:g} degrees in a random direction (seeded per scene and view); occlusion and targets from the "
+    "true poses",
+}
+EVAL_SETTINGS = (*EVAL_SOURCE_SETTINGS, *EVAL_VIEW_SETTINGS)
+EVAL_SETTING_PRESETS = {"views": (*(f"left_n{n}" for n in LEFT_VIEW_COUNTS), "static_only", "left_lmr_pose_error")}
 
 
 class DataError(ValueError):
@@ -254,6 +278,69 @@ def head_pose_index(scene: Scene, which: str) -> int:
     return {"right": 0, "mid": n // 2, "left": n - 1}[which]
 
 
+def expand_settings(names: list[str]) -> list[str]:
+    """Setting names with presets (`EVAL_SETTING_PRESETS`) replaced by their settings, each setting once, in order;
+    raises KeyError naming an unknown one."""
+    out: list[str] = []
+    for name in names:
+        for setting in EVAL_SETTING_PRESETS.get(name, (name,)):
+            if setting not in EVAL_SETTINGS:
+                raise KeyError(
+                    f"unknown source setting {setting!r}; one of {list(EVAL_SETTINGS)} or a preset "
+                    f"{list(EVAL_SETTING_PRESETS)}"
+                )
+            if setting not in out:
+                out.append(setting)
+    return out
+
+
+def evenly_spaced_poses(num_poses: int, count: int) -> list[int]:
+    """`count` head pose indices evenly spaced over 0..num_poses-1, ascending: 1 -> the mid pose (num_poses // 2,
+    as `head_pose_index`); 2 or more -> both end poses and the rest at i * (num_poses - 1) / (count - 1) rounded half
+    up (3 -> the right, mid and left poses of left_lmr); every pose when there are no more than `count`."""
+    if count < 1:
+        raise ValueError(f"count must be at least 1, got {count}")
+    if num_poses <= count:
+        return list(range(num_poses))
+    if count == 1:
+        return [num_poses // 2]
+    return [(2 * i * (num_poses - 1) + count - 1) // (2 * (count - 1)) for i in range(count)]
+
+
+def setting_view_count(setting: str) -> int | None:
+    """N of a left_nN setting (the head poses it asks for), None for the others."""
+    if setting.startswith("left_n") and setting in EVAL_VIEW_SETTINGS:
+        return int(setting.removeprefix("left_n"))
+    return None
+
+
 def setting_cameras(scene: Scene, setting: str) -> list[str]:
-    """Camera names of one of the evaluation's source settings."""
-    return [scene.find(role, head_pose_index(scene, pose))[0] for role, pose in EVAL_SOURCE_SETTINGS[setting]]
+    """Camera names of one of the evaluation's source settings (`EVAL_SETTINGS`), from this scene's own cameras."""
+    if setting in EVAL_SOURCE_SETTINGS:
+        return [scene.find(role, head_pose_index(scene, pose))[0] for role, pose in EVAL_SOURCE_SETTINGS[setting]]
+    count = setting_view_count(setting)
+    if count is not None:
+        # from the left-most pose (the last) to the right, as left_lmr: left_n3 is left_lmr in the same order
+        return [scene.find("eye_left", p)[0] for p in reversed(evenly_spaced_poses(scene.num_head_poses, count))]
+    if setting == "static_only":
+        return scene.find("static_rgbd")
+    if setting == "left_lmr_pose_error":
+        return setting_cameras(scene, "left_lmr")
+    raise KeyError(setting)
+
+
+def source_pose_error(scene: Scene, name: str) -> np.ndarray:
+    """The rigid error (4, 4) of source view `name` of `scene` in left_lmr_pose_error: exactly POSE_ERROR_M and
+    POSE_ERROR_DEG about a random axis and direction (`camera.pose_error`), from an RNG seeded by the scene folder's
+    name and the view's name, so every run and every predictor sees the same error."""
+    seed = [POSE_ERROR_SEED, zlib.crc32(scene.root.name.encode()), zlib.crc32(name.encode())]
+    return pose_error(np.random.default_rng(seed), POSE_ERROR_M, POSE_ERROR_DEG)
+
+
+def setting_source_cameras(scene: Scene, setting: str) -> list[Camera]:
+    """The cameras a predictor is given for `setting_cameras(scene, setting)`: the scene's own, or in
+    left_lmr_pose_error each one perturbed by `source_pose_error` (its image stays the same)."""
+    names = setting_cameras(scene, setting)
+    if setting == "left_lmr_pose_error":
+        return [scene.camera(n).perturbed(source_pose_error(scene, n)) for n in names]
+    return [scene.camera(n) for n in names]

@@ -1,9 +1,10 @@
 """The inference engine: encoder + cost-volume U-Net in onnxruntime (fp32, or their int8 copies), renderer MLP in
 torch.
 
-It knows nothing of HTTP. A request encodes its source views once (`encode`), then asks any mix of voxels, depth
-maps, point queries and a mesh from the returned `EncodedScene`. Errors a caller can cause raise `EngineError`
-with the offending field, never a crash or a wrongly shaped result.
+It knows nothing of HTTP. A request encodes its source views once (`encode`), then asks any mix of voxels (also
+as a PointCloud2 buffer or an OctoMap tree), depth maps, point queries, a mesh, signed distance fields (`esdf`, with
+point queries) and sphere clearances (`collision`) from the returned `EncodedScene`. Errors a caller can cause
+raise `EngineError` with the offending field, never a crash or a wrongly shaped result.
 
 Fast paths (the reference path, the MLP in fp32 at every voxel and every ray sample, stays available as the
 oracle of tests and the baseline of benchmarks):
@@ -35,6 +36,18 @@ from threadpoolctl import threadpool_limits
 from occupancy.camera import Camera, CameraError, lattice_view_count
 from occupancy.config import ModelConfig
 from occupancy.deadline import NO_DEADLINE, Deadline
+from occupancy.esdf import (
+    DEFAULT_ESDF_VOXEL_SIZE,
+    DEFAULT_MAX_DISTANCE,
+    MAX_MAX_DISTANCE,
+    MIN_ESDF_VOXEL_SIZE,
+    MIN_MAX_DISTANCE,
+    UNKNOWN_POLICIES,
+    DistanceField,
+    compile_esdf,
+    signed_distance,
+)
+from occupancy.formats import PointCloud2, octomap_available, octomap_bt, octomap_grid_problem, pointcloud2
 from occupancy.grid import GridError, WorkspaceGrid
 from occupancy.images import ImageError, decode_rgb
 from occupancy.model.network import SourceViews, prepare_views
@@ -43,7 +56,7 @@ from occupancy.model_files import DEFAULT_MODEL_DIR, load_manifest
 from occupancy.precision import autocast, inference_dtype, resolve_precision
 from occupancy.render import AlphaGridMarch, compile_march, composite, depth_rule, sample_rays, settled_upsampling
 
-ENCODINGS = ("alpha_f16", "state_u8", "visibility_u8", "occupied_points")
+ENCODINGS = ("alpha_f16", "state_u8", "visibility_u8", "occupied_points", "occupied_points_pc2", "octomap_bt")
 STATE_FREE, STATE_OCCUPIED, STATE_UNKNOWN = 0, 1, 255
 VISIBILITY_DOWNSCALE = 4
 VISIBILITY_VOXEL_SIZE = 0.01
@@ -70,6 +83,7 @@ class EngineLimits:
     max_points: int = 1_000_000
     max_depth_pixels: int = 4 * 1280 * 1024
     max_rgb_pixels: int = 320 * 240  # depth pixels with rgb: true (each renders every ray sample)
+    max_spheres: int = 10_000  # collision spheres of one request
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -90,6 +104,19 @@ class VoxelResult:
     state: np.ndarray | None = None  # (nx, ny, nz) uint8
     visibility: np.ndarray | None = None  # (nx, ny, nz) uint8
     occupied_points: np.ndarray | None = None  # (N, 3) float32 world
+    pointcloud2: PointCloud2 | None = None  # the occupied centres and their alpha as a PointCloud2 buffer
+    octomap_bt: bytes | None = None  # OctoMap binary tree: occupied and free leaves, unknown left out
+
+
+@dataclass
+class CollisionResult:
+    """Spheres against a distance field: clearance (S,) float32 = distance at the centre - radius (m), colliding
+    (S,) bool = clearance < 0, inside (S,) bool = centre in the field's box (outside: free, distance max_distance)."""
+
+    field: DistanceField
+    clearance: np.ndarray
+    colliding: np.ndarray
+    inside: np.ndarray
 
 
 @dataclass
@@ -201,6 +228,7 @@ class OccupancyEngine:
         self.sample_spacing = float(self.manifest["sample_spacing"])
         self.default_voxel_size = 0.01
         compile_march()
+        compile_esdf()
         lattice_view_count([np.zeros(1)] * 3, np.zeros((1, 3, 4)), np.ones((1, 2)))  # compile it (0.7 s) now
 
     def onnx_file(self, name: str, onnx_precision: str) -> str:
@@ -281,6 +309,14 @@ class OccupancyEngine:
                 },
             )[0]
         return EncodedScene(torch.from_numpy(volume), sv, timing, deadline=deadline)
+
+    def scene_nbytes_estimate(self, n_views: int) -> int:
+        """`scene_nbytes` of a scene of `n_views` views, known before encoding: the float32 volume (channels x
+        the cost-volume grid) and per view an RGB float32 image at the model's size, its 3x4 projection and size."""
+        channels = int(self.manifest["model_config"]["volume_channels"])
+        volume = 4 * channels * int(np.prod(self.workspace.shape))
+        per_view = 4 * (3 * self.image_width * self.image_height + 12 + 2)
+        return volume + n_views * per_view
 
     def check_source_camera(self, camera: Camera, prefix: str) -> None:
         """EngineError (field under `prefix`) for a source camera the model cannot use: too far from the box, or
@@ -418,6 +454,8 @@ class OccupancyEngine:
         if not (np.isfinite(threshold) and 0.0 < threshold <= 1.0):
             raise EngineError("threshold", f"must be in (0, 1], got {threshold}")
         grid = self.voxel_grid(bounds_min, bounds_max, voxel_size)
+        if "octomap_bt" in encodings:
+            self.check_octomap(grid)
         scene.deadline.check("voxels")
         timing = scene.timing_ms
         with _Timer(timing, "voxels"):
@@ -430,18 +468,36 @@ class OccupancyEngine:
             out = VoxelResult(grid)
             if "alpha_f16" in encodings:
                 out.alpha = alpha.half().numpy()  # torch converts to float16 several times faster than numpy
-            if "state_u8" in encodings:
+            if "state_u8" in encodings or "octomap_bt" in encodings:
                 state = torch.full(grid.shape, STATE_FREE, dtype=torch.uint8)
                 state[occupied] = STATE_OCCUPIED
                 state[seen == 0] = STATE_UNKNOWN
-                out.state = state.numpy()
-            if "occupied_points" in encodings:
-                out.occupied_points = grid.index_to_world(np.argwhere(occupied.numpy())).astype(np.float32)
+                if "state_u8" in encodings:
+                    out.state = state.numpy()
+            if "occupied_points" in encodings or "occupied_points_pc2" in encodings:
+                centres = grid.index_to_world(np.argwhere(occupied.numpy())).astype(np.float32)
+                if "occupied_points" in encodings:
+                    out.occupied_points = centres
+                if "occupied_points_pc2" in encodings:  # alpha in the same C order as argwhere's
+                    out.pointcloud2 = pointcloud2(centres, alpha[occupied].numpy())
+            if "octomap_bt" in encodings:
+                out.octomap_bt = octomap_bt(state.numpy(), grid, scene.deadline.check)
         if "visibility_u8" in encodings:
             scene.deadline.check("visibility")
             with _Timer(timing, "visibility"):
                 out.visibility = self.visibility(scene, grid).astype(np.uint8)
         return out
+
+    def check_octomap(self, grid: WorkspaceGrid) -> None:
+        """EngineError when `grid` cannot be written as an OctoMap tree (no binding, origin off OctoMap's lattice)."""
+        if not octomap_available():
+            raise EngineError(
+                "encoding",
+                "octomap_bt needs the OctoMap binding (pyoctomap, in the service extra), which this server lacks",
+            )
+        problem = octomap_grid_problem(grid)
+        if problem:
+            raise EngineError(*problem)
 
     def visibility(self, scene: EncodedScene, grid: WorkspaceGrid) -> np.ndarray:
         """(nx, ny, nz) int: source views whose frustum holds the voxel centre and whose predicted surface
@@ -564,8 +620,182 @@ class OccupancyEngine:
                 alpha[inside] = self.alpha_at(scene, torch.from_numpy(pts[inside]).float()).numpy()
         return alpha, inside
 
-    def mesh_ply(self, scene: EncodedScene, threshold: float = 0.5, voxel_size: float | None = None) -> bytes:
-        """Marching cubes of alpha at `threshold` over the workspace, world-frame vertices, binary PLY bytes."""
+    # ---- distance fields and collision queries ----
+
+    def check_field_options(self, threshold: float, max_distance: float, unknown_as: str) -> None:
+        """EngineError for a distance field's threshold, cap or unknown-voxel policy out of range."""
+        if not (np.isfinite(threshold) and 0.0 < threshold <= 1.0):
+            raise EngineError("threshold", f"must be in (0, 1], got {threshold}")
+        self._check_max_distance(max_distance)
+        if unknown_as not in UNKNOWN_POLICIES:
+            raise EngineError("unknown_as", f"must be one of {list(UNKNOWN_POLICIES)}, got {unknown_as!r}")
+
+    @staticmethod
+    def _check_max_distance(max_distance: float) -> None:
+        if not (np.isfinite(max_distance) and MIN_MAX_DISTANCE <= max_distance <= MAX_MAX_DISTANCE):
+            raise EngineError(
+                "max_distance", f"must be in [{MIN_MAX_DISTANCE:g}, {MAX_MAX_DISTANCE:g}] m, got {max_distance}"
+            )
+
+    def esdf_grids(
+        self, bounds_min=None, bounds_max=None, voxel_size: float | None = None, max_distance=DEFAULT_MAX_DISTANCE
+    ) -> tuple[WorkspaceGrid, WorkspaceGrid]:
+        """Validate a distance field's box: (grid, source), the field's grid (a sub-box of the workspace at
+        `voxel_size` >= MIN_ESDF_VOXEL_SIZE) and the grid its occupancy is evaluated on, the same box grown by
+        max_distance on the same lattice, within the workspace (so that obstacles just outside the box count).
+        Both voxel counts are checked against max_voxels before anything is allocated."""
+        size = DEFAULT_ESDF_VOXEL_SIZE if voxel_size is None else voxel_size
+        if not (np.isfinite(size) and size >= MIN_ESDF_VOXEL_SIZE):
+            raise EngineError("voxel_size", f"must be >= {MIN_ESDF_VOXEL_SIZE:g} m, got {size}")
+        self._check_max_distance(max_distance)
+        grid = self.voxel_grid(bounds_min, bounds_max, size)
+        v = grid.voxel_size
+        reach = int(np.ceil(max_distance / v - 1e-9))
+        room_lo = np.floor((grid.origin - np.asarray(self.workspace.bounds_min)) / v + 1e-6).astype(int)
+        room_hi = np.floor((np.asarray(self.workspace.bounds_max) - grid.extent_max) / v + 1e-6).astype(int)
+        grow_lo, grow_hi = np.clip(room_lo, 0, reach), np.clip(room_hi, 0, reach)
+        if not (grow_lo.any() or grow_hi.any()):
+            return grid, grid
+        source = WorkspaceGrid(tuple(grid.origin - grow_lo * v), tuple(grid.extent_max + grow_hi * v), v)
+        if source.num_voxels > self.limits.max_voxels:
+            raise EngineError(
+                "voxel_size",
+                f"the field's occupancy is evaluated over its box grown by max_distance ({max_distance:g} m) "
+                f"within the workspace, {source.num_voxels} voxels, over the limit of {self.limits.max_voxels}; "
+                "use a coarser voxel_size, a smaller box or a smaller max_distance",
+            )
+        return grid, source
+
+    def esdf(
+        self,
+        scene: EncodedScene,
+        bounds_min=None,
+        bounds_max=None,
+        voxel_size: float | None = None,
+        threshold: float = 0.5,
+        max_distance: float = DEFAULT_MAX_DISTANCE,
+        unknown_as: str = "occupied",
+        gradient: bool = True,
+        stage: str = "esdf",
+    ) -> DistanceField:
+        """The signed distance field (`occupancy.esdf`'s convention: zero crossing on the faces between occupied
+        and free voxels, capped at max_distance) of the thresholded fast alpha grid over a sub-box of the
+        workspace; voxels no source view sees count as `unknown_as` ("occupied" or "free"). Cached per request,
+        so collision queries on the same field reuse it. Timed (and deadline-checked) as `stage`."""
+        self.check_field_options(threshold, max_distance, unknown_as)
+        grid, source = self.esdf_grids(bounds_min, bounds_max, voxel_size, max_distance)
+        key = ("esdf", grid, float(threshold), float(max_distance), unknown_as)
+        cached = scene.cache.get(key)
+        if cached is not None and (cached.gradient is not None or not gradient):
+            return cached
+        scene.deadline.check(stage)
+        with _Timer(scene.timing_ms, stage):
+            alpha, seen = self.fast_alpha(scene, source)
+            # numpy, not torch: a torch elementwise op on a grid this size wakes its thread pool (15-35 ms on a busy
+            # 2-core machine against 0.2 ms)
+            occupied = alpha.numpy() >= threshold
+            if unknown_as == "occupied":
+                occupied |= seen.numpy() == 0
+            distance, grad = signed_distance(
+                occupied,
+                source.voxel_size,
+                max_distance,
+                gradient,
+                lambda _: scene.deadline.check(stage),
+                self.threads,
+            )
+            offset = np.round((grid.origin - source.origin) / grid.voxel_size).astype(int)
+            crop = tuple(slice(o, o + n) for o, n in zip(offset, grid.shape, strict=True))
+            field = DistanceField(
+                grid,
+                source,
+                np.ascontiguousarray(distance[crop]),
+                None if grad is None else np.ascontiguousarray(grad[crop]),
+                float(threshold),
+                float(max_distance),
+                unknown_as,
+            )
+        scene.cache[key] = field
+        return field
+
+    def check_points(self, points: np.ndarray, field_name: str) -> np.ndarray:
+        """Query points as float64 (N, 3); EngineError naming `field_name` unless N x 3, finite, N <= max_points."""
+        pts = np.asarray(points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise EngineError(field_name, f"must be an N x 3 array, got shape {list(pts.shape)}")
+        if len(pts) > self.limits.max_points:
+            raise EngineError(field_name, f"{len(pts)} points, over the limit of {self.limits.max_points}")
+        if not np.all(np.isfinite(pts)):
+            raise EngineError(field_name, "contains non-finite values")
+        return pts
+
+    def esdf_at(
+        self, scene: EncodedScene, field: DistanceField, points: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Distance (N,), gradient (N, 3) and inside (N,) at world points (`DistanceField.at`: trilinear inside the
+        field's box; outside it distance = max_distance, gradient 0, inside False)."""
+        pts = self.check_points(points, "points")
+        scene.deadline.check("esdf")
+        with _Timer(scene.timing_ms, "esdf"):
+            return field.at(pts, lambda _: scene.deadline.check("esdf"))
+
+    def check_spheres(self, centers, radii, max_distance: float) -> tuple[np.ndarray, np.ndarray]:
+        """Sphere centres (S, 3) and radii (S,) as float64; EngineError naming `spheres` (count, shape) or
+        `spheres[i].center` / `spheres[i].radius` (not finite, negative, or not below max_distance: the field is
+        capped there, so a larger sphere's clearance cannot be told)."""
+        c = np.asarray(centers, dtype=np.float64)
+        r = np.asarray(radii, dtype=np.float64)
+        if c.ndim != 2 or c.shape[1] != 3 or r.shape != (len(c),):
+            raise EngineError("spheres", f"need centres (S, 3) and radii (S,), got {list(c.shape)} and {list(r.shape)}")
+        if len(c) > self.limits.max_spheres:
+            raise EngineError("spheres", f"{len(c)} spheres, over the limit of {self.limits.max_spheres}")
+        bad = np.flatnonzero(~np.all(np.isfinite(c), axis=1))
+        if len(bad):
+            raise EngineError(f"spheres[{bad[0]}].center", "must be 3 finite numbers")
+        bad = np.flatnonzero(~(np.isfinite(r) & (r >= 0)))
+        if len(bad):
+            raise EngineError(f"spheres[{bad[0]}].radius", f"must be a finite number >= 0 m, got {r[bad[0]]}")
+        bad = np.flatnonzero(r >= max_distance)
+        if len(bad):
+            raise EngineError(
+                f"spheres[{bad[0]}].radius",
+                f"{r[bad[0]]:g} m is not below max_distance ({max_distance:g} m), where the field is capped, so "
+                "its clearance cannot be told; raise max_distance",
+            )
+        return c, r
+
+    def collision(
+        self,
+        scene: EncodedScene,
+        centers,
+        radii,
+        voxel_size: float | None = None,
+        threshold: float = 0.5,
+        max_distance: float = DEFAULT_MAX_DISTANCE,
+        unknown_as: str = "occupied",
+    ) -> CollisionResult:
+        """Signed clearance of spheres (centres (S, 3), radii (S,), m) against the distance field of the whole
+        workspace at `voxel_size` (`esdf`, the same field when the request computed it already): the trilinear
+        distance at each centre minus its radius; colliding where negative."""
+        self.check_field_options(threshold, max_distance, unknown_as)
+        c, r = self.check_spheres(centers, radii, max_distance)
+        field = self.esdf(
+            scene, None, None, voxel_size, threshold, max_distance, unknown_as, gradient=False, stage="collision"
+        )
+        scene.deadline.check("collision")
+        with _Timer(scene.timing_ms, "collision"):
+            clearance, colliding, inside = field.clearance(c, r, lambda _: scene.deadline.check("collision"))
+        return CollisionResult(field, clearance, colliding, inside)
+
+    def mesh_ply(
+        self,
+        scene: EncodedScene,
+        threshold: float = 0.5,
+        voxel_size: float | None = None,
+        transform: np.ndarray | None = None,
+    ) -> bytes:
+        """Marching cubes of alpha at `threshold` over the workspace, world-frame vertices (or, with `transform`
+        (4, 4) rigid, vertices mapped by it: the caller's frame), binary PLY bytes."""
         import trimesh
         from skimage.measure import marching_cubes
 
@@ -579,6 +809,8 @@ class OccupancyEngine:
             else:
                 verts, faces, _, _ = marching_cubes(a, level=threshold, spacing=(grid.voxel_size,) * 3)
                 verts = verts + grid.origin + (0.5 - 1.0) * grid.voxel_size
+                if transform is not None:
+                    verts = verts @ transform[:3, :3].T + transform[:3, 3]
                 mesh = trimesh.Trimesh(verts, faces, process=False)
             buf = io.BytesIO()
             mesh.export(buf, file_type="ply")
@@ -598,3 +830,33 @@ def camera_from_request(
         return Camera.from_T_cam_world(np.asarray(K, float), width, height, np.asarray(T_cam_world, float), distortion)
     except CameraError as e:
         raise EngineError(f"{field_prefix}{e.field}", e.problem) from None
+
+
+def _nbytes(obj, depth: int = 0) -> int:
+    """Bytes held by the arrays (numpy, torch) in `obj`, following tuples, lists, dicts and plain objects."""
+    if isinstance(obj, np.ndarray):
+        return int(obj.nbytes)
+    if isinstance(obj, torch.Tensor):
+        return int(obj.element_size() * obj.nelement())
+    if depth > 4:
+        return 0
+    if isinstance(obj, tuple | list):
+        return sum(_nbytes(x, depth + 1) for x in obj)
+    if isinstance(obj, dict):
+        return sum(_nbytes(x, depth + 1) for x in obj.values())
+    if hasattr(obj, "__dict__") and not isinstance(obj, type):
+        return sum(_nbytes(x, depth + 1) for x in vars(obj).values())
+    return 0
+
+
+def scene_nbytes(scene: EncodedScene) -> int:
+    """What a cached scene holds for good: the neural volume and the source views (images at the model's size,
+    projections), measured from the tensors."""
+    v = scene.views
+    return _nbytes(scene.volume) + _nbytes(v.images) + _nbytes(v.projection) + _nbytes(v.image_size)
+
+
+def scene_cache_nbytes(scene: EncodedScene) -> int:
+    """What the outputs computed on a scene have cached on it (workspace alpha grids, ray-march structures,
+    distance fields), measured from the arrays."""
+    return _nbytes(scene.cache)

@@ -105,6 +105,8 @@ class WorkspaceGrid:
                     name,
                     f"{v.tolist()} lies outside the workspace {list(self.bounds_min)} .. {list(self.bounds_max)}",
                 )
+        # bounds within the tolerance outside lie on the face: the grid must not gain a layer outside the workspace
+        lo, hi = np.maximum(lo, self.bounds_min), np.minimum(hi, self.bounds_max)
         if np.any(hi <= lo):
             raise GridError("bounds_max", f"must exceed bounds_min on every axis, got {lo.tolist()} .. {hi.tolist()}")
         return WorkspaceGrid(tuple(lo), tuple(hi), size)

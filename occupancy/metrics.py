@@ -85,8 +85,21 @@ def visible_from_sources(
 
 
 def iou(pred: np.ndarray, gt: np.ndarray) -> float:
+    """Intersection over union of the occupied voxels: |pred & gt| / |pred | gt| over the whole grid (in `occupancy
+    eval` the 1 cm workspace grid of the scene's GT occupancy, occupancy.npz `labels` > 0); 1.0 when both are empty.
+    """
     union = np.logical_or(pred, gt).sum()
     return float(np.logical_and(pred, gt).sum() / union) if union else 1.0
+
+
+def free_voxel_false_positive_rate(pred: np.ndarray, gt: np.ndarray) -> float:
+    """Free-space false positives in 3-D: the share of ground-truth-free voxels (`~gt`, seen by the sources or not)
+    that `pred` marks occupied, |pred & ~gt| / |~gt|, over the whole grid (in `occupancy eval` the 1 cm workspace
+    grid of the GT occupancy); NaN when no voxel is free. The pixel-based `free_space_false_positive_rate` counts
+    instead, among a target camera's pixels that see the bare table, those where the prediction hits above it."""
+    free = ~np.asarray(gt, bool)
+    n = int(free.sum())
+    return float(np.logical_and(pred, free).sum() / n) if n else float("nan")
 
 
 def chamfer_distance(pred: np.ndarray, gt: np.ndarray, grid: WorkspaceGrid) -> float:

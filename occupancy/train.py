@@ -25,7 +25,7 @@ import torch.distributed as dist
 from torch import nn
 from tqdm import tqdm
 
-from occupancy.camera import Camera, in_image_mask, project_points_torch
+from occupancy.camera import Camera, in_image_mask, pose_error, project_points_torch
 from occupancy.config import ConfigError, ModelConfig, load_config
 from occupancy.data import EVAL_SOURCE_SETTINGS, RGBD_ROLES, DataError, Scene, load_dataset, setting_cameras
 from occupancy.evaluate import json_safe, validate
@@ -41,6 +41,7 @@ CHANGE_DILATE_PX = 5
 FREE_MARGIN_M = 0.0025  # ray samples this far in front of the sensor surface are labelled free
 SURFACE_SHELL_M = 0.03  # ray samples this far behind an object surface are labelled occupied
 DEPTH_LABEL_SOURCES = ("target", "fused")  # train.depth_labels: depth_labels or fused_depth_labels
+SOURCE_POOLS = ("eyes", "any")  # train.source_pool: eye views only, or any camera's colour image
 
 
 def changed_mask(rgb: np.ndarray, empty: np.ndarray) -> np.ndarray:
@@ -119,6 +120,7 @@ class TrainBatch:
     target_name: str
     scene: Scene
     augmentation: Augmentation = Augmentation()
+    source_pose_errors: list[np.ndarray] | None = None  # per source view, T_cam_cam_err (4, 4); None: exact poses
 
 
 class TrainSampler:
@@ -147,6 +149,13 @@ class TrainSampler:
         self.scenes = scenes
         self.max_source_views = max_source_views
         self.augment = augment
+        cfg = augment or {}
+        self.source_pool = cfg.get("source_pool", "eyes")
+        if self.source_pool not in SOURCE_POOLS:
+            raise ConfigError(f"train.source_pool: one of {list(SOURCE_POOLS)}, got {self.source_pool!r}")
+        self.same_camera_share = float(cfg.get("source_same_camera_share", 0.0))
+        self.pose_error_m = float(cfg.get("augment_pose_error_m", 0.0))
+        self.pose_error_deg = float(cfg.get("augment_pose_error_deg", 0.0))
         self.rng = np.random.default_rng(seed)
         self.masks: dict[tuple[str, str], np.ndarray] = {}
         self.sensors: dict[str, DepthSensors] = {}
@@ -162,19 +171,43 @@ class TrainSampler:
         scene = self.scenes[self.rng.integers(len(self.scenes))]
         r = self.rng.random()
         setting = int(np.searchsorted(self.setting_bounds, r, side="right"))
+        if self.source_pool == "any":  # the target first: an RGB-D camera, then sources from the others
+            targets = scene.find("head_rgbd") + scene.find("static_rgbd")
+            target = str(targets[self.rng.integers(len(targets))])
         if setting < len(self.settings):
             sources = setting_cameras(scene, self.settings[setting])
+        elif self.source_pool == "any":
+            sources = self._any_sources(scene, target)
         else:
             eyes = scene.find("eye_left") + scene.find("eye_right")
             k = int(self.rng.integers(1, self.max_source_views + 1))
             sources = [eyes[i] for i in self.rng.choice(len(eyes), size=k, replace=False)]
-        rgbd = ["head"] + scene.find("static_rgbd")
-        pick = rgbd[self.rng.integers(len(rgbd))]
-        target = str(self.rng.choice(scene.find("head_rgbd")) if pick == "head" else pick)
+        if self.source_pool != "any":
+            rgbd = ["head"] + scene.find("static_rgbd")
+            pick = rgbd[self.rng.integers(len(rgbd))]
+            target = str(self.rng.choice(scene.find("head_rgbd")) if pick == "head" else pick)
+        errors = None
+        if self.pose_error_m > 0 or self.pose_error_deg > 0:
+            errors = [
+                pose_error(self.rng, self.rng.uniform(0, self.pose_error_m), self.rng.uniform(0, self.pose_error_deg))
+                for _ in sources
+            ]
         if self.augment is None:
-            return TrainBatch(sources, target, scene)
+            return TrainBatch(sources, target, scene, source_pose_errors=errors)
         undistorted = all(scene.camera(n).distortion is None for n in [*sources, target])
-        return TrainBatch(sources, target, scene, Augmentation.draw(self.rng, self.augment, undistorted))
+        augmentation = Augmentation.draw(self.rng, self.augment, undistorted)
+        return TrainBatch(sources, target, scene, augmentation, errors)
+
+    def _any_sources(self, scene: Scene, target: str) -> list[str]:
+        """1..max_source_views colour views from any cameras of the scene but `target` (eyes, head RGB-D colour,
+        static colour); with probability `same_camera_share`, one head camera at that many head poses."""
+        k = int(self.rng.integers(1, self.max_source_views + 1))
+        if self.rng.random() < self.same_camera_share:
+            role = ("eye_left", "eye_right", "head_rgbd")[self.rng.integers(3)]
+            names = [n for n in scene.find(role) if n != target]
+        else:
+            names = [n for n in scene.cameras if n != target]
+        return [names[i] for i in self.rng.choice(len(names), size=min(k, len(names)), replace=False)]
 
     def rays(self, batch: TrainBatch, count: int, changed_fraction: float) -> np.ndarray:
         """Pixel centres (count, 2) of the target camera: `changed_fraction` from changed pixels, rest uniform."""
@@ -354,8 +387,11 @@ def prepare_batch(batch: TrainBatch, sampler: TrainSampler, cfg: dict, net: Occu
     sample labels (R, S) of one step."""
     mcfg = net.config
     scene, aug = batch.scene, batch.augmentation
+    cameras = [scene.camera(n) for n in batch.source_names]
+    if batch.source_pose_errors is not None:
+        cameras = [c.perturbed(e) for c, e in zip(cameras, batch.source_pose_errors, strict=True)]
     views = prepare_views(
-        [aug.camera(scene.camera(n)) for n in batch.source_names],
+        [aug.camera(c) for c in cameras],
         [aug.image(scene.rgb(n)) for n in batch.source_names],
         mcfg.image_width,
         mcfg.image_height,

@@ -33,6 +33,7 @@ import base64
 import json
 import os
 import random
+import re
 import secrets
 import signal
 import socket
@@ -252,6 +253,23 @@ def server_errors(log_text: str) -> list[str]:
     return bad
 
 
+def warm_up(url: str, body: bytes, headers: dict, deadline_s: float, n: int = 3, tries: int = 20) -> None:
+    """`n` good requests answered 200 (caches and the allocator settle before the start RSS); a 503 (a busy
+    machine: past the deadline) is retried after Retry-After, up to `tries` requests in all."""
+    ok = 0
+    for _ in range(tries):
+        r = httpx.post(url + "/occupancy", content=body, headers=headers, timeout=deadline_s + 30)
+        if r.status_code == 200:
+            ok += 1
+            if ok == n:
+                return
+        elif r.status_code == 503:
+            time.sleep(float(r.headers.get("retry-after", 1)))
+        else:
+            r.raise_for_status()
+    sys.exit(f"load_test: the good request got {ok} 200s in {tries} tries (last {r.status_code}: {r.text[:300]})")
+
+
 # ---------------------------------------------------------------- the mixed run
 
 
@@ -280,6 +298,20 @@ def make_plan(n: int, hostile_fraction: float, pool: list, seed: int) -> list:
     for slot, case in zip(slots, hostile, strict=True):
         plan[slot] = case
     return plan
+
+
+def _problem(payload) -> str:
+    """What a 503 says, without its numbers: "at capacity", "past the deadline (at queue)", "not ready", ..."""
+    try:
+        text = (json.loads(payload) if isinstance(payload, str) else payload)["detail"][0]["problem"]
+    except (ValueError, KeyError, IndexError, TypeError):
+        return "unparsed"
+    if text.startswith("at capacity"):
+        return "at capacity"
+    if "deadline" in text:
+        stage = re.search(r"\(at (\w+)\)", text)
+        return f"past the deadline (at {stage.group(1) if stage else '?'})"
+    return re.sub(r"[0-9.]+", "N", text.split(";")[0])
 
 
 def _pct(a: list[float], q: float) -> float | None:
@@ -338,11 +370,13 @@ def run_mixed(
                 r = c.post(url + "/occupancy", content=good_body, headers=good_headers, timeout=client_timeout)
                 status, headers = r.status_code, r.headers
                 detail = "" if status == 200 else r.text[:300]
+                problem = _problem(r.text) if status == 503 else None
             else:
                 status, headers, payload = send(
                     url, entry[1], api_key=api_key, timeout=client_timeout, max_body=max_body, client=c
                 )
                 detail = json.dumps(payload)[:300]
+                problem = _problem(payload) if status == 503 else None
         except (httpx.TimeoutException, TimeoutError):
             rec.update(status=None, seconds=time.monotonic() - t0, problem=f"no answer within {client_timeout} s")
             return rec
@@ -350,6 +384,8 @@ def run_mixed(
             rec.update(status=None, seconds=time.monotonic() - t0, problem=f"{type(e).__name__}: {e}")
             return rec
         rec.update(status=status, seconds=time.monotonic() - t0, retry_after=headers.get("retry-after"), detail=detail)
+        if problem:
+            rec["why_503"] = problem
         return rec
 
     def client_loop():
@@ -381,6 +417,9 @@ def run_mixed(
     rss_end = rss_mb(pid)
 
     violations, mismatches = [], []
+    stuck = sum(t.is_alive() for t in threads)
+    if stuck:
+        violations.append(f"{stuck} clients still waiting for an answer {max_seconds + client_timeout + 60:.0f} s on")
     for rec in records:
         name = rec["case"] or "good"
         status, seconds = rec["status"], rec["seconds"]
@@ -414,6 +453,7 @@ def run_mixed(
         "good_max_ms": max(lat_ms, default=None),
         "good_status": dict(sorted(Counter(str(r["status"]) for r in good).items())),
         "hostile_status": dict(sorted(Counter(str(r["status"]) for r in hostile).items())),
+        "why_503": dict(Counter(r["why_503"] for r in records if r.get("why_503")).most_common()),
         "hostile_by_case": {
             c: dict(Counter(str(r["status"]) for r in hostile if r["case"] == c))
             for c in sorted({r["case"] for r in hostile})
@@ -441,7 +481,7 @@ def report(res: dict) -> str:
         f"{res['answers_per_s']:.2f} answers/s, {res['good_ok_per_s']:.2f} good 200s/s",
         f"  good latency (200s): p50 {_ms(res['good_p50_ms'])}, p99 {_ms(res['good_p99_ms'])}, "
         f"max {_ms(res['good_max_ms'])}",
-        f"  status counts: good {res['good_status']}; hostile {res['hostile_status']}",
+        f"  status counts: good {res['good_status']}; hostile {res['hostile_status']}; 503s: {res['why_503']}",
         f"  slowest answer {res['slowest_s']:.2f} s ({res['slowest_what']}); hung = later than "
         f"{res['late_after_s']:.1f} s (deadline {res['deadline_s']} s + {LATE_SLACK_S} s)",
     ]
@@ -514,9 +554,7 @@ def main() -> None:
         req, source = build_request(args.request)
         body = json.dumps(req).encode()
         headers = {"Content-Type": "application/json", **({"Authorization": f"Bearer {api_key}"} if api_key else {})}
-        for _ in range(3):  # caches and the allocator settle before the start RSS
-            r = httpx.post(url + "/occupancy", content=body, headers=headers, timeout=limits["request_timeout_s"] + 30)
-            r.raise_for_status()
+        warm_up(url, body, headers, limits["request_timeout_s"])
         pool = hostile_pool(bool(api_key))
         print(
             f"server {url}{f' (started here, pid {pid}, log {log_path})' if proc else ''}: concurrency "

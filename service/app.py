@@ -90,6 +90,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
         openapi_tags=[
             {"name": "inference", "description": "occupancy, depth, queries, mesh"},
+            {"name": "scenes", "description": "encode once, query many: cached scenes on one instance"},
             {"name": "model", "description": "the served model and limits"},
             {"name": "health", "description": "liveness, readiness, metrics"},
         ],
@@ -97,7 +98,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.service = state
     install_handlers(app)
     app.include_router(router)
-    app.add_middleware(RequestContextMiddleware, metrics=state.metrics, max_body_bytes=settings.max_body_bytes)
+    app.add_middleware(
+        RequestContextMiddleware,
+        metrics=state.metrics,
+        max_body_bytes=settings.max_body_bytes,
+        instance_id=state.instance_id,
+    )
     app.openapi = lambda: build_openapi(app)
     return app
 

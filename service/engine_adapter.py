@@ -7,6 +7,7 @@ client can cause surfaces as `InputError` naming the field (``views[2].T_world_c
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
@@ -14,14 +15,27 @@ from pathlib import Path
 
 import numpy as np
 
-from occupancy.camera import Camera, CameraError, look_at
+from occupancy.camera import Camera, CameraError, FrameTransform, look_at, validate_pose
 from occupancy.deadline import NO_DEADLINE, Deadline
-from occupancy.engine import EngineError, EngineLimits, OccupancyEngine, SourceView, camera_from_request, decode_image
+from occupancy.engine import (
+    CollisionResult,
+    EncodedScene,
+    EngineError,
+    EngineLimits,
+    OccupancyEngine,
+    SourceView,
+    camera_from_request,
+    decode_image,
+    scene_cache_nbytes,
+    scene_nbytes,
+)
+from occupancy.esdf import DEFAULT_ESDF_VOXEL_SIZE, DEFAULT_MAX_DISTANCE, DistanceField
+from occupancy.formats import POINTCLOUD2_DTYPE, pointcloud2
 from occupancy.grid import GridError, WorkspaceGrid
 from occupancy.images import ImageError, inspect_image
 from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError, load_manifest
 from service.arrays import ArrayError, b64decode, decode_array
-from service.schemas import DepthSpec, OccupancyMultipartRequest, OccupancyRequest, ViewSpec
+from service.schemas import CollisionSpec, DepthSpec, EsdfSpec, OccupancyMultipartRequest, OccupancyRequest, ViewSpec
 
 log = logging.getLogger("occupancy.service")
 
@@ -36,6 +50,8 @@ TIMING_STAGES = (
     "render_rgb",
     "queries",
     "mesh",
+    "esdf",
+    "collision",
 )
 
 
@@ -58,6 +74,7 @@ class PreparedView:
     image: bytes
     camera: Camera
     pose_given: str
+    image_field: str  # what errors about the image name: views[i].image (JSON) or image_i (multipart)
 
 
 @dataclass
@@ -65,6 +82,32 @@ class VoxelPlan:
     grid: WorkspaceGrid
     threshold: float
     encodings: tuple[str, ...]
+
+
+@dataclass
+class FieldPlan:
+    """A distance field's settings: grid (the field's box) and source (the box grown by max_distance, where the
+    occupancy is evaluated)."""
+
+    grid: WorkspaceGrid
+    source: WorkspaceGrid
+    threshold: float
+    max_distance: float
+    unknown_as: str
+
+
+@dataclass
+class EsdfPlan:
+    field: FieldPlan
+    encodings: tuple[str, ...]
+    points: np.ndarray | None = None
+
+
+@dataclass
+class CollisionPlan:
+    field: FieldPlan
+    centers: np.ndarray  # (S, 3)
+    radii: np.ndarray  # (S,)
 
 
 @dataclass
@@ -77,7 +120,10 @@ class PreparedRequest:
     depth: list[tuple[Camera, bool]] = field(default_factory=list)
     points: np.ndarray | None = None
     mesh: bool = False
+    esdf: EsdfPlan | None = None
+    collision: CollisionPlan | None = None
     timing_ms: dict[str, float] = field(default_factory=dict)
+    frame: FrameTransform = field(default_factory=FrameTransform.identity)  # poses and points came in this frame
 
 
 @dataclass
@@ -89,6 +135,10 @@ class InferenceResult:
     points_alpha: np.ndarray | None = None
     points_inside: np.ndarray | None = None
     mesh_ply: bytes | None = None
+    esdf: DistanceField | None = None
+    esdf_encodings: tuple[str, ...] = ()
+    esdf_points: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # distance, gradient, inside
+    collision: CollisionResult | None = None
     timing_ms: dict[str, float] = field(default_factory=dict)
 
 
@@ -134,18 +184,19 @@ class EngineAdapter:
         self, req: OccupancyRequest | OccupancyMultipartRequest, images: list[bytes] | None = None
     ) -> PreparedRequest:
         """Validate everything but the pixels. `images`: raw bytes per view (multipart); None for JSON (base64)."""
+        out = self.prepare_views(req, images)
+        return self.prepare_outputs(req.outputs, out)
+
+    def prepare_views(self, req, images: list[bytes] | None = None) -> PreparedRequest:
+        """Validate the frame and the views of a request (POST /occupancy or POST /scenes), but not the pixels."""
         t0 = time.perf_counter()
-        if req.frame_id != self.frame_id:
-            raise InputError(
-                "frame_id",
-                f"must be {self.frame_id!r}, the frame the model's workspace is defined in; got {req.frame_id!r}",
-            )
+        frame = self.frame(req.frame_id, req.T_frame_workspace)
         if not 1 <= len(req.views) <= self.limits.max_views:
             raise InputError("views", f"must hold 1..{self.limits.max_views} views, got {len(req.views)}")
         views = []
         for i, v in enumerate(req.views):
-            cam, given = self._camera(v, f"views[{i}].")
-            where = f"views[{i}].image"
+            cam, given = self._camera(v, f"views[{i}].", frame)
+            where = f"views[{i}].image" if images is None else f"image_{i}"
             if v.width * v.height > self.limits.max_image_pixels:
                 raise InputError(
                     where,
@@ -159,17 +210,42 @@ class EngineAdapter:
                     raise InputError(where, e.problem) from None
             else:
                 data = images[i]
-                where = f"image_{i}"
             self._check_image_header(data, v, where)
             try:
+                self.engine.check_camera_placement(cam, f"views[{i}].{given}")  # names the pose field given
                 self.engine.check_source_camera(cam, f"views[{i}].")
             except EngineError as e:
                 raise InputError(e.field, e.problem) from None
-            views.append(PreparedView(i, v.name, data, cam, given))
-        out = PreparedRequest(req.frame_id, views)
+            views.append(PreparedView(i, v.name, data, cam, given, where))
+        out = PreparedRequest(req.frame_id, views, frame=frame)
         out.timing_ms["decode"] = 1000.0 * (time.perf_counter() - t0)
+        return out
 
-        outputs = req.outputs
+    def frame(self, frame_id: str, T_frame_workspace) -> FrameTransform:
+        """The request's frame: the model's own without T_frame_workspace (frame_id must then be the model's),
+        else the caller's frame `frame_id` with the workspace's pose in it."""
+        if T_frame_workspace is None:
+            if frame_id != self.frame_id:
+                raise InputError(
+                    "frame_id",
+                    f"must be {self.frame_id!r}, the frame the model's workspace is defined in, or give "
+                    f"T_frame_workspace (the workspace's pose in {frame_id!r}); got {frame_id!r}",
+                )
+            return FrameTransform.identity(frame_id)
+        try:
+            frame = FrameTransform.from_request(frame_id, T_frame_workspace)
+        except CameraError as e:
+            raise InputError(e.field, e.problem) from None
+        if frame_id == self.frame_id and not np.allclose(frame.T_frame_workspace, np.eye(4), atol=1e-9):
+            raise InputError(
+                "frame_id",
+                f"names the model's own frame {self.frame_id!r}, but T_frame_workspace is not the identity: name "
+                "the frame the poses are given in (e.g. base_link)",
+            )
+        return frame
+
+    def prepare_outputs(self, outputs, out: PreparedRequest) -> PreparedRequest:
+        """Validate `outputs` (an OutputsSpec, or None for the default grid) into `out`'s plans."""
         if outputs is None:  # the default: a state grid of the whole workspace at the native resolution
             out.voxels = VoxelPlan(
                 self._grid(None, None, self.native_voxel_size, "outputs.voxels."), 0.5, ("state_u8",)
@@ -179,9 +255,20 @@ class EngineAdapter:
             vx = outputs.voxels
             size = self.native_voxel_size if vx.voxel_size is None else vx.voxel_size
             grid = self._grid(vx.bounds_min, vx.bounds_max, size, "outputs.voxels.")
-            out.voxels = VoxelPlan(grid, vx.threshold, tuple(dict.fromkeys(vx.encoding)))
+            encodings = tuple(dict.fromkeys(vx.encoding))
+            if "octomap_bt" in encodings:
+                try:
+                    self.engine.check_octomap(grid)
+                except EngineError as e:
+                    raise _engine_field("outputs.voxels.", e) from None
+            out.voxels = VoxelPlan(grid, vx.threshold, encodings)
+        frame = out.frame
         for j, d in enumerate(outputs.depth):
-            cam, _ = self._camera(d, f"outputs.depth[{j}].")
+            cam, given = self._camera(d, f"outputs.depth[{j}].", frame)
+            try:
+                self.engine.check_camera_placement(cam, f"outputs.depth[{j}].{given}")
+            except EngineError as e:
+                raise InputError(e.field, e.problem) from None
             out.depth.append((cam, d.rgb))
         if out.depth:
             try:
@@ -189,26 +276,47 @@ class EngineAdapter:
             except EngineError as e:
                 raise InputError(e.field, e.problem) from None
         if outputs.points is not None:
-            out.points = self._points(outputs.points)
-        if outputs.mesh:
-            self._grid(None, None, None, "outputs.mesh.")
+            out.points = frame.points_in(self._points(outputs.points, "outputs.points"))
+        if outputs.esdf is not None:
+            out.esdf = self._esdf(outputs.esdf, frame)
+        if outputs.collision is not None:
+            out.collision = self._collision(outputs.collision, outputs.esdf, frame)
+        if outputs.mesh:  # marched over the whole workspace at the engine's default resolution: no field to change
+            grid = self.engine.workspace.sub_grid(voxel_size=self.engine.default_voxel_size)
+            if grid.num_voxels > self.limits.max_voxels:
+                raise InputError(
+                    "outputs.mesh",
+                    f"the mesh is marched over the whole workspace at {grid.voxel_size:g} m, {grid.num_voxels} "
+                    f"voxels, over the limit of {self.limits.max_voxels}",
+                )
             out.mesh = True
         return out
 
-    def _camera(self, spec: ViewSpec | DepthSpec, prefix: str) -> tuple[Camera, str]:
+    def _camera(self, spec: ViewSpec | DepthSpec, prefix: str, frame: FrameTransform) -> tuple[Camera, str]:
+        """The camera in the workspace frame, from a pose given in the request's frame."""
+        T_world_cam, T_cam_world = spec.T_world_cam, spec.T_cam_world
+        given = "T_world_cam" if T_world_cam is not None else "T_cam_world"
         try:
+            if not frame.is_identity and (T_world_cam is None) != (T_cam_world is None):
+                pose = validate_pose(T_world_cam if T_world_cam is not None else T_cam_world, f"{prefix}{given}")
+                if T_world_cam is not None:
+                    T_world_cam = frame.pose_in(pose)
+                else:
+                    T_cam_world = frame.inverse_pose_in(pose)
             cam = camera_from_request(
                 spec.K,
                 spec.width,
                 spec.height,
-                spec.T_world_cam,
-                spec.T_cam_world,
+                T_world_cam,
+                T_cam_world,
                 spec.distortion,
                 field_prefix=prefix,
             )
         except EngineError as e:
             raise InputError(e.field, e.problem) from None
-        return cam, ("T_world_cam" if spec.T_world_cam is not None else "T_cam_world")
+        except CameraError as e:
+            raise InputError(e.field, e.problem) from None
+        return cam, given
 
     def _check_image_header(self, data: bytes, v: ViewSpec, where: str) -> None:
         try:
@@ -224,8 +332,64 @@ class EngineAdapter:
         except EngineError as e:
             raise InputError(f"{prefix}{e.field}", e.problem) from None
 
-    def _points(self, points) -> np.ndarray:
-        where = "outputs.points"
+    def _field(self, bounds_min, bounds_max, voxel_size, threshold, max_distance, unknown_as, prefix: str) -> FieldPlan:
+        try:
+            self.engine.check_field_options(threshold, max_distance, unknown_as)
+            grid, source = self.engine.esdf_grids(bounds_min, bounds_max, voxel_size, max_distance)
+        except EngineError as e:
+            raise _engine_field(prefix, e) from None
+        return FieldPlan(grid, source, threshold, max_distance, unknown_as)
+
+    def _esdf(self, spec: EsdfSpec, frame: FrameTransform) -> EsdfPlan:
+        plan = EsdfPlan(
+            self._field(
+                spec.bounds_min,
+                spec.bounds_max,
+                spec.voxel_size,
+                spec.threshold,
+                spec.max_distance,
+                spec.unknown_as,
+                "outputs.esdf.",
+            ),
+            tuple(dict.fromkeys(spec.encoding)),
+        )
+        if spec.points is not None:
+            plan.points = frame.points_in(self._points(spec.points, "outputs.esdf.points"))
+        return plan
+
+    def _collision(self, spec: CollisionSpec, esdf: EsdfSpec | None, frame: FrameTransform) -> CollisionPlan:
+        """The field's settings default to the request's ESDF's, else to the ESDF defaults; it covers the whole
+        workspace."""
+
+        def setting(name: str, default):
+            given = getattr(spec, name)
+            if given is not None:
+                return given
+            return getattr(esdf, name) if esdf is not None else default
+
+        prefix = "outputs.collision."
+        field_plan = self._field(
+            None,
+            None,
+            setting("voxel_size", DEFAULT_ESDF_VOXEL_SIZE),
+            setting("threshold", 0.5),
+            setting("max_distance", DEFAULT_MAX_DISTANCE),
+            setting("unknown_as", "occupied"),
+            prefix,
+        )
+        if len(spec.spheres) > self.limits.max_spheres:
+            raise InputError(
+                f"{prefix}spheres", f"{len(spec.spheres)} spheres, over the limit of {self.limits.max_spheres}"
+            )
+        centers = frame.points_in(np.array([s.center for s in spec.spheres], np.float64).reshape(-1, 3))
+        radii = np.array([s.radius for s in spec.spheres], np.float64)
+        try:
+            self.engine.check_spheres(centers, radii, field_plan.max_distance)
+        except EngineError as e:
+            raise _engine_field(prefix, e) from None
+        return CollisionPlan(field_plan, centers, radii)
+
+    def _points(self, points, where: str) -> np.ndarray:
         if isinstance(points, list):
             pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         else:
@@ -246,16 +410,14 @@ class EngineAdapter:
 
     # ---------------------------------------------------------------- compute
 
-    def run(self, req: PreparedRequest, deadline: Deadline = NO_DEADLINE) -> InferenceResult:
-        """Decode the images, encode the views once, compute the requested outputs (blocking; call in a thread).
-        DeadlineExceeded once `deadline` has passed, at the next stage or chunk boundary."""
-        t_start = time.perf_counter()
+    def encode(self, req: PreparedRequest, deadline: Deadline = NO_DEADLINE) -> tuple[EncodedScene, dict]:
+        """Decode the images and encode the views (blocking; call in a thread): the scene and the timing so far."""
         timing = dict(req.timing_ms)
         eng = self.engine
         t0 = time.perf_counter()
         sources = []
         for v in req.views:
-            where = f"views[{v.index}].image"
+            where = v.image_field
             deadline.check("decode")
             try:
                 rgb = decode_image(v.image, where, self.limits.max_image_pixels)
@@ -271,7 +433,42 @@ class EngineAdapter:
         timing["decode"] = timing.get("decode", 0.0) + 1000.0 * (time.perf_counter() - t0)
         try:
             scene = eng.encode(sources, timing, deadline)
-            result = InferenceResult(req, [self._echo(v) for v in req.views], timing_ms=timing)
+        except EngineError as e:
+            raise InputError(e.field, e.problem) from None
+        except (CameraError, GridError) as e:
+            log.warning("engine rejected geometry after prepare", extra={"fields": {"error": str(e)}})
+            raise InputError("views", f"{e.field}: {e.problem}") from None
+        return scene, timing
+
+    def run(self, req: PreparedRequest, deadline: Deadline = NO_DEADLINE) -> InferenceResult:
+        """Decode the images, encode the views once, compute the requested outputs (blocking; call in a thread).
+        DeadlineExceeded once `deadline` has passed, at the next stage or chunk boundary."""
+        t_start = time.perf_counter()
+        scene, timing = self.encode(req, deadline)
+        result = self.compute(scene, req, [self.echo(v, req.frame) for v in req.views], timing)
+        timing["compute"] = 1000.0 * (time.perf_counter() - t_start)
+        return result
+
+    def query(
+        self, scene: EncodedScene, req: PreparedRequest, cameras: list[dict], deadline: Deadline
+    ) -> InferenceResult:
+        """The outputs of `req` on a cached scene (blocking; the caller holds the scene's lock): the scene carries
+        this request's deadline and timing while it computes."""
+        t_start = time.perf_counter()
+        timing = dict(req.timing_ms)
+        scene.deadline, scene.timing_ms = deadline, timing
+        try:
+            result = self.compute(scene, req, cameras, timing)
+        finally:
+            scene.deadline, scene.timing_ms = NO_DEADLINE, {}
+        timing["compute"] = 1000.0 * (time.perf_counter() - t_start)
+        return result
+
+    def compute(self, scene: EncodedScene, req: PreparedRequest, cameras: list[dict], timing: dict) -> InferenceResult:
+        """The outputs `req` plans, on an encoded scene."""
+        eng = self.engine
+        try:
+            result = InferenceResult(req, cameras, timing_ms=timing)
             if req.voxels is not None:
                 p = req.voxels
                 g = p.grid
@@ -283,6 +480,8 @@ class EngineAdapter:
                     "alpha": vr.alpha,
                     "visibility": vr.visibility,
                     "occupied_points": vr.occupied_points,
+                    "pointcloud2": vr.pointcloud2,
+                    "octomap_bt": vr.octomap_bt,
                 }
             for j, (cam, rgb) in enumerate(req.depth):
                 d = eng.depth(scene, cam, rgb=rgb)
@@ -290,7 +489,31 @@ class EngineAdapter:
             if req.points is not None:
                 result.points_alpha, result.points_inside = eng.query(scene, req.points)
             if req.mesh:
-                result.mesh_ply = eng.mesh_ply(scene)
+                result.mesh_ply = eng.mesh_ply(
+                    scene, transform=None if req.frame.is_identity else req.frame.T_frame_workspace
+                )
+            if req.esdf is not None:
+                p = req.esdf
+                f = p.field
+                result.esdf = eng.esdf(
+                    scene,
+                    f.grid.bounds_min,
+                    f.grid.bounds_max,
+                    f.grid.voxel_size,
+                    f.threshold,
+                    f.max_distance,
+                    f.unknown_as,
+                    gradient="gradient_f32" in p.encodings or p.points is not None,
+                )
+                result.esdf_encodings = p.encodings
+                if p.points is not None:
+                    result.esdf_points = eng.esdf_at(scene, result.esdf, p.points)
+            if req.collision is not None:
+                c = req.collision
+                f = c.field
+                result.collision = eng.collision(
+                    scene, c.centers, c.radii, f.grid.voxel_size, f.threshold, f.max_distance, f.unknown_as
+                )
         except EngineError as e:  # the checks in `prepare` should make this unreachable; still a client error
             raise InputError(e.field, e.problem) from None
         except (CameraError, GridError) as e:  # geometry the checks in `prepare` did not foresee
@@ -298,16 +521,40 @@ class EngineAdapter:
             raise InputError("views", f"{e.field}: {e.problem}") from None
         for stage in TIMING_STAGES:
             timing.setdefault(stage, 0.0)
-        timing["compute"] = 1000.0 * (time.perf_counter() - t_start)
+        self._to_frame(result, req.frame)
         return result
 
     @staticmethod
-    def _echo(v: PreparedView) -> dict:
+    def _to_frame(result: InferenceResult, frame: FrameTransform) -> None:
+        """Express the workspace-frame outputs in the request's frame: points and directions transformed (cached
+        arrays copied, never changed), distances, clearances, depth maps and grids' arrays as they are (a grid's
+        pose goes with its geometry, `FrameTransform.grid_pose`)."""
+        for d in result.depth:
+            d["center"] = frame.points_out(d["camera"].center_world)
+        if frame.is_identity:
+            return
+        v = result.voxels
+        if v is not None:
+            if v["occupied_points"] is not None:
+                v["occupied_points"] = frame.points_out(v["occupied_points"])
+            if v["pointcloud2"] is not None:
+                pc = np.frombuffer(v["pointcloud2"].data, POINTCLOUD2_DTYPE)
+                xyz = frame.points_out(np.stack([pc["x"], pc["y"], pc["z"]], axis=1))
+                v["pointcloud2"] = pointcloud2(xyz, pc["alpha"])
+        if result.esdf is not None and result.esdf.gradient is not None:
+            result.esdf = dataclasses.replace(result.esdf, gradient=frame.vectors_out(result.esdf.gradient))
+        if result.esdf_points is not None:
+            distance, gradient, inside = result.esdf_points
+            result.esdf_points = (distance, frame.vectors_out(gradient), inside)
+
+    @staticmethod
+    def echo(v: PreparedView, frame: FrameTransform) -> dict:
+        """A source view as understood, in the request's frame."""
         return {
             "index": v.index,
             "name": v.name,
-            "center_world": v.camera.center_world.tolist(),
-            "T_world_cam": v.camera.T_world_cam.tolist(),
+            "center_world": frame.points_out(v.camera.center_world).tolist(),
+            "T_world_cam": frame.pose_out(v.camera.T_world_cam).tolist(),
             "pose_given": v.pose_given,
         }
 
@@ -330,7 +577,26 @@ class EngineAdapter:
         eng.voxels(scene, voxel_size=self.native_voxel_size, encodings=("state_u8", "visibility_u8"))
         eng.depth(scene, cam.resized(max(w // 8, 1), max(h // 8, 1)))
         eng.query(scene, np.array([centre, lo, hi]))
+        field = eng.esdf(scene, voxel_size=self.native_voxel_size)
+        eng.esdf_at(scene, field, np.array([centre, lo, hi]))
+        eng.collision(scene, [centre], [0.01], voxel_size=self.native_voxel_size)
         return timing
+
+    def scene_nbytes_estimate(self, n_views: int) -> int:
+        """What a scene of `n_views` views will hold once encoded (checked against the scene memory bound first)."""
+        return self.engine.scene_nbytes_estimate(n_views)
+
+    @staticmethod
+    def scene_nbytes(scene: EncodedScene) -> int:
+        return scene_nbytes(scene)
+
+    @staticmethod
+    def scene_cache_nbytes(scene: EncodedScene) -> int:
+        return scene_cache_nbytes(scene)
+
+    @staticmethod
+    def drop_scene_cache(scene: EncodedScene) -> None:
+        scene.cache.clear()
 
     def model_info(self) -> dict:
         m = self.manifest

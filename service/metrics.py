@@ -6,7 +6,19 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, gene
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
 
 LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0)
-ROUTES = ("/occupancy", "/model", "/healthz", "/readyz", "/metrics", "/docs", "/openapi.json", "/redoc")
+ROUTES = (
+    "/occupancy",
+    "/scenes",
+    "/scenes/{id}/query",
+    "/scenes/{id}",
+    "/model",
+    "/healthz",
+    "/readyz",
+    "/metrics",
+    "/docs",
+    "/openapi.json",
+    "/redoc",
+)
 METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS")
 REJECT_REASONS = (
     "invalid_input",
@@ -17,6 +29,7 @@ REJECT_REASONS = (
     "not_ready",
     "timeout",
     "deadline",
+    "scene_not_found",
 )
 
 
@@ -48,12 +61,23 @@ class ServiceMetrics:
         self.inferences_running = Gauge("occupancy_inferences_running", "Inferences computing now", registry=r)
         self.inferences_waiting = Gauge("occupancy_inferences_waiting", "Inferences waiting for a slot", registry=r)
         self.rejected = Counter("occupancy_rejected_requests", "Requests refused, by reason", ["reason"], registry=r)
+        self.scenes_cached = Gauge("occupancy_scenes_cached", "Scenes cached by POST /scenes", registry=r)
+        self.scene_memory = Gauge(
+            "occupancy_scene_memory_bytes", "Bytes the cached scenes hold (volumes, views, cached grids)", registry=r
+        )
         self.ready = Gauge("occupancy_ready", "1 when the model is loaded and warmed up", registry=r)
         for reason in REJECT_REASONS:
             self.rejected.labels(reason)
 
     @staticmethod
     def route_label(path: str) -> str:
+        if path.startswith("/scenes/"):  # ids never become labels
+            rest = path[len("/scenes/") :]
+            if "/" not in rest:
+                return "/scenes/{id}"
+            if rest.count("/") == 1 and rest.endswith("/query"):
+                return "/scenes/{id}/query"
+            return "other"
         return path if path in ROUTES else "other"
 
     @staticmethod

@@ -15,7 +15,7 @@ from service.metrics import REJECT_REASONS, ServiceMetrics
 access_log = logging.getLogger("occupancy.access")
 error_log = logging.getLogger("occupancy.service")
 
-_REQUEST_ID_OK = re.compile(r"^[A-Za-z0-9._:\-]{1,128}$")
+REQUEST_ID_PATTERN = re.compile(r"^[A-Za-z0-9._:\-]{1,128}$")
 
 
 class BodyTooLarge(ApiError):
@@ -24,8 +24,9 @@ class BodyTooLarge(ApiError):
 
 
 class RequestContextMiddleware:
-    def __init__(self, app, metrics: ServiceMetrics, max_body_bytes: int):
+    def __init__(self, app, metrics: ServiceMetrics, max_body_bytes: int, instance_id: str = ""):
         self.app = app
+        self.instance_header = (b"x-occupancy-instance", instance_id.encode())
         self.metrics = metrics
         self.max_body_bytes = max_body_bytes
 
@@ -36,7 +37,7 @@ class RequestContextMiddleware:
         t0 = time.perf_counter()
         headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}
         given = headers.get("x-request-id", "")
-        request_id = given if _REQUEST_ID_OK.match(given) else uuid.uuid4().hex
+        request_id = given if REQUEST_ID_PATTERN.match(given) else uuid.uuid4().hex
         state = scope.setdefault("state", {})
         state["request_id"] = request_id
         state["t0"] = t0
@@ -49,7 +50,11 @@ class RequestContextMiddleware:
                 status["code"] = message["status"]
                 status["started"] = True
                 message = dict(message)
-                message["headers"] = [*message.get("headers", []), (b"x-request-id", request_id.encode())]
+                message["headers"] = [
+                    *message.get("headers", []),
+                    (b"x-request-id", request_id.encode()),
+                    self.instance_header,
+                ]
             await send(message)
 
         async def receive_wrapper():

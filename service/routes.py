@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import hmac
 import logging
 import time
@@ -17,7 +18,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import JSONResponse, Response
 
 from occupancy.deadline import Deadline, DeadlineExceeded
-from service.engine_adapter import InputError
+from service.engine_adapter import InputError, PreparedRequest
 from service.errors import ApiError, request_id_of, validation_items
 from service.limiter import AtCapacity, Ticket
 from service.responses import NPZ_MEDIA_TYPE, render_json, render_npz, wants_npz
@@ -29,6 +30,10 @@ from service.schemas import (
     OccupancyMultipartRequest,
     OccupancyRequest,
     OccupancyResponse,
+    SceneMultipartRequest,
+    SceneQueryRequest,
+    SceneRequest,
+    SceneResponse,
 )
 from service.state import ServiceState
 
@@ -51,11 +56,19 @@ def service(request: Request) -> ServiceState:
 async def require_api_key(
     request: Request, creds: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]
 ) -> None:
-    key = service(request).api_key
-    if key is None:
+    keys = service(request).api_keys
+    request.state.key_owner = None
+    if not keys:
         return
     given = creds.credentials if creds is not None and creds.scheme.lower() == "bearer" else None
-    if given is None or not hmac.compare_digest(given.encode("utf-8", "replace"), key.encode("utf-8")):
+    matched = None
+    if given is not None:
+        for key in keys:  # every key compared, in constant time each
+            if hmac.compare_digest(given.encode("utf-8", "replace"), key.encode("utf-8")):
+                matched = key
+    if matched is not None:
+        request.state.key_owner = hashlib.sha256(matched.encode("utf-8")).hexdigest()
+    else:
         raise ApiError(
             401,
             "Authorization",
@@ -63,6 +76,22 @@ async def require_api_key(
             "unauthorized",
             {"WWW-Authenticate": "Bearer"},
         )
+
+
+# the headers every answer of these statuses carries (documented in the OpenAPI document)
+RETRY_AFTER = {
+    "headers": {
+        "Retry-After": {
+            "description": "seconds to wait before retrying",
+            "required": True,
+            "schema": {"type": "integer"},
+        }
+    }
+}
+ERROR_HEADERS = {
+    401: {"headers": {"WWW-Authenticate": {"description": "`Bearer`", "required": True, "schema": {"type": "string"}}}},
+    503: RETRY_AFTER,
+}
 
 
 def _errors(*codes: int) -> dict:
@@ -76,7 +105,7 @@ def _errors(*codes: int) -> dict:
         503: "at capacity, not ready yet, or past the request deadline (`request_timeout_s`); retry after "
         "`Retry-After` seconds",
     }
-    return {c: {"model": ErrorResponse, "description": text[c]} for c in codes}
+    return {c: {"model": ErrorResponse, "description": text[c], **ERROR_HEADERS.get(c, {})} for c in codes}
 
 
 def _multipart_schema() -> dict:
@@ -132,7 +161,9 @@ async def healthz(request: Request):
     response_model=HealthResponse,
     tags=["health"],
     summary="Readiness: 200 once the model is loaded, verified and warmed up, and while no compute slot is stuck",
-    responses={503: {"model": HealthResponse, "description": "not ready (the reason is in the server log)"}},
+    responses={
+        503: {"model": HealthResponse, "description": "not ready (the reason is in the server log)", **RETRY_AFTER}
+    },
 )
 async def readyz(request: Request):
     svc = service(request)
@@ -211,18 +242,20 @@ async def _within(awaitable, deadline: Deadline, what: str):
 @router.post(
     "/occupancy",
     tags=["inference"],
-    summary="Occupancy, depth, point queries and a mesh from 1..8 posed RGB views",
+    summary="Occupancy, depth, point queries, a mesh, a distance field and sphere clearances from 1..8 views",
     description="Encodes the views once, then computes the requested outputs. Arrays come in the array form "
     "`{dtype, shape, data}` (base64 of little-endian C-order bytes); send `Accept: application/x-npz` for the same "
-    "arrays as one .npz (keys voxels_state, voxels_alpha, voxels_visibility, voxels_occupied_points, depth_<j>, "
-    "depth_<j>_rgb, points_alpha, points_inside, mesh_ply, and `meta`, a JSON string with everything else).",
+    "arrays as one .npz (keys voxels_state, voxels_alpha, voxels_visibility, voxels_occupied_points, "
+    "voxels_occupied_points_pc2, voxels_octomap_bt, depth_<j>, depth_<j>_rgb, points_alpha, points_inside, "
+    "mesh_ply, esdf_distance, esdf_gradient, esdf_points_distance, esdf_points_gradient, esdf_points_inside, "
+    "collision_clearance, collision_flag, collision_inside, and `meta`, a JSON string with everything else).",
     response_model=OccupancyResponse,
     responses={
         200: {
             "content": {NPZ_MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"}}},
             "description": "the outputs",
         },
-        **_errors(401, 413, 415, 422, 500, 503),
+        **_errors(401, 408, 413, 415, 422, 500, 503),
     },
     dependencies=[Depends(require_api_key)],
     openapi_extra=OCCUPANCY_BODY,
@@ -252,18 +285,21 @@ async def occupancy(request: Request):
             raise _past_deadline(svc, e) from None
 
 
-async def _occupancy(request: Request, svc: ServiceState, ticket: Ticket, deadline: Deadline, media, t_arrival):
-    t0 = time.perf_counter()
+async def _read_views(request: Request, svc: ServiceState, deadline: Deadline, media, json_model, multipart_model):
+    """The request model and, for multipart, the image bytes per view (None for JSON)."""
     if media in JSON_TYPES:
         body = await _within(request.body(), deadline, "the request body")
         try:  # off the event loop: a big body takes a while to validate, /healthz must not wait for it
-            req = await run_in_threadpool(OccupancyRequest.model_validate_json, body)
+            req = await run_in_threadpool(json_model.model_validate_json, body)
         except ValidationError as e:
             raise _validation(e, "body") from None
-        del body
-        images = None
-    else:
-        req, images = await _within(_parse_multipart(request, svc), deadline, "the multipart body")
+        return req, None
+    return await _within(_parse_multipart(request, svc, multipart_model), deadline, "the multipart body")
+
+
+async def _occupancy(request: Request, svc: ServiceState, ticket: Ticket, deadline: Deadline, media, t_arrival):
+    t0 = time.perf_counter()
+    req, images = await _read_views(request, svc, deadline, media, OccupancyRequest, OccupancyMultipartRequest)
     parse_ms = 1000.0 * (time.perf_counter() - t0)
     prepared = await run_in_threadpool(svc.adapter.prepare, req, images)
     del req, images
@@ -306,7 +342,7 @@ def _validation(e: ValidationError, where: str) -> ApiError:
     return err
 
 
-async def _parse_multipart(request: Request, svc: ServiceState):
+async def _parse_multipart(request: Request, svc: ServiceState, model=OccupancyMultipartRequest):
     limit = svc.settings.max_body_bytes
     try:
         form = await request.form(max_files=MAX_VIEWS + 1, max_fields=MAX_VIEWS + 2, max_part_size=limit)
@@ -323,7 +359,7 @@ async def _parse_multipart(request: Request, svc: ServiceState):
         raw = parts.pop("request")
         text = await raw.read() if isinstance(raw, UploadFile) else raw.encode("utf-8")
         try:
-            req = await run_in_threadpool(OccupancyMultipartRequest.model_validate_json, text)
+            req = await run_in_threadpool(model.model_validate_json, text)
         except ValidationError as e:
             raise _validation(e, "request") from None
         images = []
@@ -347,3 +383,271 @@ async def _parse_multipart(request: Request, svc: ServiceState):
         return req, images
     finally:
         await form.close()
+
+
+# ---------------------------------------------------------------- scenes: encode once, query many
+
+SCENE_BODY = {
+    "requestBody": {
+        "required": True,
+        "description": "The views of POST /occupancy without `outputs`: JSON, or multipart/form-data with one JSON "
+        "part `request` and one file part per view, `image_0`, `image_1`, ...",
+        "content": {
+            "application/json": {"schema": {"$ref": "#/components/schemas/SceneRequest"}},
+            "multipart/form-data": {
+                "schema": {
+                    **_multipart_schema(),
+                    "properties": {
+                        **_multipart_schema()["properties"],
+                        "request": {"$ref": "#/components/schemas/SceneMultipartRequest"},
+                    },
+                },
+                "encoding": _multipart_encoding(),
+            },
+        },
+    }
+}
+SCENE_ID_PATH = {
+    "parameters": [
+        {
+            "name": "scene_id",
+            "in": "path",
+            "required": True,
+            "description": "the id POST /scenes returned",
+            "schema": {"type": "string", "maxLength": 64},
+        }
+    ]
+}
+SCENE_NOT_FOUND = {
+    404: {
+        "model": ErrorResponse,
+        "description": "unknown scene id: never created, expired, deleted, evicted, another API key's, or held by "
+        "another instance (scenes live in one instance's memory: keep the client on the instance named by "
+        "X-Occupancy-Instance)",
+    }
+}
+
+
+def _scene_not_found(svc: ServiceState, scene_id: str) -> ApiError:
+    return ApiError(
+        404,
+        "scene_id",
+        f"unknown scene {scene_id[:64]!r} on instance {svc.instance_id!r}: it expired, was deleted or evicted, "
+        "belongs to another API key, or lives on another instance (scenes live in one instance's memory; send "
+        "scene requests to the instance named by the X-Occupancy-Instance response header, or create the scene "
+        "again)",
+        "scene_not_found",
+    )
+
+
+def _scene_gauges(svc: ServiceState) -> None:
+    svc.metrics.scenes_cached.set(len(svc.scenes))
+    svc.metrics.scene_memory.set(svc.scenes.memory_bytes)
+
+
+@router.post(
+    "/scenes",
+    tags=["scenes"],
+    status_code=201,
+    summary="Encode 1..8 views once and cache the scene for many queries",
+    description="Encodes the views (the same body as POST /occupancy, without `outputs`) and caches the neural "
+    "volume on this instance until `expires_at`. Bounded by `max_scenes`, `max_scene_memory_bytes` and `scene_ttl_s`"
+    ": a new scene evicts the least recently used ones; a scene that alone would pass the memory bound is refused "
+    "(422 naming `views`).",
+    response_model=SceneResponse,
+    responses={201: {"description": "the cached scene"}, **_errors(401, 408, 413, 415, 422, 500, 503)},
+    dependencies=[Depends(require_api_key)],
+    openapi_extra=SCENE_BODY,
+)
+async def create_scene(request: Request):
+    svc = service(request)
+    deadline = svc.limiter.deadline(svc.settings.request_timeout_s)
+    t_arrival = request.scope.get("state", {}).get("t0", time.perf_counter())
+    media = (request.headers.get("content-type") or "").split(";")[0].strip().lower()
+    if media not in JSON_TYPES + MULTIPART_TYPES:
+        raise ApiError(
+            415,
+            "Content-Type",
+            f"must be application/json or multipart/form-data, got {media or 'none'!r}",
+            "unsupported_media_type",
+        )
+    if not svc.ready:
+        raise _not_ready(svc)
+    try:
+        ticket = svc.limiter.admit()
+    except AtCapacity:
+        raise _at_capacity(svc) from None
+    with ticket:
+        try:
+            return await _create_scene(request, svc, ticket, deadline, media, t_arrival)
+        except DeadlineExceeded as e:
+            raise _past_deadline(svc, e) from None
+
+
+async def _create_scene(request: Request, svc: ServiceState, ticket: Ticket, deadline: Deadline, media, t_arrival):
+    t0 = time.perf_counter()
+    req, images = await _read_views(request, svc, deadline, media, SceneRequest, SceneMultipartRequest)
+    parse_ms = 1000.0 * (time.perf_counter() - t0)
+    prepared = await run_in_threadpool(svc.adapter.prepare_views, req, images)
+    del req, images
+    estimate = svc.adapter.scene_nbytes_estimate(len(prepared.views))
+    if not svc.scenes.fits(estimate):
+        raise ApiError(
+            422,
+            "views",
+            f"the scene would hold {estimate} bytes (volume and {len(prepared.views)} views), over the limit of "
+            f"{svc.settings.max_scene_memory_bytes} bytes (max_scene_memory_bytes) or max_scenes is 0",
+            "invalid_input",
+        )
+    request_id = request_id_of(request)
+
+    def job():
+        scene, timing = svc.adapter.encode(prepared, deadline)
+        timing["parse"] = parse_ms
+        return scene, timing
+
+    try:
+        scene, timing = await ticket.run(job, deadline)
+    except (InputError, DeadlineExceeded):
+        raise
+    except Exception:
+        log.exception("scene encoding failed", extra={"fields": {"request_id": request_id}})
+        raise ApiError(500, "server", "internal error; the request id is in the server log", "internal") from None
+    cameras = [svc.adapter.echo(v, prepared.frame) for v in prepared.views]
+    entry = svc.scenes.add(request.state.key_owner, scene, prepared.frame, cameras, svc.adapter.scene_nbytes(scene))
+    _scene_gauges(svc)
+    timing["total"] = 1000.0 * (time.perf_counter() - t_arrival)
+    request.scope["state"]["timing_ms"] = timing
+    svc.metrics.observe_stages(timing)
+    body = {
+        "scene_id": entry.scene_id,
+        "expires_at": entry.expires_at,
+        "ttl_s": svc.scenes.ttl_s,
+        "memory_bytes": entry.base_bytes,
+        "instance": svc.instance_id,
+        "frame_id": prepared.frame_id,
+        "T_frame_workspace": None if prepared.frame.is_identity else prepared.frame.T_frame_workspace.tolist(),
+        "model": svc.model_ref,
+        "cameras": cameras,
+        "timing_ms": {k: round(float(v), 3) for k, v in timing.items()},
+    }
+    return JSONResponse(body, status_code=201, headers={"Location": f"/scenes/{entry.scene_id}"})
+
+
+@router.post(
+    "/scenes/{scene_id}/query",
+    tags=["scenes"],
+    summary="Outputs (voxels, depth, points, mesh, esdf, collision) computed on a cached scene",
+    description="Answers like POST /occupancy (JSON, or `Accept: application/x-npz`), without encoding again. "
+    "Queries on one scene run one at a time; each takes an admission ticket and has the request deadline.",
+    response_model=OccupancyResponse,
+    responses={
+        200: {
+            "content": {NPZ_MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"}}},
+            "description": "the outputs",
+        },
+        **_errors(401, 408, 413, 415, 422, 500, 503),
+        **SCENE_NOT_FOUND,
+    },
+    dependencies=[Depends(require_api_key)],
+    openapi_extra={
+        **SCENE_ID_PATH,
+        "requestBody": {
+            "required": True,
+            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/SceneQueryRequest"}}},
+        },
+    },
+)
+async def query_scene(request: Request, scene_id: str):
+    svc = service(request)
+    deadline = svc.limiter.deadline(svc.settings.request_timeout_s)
+    t_arrival = request.scope.get("state", {}).get("t0", time.perf_counter())
+    media = (request.headers.get("content-type") or "").split(";")[0].strip().lower()
+    if media not in JSON_TYPES:
+        raise ApiError(
+            415, "Content-Type", f"must be application/json, got {media or 'none'!r}", "unsupported_media_type"
+        )
+    if not svc.ready:
+        raise _not_ready(svc)
+    entry = svc.scenes.get(scene_id, request.state.key_owner)
+    if entry is None:
+        raise _scene_not_found(svc, scene_id)
+    try:
+        ticket = svc.limiter.admit()
+    except AtCapacity:
+        raise _at_capacity(svc) from None
+    with ticket:
+        try:
+            return await _query_scene(request, svc, ticket, deadline, entry, t_arrival)
+        except DeadlineExceeded as e:
+            raise _past_deadline(svc, e) from None
+
+
+async def _query_scene(request: Request, svc: ServiceState, ticket: Ticket, deadline: Deadline, entry, t_arrival):
+    t0 = time.perf_counter()
+    body = await _within(request.body(), deadline, "the request body")
+    try:
+        req = await run_in_threadpool(SceneQueryRequest.model_validate_json, body)
+    except ValidationError as e:
+        raise _validation(e, "body") from None
+    del body
+    parse_ms = 1000.0 * (time.perf_counter() - t0)
+    adapter = svc.adapter
+    prepared = await run_in_threadpool(
+        adapter.prepare_outputs, req.outputs, PreparedRequest(entry.frame.frame_id, [], frame=entry.frame)
+    )
+    del req
+    request_id = request_id_of(request)
+    npz = wants_npz(request.headers.get("accept"))
+    model_ref = svc.model_ref
+    t_queued = time.perf_counter()
+
+    def job():
+        t_start = time.perf_counter()
+        if not entry.lock.acquire(timeout=max(deadline.remaining(), 0.0)):  # a query on this scene still runs
+            raise DeadlineExceeded("scene_lock")
+        try:
+            result = adapter.query(entry.scene, prepared, entry.cameras, deadline)
+            if not svc.scenes.account(entry, adapter.scene_cache_nbytes(entry.scene)):
+                adapter.drop_scene_cache(entry.scene)  # its grids alone would pass the memory bound
+        finally:
+            entry.lock.release()
+        result.timing_ms["parse"] = parse_ms
+        result.timing_ms["queue"] = 1000.0 * (t_start - t_queued)
+        result.timing_ms["total"] = 1000.0 * (time.perf_counter() - t_arrival)
+        return result, (render_npz if npz else render_json)(result, request_id, model_ref)
+
+    try:
+        result, payload = await ticket.run(job, deadline)
+    except (InputError, DeadlineExceeded):
+        raise
+    except Exception:
+        log.exception("scene query failed", extra={"fields": {"request_id": request_id}})
+        raise ApiError(500, "server", "internal error; the request id is in the server log", "internal") from None
+    _scene_gauges(svc)
+    request.scope["state"]["timing_ms"] = result.timing_ms
+    svc.metrics.observe_stages(result.timing_ms)
+    if npz:
+        return Response(
+            payload,
+            media_type=NPZ_MEDIA_TYPE,
+            headers={"Content-Disposition": f'attachment; filename="occupancy-{request_id}.npz"'},
+        )
+    return Response(payload, media_type="application/json")
+
+
+@router.delete(
+    "/scenes/{scene_id}",
+    tags=["scenes"],
+    status_code=204,
+    summary="Drop a cached scene and its memory",
+    responses={204: {"description": "deleted"}, **_errors(401), **SCENE_NOT_FOUND},
+    dependencies=[Depends(require_api_key)],
+    openapi_extra=SCENE_ID_PATH,
+)
+async def delete_scene(request: Request, scene_id: str):
+    svc = service(request)
+    if not svc.scenes.delete(scene_id, request.state.key_owner):
+        raise _scene_not_found(svc, scene_id)
+    _scene_gauges(svc)
+    return Response(status_code=204)

@@ -13,9 +13,18 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag
 
 from occupancy.engine import EngineLimits
+from occupancy.esdf import (
+    DEFAULT_ESDF_VOXEL_SIZE,
+    DEFAULT_MAX_DISTANCE,
+    MAX_MAX_DISTANCE,
+    MIN_ESDF_VOXEL_SIZE,
+    MIN_MAX_DISTANCE,
+    UNKNOWN_POLICIES,
+)
 from service.arrays import DTYPES
 
-ENCODINGS = ("alpha_f16", "state_u8", "visibility_u8", "occupied_points")
+ENCODINGS = ("alpha_f16", "state_u8", "visibility_u8", "occupied_points", "occupied_points_pc2", "octomap_bt")
+ESDF_ENCODINGS = ("distance_f32", "gradient_f32")
 MAX_VIEWS = 8
 MAX_IMAGE_SIDE = 16384
 
@@ -111,15 +120,21 @@ class VoxelsSpec(ApiModel):
     bounds_min: Vec3 | None = Field(default=None, description="min corner (m); default: the workspace's")
     bounds_max: Vec3 | None = Field(default=None, description="max corner (m); default: the workspace's")
     voxel_size: FiniteFloat | None = Field(
-        default=None, gt=0, description="edge length (m), >= 0.002; default: the model's native resolution"
+        default=None,
+        ge=0.002,
+        description="edge length (m), 0.002 .. the workspace's largest side; default: the model's native resolution",
     )
     threshold: FiniteFloat = Field(default=0.5, gt=0, le=1, description="alpha at or above which a voxel is occupied")
     encoding: list[Literal[ENCODINGS]] = Field(
         default=["state_u8"],
         min_length=1,
-        max_length=4,
+        max_length=len(ENCODINGS),
         description="alpha_f16: alpha float16 (nx, ny, nz); state_u8: 0 free, 1 occupied, 255 unknown; "
-        "visibility_u8: number of source views that see each voxel; occupied_points: centres (N, 3) float32",
+        "visibility_u8: number of source views that see each voxel; occupied_points: centres (N, 3) float32; "
+        "occupied_points_pc2: the occupied centres and their alpha as a ROS PointCloud2 buffer (x, y, z, alpha "
+        "float32, little endian, point_step 16); octomap_bt: an OctoMap binary tree (.bt) at the voxel size, "
+        "occupied and free leaves, unknown left out (needs bounds_min on OctoMap's lattice: a whole number of "
+        "voxels from the world origin)",
     )
 
 
@@ -136,6 +151,68 @@ Points = Annotated[
 ]
 
 
+UnknownAs = Literal[UNKNOWN_POLICIES]
+MaxDistance = Annotated[FiniteFloat, Field(ge=MIN_MAX_DISTANCE, le=MAX_MAX_DISTANCE)]
+Threshold = Annotated[FiniteFloat, Field(gt=0, le=1)]
+EsdfVoxelSize = Annotated[FiniteFloat, Field(ge=MIN_ESDF_VOXEL_SIZE)]
+
+
+class EsdfSpec(ApiModel):
+    """A Euclidean signed distance field (ESDF) over the workspace box or a sub-box of it (origin = bounds_min, axes
+    x, y, z), from the occupancy thresholded at `threshold`; see docs/api.md for the sign and zero-crossing
+    convention."""
+
+    bounds_min: Vec3 | None = Field(default=None, description="min corner (m); default: the workspace's")
+    bounds_max: Vec3 | None = Field(default=None, description="max corner (m); default: the workspace's")
+    voxel_size: EsdfVoxelSize = Field(
+        default=DEFAULT_ESDF_VOXEL_SIZE,
+        description=f"edge length (m), {MIN_ESDF_VOXEL_SIZE:g} .. the workspace's largest side; the box grown by "
+        "max_distance (within the workspace) must hold at most max_voxels voxels",
+    )
+    threshold: Threshold = Field(default=0.5, description="alpha at or above which a voxel is occupied")
+    max_distance: MaxDistance = Field(
+        default=DEFAULT_MAX_DISTANCE, description="cap (m): distances lie in [-max_distance, max_distance]"
+    )
+    unknown_as: UnknownAs = Field(
+        default="occupied",
+        description="what voxels seen by no source view (state 255) count as: occupied (the safe default) or free",
+    )
+    encoding: list[Literal[ESDF_ENCODINGS]] = Field(
+        default=list(ESDF_ENCODINGS),
+        max_length=len(ESDF_ENCODINGS),
+        description="distance_f32: signed distance float32 (nx, ny, nz) in metres; gradient_f32: float32 "
+        "(nx, ny, nz, 3), the unit direction of increasing distance (0 where capped); [] for point queries only",
+    )
+    points: Points | None = Field(
+        default=None,
+        description="points (N x 3, the request's frame) to interpolate distance and gradient at (trilinear; "
+        "outside the box: distance = max_distance, gradient 0, inside false)",
+    )
+
+
+class Sphere(ApiModel):
+    """A sphere of the robot's collision model, as cuRobo and MoveIt approximate links."""
+
+    center: Vec3 = Field(description="centre (x, y, z) in the request's frame (m)")
+    radius: FiniteFloat = Field(ge=0, le=MAX_MAX_DISTANCE, description="radius (m); must be below max_distance")
+
+
+class CollisionSpec(ApiModel):
+    """Clearance of spheres against the distance field of the whole workspace. The field's settings default to
+    those of `outputs.esdf` when the request has one (the same field is then computed once when that covers the
+    whole workspace), else to that section's defaults."""
+
+    spheres: list[Sphere] = Field(
+        min_length=1,
+        max_length=EngineLimits.max_spheres,
+        description=f"1..max_spheres ({EngineLimits.max_spheres:,} by default) spheres",
+    )
+    voxel_size: EsdfVoxelSize | None = Field(default=None, description="the field's voxel size (m)")
+    threshold: Threshold | None = Field(default=None, description="alpha at or above which a voxel is occupied")
+    max_distance: MaxDistance | None = Field(default=None, description="the field's cap (m); radii must lie below")
+    unknown_as: UnknownAs | None = Field(default=None, description="what voxels seen by no view count as")
+
+
 class OutputsSpec(ApiModel):
     """What to compute from the encoded views. Everything is optional; an empty object asks only for the echo."""
 
@@ -143,15 +220,32 @@ class OutputsSpec(ApiModel):
     depth: list[DepthSpec] = Field(default=[], max_length=16, description="depth maps, one per camera")
     points: Points | None = Field(
         default=None,
-        description="world points (N x 3) to query alpha at: a nested list or the array form with shape [N, 3]",
+        description="points (N x 3, the request's frame) to query alpha at: a nested list or the array form with "
+        "shape [N, 3]",
     )
     mesh: bool = Field(default=False, description="marching-cubes mesh of alpha = 0.5 at 1 cm, binary PLY")
+    esdf: EsdfSpec | None = Field(default=None, description="a signed distance field and point queries on it")
+    collision: CollisionSpec | None = Field(default=None, description="sphere clearances against a distance field")
 
 
-class OccupancyRequestBase(ApiModel):
+class FrameSpec(ApiModel):
     frame_id: str = Field(
-        default="world", min_length=1, max_length=100, description="frame of all poses; must be the model's frame"
+        default="world",
+        min_length=1,
+        max_length=100,
+        description="frame of every pose, point and answer: the model's frame (GET /model), or the caller's own "
+        "(e.g. base_link) when T_frame_workspace is given",
     )
+    T_frame_workspace: Matrix4 | None = Field(
+        default=None,
+        description="4x4 row-major rigid pose of the model's workspace (world) frame in the frame `frame_id`: "
+        "p_frame = T_frame_workspace @ p_workspace. Camera poses, points and sphere centres then come in frame_id "
+        "and every answer goes back in it; voxel and ESDF boxes (bounds_min, bounds_max) stay in the workspace "
+        "frame, where grids are axis-aligned (each answer grid carries T_frame_grid)",
+    )
+
+
+class OccupancyRequestBase(FrameSpec):
     outputs: OutputsSpec | None = Field(
         default=None, description="omitted or null: a state_u8 grid of the whole workspace at the native resolution"
     )
@@ -192,6 +286,52 @@ class OccupancyMultipartRequest(OccupancyRequestBase):
     views: list[ViewSpec] = Field(min_length=1, max_length=MAX_VIEWS, description="1..8 views, without images")
 
 
+class SceneRequest(FrameSpec):
+    """POST /scenes as application/json: the views of /occupancy, without `outputs` (ask them of
+    POST /scenes/{scene_id}/query; an `outputs` field is refused, 422)."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "views": [
+                        {
+                            "image": EXAMPLE_PNG_B64,
+                            "K": EXAMPLE_K,
+                            "width": 48,
+                            "height": 27,
+                            "T_world_cam": EXAMPLE_T_WORLD_CAM,
+                        }
+                    ],
+                    "frame_id": "world",
+                }
+            ]
+        }
+    )
+    views: list[View] = Field(min_length=1, max_length=MAX_VIEWS, description="1..8 posed source images")
+
+
+class SceneMultipartRequest(FrameSpec):
+    """The `request` part of a multipart/form-data POST /scenes: views without `image`; the image of view i is the
+    file part `image_<i>`."""
+
+    views: list[ViewSpec] = Field(min_length=1, max_length=MAX_VIEWS, description="1..8 views, without images")
+
+
+class SceneQueryRequest(ApiModel):
+    """POST /scenes/{scene_id}/query: outputs computed on the cached scene, in the scene's frame."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {"outputs": {"collision": {"spheres": [{"center": [0.0, 0.0, 0.05], "radius": 0.02}]}}},
+                {"outputs": {"esdf": {"encoding": [], "points": [[0.0, 0.0, 0.05], [0.1, 0.2, 0.1]]}}},
+            ]
+        }
+    )
+    outputs: OutputsSpec = Field(description="what to compute, as in POST /occupancy")
+
+
 # ---------------------------------------------------------------- responses
 
 
@@ -204,12 +344,48 @@ class Array(BaseModel):
 
 
 class GridGeometry(BaseModel):
-    """Voxel centres lie at origin + (index + 0.5) * voxel_size; arrays are C-order over (x, y, z)."""
+    """Voxel centres lie at origin + (index + 0.5) * voxel_size in the workspace frame, and at
+    T_frame_grid @ ((index + 0.5) * voxel_size) in the response's frame; arrays are C-order over (x, y, z)."""
 
-    origin: list[float] = Field(description="min corner of voxel [0, 0, 0] (m)")
+    origin: list[float] = Field(description="min corner of voxel [0, 0, 0] (m), in the workspace frame")
+    T_frame_grid: list[list[float]] = Field(
+        description="4x4 pose of the grid (origin at the min corner of voxel [0, 0, 0], axes along the workspace "
+        "frame's, in which the grid is axis-aligned) in the response's frame_id; without T_frame_workspace a "
+        "translation by origin"
+    )
     voxel_size: float = Field(description="edge length (m)")
     shape: list[int] = Field(description="(nx, ny, nz)")
     axis_order: Literal["xyz"] = "xyz"
+
+
+class PointField(BaseModel):
+    """sensor_msgs/PointField."""
+
+    name: str
+    offset: int
+    datatype: int = Field(description="7: FLOAT32")
+    count: int
+
+
+class PointCloud2Out(BaseModel):
+    """The fields of a ROS sensor_msgs/PointCloud2 (header aside; its frame is the response's frame_id): one row of
+    `width` points, each x, y, z (m) and alpha, float32 little endian."""
+
+    height: int
+    width: int
+    fields: list[PointField]
+    is_bigendian: bool
+    point_step: int
+    row_step: int
+    is_dense: bool
+    data: str | None = Field(default=None, description="base64 of the buffer (JSON answers; npz: its own entry)")
+
+
+class OctomapOut(BaseModel):
+    format: Literal["bt"] = "bt"
+    resolution: float = Field(description="the leaves' edge length (m): the grid's voxel size")
+    bytes: int
+    data: str | None = Field(default=None, description="base64 of the .bt file (JSON answers; npz: its own entry)")
 
 
 class VoxelsOut(BaseModel):
@@ -219,15 +395,49 @@ class VoxelsOut(BaseModel):
     alpha: Array | None = Field(default=None, description="float16 (nx, ny, nz) occupancy probability")
     visibility: Array | None = Field(default=None, description="uint8 (nx, ny, nz): source views seeing the voxel")
     occupied_points: Array | None = Field(default=None, description="float32 (N, 3) centres of occupied voxels")
+    occupied_points_pc2: PointCloud2Out | None = None
+    octomap: OctomapOut | None = Field(default=None, description="the octomap_bt encoding")
+
+
+class FieldSettings(BaseModel):
+    """How a distance field was computed (echoed)."""
+
+    voxel_size: float = Field(description="the field's voxel size (m), as in grid")
+    grid: GridGeometry = Field(description="the field's grid")
+    occupancy_grid: GridGeometry = Field(
+        description="the grid the occupancy was evaluated and thresholded on: the field's box grown by max_distance "
+        "within the workspace (the same grid when the box is the workspace)"
+    )
+    threshold: float
+    max_distance: float
+    unknown_as: Literal[UNKNOWN_POLICIES]
+
+
+class EsdfPointsOut(BaseModel):
+    distance: Array = Field(description="float32 (N,) signed distance (m); max_distance outside the box")
+    gradient: Array = Field(description="float32 (N, 3) trilinear gradient; 0 outside the box")
+    inside: Array = Field(description="bool (N,) whether each point lies in the field's box")
+
+
+class EsdfOut(FieldSettings):
+    distance: Array | None = Field(default=None, description="float32 (nx, ny, nz) signed distance (m)")
+    gradient: Array | None = Field(default=None, description="float32 (nx, ny, nz, 3) unit direction of increase")
+    points: EsdfPointsOut | None = None
+
+
+class CollisionOut(FieldSettings):
+    clearance: Array = Field(description="float32 (S,) distance at each centre minus its radius (m)")
+    flag: Array = Field(description="bool (S,) clearance < 0: in collision")
+    inside: Array = Field(description="bool (S,) whether each centre lies in the field's box (outside: free)")
 
 
 class CameraEcho(BaseModel):
-    """How the service understood a camera, in the world frame."""
+    """How the service understood a camera, in the response's frame (`world` below is the response's frame_id)."""
 
     index: int
     name: str | None = None
-    center_world: list[float] = Field(description="optical centre (x, y, z) in the world frame (m)")
-    T_world_cam: list[list[float]] = Field(description="the pose as used (4x4, camera -> world)")
+    center_world: list[float] = Field(description="optical centre (x, y, z) in the response's frame (m)")
+    T_world_cam: list[list[float]] = Field(description="the pose as used (4x4, camera -> the response's frame)")
     pose_given: Literal["T_world_cam", "T_cam_world"] = Field(description="which pose field the request used")
 
 
@@ -247,7 +457,7 @@ class PointsOut(BaseModel):
 
 class MeshOut(BaseModel):
     format: Literal["ply"] = "ply"
-    data: str = Field(description="base64 of a binary PLY, world-frame vertices in metres")
+    data: str = Field(description="base64 of a binary PLY, vertices in the response's frame, metres")
     bytes: int
 
 
@@ -260,16 +470,41 @@ class OccupancyResponse(BaseModel):
     """Arrays come in the array form; with `Accept: application/x-npz` the same arrays come as one .npz file."""
 
     request_id: str
-    frame_id: str
+    frame_id: str = Field(description="the frame of every pose, point and direction of the answer")
+    T_frame_workspace: list[list[float]] | None = Field(
+        default=None, description="echoed when the request (or the scene) gave it"
+    )
     model: ModelRef
     cameras: list[CameraEcho] = Field(description="the source views as understood")
     voxels: VoxelsOut | None = None
     depth: list[DepthOut] = []
     points: PointsOut | None = None
     mesh: MeshOut | None = None
+    esdf: EsdfOut | None = None
+    collision: CollisionOut | None = None
     timing_ms: dict[str, float] = Field(
         description="milliseconds per stage: decode, preprocess, encoder, volume, voxels, visibility, depth, "
-        "render_rgb, queries, mesh, total"
+        "render_rgb, queries, mesh, esdf, collision, total"
+    )
+
+
+class SceneResponse(BaseModel):
+    """A cached scene: query it at POST /scenes/{scene_id}/query on the same instance until expires_at."""
+
+    scene_id: str = Field(description="32 hex digits")
+    expires_at: str = Field(description="RFC 3339 UTC time after which the id is unknown (404)")
+    ttl_s: float = Field(description="seconds from creation to expires_at (the server's scene_ttl_s)")
+    memory_bytes: int = Field(
+        description="bytes the cached volume and views hold (measured from the tensors); the grids later queries "
+        "cache on the scene count against max_scene_memory_bytes too"
+    )
+    instance: str = Field(description="the instance holding the scene (also the X-Occupancy-Instance header)")
+    frame_id: str = Field(description="the frame of the scene's queries and answers")
+    T_frame_workspace: list[list[float]] | None = Field(default=None, description="echoed when given")
+    model: ModelRef
+    cameras: list[CameraEcho] = Field(description="the source views as understood")
+    timing_ms: dict[str, float] = Field(
+        description="milliseconds per stage: decode, preprocess, encoder, volume, total"
     )
 
 

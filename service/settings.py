@@ -6,6 +6,9 @@ Every limit here is enforced by the service and reported by `GET /model`.
 from __future__ import annotations
 
 import os
+import re
+import secrets
+import socket
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -14,6 +17,7 @@ from occupancy.engine import EngineLimits
 
 ENV_PREFIX = "OCCUPANCY_"
 MiB = 1024 * 1024
+INSTANCE_ID_PATTERN = re.compile(r"^[A-Za-z0-9._:\-]{1,128}$")
 
 
 class SettingsError(ValueError):
@@ -51,6 +55,7 @@ class Settings:
     max_points: int = EngineLimits.max_points
     max_depth_pixels: int = EngineLimits.max_depth_pixels
     max_rgb_pixels: int = EngineLimits.max_rgb_pixels
+    max_spheres: int = EngineLimits.max_spheres  # collision spheres of one request
     concurrency: int = field(default_factory=_default_concurrency)  # inferences computed at once
     queue: int | None = None  # requests waiting for a compute slot; None: 2 * concurrency
     retry_after_s: int = 1
@@ -62,6 +67,10 @@ class Settings:
     warmup: bool = True
     log_level: str = "info"
     graceful_timeout_s: int = 30  # on SIGTERM: in-flight requests get this long, then the process exits
+    max_scenes: int = 32  # scenes cached by POST /scenes at once; beyond, the least recently used is evicted
+    max_scene_memory_bytes: int = 512 * MiB  # their volumes, views and cached grids together; beyond, LRU eviction
+    scene_ttl_s: float = 600.0  # a cached scene expires this long after its creation
+    instance_id: str | None = None  # names this process in answers (X-Occupancy-Instance); None: host + random id
 
     def __post_init__(self) -> None:
         if self.concurrency < 1:
@@ -84,10 +93,11 @@ class Settings:
             "retry_after_s",
             "max_connections",
             "keep_alive_s",
+            "max_scene_memory_bytes",
         ):
             if getattr(self, name) < 1:
                 raise SettingsError(f"{ENV_PREFIX}{name.upper()} must be >= 1, got {getattr(self, name)}")
-        for name in ("queue", "max_points", "graceful_timeout_s"):
+        for name in ("queue", "max_points", "max_spheres", "graceful_timeout_s", "max_scenes"):
             if getattr(self, name) < 0:
                 raise SettingsError(f"{ENV_PREFIX}{name.upper()} must be >= 0, got {getattr(self, name)}")
         if self.liveness_timeout_s is None:
@@ -106,6 +116,13 @@ class Settings:
             raise SettingsError(f"{ENV_PREFIX}PRECISION must be auto, bf16 or fp32, got {self.precision!r}")
         if self.onnx_precision not in ("auto", "fp32", "int8"):
             raise SettingsError(f"{ENV_PREFIX}ONNX_PRECISION must be auto, fp32 or int8, got {self.onnx_precision!r}")
+        if not 0 < self.scene_ttl_s < 86400:
+            raise SettingsError(f"{ENV_PREFIX}SCENE_TTL_S must be in (0, 86400) s, got {self.scene_ttl_s}")
+        self._instance_generated = self.instance_id is None
+        if self.instance_id is None:  # each worker process draws its own: each is an instance of its own
+            self.instance_id = f"{socket.gethostname()}-{secrets.token_hex(4)}"
+        if not INSTANCE_ID_PATTERN.match(self.instance_id):
+            raise SettingsError(f"{ENV_PREFIX}INSTANCE_ID must match {INSTANCE_ID_PATTERN.pattern}")
         if self.api_key is not None and not self.api_key.strip():
             raise SettingsError(f"{ENV_PREFIX}API_KEY is set but empty")
 
@@ -129,6 +146,8 @@ class Settings:
         """The environment that reproduces these settings (for uvicorn worker processes)."""
         out = {}
         for k, v in asdict(self).items():
+            if k == "instance_id" and self._instance_generated:
+                continue
             if v is not None:
                 out[ENV_PREFIX + k.upper()] = str(v).lower() if isinstance(v, bool) else str(v)
         return out
@@ -141,21 +160,29 @@ class Settings:
             max_points=self.max_points,
             max_depth_pixels=self.max_depth_pixels,
             max_rgb_pixels=self.max_rgb_pixels,
+            max_spheres=self.max_spheres,
         )
 
     def resolved_api_key(self) -> str | None:
-        """The key from OCCUPANCY_API_KEY, else the file OCCUPANCY_API_KEY_FILE (stripped), else None."""
+        """The key from OCCUPANCY_API_KEY, else the first of the file OCCUPANCY_API_KEY_FILE, else None."""
+        keys = self.resolved_api_keys()
+        return keys[0] if keys else None
+
+    def resolved_api_keys(self) -> tuple[str, ...]:
+        """The keys the server accepts: OCCUPANCY_API_KEY (one), else the lines of OCCUPANCY_API_KEY_FILE (one key
+        a line, blank lines ignored: one per client, so that scenes are scoped to each), else none."""
         if self.api_key:
-            return self.api_key.strip()
+            return (self.api_key.strip(),)
         if self.api_key_file:
             try:
-                key = Path(self.api_key_file).read_text().strip()
+                text = Path(self.api_key_file).read_text()
             except OSError as e:
                 raise SettingsError(f"{ENV_PREFIX}API_KEY_FILE: cannot read {self.api_key_file} ({e})") from None
-            if not key:
+            keys = tuple(dict.fromkeys(line.strip() for line in text.splitlines() if line.strip()))
+            if not keys:
                 raise SettingsError(f"{ENV_PREFIX}API_KEY_FILE: {self.api_key_file} is empty")
-            return key
-        return None
+            return keys
+        return ()
 
     def limits_dict(self) -> dict:
         return {
@@ -164,6 +191,9 @@ class Settings:
             "concurrency": self.concurrency,
             "queue": self.queue,
             "request_timeout_s": self.request_timeout_s,
+            "max_scenes": self.max_scenes,
+            "max_scene_memory_bytes": self.max_scene_memory_bytes,
+            "scene_ttl_s": self.scene_ttl_s,
         }
 
 

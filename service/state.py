@@ -8,6 +8,7 @@ import time
 from service.engine_adapter import EngineAdapter
 from service.limiter import InferenceLimiter
 from service.metrics import ServiceMetrics
+from service.scenes import SceneStore
 from service.settings import Settings
 
 log = logging.getLogger("occupancy.service")
@@ -16,7 +17,10 @@ log = logging.getLogger("occupancy.service")
 class ServiceState:
     def __init__(self, settings: Settings):
         self.settings = settings
-        self.api_key = settings.resolved_api_key()
+        self.api_keys = settings.resolved_api_keys()
+        self.api_key = self.api_keys[0] if self.api_keys else None
+        self.scenes = SceneStore(settings.max_scenes, settings.max_scene_memory_bytes, settings.scene_ttl_s)
+        self.instance_id = settings.instance_id
         self.metrics = ServiceMetrics()
         self.limiter = InferenceLimiter(settings.concurrency, settings.queue)
         self.adapter: EngineAdapter | None = None

@@ -93,8 +93,10 @@ def service_logs(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def service_server(service_logs):
-    """Default limits (8 MiB body), no key: the end-to-end tests."""
-    server = ServerProcess(service_logs, ["--max-body-bytes", str(8 * 1024 * 1024)], name="main").start()
+    """Default limits (8 MiB body), no key, a deadline that a loaded test machine cannot reach: the end-to-end
+    tests (the deadline's own tests start servers with short ones)."""
+    args = ["--max-body-bytes", str(8 * 1024 * 1024), "--request-timeout", str(TEST_REQUEST_TIMEOUT_S)]
+    server = ServerProcess(service_logs, args, name="main").start()
     yield server
     server.stop()
 
@@ -110,7 +112,10 @@ STRICT_LIMITS = {
     "--max-voxels": 20_000,
     "--max-points": 1000,
     "--max-depth-pixels": 20_000,
+    "--max-spheres": 100,
+    "--request-timeout": 30,
 }
+TEST_REQUEST_TIMEOUT_S = 30
 
 
 @pytest.fixture(scope="session")
@@ -120,3 +125,20 @@ def strict_server(service_logs):
     server = ServerProcess(service_logs, args, {"OCCUPANCY_API_KEY": TEST_API_KEY}, name="strict").start()
     yield server
     server.stop()
+
+
+def inferences_running(url: str) -> float:
+    """The server's `occupancy_inferences_running` gauge."""
+    for line in httpx.get(url + "/metrics", timeout=10).text.splitlines():
+        if line.startswith("occupancy_inferences_running "):
+            return float(line.split()[1])
+    return 0.0
+
+
+def wait_until_computing(url: str, fut, timeout: float = 60) -> None:
+    """Wait until a request sent in the future `fut` holds a compute slot (it must not have been answered yet)."""
+    t0 = time.monotonic()
+    while inferences_running(url) < 1:
+        assert not fut.done(), fut.result().text[:500]
+        assert time.monotonic() - t0 < timeout, "the request never started computing"
+        time.sleep(0.02)

@@ -106,9 +106,27 @@ def _check_claims(grasps, grid, gripper):
         n = _hits(g, gripper, grid, obstacles)
         if g.collision_free:
             assert n == 0, f"grasp {g} reported collision-free but touches {n} obstacle voxels"
-            assert g.clearance > 0 and g.score > 0
+            assert g.clearance > 0
         else:
             assert n > 0 and g.clearance == 0, f"grasp {g} reported in collision but touches nothing"
+        _check_verdict(g, gripper)
+
+
+def _check_verdict(g, gripper):
+    """Every grasp is accepted, or rejected for a stated reason that its recorded figures bear out."""
+    assert g.rejected is None or g.rejected in gp.REJECTIONS, g.rejected
+    if g.rejected == "voxel_collision":
+        assert not g.collision_free and g.score == 0
+    elif g.rejected == "grasp_clearance":
+        assert g.collision_free and g.grasp_clearance < gripper.min_clearance and g.score == 0
+    elif g.rejected == "approach_clearance":
+        assert g.grasp_clearance >= gripper.min_clearance
+        assert g.approach_clearance < gripper.min_approach_clearance and g.score == 0
+    else:
+        assert g.collision_free and g.score > 0
+        if g.grasp_clearance is not None:  # checked against a distance field
+            assert g.grasp_clearance >= gripper.min_clearance
+            assert g.approach_clearance is None or g.approach_clearance >= gripper.min_approach_clearance
 
 
 def test_planner_cli_end_to_end(service_url, scene, tmp_path, capsys):
@@ -119,8 +137,11 @@ def test_planner_cli_end_to_end(service_url, scene, tmp_path, capsys):
     img = cv2.imread(str(out / "topview.png"))
     assert img is not None and img.shape[0] > 100 and img.shape[1] > 100
     data = json.loads((out / "grasps.json").read_text())
-    assert set(data) == {"gripper", "grid", "grasps"} and data["gripper"]["max_opening"] > 0
+    assert set(data) == {"gripper", "grid", "rejections", "grasps"} and data["gripper"]["max_opening"] > 0
     assert data["grid"]["voxel_size"] == gp.VOXEL_SIZE
+    counts = data["rejections"]
+    assert set(counts) == {"accepted", *gp.REJECTIONS} and sum(counts.values()) == len(data["grasps"])
+    assert any(line.startswith("accepted: ") for line in printed.splitlines())
     for g in data["grasps"]:
         assert set(g) >= {"object_id", "x", "y", "z", "yaw_deg", "opening", "collision_free", "clearance", "score"}
         assert -90 < g["yaw_deg"] <= 90 and 0 < g["opening"] <= data["gripper"]["max_opening"]
@@ -130,14 +151,41 @@ def test_planner_cli_end_to_end(service_url, scene, tmp_path, capsys):
 def test_collision_claims_hold_on_the_planners_grid(service_url, scene, poses):
     gripper = gp.Gripper()
     with OccupancyClient(service_url, timeout=300) as client:
-        grid = gp.request_grid(client, scene, poses)
+        grid, grasps, labels = gp.plan_scene(client, scene, poses, gripper)  # a scene handle, deleted after
+        stateless = gp.request_grid(client, scene, poses)
     assert grid.state is not None and grid.visibility is not None and grid.alpha is not None
     assert grid.voxel_size == gp.VOXEL_SIZE
-    grasps, labels = gp.plan(grid, gripper)
+    np.testing.assert_array_equal(grid.state, stateless.state)  # the scene's grid is the stateless one
     assert labels.shape == grid.shape
-    ranks = [(not g.collision_free, -g.score) for g in grasps]
+    ranks = [(not g.accepted, not g.collision_free, -g.score) for g in grasps]
     assert ranks == sorted(ranks)
     _check_claims(grasps, grid, gripper)
+    for g in grasps:  # every grasp past the voxel check was asked of the service's distance field
+        assert g.collision_free == (g.grasp_clearance is not None)
+
+
+def test_the_service_distance_field_rejects_grasps_into_unseen_space(service_url, scene):
+    """Whether or not the model finds objects: grasps placed where the service's own grid has unknown voxels (which
+    its distance field counts as occupied) are rejected for a stated reason whose figures bear it out (a negative
+    clearance), so the service's clearance check is exercised on every run, objects or none."""
+    gripper = gp.Gripper()
+    with OccupancyClient(service_url, timeout=300) as client:
+        views = gp.views_from_scene(scene, gp.CAMERA_SETS[1])
+        with client.create_scene(views) as handle:
+            grid = handle.query(voxels=gp.GRID_VOXELS).grid
+            field = gp.ClearanceField(handle, 10_000)
+            unknown = np.argwhere(grid.state == 255)
+            assert len(unknown), "the eye cameras leave part of the workspace unseen"
+            probes = []
+            for i in np.random.default_rng(0).choice(len(unknown), min(5, len(unknown)), replace=False):
+                x, y, z = grid.index_to_world(unknown[i : i + 1])[0]
+                z_tip = max(float(z) - 0.02, 0.005)  # the fingertips 2 cm below the unseen voxel: it lies between them
+                probes.append(gp.Grasp(0, float(x), float(y), z_tip, 0.0, 0.04, float(z), collision_free=True))
+            gp.check_clearances(probes, gripper, grid, field)
+            assert field.queries == 1
+    for g in probes:
+        assert g.rejected in ("grasp_clearance", "approach_clearance"), g
+        _check_verdict(g, gripper)
 
 
 def test_collision_claims_hold_on_ground_truth_with_unknown_space(scene, tmp_path):
@@ -146,10 +194,21 @@ def test_collision_claims_hold_on_ground_truth_with_unknown_space(scene, tmp_pat
     state = (gt.state > 0).astype(np.uint8)
     state[:, -8:, :] = 255  # a band of unknown space on the +y side: an obstacle for the gripper too
     grid = replace(gt, state=state, visibility=np.ones(gt.shape, np.uint8))
-    grasps, labels = gp.plan(grid, gripper)
+    field = gp.LocalClearanceField(grid)
+    grasps, labels = gp.plan(grid, gripper, field)
     assert grasps, "the ground-truth scene has objects, so the planner must propose grasps"
-    assert any(g.collision_free for g in grasps)
+    assert any(g.accepted for g in grasps) and field.queries == 1
     _check_claims(grasps, grid, gripper)
+    counts = gp.rejection_counts(grasps)
+    assert sum(counts.values()) == len(grasps) and counts["accepted"] > 0
+    # a stricter clearance rejects more, each for a stated reason that its figures bear out
+    strict = replace(gripper, min_clearance=0.02, min_approach_clearance=0.02)
+    strict_grasps, _ = gp.plan(grid, strict, gp.LocalClearanceField(grid))
+    strict_counts = gp.rejection_counts(strict_grasps)
+    assert strict_counts["accepted"] < counts["accepted"]
+    assert strict_counts["grasp_clearance"] + strict_counts["approach_clearance"] > 0
+    for g in strict_grasps:
+        _check_verdict(g, strict)
     rows = gp.evaluate(grasps, labels, grid, gp.resample_labels(gt, grid), gripper)["rows"]
     assert len(rows) == len(grasps)
     # on the ground truth itself the planner's own check and the GT check agree wherever there is no unknown space
@@ -163,6 +222,7 @@ def test_eval_mode_runs(service_url, scene, capsys):
     for poses in (1, 3):
         r = report[poses]
         assert r["scenes"] == 1 and r["feasible"] <= r["proposals"]
+        assert sum(r["rejections"].values()) == r["proposals"] and r["rejections"]["accepted"] == r["feasible"]
         for key in ("gt_collision_free", "on_object"):
             assert r[key] is None or 0.0 <= r[key] <= 1.0
     out = capsys.readouterr().out

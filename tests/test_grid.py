@@ -129,6 +129,17 @@ def test_sub_grid_defaults_and_resolution(grid):
     grid.sub_grid((-0.3 - 5e-7, -0.4, 0.0), (0.3, 0.4, 0.3 + 5e-7))
 
 
+def test_sub_grid_bounds_within_the_tolerance_lie_on_the_face(grid):
+    """Found by fuzzing: bounds up to 1e-6 m outside the workspace (float32 round-off) used to grow the grid by a
+    whole layer of voxels outside it (31 x 41 x 16 at 2 cm, or 26 instead of 25 voxels for a 5 cm box at 2 mm)."""
+    whole = grid.sub_grid((-0.3 - 5e-7, -0.4 - 5e-7, -5e-7), (0.3 + 5e-7, 0.4 + 5e-7, 0.3 + 5e-7), 0.02)
+    assert whole.shape == (30, 40, 15)
+    assert whole.bounds_min == (-0.3, -0.4, 0.0) and whole.bounds_max == (0.3, 0.4, 0.3)
+    corner = grid.sub_grid((0.25, 0.35, 0.25), np.float32([0.3, 0.4, 0.3]).tolist(), 0.002)
+    assert corner.shape == (25, 25, 25)
+    assert np.all(corner.extent_max <= np.asarray(grid.bounds_max) + 1e-12)
+
+
 @pytest.mark.parametrize(
     "lo,hi,field_name",
     [

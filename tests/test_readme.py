@@ -10,7 +10,9 @@ from pathlib import Path
 
 from occupancy.cli import build_parser
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+DOCS = [ROOT / "docs" / "own_rig.md"]  # docs pages whose commands are checked the same way
 
 
 def _readme_commands(text: str) -> list[str]:
@@ -49,9 +51,7 @@ def test_flags_of_reads_optional_parts_and_module_form():
     assert _flags_of("occupancy openapi > openapi/openapi.json") == ("openapi", [])
 
 
-def test_readme_commands_use_real_subcommands_and_flags():
-    commands = _readme_commands(README.read_text())
-    assert len(commands) >= 20, commands
+def _problems(commands: list[str]) -> list[str]:
     known = _subcommand_flags(build_parser())
     problems = []
     for command in commands:
@@ -60,4 +60,19 @@ def test_readme_commands_use_real_subcommands_and_flags():
             problems.append(f"{command!r}: no subcommand {name!r}")
             continue
         problems += [f"{command!r}: {name} has no flag {f}" for f in flags if f not in known[name]]
+    return problems
+
+
+def test_readme_commands_use_real_subcommands_and_flags():
+    commands = _readme_commands(README.read_text())
+    assert len(commands) >= 20, commands
+    problems = _problems(commands)
     assert not problems, "\n".join(problems)
+
+
+def test_docs_commands_use_real_subcommands_and_flags():
+    for page in DOCS:
+        commands = _readme_commands(page.read_text())
+        assert len(commands) >= 5, (page, commands)
+        problems = _problems(commands)
+        assert not problems, f"{page}:\n" + "\n".join(problems)

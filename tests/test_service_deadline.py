@@ -13,7 +13,14 @@ import httpx
 import numpy as np
 import pytest
 import uvicorn
-from service_fixtures import MODEL_DIR, ServerProcess, free_port, json_view, synthetic_view
+from service_fixtures import (
+    MODEL_DIR,
+    ServerProcess,
+    free_port,
+    json_view,
+    synthetic_view,
+    wait_until_computing,
+)
 
 from occupancy.camera import look_at
 from service.app import THREAD_EXIT_GRACE_S, create_app
@@ -40,21 +47,6 @@ def heavy_request(views: int = 4) -> dict:
         "views": [json_view(PNG, CAM)] * views,
         "outputs": {"voxels": {"voxel_size": 0.01, "encoding": ["state_u8", "visibility_u8"]}, "depth": [depth] * 4},
     }
-
-
-def _running(url: str) -> float:
-    for line in httpx.get(url + "/metrics", timeout=10).text.splitlines():
-        if line.startswith("occupancy_inferences_running "):
-            return float(line.split()[1])
-    return 0.0
-
-
-def _wait_running(url: str, fut, timeout: float = 60) -> None:
-    t0 = time.monotonic()
-    while _running(url) < 1:
-        assert not fut.done(), fut.result().text[:500]
-        assert time.monotonic() - t0 < timeout, "the request never started computing"
-        time.sleep(0.02)
 
 
 def test_request_past_deadline_gets_503_and_frees_its_slot(service_logs):
@@ -163,7 +155,7 @@ def test_sigterm_during_a_request_exits_within_the_grace_period(service_logs, gr
     ).start()
     with ThreadPoolExecutor(1) as pool:
         fut = pool.submit(httpx.post, server.url + "/occupancy", json=heavy_request(8), timeout=120)
-        _wait_running(server.url, fut)
+        wait_until_computing(server.url, fut)
         t0 = time.monotonic()
         server.proc.send_signal(signal.SIGTERM)
         code = server.proc.wait(60)

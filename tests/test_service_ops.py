@@ -22,8 +22,10 @@ from service_fixtures import (
     ServerProcess,
     clean_env,
     free_port,
+    inferences_running,
     json_view,
     synthetic_view,
+    wait_until_computing,
 )
 
 PNG, CAM = synthetic_view(96, 54, seed=2)
@@ -100,7 +102,9 @@ def test_api_key_file(tmp_path, service_logs):
 
 @pytest.fixture(scope="module")
 def overload_server(service_logs):
-    server = ServerProcess(service_logs, ["--concurrency", "1", "--queue", "1"], name="overload").start()
+    server = ServerProcess(
+        service_logs, ["--concurrency", "1", "--queue", "1", "--request-timeout", "60"], name="overload"
+    ).start()
     yield server
     server.stop()
 
@@ -132,19 +136,6 @@ def test_overload_burst(overload_server):
     assert rejected and float(rejected.group(1)) >= codes.count(503)
 
 
-def _running(url: str) -> float:
-    m = re.search(r"^occupancy_inferences_running (\S+)$", httpx.get(url + "/metrics", timeout=10).text, re.M)
-    return float(m.group(1)) if m else 0.0
-
-
-def _wait_running(url: str, fut, timeout: float = 60) -> None:
-    t0 = time.monotonic()
-    while _running(url) < 1:
-        assert not fut.done(), fut.result().text[:500]
-        assert time.monotonic() - t0 < timeout, "the request never started computing"
-        time.sleep(0.02)
-
-
 def heavy_request() -> dict:
     """A request that computes for about a second: rendered colour runs the MLP at every ray sample."""
     body = small_request(0.01)
@@ -158,19 +149,19 @@ def test_healthz_answers_during_compute(overload_server):
     url = overload_server.url
     with ThreadPoolExecutor(1) as pool:
         fut = pool.submit(httpx.post, url + "/occupancy", json=heavy_request(), timeout=300)
-        _wait_running(url, fut)
+        wait_until_computing(url, fut)
         assert httpx.get(url + "/healthz", timeout=30).status_code == 200
         assert httpx.get(url + "/readyz", timeout=30).status_code == 200
-        still_computing = _running(url) >= 1
+        still_computing = inferences_running(url) >= 1
         assert fut.result().status_code == 200
     assert still_computing, "the inference finished before /healthz answered"
 
 
 def test_graceful_shutdown_finishes_in_flight(service_logs):
-    server = ServerProcess(service_logs, [], name="shutdown").start()
+    server = ServerProcess(service_logs, ["--request-timeout", "60"], name="shutdown").start()
     with ThreadPoolExecutor(1) as pool:
         fut = pool.submit(httpx.post, server.url + "/occupancy", json=heavy_request(), timeout=300)
-        _wait_running(server.url, fut)  # the request is computing
+        wait_until_computing(server.url, fut)  # the request is computing
         server.proc.send_signal(signal.SIGTERM)
         r = fut.result()
     assert r.status_code == 200

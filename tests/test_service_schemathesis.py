@@ -1,64 +1,57 @@
-"""Property-based API testing: schemathesis generates >= 500 seeded requests from openapi/openapi.json and sends them
-to the running server; no 5xx other than documented 503s and every answer conforms to the documented schema."""
+"""Property-based API testing: schemathesis generates seeded requests from openapi/openapi.json and sends them to a
+server without an API key and to one with a key (sending it), with every check (`--checks all`) and the expectations
+of tests/schemathesis.toml: no 5xx but the documented 503 + Retry-After, no answer past the deadline, and every
+status, header, content type and body as documented."""
 
 from __future__ import annotations
 
-import re
-import shutil
+import json
 import subprocess
-import sys
-from pathlib import Path
 
-from service_fixtures import REPO, TEST_API_KEY
+import httpx
+from fuzzing import OPENAPI, schemathesis_command, schemathesis_generated, server_requests
+from service_fixtures import STRICT_LIMITS, TEST_API_KEY, ServerProcess
+
+from service.openapi import check_refs
 
 SEED = 20240607
-MAX_EXAMPLES = 100  # per operation and phase; with 5 operations this yields ~1000 cases
+MAX_EXAMPLES = 25  # per operation in the fuzzing and stateful phases; most cases come from the coverage phase
+MIN_GENERATED = 150  # per run
 
 
-def _schemathesis() -> list[str]:
-    exe = Path(sys.executable).with_name("schemathesis")
-    if exe.exists():
-        return [str(exe)]
-    found = shutil.which("schemathesis")
-    return [found] if found else [sys.executable, "-m", "schemathesis.cli"]
-
-
-def test_schemathesis(strict_server, tmp_path):
-    junit = tmp_path / "schemathesis.xml"
-    cmd = [
-        *_schemathesis(),
-        "run",
-        str(REPO / "openapi" / "openapi.json"),
-        "--url",
-        strict_server.url,
-        "-H",
-        f"Authorization: Bearer {TEST_API_KEY}",
-        "--checks",
-        "not_a_server_error,response_schema_conformance",
-        "--max-examples",
-        str(MAX_EXAMPLES),
-        "--seed",
-        str(SEED),
-        "--workers",
-        "1",
-        "--no-color",
-        "--request-timeout",
-        "60",
-        "--report",
-        "junit",
-        "--report-junit-path",
-        str(junit),
-        "--generation-database",
-        "none",
-    ]
+def _run(server: ServerProcess, key: str | None, tmp_path) -> None:
+    headers = {"Authorization": f"Bearer {key}"} if key else {}
+    deadline_s = httpx.get(server.url + "/model", headers=headers, timeout=10).json()["limits"]["request_timeout_s"]
+    seen = len(server_requests(server.log_text()))
+    cmd = schemathesis_command(server.url, key, MAX_EXAMPLES, SEED, deadline_s)
     proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
     out = proc.stdout + proc.stderr
     assert proc.returncode == 0, out[-6000:]
-    m = re.search(r"(\d+) generated", out)
-    assert m, out[-3000:]
-    generated = int(m.group(1))
-    print(f"\nschemathesis: {generated} generated cases, seed {SEED}")
-    assert generated >= 500, out[-3000:]
-    # what the server saw: never a 500
-    log = strict_server.log_text()
-    assert '"status": 500' not in log
+    generated = schemathesis_generated(out)
+    print(f"\nschemathesis ({'with' if key else 'without'} a key): {generated} generated cases, seed {SEED}")
+    assert generated is not None and generated >= MIN_GENERATED, out[-3000:]
+    # what the server saw: no 5xx but 503, none past the deadline
+    answers = server_requests(server.log_text())[seen:]
+    assert len(answers) >= generated
+    assert not [a for a in answers if a["status"] >= 500 and a["status"] != 503], out[-3000:]
+    assert max(a["duration_ms"] for a in answers) <= 1000 * (deadline_s + 2)
+
+
+def test_schemathesis_without_key(service_logs, tmp_path):
+    args = [a for k, v in STRICT_LIMITS.items() for a in (k, str(v))]
+    server = ServerProcess(service_logs, args, name="schemathesis-nokey").start()
+    try:
+        assert httpx.get(server.url + "/model", timeout=10).status_code == 200  # no key: open
+        _run(server, None, tmp_path)
+    finally:
+        server.stop()
+
+
+def test_schemathesis_with_key(strict_server, tmp_path):
+    assert httpx.get(strict_server.url + "/model", timeout=10).status_code == 401  # the key is enforced
+    _run(strict_server, TEST_API_KEY, tmp_path)
+
+
+def test_document_refs_resolve():
+    """Schemathesis skips what it cannot resolve: every `$ref` of the committed document points at a component."""
+    check_refs(json.loads(OPENAPI.read_text()))

@@ -261,7 +261,7 @@ CASES = [
     ),
     ("depth_not_list", _set("outputs.depth", {"K": CAM["K"]}), 422, r"^outputs\.depth$"),
     ("mesh_not_bool", _set("outputs.mesh", "yes"), 422, r"^outputs\.mesh$"),
-    ("mesh_over_voxel_limit", _set("outputs.mesh", True), 422, r"^outputs\.mesh\."),
+    ("mesh_over_voxel_limit", _set("outputs.mesh", True), 422, r"^outputs\.mesh$"),
     ("unsupported_content_type", ("views=1", "application/x-www-form-urlencoded"), 415, r"^Content-Type$"),
     ("text_plain", ("{}", "text/plain"), 415, r"^Content-Type$"),
     ("no_content_type", (b"{}", None), 415, r"^Content-Type$"),

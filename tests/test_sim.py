@@ -122,6 +122,17 @@ def test_deterministic(sim_dataset, tmp_path):
     assert [k for k in first if first[k] != again[k]] == []
 
 
+def test_fixed_rig_scene_is_pinned(sim_dataset):
+    """The shipped rig's scene 0 at seed 0 is the one every earlier release rendered, byte for byte (digests taken
+    before rig families existed; pybullet 3.2.7 on x86-64). A change here changes every default dataset."""
+    import hashlib
+
+    digest = lambda name: hashlib.sha256((sim_dataset / "scene_0000" / name).read_bytes()).hexdigest()  # noqa: E731
+    assert digest("cameras.json") == "84e024ab7d613115a2cbdbdfb0c839ba329cdd80ca5f1d1cc9cbb2abf7e4b56b"
+    assert digest("rgb/eye_left_07.png") == "7a48bc373d1c7f7f7092b09d1a4b0c5df0aeaf3dd291ebfe9d0aa320ec68b2e1"
+    assert not (sim_dataset / "scene_0000" / "rig.json").exists()  # only rig-family scenes carry their rig
+
+
 def test_bad_input_names_the_file(sim_dataset, tmp_path):
     src = sim_dataset / "scene_0001"
 

@@ -584,3 +584,39 @@ def test_train_refuses_cuda_without_a_gpu_and_an_unknown_device(sim_dataset, tmp
         timeout=300,
     )
     assert bad.returncode != 0 and "no CUDA device" in bad.stderr
+
+
+def test_any_pool_draws_sources_from_every_camera_and_never_the_target(sim_dataset):
+    scene = Scene.load(sim_dataset / "scene_0000")
+    cfg = {**load_config("tiny")["train"], "source_pool": "any", "source_same_camera_share": 0.3}
+    sampler = TrainSampler([scene], 8, seed=0, augment=cfg)
+    rgbd = set(scene.find("head_rgbd") + scene.find("static_rgbd"))
+    roles, counts, single_role = set(), set(), 0
+    for _ in range(300):
+        batch = sampler.draw()
+        assert batch.target_name in rgbd and batch.target_name not in batch.source_names
+        assert 1 <= len(batch.source_names) <= 8 and len(set(batch.source_names)) == len(batch.source_names)
+        batch_roles = {scene.cameras[n].role for n in batch.source_names}
+        roles |= batch_roles
+        counts.add(len(batch.source_names))
+        single_role += len(batch.source_names) > 1 and len(batch_roles) == 1
+    assert roles == {"eye_left", "eye_right", "head_rgbd", "static_rgbd"}
+    assert counts == set(range(1, 9))
+    assert single_role > 30  # the same-camera steps
+
+
+def test_pose_errors_move_each_source_pose_within_the_configured_bounds(sim_dataset):
+    scene = Scene.load(sim_dataset / "scene_0000")
+    cfg = {**load_config("tiny")["train"], "augment_pose_error_m": 0.004, "augment_pose_error_deg": 0.5}
+    sampler = TrainSampler([scene], 4, seed=0, augment=cfg)
+    shifts, angles = [], []
+    for _ in range(50):
+        batch = sampler.draw()
+        assert len(batch.source_pose_errors) == len(batch.source_names)
+        for name, err in zip(batch.source_names, batch.source_pose_errors, strict=True):
+            moved = scene.camera(name).perturbed(err)
+            delta = np.linalg.inv(scene.camera(name).T_world_cam) @ moved.T_world_cam
+            shifts.append(np.linalg.norm(delta[:3, 3]))
+            angles.append(np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1, 1))))
+    assert 0 < max(shifts) <= 0.004 + 1e-12 and 0 < max(angles) <= 0.5 + 1e-6
+    assert TrainSampler([scene], 4, seed=0, augment=load_config("tiny")["train"]).draw().source_pose_errors is None

@@ -4,7 +4,7 @@
     python clients/examples/grasp_planner.py --eval --data data/sim --url http://localhost:8000
 
 Pipeline (see clients/README.md, "Grasp planner"):
- 1. ask the service for state + visibility + alpha on a 1 cm grid from the eye cameras of one head pose
+ 1. create a scene from the eye cameras and ask it for state + visibility + alpha on a 1 cm grid, of one head pose
     (eye_left_07 + eye_right_07) or three (eye_left_00, eye_left_07, eye_left_14);
  2. split the occupied voxels (state == 1) into objects: 26-connected components, dropping tiny ones;
  3. per object, propose top-down grasps: yaw from the principal axes of its (x, y) footprint, closing across the
@@ -12,7 +12,11 @@ Pipeline (see clients/README.md, "Grasp planner"):
     fingertips `grasp_depth` below the top; check the gripper model (two finger boxes + a palm, plus the vertical
     approach corridor above them) against the grid, counting occupied voxels, inferred ones (occupied, seen by no
     view) and unknown ones (255) as obstacles; rank by clearance, fit and how much of the object was seen;
- 4. print the ranked list and save a top-view PNG with the grasps drawn.
+ 4. check every grasp that passed against the service's distance field, through the scene handle (the views are
+    encoded once for all the queries): the gripper's body as spheres at the grasp and along its vertical approach,
+    rejecting grasps with less than `min_clearance` / `min_approach_clearance` (3 mm), each rejection with its
+    reason (REJECTIONS);
+ 5. print the ranked list with the verdicts and save a top-view PNG with the grasps drawn.
 `--eval` scores the proposals against the simulator's ground truth (occupancy.npz `labels`): the share of the
 planner's collision-free grasps that are collision-free in the GT grid (the same gripper check), and the share whose
 centre column lands on the intended object (the GT label under the grasp centre equals the majority GT label under
@@ -63,6 +67,10 @@ class Gripper:
     grasp_depth: float = 0.03
     min_tip_height: float = 0.005
     min_object_voxels: int = 8  # smaller connected components are dropped as noise
+    min_clearance: float = 0.003  # m; the distance field must leave this much around the gripper at the grasp ...
+    min_approach_clearance: float = 0.003  # ... and at every pose of its vertical approach
+    approach_height: float = 0.12  # m above the grasp where the approach starts (capped at the grid's top)
+    approach_step: float = 0.01  # m between the approach poses checked
 
 
 @dataclass
@@ -82,6 +90,21 @@ class Grasp:
     object_voxels: int = 0
     visible_fraction: float = 0.0
     axis: str = "minor"
+    grasp_clearance: float | None = None  # m, the distance field's clearance of the gripper's spheres at the grasp
+    approach_clearance: float | None = None  # m, the smallest along the approach (None: not checked)
+    rejected: str | None = None  # why the grasp is not offered (REJECTIONS); None: accepted
+
+    @property
+    def accepted(self) -> bool:
+        return self.rejected is None
+
+
+# why a proposal is not offered; `plan` counts each in its report
+REJECTIONS = {
+    "voxel_collision": "the gripper or its approach corridor touches an occupied, inferred or unknown voxel",
+    "grasp_clearance": "the distance field leaves less than min_clearance around the gripper at the grasp",
+    "approach_clearance": "the distance field leaves less than min_approach_clearance on the way down",
+}
 
 
 @dataclass(frozen=True)
@@ -242,8 +265,12 @@ def propose(obj_mask: np.ndarray, obj_id: int, grid: Grid, gripper: Gripper) -> 
     return out
 
 
-def plan(grid: Grid, gripper: Gripper | None = None) -> tuple[list[Grasp], np.ndarray]:
-    """Ranked grasps over every object of `grid` (needs state; visibility optional) and the object labels."""
+def plan(grid: Grid, gripper: Gripper | None = None, field=None) -> tuple[list[Grasp], np.ndarray]:
+    """Ranked grasps over every object of `grid` (needs state; visibility optional) and the object labels.
+
+    `field`: a `ClearanceField` (the service's distance field through a scene handle, or a local one); each grasp
+    that passes the voxel check is then checked against it at the grasp and along its approach. Every grasp not
+    offered carries the reason (`Grasp.rejected`, one of REJECTIONS)."""
     gripper = gripper or Gripper()
     if grid.state is None:
         raise ValueError("the planner needs the state_u8 grid")
@@ -258,30 +285,145 @@ def plan(grid: Grid, gripper: Gripper | None = None) -> tuple[list[Grasp], np.nd
         for g in propose(mask, k, grid, gripper):
             g.collision_free, g.clearance = check_grasp(g, gripper, grid, clearance)
             g.object_voxels, g.visible_fraction = n, visible
-            fit = 1.0 - g.opening / gripper.max_opening
-            g.score = (
-                0.5 * min(g.clearance, CLEARANCE_CAP) / CLEARANCE_CAP + 0.2 * fit + 0.3 * visible
-                if g.collision_free
-                else 0.0
-            )
+            if not g.collision_free:
+                g.rejected = "voxel_collision"
             grasps.append(g)
-    grasps.sort(key=lambda g: (not g.collision_free, -g.score, -g.clearance))
+    if field is not None:
+        check_clearances([g for g in grasps if g.accepted], gripper, grid, field)
+    for g in grasps:
+        fit = 1.0 - g.opening / gripper.max_opening
+        g.score = (
+            0.5 * min(g.clearance, CLEARANCE_CAP) / CLEARANCE_CAP + 0.2 * fit + 0.3 * g.visible_fraction
+            if g.accepted
+            else 0.0
+        )
+    grasps.sort(key=lambda g: (not g.accepted, not g.collision_free, -g.score, -g.clearance))
     return grasps, labels
+
+
+def rejection_counts(grasps: list[Grasp]) -> dict[str, int]:
+    """How many proposals were accepted and how many were rejected for each reason."""
+    out = {"accepted": sum(g.accepted for g in grasps), **dict.fromkeys(REJECTIONS, 0)}
+    for g in grasps:
+        if g.rejected is not None:
+            out[g.rejected] += 1
+    return out
+
+
+# ---------------------------------------------------------------- the distance field: clearance of spheres
+
+
+def box_spheres(box: Box) -> np.ndarray:
+    """(S, 4) spheres x, y, z, r inside an upright box: radius half its smallest side, centres on a lattice inset by
+    the radius, at most a radius apart (as cuRobo approximates links)."""
+    r = min(box.half_u, box.half_v, (box.z1 - box.z0) / 2)
+
+    def axis(half: float) -> np.ndarray:
+        n = max(int(math.ceil(2 * max(half - r, 0.0) / r)) + 1, 1)
+        return np.linspace(-(half - r), half - r, n)
+
+    cu, su = math.cos(box.yaw), math.sin(box.yaw)
+    u, v, z = np.meshgrid(axis(box.half_u), axis(box.half_v), (box.z0 + box.z1) / 2 + axis((box.z1 - box.z0) / 2))
+    x = box.cx + u * cu - v * su
+    y = box.cy + u * su + v * cu
+    return np.stack([x.ravel(), y.ravel(), z.ravel(), np.full(x.size, r)], axis=1)
+
+
+def gripper_spheres(g: Grasp, gripper: Gripper, lift: float = 0.0) -> np.ndarray:
+    """The gripper's body (two fingers and the palm, at their real heights) as spheres, `lift` m above the grasp."""
+    moved = replace(g, z=g.z + lift)
+    top = moved.z + gripper.finger_length + gripper.palm_height
+    return np.concatenate([box_spheres(replace(b, z1=min(b.z1, top))) for b in gripper_boxes(moved, gripper, 0.0)])
+
+
+def approach_lifts(g: Grasp, gripper: Gripper, grid: Grid) -> np.ndarray:
+    """Heights above the grasp of the approach poses checked: every approach_step from the start down (the grasp
+    itself, lift 0, is checked on its own)."""
+    room = float(grid.bounds_max[2]) - (g.z + gripper.finger_length + gripper.palm_height)
+    top = max(min(gripper.approach_height, room), 0.0)
+    n = int(math.floor(top / gripper.approach_step + 1e-9))
+    return gripper.approach_step * np.arange(1, n + 1)
+
+
+class ClearanceField:
+    """Sphere clearances (m, distance at the centre minus the radius) from the service's distance field, asked of
+    a cached scene (`SceneHandle.query(collision=...)`), in batches of at most `max_spheres`."""
+
+    def __init__(self, scene, max_spheres: int = 10_000, voxel_size: float = VOXEL_SIZE, max_distance: float = 0.2):
+        self.scene, self.max_spheres = scene, max_spheres
+        self.voxel_size, self.max_distance = voxel_size, max_distance
+        self.queries = 0
+
+    def __call__(self, spheres: np.ndarray) -> np.ndarray:
+        from occupancy_client import Collision
+
+        out = []
+        for s in range(0, len(spheres), self.max_spheres):
+            chunk = spheres[s : s + self.max_spheres]
+            spec = Collision.from_array(chunk, voxel_size=self.voxel_size, max_distance=self.max_distance)
+            out.append(np.asarray(self.scene.query(collision=spec).collision.clearance, np.float64))
+            self.queries += 1
+        return np.concatenate(out) if out else np.zeros(0)
+
+
+class LocalClearanceField:
+    """The same clearances from a state grid on this machine (unknown voxels occupied, as the service's default):
+    distance from each centre to the nearest obstacle voxel's cube, minus the radius. For planning on ground truth."""
+
+    def __init__(self, grid: Grid):
+        self.grid = grid
+        self.dist = clearance_field(obstacles_of(grid), grid.voxel_size)
+        self.queries = 0
+
+    def __call__(self, spheres: np.ndarray) -> np.ndarray:
+        self.queries += 1
+        idx, inside = self.grid.world_to_index(spheres[:, :3])
+        d = np.full(len(spheres), 1.0)
+        d[inside] = self.dist[idx[inside, 0], idx[inside, 1], idx[inside, 2]] - self.grid.voxel_size / 2
+        return np.minimum(d, 1.0) - spheres[:, 3]
+
+
+def check_clearances(grasps: list[Grasp], gripper: Gripper, grid: Grid, field) -> None:
+    """Set each grasp's grasp_clearance and approach_clearance from `field` (spheres (S, 4) -> clearances (S,)),
+    asked once for all of them; reject those below the gripper's stated minimums."""
+    parts, owners = [], []
+    for i, g in enumerate(grasps):
+        for j, lift in enumerate([0.0, *approach_lifts(g, gripper, grid)]):
+            sph = gripper_spheres(g, gripper, lift)
+            parts.append(sph)
+            owners.append(np.full((len(sph), 2), (i, j)))
+    if not parts:
+        return
+    clearance = field(np.concatenate(parts))
+    owner = np.concatenate(owners)
+    for i, g in enumerate(grasps):
+        mine = owner[:, 0] == i
+        at_grasp = mine & (owner[:, 1] == 0)
+        on_way = mine & (owner[:, 1] > 0)
+        g.grasp_clearance = float(clearance[at_grasp].min())
+        g.approach_clearance = float(clearance[on_way].min()) if on_way.any() else None
+        if g.grasp_clearance < gripper.min_clearance:
+            g.rejected = "grasp_clearance"
+        elif g.approach_clearance is not None and g.approach_clearance < gripper.min_approach_clearance:
+            g.rejected = "approach_clearance"
 
 
 # ---------------------------------------------------------------- output
 
 
 def format_grasps(grasps: list[Grasp]) -> str:
-    lines = [" #  obj      x      y      z    yaw  open  clear  free  seen  score"]
+    lines = [" #  obj      x      y      z    yaw  open  clear  free  seen  score  field  verdict"]
     for i, g in enumerate(grasps):
+        field = "   -  " if g.grasp_clearance is None else f"{1000 * g.grasp_clearance:4.0f}mm"
         lines.append(
             f"{i + 1:2d} {g.object_id:4d} {g.x:+.3f} {g.y:+.3f} {g.z:.3f} {g.yaw_deg:+6.1f} "
             f"{1000 * g.opening:4.0f}mm {1000 * min(g.clearance, 1):4.0f}mm {'yes' if g.collision_free else ' no'}"
-            f"  {g.visible_fraction:4.2f}  {g.score:.3f}"
+            f"  {g.visible_fraction:4.2f}  {g.score:.3f} {field}  {g.rejected or 'accepted'}"
         )
     if not grasps:
         lines.append("    (no objects found, no grasps)")
+    counts = rejection_counts(grasps)
+    lines.append(", ".join(f"{k}: {v}" for k, v in counts.items()))
     return "\n".join(lines)
 
 
@@ -368,12 +510,26 @@ def draw_top_view(
 # ---------------------------------------------------------------- the service call
 
 
+GRID_VOXELS = Voxels(encoding=("state_u8", "visibility_u8", "alpha_f16"), voxel_size=VOXEL_SIZE)
+
+
 def request_grid(client: OccupancyClient, scene: Path, poses: int, voxel_size: float = VOXEL_SIZE) -> Grid:
+    """One stateless POST /occupancy: the grid only (no distance-field checks)."""
     views = views_from_scene(scene, CAMERA_SETS[poses])
-    result = client.occupancy(
-        views, voxels=Voxels(encoding=("state_u8", "visibility_u8", "alpha_f16"), voxel_size=voxel_size)
-    )
+    result = client.occupancy(views, voxels=replace(GRID_VOXELS, voxel_size=voxel_size))
     return result.grid
+
+
+def plan_scene(client: OccupancyClient, scene: Path, poses: int, gripper: Gripper) -> tuple[Grid, list, np.ndarray]:
+    """Encode the views once (a scene handle), ask it for the grid, then for the distance-field clearances of
+    every candidate grasp and its approach (one collision query per max_spheres spheres); delete the scene."""
+    views = views_from_scene(scene, CAMERA_SETS[poses])
+    max_spheres = int(client.model().limits.get("max_spheres", 10_000))
+    with client.create_scene(views) as handle:
+        grid = handle.query(voxels=GRID_VOXELS).grid
+        field = ClearanceField(handle, max_spheres)
+        grasps, labels = plan(grid, gripper, field)
+    return grid, grasps, labels
 
 
 # ---------------------------------------------------------------- evaluation against simulator ground truth
@@ -448,21 +604,24 @@ def run_eval(
     report = {}
     for poses in poses_list:
         feasible_rows, all_rows, top_rows, n_objects, t0 = [], [], [], 0, time.perf_counter()
+        rejections: dict[str, int] = {}
         for name in names:
             scene = data / name
             gt = load_gt(scene)
             if source == "gt":  # a pipeline check: plan on the ground truth itself (everything seen)
                 grid = replace(gt, state=(gt.state > 0).astype(np.uint8), visibility=np.ones(gt.shape, np.uint8))
+                grasps, objects = plan(grid, gripper, LocalClearanceField(grid))
             else:
-                grid = request_grid(client, scene, poses)
-            grasps, objects = plan(grid, gripper)
+                grid, grasps, objects = plan_scene(client, scene, poses, gripper)
+            for k, v in rejection_counts(grasps).items():
+                rejections[k] = rejections.get(k, 0) + v
             n_objects += len({g.object_id for g in grasps})
             rows = evaluate(grasps, objects, grid, resample_labels(gt, grid), gripper)["rows"]
             all_rows += rows
-            feasible_rows += [r for g, r in zip(grasps, rows, strict=True) if g.collision_free]
+            feasible_rows += [r for g, r in zip(grasps, rows, strict=True) if g.accepted]
             best = {}
-            for g, r in zip(grasps, rows, strict=True):  # the top-ranked feasible grasp of each object
-                if g.collision_free and g.object_id not in best:
+            for g, r in zip(grasps, rows, strict=True):  # the top-ranked accepted grasp of each object
+                if g.accepted and g.object_id not in best:
                     best[g.object_id] = r
             top_rows += list(best.values())
         report[poses] = {
@@ -470,6 +629,7 @@ def run_eval(
             "objects": n_objects,
             "proposals": len(all_rows),
             "feasible": len(feasible_rows),
+            "rejections": rejections,
             "gt_collision_free": _share(feasible_rows, "collision_free_gt"),
             "on_object": _share(feasible_rows, "on_object"),
             "gt_collision_free_all": _share(all_rows, "collision_free_gt"),
@@ -481,7 +641,9 @@ def run_eval(
         r = report[poses]
         print(
             f"{poses} head pose(s), {r['scenes']} scenes, {r['objects']} objects, {r['proposals']} proposals, "
-            f"{r['feasible']} collision-free by the planner:"
+            f"{r['feasible']} accepted by the planner (rejected: "
+            + ", ".join(f"{k} {v}" for k, v in rejections.items() if k != "accepted")
+            + "):"
         )
         print(
             f"  GT collision-free: {_fmt(r['gt_collision_free'], r['feasible'])} planner-feasible grasps "
@@ -534,8 +696,7 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if not args.scene:
             p.error("give a scene folder, or --eval")
-        grid = request_grid(client, Path(args.scene), args.poses)
-    grasps, _labels = plan(grid, gripper)
+        grid, grasps, _labels = plan_scene(client, Path(args.scene), args.poses, gripper)
     print(format_grasps(grasps))
     out = Path(args.out)
     draw_top_view(grid, _labels, grasps, gripper, out / "topview.png")
@@ -544,6 +705,7 @@ def main(argv: list[str] | None = None) -> int:
             {
                 "gripper": asdict(gripper),
                 "grid": {"origin": grid.bounds_min.tolist(), "voxel_size": grid.voxel_size, "shape": list(grid.shape)},
+                "rejections": rejection_counts(grasps),
                 "grasps": [asdict(g) for g in grasps],
             },
             indent=1,

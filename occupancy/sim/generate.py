@@ -8,6 +8,10 @@ Per scene (RNG `np.random.default_rng([seed, scene_index])`, its own pybullet DI
   4. every camera rendered again -> rgb/, depth/ (16-bit mm z-depth), seg/ (0 table/background, k = objects[k-1]);
   5. ground truth occupancy.npz (`labels` uint8 (nx, ny, nz), `origin`, `voxel_size`) and cameras.json.
 Output is byte-identical for a given seed: no time-based state, fixed float rounding, zip entries with a fixed date.
+
+`--rig-family FILE` (generate_dataset(family_path=...)): before step 1 a new rig is drawn from the family with the
+scene's RNG (occupancy/sim/family.py) and written to the scene folder as rig.json; dataset.json records the family.
+The fixed rig draws nothing extra, so its scenes are the same bytes as before families existed.
 """
 
 from __future__ import annotations
@@ -28,7 +32,7 @@ from occupancy.data import SceneCamera, write_depth, write_labels, write_rgb
 from occupancy.grid import WorkspaceGrid
 from occupancy.sim import objects as so
 from occupancy.sim.render import Lighting, render
-from occupancy.sim.rig import load_rig, rig_cameras, workspace_grid
+from occupancy.sim.rig import load_rig, principal_shift, rig_cameras, workspace_grid
 
 ROUND = 8  # decimals of floats in cameras.json
 
@@ -209,12 +213,13 @@ def drop_objects(
 
     Returns [(spec, body)] in drop order and the number of objects drawn (attempts)."""
     phys = rig["physics"]
+    draw = so.ObjectDraw.from_rig(rig)
     placed: list[tuple[so.ObjectSpec, int]] = []
     attempts = 0
     fmin, fmax = np.asarray(phys["drop_footprint_min"]), np.asarray(phys["drop_footprint_max"])
     while len(placed) < int(phys["objects_per_scene"]) and attempts < int(phys["max_attempts"]):
         attempts += 1
-        spec = so.sample_object(rng)
+        spec = so.sample_object(rng, draw)
         xy = rng.uniform(fmin, fmax)
         top = max([0.0] + [object_vertices_world(client, s, b)[:, 2].max() for s, b in placed])
         z = top + spec.bounding_radius + float(phys["drop_clearance"])
@@ -242,13 +247,29 @@ def camera_record(sc: SceneCamera) -> dict:
     return {"name": d.pop("name"), "role": sc.role, "head_pose": sc.head_pose, **d}
 
 
-def generate_scene(out: Path, index: int, seed: int, rig: dict, shadows: bool = False, preview: bool = False) -> dict:
-    """Render scene `index` into out/scene_{index:04d}; returns its object statistics."""
+def generate_scene(
+    out: Path,
+    index: int,
+    seed: int,
+    rig: dict | None,
+    shadows: bool = False,
+    preview: bool = False,
+    family: dict | None = None,
+) -> dict:
+    """Render scene `index` into out/scene_{index:04d}; returns its object statistics.
+
+    With a rig `family` (and `rig` None) the scene's rig is drawn first from the scene's RNG
+    (occupancy.sim.family.draw_rig) and written to the scene folder's rig.json."""
     name = f"scene_{index:04d}"
     root = out / name
     if root.exists():
         shutil.rmtree(root)
     rng = np.random.default_rng([seed, index])
+    if family is not None:
+        from occupancy.sim.family import draw_rig
+        from occupancy.sim.schema import validate_rig
+
+        rig = validate_rig(draw_rig(family, rng), f"rig drawn for {name} (seed {seed})")
     grid = workspace_grid(rig)
     cams = rig_cameras(rig)
     near, far = float(rig["render"]["near"]), float(rig["render"]["far"])
@@ -268,7 +289,8 @@ def generate_scene(out: Path, index: int, seed: int, rig: dict, shadows: bool = 
             static = build_table(client, rig, rng, tmp)
             light = Lighting.sample(rig["lighting"], rng)
             for sc in cams:
-                rgb, _, _ = render(client, sc.camera, light, near, far, shadows, segmentation=False)
+                shift = principal_shift(rig, sc.camera)
+                rgb, _, _ = render(client, sc.camera, light, near, far, shadows, segmentation=False, shift=shift)
                 write_rgb(root / "empty" / f"{sc.name}.png", rgb)
             placed, attempts = drop_objects(client, rig, rng, tmp, grid)
             poses = [p.getBasePositionAndOrientation(b, physicsClientId=client) for _, b in placed]
@@ -277,7 +299,9 @@ def generate_scene(out: Path, index: int, seed: int, rig: dict, shadows: bool = 
                 lut[b] = 0
             views = {}
             for sc in cams:
-                rgb, depth, seg_raw = render(client, sc.camera, light, near, far, shadows)
+                rgb, depth, seg_raw = render(
+                    client, sc.camera, light, near, far, shadows, shift=principal_shift(rig, sc.camera)
+                )
                 seg = np.zeros(seg_raw.shape, np.uint8)
                 for b, k in lut.items():
                     seg[seg_raw == b] = k
@@ -322,6 +346,8 @@ def generate_scene(out: Path, index: int, seed: int, rig: dict, shadows: bool = 
         "objects": records,
     }
     write_json(root / "cameras.json", meta)
+    if family is not None:  # exact (not rounded): the rig file reproduces this scene's rig
+        (root / "rig.json").write_text(json.dumps(rig, indent=1) + "\n")
     if preview:
         from occupancy.sim.preview import contact_sheet
 
@@ -341,23 +367,40 @@ def _worker_init() -> None:
 
 
 def _scene_job(args) -> dict:
-    out, index, seed, rig, shadows, preview = args
-    return generate_scene(Path(out), index, seed, rig, shadows, preview)
+    out, index, seed, rig, shadows, preview, family = args
+    return generate_scene(Path(out), index, seed, rig, shadows, preview, family)
 
 
 def generate_dataset(
-    out: Path, scenes: int, seed: int, workers: int = 0, preview: bool = False, shadows: bool = False, rig_path=None
+    out: Path,
+    scenes: int,
+    seed: int,
+    workers: int = 0,
+    preview: bool = False,
+    shadows: bool = False,
+    rig_path=None,
+    family_path=None,
 ) -> dict:
     """Write `scenes` scenes, split.json (2/3 train, 1/3 eval) and dataset.json into `out`.
 
-    workers: processes (0: os.cpu_count(); 1: in this process). Returns dataset.json's content."""
+    rig_path: a rig file (None: the shipped rig.json); family_path: a rig-family file instead, one rig drawn per
+    scene (written to the scene's rig.json; dataset.json records the family). workers: processes (0:
+    os.cpu_count(); 1: in this process). Returns dataset.json's content. Unusable rig files raise RigError."""
     from tqdm import tqdm
 
+    if rig_path is not None and family_path is not None:
+        raise ValueError("give rig_path or family_path, not both")
     out = Path(out)
+    family = None
+    if family_path is not None:
+        from occupancy.sim.family import load_family
+
+        family, rig = load_family(family_path), None
+    else:
+        rig = load_rig(rig_path)
     out.mkdir(parents=True, exist_ok=True)
-    rig = load_rig(rig_path)
     workers = workers or os.cpu_count() or 1
-    jobs = [(str(out), i, seed, rig, shadows, preview) for i in range(scenes)]
+    jobs = [(str(out), i, seed, rig, shadows, preview, family) for i in range(scenes)]
     results: list[dict] = []
     if workers <= 1 or scenes <= 1:
         for job in tqdm(jobs, desc="scenes", unit="scene"):
@@ -385,7 +428,11 @@ def generate_dataset(
         "object_counts": dict(sorted(counts.items())),
         "objects_total": total,
         "textured_share": round(textured / max(total, 1), 4),
-        "rig": rig,
     }
+    if family is None:
+        summary["rig"] = rig
+    else:  # every scene's own rig is its rig.json
+        summary["rig_family_file"] = str(family_path)
+        summary["rig_family"] = family
     write_json(out / "dataset.json", summary)
     return summary

@@ -96,20 +96,57 @@ def pybullet_data_path() -> Path:
     return Path(pybullet_data.getDataPath())
 
 
+# Shapes the fixed rig never draws: only a rig with an "objects" section (a rig family's scenes) can name them.
+# pybullet_data's domino, stone (a flat slab) and duck_vhacd (the convex-decomposed duck), and primitives with other
+# proportions: plates, discs, rods, pillars, small cubes (pybullet's cube_small) and marbles.
+EXTRA_OBJECT_TYPES: dict[str, tuple[str, float]] = {
+    "plate": ("box", 0.06),
+    "small_cube": ("box", 0.06),
+    "pillar": ("box", 0.05),
+    "disc": ("cylinder", 0.05),
+    "rod": ("cylinder", 0.05),
+    "marble": ("sphere", 0.04),
+    "domino": ("mesh", 0.04),
+    "stone": ("mesh", 0.04),
+    "duck_vhacd": ("mesh", 0.03),
+}
+MESH_ASSETS.update(
+    {
+        "domino": ("domino/domino.obj", (0.05, 0.09)),
+        "stone": ("stone.obj", (0.07, 0.12)),
+        "duck_vhacd": ("duck_vhacd.obj", (0.07, 0.11)),
+    }
+)
+ALL_OBJECT_TYPES: dict[str, tuple[str, float]] = {**OBJECT_TYPES, **EXTRA_OBJECT_TYPES}
+
+
+@dataclass(frozen=True)
+class ObjectDraw:
+    """A rig's "objects" section: type weights (names of ALL_OBJECT_TYPES) and a uniform size factor range."""
+
+    types: tuple[tuple[str, float], ...]
+    scale: tuple[float, float]
+
+    @classmethod
+    def from_rig(cls, rig: dict) -> ObjectDraw | None:
+        """None for a rig without an "objects" section (the fixed rig: sample_object's own draw)."""
+        o = rig.get("objects")
+        if o is None:
+            return None
+        return cls(
+            tuple((str(k), float(v)) for k, v in o["types"].items()), (float(o["scale"][0]), float(o["scale"][1]))
+        )
+
+
 def _random_color(rng: np.random.Generator) -> tuple[float, float, float]:
     hsv = np.array([[[rng.uniform(0, 180), rng.uniform(80, 255), rng.uniform(70, 255)]]], dtype=np.float32)
     rgb = cv2.cvtColor(hsv.astype(np.uint8), cv2.COLOR_HSV2RGB)[0, 0] / 255.0
     return tuple(float(round(c, 4)) for c in rgb)
 
 
-def sample_object(rng: np.random.Generator) -> ObjectSpec:
-    """Draw an object type (70% primitives, 30% meshes), its size, colours and texture."""
-    names = list(OBJECT_TYPES)
-    weights = np.array([OBJECT_TYPES[n][1] for n in names])
-    name = names[int(rng.choice(len(names), p=weights / weights.sum()))]
-    kind = OBJECT_TYPES[name][0]
+def _draw_size(name: str, rng: np.random.Generator) -> tuple[dict[str, float], float, str | None]:
+    """(size, scale, mesh_file) of object type `name`, before rounding."""
     jitter = lambda: float(rng.uniform(0.9, 1.1))  # noqa: E731
-    size: dict[str, float]
     mesh_file = None
     scale = 1.0
     if name == "cracker_box":
@@ -124,11 +161,47 @@ def sample_object(rng: np.random.Generator) -> ObjectSpec:
         size = {"radius": float(rng.uniform(0.03, 0.04)), "height": float(rng.uniform(0.15, 0.2))}
     elif name == "ball":
         size = {"radius": float(rng.uniform(0.03, 0.06))}
+    elif name == "plate":
+        size = {
+            "x": float(rng.uniform(0.1, 0.18)),
+            "y": float(rng.uniform(0.08, 0.15)),
+            "z": float(rng.uniform(0.008, 0.02)),
+        }
+    elif name == "small_cube":
+        size = dict.fromkeys(("x", "y", "z"), float(rng.uniform(0.02, 0.04)))
+    elif name == "pillar":
+        size = {
+            "x": float(rng.uniform(0.03, 0.05)),
+            "y": float(rng.uniform(0.03, 0.05)),
+            "z": float(rng.uniform(0.14, 0.22)),
+        }
+    elif name == "disc":
+        size = {"radius": float(rng.uniform(0.035, 0.07)), "height": float(rng.uniform(0.008, 0.02))}
+    elif name == "rod":
+        size = {"radius": float(rng.uniform(0.007, 0.015)), "height": float(rng.uniform(0.12, 0.22))}
+    elif name == "marble":
+        size = {"radius": float(rng.uniform(0.012, 0.025))}
     else:
         pattern, (lo, hi) = MESH_ASSETS[name]
         mesh_file = pattern.format(index=int(rng.integers(NUM_BLOBS))) if name == "blob" else pattern
         scale = float(rng.uniform(lo, hi))
         size = {"extent": scale}
+    return size, scale, mesh_file
+
+
+def sample_object(rng: np.random.Generator, draw: ObjectDraw | None = None) -> ObjectSpec:
+    """Draw an object type, its size, colours and texture. `draw` None: the fixed rig's set (OBJECT_TYPES, 70%
+    primitives, 30% meshes); otherwise `draw`'s types and weights, every size times a factor from `draw.scale`."""
+    table = OBJECT_TYPES if draw is None else dict(draw.types)
+    names = list(table)
+    weights = np.array([OBJECT_TYPES[n][1] for n in names] if draw is None else [table[n] for n in names])
+    name = names[int(rng.choice(len(names), p=weights / weights.sum()))]
+    kind = ALL_OBJECT_TYPES[name][0]
+    size, scale, mesh_file = _draw_size(name, rng)
+    if draw is not None:
+        factor = float(rng.uniform(*draw.scale))
+        size = {k: v * factor for k, v in size.items()}
+        scale *= factor
     size = {k: round(v, 5) for k, v in size.items()}
     scale = round(scale, 5)
     texture = TEXTURES[int(rng.integers(len(TEXTURES)))] if rng.uniform() < TEXTURED_PROB else None

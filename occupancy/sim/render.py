@@ -23,8 +23,9 @@ def view_matrix(camera: Camera) -> list[float]:
     return (_GL_FROM_CV @ camera.T_cam_world).T.reshape(-1).tolist()
 
 
-def projection_matrix(camera: Camera, near: float, far: float) -> list[float]:
-    """pybullet projection matrix (16,) column-major: symmetric OpenGL frustum with focal lengths fx, fy."""
+def projection_matrix(camera: Camera, near: float, far: float, shift: tuple[float, float] = (0.0, 0.0)) -> list[float]:
+    """pybullet projection matrix (16,) column-major: OpenGL frustum with focal lengths fx, fy; symmetric unless
+    `shift` (dx, dy) px moves the principal point off TinyRenderer's natural one (an off-axis frustum)."""
     fx, fy = camera.K[0, 0], camera.K[1, 1]
     w, h = camera.width, camera.height
     P = np.array(
@@ -35,6 +36,10 @@ def projection_matrix(camera: Camera, near: float, far: float) -> list[float]:
             [0, 0, -1, 0],
         ]
     )
+    if shift[0] != 0.0 or shift[1] != 0.0:
+        # x_ndc = P00 x/z - P02 and v = (1 - y_ndc) H/2 with y_ndc = -P11 y/z - P12 (z forward, y down)
+        P[0, 2] = -2.0 * shift[0] / w
+        P[1, 2] = 2.0 * shift[1] / h
     return P.T.reshape(-1).tolist()
 
 
@@ -86,15 +91,17 @@ def render(
     far: float,
     shadows: bool = False,
     segmentation: bool = True,
+    shift: tuple[float, float] = (0.0, 0.0),
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Render one camera: RGB (H, W, 3) uint8, z-depth (H, W) float32 metres (NaN: background),
-    and the raw pybullet segmentation (H, W) int32 (body id, -1 background) or None."""
+    and the raw pybullet segmentation (H, W) int32 (body id, -1 background) or None. `shift`: principal-point
+    offset (px) from TinyRenderer's natural one (rig.principal_shift)."""
     flags = 0 if segmentation else p.ER_NO_SEGMENTATION_MASK
     _, _, rgba, depth, seg = p.getCameraImage(
         camera.width,
         camera.height,
         view_matrix(camera),
-        projection_matrix(camera, near, far),
+        projection_matrix(camera, near, far, shift),
         lightDirection=list(light.direction),
         lightColor=list(light.color),
         lightDistance=light.distance,

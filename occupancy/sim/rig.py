@@ -6,7 +6,6 @@ All geometry goes through occupancy.camera (look_at, intrinsics_from_fov, Camera
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -20,8 +19,14 @@ HEAD_CAMERAS = ("eye_left", "eye_right", "head_rgbd")
 
 
 def load_rig(path: Path | str | None = None) -> dict:
-    """The rig description (see rig.json's "_doc" fields); `path` None -> the shipped rig.json."""
-    return json.loads(Path(DEFAULT_RIG if path is None else path).read_text())
+    """The rig description (see rig.json's "_doc" fields and docs/own_rig.md); `path` None -> the shipped rig.json.
+
+    Validated (occupancy.sim.schema.validate_rig; RigError names the file, the key path and the problem) and
+    returned as written."""
+    from occupancy.sim.schema import read_json, validate_rig
+
+    path = DEFAULT_RIG if path is None else Path(path)
+    return validate_rig(read_json(path), path)
 
 
 def workspace_grid(rig: dict) -> WorkspaceGrid:
@@ -29,11 +34,24 @@ def workspace_grid(rig: dict) -> WorkspaceGrid:
     return WorkspaceGrid(tuple(ws["bounds_min"]), tuple(ws["bounds_max"]), float(ws["voxel_size"]))
 
 
-def rig_intrinsics(rig: dict, width: int, height: int, hfov_deg: float) -> np.ndarray:
-    """K (3, 3) of a TinyRenderer camera: square pixels, principal point W/2 + cx_offset, H/2 + cy_offset."""
+def rig_intrinsics(
+    rig: dict, width: int, height: int, hfov_deg: float, principal_offset_px: list[float] | None = None
+) -> np.ndarray:
+    """K (3, 3) of a TinyRenderer camera: square pixels, principal point W/2 + cx_offset, H/2 + cy_offset, plus the
+    camera's own `principal_offset_px` (dx, dy) when given (rendered with an off-axis frustum, see render.py)."""
     r = rig["render"]
-    return intrinsics_from_fov(
-        width, height, hfov_deg, width / 2 + float(r["cx_offset_px"]), height / 2 + float(r["cy_offset_px"])
+    cx, cy = width / 2 + float(r["cx_offset_px"]), height / 2 + float(r["cy_offset_px"])
+    if principal_offset_px is not None:
+        cx, cy = cx + float(principal_offset_px[0]), cy + float(principal_offset_px[1])
+    return intrinsics_from_fov(width, height, hfov_deg, cx, cy)
+
+
+def principal_shift(rig: dict, camera: Camera) -> tuple[float, float]:
+    """(dx, dy) px of the camera's principal point from TinyRenderer's natural one (W/2 + cx_offset, ...)."""
+    r = rig["render"]
+    return (
+        float(camera.K[0, 2] - (camera.width / 2 + float(r["cx_offset_px"]))),
+        float(camera.K[1, 2] - (camera.height / 2 + float(r["cy_offset_px"]))),
     )
 
 
@@ -58,7 +76,7 @@ def head_camera(rig: dict, kind: str, pose_index: int) -> SceneCamera:
     spec = rig["head_cameras"][kind]
     T_head_cam = np.eye(4)
     T_head_cam[:3, 3] = spec["offset"]
-    K = rig_intrinsics(rig, spec["width"], spec["height"], spec["hfov_deg"])
+    K = rig_intrinsics(rig, spec["width"], spec["height"], spec["hfov_deg"], spec.get("principal_offset_px"))
     cam = Camera(
         K, spec["width"], spec["height"], head_pose(rig, pose_index) @ T_head_cam, name=f"{kind}_{pose_index:02d}"
     )
@@ -68,7 +86,7 @@ def head_camera(rig: dict, kind: str, pose_index: int) -> SceneCamera:
 def static_cameras(rig: dict) -> list[SceneCamera]:
     out = []
     for spec in rig["static_cameras"]["cameras"]:
-        K = rig_intrinsics(rig, spec["width"], spec["height"], spec["hfov_deg"])
+        K = rig_intrinsics(rig, spec["width"], spec["height"], spec["hfov_deg"], spec.get("principal_offset_px"))
         T = look_at(np.asarray(spec["eye"], float), np.asarray(spec["target"], float))
         out.append(SceneCamera(Camera(K, spec["width"], spec["height"], T, name=spec["name"]), "static_rgbd", None))
     return out

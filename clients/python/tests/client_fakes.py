@@ -80,6 +80,21 @@ def T_world_cam_of(cam: dict) -> np.ndarray:
     return out
 
 
+OCTOMAP_BT = b"# Octomap OcTree binary file\nid OcTree\nsize 1\nres 0.1\ndata\n\x00\x00"
+
+
+def field_meta(grid: dict, spec: dict) -> dict:
+    """The echo of a distance field's settings (service/responses.py `_field_meta`), the defaults filled in."""
+    return {
+        "voxel_size": grid["voxel_size"],
+        "grid": {**grid, "axis_order": "xyz"},
+        "occupancy_grid": {**grid, "axis_order": "xyz"},
+        "threshold": spec.get("threshold", 0.5),
+        "max_distance": spec.get("max_distance", 0.2),
+        "unknown_as": spec.get("unknown_as", "occupied"),
+    }
+
+
 def answer(request: httpx.Request, shape=(6, 5, 4), request_id: str | None = None) -> httpx.Response:
     """A 200 in the service's format: state/alpha/visibility derived from index arithmetic, depth = 1 m with a NaN
     corner, points alpha = x coordinate, mesh = a fixed PLY."""
@@ -129,6 +144,28 @@ def answer(request: httpx.Request, shape=(6, 5, 4), request_id: str | None = Non
             elif e == "occupied_points":
                 idx = np.argwhere(state == 1)
                 arrays["voxels_occupied_points"] = (np.asarray(origin) + (idx + 0.5) * size).astype(np.float32)
+            elif e == "occupied_points_pc2":  # x, y, z, alpha float32 rows, as the service packs them
+                idx = np.argwhere(state == 1)
+                rows = np.zeros((len(idx), 4), "<f4")
+                rows[:, :3] = np.asarray(origin) + (idx + 0.5) * size
+                rows[:, 3] = 0.75
+                arrays["voxels_occupied_points_pc2"] = np.frombuffer(rows.tobytes(), np.uint8)
+                body["voxels"]["occupied_points_pc2"] = {
+                    "height": 1,
+                    "width": len(idx),
+                    "fields": [
+                        {"name": n, "offset": 4 * i, "datatype": 7, "count": 1}
+                        for i, n in enumerate(("x", "y", "z", "alpha"))
+                    ],
+                    "is_bigendian": False,
+                    "point_step": 16,
+                    "row_step": 16 * len(idx),
+                    "is_dense": True,
+                }
+            elif e == "octomap_bt":
+                bt = OCTOMAP_BT
+                arrays["voxels_octomap_bt"] = np.frombuffer(bt, np.uint8)
+                body["voxels"]["octomap"] = {"format": "bt", "resolution": size, "bytes": len(bt)}
     for j, d in enumerate(outputs.get("depth") or []):
         depth = np.ones((d["height"], d["width"]), np.float32)
         depth[0, 0] = np.nan
@@ -145,14 +182,49 @@ def answer(request: httpx.Request, shape=(6, 5, 4), request_id: str | None = Non
         arrays["points_inside"] = np.abs(pts).max(1) < 1
     if outputs.get("mesh"):
         arrays["mesh_ply"] = np.frombuffer(b"ply\nformat binary_little_endian 1.0\nend_header\n", np.uint8)
+    esdf, collision = outputs.get("esdf"), outputs.get("collision")
+    settings = {}
+    if esdf is not None:  # distance = flat index / 1000 - 0.01, gradient = +x; points: distance = their x
+        size = esdf.get("voxel_size", 0.01)
+        settings = {k: esdf[k] for k in ("voxel_size", "threshold", "max_distance", "unknown_as") if k in esdf}
+        g = {"origin": esdf.get("bounds_min", [-0.3, -0.4, 0.0]), "voxel_size": size, "shape": list(shape)}
+        body["esdf"] = field_meta(g, esdf)
+        n = int(np.prod(shape))
+        if "distance_f32" in esdf.get("encoding", ["distance_f32", "gradient_f32"]):
+            arrays["esdf_distance"] = (np.arange(n) / 1000 - 0.01).astype(np.float32).reshape(shape)
+        if "gradient_f32" in esdf.get("encoding", ["distance_f32", "gradient_f32"]):
+            arrays["esdf_gradient"] = np.tile(np.float32([1, 0, 0]), (n, 1)).reshape(*shape, 3)
+        if esdf.get("points") is not None:
+            pts = esdf["points"]
+            pts = dec(pts) if isinstance(pts, dict) else np.asarray(pts, float)
+            arrays["esdf_points_distance"] = pts[:, 0].astype(np.float32)
+            arrays["esdf_points_gradient"] = np.zeros((len(pts), 3), np.float32)
+            arrays["esdf_points_inside"] = np.abs(pts).max(1) < 1
+    if collision is not None:  # clearance = centre x - radius
+        spec = {**settings, **{k: v for k, v in collision.items() if k != "spheres"}}
+        g = {"origin": [-0.3, -0.4, 0.0], "voxel_size": spec.get("voxel_size", 0.01), "shape": list(shape)}
+        body["collision"] = field_meta(g, spec)
+        c = np.array([s["center"] for s in collision["spheres"]], float)
+        r = np.array([s["radius"] for s in collision["spheres"]], float)
+        arrays["collision_clearance"] = (c[:, 0] - r).astype(np.float32)
+        arrays["collision_flag"] = arrays["collision_clearance"] < 0
+        arrays["collision_inside"] = np.abs(c).max(1) < 1
     headers = {"x-request-id": rid}
     if request.headers.get("accept") == NPZ:
         buf = io.BytesIO()
         np.savez(buf, meta=np.array(json.dumps(body)), **arrays)
         return httpx.Response(200, content=buf.getvalue(), headers={**headers, "content-type": NPZ})
     for k, a in arrays.items():
-        if k.startswith("voxels_"):
+        if k in ("voxels_occupied_points_pc2", "voxels_octomap_bt"):
+            section = "occupied_points_pc2" if k.endswith("pc2") else "octomap"
+            body["voxels"][section]["data"] = base64.b64encode(a.tobytes()).decode()
+        elif k.startswith("voxels_"):
             body["voxels"][k[len("voxels_") :]] = enc(a)
+        elif k.startswith("esdf_points_"):
+            body["esdf"].setdefault("points", {})[k[len("esdf_points_") :]] = enc(a)
+        elif k.startswith(("esdf_", "collision_")):
+            section, _, name = k.partition("_")
+            body[section][name] = enc(a)
         elif k.startswith("depth_"):
             j = int(k.split("_")[1])
             body["depth"][j]["rgb" if k.endswith("_rgb") else "depth"] = enc(a)

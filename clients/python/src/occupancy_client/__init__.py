@@ -10,14 +10,15 @@ Dependencies: httpx and numpy only (Pillow, optional, for JPEG encoding).
 """
 
 from occupancy_client._version import __version__
-from occupancy_client.client import AsyncOccupancyClient, OccupancyClient
-from occupancy_client.core import RetryPolicy, Voxels
+from occupancy_client.client import AsyncOccupancyClient, AsyncSceneHandle, OccupancyClient, SceneHandle
+from occupancy_client.core import Collision, Esdf, RetryPolicy, Voxels
 from occupancy_client.errors import (
     FieldError,
     InvalidRequest,
     OccupancyError,
     Overloaded,
     ProtocolError,
+    SceneNotFound,
     ServerError,
     TransportError,
     Unauthorized,
@@ -27,10 +28,15 @@ from occupancy_client.results import (
     STATE_FREE,
     STATE_OCCUPIED,
     STATE_UNKNOWN,
+    CollisionResult,
     DepthMap,
+    DistanceField,
+    EsdfPoints,
     Grid,
     ModelInfo,
     OccupancyResult,
+    PointCloud2,
+    SceneRef,
 )
 from occupancy_client.views import Camera, SceneInfo, View, read_scene, views_from_scene
 
@@ -39,8 +45,14 @@ __all__ = [
     "STATE_OCCUPIED",
     "STATE_UNKNOWN",
     "AsyncOccupancyClient",
+    "AsyncSceneHandle",
     "Camera",
+    "Collision",
+    "CollisionResult",
     "DepthMap",
+    "DistanceField",
+    "Esdf",
+    "EsdfPoints",
     "FieldError",
     "Grid",
     "InvalidRequest",
@@ -49,9 +61,13 @@ __all__ = [
     "OccupancyError",
     "OccupancyResult",
     "Overloaded",
+    "PointCloud2",
     "ProtocolError",
     "RetryPolicy",
+    "SceneHandle",
     "SceneInfo",
+    "SceneNotFound",
+    "SceneRef",
     "ServerError",
     "TransportError",
     "Unauthorized",

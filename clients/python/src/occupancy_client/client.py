@@ -13,7 +13,7 @@ from collections.abc import Iterable, Sequence
 import httpx
 
 from occupancy_client.core import MULTIPART_THRESHOLD_BYTES, ClientCore, Flow, Send, Sleep
-from occupancy_client.results import ModelInfo, OccupancyResult
+from occupancy_client.results import ModelInfo, OccupancyResult, SceneRef
 from occupancy_client.views import Camera, View
 
 DEFAULT_TIMEOUT = 120.0  # s; a CPU inference of a full grid with visibility takes seconds
@@ -114,7 +114,10 @@ class OccupancyClient:
         depth: Iterable[Camera] | Camera | None = None,
         points=None,
         mesh: bool = False,
+        esdf=None,
+        collision=None,
         frame_id: str = "world",
+        T_frame_workspace=None,
         upload: str = "auto",
         response_format: str = "auto",
         request_id: str | None = None,
@@ -125,6 +128,12 @@ class OccupancyClient:
         :param depth: cameras (`Camera`, or `View`s: their own cameras) to render z-depth maps for.
         :param points: (N, 3) world points to query alpha at.
         :param mesh: also return a marching-cubes mesh as binary PLY bytes.
+        :param esdf: a signed distance field (`result.esdf`): True (distance + gradient over the workspace), a dict
+            or an `Esdf` (sub-box, voxel size, cap, unknown policy, query points).
+        :param collision: spheres to check (`result.collision`): a `Collision`, an (S, 4) array of x, y, z, radius,
+            or a (centers (S, 3), radii (S,)) pair.
+        :param frame_id, T_frame_workspace: the frame of every pose, point and answer: the model's (``"world"``),
+            or yours (e.g. ``"base_link"``) with T_frame_workspace (4, 4), the workspace's pose in it.
         """
         return self._run(
             self.core.occupancy_flow(
@@ -133,12 +142,34 @@ class OccupancyClient:
                 depth=depth,
                 points=points,
                 mesh=mesh,
+                esdf=esdf,
+                collision=collision,
                 frame_id=frame_id,
+                T_frame_workspace=T_frame_workspace,
                 upload=upload,
                 response_format=response_format,
                 request_id=request_id,
             )
         )
+
+    def create_scene(
+        self,
+        views: Sequence[View] | View,
+        *,
+        frame_id: str = "world",
+        T_frame_workspace=None,
+        upload: str = "auto",
+        request_id: str | None = None,
+    ) -> SceneHandle:
+        """POST /scenes: encode `views` once on the server and cache the scene; query it many times with the
+        returned handle (`SceneHandle.query`), which deletes it on leaving a ``with`` block. The scene lives in one
+        server instance's memory until `handle.expires_at`; see docs/api.md for load balancers."""
+        ref = self._run(
+            self.core.scene_flow(
+                views, frame_id=frame_id, T_frame_workspace=T_frame_workspace, upload=upload, request_id=request_id
+            )
+        )
+        return SceneHandle(self, ref)
 
     def model(self) -> ModelInfo:
         """GET /model: the served model's manifest summary and limits."""
@@ -214,7 +245,10 @@ class AsyncOccupancyClient:
         depth: Iterable[Camera] | Camera | None = None,
         points=None,
         mesh: bool = False,
+        esdf=None,
+        collision=None,
         frame_id: str = "world",
+        T_frame_workspace=None,
         upload: str = "auto",
         response_format: str = "auto",
         request_id: str | None = None,
@@ -227,12 +261,32 @@ class AsyncOccupancyClient:
                 depth=depth,
                 points=points,
                 mesh=mesh,
+                esdf=esdf,
+                collision=collision,
                 frame_id=frame_id,
+                T_frame_workspace=T_frame_workspace,
                 upload=upload,
                 response_format=response_format,
                 request_id=request_id,
             )
         )
+
+    async def create_scene(
+        self,
+        views: Sequence[View] | View,
+        *,
+        frame_id: str = "world",
+        T_frame_workspace=None,
+        upload: str = "auto",
+        request_id: str | None = None,
+    ) -> AsyncSceneHandle:
+        """POST /scenes (see `OccupancyClient.create_scene`); the handle is an async context manager."""
+        ref = await self._run(
+            self.core.scene_flow(
+                views, frame_id=frame_id, T_frame_workspace=T_frame_workspace, upload=upload, request_id=request_id
+            )
+        )
+        return AsyncSceneHandle(self, ref)
 
     async def model(self) -> ModelInfo:
         return await self._run(self.core.model_flow())
@@ -254,3 +308,84 @@ class AsyncOccupancyClient:
 
     async def __aexit__(self, *exc) -> None:
         await self.aclose()
+
+
+class SceneHandle:
+    """A scene cached by `OccupancyClient.create_scene`: `query(...)` computes outputs on it without sending or
+    encoding the views again; `delete()` frees it (leaving a ``with`` block does, ignoring a scene already gone).
+    `ref` holds the server's answer: `scene_id`, `expires_at`, `memory_bytes`, `instance`."""
+
+    def __init__(self, client: OccupancyClient, ref: SceneRef):
+        self.client = client
+        self.ref = ref
+
+    @property
+    def scene_id(self) -> str:
+        return self.ref.scene_id
+
+    @property
+    def expires_at(self):
+        return self.ref.expires_at
+
+    def query(
+        self,
+        *,
+        voxels=None,
+        depth: Iterable[Camera] | Camera | None = None,
+        points=None,
+        mesh: bool = False,
+        esdf=None,
+        collision=None,
+        response_format: str = "auto",
+        request_id: str | None = None,
+    ) -> OccupancyResult:
+        """POST /scenes/{id}/query: the outputs of `OccupancyClient.occupancy` (no voxel grid unless asked), on the
+        cached scene. `SceneNotFound` once it expired, was evicted or deleted, or on another instance."""
+        return self.client._run(
+            self.client.core.scene_query_flow(
+                self.ref,
+                voxels=voxels,
+                depth=depth,
+                points=points,
+                mesh=mesh,
+                esdf=esdf,
+                collision=collision,
+                response_format=response_format,
+                request_id=request_id,
+            )
+        )
+
+    def delete(self, missing_ok: bool = False) -> bool:
+        """DELETE /scenes/{id}: True when deleted; with `missing_ok`, False (not `SceneNotFound`) when already gone."""
+        return self.client._run(self.client.core.scene_delete_flow(self.ref, missing_ok=missing_ok))
+
+    def __enter__(self) -> SceneHandle:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.delete(missing_ok=True)
+
+
+class AsyncSceneHandle:
+    """The asyncio twin of `SceneHandle` (``async with``)."""
+
+    def __init__(self, client: AsyncOccupancyClient, ref: SceneRef):
+        self.client = client
+        self.ref = ref
+
+    @property
+    def scene_id(self) -> str:
+        return self.ref.scene_id
+
+    async def query(self, **kw) -> OccupancyResult:
+        """POST /scenes/{id}/query (the keywords of `SceneHandle.query`)."""
+        return await self.client._run(self.client.core.scene_query_flow(self.ref, **kw))
+
+    async def delete(self, missing_ok: bool = False) -> bool:
+        return await self.client._run(self.client.core.scene_delete_flow(self.ref, missing_ok=missing_ok))
+
+    async def __aenter__(self) -> AsyncSceneHandle:
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.delete(missing_ok=True)

@@ -15,7 +15,7 @@ import random
 import time
 import uuid
 from collections.abc import Callable, Generator, Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 
 import httpx
@@ -29,17 +29,20 @@ from occupancy_client.errors import (
     OccupancyError,
     Overloaded,
     ProtocolError,
+    SceneNotFound,
     ServerError,
     TransportError,
     Unauthorized,
 )
-from occupancy_client.results import ModelInfo, OccupancyResult, parse_json_result, parse_npz_result
+from occupancy_client.results import ModelInfo, OccupancyResult, SceneRef, parse_json_result, parse_npz_result
 from occupancy_client.views import Camera, View
 
 JSON = "application/json"
 NPZ = "application/x-npz"
-ENCODINGS = ("alpha_f16", "state_u8", "visibility_u8", "occupied_points")
+ENCODINGS = ("alpha_f16", "state_u8", "visibility_u8", "occupied_points", "occupied_points_pc2", "octomap_bt")
 GRIDS = ("state_u8", "alpha_f16", "visibility_u8")  # voxels="all"
+ESDF_ENCODINGS = ("distance_f32", "gradient_f32")
+UNKNOWN_AS = ("occupied", "free")
 MULTIPART_THRESHOLD_BYTES = 1 << 20  # upload="auto": multipart once the images add up to 1 MiB
 
 
@@ -47,7 +50,9 @@ MULTIPART_THRESHOLD_BYTES = 1 << 20  # upload="auto": multipart once the images 
 class Voxels:
     """``outputs.voxels``: a grid over the model's workspace box or a sub-box of it.
 
-    :param encoding: any of alpha_f16, state_u8, visibility_u8, occupied_points.
+    :param encoding: any of alpha_f16, state_u8, visibility_u8, occupied_points, occupied_points_pc2 (a ROS
+        PointCloud2 buffer of the occupied centres and their alpha: `Grid.pointcloud2`), octomap_bt (an OctoMap
+        binary tree: `Grid.octomap_bt`; bounds_min must be a whole number of voxels from the world origin).
     :param bounds_min, bounds_max: sub-box corners (m); None: the workspace's.
     :param voxel_size: edge (m), >= 0.002; None: the model's native resolution.
     :param threshold: alpha at or above which a voxel counts as occupied; None: the server's default (0.5).
@@ -95,6 +100,148 @@ def as_voxels(voxels) -> Voxels | None:
     if isinstance(voxels, dict):
         return Voxels(**voxels)
     raise TypeError(f"voxels must be a bool, 'all', encoding name(s), a dict or a Voxels, got {type(voxels).__name__}")
+
+
+def _vec3(v) -> list[float]:
+    return [float(x) for x in np.asarray(v, dtype=np.float64).reshape(3)]
+
+
+def _points_array(points, what: str) -> dict:
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"{what} must be an (N, 3) array, got shape {list(pts.shape)}")
+    return encode_array(pts.astype(np.float32 if pts.dtype == np.float32 else np.float64))
+
+
+def _unknown_as(value: str | None) -> None:
+    if value is not None and value not in UNKNOWN_AS:
+        raise ValueError(f"unknown_as must be one of {list(UNKNOWN_AS)}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class Esdf:
+    """``outputs.esdf``: a Euclidean signed distance field over the workspace box or a sub-box of it.
+
+    Distances (m) are between voxel centres, less half a voxel: positive in free space, negative inside occupied
+    voxels, zero on the faces between them, capped at +-max_distance (see the service's docs/api.md).
+
+    :param encoding: distance_f32 (nx, ny, nz) and / or gradient_f32 (nx, ny, nz, 3); () for point queries only.
+    :param bounds_min, bounds_max: sub-box corners (m); None: the workspace's.
+    :param voxel_size: edge (m), >= 0.005; None: the server's default (0.01).
+    :param threshold: alpha at or above which a voxel is occupied; None: 0.5.
+    :param max_distance: the cap (m); None: 0.2.
+    :param unknown_as: "occupied" (the server's default) or "free": what voxels no source view sees count as.
+    :param points: (N, 3) world points to interpolate distance and gradient at (`DistanceField.at_points`).
+    """
+
+    encoding: tuple[str, ...] = ESDF_ENCODINGS
+    bounds_min: tuple[float, float, float] | None = None
+    bounds_max: tuple[float, float, float] | None = None
+    voxel_size: float | None = None
+    threshold: float | None = None
+    max_distance: float | None = None
+    unknown_as: str | None = None
+    points: np.ndarray | None = field(default=None, compare=False)
+
+    def __post_init__(self):
+        enc = (self.encoding,) if isinstance(self.encoding, str) else tuple(self.encoding)
+        bad = [e for e in enc if e not in ESDF_ENCODINGS]
+        if bad:
+            raise ValueError(f"unknown esdf encoding {bad[0]!r}; choose from {list(ESDF_ENCODINGS)}")
+        object.__setattr__(self, "encoding", enc)
+        _unknown_as(self.unknown_as)
+
+    def to_json(self) -> dict:
+        out: dict = {"encoding": list(self.encoding)}
+        for name in ("bounds_min", "bounds_max"):
+            if getattr(self, name) is not None:
+                out[name] = _vec3(getattr(self, name))
+        for name in ("voxel_size", "threshold", "max_distance"):
+            if getattr(self, name) is not None:
+                out[name] = float(getattr(self, name))
+        if self.unknown_as is not None:
+            out["unknown_as"] = self.unknown_as
+        if self.points is not None:
+            out["points"] = _points_array(self.points, "esdf points")
+        return out
+
+
+def as_esdf(esdf) -> Esdf | None:
+    """None/False: no field; True: distance + gradient over the workspace; a dict of Esdf fields; or an Esdf."""
+    if esdf is None or esdf is False:
+        return None
+    if esdf is True:
+        return Esdf()
+    if isinstance(esdf, Esdf):
+        return esdf
+    if isinstance(esdf, dict):
+        return Esdf(**esdf)
+    raise TypeError(f"esdf must be a bool, a dict or an Esdf, got {type(esdf).__name__}")
+
+
+@dataclass(frozen=True)
+class Collision:
+    """``outputs.collision``: spheres (the robot's collision model, as in cuRobo and MoveIt) against the distance
+    field of the whole workspace; each answered with its clearance (distance at the centre - radius, m) and whether
+    it collides (clearance < 0).
+
+    :param centers (S, 3): sphere centres in the world frame (m).
+    :param radii (S,): radii (m), each below the field's max_distance.
+    :param voxel_size, threshold, max_distance, unknown_as: the field's; None: those of the request's `Esdf` when it
+        has one, else the server's defaults (0.01 m, 0.5, 0.2 m, "occupied").
+    """
+
+    centers: np.ndarray = field(compare=False)
+    radii: np.ndarray = field(compare=False)
+    voxel_size: float | None = None
+    threshold: float | None = None
+    max_distance: float | None = None
+    unknown_as: str | None = None
+
+    def __post_init__(self):
+        c = np.asarray(self.centers, dtype=np.float64)
+        r = np.asarray(self.radii, dtype=np.float64).reshape(-1)
+        if c.ndim != 2 or c.shape[1] != 3 or len(r) != len(c) or not len(c):
+            raise ValueError(f"need centers (S, 3) and radii (S,) with S >= 1, got {list(c.shape)}, {list(r.shape)}")
+        object.__setattr__(self, "centers", c)
+        object.__setattr__(self, "radii", r)
+        _unknown_as(self.unknown_as)
+
+    @classmethod
+    def from_array(cls, spheres, **kw) -> Collision:
+        """(S, 4) rows x, y, z, radius."""
+        a = np.asarray(spheres, dtype=np.float64)
+        if a.ndim != 2 or a.shape[1] != 4:
+            raise ValueError(f"spheres must be an (S, 4) array of x, y, z, radius, got shape {list(a.shape)}")
+        return cls(a[:, :3], a[:, 3], **kw)
+
+    def to_json(self) -> dict:
+        out: dict = {
+            "spheres": [
+                {"center": [float(x) for x in c], "radius": float(r)}
+                for c, r in zip(self.centers, self.radii, strict=True)
+            ]
+        }
+        for name in ("voxel_size", "threshold", "max_distance"):
+            if getattr(self, name) is not None:
+                out[name] = float(getattr(self, name))
+        if self.unknown_as is not None:
+            out["unknown_as"] = self.unknown_as
+        return out
+
+
+def as_collision(collision) -> Collision | None:
+    """None: no query; a Collision; an (S, 4) array of x, y, z, radius; a (centers, radii) pair; or a dict of
+    Collision fields."""
+    if collision is None:
+        return None
+    if isinstance(collision, Collision):
+        return collision
+    if isinstance(collision, dict):
+        return Collision(**collision)
+    if isinstance(collision, tuple) and len(collision) == 2:
+        return Collision(*collision)
+    return Collision.from_array(collision)
 
 
 # ---------------------------------------------------------------- operations the drivers run
@@ -240,6 +387,8 @@ def error_from_response(response: httpx.Response) -> OccupancyError | None:
         return InvalidRequest(message, **kw)
     if status in (401, 403):
         return Unauthorized(message, **kw)
+    if status == 404 and any(e.field == "scene_id" for e in errors):
+        return SceneNotFound(message, **kw)
     if status == 503:
         return Overloaded(message, retry_after=parse_retry_after(response.headers.get("retry-after")), **kw)
     if status >= 500:
@@ -264,6 +413,29 @@ def transport_error(exc: Exception, request: httpx.Request) -> TransportError:
 
 
 # ---------------------------------------------------------------- the shared client core
+
+INSTANCE_HEADER = "X-Occupancy-Instance"  # names the server instance; a scene lives in one instance's memory
+
+
+def _frame_field(T_frame_workspace) -> dict:
+    if T_frame_workspace is None:
+        return {}
+    T = np.asarray(T_frame_workspace, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise ValueError(f"T_frame_workspace must be a 4x4 matrix, got shape {list(T.shape)}")
+    return {"T_frame_workspace": T.tolist()}
+
+
+def _as_views(views) -> list[View]:
+    views = [views] if isinstance(views, View) else list(views)
+    if not views:
+        raise ValueError("give at least one View")
+    for i, v in enumerate(views):
+        if not isinstance(v, View):
+            raise TypeError(
+                f"views[{i}] must be a View (see View.from_array / from_file / from_scene), got {type(v).__name__}"
+            )
+    return views
 
 
 def _multipart(meta: dict, views: Sequence[View]) -> tuple[bytes, str]:
@@ -329,26 +501,35 @@ class ClientCore:
         depth: Iterable[Camera] | None = None,
         points=None,
         mesh: bool = False,
+        esdf=None,
+        collision=None,
         frame_id: str = "world",
         upload: str = "auto",
         response_format: str = "auto",
         request_id: str | None = None,
+        T_frame_workspace=None,
     ) -> httpx.Request:
         """Build POST /occupancy.
 
+        Frame: poses, points and sphere centres are in `frame_id`, the model's frame (``"world"``) unless
+        `T_frame_workspace` (4, 4) gives the workspace's pose in your frame (e.g. base_link); the answer comes back
+        in that frame.
+
         Body: JSON with base64 images, or multipart/form-data (a "request" JSON part plus raw "image_<i>" parts) when
         ``upload="multipart"``, or with ``upload="auto"`` once the encoded images add up to 1 MiB.
-        Response: npz when ``response_format="npz"``, or with ``"auto"`` whenever a voxel grid or a depth map is
-        requested (no base64 inflation, no JSON parsing of megabytes); JSON otherwise.
+        Response: npz when ``response_format="npz"``, or with ``"auto"`` whenever a voxel grid, a depth map or an
+        ESDF grid is requested (no base64 inflation, no JSON parsing of megabytes); JSON otherwise.
         """
-        views = [views] if isinstance(views, View) else list(views)
-        if not views:
-            raise ValueError("give at least one View")
-        for i, v in enumerate(views):
-            if not isinstance(v, View):
-                raise TypeError(
-                    f"views[{i}] must be a View (see View.from_array / from_file / from_scene), got {type(v).__name__}"
-                )
+        views = _as_views(views)
+        outputs, want_npz = self.outputs(voxels, depth, points, mesh, esdf, collision, response_format)
+        extra = {"outputs": outputs, **_frame_field(T_frame_workspace)}
+        return self._views_request("occupancy", views, extra, frame_id, upload, want_npz, request_id)
+
+    @staticmethod
+    def outputs(
+        voxels=None, depth=None, points=None, mesh=False, esdf=None, collision=None, response_format="auto"
+    ) -> tuple[dict, bool]:
+        """The `outputs` object of a request, and whether to ask for the npz answer (`occupancy_request`)."""
         vox = as_voxels(voxels)
         cams = [depth] if isinstance(depth, Camera) else list(depth or [])
         outputs: dict = {"mesh": bool(mesh)}
@@ -357,15 +538,24 @@ class ClientCore:
         if cams:
             outputs["depth"] = [c.depth_fields() for c in cams]
         if points is not None:
-            pts = np.asarray(points)
-            if pts.ndim != 2 or pts.shape[1] != 3:
-                raise ValueError(f"points must be an (N, 3) array, got shape {list(pts.shape)}")
-            outputs["points"] = encode_array(pts.astype(np.float32 if pts.dtype == np.float32 else np.float64))
+            outputs["points"] = _points_array(points, "points")
+        field_spec = as_esdf(esdf)
+        if field_spec is not None:
+            outputs["esdf"] = field_spec.to_json()
+        spheres = as_collision(collision)
+        if spheres is not None:
+            outputs["collision"] = spheres.to_json()
         if response_format not in ("auto", "json", "npz"):
             raise ValueError(f"response_format must be 'auto', 'json' or 'npz', got {response_format!r}")
+        grids = vox is not None or bool(cams) or (field_spec is not None and bool(field_spec.encoding))
+        return outputs, response_format == "npz" or (response_format == "auto" and grids)
+
+    def _views_request(
+        self, path: str, views: list[View], extra: dict, frame_id: str, upload: str, want_npz: bool, request_id
+    ) -> httpx.Request:
+        """POST `path` with `views` (JSON with base64 images, or multipart) and the other top-level fields `extra`."""
         if upload not in ("auto", "json", "multipart"):
             raise ValueError(f"upload must be 'auto', 'json' or 'multipart', got {upload!r}")
-        want_npz = response_format == "npz" or (response_format == "auto" and (vox is not None or bool(cams)))
         multipart = upload == "multipart" or (
             upload == "auto" and sum(len(v.image) for v in views) >= self.multipart_threshold
         )
@@ -377,14 +567,53 @@ class ClientCore:
             if not multipart:
                 spec["image"] = b64encode(v.image)
             specs.append(spec)
-        meta = {"views": specs, "frame_id": frame_id, "outputs": outputs}
+        meta = {"views": specs, "frame_id": frame_id, **extra}
         headers = self.headers(NPZ if want_npz else JSON, request_id or uuid.uuid4().hex)
         if multipart:
             body, content_type = _multipart(meta, views)
         else:
             body, content_type = json.dumps(meta, separators=(",", ":")).encode(), JSON
         headers["Content-Type"] = content_type
-        return httpx.Request("POST", self.url("occupancy"), content=body, headers=headers)
+        return httpx.Request("POST", self.url(path), content=body, headers=headers)
+
+    def scene_request(
+        self,
+        views: Sequence[View] | View,
+        frame_id: str = "world",
+        upload: str = "auto",
+        request_id: str | None = None,
+        T_frame_workspace=None,
+    ) -> httpx.Request:
+        """Build POST /scenes: encode `views` once on the server and cache the scene (body as `occupancy_request`;
+        its queries and answers are in `frame_id`)."""
+        extra = _frame_field(T_frame_workspace)
+        return self._views_request("scenes", _as_views(views), extra, frame_id, upload, False, request_id)
+
+    def scene_query_request(
+        self,
+        scene: SceneRef,
+        voxels=None,
+        depth: Iterable[Camera] | None = None,
+        points=None,
+        mesh: bool = False,
+        esdf=None,
+        collision=None,
+        response_format: str = "auto",
+        request_id: str | None = None,
+    ) -> httpx.Request:
+        """Build POST /scenes/{id}/query (outputs as `occupancy_request`'s, but no voxel grid unless asked). Sends
+        `X-Occupancy-Instance: <scene.instance>`, for a load balancer that keeps scene requests on their instance."""
+        outputs, want_npz = self.outputs(voxels, depth, points, mesh, esdf, collision, response_format)
+        headers = self.headers(NPZ if want_npz else JSON, request_id or uuid.uuid4().hex)
+        headers["Content-Type"] = JSON
+        headers[INSTANCE_HEADER] = scene.instance
+        body = json.dumps({"outputs": outputs}, separators=(",", ":")).encode()
+        return httpx.Request("POST", self.url(f"scenes/{scene.scene_id}/query"), content=body, headers=headers)
+
+    def scene_delete_request(self, scene: SceneRef) -> httpx.Request:
+        """Build DELETE /scenes/{id}."""
+        headers = {**self.headers(), INSTANCE_HEADER: scene.instance}
+        return httpx.Request("DELETE", self.url(f"scenes/{scene.scene_id}"), headers=headers)
 
     # ---- responses
 
@@ -427,6 +656,28 @@ class ClientCore:
     def occupancy_flow(self, views, **kw) -> Flow:
         response = yield from self.exchange(self.occupancy_request(views, **kw))
         return self.parse_occupancy(response)
+
+    def scene_flow(self, views, **kw) -> Flow:
+        response = yield from self.exchange(self.scene_request(views, **kw))
+        try:
+            return SceneRef.from_json(response.json())
+        except (ValueError, KeyError, TypeError) as e:
+            raise ProtocolError(f"cannot read POST /scenes: {e}", status_code=response.status_code) from e
+
+    def scene_query_flow(self, scene: SceneRef, **kw) -> Flow:
+        response = yield from self.exchange(self.scene_query_request(scene, **kw))
+        return self.parse_occupancy(response)
+
+    def scene_delete_flow(self, scene: SceneRef, missing_ok: bool = False) -> Flow:
+        """DELETE the scene: True when deleted; with `missing_ok`, False where the server no longer has it (404)
+        instead of `SceneNotFound`."""
+        try:
+            yield from self.exchange(self.scene_delete_request(scene))
+        except SceneNotFound:
+            if missing_ok:
+                return False
+            raise
+        return True
 
     def model_flow(self) -> Flow:
         response = yield from self.exchange(httpx.Request("GET", self.url("model"), headers=self.headers()))

@@ -56,6 +56,12 @@ class Unauthorized(OccupancyError):
     """401: missing or wrong API key."""
 
 
+class SceneNotFound(OccupancyError):
+    """404 on a scene: it expired, was deleted or evicted, belongs to another API key, or lives on another server
+    instance (behind a load balancer, keep scene requests on the instance named by `SceneRef.instance`). Create the
+    scene again. Never retried."""
+
+
 class Overloaded(OccupancyError):
     """503: the server is at capacity (or not ready yet). `retry_after` is the server's hint in seconds (or None)."""
 
