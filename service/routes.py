@@ -261,26 +261,47 @@ async def _within(awaitable, deadline: Deadline, what: str):
     openapi_extra=OCCUPANCY_BODY,
 )
 async def occupancy(request: Request):
+    svc, deadline, t_arrival = _arrival(request)
+    media = _media_type(request, JSON_TYPES + MULTIPART_TYPES)
+    _check_ready(svc)
+    return await _admitted(svc, lambda ticket: _occupancy(request, svc, ticket, deadline, media, t_arrival))
+
+
+def _arrival(request: Request) -> tuple[ServiceState, Deadline, float]:
+    """The service, the request's deadline (from now) and its arrival time (perf_counter s)."""
     svc = service(request)
-    deadline = svc.limiter.deadline(svc.settings.request_timeout_s)
-    t_arrival = request.scope.get("state", {}).get("t0", time.perf_counter())
+    return (
+        svc,
+        svc.limiter.deadline(svc.settings.request_timeout_s),
+        request.scope.get("state", {}).get("t0", time.perf_counter()),
+    )
+
+
+def _media_type(request: Request, allowed: tuple[str, ...]) -> str:
+    """The request's media type, or 415 naming the allowed ones."""
     media = (request.headers.get("content-type") or "").split(";")[0].strip().lower()
-    if media not in JSON_TYPES + MULTIPART_TYPES:
+    if media not in allowed:
         raise ApiError(
-            415,
-            "Content-Type",
-            f"must be application/json or multipart/form-data, got {media or 'none'!r}",
-            "unsupported_media_type",
+            415, "Content-Type", f"must be {' or '.join(allowed)}, got {media or 'none'!r}", "unsupported_media_type"
         )
+    return media
+
+
+def _check_ready(svc: ServiceState) -> None:
     if not svc.ready:
         raise _not_ready(svc)
-    try:  # admission before any of the body is read
+
+
+async def _admitted(svc: ServiceState, handler):
+    """Take an admission ticket before any of the body is read (503 at capacity), run `handler(ticket)` holding it,
+    and answer a passed deadline with 503."""
+    try:
         ticket = svc.limiter.admit()
     except AtCapacity:
         raise _at_capacity(svc) from None
     with ticket:
         try:
-            return await _occupancy(request, svc, ticket, deadline, media, t_arrival)
+            return await handler(ticket)
         except DeadlineExceeded as e:
             raise _past_deadline(svc, e) from None
 
@@ -460,28 +481,10 @@ def _scene_gauges(svc: ServiceState) -> None:
     openapi_extra=SCENE_BODY,
 )
 async def create_scene(request: Request):
-    svc = service(request)
-    deadline = svc.limiter.deadline(svc.settings.request_timeout_s)
-    t_arrival = request.scope.get("state", {}).get("t0", time.perf_counter())
-    media = (request.headers.get("content-type") or "").split(";")[0].strip().lower()
-    if media not in JSON_TYPES + MULTIPART_TYPES:
-        raise ApiError(
-            415,
-            "Content-Type",
-            f"must be application/json or multipart/form-data, got {media or 'none'!r}",
-            "unsupported_media_type",
-        )
-    if not svc.ready:
-        raise _not_ready(svc)
-    try:
-        ticket = svc.limiter.admit()
-    except AtCapacity:
-        raise _at_capacity(svc) from None
-    with ticket:
-        try:
-            return await _create_scene(request, svc, ticket, deadline, media, t_arrival)
-        except DeadlineExceeded as e:
-            raise _past_deadline(svc, e) from None
+    svc, deadline, t_arrival = _arrival(request)
+    media = _media_type(request, JSON_TYPES + MULTIPART_TYPES)
+    _check_ready(svc)
+    return await _admitted(svc, lambda ticket: _create_scene(request, svc, ticket, deadline, media, t_arrival))
 
 
 async def _create_scene(request: Request, svc: ServiceState, ticket: Ticket, deadline: Deadline, media, t_arrival):
@@ -559,28 +562,13 @@ async def _create_scene(request: Request, svc: ServiceState, ticket: Ticket, dea
     },
 )
 async def query_scene(request: Request, scene_id: str):
-    svc = service(request)
-    deadline = svc.limiter.deadline(svc.settings.request_timeout_s)
-    t_arrival = request.scope.get("state", {}).get("t0", time.perf_counter())
-    media = (request.headers.get("content-type") or "").split(";")[0].strip().lower()
-    if media not in JSON_TYPES:
-        raise ApiError(
-            415, "Content-Type", f"must be application/json, got {media or 'none'!r}", "unsupported_media_type"
-        )
-    if not svc.ready:
-        raise _not_ready(svc)
+    svc, deadline, t_arrival = _arrival(request)
+    _media_type(request, JSON_TYPES)
+    _check_ready(svc)
     entry = svc.scenes.get(scene_id, request.state.key_owner)
     if entry is None:
         raise _scene_not_found(svc, scene_id)
-    try:
-        ticket = svc.limiter.admit()
-    except AtCapacity:
-        raise _at_capacity(svc) from None
-    with ticket:
-        try:
-            return await _query_scene(request, svc, ticket, deadline, entry, t_arrival)
-        except DeadlineExceeded as e:
-            raise _past_deadline(svc, e) from None
+    return await _admitted(svc, lambda ticket: _query_scene(request, svc, ticket, deadline, entry, t_arrival))
 
 
 async def _query_scene(request: Request, svc: ServiceState, ticket: Ticket, deadline: Deadline, entry, t_arrival):

@@ -22,7 +22,7 @@ from fuzzing import (
     send,
 )
 from fuzzing import FuzzCase as Case
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 from service_fixtures import TEST_API_KEY
 
@@ -51,6 +51,7 @@ def test_valid_looking_requests(target, data):
     url, limits, client = target
     case = data.draw(fuzz_cases(limits), label="case")
     answer = send(client, url, case, AUTH, timeout=limits["request_timeout_s"] + 6)
+    event(f"{case.kind} -> {answer.status}")  # the mix, with --hypothesis-show-statistics
     problems = check_answer(case, answer, limits["request_timeout_s"])
     assert not problems, f"{answer.status}: {problems}"
 
