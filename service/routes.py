@@ -324,6 +324,16 @@ async def _occupancy(request: Request, svc: ServiceState, ticket: Ticket, deadli
     parse_ms = 1000.0 * (time.perf_counter() - t0)
     prepared = await run_in_threadpool(svc.adapter.prepare, req, images)
     del req, images
+    return await _compute_and_answer(
+        request, svc, ticket, deadline, lambda: svc.adapter.run(prepared, deadline), parse_ms, t_arrival, "inference"
+    )
+
+
+async def _compute_and_answer(
+    request: Request, svc: ServiceState, ticket: Ticket, deadline: Deadline, compute, parse_ms, t_arrival, what: str
+) -> Response:
+    """Run `compute()` (-> InferenceResult) in the ticket's compute slot, render it as JSON or npz (the `Accept`
+    header) with the stage timings, and answer it; an unexpected error is a 500 naming the request id."""
     request_id = request_id_of(request)
     npz = wants_npz(request.headers.get("accept"))
     model_ref = svc.model_ref
@@ -331,7 +341,7 @@ async def _occupancy(request: Request, svc: ServiceState, ticket: Ticket, deadli
 
     def job():
         t_start = time.perf_counter()
-        result = svc.adapter.run(prepared, deadline)
+        result = compute()
         result.timing_ms["parse"] = parse_ms
         result.timing_ms["queue"] = 1000.0 * (t_start - t_queued)
         result.timing_ms["total"] = 1000.0 * (time.perf_counter() - t_arrival)
@@ -342,7 +352,7 @@ async def _occupancy(request: Request, svc: ServiceState, ticket: Ticket, deadli
     except (InputError, DeadlineExceeded):
         raise
     except Exception:
-        log.exception("inference failed", extra={"fields": {"request_id": request_id}})
+        log.exception(f"{what} failed", extra={"fields": {"request_id": request_id}})
         raise ApiError(500, "server", "internal error; the request id is in the server log", "internal") from None
     request.scope["state"]["timing_ms"] = result.timing_ms
     svc.metrics.observe_stages(result.timing_ms)
@@ -585,13 +595,8 @@ async def _query_scene(request: Request, svc: ServiceState, ticket: Ticket, dead
         adapter.prepare_outputs, req.outputs, PreparedRequest(entry.frame.frame_id, [], frame=entry.frame)
     )
     del req
-    request_id = request_id_of(request)
-    npz = wants_npz(request.headers.get("accept"))
-    model_ref = svc.model_ref
-    t_queued = time.perf_counter()
 
-    def job():
-        t_start = time.perf_counter()
+    def compute():
         if not entry.lock.acquire(timeout=max(deadline.remaining(), 0.0)):  # a query on this scene still runs
             raise DeadlineExceeded("scene_lock")
         try:
@@ -600,28 +605,12 @@ async def _query_scene(request: Request, svc: ServiceState, ticket: Ticket, dead
                 adapter.drop_scene_cache(entry.scene)  # its grids alone would pass the memory bound
         finally:
             entry.lock.release()
-        result.timing_ms["parse"] = parse_ms
-        result.timing_ms["queue"] = 1000.0 * (t_start - t_queued)
-        result.timing_ms["total"] = 1000.0 * (time.perf_counter() - t_arrival)
-        return result, (render_npz if npz else render_json)(result, request_id, model_ref)
+        return result
 
     try:
-        result, payload = await ticket.run(job, deadline)
-    except (InputError, DeadlineExceeded):
-        raise
-    except Exception:
-        log.exception("scene query failed", extra={"fields": {"request_id": request_id}})
-        raise ApiError(500, "server", "internal error; the request id is in the server log", "internal") from None
-    _scene_gauges(svc)
-    request.scope["state"]["timing_ms"] = result.timing_ms
-    svc.metrics.observe_stages(result.timing_ms)
-    if npz:
-        return Response(
-            payload,
-            media_type=NPZ_MEDIA_TYPE,
-            headers={"Content-Disposition": f'attachment; filename="occupancy-{request_id}.npz"'},
-        )
-    return Response(payload, media_type="application/json")
+        return await _compute_and_answer(request, svc, ticket, deadline, compute, parse_ms, t_arrival, "scene query")
+    finally:
+        _scene_gauges(svc)
 
 
 @router.delete(
