@@ -26,6 +26,7 @@ RUN mkdir -p occupancy service export \
 COPY occupancy ./occupancy
 COPY service ./service
 COPY export ./export
+COPY cli ./cli
 RUN python -m pip install --no-deps . && rm -rf build *.egg-info
 
 COPY models/default ./models/default

@@ -1,7 +1,7 @@
 """Training: random source eye views, one random RGB-D target camera per step, MSE + 0.1 beta loss.
 
 Run single-process with `occupancy train --config cpu --data DIR --out RUN`, or distributed with
-`torchrun --nproc_per_node=N -m occupancy.cli train ...` (gloo on CPU, nccl on GPU).
+`torchrun --nproc_per_node=N -m occupancy_cli train ...` (gloo on CPU, nccl on GPU).
 """
 
 from __future__ import annotations

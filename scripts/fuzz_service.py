@@ -58,7 +58,7 @@ class _Server:
         self.env = {k: v for k, v in os.environ.items() if not k.startswith("OCCUPANCY_")} | env
 
     def start(self) -> _Server:
-        cmd = [sys.executable, "-m", "occupancy.cli", "serve", "--port", str(self.port), *self.args]
+        cmd = [sys.executable, "-m", "occupancy_cli", "serve", "--port", str(self.port), *self.args]
         self._log = open(self.log_path, "wb")  # noqa: SIM115 - closed in stop()
         self.proc = subprocess.Popen(cmd, cwd=REPO, env=self.env, stdout=self._log, stderr=subprocess.STDOUT)
         t0 = time.monotonic()

@@ -200,7 +200,7 @@ def start_server(serve_args: list[str], api_key: str | None, log_path: Path, tim
     env = {k: v for k, v in os.environ.items() if not k.startswith("OCCUPANCY_")}
     if api_key:
         env["OCCUPANCY_API_KEY"] = api_key
-    cmd = [sys.executable, "-m", "occupancy.cli", "serve", "--host", "127.0.0.1", "--port", str(port), *serve_args]
+    cmd = [sys.executable, "-m", "occupancy_cli", "serve", "--host", "127.0.0.1", "--port", str(port), *serve_args]
     with open(log_path, "wb") as log:
         proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"

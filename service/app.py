@@ -12,13 +12,13 @@ from fastapi import FastAPI
 
 from occupancy import __version__
 from occupancy.model_files import ModelFileError
-from service.engine_adapter import EngineAdapter
-from service.errors import install_handlers
-from service.middleware import RequestContextMiddleware
-from service.openapi import build_openapi
-from service.routes import router
-from service.settings import Settings
-from service.state import ServiceState
+from occupancy_service.engine_adapter import EngineAdapter
+from occupancy_service.errors import install_handlers
+from occupancy_service.middleware import RequestContextMiddleware
+from occupancy_service.openapi import build_openapi
+from occupancy_service.routes import router
+from occupancy_service.settings import Settings
+from occupancy_service.state import ServiceState
 
 log = logging.getLogger("occupancy.service")
 

@@ -34,8 +34,15 @@ from occupancy.formats import POINTCLOUD2_DTYPE, pointcloud2
 from occupancy.grid import GridError, WorkspaceGrid
 from occupancy.images import ImageError, inspect_image
 from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError, load_manifest
-from service.arrays import ArrayError, b64decode, decode_array
-from service.schemas import CollisionSpec, DepthSpec, EsdfSpec, OccupancyMultipartRequest, OccupancyRequest, ViewSpec
+from occupancy_service.arrays import ArrayError, b64decode, decode_array
+from occupancy_service.schemas import (
+    CollisionSpec,
+    DepthSpec,
+    EsdfSpec,
+    OccupancyMultipartRequest,
+    OccupancyRequest,
+    ViewSpec,
+)
 
 log = logging.getLogger("occupancy.service")
 

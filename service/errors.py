@@ -11,7 +11,7 @@ from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import Response
 
-from service.engine_adapter import InputError
+from occupancy_service.engine_adapter import InputError
 
 log = logging.getLogger("occupancy.service")
 

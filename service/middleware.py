@@ -9,8 +9,8 @@ import re
 import time
 import uuid
 
-from service.errors import ApiError
-from service.metrics import REJECT_REASONS, ServiceMetrics
+from occupancy_service.errors import ApiError
+from occupancy_service.metrics import REJECT_REASONS, ServiceMetrics
 
 access_log = logging.getLogger("occupancy.access")
 error_log = logging.getLogger("occupancy.service")

@@ -10,8 +10,8 @@ from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 from pydantic.json_schema import models_json_schema
 
-from service.middleware import REQUEST_ID_PATTERN
-from service.schemas import (
+from occupancy_service.middleware import REQUEST_ID_PATTERN
+from occupancy_service.schemas import (
     OccupancyMultipartRequest,
     OccupancyRequest,
     SceneMultipartRequest,
@@ -46,8 +46,8 @@ def build_openapi(app: FastAPI) -> dict:
 def openapi_json(app: FastAPI | None = None) -> str:
     """The document as committed to openapi/openapi.json (stable key order, trailing newline)."""
     if app is None:
-        from service.app import create_app
-        from service.settings import Settings
+        from occupancy_service.app import create_app
+        from occupancy_service.settings import Settings
 
         app = create_app(Settings())
     return json.dumps(app.openapi(), indent=2, ensure_ascii=False) + "\n"

@@ -8,8 +8,8 @@ import json
 
 import numpy as np
 
-from service.arrays import encode_array
-from service.engine_adapter import InferenceResult
+from occupancy_service.arrays import encode_array
+from occupancy_service.engine_adapter import InferenceResult
 
 NPZ_MEDIA_TYPE = "application/x-npz"
 VOXEL_KEYS = ("state", "alpha", "visibility", "occupied_points")

@@ -18,11 +18,11 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import JSONResponse, Response
 
 from occupancy.deadline import Deadline, DeadlineExceeded
-from service.engine_adapter import InputError, PreparedRequest
-from service.errors import ApiError, request_id_of, validation_items
-from service.limiter import AtCapacity, Ticket
-from service.responses import NPZ_MEDIA_TYPE, render_json, render_npz, wants_npz
-from service.schemas import (
+from occupancy_service.engine_adapter import InputError, PreparedRequest
+from occupancy_service.errors import ApiError, request_id_of, validation_items
+from occupancy_service.limiter import AtCapacity, Ticket
+from occupancy_service.responses import NPZ_MEDIA_TYPE, render_json, render_npz, wants_npz
+from occupancy_service.schemas import (
     MAX_VIEWS,
     ErrorResponse,
     HealthResponse,
@@ -35,7 +35,7 @@ from service.schemas import (
     SceneRequest,
     SceneResponse,
 )
-from service.state import ServiceState
+from occupancy_service.state import ServiceState
 
 log = logging.getLogger("occupancy.service")
 router = APIRouter()

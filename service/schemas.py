@@ -21,7 +21,7 @@ from occupancy.esdf import (
     MIN_MAX_DISTANCE,
     UNKNOWN_POLICIES,
 )
-from service.arrays import DTYPES
+from occupancy_service.arrays import DTYPES
 
 ENCODINGS = ("alpha_f16", "state_u8", "visibility_u8", "occupied_points", "occupied_points_pc2", "octomap_bt")
 ESDF_ENCODINGS = ("distance_f32", "gradient_f32")

@@ -5,11 +5,11 @@ from __future__ import annotations
 import logging
 import time
 
-from service.engine_adapter import EngineAdapter
-from service.limiter import InferenceLimiter
-from service.metrics import ServiceMetrics
-from service.scenes import SceneStore
-from service.settings import Settings
+from occupancy_service.engine_adapter import EngineAdapter
+from occupancy_service.limiter import InferenceLimiter
+from occupancy_service.metrics import ServiceMetrics
+from occupancy_service.scenes import SceneStore
+from occupancy_service.settings import Settings
 
 log = logging.getLogger("occupancy.service")
 

@@ -1,4 +1,4 @@
-"""Fixtures that run the HTTP service as a real subprocess (`python -m occupancy.cli serve`) on a free loopback port.
+"""Fixtures that run the HTTP service as a real subprocess (`python -m occupancy_cli serve`) on a free loopback port.
 
 Loaded from tests/conftest.py via `pytest_plugins`. Servers start lazily, on the first test that asks for them.
 The request helpers (png_bytes, synthetic_view, json_view) live in tests/request_builders.py, re-exported here.
@@ -48,7 +48,7 @@ class ServerProcess:
         self.proc: subprocess.Popen | None = None
 
     def start(self, wait: bool = True) -> ServerProcess:
-        cmd = [sys.executable, "-m", "occupancy.cli", "serve", "--port", str(self.port), *self.args]
+        cmd = [sys.executable, "-m", "occupancy_cli", "serve", "--port", str(self.port), *self.args]
         self._log = open(self.log_path, "wb")  # noqa: SIM115 - closed in stop()
         self.proc = subprocess.Popen(cmd, cwd=REPO, env=self.env, stdout=self._log, stderr=subprocess.STDOUT)
         if wait:

@@ -16,7 +16,6 @@ from scipy.spatial.transform import Rotation
 
 from occupancy import metrics
 from occupancy.camera import Camera, intrinsics_from_fov, look_at
-from occupancy.cli import build_parser
 from occupancy.data import (
     EVAL_SETTING_PRESETS,
     EVAL_SETTINGS,
@@ -51,6 +50,7 @@ from occupancy.evaluate import (
     write_results,
 )
 from occupancy.grid import WorkspaceGrid
+from occupancy_cli.main import build_parser
 
 WS_MIN, WS_MAX = (-0.3, -0.4, 0.0), (0.3, 0.4, 0.3)
 BOX_MIN, BOX_MAX = np.array([-0.06, -0.05, 0.0]), np.array([0.04, 0.07, 0.12])

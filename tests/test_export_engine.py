@@ -249,7 +249,7 @@ def test_export_cli_writes_a_loadable_model(tmp_path):
     save_checkpoint(tmp_path / "model.pt", build_model(ModelConfig.from_config(cfg)), None, 0, cfg)
     out = tmp_path / "export"
     subprocess.run(
-        [sys.executable, "-m", "occupancy.cli", "export", "--model", str(tmp_path / "model.pt"), "--out", str(out)],
+        [sys.executable, "-m", "occupancy_cli", "export", "--model", str(tmp_path / "model.pt"), "--out", str(out)],
         check=True,
         timeout=300,
         capture_output=True,
@@ -280,7 +280,7 @@ def test_engine_serves_a_model_that_reads_the_source_colours(tmp_path, scene, co
     net = build_model(ModelConfig.from_config(cfg)).eval()
     save_checkpoint(tmp_path / "model.pt", net, None, 0, cfg)
     out = tmp_path / "export"
-    export = [sys.executable, "-m", "occupancy.cli", "export", "--model", str(tmp_path / "model.pt"), "--out", str(out)]
+    export = [sys.executable, "-m", "occupancy_cli", "export", "--model", str(tmp_path / "model.pt"), "--out", str(out)]
     subprocess.run(export, check=True, timeout=300, capture_output=True)
     assert load_manifest(out)["model_config"]["point_colours"] is True
     engine = OccupancyEngine(out, precision="fp32", onnx_precision="fp32")
@@ -307,7 +307,7 @@ def test_int8_export_is_checksummed_close_to_fp32_and_chosen_by_auto(tmp_path, s
     cfg = load_config("tiny")
     torch.manual_seed(0)
     save_checkpoint(tmp_path / "model.pt", build_model(ModelConfig.from_config(cfg)), None, 0, cfg)
-    export = [sys.executable, "-m", "occupancy.cli", "export", "--model", str(tmp_path / "model.pt")]
+    export = [sys.executable, "-m", "occupancy_cli", "export", "--model", str(tmp_path / "model.pt")]
     out = tmp_path / "int8"
     subprocess.run(
         [*export, "--out", str(out), "--int8-calibration", str(sim_dataset), "--calibration-scenes", "1"],

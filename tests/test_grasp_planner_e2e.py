@@ -23,6 +23,7 @@ pytest.importorskip("occupancy_client", reason="the client is not installed: pip
 pytest.importorskip("scipy")
 sys.path.insert(0, str(REPO / "clients" / "examples"))
 import grasp_planner as gp  # noqa: E402
+
 from occupancy_client import OccupancyClient  # noqa: E402
 
 

@@ -8,7 +8,7 @@ import re
 import shlex
 from pathlib import Path
 
-from occupancy.cli import build_parser
+from occupancy_cli.main import build_parser
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
@@ -16,13 +16,13 @@ DOCS = [ROOT / "docs" / "own_rig.md"]  # docs pages whose commands are checked t
 
 
 def _readme_commands(text: str) -> list[str]:
-    """The lines of the markdown's ```bash blocks that run `occupancy` (directly or as `-m occupancy.cli`), then its
+    """The lines of the markdown's ```bash blocks that run `occupancy` (directly or as `-m occupancy_cli`), then its
     inline code spans that do (a span may wrap over lines)."""
     commands = []
     for block in re.findall(r"```bash\n(.*?)```", text, flags=re.S):
         for line in block.splitlines():
             line = line.split("  #")[0].strip()
-            if line.startswith("occupancy ") or " -m occupancy.cli " in line:
+            if line.startswith("occupancy ") or " -m occupancy_cli " in line:
                 commands.append(line)
     prose = re.sub(r"```.*?```", "", text, flags=re.S)
     commands += [span.replace("\n", " ") for span in re.findall(r"`(occupancy\s[a-z]+\b[^`]*)`", prose)]
@@ -37,7 +37,7 @@ def _subcommand_flags(parser: argparse.ArgumentParser) -> dict[str, set[str]]:
 def _flags_of(command: str) -> tuple[str, list[str]]:
     """(subcommand, --flags) of one command line; brackets of optional parts and `=values` are dropped."""
     tokens = shlex.split(command.replace("[", " ").replace("]", " ").split(">")[0])
-    start = tokens.index("occupancy.cli") if "occupancy.cli" in tokens else tokens.index("occupancy")
+    start = tokens.index("occupancy_cli") if "occupancy_cli" in tokens else tokens.index("occupancy")
     flags = [t.split("=")[0] for t in tokens[start + 2 :] if t.startswith("--")]
     return tokens[start + 1], flags
 
@@ -47,7 +47,7 @@ def test_flags_of_reads_optional_parts_and_module_form():
         "eval",
         ["--model", "--split", "--figures"],
     )
-    assert _flags_of("torchrun --nproc_per_node=2 -m occupancy.cli train --config tiny") == ("train", ["--config"])
+    assert _flags_of("torchrun --nproc_per_node=2 -m occupancy_cli train --config tiny") == ("train", ["--config"])
     assert _flags_of("occupancy openapi > openapi/openapi.json") == ("openapi", [])
 
 

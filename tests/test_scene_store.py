@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import pytest
 
-from service.metrics import ServiceMetrics
-from service.scenes import SceneStore
-from service.settings import Settings, SettingsError
+from occupancy_service.metrics import ServiceMetrics
+from occupancy_service.scenes import SceneStore
+from occupancy_service.settings import Settings, SettingsError
 
 
 class Clock:

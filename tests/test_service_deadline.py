@@ -23,8 +23,8 @@ from service_fixtures import (
 )
 
 from occupancy.camera import look_at
-from service.app import THREAD_EXIT_GRACE_S, create_app
-from service.settings import Settings
+from occupancy_service.app import THREAD_EXIT_GRACE_S, create_app
+from occupancy_service.settings import Settings
 
 PNG, CAM = synthetic_view(96, 54, seed=4)
 

@@ -79,7 +79,7 @@ def test_model_reports_limits(strict_server):
 
 def test_serve_refuses_an_empty_api_key():
     env = clean_env(OCCUPANCY_API_KEY="")
-    cmd = [sys.executable, "-m", "occupancy.cli", "serve", "--port", str(free_port())]
+    cmd = [sys.executable, "-m", "occupancy_cli", "serve", "--port", str(free_port())]
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0
     assert "OCCUPANCY_API_KEY is set but empty" in proc.stderr
@@ -184,7 +184,7 @@ def _corrupted_model(tmp_path):
 
 def test_refuses_corrupted_model(tmp_path):
     bad = _corrupted_model(tmp_path)
-    cmd = [sys.executable, "-m", "occupancy.cli", "serve", "--model", str(bad), "--port", str(free_port())]
+    cmd = [sys.executable, "-m", "occupancy_cli", "serve", "--model", str(bad), "--port", str(free_port())]
     proc = subprocess.run(cmd, cwd=REPO, env=clean_env(), capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0
     assert str(bad / "volume.onnx") in proc.stderr and "corrupted" in proc.stderr
@@ -193,7 +193,15 @@ def test_refuses_corrupted_model(tmp_path):
 def test_refuses_corrupted_model_in_app_startup(tmp_path):
     """Started by uvicorn directly (no CLI pre-check): the app's start-up refuses and logs the file."""
     bad = _corrupted_model(tmp_path)
-    cmd = [sys.executable, "-m", "uvicorn", "service.app:app_from_env", "--factory", "--port", str(free_port())]
+    cmd = [
+        sys.executable,
+        "-m",
+        "uvicorn",
+        "occupancy_service.app:app_from_env",
+        "--factory",
+        "--port",
+        str(free_port()),
+    ]
     proc = subprocess.run(
         cmd, cwd=REPO, env=clean_env(OCCUPANCY_MODEL_DIR=str(bad)), capture_output=True, text=True, timeout=120
     )
@@ -209,19 +217,19 @@ def test_refuses_int8_of_a_model_without_it(tmp_path):
         del manifest["files"][name]
         (plain / name).unlink()
     (plain / "manifest.json").write_text(json.dumps(manifest))
-    cmd = [sys.executable, "-m", "occupancy.cli", "serve", "--model", str(plain), "--onnx-precision", "int8"]
+    cmd = [sys.executable, "-m", "occupancy_cli", "serve", "--model", str(plain), "--onnx-precision", "int8"]
     proc = subprocess.run(cmd, cwd=REPO, env=clean_env(), capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0 and "lists no int8 files" in proc.stderr and "ONNX_PRECISION" in proc.stderr
 
 
 def test_missing_model_folder(tmp_path):
-    cmd = [sys.executable, "-m", "occupancy.cli", "serve", "--model", str(tmp_path / "nope")]
+    cmd = [sys.executable, "-m", "occupancy_cli", "serve", "--model", str(tmp_path / "nope")]
     proc = subprocess.run(cmd, cwd=REPO, env=clean_env(), capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0 and "manifest.json" in proc.stderr
 
 
 def test_openapi_is_fresh():
-    from service.openapi import openapi_json
+    from occupancy_service.openapi import openapi_json
 
     committed = (REPO / "openapi" / "openapi.json").read_text()
     assert json.loads(committed) == json.loads(openapi_json()), "openapi/openapi.json is stale: run `make openapi`"
@@ -229,7 +237,7 @@ def test_openapi_is_fresh():
 
 def test_openapi_cli_matches_file():
     proc = subprocess.run(
-        [sys.executable, "-m", "occupancy.cli", "openapi"], cwd=REPO, capture_output=True, text=True, timeout=120
+        [sys.executable, "-m", "occupancy_cli", "openapi"], cwd=REPO, capture_output=True, text=True, timeout=120
     )
     assert proc.returncode == 0
     assert proc.stdout == (REPO / "openapi" / "openapi.json").read_text()

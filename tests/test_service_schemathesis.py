@@ -12,7 +12,7 @@ import httpx
 from fuzzing import OPENAPI, schemathesis_command, schemathesis_generated, server_requests
 from service_fixtures import STRICT_LIMITS, TEST_API_KEY, ServerProcess
 
-from service.openapi import check_refs
+from occupancy_service.openapi import check_refs
 
 SEED = 20240607
 MAX_EXAMPLES = 25  # per operation in the fuzzing and stateful phases; most cases come from the coverage phase

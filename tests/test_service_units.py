@@ -13,12 +13,12 @@ from fastapi.testclient import TestClient
 from service_fixtures import json_view, synthetic_view
 
 from occupancy.images import header_size, image_format
-from service.app import create_app
-from service.arrays import ArrayError, b64decode, decode_array, encode_array
-from service.errors import format_loc
-from service.logs import JsonFormatter
-from service.responses import wants_npz
-from service.settings import Settings, SettingsError
+from occupancy_service.app import create_app
+from occupancy_service.arrays import ArrayError, b64decode, decode_array, encode_array
+from occupancy_service.errors import format_loc
+from occupancy_service.logs import JsonFormatter
+from occupancy_service.responses import wants_npz
+from occupancy_service.settings import Settings, SettingsError
 
 
 @pytest.fixture(scope="module")

@@ -272,7 +272,7 @@ def test_family_errors_name_file_key_and_problem():
 
 
 def test_simulate_rejects_a_bad_rig_file_by_name(tmp_path, capsys):
-    from occupancy.cli import main
+    from occupancy_cli.main import main
 
     rig = json.loads((ROOT / "occupancy" / "sim" / "rig.json").read_text())
     rig["head"]["tilt_deg"] = 120.0
@@ -319,9 +319,9 @@ def _tiny_family() -> dict:
 
 
 def test_simulate_rig_family_end_to_end(tmp_path):
-    from occupancy.cli import main
     from occupancy.data import Scene, load_split
     from occupancy.sim.generate import _rounded
+    from occupancy_cli.main import main
 
     fam = _tiny_family()
     path = tmp_path / "tiny_family.json"

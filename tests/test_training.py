@@ -44,10 +44,10 @@ OVERFIT_MIN_GAIN_DB = 3.0
 
 
 def _train_args(data: Path, run: Path) -> list[str]:
-    """`-m occupancy.cli train` arguments for the tiny config, quiet and single-threaded."""
+    """`-m occupancy_cli train` arguments for the tiny config, quiet and single-threaded."""
     return [
         "-m",
-        "occupancy.cli",
+        "occupancy_cli",
         "train",
         "--config",
         "tiny",

@@ -38,8 +38,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from occupancy_client import STATE_OCCUPIED, STATE_UNKNOWN, Grid, OccupancyClient, Voxels, views_from_scene
 from scipy import ndimage
+
+from occupancy_client import STATE_OCCUPIED, STATE_UNKNOWN, Grid, OccupancyClient, Voxels, views_from_scene
 
 CAMERA_SETS = {1: ["eye_left_07", "eye_right_07"], 3: ["eye_left_00", "eye_left_07", "eye_left_14"]}
 VOXEL_SIZE = 0.01  # m; the GT grid's resolution

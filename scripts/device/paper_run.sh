@@ -45,14 +45,14 @@ export PYTHONPATH=$site:$repo
 $python -c "import pybullet, trimesh, torch; print(pybullet.__file__, 'torch', torch.__version__)"
 
 say "simulate $scenes scenes, seed 0"
-$python -m occupancy.cli simulate --out "$work/sim" --scenes "$scenes" --seed 0 --workers "$(nproc)" >"$work/sim.log" 2>&1 ||
+$python -m occupancy_cli simulate --out "$work/sim" --scenes "$scenes" --seed 0 --workers "$(nproc)" >"$work/sim.log" 2>&1 ||
   { tail -20 "$work/sim.log"; exit 1; }
 (cd "$work/sim/scene_0000" && find . -type f | sort | xargs sha256sum) >"$work/got.sha256"
 if cmp -s .device/expected.sha256 "$work/got.sha256"; then same=true; else same=false; fi
 say "scene_0000 byte-identical to the pack machine's: $same"
 
 say "time $probe_steps steps of $config on $device"
-$python -m occupancy.cli train --config "$config" --data "$work/sim" --out "$work/probe" --steps "$probe_steps" \
+$python -m occupancy_cli train --config "$config" --data "$work/sim" --out "$work/probe" --steps "$probe_steps" \
   --device "$device" --no-progress >/dev/null
 steps=$($python - "$work/probe/log.jsonl" "$budget" "$start" <<'EOF'
 import json, sys, time
@@ -71,7 +71,7 @@ steps=${steps% *}
 say "$per_step s per step: training $steps steps"
 [ "$steps" -gt 0 ] || { echo "no time left to train"; exit 1; }
 # the run writes into $OUT itself, so a run stopped at the call's limit still returns its last checkpoint
-$python -m occupancy.cli train --config "$config" --data "$work/sim" --out "$out/run" --steps "$steps" \
+$python -m occupancy_cli train --config "$config" --data "$work/sim" --out "$out/run" --steps "$steps" \
   --device "$device" --no-progress
 gpu=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1 || true)
 cat >"$out/run.json" <<EOF

@@ -6,9 +6,10 @@ import json
 
 import httpx
 import numpy as np
-import occupancy_client.cli as cli
 import pytest
 from client_fakes import CENTRE, EYE, Recorder, look_at
+
+import occupancy_client.cli as cli
 from occupancy_client import invert_pose, pose_warnings
 from occupancy_client.encoding import decode_png
 from occupancy_client.geometry import OPENGL_TO_OPENCV

@@ -8,6 +8,7 @@ import io
 
 import numpy as np
 import pytest
+
 from occupancy_client.encoding import decode_array, decode_png, encode_array, encode_jpeg, encode_png, image_info
 
 cv2 = pytest.importorskip("cv2")

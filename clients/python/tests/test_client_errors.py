@@ -10,6 +10,7 @@ import time
 import httpx
 import pytest
 from client_fakes import Recorder, answer, error
+
 from occupancy_client import (
     AsyncOccupancyClient,
     InvalidRequest,

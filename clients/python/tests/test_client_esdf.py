@@ -9,6 +9,7 @@ import json
 import numpy as np
 import pytest
 from client_fakes import OCTOMAP_BT
+
 from occupancy_client import Collision, Esdf, OccupancyClient, PointCloud2, Voxels
 
 

@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+
 from occupancy_client.results import Grid
 
 T = np.array([[0.0, -1.0, 0.0, 0.5], [1.0, 0.0, 0.0, -0.2], [0.0, 0.0, 1.0, 0.7], [0.0, 0.0, 0.0, 1.0]])

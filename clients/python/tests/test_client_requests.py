@@ -10,6 +10,7 @@ import httpx
 import numpy as np
 import pytest
 from client_fakes import CENTRE, EYE, K, Recorder, look_at, parse_request
+
 from occupancy_client import AsyncOccupancyClient, Camera, View, Voxels, invert_pose
 
 cv2 = pytest.importorskip("cv2")

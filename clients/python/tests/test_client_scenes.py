@@ -9,6 +9,7 @@ import httpx
 import numpy as np
 import pytest
 from client_fakes import enc, error
+
 from occupancy_client import SceneHandle, SceneNotFound
 
 SCENE = {

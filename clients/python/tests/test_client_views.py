@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from client_fakes import CENTRE, EYE, K, look_at
+
 from occupancy_client import Camera, View, invert_pose, read_scene, rodrigues, views_from_scene
 from occupancy_client.encoding import encode_png
 

@@ -74,7 +74,7 @@ def _eval(args: argparse.Namespace) -> None:
 
 
 def _export(args: argparse.Namespace) -> None:
-    from export.onnx_export import export_model
+    from occupancy_export.onnx_export import export_model
 
     print(
         export_model(
@@ -95,8 +95,8 @@ def _serve(args: argparse.Namespace) -> None:
     from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError
 
     try:
-        from service.engine_adapter import EngineAdapter
-        from service.settings import Settings, SettingsError
+        from occupancy_service.engine_adapter import EngineAdapter
+        from occupancy_service.settings import Settings, SettingsError
     except ImportError as e:  # the service extra is not installed
         sys.exit(
             f"occupancy serve: the service dependencies are missing ({e}); pip install 'workspace-occupancy[service]'"
@@ -136,11 +136,11 @@ def _serve(args: argparse.Namespace) -> None:
         sys.exit(f"occupancy serve: cannot serve the model: {e}")
     import uvicorn
 
-    from service.logs import logging_config
+    from occupancy_service.logs import logging_config
 
     os.environ.update(settings.to_env())  # workers build their app from the environment
     uvicorn.run(
-        "service.app:app_from_env",
+        "occupancy_service.app:app_from_env",
         factory=True,
         host=settings.host,
         port=settings.port,
@@ -155,7 +155,7 @@ def _serve(args: argparse.Namespace) -> None:
 
 
 def _openapi(args: argparse.Namespace) -> None:
-    from service.openapi import openapi_json
+    from occupancy_service.openapi import openapi_json
 
     text = openapi_json()
     if args.out:
@@ -330,7 +330,3 @@ def main(argv: list[str] | None = None) -> None:
         args.func(args)
     except (DataError, ConfigError, RigError) as e:  # a broken dataset, config value or rig file: the message names it
         sys.exit(f"occupancy: error: {e}")
-
-
-if __name__ == "__main__":
-    main(sys.argv[1:])
