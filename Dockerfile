@@ -17,11 +17,10 @@ RUN python -m pip install "torch==2.13.0" --extra-index-url https://download.pyt
 WORKDIR /app
 # Dependencies first (cached while only the code changes): the project's metadata with empty packages.
 COPY pyproject.toml ./
-RUN mkdir -p occupancy service export \
-    && touch occupancy/__init__.py service/__init__.py export/__init__.py \
+RUN for d in occupancy occupancy/model occupancy/sim service export cli; do mkdir -p $d && touch $d/__init__.py; done \
     && python -m pip install ".[service]" \
     && python -m pip uninstall -y workspace-occupancy \
-    && rm -rf occupancy service export build *.egg-info
+    && rm -rf occupancy service export cli build *.egg-info
 
 COPY occupancy ./occupancy
 COPY service ./service
