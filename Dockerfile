@@ -2,7 +2,8 @@
 #   docker build -t workspace-occupancy .   (or: podman build ...)
 #   docker run -p 8000:8000 workspace-occupancy
 # Settings come from OCCUPANCY_* variables (see service/settings.py), e.g. -e OCCUPANCY_API_KEY=... ;
-# mount another model folder with -v /path/model:/app/models/default:ro (it is verified at start).
+# it serves the shipped model, installed with the package (occupancy/models/default); serve another model folder with
+# -v /path/model:/model:ro -e OCCUPANCY_MODEL_DIR=/model (it is verified at start).
 ARG BASE=python:3.11-slim
 FROM ${BASE}
 
@@ -17,25 +18,27 @@ RUN python -m pip install "torch==2.13.0" --extra-index-url https://download.pyt
 WORKDIR /app
 # Dependencies first (cached while only the code changes): the project's metadata with empty packages.
 COPY pyproject.toml ./
-RUN for d in occupancy occupancy/model occupancy/sim service export cli; do mkdir -p $d && touch $d/__init__.py; done \
+RUN for d in occupancy occupancy/model occupancy/sim service export cli clients/python/src/occupancy_client; do \
+        mkdir -p $d && touch $d/__init__.py; done \
     && python -m pip install ".[service]" \
     && python -m pip uninstall -y workspace-occupancy \
-    && rm -rf occupancy service export cli build *.egg-info
+    && rm -rf occupancy service export cli clients build *.egg-info
 
+# The code with the shipped model (package data of occupancy), installed; the sources go afterwards, so that the
+# image serves the installed package as a wheel install would.
 COPY occupancy ./occupancy
 COPY service ./service
 COPY export ./export
 COPY cli ./cli
-RUN python -m pip install --no-deps . && rm -rf build *.egg-info
+COPY clients/python/src/occupancy_client ./clients/python/src/occupancy_client
+RUN python -m pip install --no-deps . && rm -rf build *.egg-info occupancy service export cli clients
 
-COPY models/default ./models/default
 RUN useradd --system --uid 10001 --home-dir /app --shell /usr/sbin/nologin occupancy
 USER 10001
 
-ENV OCCUPANCY_MODEL_DIR=/app/models/default \
-    OCCUPANCY_HOST=0.0.0.0 \
+ENV OCCUPANCY_HOST=0.0.0.0 \
     OCCUPANCY_PORT=8000
 EXPOSE 8000
 HEALTHCHECK --interval=30s --timeout=5s --start-period=60s --retries=3 \
     CMD ["python", "-c", "import sys, urllib.request; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=4).status == 200 else 1)"]
-CMD ["occupancy", "serve", "--host", "0.0.0.0", "--port", "8000", "--model", "/app/models/default"]
+CMD ["occupancy", "serve", "--host", "0.0.0.0", "--port", "8000"]

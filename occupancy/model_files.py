@@ -1,16 +1,20 @@
 """The serving model folder: encoder.onnx, volume.onnx, renderer.pt and manifest.json with sha256 of each.
 
 `load_manifest` verifies every checksum and refuses a corrupted, missing or mismatched file with a message naming it.
+The shipped model is package data of `occupancy` (occupancy/models/default), so an installed wheel serves it as a
+checkout does; `--model` / `OCCUPANCY_MODEL_DIR` point elsewhere.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+from importlib import resources
 from pathlib import Path
 
 MODEL_FILES = ("encoder.onnx", "volume.onnx", "renderer.pt")
-DEFAULT_MODEL_DIR = Path(__file__).resolve().parent.parent / "models" / "default"
+# A folder on disk (the engine opens its files by path): pip installs packages as files, not zipped.
+DEFAULT_MODEL_DIR = Path(str(resources.files("occupancy") / "models" / "default"))
 
 
 class ModelFileError(RuntimeError):
