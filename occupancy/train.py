@@ -26,8 +26,8 @@ from torch import nn
 from tqdm import tqdm
 
 from occupancy.camera import Camera, in_image_mask, pose_error, project_points_torch
-from occupancy.config import ConfigError, ModelConfig, load_config
-from occupancy.data import EVAL_SOURCE_SETTINGS, RGBD_ROLES, DataError, Scene, load_dataset, setting_cameras
+from occupancy.config import ConfigError, ModelConfig, TrainingConfig, TrainOptions, load_config
+from occupancy.data import RGBD_ROLES, DataError, Scene, load_dataset, setting_cameras
 from occupancy.evaluate import json_safe, validate
 from occupancy.metrics import OBJECT_MIN_HEIGHT_M
 from occupancy.model import build_model
@@ -40,8 +40,6 @@ CHANGE_THRESHOLD = 8  # grey levels (0..255) of |rgb - empty| that count as "cha
 CHANGE_DILATE_PX = 5
 FREE_MARGIN_M = 0.0025  # ray samples this far in front of the sensor surface are labelled free
 SURFACE_SHELL_M = 0.03  # ray samples this far behind an object surface are labelled occupied
-DEPTH_LABEL_SOURCES = ("target", "fused")  # train.depth_labels: depth_labels or fused_depth_labels
-SOURCE_POOLS = ("eyes", "any")  # train.source_pool: eye views only, or any camera's colour image
 
 
 def changed_mask(rgb: np.ndarray, empty: np.ndarray) -> np.ndarray:
@@ -68,13 +66,13 @@ class Augmentation:
     yaw_rad: float = 0.0
 
     @classmethod
-    def draw(cls, rng: np.random.Generator, cfg: dict, can_mirror: bool) -> Augmentation:
+    def draw(cls, rng: np.random.Generator, cfg: TrainOptions, can_mirror: bool) -> Augmentation:
         """From the train config's augment_* keys; can_mirror False (distorted cameras) keeps the handedness."""
-        mirror = can_mirror and bool(rng.random() < cfg["augment_mirror_probability"])
-        dx, dy = rng.uniform(-cfg["augment_shift_m"], cfg["augment_shift_m"], 2)
-        g = cfg["augment_colour_gain"]
+        mirror = can_mirror and bool(rng.random() < cfg.augment_mirror_probability)
+        dx, dy = rng.uniform(-cfg.augment_shift_m, cfg.augment_shift_m, 2)
+        g = cfg.augment_colour_gain
         gain = tuple(float(x) for x in rng.uniform(1 - g, 1 + g, 3))
-        yaw_deg = cfg.get("augment_yaw_deg", 0.0)  # drawn only when on, so older configs keep their streams
+        yaw_deg = cfg.augment_yaw_deg  # drawn only when on, so configs without a yaw keep their random streams
         yaw = float(np.deg2rad(rng.uniform(-yaw_deg, yaw_deg))) if yaw_deg > 0 else 0.0
         return cls(mirror, (float(dx), float(dy), 0.0), gain, yaw)
 
@@ -126,36 +124,17 @@ class TrainBatch:
 class TrainSampler:
     """Draws (scene, source views, target camera, rays) per step from its own RNG."""
 
-    def __init__(
-        self,
-        scenes: list[Scene],
-        max_source_views: int,
-        seed: int,
-        augment: dict | None = None,
-        setting_shares: dict[str, float] | None = None,
-    ):
-        """augment: the train config (its augment_* keys) to draw an Augmentation per step; None for none.
-        setting_shares: the share of steps whose source views are each evaluation setting (EVAL_SOURCE_SETTINGS
-        names); the other steps draw 1..max_source_views eye views at random. None: every step at random."""
-        shares = setting_shares or {}
-        unknown = set(shares) - set(EVAL_SOURCE_SETTINGS)
-        if unknown or any(not 0.0 <= v <= 1.0 for v in shares.values()) or sum(shares.values()) > 1.0:
-            raise ConfigError(
-                f"train.eval_setting_shares: shares in [0, 1] of {sorted(EVAL_SOURCE_SETTINGS)} summing to at most 1, "
-                f"got {shares}"
-            )
+    def __init__(self, scenes: list[Scene], options: TrainOptions, seed: int, augment: bool = True):
+        """options: the train config. Its eval_setting_shares give the share of steps whose source views are each
+        evaluation setting (EVAL_SOURCE_SETTINGS); the other steps draw 1..max_source_views views from its
+        source_pool. Source poses get its augment_pose_error_*; with `augment`, each step also draws an
+        Augmentation from its augment_* keys."""
+        shares = options.eval_setting_shares
         self.settings = list(shares)
         self.setting_bounds = np.cumsum(list(shares.values()))
         self.scenes = scenes
-        self.max_source_views = max_source_views
+        self.options = options
         self.augment = augment
-        cfg = augment or {}
-        self.source_pool = cfg.get("source_pool", "eyes")
-        if self.source_pool not in SOURCE_POOLS:
-            raise ConfigError(f"train.source_pool: one of {list(SOURCE_POOLS)}, got {self.source_pool!r}")
-        self.same_camera_share = float(cfg.get("source_same_camera_share", 0.0))
-        self.pose_error_m = float(cfg.get("augment_pose_error_m", 0.0))
-        self.pose_error_deg = float(cfg.get("augment_pose_error_deg", 0.0))
         self.rng = np.random.default_rng(seed)
         self.masks: dict[tuple[str, str], np.ndarray] = {}
         self.sensors: dict[str, DepthSensors] = {}
@@ -171,38 +150,36 @@ class TrainSampler:
         scene = self.scenes[self.rng.integers(len(self.scenes))]
         r = self.rng.random()
         setting = int(np.searchsorted(self.setting_bounds, r, side="right"))
-        if self.source_pool == "any":  # the target first: an RGB-D camera, then sources from the others
+        if self.options.source_pool == "any":  # the target first: an RGB-D camera, then sources from the others
             targets = scene.find("head_rgbd") + scene.find("static_rgbd")
             target = str(targets[self.rng.integers(len(targets))])
         if setting < len(self.settings):
             sources = setting_cameras(scene, self.settings[setting])
-        elif self.source_pool == "any":
+        elif self.options.source_pool == "any":
             sources = self._any_sources(scene, target)
         else:
             eyes = scene.find("eye_left") + scene.find("eye_right")
-            k = int(self.rng.integers(1, self.max_source_views + 1))
+            k = int(self.rng.integers(1, self.options.max_source_views + 1))
             sources = [eyes[i] for i in self.rng.choice(len(eyes), size=k, replace=False)]
-        if self.source_pool != "any":
+        if self.options.source_pool != "any":
             rgbd = ["head"] + scene.find("static_rgbd")
             pick = rgbd[self.rng.integers(len(rgbd))]
             target = str(self.rng.choice(scene.find("head_rgbd")) if pick == "head" else pick)
         errors = None
-        if self.pose_error_m > 0 or self.pose_error_deg > 0:
-            errors = [
-                pose_error(self.rng, self.rng.uniform(0, self.pose_error_m), self.rng.uniform(0, self.pose_error_deg))
-                for _ in sources
-            ]
-        if self.augment is None:
+        max_m, max_deg = self.options.augment_pose_error_m, self.options.augment_pose_error_deg
+        if max_m > 0 or max_deg > 0:
+            errors = [pose_error(self.rng, self.rng.uniform(0, max_m), self.rng.uniform(0, max_deg)) for _ in sources]
+        if not self.augment:
             return TrainBatch(sources, target, scene, source_pose_errors=errors)
         undistorted = all(scene.camera(n).distortion is None for n in [*sources, target])
-        augmentation = Augmentation.draw(self.rng, self.augment, undistorted)
+        augmentation = Augmentation.draw(self.rng, self.options, undistorted)
         return TrainBatch(sources, target, scene, augmentation, errors)
 
     def _any_sources(self, scene: Scene, target: str) -> list[str]:
         """1..max_source_views colour views from any cameras of the scene but `target` (eyes, head RGB-D colour,
-        static colour); with probability `same_camera_share`, one head camera at that many head poses."""
-        k = int(self.rng.integers(1, self.max_source_views + 1))
-        if self.rng.random() < self.same_camera_share:
+        static colour); with probability source_same_camera_share, one head camera at that many head poses."""
+        k = int(self.rng.integers(1, self.options.max_source_views + 1))
+        if self.rng.random() < self.options.source_same_camera_share:
             role = ("eye_left", "eye_right", "head_rgbd")[self.rng.integers(3)]
             names = [n for n in scene.find(role) if n != target]
         else:
@@ -382,7 +359,7 @@ class RenderLoss(nn.Module):
         return mse + self.beta_weight * beta + self.depth_weight * depth, mse, beta, depth
 
 
-def prepare_batch(batch: TrainBatch, sampler: TrainSampler, cfg: dict, net: OccupancyNet, gen: torch.Generator):
+def prepare_batch(batch: TrainBatch, sampler: TrainSampler, cfg: TrainOptions, net: OccupancyNet, gen: torch.Generator):
     """Source views, ray samples, ray directions, background and target colours (R, 3) and the free / occupied
     sample labels (R, S) of one step."""
     mcfg = net.config
@@ -396,7 +373,7 @@ def prepare_batch(batch: TrainBatch, sampler: TrainSampler, cfg: dict, net: Occu
         mcfg.image_width,
         mcfg.image_height,
     )
-    uv = sampler.rays(batch, cfg["rays_per_step"], cfg["changed_ray_fraction"])
+    uv = sampler.rays(batch, cfg.rays_per_step, cfg.changed_ray_fraction)
     cam = aug.camera(scene.camera(batch.target_name))
     origins, dirs, z_scale = cam.rays(aug.pixels(uv, cam.width))
     samples = sample_rays(origins, dirs, net.grid, mcfg.sample_spacing, jitter=gen)
@@ -405,7 +382,7 @@ def prepare_batch(batch: TrainBatch, sampler: TrainSampler, cfg: dict, net: Occu
     background = aug.colours(torch.from_numpy(scene.empty(batch.target_name)[vi, ui]).float() / 255.0)
     t_surface = scene.depth(batch.target_name)[vi, ui].astype(np.float64) / z_scale
     surface_z = origins[:, 2] + np.nan_to_num(t_surface) * dirs[:, 2]
-    if cfg["depth_labels"] == "fused":
+    if cfg.depth_labels == "fused":
         points = torch.from_numpy(aug.to_original(samples.points[samples.valid].numpy()).astype(np.float32))
         free_v, occupied_v = fused_depth_labels(points, sampler.depth_sensors(scene))
         free = torch.zeros_like(samples.valid)
@@ -415,8 +392,8 @@ def prepare_batch(batch: TrainBatch, sampler: TrainSampler, cfg: dict, net: Occu
     else:
         free, occupied = depth_labels(samples, t_surface, surface_z, OBJECT_MIN_HEIGHT_M)
     window = None  # only the termination term reads it
-    if cfg["termination_weight"]:
-        window = termination_window(samples, t_surface, surface_z, OBJECT_MIN_HEIGHT_M, cfg["termination_window_m"])
+    if cfg.termination_weight:
+        window = termination_window(samples, t_surface, surface_z, OBJECT_MIN_HEIGHT_M, cfg.termination_window_m)
     return views, samples, dirs, background, target, free, occupied, window
 
 
@@ -428,24 +405,21 @@ def batch_to(inputs: tuple, device: torch.device) -> tuple:
     return (views.to(device), samples.to(device), *moved)
 
 
-def lr_at(step: int, cfg: dict) -> float:
-    """Cosine decay from lr to lr * lr_final_fraction over cfg['steps']."""
-    frac = min(step / max(cfg["steps"], 1), 1.0)
-    lo = cfg["lr"] * cfg["lr_final_fraction"]
-    return lo + 0.5 * (cfg["lr"] - lo) * (1 + math.cos(math.pi * frac))
+def lr_at(step: int, cfg: TrainOptions) -> float:
+    """Cosine decay from lr to lr * lr_final_fraction over the config's steps."""
+    frac = min(step / max(cfg.steps, 1), 1.0)
+    lo = cfg.lr * cfg.lr_final_fraction
+    return lo + 0.5 * (cfg.lr - lo) * (1 + math.cos(math.pi * frac))
 
 
-DEVICES = ("auto", "cpu", "cuda")
 DDP_TIMEOUT = datetime.timedelta(hours=1)
 
 
 def _dist_setup(requested: str) -> tuple[int, int, torch.device]:
     """rank, world size and this rank's device for train.device `requested`: auto takes CUDA where torch sees a
     GPU, else the CPU. Under torchrun, CUDA ranks use nccl on GPU LOCAL_RANK, CPU ranks gloo."""
-    if requested not in DEVICES:
-        raise ConfigError(f"train.device: {requested!r} is not one of {DEVICES}")
     if requested == "cuda" and not torch.cuda.is_available():
-        raise ConfigError("train.device: cuda was asked for, but torch sees no CUDA device")
+        raise ConfigError(None, [("train.device", "cuda was asked for, but torch sees no CUDA device")])
     cuda = requested == "cuda" or (requested == "auto" and torch.cuda.is_available())
     local_rank = int(os.environ.get("LOCAL_RANK", 0))
     device = torch.device(f"cuda:{local_rank}") if cuda else torch.device("cpu")
@@ -545,7 +519,9 @@ def rng_states(sampler: TrainSampler, jitter: torch.Generator, world: int) -> li
     return states
 
 
-def save_checkpoint(path: Path, net: OccupancyNet, opt, step: int, cfg: dict, extra: dict | None = None) -> None:
+def save_checkpoint(
+    path: Path, net: OccupancyNet, opt, step: int, cfg: TrainingConfig, extra: dict | None = None
+) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save(
         {
@@ -553,7 +529,7 @@ def save_checkpoint(path: Path, net: OccupancyNet, opt, step: int, cfg: dict, ex
             "optimizer": opt.state_dict() if opt is not None else None,
             "step": step,
             "model_config": net.config.to_dict(),
-            "config": cfg,
+            "config": cfg.to_dict(),
             **(extra or {}),
         },
         tmp,
@@ -572,7 +548,7 @@ def widened_state(init_ckpt: dict, config: ModelConfig, path: str) -> dict:
     try:
         src = ModelConfig.from_dict(init_ckpt["model_config"])
         state = dict(init_ckpt["model"])
-    except (KeyError, TypeError) as err:
+    except (KeyError, TypeError, ConfigError) as err:
         raise DataError(path, f"--init is not a model file of this project: {err}") from None
     if src == config:
         return state
@@ -604,7 +580,11 @@ def train(
 ) -> Path:
     """Train (or resume) a model; returns the path of RUN/model.pt.
 
-    data: one dataset folder, or several whose train splits are joined in the order given (`train_scenes` then
+    config: a training config file or shipped name (`occupancy.config.load_config`). steps, train_scenes,
+    precision, threads and device override its train.* keys (None: the config's) and are validated as the
+    file's keys are; an error names the key and "command line".
+
+    data: one dataset folder, or several whose train splits are joined in the order given (train_scenes then
     keeps the first N of the joined list).
 
     init: a model or checkpoint file whose weights start a fresh run (fine-tuning with a new optimiser and
@@ -615,8 +595,8 @@ def train(
     on it (left eye, L+M+R poses) is logged, the best checkpoint is kept as RUN/best.pt, and model.pt is that
     checkpoint. Without it, model.pt is the last step.
 
-    device: overrides train.device (auto: CUDA where torch sees a GPU, else the CPU). Batches are drawn on the
-    CPU and moved there; validation runs on the CPU.
+    device (train.device): auto takes CUDA where torch sees a GPU, else the CPU. Batches are drawn on the CPU and
+    moved there; validation runs on the CPU.
     """
     data_dirs = [data] if isinstance(data, (str, Path)) else list(data)
     if not data_dirs:
@@ -627,29 +607,21 @@ def train(
             raise DataError(data_dirs[i], "given twice as a training dataset")
     if val is not None and Path(val).resolve() in resolved:
         raise DataError(val, "--val is a training dataset itself; give a separate validation dataset")
-    cfg = load_config(config)
-    if steps is not None:
-        cfg["train"]["steps"] = steps
-    if precision is not None:
-        cfg["train"]["precision"] = precision
-    if threads is not None:
-        cfg["train"]["threads"] = threads
-    if device is not None:
-        cfg["train"]["device"] = device
-    tcfg = cfg["train"]
-    if tcfg["depth_labels"] not in DEPTH_LABEL_SOURCES:
-        raise ConfigError(f"train.depth_labels: {tcfg['depth_labels']!r} is not one of {DEPTH_LABEL_SOURCES}")
-    rank, world, device = _dist_setup(tcfg["device"])
-    if tcfg.get("threads"):
-        torch.set_num_threads(int(tcfg["threads"]))
+    options = dict(steps=steps, train_scenes=train_scenes, precision=precision, threads=threads, device=device)
+    overrides = {k: v for k, v in options.items() if v is not None}
+    cfg = load_config(config).updated({"train": overrides}, "command line")
+    tcfg = cfg.train
+    rank, world, device = _dist_setup(tcfg.device)
+    if tcfg.threads:
+        torch.set_num_threads(tcfg.threads)
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(tcfg["seed"])
+    torch.manual_seed(tcfg.seed)
     torch.set_flush_denormal(True)  # denormal floats make CPU kernels many times slower late in training
     mcfg = ModelConfig.from_config(cfg)
     net = build_model(mcfg).to(device)
     params = list(net.parameters())
-    opt = torch.optim.Adam(params, lr=tcfg["lr"], fused=True)
+    opt = torch.optim.Adam(params, lr=tcfg.lr, fused=True)
     ckpt_path = out_dir / "checkpoint.pt"
     init_info = None
     if init is not None:
@@ -669,26 +641,22 @@ def train(
         best = ckpt.get("best_val", best)
     elif init is not None:
         net.load_state_dict(init_ckpt["model"])
-    average = WeightAverage(net, tcfg["ema_decay"])
+    average = WeightAverage(net, tcfg.ema_decay)
     if ckpt_path.exists():
         average.load_state_dict(ckpt.get("weight_average"))
-    prec = resolve_precision(tcfg["precision"], device)
-    model = RenderLoss(
-        net, tcfg["beta_weight"], tcfg["depth_weight"], tcfg["depth_occupied_weight"], tcfg["termination_weight"]
-    )
+    prec = resolve_precision(tcfg.precision, device)
+    model = RenderLoss(net, tcfg.beta_weight, tcfg.depth_weight, tcfg.depth_occupied_weight, tcfg.termination_weight)
     if world > 1:
         model = nn.parallel.DistributedDataParallel(model)
-    limit = train_scenes or cfg.get("train_scenes")
+    limit = tcfg.train_scenes
     scenes: list[Scene] = []
     for d in data_dirs:
         if limit is not None and len(scenes) >= limit:
             break
         scenes += load_dataset(d, "train", limit=None if limit is None else limit - len(scenes))
     val_scenes = load_dataset(val, "all") if val is not None and rank == 0 else []
-    sampler = TrainSampler(
-        scenes, tcfg["max_source_views"], tcfg["seed"] * 1000 + rank + 7919 * start, tcfg, tcfg["eval_setting_shares"]
-    )
-    gen = torch.Generator().manual_seed(tcfg["seed"] * 1000 + rank + 7919 * start)
+    sampler = TrainSampler(scenes, tcfg, tcfg.seed * 1000 + rank + 7919 * start)
+    gen = torch.Generator().manual_seed(tcfg.seed * 1000 + rank + 7919 * start)
     saved_rngs = ckpt.get("rng_per_rank") if ckpt_path.exists() else None
     if saved_rngs is not None and len(saved_rngs) == world:
         # else (a checkpoint from before these were saved, or another world size) the seeds above, from the step
@@ -699,7 +667,7 @@ def train(
         (out_dir / "config.json").write_text(
             json.dumps(
                 {
-                    **cfg,
+                    **cfg.to_dict(),
                     "resolved_precision": prec,
                     "train_scene_count": len(scenes),
                     "train_data": [str(d) for d in data_dirs],
@@ -712,11 +680,11 @@ def train(
         "init": init_info,
         "precision": prec,
         "train_scene_count": len(scenes),
-        "trained_steps": tcfg["steps"],
+        "trained_steps": tcfg.steps,
         "val_scene_count": len(val_scenes),
     }
     log = open(out_dir / "log.jsonl", "a") if rank == 0 else None  # noqa: SIM115 - closed below
-    bar = tqdm(range(start, tcfg["steps"]), initial=start, total=tcfg["steps"], disable=rank != 0 or not progress)
+    bar = tqdm(range(start, tcfg.steps), initial=start, total=tcfg.steps, disable=rank != 0 or not progress)
 
     def save_resume_point(steps_done: int) -> None:
         """checkpoint.pt after `steps_done` steps: weights, optimiser, best validation, average, RNG states."""
@@ -751,7 +719,7 @@ def train(
         psnr = -10.0 * math.log10(max(mse.item(), 1e-10))
         if rank == 0:
             bar.set_postfix(loss=f"{loss.item():.4f}", psnr=f"{psnr:.2f}")
-            if (step + 1) % tcfg["log_every"] == 0 or step + 1 == tcfg["steps"]:
+            if (step + 1) % tcfg.log_every == 0 or step + 1 == tcfg.steps:
                 log.write(
                     json.dumps(
                         {
@@ -770,22 +738,22 @@ def train(
                     + "\n"
                 )
                 log.flush()
-            if val_scenes and ((step + 1) % tcfg["val_every"] == 0 or step + 1 == tcfg["steps"]):
-                val_net, val_precision = validation_model(average.model, prec, tcfg["precision"])
+            if val_scenes and ((step + 1) % tcfg.val_every == 0 or step + 1 == tcfg.steps):
+                val_net, val_precision = validation_model(average.model, prec, tcfg.precision)
                 figures = json_safe(validate(val_net, val_scenes, val_precision))
                 log.write(json.dumps({"event": "val", "step": step + 1, **figures}) + "\n")
                 log.flush()
                 if figures["mae_depth_m"] is not None and figures["mae_depth_m"] < best["mae_depth_m"]:
                     best = {"step": step + 1, "mae_depth_m": figures["mae_depth_m"]}
                     save_checkpoint(out_dir / "best.pt", average.model, None, step + 1, cfg, {**info, "val": figures})
-        if (step + 1) % tcfg["checkpoint_every"] == 0:
+        if (step + 1) % tcfg.checkpoint_every == 0:
             save_resume_point(step + 1)
-    save_resume_point(tcfg["steps"])
+    save_resume_point(tcfg.steps)
     if rank == 0:
         if best["step"] is not None:
             shutil.copyfile(out_dir / "best.pt", out_dir / "model.pt")
         else:
-            save_checkpoint(out_dir / "model.pt", average.model, None, tcfg["steps"], cfg, info)
+            save_checkpoint(out_dir / "model.pt", average.model, None, tcfg.steps, cfg, info)
         log.close()
     if world > 1:
         digests = [None] * world

@@ -1,23 +1,28 @@
-"""Service settings: environment variables `OCCUPANCY_*` (the CLI's `serve` flags write the same variables).
+"""Service settings: a typed pydantic-settings model, read from environment variables `OCCUPANCY_*` (`from_env`).
 
-Every limit here is enforced by the service and reported by `GET /model`.
+The `occupancy serve` flags are generated from these fields (occupancy_cli.main), so every setting here is also a
+flag but `api_key`. Every limit here is enforced by the service and reported by `GET /model`.
 """
 
 from __future__ import annotations
 
 import os
-import re
 import secrets
 import socket
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
+from typing import Literal
 
-from occupancy.engine import EngineLimits
+from pydantic import Field, ValidationError, field_validator, model_validator
+from pydantic_settings import BaseSettings, EnvSettingsSource, PydanticBaseSettingsSource, SettingsConfigDict
+
+from occupancy.limits import EngineLimits
+from occupancy.precision import ONNX_PRECISIONS, PRECISIONS
 
 ENV_PREFIX = "OCCUPANCY_"
 MiB = 1024 * 1024
-INSTANCE_ID_PATTERN = re.compile(r"^[A-Za-z0-9._:\-]{1,128}$")
+INSTANCE_ID_PATTERN = r"^[A-Za-z0-9._:\-]{1,128}$"
+DAY_S = 86400.0
 
 
 class SettingsError(ValueError):
@@ -35,121 +40,151 @@ def _default_concurrency() -> int:
     return max(1, cpu_count() // 2)
 
 
-@dataclass
-class Settings:
-    """All knobs of the service. Field `x` is read from `OCCUPANCY_X` (e.g. `max_voxels` <- `OCCUPANCY_MAX_VOXELS`)."""
+def _instance_id() -> str:
+    """Each worker process draws its own: each is an instance of its own."""
+    return f"{socket.gethostname()}-{secrets.token_hex(4)}"
 
-    model_dir: str | None = None  # None: the shipped models/default
-    host: str = "127.0.0.1"
-    port: int = 8000
-    workers: int = 1
-    threads: int | None = None  # torch / onnxruntime threads per inference; None: cores // concurrency
-    precision: str = "auto"  # of the renderer MLP: auto | bf16 | fp32
-    onnx_precision: str = "auto"  # of the ONNX graphs: auto (int8 where the model has it: the U-Net) | fp32 | int8
-    api_key: str | None = field(default=None, repr=False)
-    api_key_file: str | None = None
-    max_body_bytes: int = 32 * MiB
-    max_views: int = EngineLimits.max_views
-    max_image_pixels: int = EngineLimits.max_image_pixels
-    max_voxels: int = EngineLimits.max_voxels
-    max_points: int = EngineLimits.max_points
-    max_depth_pixels: int = EngineLimits.max_depth_pixels
-    max_rgb_pixels: int = EngineLimits.max_rgb_pixels
-    max_spheres: int = EngineLimits.max_spheres  # collision spheres of one request
-    concurrency: int = field(default_factory=_default_concurrency)  # inferences computed at once
-    queue: int | None = None  # requests waiting for a compute slot; None: 2 * concurrency
-    retry_after_s: int = 1
-    request_timeout_s: float = 5.0  # deadline of a request from arrival: body, queue and compute; then 503
-    stuck_ready_margin_s: float = 2.0  # /readyz answers 503 while a slot is busy past the deadline by this much
-    liveness_timeout_s: float | None = None  # /healthz: 503 while a slot is busy this long; None: max(60, 4 x deadline)
-    max_connections: int = 64  # open connections and requests at once (uvicorn's limit_concurrency); then 503
-    keep_alive_s: int = 5  # idle keep-alive connections are closed after this many seconds
-    warmup: bool = True
-    log_level: str = "info"
-    graceful_timeout_s: int = 30  # on SIGTERM: in-flight requests get this long, then the process exits
-    max_scenes: int = 32  # scenes cached by POST /scenes at once; beyond, the least recently used is evicted
-    max_scene_memory_bytes: int = 512 * MiB  # their volumes, views and cached grids together; beyond, LRU eviction
-    scene_ttl_s: float = 600.0  # a cached scene expires this long after its creation
-    instance_id: str | None = None  # names this process in answers (X-Occupancy-Instance); None: host + random id
 
-    def __post_init__(self) -> None:
-        if self.concurrency < 1:
-            raise SettingsError(f"{ENV_PREFIX}CONCURRENCY must be >= 1, got {self.concurrency}")
-        if self.queue is None:
-            self.queue = 2 * self.concurrency
-        if self.threads is None:
-            self.threads = max(1, cpu_count() // self.concurrency)
-        for name in (
-            "port",
-            "workers",
-            "threads",
-            "max_body_bytes",
-            "max_views",
-            "max_image_pixels",
-            "max_voxels",
-            "max_depth_pixels",
-            "max_rgb_pixels",
-            "concurrency",
-            "retry_after_s",
-            "max_connections",
-            "keep_alive_s",
-            "max_scene_memory_bytes",
-        ):
-            if getattr(self, name) < 1:
-                raise SettingsError(f"{ENV_PREFIX}{name.upper()} must be >= 1, got {getattr(self, name)}")
-        for name in ("queue", "max_points", "max_spheres", "graceful_timeout_s", "max_scenes"):
-            if getattr(self, name) < 0:
-                raise SettingsError(f"{ENV_PREFIX}{name.upper()} must be >= 0, got {getattr(self, name)}")
-        if self.liveness_timeout_s is None:
-            self.liveness_timeout_s = max(60.0, 4 * self.request_timeout_s)
-        for name in ("request_timeout_s", "stuck_ready_margin_s", "liveness_timeout_s"):
-            if not 0 < getattr(self, name) < 86400:
-                raise SettingsError(f"{ENV_PREFIX}{name.upper()} must be in (0, 86400) s, got {getattr(self, name)}")
+class Settings(BaseSettings):
+    """All knobs of the service. Field `x` is the variable `OCCUPANCY_X` (e.g. `max_voxels`: OCCUPANCY_MAX_VOXELS)
+    and the serve flag `--x` (`--max-voxels`). `Settings(...)` reads its arguments only; `from_env` the environment.
+    Frozen; a bad value raises SettingsError naming the variable."""
+
+    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, extra="forbid", frozen=True)
+
+    model_dir: str | None = Field(None, description="exported model folder; unset: the shipped model")
+    host: str = Field("127.0.0.1", description="bind address")
+    port: int = Field(8000, ge=1, description="port")
+    workers: int = Field(1, ge=1, description="worker processes")
+    concurrency: int = Field(
+        default_factory=_default_concurrency,
+        ge=1,
+        description="inferences computed at once (default max(1, cores // 2))",
+    )
+    threads: int = Field(
+        default_factory=lambda data: max(1, cpu_count() // data["concurrency"]),
+        ge=1,
+        description="torch / onnxruntime threads per inference (default cores // concurrency)",
+    )
+    queue: int = Field(
+        default_factory=lambda data: 2 * data["concurrency"],
+        ge=0,
+        description="requests waiting for a compute slot (default 2 * concurrency)",
+    )
+    precision: Literal[PRECISIONS] = Field("auto", description="of the renderer MLP")
+    onnx_precision: Literal[ONNX_PRECISIONS] = Field(
+        "auto", description="of the ONNX graphs (int8: the U-Net's int8 copy; auto: int8 where the model has it)"
+    )
+    api_key: str | None = Field(None, repr=False, description="the key clients send; never a flag")
+    api_key_file: str | None = Field(
+        None, description="file holding the API keys, one a line (or set OCCUPANCY_API_KEY to one key)"
+    )
+    max_body_bytes: int = Field(32 * MiB, ge=1, description="largest request body in bytes (default 32 MiB)")
+    max_views: int = Field(
+        EngineLimits.max_views, ge=1, le=EngineLimits.max_views, description="source views of one request"
+    )
+    max_image_pixels: int = Field(EngineLimits.max_image_pixels, ge=1, description="pixels of one source image")
+    max_voxels: int = Field(EngineLimits.max_voxels, ge=1, description="voxels of one voxel grid output")
+    max_points: int = Field(EngineLimits.max_points, ge=0, description="query points of one request")
+    max_spheres: int = Field(EngineLimits.max_spheres, ge=0, description="collision spheres of one request")
+    max_depth_pixels: int = Field(EngineLimits.max_depth_pixels, ge=1, description="pixels of all depth outputs")
+    max_rgb_pixels: int = Field(
+        EngineLimits.max_rgb_pixels, ge=1, description="depth pixels with rgb: true (each renders every ray sample)"
+    )
+    retry_after_s: int = Field(1, ge=1, description="Retry-After of a 503 at capacity, s")
+    request_timeout_s: float = Field(
+        5.0, gt=0, lt=DAY_S, description="deadline of a request from arrival (body, queue, compute), s; then 503"
+    )
+    stuck_ready_margin_s: float = Field(
+        2.0, gt=0, lt=DAY_S, description="/readyz answers 503 while a slot is busy past the deadline by this much, s"
+    )
+    liveness_timeout_s: float = Field(
+        default_factory=lambda data: max(60.0, 4 * data["request_timeout_s"]),
+        gt=0,
+        lt=DAY_S,
+        description="/healthz answers 503 while a slot is busy this long, s (default max(60, 4 x deadline))",
+    )
+    max_connections: int = Field(
+        64, ge=1, description="open connections and requests at once (uvicorn's limit_concurrency); then 503"
+    )
+    keep_alive_s: int = Field(5, ge=1, description="idle keep-alive connections are closed after this long, s")
+    warmup: bool = Field(True, description="report ready only after a warm-up inference")
+    log_level: Literal["debug", "info", "warning", "error", "critical"] = Field("info", description="log level")
+    graceful_timeout_s: int = Field(
+        30, ge=0, description="on SIGTERM, in-flight requests get this long, s; then the process exits"
+    )
+    max_scenes: int = Field(
+        32, ge=0, description="scenes cached by POST /scenes at once; beyond, the least recently used is evicted"
+    )
+    max_scene_memory_bytes: int = Field(
+        512 * MiB, ge=1, description="bytes of the cached scenes' volumes, views and grids; beyond, LRU eviction"
+    )
+    scene_ttl_s: float = Field(600.0, gt=0, lt=DAY_S, description="a cached scene expires this long after creation, s")
+    instance_id: str = Field(
+        default_factory=_instance_id,
+        pattern=INSTANCE_ID_PATTERN,
+        description="names this process in answers (X-Occupancy-Instance) (default host + a random id)",
+    )
+
+    def __init__(self, **values):
+        try:
+            super().__init__(**values)
+        except ValidationError as e:
+            # a default computed from a setting that failed is no problem of its own
+            problems = [_describe(err) for err in e.errors() if err["type"] != "default_factory_not_called"]
+            raise SettingsError("; ".join(problems)) from None
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        return (init_settings,)  # the environment only through from_env, so Settings(...) means what it says
+
+    @field_validator("log_level", mode="before")
+    @classmethod
+    def _log_level_any_case(cls, value):
+        return value.lower() if isinstance(value, str) else value
+
+    @field_validator("api_key")
+    @classmethod
+    def _not_blank(cls, key: str | None) -> str | None:
+        if key is not None and not key.strip():
+            raise ValueError("is set but empty: unset it to serve without a key, or give a key")
+        return key
+
+    @model_validator(mode="after")
+    def _liveness_after_readiness(self) -> Settings:
         if self.liveness_timeout_s <= self.request_timeout_s + self.stuck_ready_margin_s:
-            raise SettingsError(
+            raise ValueError(
                 f"{ENV_PREFIX}LIVENESS_TIMEOUT_S ({self.liveness_timeout_s}) must exceed REQUEST_TIMEOUT_S + "
                 f"STUCK_READY_MARGIN_S ({self.request_timeout_s + self.stuck_ready_margin_s})"
             )
-        if self.max_views > EngineLimits.max_views:
-            raise SettingsError(f"{ENV_PREFIX}MAX_VIEWS must be <= {EngineLimits.max_views} (the model's maximum)")
-        if self.precision not in ("auto", "bf16", "fp32"):
-            raise SettingsError(f"{ENV_PREFIX}PRECISION must be auto, bf16 or fp32, got {self.precision!r}")
-        if self.onnx_precision not in ("auto", "fp32", "int8"):
-            raise SettingsError(f"{ENV_PREFIX}ONNX_PRECISION must be auto, fp32 or int8, got {self.onnx_precision!r}")
-        if not 0 < self.scene_ttl_s < 86400:
-            raise SettingsError(f"{ENV_PREFIX}SCENE_TTL_S must be in (0, 86400) s, got {self.scene_ttl_s}")
-        self._instance_generated = self.instance_id is None
-        if self.instance_id is None:  # each worker process draws its own: each is an instance of its own
-            self.instance_id = f"{socket.gethostname()}-{secrets.token_hex(4)}"
-        if not INSTANCE_ID_PATTERN.match(self.instance_id):
-            raise SettingsError(f"{ENV_PREFIX}INSTANCE_ID must match {INSTANCE_ID_PATTERN.pattern}")
-        if self.api_key is not None and not self.api_key.strip():
-            raise SettingsError(f"{ENV_PREFIX}API_KEY is set but empty")
+        return self
 
     @classmethod
     def from_env(cls, environ: Mapping[str, str] | None = None, **overrides) -> Settings:
-        environ = os.environ if environ is None else environ
-        values: dict = {}
-        for f in fields(cls):
-            raw = environ.get(ENV_PREFIX + f.name.upper())
-            if f.name == "api_key" and raw is not None and not raw.strip():
-                raise SettingsError(
-                    f"{ENV_PREFIX}API_KEY is set but empty: unset it to serve without a key, or give a key"
-                )
-            if raw is None or raw == "":
-                continue
-            values[f.name] = _parse(f, raw)
+        """The OCCUPANCY_* variables of `environ` (default: os.environ), then `overrides` (None: not given). An empty
+        variable counts as unset, but an empty OCCUPANCY_API_KEY is an error; unknown OCCUPANCY_* are ignored."""
+        source = EnvSettingsSource(cls)
+        if environ is not None:
+            source.env_vars = {k.lower(): v for k, v in environ.items()}  # case-insensitive, as for os.environ
+        values = {k: v for k, v in source().items() if v != "" or k == "api_key"}
         values.update({k: v for k, v in overrides.items() if v is not None})
         return cls(**values)
 
     def to_env(self) -> dict[str, str]:
-        """The environment that reproduces these settings (for uvicorn worker processes)."""
+        """The environment that reproduces these settings (for uvicorn worker processes); a drawn instance_id is
+        left out, so that each worker draws its own."""
         out = {}
-        for k, v in asdict(self).items():
-            if k == "instance_id" and self._instance_generated:
+        for k, v in self.model_dump().items():
+            if v is None or (k == "instance_id" and k not in self.model_fields_set):
                 continue
-            if v is not None:
-                out[ENV_PREFIX + k.upper()] = str(v).lower() if isinstance(v, bool) else str(v)
+            out[ENV_PREFIX + k.upper()] = str(v).lower() if isinstance(v, bool) else str(v)
         return out
 
     def engine_limits(self) -> EngineLimits:
@@ -197,21 +232,22 @@ class Settings:
         }
 
 
-def _parse(f, raw: str):
-    name = ENV_PREFIX + f.name.upper()
-    kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
-    try:
-        if kind.startswith("int"):
-            return int(raw)
-        if kind.startswith("float"):
-            return float(raw)
-        if kind.startswith("bool"):
-            low = raw.strip().lower()
-            if low in ("1", "true", "yes", "on"):
-                return True
-            if low in ("0", "false", "no", "off"):
-                return False
-            raise ValueError(raw)
-    except ValueError:
-        raise SettingsError(f"{name}: cannot parse {raw!r} as {kind.split(' ')[0]}") from None
-    return raw
+def _describe(err: dict) -> str:
+    """One pydantic error of Settings as `OCCUPANCY_NAME <problem>`."""
+    kind, loc, ctx, got = err["type"], err["loc"], err.get("ctx", {}), err.get("input")
+    if not loc:  # a check across settings: its message names them
+        return err["msg"].removeprefix("Value error, ")
+    name = ENV_PREFIX + str(loc[0]).upper()
+    if kind == "extra_forbidden":
+        return f"{name}: no such setting"
+    if kind.endswith("_parsing") or kind.endswith("_type"):
+        return f"{name}: cannot parse {got!r} as {kind.split('_')[0]}"
+    if kind == "literal_error":
+        return f"{name} must be {ctx['expected'].replace(chr(39), '')}, got {got!r}"
+    bounds = {"greater_than_equal": ">=", "greater_than": ">", "less_than_equal": "<=", "less_than": "<"}
+    if kind in bounds:
+        limit = next(v for k, v in ctx.items() if k in ("ge", "gt", "le", "lt"))
+        return f"{name} must be {bounds[kind]} {limit}, got {got}"
+    if kind == "string_pattern_mismatch":
+        return f"{name} must match {ctx['pattern']}"
+    return f"{name} {err['msg'].removeprefix('Value error, ')}"

@@ -3,6 +3,7 @@
 import json
 import math
 import os
+import re
 import shutil
 import socket
 import subprocess
@@ -13,14 +14,13 @@ import numpy as np
 import pytest
 import torch
 
-from occupancy.camera import Camera, intrinsics_from_fov, look_at
-from occupancy.config import ModelConfig, load_config
+from occupancy.camera import Camera, intrinsics_from_fov
+from occupancy.config import DEPTH_LABEL_SOURCES, ConfigError, ModelConfig, load_config
 from occupancy.data import DataError, Scene, load_split, setting_cameras
 from occupancy.model import build_model
 from occupancy.model.network import load_checkpoint, prepare_views
 from occupancy.render import RaySamples
 from occupancy.train import (
-    DEPTH_LABEL_SOURCES,
     FREE_MARGIN_M,
     SURFACE_SHELL_M,
     Augmentation,
@@ -38,9 +38,17 @@ from occupancy.train import (
     train,
     validation_model,
 )
+from occupancy_client.protocol import look_at
 
 OVERFIT_STEPS = 60
 OVERFIT_MIN_GAIN_DB = 3.0
+TINY = load_config("tiny")
+NO_SETTING_SHARES = {"eval_setting_shares": {"left_mid": 0.0, "stereo_mid": 0.0, "left_lmr": 0.0}}
+
+
+def _rays_sampler(scene: Scene) -> TrainSampler:
+    """A sampler of the tiny config that draws rays only: no augmentation."""
+    return TrainSampler([scene], TINY.train, seed=0, augment=False)
 
 
 def _train_args(data: Path, run: Path) -> list[str]:
@@ -66,16 +74,14 @@ def test_tiny_model_overfits_one_scene(sim_dataset, depth_weight):
     """Same sources, target and rays every step, 60 steps. With the paper's RGB-only loss (depth weight 0) PSNR
     must rise by >= 3 dB; with the config's depth weight the depth term must fall below half its start."""
     torch.manual_seed(0)
-    cfg = load_config("tiny")
-    net = build_model(ModelConfig.from_config(cfg))
+    net = build_model(ModelConfig.from_config(TINY))
     scene = Scene.load(sim_dataset / "scene_0000")
-    sampler = TrainSampler([scene], 4, seed=0)
     batch = TrainBatch(setting_cameras(scene, "left_lmr"), "static_0", scene)
     views, samples, dirs, background, target, free, occupied, _ = prepare_batch(
-        batch, sampler, cfg["train"], net, torch.Generator().manual_seed(0)
+        batch, _rays_sampler(scene), TINY.train, net, torch.Generator().manual_seed(0)
     )
     assert free.any() and occupied.any()
-    weight = cfg["train"]["depth_weight"] if depth_weight is None else depth_weight
+    weight = TINY.train.depth_weight if depth_weight is None else depth_weight
     model = RenderLoss(net, 0.1, weight)
     opt = torch.optim.Adam(net.parameters(), lr=2e-3)
     psnr, depth_terms = [], []
@@ -158,7 +164,7 @@ def test_fused_depth_labels_free_wins_over_behind_and_the_hull_is_occupied():
 def test_fused_depth_labels_of_a_simulated_scene_match_its_ground_truth(sim_dataset):
     scene = Scene.load(sim_dataset / "scene_0000")
     labels, grid = scene.gt_labels()
-    sensors = TrainSampler([scene], 4, seed=0).depth_sensors(scene)
+    sensors = _rays_sampler(scene).depth_sensors(scene)
     assert sensors.projection.shape[0] == len(scene.find("head_rgbd") + scene.find("static_rgbd"))
     centres = torch.from_numpy(grid.centers().reshape(-1, 3).astype(np.float32))
     free, occupied = fused_depth_labels(centres, sensors)
@@ -192,14 +198,16 @@ def test_augmentation_to_original_inverts_the_camera_move(yaw_deg):
 
 
 def test_augmentation_draw_turns_only_when_asked_and_within_the_range():
-    cfg = {"augment_mirror_probability": 0.5, "augment_shift_m": 0.05, "augment_colour_gain": 0.1}
-    plain_rng, off_rng = np.random.default_rng(3), np.random.default_rng(3)
-    plain = Augmentation.draw(plain_rng, cfg, True)
-    off = Augmentation.draw(off_rng, {**cfg, "augment_yaw_deg": 0.0}, True)
-    assert off == plain and off.yaw_rad == 0.0
-    assert plain_rng.random() == off_rng.random()  # no draw for the yaw: older configs keep their random streams
+    cfg = TINY.train.updated({"augment_mirror_probability": 0.5, "augment_shift_m": 0.05, "augment_colour_gain": 0.1})
+    assert cfg.augment_yaw_deg == 0.0
+    off_rng, by_hand = np.random.default_rng(3), np.random.default_rng(3)
+    off = Augmentation.draw(off_rng, cfg, True)
+    assert off.yaw_rad == 0.0
+    by_hand.random(1 + 2 + 3)  # mirror, shift (x, y), gain (r, g, b): no draw for the yaw, so the stream is the same
+    assert off_rng.random() == by_hand.random()  # as that of a config from before the yaw existed
     rng = np.random.default_rng(3)
-    yaws = np.array([Augmentation.draw(rng, {**cfg, "augment_yaw_deg": 15.0}, True).yaw_rad for _ in range(200)])
+    turning = cfg.updated({"augment_yaw_deg": 15.0})
+    yaws = np.array([Augmentation.draw(rng, turning, True).yaw_rad for _ in range(200)])
     assert np.abs(yaws).max() <= np.deg2rad(15.0) and np.abs(yaws).max() > np.deg2rad(12.0)
     assert (yaws < 0).any() and (yaws > 0).any()
 
@@ -231,7 +239,7 @@ def test_termination_nll_charges_fog_in_front_of_the_surface_and_ignores_rays_wi
 
 
 def test_cosine_schedule():
-    cfg = {"lr": 5e-4, "lr_final_fraction": 0.1, "steps": 100}
+    cfg = TINY.train.updated({"lr": 5e-4, "lr_final_fraction": 0.1, "steps": 100})
     assert lr_at(0, cfg) == 5e-4
     assert math.isclose(lr_at(100, cfg), 5e-5)
     assert math.isclose(lr_at(50, cfg), 0.5 * (5e-4 + 5e-5))
@@ -256,8 +264,8 @@ def test_a_run_resumed_after_a_crash_ends_with_the_unbroken_runs_weights(sim_dat
     draws at steps 3-4 (their RNG states are in checkpoint.pt), so both end with equal weights and averages."""
     import occupancy.train as training
 
-    cfg = {**load_config("tiny"), "train": {**load_config("tiny")["train"], "checkpoint_every": 2, "ema_decay": 0.5}}
-    (tmp_path / "c.json").write_text(json.dumps(cfg))
+    cfg = TINY.updated({"train": {"checkpoint_every": 2, "ema_decay": 0.5}})
+    (tmp_path / "c.json").write_text(json.dumps(cfg.to_dict()))
     config = str(tmp_path / "c.json")
     train(config, str(sim_dataset), str(tmp_path / "unbroken"), steps=4, progress=False, precision="fp32")
     save = training.save_checkpoint
@@ -309,8 +317,8 @@ def test_init_starts_a_fresh_run_from_a_model_and_refuses_another_model_config(s
     one_step = train("tiny", str(sim_dataset), str(tmp_path / "step"), steps=1, progress=False, init=str(base))
     moved = torch.load(one_step, weights_only=True)["model"]
     assert any(not torch.equal(a["model"][k], moved[k]) for k in moved)
-    wide = {**load_config("tiny"), "model": {**load_config("tiny")["model"], "mlp_width": 32}}
-    (tmp_path / "wide.json").write_text(json.dumps(wide))
+    wide = TINY.updated({"model": {"mlp_width": 32}})
+    (tmp_path / "wide.json").write_text(json.dumps(wide.to_dict()))
     with pytest.raises(DataError, match="--init"):
         train(str(tmp_path / "wide.json"), str(sim_dataset), str(tmp_path / "wide"), steps=1, init=str(base))
     with pytest.raises(DataError, match="no such model file"):
@@ -323,13 +331,12 @@ def test_init_widens_a_point_colour_model_to_a_cross_of_taps_as_the_same_functio
     refused, naming --init. A model file saved before the point colour options existed loads as their defaults."""
     from occupancy.train import save_checkpoint
 
-    colour = load_config("tiny")
-    colour["model"]["point_colours"] = True
+    colour = TINY.updated({"model": {"point_colours": True}})
     torch.manual_seed(0)
     base_net = build_model(ModelConfig.from_config(colour)).eval()
     save_checkpoint(tmp_path / "base.pt", base_net, None, 0, colour)
-    cross = {**colour, "model": {**colour["model"], "point_colour_patch_px": 1.0, "point_colour_view_share": True}}
-    (tmp_path / "cross.json").write_text(json.dumps(cross))
+    cross = colour.updated({"model": {"point_colour_patch_px": 1.0, "point_colour_view_share": True}})
+    (tmp_path / "cross.json").write_text(json.dumps(cross.to_dict()))
     widened = train(
         str(tmp_path / "cross.json"),
         str(sim_dataset),
@@ -349,7 +356,7 @@ def test_init_widens_a_point_colour_model_to_a_cross_of_taps_as_the_same_functio
         a = base_net.alpha(base_net.encode_volume(views), pts, views)
         b = net.alpha(net.encode_volume(views), pts, views)
     torch.testing.assert_close(a, b, atol=1e-6, rtol=0)
-    (tmp_path / "colour.json").write_text(json.dumps(colour))
+    (tmp_path / "colour.json").write_text(json.dumps(colour.to_dict()))
     old = torch.load(tmp_path / "base.pt", weights_only=True)
     for key in ("point_colour_patch_px", "point_colour_view_share"):
         del old["model_config"][key]
@@ -362,8 +369,8 @@ def test_init_widens_a_point_colour_model_to_a_cross_of_taps_as_the_same_functio
 def test_weight_average_is_what_model_pt_holds_and_survives_a_resume(sim_dataset, tmp_path):
     """With ema_decay, model.pt is the running average (not the trained weights), and a resumed run continues the
     average of its checkpoint: average_3 = decay * average_2 + (1 - decay) * weights_3."""
-    cfg = {**load_config("tiny"), "train": {**load_config("tiny")["train"], "ema_decay": 0.5}}
-    (tmp_path / "ema.json").write_text(json.dumps(cfg))
+    cfg = TINY.updated({"train": {"ema_decay": 0.5}})
+    (tmp_path / "ema.json").write_text(json.dumps(cfg.to_dict()))
     config, run = str(tmp_path / "ema.json"), tmp_path / "run"
 
     def average(ckpt):
@@ -415,13 +422,12 @@ def test_augmented_batches_keep_labels_on_the_objects(sim_dataset, aug, depth_la
     are scaled by the gain."""
     from scipy import ndimage
 
-    cfg = load_config("tiny")
-    net = build_model(ModelConfig.from_config(cfg))
+    net = build_model(ModelConfig.from_config(TINY))
     scene = Scene.load(sim_dataset / "scene_0000")
     labels, gt_grid = scene.gt_labels()
-    sampler = TrainSampler([scene], 4, seed=0)
+    sampler = _rays_sampler(scene)
     batch = TrainBatch(setting_cameras(scene, "left_lmr"), "static_0", scene, aug)
-    tcfg = {**cfg["train"], "rays_per_step": 2048, "changed_ray_fraction": 1.0, "depth_labels": depth_labels}
+    tcfg = TINY.train.updated({"rays_per_step": 2048, "changed_ray_fraction": 1.0, "depth_labels": depth_labels})
     views, samples, _, background, target, free, occupied, _ = prepare_batch(
         batch, sampler, tcfg, net, torch.Generator().manual_seed(0)
     )
@@ -454,14 +460,13 @@ def test_augmented_batches_keep_labels_on_the_objects(sim_dataset, aug, depth_la
 def test_fused_labels_fill_the_objects_where_the_target_labels_a_shell(sim_dataset):
     """fused labels the objects' whole inside and frees what any sensor sees through; the target's labels stop
     3 cm behind its surface."""
-    cfg = load_config("tiny")
-    net = build_model(ModelConfig.from_config(cfg))
+    net = build_model(ModelConfig.from_config(TINY))
     scene = Scene.load(sim_dataset / "scene_0000")
     batch = TrainBatch(setting_cameras(scene, "left_lmr"), "static_0", scene)
     labels = {}
     for mode in DEPTH_LABEL_SOURCES:
-        sampler = TrainSampler([scene], 4, seed=0)  # the same rays for each mode
-        tcfg = {**cfg["train"], "rays_per_step": 2048, "changed_ray_fraction": 1.0, "depth_labels": mode}
+        sampler = _rays_sampler(scene)  # the same rays for each mode
+        tcfg = TINY.train.updated({"rays_per_step": 2048, "changed_ray_fraction": 1.0, "depth_labels": mode})
         _, _, _, _, _, free, occupied, _ = prepare_batch(batch, sampler, tcfg, net, torch.Generator().manual_seed(0))
         assert not (free & occupied).any()
         labels[mode] = free, occupied
@@ -471,12 +476,13 @@ def test_fused_labels_fill_the_objects_where_the_target_labels_a_shell(sim_datas
 
 
 def test_train_refuses_an_unknown_depth_label_source(sim_dataset, tmp_path):
-    cfg = load_config("tiny")
-    cfg["train"]["depth_labels"] = "lidar"
+    data = TINY.to_dict()
+    data["train"]["depth_labels"] = "lidar"
     path = tmp_path / "bad.json"
-    path.write_text(json.dumps(cfg))
-    with pytest.raises(ValueError, match="depth_labels"):
+    path.write_text(json.dumps(data))
+    with pytest.raises(ConfigError, match=f"{re.escape(str(path))}: train.depth_labels: .*'lidar'"):
         train(str(path), str(sim_dataset), str(tmp_path / "run"), steps=1, progress=False)
+    assert not (tmp_path / "run").exists()
 
 
 def test_train_with_val_keeps_the_best_checkpoint(sim_dataset, tmp_path):
@@ -520,11 +526,10 @@ def test_train_joins_the_train_splits_of_several_datasets(sim_dataset, tmp_path)
 
 def test_occupied_weight_scales_only_the_occupied_part_of_the_depth_term(sim_dataset):
     torch.manual_seed(0)
-    cfg = load_config("tiny")
-    net = build_model(ModelConfig.from_config(cfg))
+    net = build_model(ModelConfig.from_config(TINY))
     scene = Scene.load(sim_dataset / "scene_0000")
     batch = TrainBatch(setting_cameras(scene, "left_mid"), "static_1", scene)
-    inputs = prepare_batch(batch, TrainSampler([scene], 4, seed=0), cfg["train"], net, torch.Generator().manual_seed(0))
+    inputs = prepare_batch(batch, _rays_sampler(scene), TINY.train, net, torch.Generator().manual_seed(0))
     with torch.no_grad():
         d0, d1, d3 = (RenderLoss(net, 0.1, 1.0, w)(*inputs)[3].item() for w in (0.0, 1.0, 3.0))
     assert d1 > d0 > 0
@@ -533,8 +538,8 @@ def test_occupied_weight_scales_only_the_occupied_part_of_the_depth_term(sim_dat
 
 def test_sampler_draws_the_evaluation_settings_at_their_shares(sim_dataset):
     scene = Scene.load(sim_dataset / "scene_0000")
-    shares = {"stereo_mid": 0.2, "left_lmr": 0.5}
-    sampler = TrainSampler([scene], 4, seed=0, setting_shares=shares)
+    shares = {"left_mid": 0.0, "stereo_mid": 0.2, "left_lmr": 0.5}
+    sampler = TrainSampler([scene], TINY.train.updated({"eval_setting_shares": shares}), seed=0, augment=False)
     draws = 2000
     exact = {name: set(setting_cameras(scene, name)) for name in shares}
     counts = dict.fromkeys(shares, 0)
@@ -544,19 +549,22 @@ def test_sampler_draws_the_evaluation_settings_at_their_shares(sim_dataset):
             counts[name] += sources == cams
     for name, share in shares.items():  # random draws rarely hit a setting exactly, so these are near the shares
         assert abs(counts[name] / draws - share) < 0.04, counts
-    for bad in ({"left_mid": 0.7, "left_lmr": 0.5}, {"both_eyes": 0.1}, {"left_mid": -0.1}):
-        with pytest.raises(ValueError, match="eval_setting_shares"):
-            TrainSampler([scene], 4, seed=0, setting_shares=bad)
+    for bad, problem in (
+        ({"left_mid": 0.7, "left_lmr": 0.5}, "the shares sum to 1.35, more than 1"),
+        ({"both_eyes": 0.1}, "unknown evaluation settings \\['both_eyes'\\]"),
+        ({"left_mid": -0.1}, "out of range"),
+    ):
+        with pytest.raises(ConfigError, match=f"train.eval_setting_shares.*: {problem}"):
+            TINY.updated({"train": {"eval_setting_shares": bad}}, "shares.json")
 
 
 def test_batch_to_moves_every_part_of_a_batch_and_keeps_its_values(sim_dataset):
     """Every tensor of a step's inputs goes to the training device; a part left behind would fail on a GPU."""
-    cfg = load_config("tiny")
-    cfg["train"]["termination_weight"] = 0.5  # so the batch holds a termination window too
-    net = build_model(ModelConfig.from_config(cfg))
+    cfg = TINY.train.updated({"termination_weight": 0.5})  # so the batch holds a termination window too
+    net = build_model(ModelConfig.from_config(TINY))
     scene = Scene.load(sim_dataset / "scene_0000")
     batch = TrainBatch(setting_cameras(scene, "stereo_mid"), "static_1", scene)
-    inputs = prepare_batch(batch, TrainSampler([scene], 4, seed=0), cfg["train"], net, torch.Generator().manual_seed(0))
+    inputs = prepare_batch(batch, _rays_sampler(scene), cfg, net, torch.Generator().manual_seed(0))
     meta = batch_to(inputs, torch.device("meta"))
     views, samples, *rest = meta
     tensors = [views.images, views.projection, views.image_size, samples.t, samples.valid, samples.points]
@@ -568,14 +576,14 @@ def test_batch_to_moves_every_part_of_a_batch_and_keeps_its_values(sim_dataset):
 
 
 def test_validation_runs_a_cpu_network_itself_with_the_training_precision():
-    net = build_model(ModelConfig.from_config(load_config("tiny")))
+    net = build_model(ModelConfig.from_config(TINY))
     assert validation_model(net, "bf16", "auto") == (net, "bf16")
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a CUDA device")
 def test_train_refuses_cuda_without_a_gpu_and_an_unknown_device(sim_dataset, tmp_path):
-    for device, message in (("cuda", "no CUDA device"), ("tpu", "not one of")):
-        with pytest.raises(ValueError, match=f"train.device.*{message}"):
+    for device, message in (("cuda", "no CUDA device"), ("tpu", "Input should be 'auto', 'cpu' or 'cuda'")):
+        with pytest.raises(ConfigError, match=f"train.device: .*{message}"):
             train("tiny", str(sim_dataset), str(tmp_path / device), steps=1, progress=False, device=device)
     bad = subprocess.run(
         [sys.executable, *_train_args(sim_dataset, tmp_path / "cli"), "--steps", "1", "--device", "cuda"],
@@ -588,8 +596,10 @@ def test_train_refuses_cuda_without_a_gpu_and_an_unknown_device(sim_dataset, tmp
 
 def test_any_pool_draws_sources_from_every_camera_and_never_the_target(sim_dataset):
     scene = Scene.load(sim_dataset / "scene_0000")
-    cfg = {**load_config("tiny")["train"], "source_pool": "any", "source_same_camera_share": 0.3}
-    sampler = TrainSampler([scene], 8, seed=0, augment=cfg)
+    cfg = TINY.train.updated(
+        {**NO_SETTING_SHARES, "source_pool": "any", "source_same_camera_share": 0.3, "max_source_views": 8}
+    )
+    sampler = TrainSampler([scene], cfg, seed=0)
     rgbd = set(scene.find("head_rgbd") + scene.find("static_rgbd"))
     roles, counts, single_role = set(), set(), 0
     for _ in range(300):
@@ -607,8 +617,8 @@ def test_any_pool_draws_sources_from_every_camera_and_never_the_target(sim_datas
 
 def test_pose_errors_move_each_source_pose_within_the_configured_bounds(sim_dataset):
     scene = Scene.load(sim_dataset / "scene_0000")
-    cfg = {**load_config("tiny")["train"], "augment_pose_error_m": 0.004, "augment_pose_error_deg": 0.5}
-    sampler = TrainSampler([scene], 4, seed=0, augment=cfg)
+    cfg = TINY.train.updated({**NO_SETTING_SHARES, "augment_pose_error_m": 0.004, "augment_pose_error_deg": 0.5})
+    sampler = TrainSampler([scene], cfg, seed=0)
     shifts, angles = [], []
     for _ in range(50):
         batch = sampler.draw()
@@ -619,4 +629,4 @@ def test_pose_errors_move_each_source_pose_within_the_configured_bounds(sim_data
             shifts.append(np.linalg.norm(delta[:3, 3]))
             angles.append(np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1, 1))))
     assert 0 < max(shifts) <= 0.004 + 1e-12 and 0 < max(angles) <= 0.5 + 1e-6
-    assert TrainSampler([scene], 4, seed=0, augment=load_config("tiny")["train"]).draw().source_pose_errors is None
+    assert TrainSampler([scene], TINY.train, seed=0).draw().source_pose_errors is None

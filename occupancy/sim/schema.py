@@ -11,28 +11,28 @@ fixed rig's scenes stay byte-identical. docs/own_rig.md documents every key.
 
 from __future__ import annotations
 
-import difflib
-import json
-import typing
 from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
-MAX_CAMERA_DISTANCE_M = 10.0  # = occupancy.engine.MAX_CAMERA_DISTANCE_M (tests/test_sim_family.py pins it)
+from occupancy import config
+from occupancy.config import ConfigError
+from occupancy_client.protocol import MAX_CAMERA_DISTANCE_M
+
 MAX_IMAGE_PX = 4096
 HEAD_CAMERA_KINDS = ("eye_left", "eye_right", "head_rgbd")
 
 
-class RigError(ValueError):
+RIG_COMMENTS = "; keys starting with _doc are comments"
+
+
+class RigError(ConfigError):
     """A rig or rig-family file that cannot be used: `problems` is [(key path, problem)], the first is `key`."""
 
     def __init__(self, path: Path | str | None, problems: list[tuple[str, str]]):
-        self.path = "<rig>" if path is None else str(path)
-        self.problems = problems
-        self.key, self.problem = problems[0]
-        super().__init__("\n".join(f"{self.path}: {key}: {problem}" for key, problem in problems))
+        super().__init__("<rig>" if path is None else path, problems)
 
 
 # ---------------------------------------------------------------- value types
@@ -335,77 +335,19 @@ def strip_docs(x):
     return x
 
 
-def _key_path(loc: tuple) -> str:
-    out = ""
-    for part in loc:
-        if isinstance(part, int):
-            out += f"[{part}]"
-        elif not str(part).startswith(("function-", "list[", "dict[", "constrained-")):
-            out += f".{part}" if out else str(part)
-    return out or "(top level)"
-
-
-def _model_in(ann) -> type[BaseModel] | None:
-    """The pydantic model inside an annotation (Optional, list, dict, Annotated unwrapped), if any."""
-    if isinstance(ann, type) and issubclass(ann, BaseModel):
-        return ann
-    for arg in typing.get_args(ann):
-        m = _model_in(arg)
-        if m is not None:
-            return m
-    return None
-
-
-def _allowed_keys(model: type[BaseModel], loc: tuple) -> list[str]:
-    """The keys allowed in the mapping at `loc` (the unknown key's parent)."""
-    cls: type[BaseModel] | None = model
-    for part in loc:
-        if isinstance(part, int) or cls is None:
-            continue
-        field = cls.model_fields.get(str(part))
-        if field is None:
-            return []
-        cls = _model_in(field.annotation)
-    return list(cls.model_fields) if cls is not None else []
-
-
-def _problem(model: type[BaseModel], err: dict) -> str:
-    kind, loc = err["type"], err["loc"]
-    if kind == "extra_forbidden":
-        allowed = _allowed_keys(model, loc[:-1])
-        close = difflib.get_close_matches(str(loc[-1]), allowed, n=1)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
-        return f"unknown key{hint} (allowed: {', '.join(allowed)}; keys starting with _doc are comments)"
-    if kind == "missing":
-        return "missing key"
-    msg = err["msg"].removeprefix("Value error, ")
-    if kind.endswith("_type") or kind.endswith("_parsing") or kind in ("literal_error", "string_pattern_mismatch"):
-        return f"wrong type or value: {msg} (got {err.get('input')!r})"
-    if kind in ("greater_than", "greater_than_equal", "less_than", "less_than_equal", "too_short", "too_long"):
-        return f"out of range: {msg} (got {err.get('input')!r})"
-    return msg
-
-
 def validate(model: type[BaseModel], data, path: Path | str | None) -> BaseModel:
     """`model` from `data` (JSON, `_doc` keys allowed), or RigError naming `path`, key paths and problems."""
-    if not isinstance(data, dict):
-        raise RigError(path, [("(top level)", f"must be a JSON object, got {type(data).__name__}")])
     try:
-        return model.model_validate(strip_docs(data))
-    except ValidationError as e:
-        raise RigError(path, [(_key_path(err["loc"]), _problem(model, err)) for err in e.errors()]) from None
+        return config.validate(model, strip_docs(data), "<rig>" if path is None else path, RIG_COMMENTS)
+    except ConfigError as e:
+        raise RigError(path, e.problems) from None
 
 
 def read_json(path: Path | str) -> dict:
-    path = Path(path)
     try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        raise RigError(path, [("(file)", "no such file")]) from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise RigError(path, [("(file)", f"cannot be read ({e})")]) from None
-    except json.JSONDecodeError as e:
-        raise RigError(path, [("(file)", f"not valid JSON ({e})")]) from None
+        return config.read_json(path)
+    except ConfigError as e:
+        raise RigError(path, e.problems) from None
 
 
 def validate_rig(rig: dict, path: Path | str | None = None) -> dict:
