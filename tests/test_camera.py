@@ -13,15 +13,14 @@ from occupancy.camera import (
     CameraError,
     in_image_mask,
     intrinsics_from_fov,
-    invert_pose,
     lattice_view_count,
-    look_at,
     pixels_to_grid_sample,
     project_points_torch,
     validate_intrinsics,
     validate_pose,
 )
 from occupancy.grid import WorkspaceGrid
+from occupancy_client.protocol import invert_pose, look_at
 
 W, H = 640, 480
 K0 = np.array([[612.3, 0.0, 321.7], [0.0, 608.9, 238.2], [0.0, 0.0, 1.0]])
@@ -251,17 +250,47 @@ def test_resized_matches_cv2_resize_inter_area(factor, seed):
     assert np.all(np.abs(_centroid(small_img) - naive) > 0.2)
 
 
-def test_undistorted_and_undistort_image():
-    cam = Camera(K0, W, H, np.eye(4), DISTORTIONS["5"])
+def _textured_image(seed: int) -> np.ndarray:
+    """RGB uint8 (H, W, 3): smoothed noise, texture at every scale a few pixels and up."""
+    noise = np.random.default_rng(seed).uniform(0, 255, (H, W, 3)).astype(np.float32)
+    return np.clip(cv2.GaussianBlur(noise, (0, 0), 2.0) * 4 - 382, 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("dist_key", DISTORTED)
+def test_undistort_image_is_cv2_undistort_keeping_k(dist_key):
+    """`undistort_image` is cv2.undistort with the camera's own K as the new camera matrix (not cv2's
+    getOptimalNewCameraMatrix), which is what `undistorted()` promises: same K, same size, no distortion."""
+    cam = Camera(K0, W, H, np.eye(4), DISTORTIONS[dist_key])
     und = cam.undistorted()
-    assert und.distortion is None
+    assert und.distortion is None and (und.width, und.height) == (W, H)
     np.testing.assert_array_equal(und.K, cam.K)
-    img = np.zeros((H, W), np.uint8)
-    assert cam.undistorted().undistort_image(img) is img
+    img = _textured_image(DISTORTED.index(dist_key))
+    assert img.std() > 40
     out = cam.undistort_image(img)
-    assert out.shape == img.shape and out.dtype == img.dtype
+    np.testing.assert_array_equal(out, cv2.undistort(img, K0, DISTORTIONS[dist_key], None, K0))
+    # cv2's float remap of the same rectification (no fixed-point maps) agrees to interpolation rounding
+    maps = cv2.initUndistortRectifyMap(K0, DISTORTIONS[dist_key], None, K0, (W, H), cv2.CV_32FC1)
+    ref = cv2.remap(img, *maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    diff = np.abs(out.astype(int) - ref.astype(int))
+    assert np.percentile(diff, 99) <= 2 and diff.mean() < 0.5
+    assert np.abs(out.astype(int) - img.astype(int)).mean() > 5  # the distortion moves the texture
+    assert und.undistort_image(img) is img
     # all-zero coefficients mean "no distortion"
     assert Camera(K0, W, H, np.eye(4), np.zeros(5)).distortion is None
+
+
+@pytest.mark.parametrize("dist_key", DISTORTED)
+def test_undistort_image_puts_a_blob_where_the_pinhole_camera_projects_it(dist_key):
+    """A blob rendered through the lens model (each distorted pixel shows the point its ray undistorts to) sits, after
+    `undistort_image`, at the undistorted camera's pinhole projection; before, the lens moves it by pixels."""
+    cam = Camera(K0, W, H, np.eye(4), DISTORTIONS[dist_key])
+    uv_pinhole = np.array([520.3, 371.8])
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    xy = cam.pixels_to_normalized(np.stack([u.ravel(), v.ravel()], axis=1))
+    uv_seen = (xy @ K0[:2, :2].T + K0[:2, 2]).reshape(H, W, 2)
+    distorted = np.exp(-0.5 * ((uv_seen - uv_pinhole) ** 2).sum(-1) / 3.0**2).astype(np.float32)
+    assert np.linalg.norm(_centroid(distorted) - uv_pinhole) > 2.0
+    np.testing.assert_allclose(_centroid(cam.undistort_image(distorted)), uv_pinhole, atol=0.02)
 
 
 @pytest.mark.parametrize("bad", [np.zeros(3), np.zeros(6), np.array([0.1, np.nan, 0, 0])])

@@ -9,11 +9,12 @@ from __future__ import annotations
 import asyncio
 import json
 
+import cv2
 import numpy as np
 import pytest
 from service_fixtures import MODEL_DIR, TEST_API_KEY, free_port
 
-from occupancy.camera import look_at
+from occupancy_client.protocol import look_at
 
 oc = pytest.importorskip("occupancy_client", reason="the client is not installed: pip install -e clients/python")
 from occupancy_client import (  # noqa: E402
@@ -131,12 +132,42 @@ def test_multipart_and_t_cam_world_give_the_same_answer(client, views, full):
     np.testing.assert_allclose(r.grid.alpha.astype(np.float32), full[0].grid.alpha.astype(np.float32), atol=2e-3)
 
 
-def test_jpeg_view(client, views):
+def _smooth_texture(seed: int) -> np.ndarray:
+    """RGB uint8 (H, W, 3): blurred noise, a texture JPEG keeps to a few grey levels (noise it would not)."""
+    noise = np.random.default_rng(seed).uniform(0, 255, (H, W, 3)).astype(np.float32)
+    return np.clip((cv2.GaussianBlur(noise, (0, 0), 4.0) - 127.5) * 8 + 127.5, 0, 255).astype(np.uint8)
+
+
+def test_jpeg_views_get_the_answer_of_their_decoded_pixels(client, views):
+    """JPEG views are answered as the pixels they decode to (the server decodes with cv2, as here): the answer equals
+    the answer to those pixels sent as PNG. JPEG loss (a few grey levels on a smooth texture) moves the answer from
+    the original pixels' by little, though not by nothing."""
     pytest.importorskip("PIL")
-    rgb = np.random.default_rng(1).integers(0, 256, (H, W, 3), dtype=np.uint8)
-    v = View.from_array(rgb, _K(), T_world_cam=views[0].T_world_cam, format="jpeg", quality=85)
-    r = client.occupancy(v, voxels=Voxels(voxel_size=0.04))
-    assert r.grid.state.shape == r.grid.shape
+    vox = Voxels(encoding=("state_u8", "alpha_f16"), voxel_size=0.04)
+    rgbs = [_smooth_texture(i) for i in range(len(views))]
+    jpeg = [
+        View.from_array(rgb, _K(), T_world_cam=v.T_world_cam, format="jpeg", quality=90)
+        for rgb, v in zip(rgbs, views, strict=True)
+    ]
+    assert all(v.media_type == "image/jpeg" and v.image.startswith(b"\xff\xd8\xff") for v in jpeg)
+    decoded = [
+        cv2.cvtColor(cv2.imdecode(np.frombuffer(v.image, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB) for v in jpeg
+    ]
+    loss = [np.abs(d.astype(int) - rgb.astype(int)) for d, rgb in zip(decoded, rgbs, strict=True)]
+    assert all(0 < e.mean() < 4 for e in loss), [e.mean() for e in loss]
+
+    def png_answer(rgb_images):
+        sent = [View.from_array(rgb, _K(), T_world_cam=v.T_world_cam) for rgb, v in zip(rgb_images, views, strict=True)]
+        return client.occupancy(sent, voxels=vox).grid
+
+    got = client.occupancy(jpeg, voxels=vox).grid
+    as_png = png_answer(decoded)
+    np.testing.assert_array_equal(got.state, as_png.state)
+    np.testing.assert_allclose(got.alpha.astype(np.float32), as_png.alpha.astype(np.float32), atol=1e-3)
+    original = png_answer(rgbs)
+    change = np.abs(got.alpha.astype(np.float32) - original.alpha.astype(np.float32))
+    assert 0 < change.max() and change.mean() < 0.02
+    assert (got.state != original.state).mean() < 0.02
 
 
 def test_invalid_pose_is_a_422_naming_the_field(client, views):
@@ -175,19 +206,31 @@ def test_auth_and_body_limit(strict_server, views):
         assert info.value.status_code == 413 and info.value.fields == ["body"]
 
 
-def test_async_client(service_url, views):
+def test_async_client_gets_the_sync_clients_answers(client, service_url, views):
+    """The async client's answers to concurrent requests are the sync client's answer to the same request, and its
+    /model is the sync client's."""
+    vox = Voxels(encoding=("state_u8", "alpha_f16"), voxel_size=0.04)
+    sync = client.occupancy(views, voxels=vox, points=[[0.0, 0.0, 0.05]])
+
     async def go():
         async with AsyncOccupancyClient(service_url, timeout=300) as c:
             await c.wait_until_ready(30)
             m = await c.model()
             r = await asyncio.gather(
-                *[c.occupancy(views, voxels=Voxels(voxel_size=0.04), request_id=f"async-{i}") for i in range(2)]
+                *[c.occupancy(views, voxels=vox, points=[[0.0, 0.0, 0.05]], request_id=f"async-{i}") for i in range(2)]
             )
             return m, r
 
     m, results = asyncio.run(go())
+    assert (m.name, m.version, m.limits) == (client.model().name, client.model().version, client.model().limits)
     assert [r.request_id for r in results] == ["async-0", "async-1"]
-    assert all(r.grid.shape == results[0].grid.shape for r in results) and m.name
+    for r in results:
+        assert r.grid.shape == sync.grid.shape and r.grid.voxel_size == sync.grid.voxel_size
+        np.testing.assert_allclose(r.grid.origin, sync.grid.origin)
+        np.testing.assert_allclose(r.grid.alpha.astype(np.float32), sync.grid.alpha.astype(np.float32), atol=2e-3)
+        assert (r.grid.state != sync.grid.state).mean() < 1e-3
+        np.testing.assert_allclose(r.alpha_at_points, sync.alpha_at_points, atol=2e-3)
+        np.testing.assert_allclose(r.camera_centers, sync.camera_centers, atol=1e-9)
 
 
 def test_connection_refused_is_a_transport_error():
@@ -229,8 +272,6 @@ def test_cli_against_the_server(service_url, views, tmp_path, capsys):
     assert "occupied voxels" in captured.out and "WARNING" not in captured.err
     with np.load(out / "occupancy.npz") as z:
         assert z["state"].ndim == 3 and float(z["voxel_size"]) == 0.04
-    import cv2
-
     mm = cv2.imread(str(out / "depth" / "eye_0.png"), cv2.IMREAD_UNCHANGED)
     assert mm.dtype == np.uint16 and mm.shape == (H, W)
     # the same scene with COLMAP-style extrinsics written into T_world_cam: the client says so

@@ -88,9 +88,9 @@ def test_signed_distance_without_gradient_and_bad_input():
     d, g = signed_distance(occupied, 0.01, 0.1, gradient=False)
     assert g is None and d[2, 2, 2] == np.float32(-0.005) and d[2, 2, 3] == np.float32(0.005)
     assert np.isclose(d[0, 0, 0], np.sqrt(12) * 0.01 - 0.005)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"3-d grid, got shape \[5, 5\]"):
         signed_distance(occupied[0], 0.01, 0.1)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="max_distance must be positive, got 0.01, -0.1"):
         signed_distance(occupied, 0.01, -0.1)
     stages = []
     signed_distance(occupied, 0.01, 0.1, check=stages.append)

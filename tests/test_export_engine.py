@@ -1,5 +1,7 @@
 """ONNX export parity, the checked model loader, the engine's fast paths against its reference path, bad input."""
 
+import hashlib
+import re
 import shutil
 import subprocess
 import sys
@@ -12,11 +14,13 @@ import torch
 
 from occupancy.camera import Camera
 from occupancy.data import Scene
-from occupancy.engine import EngineError, EngineLimits, OccupancyEngine, SourceView, camera_from_request, decode_image
+from occupancy.engine import EngineError, OccupancyEngine, SourceView, camera_from_request, decode_image
+from occupancy.limits import EngineLimits
 from occupancy.model import load_checkpoint
 from occupancy.model.network import prepare_views
 from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError, load_manifest
 from occupancy.precision import resolve_precision
+from occupancy_client.protocol import look_at
 
 SOURCE_POSES = (0, 7, 14, 3, 10)
 
@@ -104,8 +108,8 @@ def test_loader_refuses_corrupted_files(tmp_path, victim):
 def test_fast_paths_agree_with_the_reference(shipped, scene, precision):
     engine = OccupancyEngine(DEFAULT_MODEL_DIR, precision=precision)
     encoded = engine.encode(_sources(scene, 3))
-    fast = engine.voxels(encoded, encodings=("state_u8",))
-    ref = engine.voxels(encoded, encodings=("state_u8",), reference=True)
+    fast = engine.voxels(encoded, voxel_size=0.01, encodings=("state_u8",))
+    ref = engine.voxels(encoded, voxel_size=0.01, encodings=("state_u8",), reference=True)
     occ_f, occ_r = fast.state == 1, ref.state == 1
     union = np.logical_or(occ_f, occ_r).sum()
     assert union > 0
@@ -142,7 +146,7 @@ def test_requests_count_their_mlp_points_and_the_fast_path_runs_fewer(shipped, s
     for reference in (False, True):
         encoded = engine.encode(_sources(scene, 3))
         assert encoded.mlp_points == 0
-        grid = engine.voxels(encoded, encodings=("state_u8",), reference=reference).grid
+        grid = engine.voxels(encoded, voxel_size=0.01, encodings=("state_u8",), reference=reference).grid
         if reference:
             assert encoded.mlp_points == grid.num_voxels  # the MLP at every voxel centre
         engine.depth(encoded, cam, reference=reference)
@@ -188,17 +192,17 @@ def _bad(engine, encoded, scene, what):
     elif what == "non-finite pose":
         T = cam.T_world_cam.copy()
         T[0, 3] = np.nan
-        camera_from_request(cam.K, cam.width, cam.height, T_world_cam=T, field_prefix="views[0].")
+        camera_from_request(cam.K, cam.width, cam.height, T_world_cam=T, loc=("views", 0))
     elif what == "non-rigid pose":
         T = cam.T_world_cam.copy()
         T[:3, :3] *= 1.1
-        camera_from_request(cam.K, cam.width, cam.height, T_world_cam=T, field_prefix="views[0].")
+        camera_from_request(cam.K, cam.width, cam.height, T_world_cam=T, loc=("views", 0))
     elif what == "both poses":
-        camera_from_request(cam.K, cam.width, cam.height, cam.T_world_cam, cam.T_cam_world, field_prefix="views[0].")
+        camera_from_request(cam.K, cam.width, cam.height, cam.T_world_cam, cam.T_cam_world, loc=("views", 0))
     elif what == "zero focal length":
         K = cam.K.copy()
         K[0, 0] = 0
-        camera_from_request(K, cam.width, cam.height, T_world_cam=cam.T_world_cam, field_prefix="views[0].")
+        camera_from_request(K, cam.width, cam.height, T_world_cam=cam.T_world_cam, loc=("views", 0))
     elif what == "sub-box outside":
         engine.voxels(encoded, bounds_min=(-1.0, 0.0, 0.0), bounds_max=(0.0, 0.1, 0.1))
     elif what == "inverted sub-box":
@@ -211,42 +215,51 @@ def _bad(engine, encoded, scene, what):
         engine.voxels(encoded, encodings=("alpha_f64",))
 
 
+# (case, the field the error names, what its problem says: a regex)
 BAD = [
-    "no views",
-    "nine views",
-    "empty image",
-    "corrupt image",
-    "wrong image size",
-    "non-finite pose",
-    "non-rigid pose",
-    "both poses",
-    "zero focal length",
-    "sub-box outside",
-    "inverted sub-box",
-    "too many voxels",
-    "points not Nx3",
-    "unknown encoding",
+    ("no views", "views", r"must hold 1\.\.8 views, got 0"),
+    ("nine views", "views", r"must hold 1\.\.8 views, got 9"),
+    ("empty image", "views[0].image", r"empty"),
+    ("corrupt image", "views[0].image", r"truncated or unreadable"),
+    ("wrong image size", "views[0].image", r"is \d+x100 but the view declares width=\d+, height=\d+"),
+    ("non-finite pose", "views[0].T_world_cam", r"non-finite"),
+    ("non-rigid pose", "views[0].T_world_cam", r"not orthonormal"),
+    ("both poses", "views[0].T_world_cam", r"exactly one of T_world_cam or T_cam_world, got both"),
+    ("zero focal length", "views[0].K", r"focal lengths must be > 0, got fx=0\.0"),
+    ("sub-box outside", "bounds_min", r"outside the workspace"),
+    ("inverted sub-box", "bounds_max", r"must exceed bounds_min on every axis"),
+    ("too many voxels", "voxel_size", r"over the limit of 200000"),
+    ("points not Nx3", "points", r"N x 3 array, got shape \[10, 2\]"),
+    ("unknown encoding", "encoding", r"unknown encoding 'alpha_f64'"),
 ]
 
 
-@pytest.mark.parametrize("what", BAD)
-def test_engine_raises_typed_errors(scene, what):
-    engine = OccupancyEngine(DEFAULT_MODEL_DIR, limits=EngineLimits(max_voxels=200_000))
-    encoded = engine.encode(_sources(scene, 1))
+@pytest.fixture(scope="module")
+def limited_engine():
+    return OccupancyEngine(DEFAULT_MODEL_DIR, limits=EngineLimits(max_voxels=200_000))
+
+
+@pytest.mark.parametrize(("what", "field", "problem"), BAD, ids=[c[0] for c in BAD])
+def test_engine_errors_name_the_field_and_the_problem(limited_engine, scene, what, field, problem):
+    encoded = limited_engine.encode(_sources(scene, 1))
     with pytest.raises(EngineError) as err:
-        _bad(engine, encoded, scene, what)
-    assert err.value.field and err.value.problem
+        _bad(limited_engine, encoded, scene, what)
+    assert err.value.field == field
+    assert re.search(problem, err.value.problem), err.value.problem
 
 
-def test_export_cli_writes_a_loadable_model(tmp_path):
-    """`occupancy export` on a random tiny-config checkpoint: loadable, checksummed, dynamic view count 1..8."""
+def test_export_cli_writes_a_checksummed_model_whose_graphs_take_one_to_eight_views(tmp_path):
+    """`occupancy export` on a random tiny-config checkpoint: the manifest lists every file with its sha256, and the
+    served graphs take a dynamic view count: for 1 and for 8 different views the engine's neural volume is the
+    torch model's."""
     from occupancy.config import ModelConfig, load_config
     from occupancy.model import build_model
     from occupancy.train import save_checkpoint
 
     cfg = load_config("tiny")
     torch.manual_seed(0)
-    save_checkpoint(tmp_path / "model.pt", build_model(ModelConfig.from_config(cfg)), None, 0, cfg)
+    net = build_model(ModelConfig.from_config(cfg)).eval()
+    save_checkpoint(tmp_path / "model.pt", net, None, 0, cfg)
     out = tmp_path / "export"
     subprocess.run(
         [sys.executable, "-m", "occupancy_cli", "export", "--model", str(tmp_path / "model.pt"), "--out", str(out)],
@@ -254,15 +267,29 @@ def test_export_cli_writes_a_loadable_model(tmp_path):
         timeout=300,
         capture_output=True,
     )
-    engine = OccupancyEngine(out)
-    K = np.array([[200.0, 0, 96], [0, 200.0, 53], [0, 0, 1]])
-    T = np.eye(4)
-    T[:3, 3] = (-0.6, 0, 0.3)
-    T[:3, :3] = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]]).T.T @ np.eye(3)
-    cam = Camera(K, 192, 108, np.array([[0, 0, 1, -0.6], [-1, 0, 0, 0], [0, -1, 0, 0.3], [0, 0, 0, 1.0]]))
-    for v in (1, 8):
-        views = [SourceView(np.zeros((108, 192, 3), np.uint8), cam)] * v
-        assert engine.encode(views).volume.shape[:2] == (1, 8)
+    files = load_manifest(out)["files"]
+    assert {"encoder.onnx", "volume.onnx", "renderer.pt"} <= set(files)
+    for name, entry in files.items():
+        assert entry["sha256"] == hashlib.sha256((out / name).read_bytes()).hexdigest(), name
+    engine = OccupancyEngine(out, precision="fp32", onnx_precision="fp32")
+    width, height = net.config.image_width, net.config.image_height
+    K = np.array([[200.0, 0, width / 2], [0, 200.0, height / 2 - 1], [0, 0, 1]])
+    rng = np.random.default_rng(0)
+    for count in (1, 8):
+        sources = [
+            SourceView(
+                rng.integers(0, 256, (height, width, 3), dtype=np.uint8),
+                Camera(K, width, height, look_at(np.array([-0.6, -0.2 + 0.05 * i, 0.3]), np.array([0.0, 0.0, 0.05]))),
+            )
+            for i in range(count)
+        ]
+        encoded = engine.encode(sources)
+        sv = prepare_views([s.camera for s in sources], [s.image_rgb for s in sources], width, height)
+        with torch.no_grad():
+            volume_t = net.encode_volume(sv)
+        assert encoded.views.images.shape[0] == count
+        assert encoded.volume.shape == volume_t.shape == (1, net.config.volume_channels, *net.grid.shape)
+        assert np.abs(encoded.volume.numpy() - volume_t.numpy()).max() <= 1e-4
 
 
 @pytest.mark.parametrize("colour_options", [{}, {"point_colour_patch_px": 1.0, "point_colour_view_share": True}])
@@ -274,8 +301,7 @@ def test_engine_serves_a_model_that_reads_the_source_colours(tmp_path, scene, co
     from occupancy.model import build_model
     from occupancy.train import save_checkpoint
 
-    cfg = load_config("tiny")
-    cfg["model"].update(point_colours=True, **colour_options)
+    cfg = load_config("tiny").updated({"model": {"point_colours": True, **colour_options}})
     torch.manual_seed(0)
     net = build_model(ModelConfig.from_config(cfg)).eval()
     save_checkpoint(tmp_path / "model.pt", net, None, 0, cfg)
@@ -328,7 +354,7 @@ def test_int8_export_is_checksummed_close_to_fp32_and_chosen_by_auto(tmp_path, s
     }
     v32, v8 = (e.encode(_sources(scene, 3)).volume.numpy() for e in (fp32, int8))
     assert v32.shape == v8.shape and not np.array_equal(v32, v8)
-    # random weights and one calibration scene: 12 % relative RMS (the trained model's int8 eval: README)
+    # random weights and one calibration scene: 12 % relative RMS (the trained model's int8 eval: docs/results.md)
     assert np.sqrt(((v8 - v32) ** 2).mean() / (v32**2).mean()) < 0.25
     (out / "volume.int8.onnx").write_bytes(b"corrupt")
     with pytest.raises(ModelFileError, match="volume.int8.onnx"):

@@ -1,9 +1,9 @@
 """The grasp-planner example (clients/examples/grasp_planner.py) end to end against the real service.
 
-With an untrained model the service may find no objects; the test then still checks that the pipeline runs and
-writes its list and top view. The planner's collision claims are checked independently (every obstacle voxel
-against the gripper boxes) on the grid the planner used, and on the ground-truth grid of the scene, which always
-has objects, so the check is never vacuous.
+The scene is the eval scene of the suite's simulated dataset, where the shipped model finds the objects, so the
+planner must propose grasps and the checks on them are never vacuous. The planner's collision claims are checked
+independently (every obstacle voxel against the gripper boxes) on the grid the planner used, and on the
+ground-truth grid of the scene. A workspace without objects is the explicit no-grasp case.
 """
 
 from __future__ import annotations
@@ -27,50 +27,10 @@ import grasp_planner as gp  # noqa: E402
 from occupancy_client import OccupancyClient  # noqa: E402
 
 
-def _synthetic_scene(root: Path) -> Path:
-    """A scene folder in the project's format with the rig's eye cameras (noise images) and GT boxes."""
-    from occupancy.data import write_rgb
-    from occupancy.sim.generate import camera_record
-    from occupancy.sim.rig import head_camera, load_rig, workspace_grid
-
-    rig = load_rig()
-    grid = workspace_grid(rig)
-    rng = np.random.default_rng(0)
-    cams = []
-    for pose in (0, 7, 14):
-        for kind in ("eye_left", "eye_right"):
-            sc = head_camera(rig, kind, pose)
-            img = rng.integers(0, 256, (sc.camera.height, sc.camera.width, 3), dtype=np.uint8)
-            write_rgb(root / "rgb" / f"{sc.name}.png", img)
-            write_rgb(root / "empty" / f"{sc.name}.png", img)
-            cams.append(camera_record(sc))
-    labels = np.zeros(grid.shape, np.uint8)
-    c = grid.centers().reshape(*grid.shape, 3)
-    x, y, z = c[..., 0], c[..., 1], c[..., 2]
-    labels[(x > 0.0) & (x < 0.06) & (y > -0.1) & (y < -0.04) & (z < 0.08)] = 1  # a box
-    labels[(x > -0.15) & (x < -0.11) & (y > 0.05) & (y < 0.2) & (z < 0.05)] = 2  # a bar
-    np.savez(root / "occupancy.npz", labels=labels, origin=grid.origin, voxel_size=grid.voxel_size)
-    ws = {"bounds_min": list(grid.bounds_min), "bounds_max": list(grid.bounds_max), "voxel_size": grid.voxel_size}
-    (root / "cameras.json").write_text(
-        json.dumps({"scene": root.name, "frame_id": "world", "workspace": ws, "cameras": cams, "objects": []})
-    )
-    (root.parent / "split.json").write_text(json.dumps({"train": [], "eval": [root.name]}))
-    return root
-
-
 @pytest.fixture(scope="module")
-def scene(request, tmp_path_factory) -> Path:
-    """An eval scene: of the suite's `sim_dataset` when it has one, else of data/sim, else a synthetic one."""
-    try:
-        ds = Path(request.getfixturevalue("sim_dataset"))
-    except pytest.FixtureLookupError:
-        ds = REPO / "data" / "sim"
-    split = ds / "split.json"
-    if split.exists():
-        names = json.loads(split.read_text()).get("eval") or []
-        if names and (ds / names[0] / "occupancy.npz").exists():
-            return ds / names[0]
-    return _synthetic_scene(tmp_path_factory.mktemp("planner") / "scene_0000")
+def scene(sim_dataset) -> Path:
+    """The eval scene of the suite's simulated dataset: objects on the table, ground truth in occupancy.npz."""
+    return sim_dataset / json.loads((sim_dataset / "split.json").read_text())["eval"][0]
 
 
 def _boxes(g: gp.Grasp, gr: gp.Gripper, z_top: float) -> list[tuple]:
@@ -142,6 +102,7 @@ def test_planner_cli_end_to_end(service_url, scene, tmp_path, capsys):
     assert data["grid"]["voxel_size"] == gp.VOXEL_SIZE
     counts = data["rejections"]
     assert set(counts) == {"accepted", *gp.REJECTIONS} and sum(counts.values()) == len(data["grasps"])
+    assert counts["accepted"] > 0, "the scene has objects the model finds: the planner must offer grasps"
     assert any(line.startswith("accepted: ") for line in printed.splitlines())
     for g in data["grasps"]:
         assert set(g) >= {"object_id", "x", "y", "z", "yaw_deg", "opening", "collision_free", "clearance", "score"}
@@ -158,11 +119,32 @@ def test_collision_claims_hold_on_the_planners_grid(service_url, scene, poses):
     assert grid.voxel_size == gp.VOXEL_SIZE
     np.testing.assert_array_equal(grid.state, stateless.state)  # the scene's grid is the stateless one
     assert labels.shape == grid.shape
+    assert grasps and any(g.accepted for g in grasps), "the model finds the scene's objects: grasps must exist"
+    assert len({g.object_id for g in grasps}) >= 2
     ranks = [(not g.accepted, not g.collision_free, -g.score) for g in grasps]
     assert ranks == sorted(ranks)
     _check_claims(grasps, grid, gripper)
     for g in grasps:  # every grasp past the voxel check was asked of the service's distance field
         assert g.collision_free == (g.grasp_clearance is not None)
+    rows = gp.evaluate(grasps, labels, grid, gp.resample_labels(gp.load_gt(scene), grid), gripper)["rows"]
+    on_object = [r["on_object"] for g, r in zip(grasps, rows, strict=True) if g.accepted]
+    assert np.mean(on_object) >= 0.5, "most accepted grasps close on the ground-truth object they were planned for"
+
+
+def test_the_planner_proposes_no_grasps_without_objects(scene):
+    """The no-grasp case: a seen, empty workspace, or one whose only occupied voxels are a speck below the
+    planner's minimum object size, gives no proposals and no objects."""
+    gripper = gp.Gripper()
+    gt = gp.load_gt(scene)
+    free = np.zeros(gt.shape, np.uint8)
+    speck = free.copy()
+    speck[20:22, 20:22, 0] = 1
+    assert 0 < speck.sum() < gripper.min_object_voxels
+    for state in (free, speck):
+        grid = replace(gt, state=state, visibility=np.ones(gt.shape, np.uint8))
+        grasps, labels = gp.plan(grid, gripper, gp.LocalClearanceField(grid))
+        assert grasps == [] and not labels.any()
+        assert gp.rejection_counts(grasps) == {"accepted": 0, **dict.fromkeys(gp.REJECTIONS, 0)}
 
 
 def test_the_service_distance_field_rejects_grasps_into_unseen_space(service_url, scene):
@@ -222,10 +204,10 @@ def test_eval_mode_runs(service_url, scene, capsys):
         report = gp.run_eval(client, scene.parent, [1, 3], gp.Gripper(), limit=1)
     for poses in (1, 3):
         r = report[poses]
-        assert r["scenes"] == 1 and r["feasible"] <= r["proposals"]
+        assert r["scenes"] == 1 and 0 < r["feasible"] <= r["proposals"]
         assert sum(r["rejections"].values()) == r["proposals"] and r["rejections"]["accepted"] == r["feasible"]
         for key in ("gt_collision_free", "on_object"):
-            assert r[key] is None or 0.0 <= r[key] <= 1.0
+            assert r[key] is not None and 0.0 <= r[key] <= 1.0
     out = capsys.readouterr().out
     assert "GT collision-free" in out and "on the intended object" in out
     oracle = gp.run_eval(None, scene.parent, [1], gp.Gripper(), source="gt", limit=1)[1]

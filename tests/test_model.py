@@ -4,13 +4,14 @@ import numpy as np
 import pytest
 import torch
 
-from occupancy.camera import Camera, intrinsics_from_fov, look_at
+from occupancy.camera import Camera, intrinsics_from_fov
 from occupancy.config import ModelConfig, load_config
 from occupancy.model import build_model
 from occupancy.model.cost_volume import point_colour_channels, point_colour_stats
-from occupancy.model.network import prepare_views
+from occupancy.model.network import SourceViews, prepare_views
 from occupancy.model.renderer import FrozenField, linear_relu, padded_rows
 from occupancy.render import composite, depth_rule, march_alpha_grid, sample_rays
+from occupancy_client.protocol import look_at
 
 
 @pytest.fixture(scope="module")
@@ -23,8 +24,7 @@ def tiny_net():
 def tiny_colour_net(request):
     """The tiny config whose renderer also reads the source colours at every point (`point_colours`): at the point's
     pixel alone, and at a 5-tap cross with the share of views that see the point."""
-    cfg = load_config("tiny")
-    cfg["model"].update(point_colours=True, **request.param)
+    cfg = load_config("tiny").updated({"model": {"point_colours": True, **request.param}})
     torch.manual_seed(0)
     return build_model(ModelConfig.from_config(cfg)).eval()
 
@@ -58,12 +58,39 @@ def test_shapes_and_gradients(tiny_net):
     tiny_net.zero_grad(set_to_none=True)
 
 
+def _cost_volume(net, views) -> torch.Tensor:
+    """The cost volume (C, nx, ny, nz) of `views`, features from the net's own encoder."""
+    features = net.encoder(net.normalize(views.images))
+    return net.cost_volume(features, views.images, views.projection, views.image_size)[0]
+
+
 def test_one_and_five_views_same_weights(tiny_net):
+    """One set of weights for any view count, aggregated voxel by voxel: where only the first view sees a voxel, the
+    five-view cost volume is the one-view cost volume exactly; five copies of one view change only the view-count
+    channel (mean, variance and `seen` are those of one view); and the four other views do change the neural
+    volume."""
+    max_views = tiny_net.config.max_views
     with torch.no_grad():
-        for v in (1, 5):
-            volume = tiny_net.encode_volume(_views(tiny_net, v))
-            assert volume.shape == (1, 8, *tiny_net.grid.shape)
-            assert torch.isfinite(volume).all()
+        one, five = _views(tiny_net, 1), _views(tiny_net, 5)
+        assert torch.equal(one.images[0], five.images[0]) and torch.equal(one.projection[0], five.projection[0])
+        cost_1, cost_5 = _cost_volume(tiny_net, one), _cost_volume(tiny_net, five)
+        count_1, count_5 = (cost_1[-1] * max_views).round(), (cost_5[-1] * max_views).round()
+        only_first = (count_1 == 1) & (count_5 == 1)
+        shared = (count_1 == 1) & (count_5 > 1)
+        assert only_first.sum() >= 20 and shared.sum() >= 20
+        torch.testing.assert_close(cost_5[:, only_first], cost_1[:, only_first], atol=1e-6, rtol=0)
+        assert (cost_5[:-2, shared] - cost_1[:-2, shared]).abs().amax() > 0.05  # the other views enter the mean
+
+        copies = SourceViews(
+            one.images.repeat(5, 1, 1, 1), one.projection.repeat(5, 1, 1), one.image_size.repeat(5, 1), one.cameras * 5
+        )
+        cost_copies = _cost_volume(tiny_net, copies)
+        torch.testing.assert_close(cost_copies[:-1], cost_1[:-1], atol=1e-5, rtol=0)
+        torch.testing.assert_close(cost_copies[-1], 5 * cost_1[-1], atol=1e-6, rtol=0)
+
+        volume_1, volume_5 = tiny_net.encode_volume(one), tiny_net.encode_volume(five)
+    assert volume_1.shape == volume_5.shape == (1, 8, *tiny_net.grid.shape)
+    assert (volume_5 - volume_1).abs().amax() > 0.1
 
 
 def test_aggregation_invariant_to_view_order(tiny_net):

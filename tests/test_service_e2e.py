@@ -195,8 +195,8 @@ def test_depth_equals_engine(http_answer, engine_answer, standard):
     ref = engine_answer["depth"]
     assert np.mean(np.isnan(d) == np.isnan(ref)) > 0.999
     both = np.isfinite(d) & np.isfinite(ref)
-    if both.any():
-        assert np.mean(np.abs(d[both] - ref[both]) < 1e-4) > 0.999
+    assert both.sum() > 100, "the head camera sees the scene's objects"
+    assert np.mean(np.abs(d[both] - ref[both]) < 1e-4) > 0.999
 
 
 def test_query_alpha_equals_engine(http_answer, engine_answer):
@@ -268,7 +268,12 @@ def test_default_outputs_and_t_cam_world(service_url, standard):
     assert np.allclose(j["cameras"][0]["center_world"], standard["scene"].camera(standard["names"][0]).center_world)
 
 
-def test_mesh_and_rgb(service_url, standard):
+def test_mesh_and_rgb(service_url, standard, http_answer):
+    """The mesh is a PLY surface around the occupied voxels of the same request's grid, and the rendered colour
+    image is an image of the scene (not a constant fill)."""
+    trimesh = pytest.importorskip("trimesh")
+    from scipy.spatial import cKDTree
+
     body = json.loads(json.dumps(standard["body"]))
     cam = standard["depth_cam"].resized(80, 60)
     body["outputs"] = {"mesh": True, "depth": [{**_cam_dict(cam), "rgb": True}]}
@@ -277,5 +282,13 @@ def test_mesh_and_rgb(service_url, standard):
     j = r.json()
     ply = base64.b64decode(j["mesh"]["data"])
     assert ply.startswith(b"ply") and len(ply) == j["mesh"]["bytes"]
-    assert j["depth"][0]["rgb"]["shape"] == [60, 80, 3] and j["depth"][0]["rgb"]["dtype"] == "uint8"
+    mesh = trimesh.load(io.BytesIO(ply), file_type="ply", process=False)
+    assert len(mesh.vertices) > 100 and len(mesh.faces) > 100
+    g = standard["gt_grid"]
+    occupied = g.index_to_world(np.argwhere(_array(http_answer.json()["voxels"]["state"]) == 1))
+    distance, _ = cKDTree(occupied).query(mesh.vertices)
+    assert np.mean(distance <= 0.02) > 0.99, np.percentile(distance, [50, 99])
+    rgb = _array(j["depth"][0]["rgb"])
+    assert rgb.shape == (60, 80, 3) and rgb.dtype == np.uint8
+    assert rgb.reshape(-1, 3).std(0).min() > 5
     assert j["timing_ms"]["mesh"] > 0

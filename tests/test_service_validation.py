@@ -434,6 +434,10 @@ def _translated(t):
     return T.tolist()
 
 
+def _inverted(T):
+    return np.linalg.inv(np.asarray(T)).tolist()
+
+
 def _depth(**over):
     return {"outputs": {"depth": [_depth_cam(**{"width": 16, "height": 9, **over})]}}
 
@@ -451,6 +455,18 @@ EXTREME = [
     ("distortion_8_huge", _set("views.0.distortion", [1e300] * 8), 422, r"^views\[0\]\.distortion$"),
     ("translation_huge", _set("views.0.T_world_cam", _translated([1e300, -1e300, 1e300])), 422, "T_world_cam"),
     ("camera_inside_workspace", _set("views.0.T_world_cam", _translated([0.0, 0.0, 0.1])), 200, None),
+    (
+        "camera_far_given_as_T_cam_world",
+        _mut(lambda r: r["views"][0].update(T_world_cam=None, T_cam_world=_inverted(_translated([-20.0, 0.0, 0.55])))),
+        422,
+        r"^views\[0\]\.T_cam_world$",
+    ),
+    (
+        "depth_far_given_as_T_cam_world",
+        _mut(lambda r: r.update(_depth(T_world_cam=None, T_cam_world=_inverted(_translated([-20.0, 0.0, 0.55]))))),
+        422,
+        r"^outputs\.depth\[0\]\.T_cam_world$",
+    ),
     (
         "depth_translation_huge",
         _mut(lambda r: r.update(_depth(T_world_cam=_translated([1e300, 0, 0])))),
@@ -514,11 +530,25 @@ def test_extreme_values_get_their_exact_answer(strict_server, case):
         assert re.search(field, r.json()["detail"][0]["field"]), r.text[:500]
 
 
-def test_server_still_ready_and_no_500(strict_server):
-    assert httpx.get(strict_server.url + "/readyz").status_code == 200
-    text = httpx.get(strict_server.url + "/metrics", headers=AUTH).text
-    statuses = re.findall(r'occupancy_http_requests_total\{[^}]*status="(\d+)"[^}]*\} (\S+)', text)
-    assert statuses, text[:2000]
+def _counter(metrics: str, name: str) -> float:
+    m = re.search(rf"^{re.escape(name)} (\S+)$", metrics, re.M)
+    return float(m.group(1)) if m else 0.0
+
+
+def test_rejections_are_counted_by_reason_and_nothing_reached_the_500_path(strict_server):
+    """Whatever ran before: one invalid request and one over-limit body each add one to their rejection counter, the
+    server stays ready, and no request this server has answered got a 5xx other than 503."""
+    url = strict_server.url
+    cases = {c[0]: c for c in CASES}
+    invalid = 'occupancy_rejected_requests_total{reason="invalid_input"}'
+    too_large = 'occupancy_rejected_requests_total{reason="body_too_large"}'
+    before = httpx.get(url + "/metrics", headers=AUTH).text
+    _check_error(_send(url, cases["zero_views"]), 422, r"^views$")
+    _check_error(_send(url, cases["body_over_limit"]), 413, r"^body$")
+    after = httpx.get(url + "/metrics", headers=AUTH).text
+    assert _counter(after, invalid) == _counter(before, invalid) + 1
+    assert _counter(after, too_large) == _counter(before, too_large) + 1
+    assert httpx.get(url + "/readyz").status_code == 200
+    statuses = re.findall(r'occupancy_http_requests_total\{[^}]*status="(\d+)"[^}]*\} (\S+)', after)
+    assert {"422", "413"} <= {s for s, n in statuses if float(n) > 0}, statuses
     assert not [s for s, n in statuses if s.startswith("5") and s != "503" and float(n) > 0], statuses
-    assert re.search(r'occupancy_rejected_requests_total\{reason="invalid_input"\} [1-9]', text)
-    assert re.search(r'occupancy_rejected_requests_total\{reason="body_too_large"\} [1-9]', text)
