@@ -11,7 +11,11 @@ separates the bf16 lever from the others.
 
 from __future__ import annotations
 
+import os
 import resource
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -20,7 +24,7 @@ import numpy as np
 import torch
 
 from occupancy.camera import Camera
-from occupancy.data import head_pose_index, load_dataset, setting_cameras
+from occupancy.data import DataError, head_pose_index, load_dataset, load_split, setting_cameras
 from occupancy.engine import OccupancyEngine, SourceView, decode_image
 from occupancy.model_files import DEFAULT_MODEL_DIR
 from occupancy.precision import autocast
@@ -28,15 +32,20 @@ from occupancy.precision import autocast
 STAGES = ("decode", "preprocess", "encoder", "volume", "voxels", "visibility", "depth", "queries")
 
 
+CPU_FLAGS = ("avx2", "fma", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_bf16")  # what the kernels use
+
+
 def _cpu() -> str:
-    """The CPU's model name and its bf16 flags, from /proc/cpuinfo (the MLP's speed rests on them)."""
+    """The CPU's model name, core count and which of CPU_FLAGS it has, from /proc/cpuinfo."""
     try:
         info = Path("/proc/cpuinfo").read_text()
     except OSError:
         return "unknown CPU"
     name = next((line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")), "?")
-    flags = [f for f in ("amx_bf16", "avx512_bf16") if f in info]
-    return f"{name} ({', '.join(flags) or 'no bf16 flags'})"
+    flags = set(next((line.split(":", 1)[1].split() for line in info.splitlines() if line.startswith("flags")), []))
+    has = [f for f in CPU_FLAGS if f in flags]
+    lacks = [f for f in CPU_FLAGS if f not in flags]
+    return f"{name}, {os.cpu_count()} cores; flags: {' '.join(has) or '-'}; lacks: {' '.join(lacks) or '-'}"
 
 
 def _stats(values: list[float]) -> str:
@@ -54,7 +63,7 @@ def png_views(scene, names: list[str]) -> list[tuple[bytes, Camera]]:
 
 def decoded(views: list[tuple[bytes, Camera]]) -> list[SourceView]:
     """`png_views` decoded as the service decodes a request's images."""
-    return [SourceView(decode_image(data, f"views[{i}].image"), cam) for i, (data, cam) in enumerate(views)]
+    return [SourceView(decode_image(data, ("views", i, "image")), cam) for i, (data, cam) in enumerate(views)]
 
 
 def standard_request(engine: OccupancyEngine, views, depth_cam, points, reference: bool = False):
@@ -69,34 +78,86 @@ def standard_request(engine: OccupancyEngine, views, depth_cam, points, referenc
         scene, voxel_size=0.01, encodings=("state_u8", "alpha_f16", "visibility_u8"), reference=reference
     )
     depth = engine.depth(scene, depth_cam, reference=reference)
-    if reference:
-        with torch.inference_mode():
-            timing = scene.timing_ms
-            t = time.perf_counter()
-            engine.alpha_at(scene, torch.from_numpy(points).float(), reference=True)
-            timing["queries"] = 1000 * (time.perf_counter() - t)
-    else:
-        engine.query(scene, points)
+    engine.query(scene, points, reference=reference)
     timing = dict(scene.timing_ms)
     timing["total"] = 1000 * (time.perf_counter() - t0)
     timing["mlp_points"] = scene.mlp_points
     return timing, vox.state, depth.depth_m
 
 
+BENCH_SCENES = 12  # the standard request on the first, the varied requests on the others
+
+
+def bench_scenes(data: str | None, workdir: Path) -> tuple[list, str]:
+    """The scenes the bench runs on and where they come from: up to BENCH_SCENES eval scenes of `data` (all its
+    scenes where it has no eval split or an empty one), or with `data` None one scene simulated into `workdir`
+    with the shipped rig (needs the sim extra). DataError when `data` holds no scene."""
+    if data is None:
+        try:
+            import pybullet  # noqa: F401
+        except ImportError:
+            raise DataError("--data", "not given, and simulating a scene needs the sim extra (pybullet)") from None
+        # in a process of its own, so that the simulator's memory stays out of the bench's peak RSS
+        simulate = [sys.executable, "-m", "occupancy_cli", "simulate", "--out", str(workdir), "--scenes", "1"]
+        done = subprocess.run([*simulate, "--seed", "0", "--workers", "1"], capture_output=True, text=True, timeout=600)
+        if done.returncode != 0:
+            raise DataError("--data", f"not given, and simulating a scene failed: {done.stderr.strip()[-500:]}")
+        return load_dataset(workdir, "all"), "one scene simulated with the shipped rig (seed 0)"
+    splits = load_split(data)
+    split = "eval" if splits.get("eval") else "all"
+    scenes = load_dataset(data, split, limit=BENCH_SCENES)
+    if not scenes:
+        raise DataError(Path(data) / "split.json", "lists no scene; occupancy bench needs at least one")
+    return scenes, f"{data}, {'eval' if split == 'eval' else 'all'} scenes"
+
+
+DEPTH_SIZE = (320, 240)  # the standard request's depth map, width x height
+
+
+def request_cameras(scene, setting: str = "left_lmr") -> tuple[list[str], Camera]:
+    """Source camera names and the depth camera of the standard request on `scene`: the eval `setting`'s views and
+    the head RGB-D camera at the mid pose on the simulated rig; on any other rig its first three cameras (by name)
+    and its first RGB-D camera (else the first source camera), resized to DEPTH_SIZE."""
+    try:
+        names = setting_cameras(scene, setting)
+        return names, scene.camera(scene.find("head_rgbd", head_pose_index(scene, "mid"))[0])
+    except (IndexError, KeyError):
+        names = sorted(scene.cameras)[:3]
+        rgbd = [n for n in sorted(scene.cameras) if scene.cameras[n].role in ("head_rgbd", "static_rgbd")]
+        return names, scene.camera((rgbd or names)[0]).resized(*DEPTH_SIZE)
+
+
 def run_bench(
     model_dir: str | None,
-    data: str,
+    data: str | None,
     runs: int = 10,
     threads: int | None = None,
     precision: str = "auto",
     onnx_precision: str = "auto",
 ) -> None:
-    model_dir = Path(model_dir) if model_dir else DEFAULT_MODEL_DIR
+    """Print the bench's figures for the model in `model_dir` (None: the shipped model) on the scenes of `data`
+    (`bench_scenes`; None: one simulated scene, in a temporary folder removed at the end)."""
+    with tempfile.TemporaryDirectory(prefix="occupancy-bench-") as workdir:
+        scenes, source = bench_scenes(data, Path(workdir))
+        _run_bench(
+            Path(model_dir) if model_dir else DEFAULT_MODEL_DIR,
+            scenes,
+            source,
+            runs,
+            threads,
+            precision,
+            onnx_precision,
+        )
+
+
+def _run_bench(
+    model_dir: Path, scenes: list, source: str, runs: int, threads: int | None, precision: str, onnx_precision: str
+) -> None:
     engine = OccupancyEngine(model_dir, threads=threads, precision=precision, onnx_precision=onnx_precision)
-    scene = load_dataset(data, "eval", limit=1)[0]
-    request = png_views(scene, setting_cameras(scene, "left_lmr"))
+    scene = scenes[0]
+    names, depth_cam = request_cameras(scene)
+    request = png_views(scene, names)
     views = decoded(request)
-    depth_cam = scene.camera(scene.find("head_rgbd", head_pose_index(scene, "mid"))[0])
     rng = np.random.default_rng(0)
     lo, hi = np.asarray(engine.workspace.bounds_min), np.asarray(engine.workspace.bounds_max)
     points = rng.uniform(lo, hi, (10_000, 3))
@@ -104,7 +165,7 @@ def run_bench(
     print(
         f"precision of the renderer MLP: {engine.precision}; onnxruntime serves "
         f"{', '.join(engine.onnx_files.values())}; threads: {engine.threads}; "
-        f"sample spacing {1000 * engine.sample_spacing:.0f} mm; scene {scene.root.name}"
+        f"sample spacing {1000 * engine.sample_spacing:.0f} mm; scene {scene.root.name} of {source}"
     )
     print(f"CPU: {_cpu()}")
 
@@ -115,11 +176,14 @@ def run_bench(
     for stage in (*STAGES, "total"):
         print(f"  {stage:11s} {_stats([t.get(stage, 0.0) for t in fast])}")
     print(f"  peak RSS    {rss_mb:.0f} MiB")
-    varied = _varied_requests(engine, data, points)
-    print(
-        f"  the same request shape over {len(varied)} other eval scenes and source settings, each once "
-        f"(as a server sees them): total {_stats(varied)}"
-    )
+    varied = _varied_requests(engine, scenes[1:], points)
+    if varied:
+        print(
+            f"  the same request shape over {len(varied)} other scenes and source settings, each once "
+            f"(as a server sees them): total {_stats(varied)}"
+        )
+    else:
+        print("  (no other scene to vary the request over: the dataset has one)")
 
     pair_count = max(3, runs // 2)
     _speed_ups(engine, request, views, depth_cam, points, pair_count, runs)
@@ -137,15 +201,19 @@ def run_bench(
     _onnx_vs_torch(engine, model_dir, views, runs)
 
     print("\nlatency vs number of views (encode + 1 cm state grid):")
-    all_eyes = scene.find("eye_left") + scene.find("eye_right")
+    pool = scene.find("eye_left") + scene.find("eye_right") or sorted(scene.cameras)
+    medians = {}
     for v in (1, 2, 3, 5, 8):
-        vs = [SourceView(scene.rgb(n), scene.camera(n)) for n in all_eyes[:: max(len(all_eyes) // v, 1)][:v]]
+        step = max(len(pool) // v, 1)
+        vs = [SourceView(scene.rgb(n), scene.camera(n)) for n in (pool[(i * step) % len(pool)] for i in range(v))]
         times = []
         for _ in range(max(3, runs // 2)):
             t0 = time.perf_counter()
             engine.voxels(engine.encode(vs), voxel_size=0.01)
             times.append(1000 * (time.perf_counter() - t0))
+        medians[v] = float(np.median(times))
         print(f"  V={v}: {_stats(times)}")
+    print(f"  V=8 minus V=1: {medians[8] - medians[1]:.1f} ms ({(medians[8] - medians[1]) / 7:.1f} ms per extra view)")
     print("\nlatency vs resolution (3 views, encode + state grid):")
     for size in (0.02, 0.01, 0.005):
         times = []
@@ -220,14 +288,14 @@ def _voxels_alone(engine: OccupancyEngine, views, runs: int) -> tuple[list[float
     return times[False], times[True]
 
 
-def _varied_requests(engine: OccupancyEngine, data: str, points: np.ndarray, scenes: int = 12) -> list[float]:
-    """Total ms of the standard request on eval scenes 2..`scenes`, left eye L+M+R and the eye pair, each once:
-    repeating one request hides the costs of new array sizes (oneDNN builds kernels per size)."""
+def _varied_requests(engine: OccupancyEngine, scenes: list, points: np.ndarray) -> list[float]:
+    """Total ms of the standard request on `scenes`, left eye L+M+R and the eye pair, each once: repeating one
+    request hides the costs of new array sizes (oneDNN builds kernels per size)."""
     totals = []
-    for scene in load_dataset(data, "eval", limit=scenes)[1:]:
-        depth_cam = scene.camera(scene.find("head_rgbd", head_pose_index(scene, "mid"))[0])
+    for scene in scenes:
         for setting in ("left_lmr", "stereo_mid"):
-            request = png_views(scene, setting_cameras(scene, setting))
+            names, depth_cam = request_cameras(scene, setting)
+            request = png_views(scene, names)
             totals.append(standard_request(engine, request, depth_cam, points)[0]["total"])
     return totals
 

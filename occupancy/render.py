@@ -171,13 +171,13 @@ def skip_samples(active: torch.Tensor, voxel_size: float, spacing: float) -> tor
 
 
 MARCH_GRID, MARCH_COLLECT, MARCH_EXACT = 0, 1, 2
-EXACT_PAST_ESTIMATE = 2  # unsettled samples collected past where the grid's own alpha crosses, per round
+EXACT_PAST_ESTIMATE = 0  # unsettled samples collected past where the grid's own alpha crosses, per round
 EXACT_PER_ROUND = 16  # at most this many unsettled samples per ray and round
 
 
 @numba.njit(nogil=True)
 def _march_rays(
-    rays, u0, du, t0, t_exit, k_end, spacing, alpha, skip, mode, k_state, cum_state, counts, collected, t_hit
+    rays, u0, du, t0, t_exit, k_end, spacing, alpha, skip, min_exact, mode, k_state, cum_state, counts, collected, t_hit
 ):  # pragma: no cover - compiled; covered through AlphaGridMarch
     """March each ray r of `rays` from sample k_state[r] with cumulative alpha cum_state[r]. Sample k lies at
     t0[r] + k * spacing (valid below t_exit[r] and k < k_end[r], the bound of the loop) and at index-space
@@ -186,7 +186,8 @@ def _march_rays(
     of the D-rule hit.
 
     A sample is settled when its 8 trilinear neighbours are all below CERTAIN_FREE or all above
-    CERTAIN_OCCUPIED; only unsettled samples need the exact field. Per mode:
+    CERTAIN_OCCUPIED, or its trilinear alpha is below `min_exact`; only unsettled samples need the exact
+    field. Per mode:
       MARCH_GRID: every sample takes the grid's alpha;
       MARCH_COLLECT: settled samples take the grid's alpha; collected[r, j] = k of the j-th unsettled sample,
         up to EXACT_PER_ROUND of them, EXACT_PAST_ESTIMATE past where the grid's alpha alone crosses the
@@ -228,7 +229,7 @@ def _march_rays(
             if mode != MARCH_GRID:
                 hi = max(max(max(c000, c001), max(c010, c011)), max(max(c100, c101), max(c110, c111)))
                 lo = min(min(min(c000, c001), min(c010, c011)), min(min(c100, c101), min(c110, c111)))
-                if not (hi < CERTAIN_FREE or lo > CERTAIN_OCCUPIED):
+                if not (hi < CERTAIN_FREE or lo > CERTAIN_OCCUPIED or a < min_exact):
                     if mode == MARCH_EXACT:
                         if j == counts[r]:
                             live = True
@@ -286,15 +287,17 @@ class AlphaGridMarch:
             list(pool.map(lambda part: _march_rays(part, *args), parts))
 
     def march(
-        self, origins: np.ndarray, dirs: np.ndarray, exact_alpha=None
+        self, origins: np.ndarray, dirs: np.ndarray, exact_alpha=None, min_exact_alpha: float = 0.0
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Depth by the D rule along rays origins, dirs (R, 3) (world, unit dirs), at the positions where
         `sample_rays` puts the samples in the grid's box, with trilinear lookups of the grid.
 
         With `exact_alpha`, a callable points_world (M, 3) float32 -> alpha (M,), samples whose 8 trilinear
         neighbours are not all settled alike take the field's own alpha, so D is the D rule on the field wherever
-        the grid could be off. The field runs in rounds, each on the unsettled samples of every live ray up to a
-        little past where the grid's alpha would hit; rays the exact alpha does not stop go on next round.
+        the grid could be off; with `min_exact_alpha` > 0, those whose trilinear alpha is below it keep the grid's
+        (a tolerance: fewer field evaluations where a sample adds little to the cumulative alpha). The field runs
+        in rounds, each on the unsettled samples of every live ray up to where the grid's alpha would hit (and
+        EXACT_PAST_ESTIMATE samples past it); rays the exact alpha does not stop go on next round.
         Returns t_hit (R,) (NaN where D never reaches 0.5), hit (R,) bool, t_exit (R,) where rays leave the box.
         """
         origins = np.asarray(origins, np.float64)
@@ -316,7 +319,7 @@ class AlphaGridMarch:
         k_end = np.minimum(
             np.ceil(np.where(hit_box, t_exit - t0, 0.0) / self.spacing), max_samples_per_ray(g, self.spacing)
         ).astype(np.int64)
-        fixed = (u0, du, t0, t_exit, k_end, float(self.spacing), self.alpha, self.skip)
+        fixed = (u0, du, t0, t_exit, k_end, float(self.spacing), self.alpha, self.skip, float(min_exact_alpha))
         if exact_alpha is None:
             self._run(rays, *fixed, MARCH_GRID, k_state, cum_state, counts, np.zeros((1, 1)), t_hit)
             return torch.from_numpy(t_hit).float(), torch.from_numpy(np.isfinite(t_hit)), t_exit_out
