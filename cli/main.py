@@ -5,7 +5,12 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import types
+import typing
 from pathlib import Path
+
+from occupancy.config import DEVICES
+from occupancy.precision import ONNX_PRECISIONS, PRECISIONS
 
 
 def _simulate(args: argparse.Namespace) -> None:
@@ -95,45 +100,29 @@ def _serve(args: argparse.Namespace) -> None:
     from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError
 
     try:
+        if args.service_missing:
+            raise ImportError(args.service_missing)
         from occupancy_service.engine_adapter import EngineAdapter
         from occupancy_service.settings import Settings, SettingsError
     except ImportError as e:  # the service extra is not installed
         sys.exit(
             f"occupancy serve: the service dependencies are missing ({e}); pip install 'workspace-occupancy[service]'"
         )
-    model_dir = Path(args.model) if args.model else Path(os.environ.get("OCCUPANCY_MODEL_DIR") or DEFAULT_MODEL_DIR)
-    overrides = {
-        "model_dir": str(model_dir.resolve()),
-        "host": args.host,
-        "port": args.port,
-        "workers": args.workers,
-        "threads": args.threads,
-        "precision": args.precision,
-        "onnx_precision": args.onnx_precision,
-        "concurrency": args.concurrency,
-        "queue": args.queue,
-        "max_body_bytes": args.max_body_bytes,
-        "max_image_pixels": args.max_image_pixels,
-        "max_voxels": args.max_voxels,
-        "max_points": args.max_points,
-        "max_spheres": args.max_spheres,
-        "max_depth_pixels": args.max_depth_pixels,
-        "max_views": args.max_views,
-        "request_timeout_s": args.request_timeout,
-        "api_key_file": args.api_key_file,
-        "log_level": args.log_level,
-    }
-    if args.no_warmup:
-        overrides["warmup"] = False
+    flags = {name: getattr(args, name) for name in Settings.model_fields if getattr(args, name, None) is not None}
     try:
-        settings = Settings.from_env(**overrides)
+        settings = Settings.from_env(**flags)
         settings.resolved_api_key()
     except SettingsError as e:
         sys.exit(f"occupancy serve: {e}")
+    model_dir = Path(settings.model_dir or DEFAULT_MODEL_DIR).resolve()
+    settings = settings.model_copy(update={"model_dir": str(model_dir)})  # absolute, in the workers' environment
     try:  # refuse to start on a corrupted model, naming the file, before any worker starts
         EngineAdapter.verify(model_dir, settings.onnx_precision)
     except ModelFileError as e:
-        sys.exit(f"occupancy serve: cannot serve the model: {e}")
+        sys.exit(
+            f"occupancy serve: cannot serve the model: {e}\n"
+            "point --model DIR or OCCUPANCY_MODEL_DIR at an exported model folder (occupancy export writes one)"
+        )
     import uvicorn
 
     from occupancy_service.logs import logging_config
@@ -155,9 +144,11 @@ def _serve(args: argparse.Namespace) -> None:
 
 
 def _openapi(args: argparse.Namespace) -> None:
+    from occupancy_service.app import create_app
     from occupancy_service.openapi import openapi_json
+    from occupancy_service.settings import Settings
 
-    text = openapi_json()
+    text = openapi_json(create_app(Settings()))
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(text)
@@ -176,6 +167,39 @@ def _bench(args: argparse.Namespace) -> None:
         precision=args.precision,
         onnx_precision=args.onnx_precision,
     )
+
+
+SERVE_FLAG_ALIASES = {"model_dir": "--model", "request_timeout_s": "--request-timeout"}  # short names kept
+SECRET_SETTINGS = ("api_key",)  # never a flag: every user of the machine can read a command line
+
+
+def _add_setting_flags(p: argparse.ArgumentParser) -> None:
+    """One flag per service setting (occupancy_service.settings.Settings): --name-with-dashes, its help the field's
+    description, its type, choices or --x / --no-x from the field's annotation. Unset, a flag leaves the setting to
+    its OCCUPANCY_* variable. Without the service extra, serve takes any flags and says what is missing."""
+    try:
+        from occupancy_service.settings import ENV_PREFIX, Settings
+    except ImportError as e:
+        p.set_defaults(service_missing=str(e))
+        return
+    p.set_defaults(service_missing=None)
+    for name, field in Settings.model_fields.items():
+        if name in SECRET_SETTINGS:
+            continue
+        kind = field.annotation
+        if isinstance(kind, types.UnionType):  # X | None
+            kind = next(k for k in typing.get_args(kind) if k is not type(None))
+        if kind is bool:
+            options = {"action": argparse.BooleanOptionalAction}
+        elif typing.get_origin(kind) is typing.Literal:
+            options = {"choices": typing.get_args(kind)}
+        else:
+            options = {"type": kind}
+        default = field.get_default(call_default_factory=False)
+        shown = "" if default is None or "(default" in field.description else f" (default {default})"
+        flags = [f"--{name.replace('_', '-')}", *([SERVE_FLAG_ALIASES[name]] if name in SERVE_FLAG_ALIASES else [])]
+        help_text = f"{field.description}{shown}; {ENV_PREFIX}{name.upper()}".replace("%", "%%")
+        p.add_argument(*flags, dest=name, default=None, help=help_text, **options)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -200,7 +224,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_simulate)
 
     p = sub.add_parser("train", help="train (or resume) a model; torchrun-compatible")
-    p.add_argument("--config", default="cpu", help="config file or shipped name (cpu, paper, tiny)")
+    p.add_argument("--config", default="cpu", help="config file or shipped name (cpu, paper, rigs, tiny)")
     p.add_argument(
         "--data",
         required=True,
@@ -216,10 +240,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--val", default=None, help="separate validation dataset: model.pt is the step with its lowest depth MAE"
     )
     p.add_argument("--init", default=None, help="model.pt / checkpoint whose weights start a fresh run (fine-tuning)")
-    p.add_argument("--precision", choices=["auto", "bf16", "fp32"], default=None)
-    p.add_argument(
-        "--device", choices=["auto", "cpu", "cuda"], default=None, help="default: config (auto: CUDA if torch sees it)"
-    )
+    p.add_argument("--precision", choices=PRECISIONS, default=None)
+    p.add_argument("--device", choices=DEVICES, default=None, help="default: config (auto: CUDA if torch sees it)")
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: config, 0 = all)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_train)
@@ -227,7 +249,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("eval", help="paper protocol + 3-D metrics for a model and the baselines")
     p.add_argument("--model", default=None, help="checkpoint (model.pt); omit to evaluate the baselines only")
     p.add_argument("--served", default=None, help="exported model folder, evaluated through the serving engine")
-    p.add_argument("--onnx-precision", choices=["auto", "fp32", "int8"], default="auto", help="with --served")
+    p.add_argument("--onnx-precision", choices=ONNX_PRECISIONS, default="auto", help="with --served")
     p.add_argument(
         "--data",
         nargs="+",
@@ -272,46 +294,25 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="engine latency, speed-up over the reference path, onnxruntime vs torch")
     p.add_argument("--model", default=None, help="model folder (default: the shipped model)")
-    p.add_argument("--data", default="data/sim", help="dataset folder; the first eval scene is used")
+    p.add_argument(
+        "--data",
+        default=None,
+        help="dataset folder: its first eval scene, and up to 11 more for varied requests "
+        "(default: one scene simulated with the shipped rig)",
+    )
     p.add_argument("--runs", type=int, default=10)
     p.add_argument("--threads", type=int, default=None)
-    p.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto", help="of the renderer MLP")
+    p.add_argument("--precision", choices=PRECISIONS, default="auto", help="of the renderer MLP")
     p.add_argument(
         "--onnx-precision",
-        choices=["auto", "fp32", "int8"],
+        choices=ONNX_PRECISIONS,
         default="auto",
         help="of the ONNX graphs (int8: the U-Net's int8 copy)",
     )
     p.set_defaults(func=_bench)
 
     p = sub.add_parser("serve", help="serve the HTTP API (uvicorn); settings also from OCCUPANCY_* variables")
-    p.add_argument("--model", default=None, help="model folder (default: OCCUPANCY_MODEL_DIR or models/default)")
-    p.add_argument("--host", default=None, help="bind address (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=None, help="port (default 8000)")
-    p.add_argument("--workers", type=int, default=None, help="worker processes (default 1)")
-    p.add_argument("--threads", type=int, default=None, help="threads per inference (default cores // concurrency)")
-    p.add_argument("--precision", choices=["auto", "bf16", "fp32"], default=None, help="of the renderer MLP")
-    p.add_argument(
-        "--onnx-precision",
-        choices=["auto", "fp32", "int8"],
-        default=None,
-        help="of the ONNX graphs (int8: the U-Net's int8 copy)",
-    )
-    p.add_argument("--concurrency", type=int, default=None, help="inferences at once (default max(1, cores // 2))")
-    p.add_argument("--queue", type=int, default=None, help="requests waiting for a slot (default 2 * concurrency)")
-    p.add_argument("--max-body-bytes", type=int, default=None, help="default 32 MiB")
-    p.add_argument("--max-views", type=int, default=None)
-    p.add_argument("--max-image-pixels", type=int, default=None)
-    p.add_argument("--max-voxels", type=int, default=None)
-    p.add_argument("--max-points", type=int, default=None)
-    p.add_argument("--max-spheres", type=int, default=None, help="collision spheres per request (default 10,000)")
-    p.add_argument("--max-depth-pixels", type=int, default=None)
-    p.add_argument(
-        "--request-timeout", type=float, default=None, help="deadline of each request in seconds (default 5)"
-    )
-    p.add_argument("--api-key-file", default=None, help="file holding the API key (or set OCCUPANCY_API_KEY)")
-    p.add_argument("--no-warmup", action="store_true", help="report ready without the warm-up inference")
-    p.add_argument("--log-level", default=None, choices=["debug", "info", "warning", "error"])
+    _add_setting_flags(p)
     p.set_defaults(func=_serve)
 
     p = sub.add_parser("openapi", help="print the OpenAPI document (as committed to openapi/openapi.json)")
@@ -321,11 +322,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from occupancy.config import ConfigError
+    parser = build_parser()
+    args, unknown = parser.parse_known_args(argv)
+    if unknown and not getattr(args, "service_missing", None):  # serve without its extra says what is missing
+        parser.error(f"unrecognized arguments: {' '.join(unknown)}")
+    from occupancy.config import ConfigError  # after parsing: --help and usage errors need no torch
     from occupancy.data import DataError
     from occupancy.sim.schema import RigError
 
-    args = build_parser().parse_args(argv)
     try:
         args.func(args)
     except (DataError, ConfigError, RigError) as e:  # a broken dataset, config value or rig file: the message names it

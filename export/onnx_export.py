@@ -20,7 +20,6 @@ from occupancy.model_files import MODEL_FILES, sha256_file
 OPSET = 20
 CHECKPOINT_FILE = "model.pt"
 CONFIG_FILE = "training_config.json"
-MAX_VIEWS = 8
 
 
 class EncoderGraph(nn.Module):
@@ -57,8 +56,8 @@ def example_inputs(net: OccupancyNet, views: int = 2) -> tuple[torch.Tensor, ...
 
 
 # Only the U-Net's graph: int8 made it 1.7-1.8x faster in onnxruntime, the encoder's not at all (its GroupNorms
-# between convolutions make every layer quantise and dequantise a full-resolution activation); README, "The
-# engine's fast paths"; the timings in docs/history.md.
+# between convolutions make every layer quantise and dequantise a full-resolution activation); docs/engine.md,
+# "Fast paths"; the timings in docs/history.md.
 INT8_FILES = {"volume.onnx": "volume.int8.onnx"}
 
 
@@ -150,7 +149,7 @@ def export_model(
     out.mkdir(parents=True, exist_ok=True)
     net, ckpt = load_checkpoint(model_path)
     cfg = net.config
-    views = torch.export.Dim("views", min=1, max=MAX_VIEWS)
+    views = torch.export.Dim("views", min=1, max=cfg.max_views)  # the most views the cost volume takes
     with torch.no_grad():
         features, images, projection, size = example_inputs(net)
         torch.onnx.export(
@@ -197,7 +196,7 @@ def export_model(
             "range": "RGB in [0, 1] before normalisation",
         },
         "model_config": cfg.to_dict(),
-        "max_views": MAX_VIEWS,
+        "max_views": cfg.max_views,
         "opset": OPSET,
         "torch_version": torch.__version__,
         "onnxruntime_version": onnxruntime.__version__,

@@ -2,7 +2,8 @@
 
 All camera and frame math of the project lives here: projection, back-projection, rays, resizing, pose validation,
 the torch helpers the network uses to sample images at projected points, and the compiled count of the views that
-see each point of a voxel lattice.
+see each point of a voxel lattice. The pose helpers the client needs too (`look_at`, `invert_pose`) are the
+protocol's (`occupancy_client.protocol`).
 
 Conventions (see CONVENTIONS.md): pixel (0, 0) is the centre of the top-left pixel, so u = fx * x / z + cx;
 `T_world_cam` maps camera coordinates to world coordinates, `p_world = T_world_cam @ p_cam`.
@@ -16,6 +17,8 @@ from dataclasses import dataclass, field
 import numba
 import numpy as np
 import torch
+
+from occupancy_client.protocol import invert_pose
 
 ORTHONORMAL_TOL = 1e-4
 MIN_DEPTH_M = 1e-6  # projections count as in front of a camera above this z-depth
@@ -63,15 +66,6 @@ def pose_error(rng: np.random.Generator, position_m: float, rotation_deg: float)
     T[:3, :3] = np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
     T[:3, 3] = position_m * direction
     return T
-
-
-def invert_pose(T: np.ndarray) -> np.ndarray:
-    """Invert a rigid transform (4, 4): `T_cam_world = invert_pose(T_world_cam)` and back."""
-    R, t = T[:3, :3], T[:3, 3]
-    out = np.eye(4)
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ t
-    return out
 
 
 @dataclass(frozen=True)
@@ -424,18 +418,6 @@ class Camera:
         if self.distortion is not None:
             out["distortion"] = self.distortion.tolist()
         return out
-
-
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray | tuple = (0.0, 0.0, 1.0)) -> np.ndarray:
-    """`T_world_cam` (4, 4) of an optical frame at `eye` whose z axis points at `target`, x right, y down."""
-    z = np.asarray(target, float) - np.asarray(eye, float)
-    z /= np.linalg.norm(z)
-    x = np.cross(z, np.asarray(up, float))
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, eye
-    return T
 
 
 def intrinsics_from_fov(width: int, height: int, hfov_deg: float, cx: float, cy: float) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""The on-disk scene and dataset format (see README, "The simulated rig and the data format").
+"""The on-disk scene and dataset format (docs/data_format.md).
 
 A scene folder holds:
     cameras.json             workspace box, cameras (name, role, head_pose, K, width, height, T_world_cam, distortion)
@@ -9,7 +9,8 @@ A scene folder holds:
     occupancy.npz            optional (sim): ground-truth `labels` (nx, ny, nz) uint8, `origin`, `voxel_size`
 A dataset folder holds scene folders plus split.json {"train": [...], "eval": [...]}.
 
-Loading validates every file and raises `DataError` naming the file and the problem.
+Loading validates every file and raises `DataError` naming the file and the problem. cameras.json is parsed by the
+protocol's `SceneFile` (`occupancy_client.protocol`), which the client reads scene folders with too.
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ import cv2
 import numpy as np
 
 from occupancy.camera import Camera, CameraError, pose_error
-from occupancy.grid import WorkspaceGrid
+from occupancy.grid import GridError, WorkspaceGrid
+from occupancy_client.protocol import SCENE_FILE, SceneFile, SceneFileError, find_cameras
 
 ROLES = ("eye_left", "eye_right", "head_rgbd", "static_rgbd")
 RGBD_ROLES = ("head_rgbd", "static_rgbd")
@@ -136,42 +138,27 @@ class Scene:
     def load(cls, root: Path | str, check_images: bool = True) -> Scene:
         """Parse cameras.json and validate every referenced file (sizes, dtypes); raises DataError."""
         root = Path(root)
-        meta_path = root / "cameras.json"
         try:
-            meta = json.loads(meta_path.read_text())
-        except FileNotFoundError:
-            raise DataError(meta_path, "missing") from None
-        except json.JSONDecodeError as e:
-            raise DataError(meta_path, f"invalid JSON ({e})") from None
+            meta = SceneFile.read(root)
+        except SceneFileError as e:
+            raise DataError(e.path, e.problem) from None
         try:
-            ws = meta["workspace"]
-            grid = WorkspaceGrid(tuple(ws["bounds_min"]), tuple(ws["bounds_max"]), float(ws.get("voxel_size", 0.01)))
-        except (KeyError, TypeError, ValueError) as e:
-            raise DataError(meta_path, f"bad 'workspace' entry ({e})") from None
+            grid = WorkspaceGrid(meta.bounds_min, meta.bounds_max, 0.01 if meta.voxel_size is None else meta.voxel_size)
+        except GridError as e:
+            raise DataError(meta.path, f"bad 'workspace' entry ({e})") from None
         cameras: dict[str, SceneCamera] = {}
-        for i, c in enumerate(meta.get("cameras", [])):
+        for i, c in enumerate(meta.cameras.values()):
             where = f"cameras[{i}]"
             try:
-                name = str(c["name"])
-                cam = Camera(
-                    np.array(c["K"]),
-                    c["width"],
-                    c["height"],
-                    np.array(c["T_world_cam"]),
-                    None if c.get("distortion") is None else np.array(c["distortion"]),
-                    name,
-                )
-                role = c["role"]
+                cam = Camera(c.K, c.width, c.height, c.T_world_cam, c.distortion, c.name)
             except CameraError as e:
-                raise DataError(meta_path, f"{where}.{e}") from None
-            except (KeyError, TypeError, ValueError) as e:
-                raise DataError(meta_path, f"{where}: malformed camera entry ({e})") from None
-            if role not in ROLES:
-                raise DataError(meta_path, f"{where}.role: {role!r} is not one of {ROLES}")
-            cameras[name] = SceneCamera(cam, role, c.get("head_pose"))
-        if not cameras:
-            raise DataError(meta_path, "no cameras")
-        scene = cls(root, grid, cameras, meta.get("objects", []))
+                raise DataError(meta.path, f"{where}.{e}") from None
+            except (TypeError, ValueError) as e:
+                raise DataError(meta.path, f"{where}: malformed camera entry ({e})") from None
+            if c.role not in ROLES:
+                raise DataError(meta.path, f"{where}.role: {c.role!r} is not one of {ROLES}")
+            cameras[c.name] = SceneCamera(cam, c.role, c.head_pose)
+        scene = cls(root, grid, cameras, list(meta.objects))
         if check_images:
             scene.validate_files()
         return scene
@@ -225,9 +212,7 @@ class Scene:
 
     def find(self, role: str, head_pose: int | None = None) -> list[str]:
         """Camera names with `role` (and `head_pose` when given), in file order."""
-        return [
-            n for n, c in self.cameras.items() if c.role == role and (head_pose is None or c.head_pose == head_pose)
-        ]
+        return find_cameras(self.cameras, role, head_pose)
 
     @cached_property
     def num_head_poses(self) -> int:
@@ -257,7 +242,7 @@ def load_split(root: Path | str) -> dict[str, list[str]]:
         raise DataError(path, f"invalid JSON ({e})") from None
     for key, names in split.items():
         for n in names:
-            if not (Path(root) / n / "cameras.json").exists():
+            if not (Path(root) / n / SCENE_FILE).exists():
                 raise DataError(Path(root) / n, f"listed in split.json[{key!r}] but has no cameras.json")
     return split
 

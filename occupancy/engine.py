@@ -3,8 +3,11 @@ torch.
 
 It knows nothing of HTTP. A request encodes its source views once (`encode`), then asks any mix of voxels (also
 as a PointCloud2 buffer or an OctoMap tree), depth maps, point queries, a mesh, signed distance fields (`esdf`, with
-point queries) and sphere clearances (`collision`) from the returned `EncodedScene`. Errors a caller can cause
-raise `EngineError` with the offending field, never a crash or a wrongly shaped result.
+point queries) and sphere clearances (`collision`) from the returned `EncodedScene`. Each method validates its
+arguments (the `check_*` methods, which a caller may also run ahead of the work); an error a caller can cause raises
+`EngineError` with its location in the method's own arguments (`loc`, e.g. ("views", 2, "T_world_cam")), never a
+crash or a wrongly shaped result. Defaults come from the model's manifest (the voxel grid's: its cost-volume
+resolution) and from the protocol (`occupancy_client.protocol`: encodings, view count, request bounds).
 
 Fast paths (the reference path, the MLP in fp32 at every voxel and every ray sample, stays available as the
 oracle of tests and the baseline of benchmarks):
@@ -36,57 +39,68 @@ from threadpoolctl import threadpool_limits
 from occupancy.camera import Camera, CameraError, lattice_view_count
 from occupancy.config import ModelConfig
 from occupancy.deadline import NO_DEADLINE, Deadline
-from occupancy.esdf import (
-    DEFAULT_ESDF_VOXEL_SIZE,
-    DEFAULT_MAX_DISTANCE,
-    MAX_MAX_DISTANCE,
-    MIN_ESDF_VOXEL_SIZE,
-    MIN_MAX_DISTANCE,
-    UNKNOWN_POLICIES,
-    DistanceField,
-    compile_esdf,
-    signed_distance,
-)
+from occupancy.esdf import DistanceField, compile_esdf, signed_distance
 from occupancy.formats import PointCloud2, octomap_available, octomap_bt, octomap_grid_problem, pointcloud2
 from occupancy.grid import GridError, WorkspaceGrid
-from occupancy.images import ImageError, decode_rgb
+from occupancy.images import ImageError, decode_rgb, inspect_image
+from occupancy.limits import EngineLimits
 from occupancy.model.network import SourceViews, prepare_views
 from occupancy.model.renderer import FrozenField, NeuralField
 from occupancy.model_files import DEFAULT_MODEL_DIR, load_manifest
-from occupancy.precision import autocast, inference_dtype, resolve_precision
-from occupancy.render import AlphaGridMarch, compile_march, composite, depth_rule, sample_rays, settled_upsampling
+from occupancy.precision import COMPUTE_PRECISIONS, ONNX_PRECISIONS, autocast, inference_dtype, resolve_precision
+from occupancy.render import (
+    AlphaGridMarch,
+    compile_march,
+    composite,
+    depth_rule,
+    sample_rays,
+    settled_upsampling,
+)
+from occupancy_client.protocol import (
+    DEFAULT_ESDF_VOXEL_SIZE,
+    DEFAULT_MAX_DISTANCE,
+    DEFAULT_THRESHOLD,
+    DEFAULT_UNKNOWN_AS,
+    MAX_CAMERA_DISTANCE_M,
+    MAX_MAX_DISTANCE,
+    MAX_VIEWS,
+    MIN_ESDF_VOXEL_SIZE,
+    MIN_MAX_DISTANCE,
+    MIN_VIEWS,
+    MIN_VOXEL_SIZE,
+    STATE_FREE,
+    STATE_OCCUPIED,
+    STATE_UNKNOWN,
+    UNKNOWN_POLICIES,
+    VOXEL_ENCODINGS,
+    Loc,
+    field_path,
+)
 
-ENCODINGS = ("alpha_f16", "state_u8", "visibility_u8", "occupied_points", "occupied_points_pc2", "octomap_bt")
-STATE_FREE, STATE_OCCUPIED, STATE_UNKNOWN = 0, 1, 255
 VISIBILITY_DOWNSCALE = 4
 VISIBILITY_VOXEL_SIZE = 0.01
 DEPTH_GRID_VOXEL_SIZE = 0.01
+# depth samples whose trilinear grid alpha is below this keep it (no MLP): on 4 eval scenes 13 % fewer MLP points
+# for the standard depth map, mean |depth - reference| 0.18 -> 0.22 mm
+DEPTH_MIN_EXACT_ALPHA = 0.01
 WORKSPACE_LEVELS = (0.02, 0.01, 0.005)  # cached full-workspace alpha grids, each refined from the next coarser
-MAX_CAMERA_DISTANCE_M = 10.0  # camera centres lie within this distance of the workspace box
+MESH_VOXEL_SIZE = 0.01  # m: `mesh_ply` marches the whole workspace at this resolution
 MLP_CHUNK_POINTS = 65536  # the renderer MLP runs in chunks of this many points, checking the deadline between
 
 
 class EngineError(ValueError):
-    """Invalid input; `field` names it (e.g. ``views[2].T_world_cam``) and `problem` says what is wrong."""
+    """Invalid input: `loc` is where, a path into the arguments of the method that raised it (a name, or a tuple such
+    as ("views", 2, "T_world_cam")), `problem` says what is wrong, and `field` is the path written out
+    (``views[2].T_world_cam``)."""
 
-    def __init__(self, field_name: str, problem: str):
-        super().__init__(f"{field_name}: {problem}")
-        self.field = field_name
+    def __init__(self, loc: Loc | str, problem: str):
+        self.loc: Loc = (loc,) if isinstance(loc, str) else tuple(loc)
         self.problem = problem
+        super().__init__(f"{self.field}: {problem}")
 
-
-@dataclass(frozen=True)
-class EngineLimits:
-    max_views: int = 8
-    max_image_pixels: int = 4096 * 3072
-    max_voxels: int = 2_000_000
-    max_points: int = 1_000_000
-    max_depth_pixels: int = 4 * 1280 * 1024
-    max_rgb_pixels: int = 320 * 240  # depth pixels with rgb: true (each renders every ray sample)
-    max_spheres: int = 10_000  # collision spheres of one request
-
-    def to_dict(self) -> dict:
-        return dict(self.__dict__)
+    @property
+    def field(self) -> str:
+        return field_path(self.loc)
 
 
 @dataclass
@@ -142,13 +156,13 @@ class EncodedScene:
         return self.views.cameras
 
 
-def decode_image(data: bytes, field_name: str, max_pixels: int = EngineLimits.max_image_pixels) -> np.ndarray:
+def decode_image(data: bytes, loc: Loc | str = "image", max_pixels: int = EngineLimits.max_image_pixels) -> np.ndarray:
     """PNG/JPEG bytes -> RGB uint8 (H, W, 3), pixels as stored (`occupancy.images.decode_rgb`: size and JPEG scans
-    checked before decoding); EngineError naming `field_name` otherwise."""
+    checked before decoding); EngineError at `loc` otherwise."""
     try:
         return decode_rgb(data, max_pixels)
     except ImageError as e:
-        raise EngineError(field_name, e.problem) from None
+        raise EngineError(loc, e.problem) from None
 
 
 def _centers_where(grid: WorkspaceGrid, mask: torch.Tensor) -> torch.Tensor:
@@ -187,13 +201,15 @@ class OccupancyEngine:
         has it)."""
         self.model_dir = Path(model_dir) if model_dir else DEFAULT_MODEL_DIR
         self.manifest = load_manifest(self.model_dir)
+        self.check_onnx_precision(self.manifest, onnx_precision)
         int8 = self.manifest.get("int8")
-        if onnx_precision not in ("auto", "fp32", "int8"):
-            raise EngineError("onnx_precision", f"must be auto, fp32 or int8, got {onnx_precision!r}")
-        if onnx_precision == "int8" and not int8:
-            raise EngineError("onnx_precision", f"int8 requested, but {self.model_dir} has no int8 files")
         self.onnx_precision = "int8" if onnx_precision == "int8" or (onnx_precision == "auto" and int8) else "fp32"
         self.limits = limits or EngineLimits()
+        self.model_max_views = int(self.manifest.get("max_views", MAX_VIEWS))  # the most views the graphs take
+        if self.limits.max_views > self.model_max_views:
+            raise EngineError(
+                ("limits", "max_views"), f"{self.limits.max_views} is over the model's {self.model_max_views}"
+            )
         if threads:
             torch.set_num_threads(threads)
         self.threads = torch.get_num_threads()
@@ -208,13 +224,17 @@ class OccupancyEngine:
         self.workspace = WorkspaceGrid(
             tuple(ws["bounds_min"]), tuple(ws["bounds_max"]), self.manifest["cost_volume_voxel_size"]
         )
-        self.field = NeuralField.from_config(ModelConfig.from_dict(self.manifest["model_config"]))
+        manifest_path = self.model_dir / "manifest.json"
+        model_config = ModelConfig.from_dict(self.manifest["model_config"], f"{manifest_path}: model_config")
+        self.field = NeuralField.from_config(model_config)
         self.field.load_state_dict(torch.load(self.model_dir / "renderer.pt", weights_only=True))
         self.field.eval()
         self.precision = resolve_precision(precision, torch.device("cpu"))
         self.frozen = FrozenField(self.field, inference_dtype(self.precision))
-        if reference_precision not in ("fp32", "bf16"):
-            raise EngineError("reference_precision", f"must be fp32 or bf16, got {reference_precision!r}")
+        if reference_precision not in COMPUTE_PRECISIONS:
+            raise EngineError(
+                "reference_precision", f"must be one of {', '.join(COMPUTE_PRECISIONS)}, got {reference_precision!r}"
+            )
         self.reference_precision = reference_precision
         self.reference_field = (
             self.frozen
@@ -226,10 +246,27 @@ class OccupancyEngine:
         self.mean = np.asarray(self.manifest["image"]["mean"], np.float32).reshape(1, 3, 1, 1)
         self.std = np.asarray(self.manifest["image"]["std"], np.float32).reshape(1, 3, 1, 1)
         self.sample_spacing = float(self.manifest["sample_spacing"])
-        self.default_voxel_size = 0.01
         compile_march()
         compile_esdf()
         lattice_view_count([np.zeros(1)] * 3, np.zeros((1, 3, 4)), np.ones((1, 2)))  # compile it (0.7 s) now
+
+    @staticmethod
+    def check_onnx_precision(manifest: dict, onnx_precision: str) -> None:
+        """EngineError at onnx_precision unless it is one of ONNX_PRECISIONS, and int8 only for a model whose
+        manifest lists int8 files."""
+        if onnx_precision not in ONNX_PRECISIONS:
+            raise EngineError("onnx_precision", f"must be one of {', '.join(ONNX_PRECISIONS)}, got {onnx_precision!r}")
+        if onnx_precision == "int8" and not manifest.get("int8"):
+            raise EngineError(
+                "onnx_precision",
+                "int8 asks for the model's int8 files, but its manifest lists no int8 files (export with "
+                "--int8-calibration)",
+            )
+
+    @property
+    def native_voxel_size(self) -> float:
+        """The model's cost-volume resolution (m): the default of every voxel grid."""
+        return self.workspace.voxel_size
 
     def onnx_file(self, name: str, onnx_precision: str) -> str:
         """The file that serves exported graph `name` (encoder.onnx or volume.onnx) in `onnx_precision`: in int8
@@ -252,14 +289,14 @@ class OccupancyEngine:
 
     # ---- source views ----
 
-    def check_camera_placement(self, camera: Camera, field_name: str) -> None:
-        """EngineError naming `field_name` when the camera centre lies over MAX_CAMERA_DISTANCE_M from the box."""
+    def check_camera_placement(self, camera: Camera, loc: Loc | str = "T_world_cam") -> None:
+        """EngineError at `loc` (the camera's pose) when its centre lies over MAX_CAMERA_DISTANCE_M from the box."""
         lo, hi = np.asarray(self.workspace.bounds_min), np.asarray(self.workspace.bounds_max)
         centre = camera.center_world
         distance = float(np.linalg.norm(centre - np.clip(centre, lo, hi)))
         if distance > MAX_CAMERA_DISTANCE_M:
             raise EngineError(
-                field_name,
+                loc,
                 f"camera centre {np.round(centre, 3).tolist()} lies {distance:.4g} m from the workspace box; it "
                 f"must be within {MAX_CAMERA_DISTANCE_M:g} m",
             )
@@ -270,24 +307,13 @@ class OccupancyEngine:
         """Undistort/resize the views to the model size, run encoder.onnx and volume.onnx once. The returned
         scene carries `deadline` into every later output."""
         timing = {} if timing is None else timing
-        if not 1 <= len(views) <= self.limits.max_views:
-            raise EngineError("views", f"must hold 1..{self.limits.max_views} views, got {len(views)}")
+        self.check_view_count(len(views))
         for i, v in enumerate(views):
             img = v.image_rgb
             if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
-                raise EngineError(f"views[{i}].image", f"must be RGB uint8 (H, W, 3), got {img.dtype} {img.shape}")
-            if (img.shape[1], img.shape[0]) != (v.camera.width, v.camera.height):
-                raise EngineError(
-                    f"views[{i}].image",
-                    f"is {img.shape[1]}x{img.shape[0]} but the view declares "
-                    f"width={v.camera.width}, height={v.camera.height}",
-                )
-            if img.shape[0] * img.shape[1] > self.limits.max_image_pixels:
-                raise EngineError(
-                    f"views[{i}].image",
-                    f"has {img.shape[0] * img.shape[1]} pixels, over the limit of {self.limits.max_image_pixels}",
-                )
-            self.check_source_camera(v.camera, f"views[{i}].")
+                raise EngineError(("views", i, "image"), f"must be RGB uint8 (H, W, 3), got {img.dtype} {img.shape}")
+            self._check_image_size((img.shape[1], img.shape[0]), v.camera, ("views", i, "image"))
+            self.check_source(v.camera, ("views", i))
         deadline.check("preprocess")
         with _Timer(timing, "preprocess"):
             sv = prepare_views(
@@ -318,17 +344,45 @@ class OccupancyEngine:
         per_view = 4 * (3 * self.image_width * self.image_height + 12 + 2)
         return volume + n_views * per_view
 
-    def check_source_camera(self, camera: Camera, prefix: str) -> None:
-        """EngineError (field under `prefix`) for a source camera the model cannot use: too far from the box, or
-        intrinsics that leave the physical limits once scaled to the model's image size."""
-        self.check_camera_placement(camera, f"{prefix}T_world_cam")
+    def check_view_count(self, count: int) -> None:
+        """EngineError at views unless `count` source views lie within MIN_VIEWS..limits.max_views."""
+        if not MIN_VIEWS <= count <= self.limits.max_views:
+            raise EngineError("views", f"must hold {MIN_VIEWS}..{self.limits.max_views} views, got {count}")
+
+    def check_source(self, camera: Camera, loc: Loc = ()) -> None:
+        """EngineError under `loc` (a source view: its image, T_world_cam, K, ...) for a source camera the model
+        cannot use: more pixels than max_image_pixels, too far from the box, or intrinsics that leave the physical
+        limits once scaled to the model's image size."""
+        pixels = camera.width * camera.height
+        if pixels > self.limits.max_image_pixels:
+            raise EngineError(
+                (*loc, "image"),
+                f"{camera.width}x{camera.height} = {pixels} pixels, over the limit of {self.limits.max_image_pixels}",
+            )
+        self.check_camera_placement(camera, (*loc, "T_world_cam"))
         try:
             camera.resized(self.image_width, self.image_height)
         except CameraError as e:
             raise EngineError(
-                f"{prefix}{e.field}",
+                (*loc, e.field),
                 f"{e.problem} after resizing to the model's {self.image_width}x{self.image_height}",
             ) from None
+
+    def check_image(self, data: bytes, camera: Camera, loc: Loc | str = "image") -> None:
+        """EngineError at `loc` unless `data` is a PNG or JPEG whose header passes `inspect_image` (format, pixel
+        limit, JPEG scans) and gives the camera's size; nothing is decoded."""
+        try:
+            size = inspect_image(data, self.limits.max_image_pixels)
+        except ImageError as e:
+            raise EngineError(loc, e.problem) from None
+        self._check_image_size(size, camera, loc)
+
+    @staticmethod
+    def _check_image_size(size: tuple[int, int], camera: Camera, loc: Loc | str) -> None:
+        if size != (camera.width, camera.height):
+            raise EngineError(
+                loc, f"is {size[0]}x{size[1]} but the view declares width={camera.width}, height={camera.height}"
+            )
 
     # ---- alpha evaluation ----
 
@@ -415,20 +469,25 @@ class OccupancyEngine:
 
     # ---- outputs ----
 
+    def _sub_grid(self, bounds_min, bounds_max, voxel_size: float) -> WorkspaceGrid:
+        """`WorkspaceGrid.sub_grid` of the workspace; EngineError at the field GridError names."""
+        try:
+            return self.workspace.sub_grid(bounds_min, bounds_max, voxel_size)
+        except GridError as e:
+            raise EngineError(e.field, e.problem) from None
+
     def voxel_grid(self, bounds_min=None, bounds_max=None, voxel_size: float | None = None) -> WorkspaceGrid:
-        """Validate a sub-box request against the workspace and the voxel limit."""
-        size = self.default_voxel_size if voxel_size is None else voxel_size
+        """Validate a sub-box request against the workspace and the voxel limit; the default voxel size is the model's
+        (`native_voxel_size`)."""
+        size = self.native_voxel_size if voxel_size is None else voxel_size
         if not (np.isfinite(size) and size > 0):
             raise EngineError("voxel_size", f"must be a positive number of metres, got {size}")
-        if size < 0.002:
-            raise EngineError("voxel_size", f"must be >= 0.002 m, got {size}")
+        if size < MIN_VOXEL_SIZE:
+            raise EngineError("voxel_size", f"must be >= {MIN_VOXEL_SIZE:g} m, got {size}")
         largest_side = float(np.max(np.subtract(self.workspace.bounds_max, self.workspace.bounds_min)))
         if size > largest_side:
             raise EngineError("voxel_size", f"must be <= {largest_side:g} m (the workspace's largest side), got {size}")
-        try:
-            grid = self.workspace.sub_grid(bounds_min, bounds_max, size)
-        except GridError as e:
-            raise EngineError(e.field, e.problem) from None
+        grid = self._sub_grid(bounds_min, bounds_max, size)
         if grid.num_voxels > self.limits.max_voxels:
             raise EngineError(
                 "voxel_size",
@@ -443,19 +502,12 @@ class OccupancyEngine:
         bounds_min=None,
         bounds_max=None,
         voxel_size: float | None = None,
-        threshold: float = 0.5,
+        threshold: float = DEFAULT_THRESHOLD,
         encodings=("state_u8",),
         reference: bool = False,
     ) -> VoxelResult:
         """Alpha / state / visibility / occupied centres on a (sub-)grid of the workspace."""
-        unknown = [e for e in encodings if e not in ENCODINGS]
-        if unknown:
-            raise EngineError("encoding", f"unknown encoding {unknown[0]!r}; choose from {list(ENCODINGS)}")
-        if not (np.isfinite(threshold) and 0.0 < threshold <= 1.0):
-            raise EngineError("threshold", f"must be in (0, 1], got {threshold}")
-        grid = self.voxel_grid(bounds_min, bounds_max, voxel_size)
-        if "octomap_bt" in encodings:
-            self.check_octomap(grid)
+        grid = self.check_voxels(bounds_min, bounds_max, voxel_size, threshold, encodings)
         scene.deadline.check("voxels")
         timing = scene.timing_ms
         with _Timer(timing, "voxels"):
@@ -487,6 +539,26 @@ class OccupancyEngine:
             with _Timer(timing, "visibility"):
                 out.visibility = self.visibility(scene, grid).astype(np.uint8)
         return out
+
+    def check_voxels(
+        self,
+        bounds_min=None,
+        bounds_max=None,
+        voxel_size: float | None = None,
+        threshold: float = DEFAULT_THRESHOLD,
+        encodings=(),
+    ) -> WorkspaceGrid:
+        """The grid `voxels` computes on; EngineError for an unknown encoding (one of VOXEL_ENCODINGS), a threshold
+        outside (0, 1], a box or voxel size `voxel_grid` refuses, or a grid octomap_bt cannot encode."""
+        unknown = [e for e in encodings if e not in VOXEL_ENCODINGS]
+        if unknown:
+            raise EngineError("encoding", f"unknown encoding {unknown[0]!r}; choose from {list(VOXEL_ENCODINGS)}")
+        if not (np.isfinite(threshold) and 0.0 < threshold <= 1.0):
+            raise EngineError("threshold", f"must be in (0, 1], got {threshold}")
+        grid = self.voxel_grid(bounds_min, bounds_max, voxel_size)
+        if "octomap_bt" in encodings:
+            self.check_octomap(grid)
+        return grid
 
     def check_octomap(self, grid: WorkspaceGrid) -> None:
         """EngineError when `grid` cannot be written as an OctoMap tree (no binding, origin off OctoMap's lattice)."""
@@ -538,19 +610,19 @@ class OccupancyEngine:
         )
 
     def validate_depth_cameras(self, cameras: list[Camera], rgb: list[bool] | None = None) -> None:
-        """EngineError for depth cameras over the pixel limits (all of them together; those with rgb against
-        max_rgb_pixels) or too far from the workspace."""
+        """EngineError for depth cameras over the pixel limits (all of them together, loc ("cameras",); those with
+        rgb against max_rgb_pixels) or too far from the workspace (("cameras", j, "T_world_cam"))."""
         for j, c in enumerate(cameras):
-            self.check_camera_placement(c, f"outputs.depth[{j}].T_world_cam")
+            self.check_camera_placement(c, ("cameras", j, "T_world_cam"))
         pixels = sum(c.width * c.height for c in cameras)
         if pixels > self.limits.max_depth_pixels:
             raise EngineError(
-                "outputs.depth", f"{pixels} depth pixels requested, over the limit of {self.limits.max_depth_pixels}"
+                "cameras", f"{pixels} depth pixels requested, over the limit of {self.limits.max_depth_pixels}"
             )
         rgb_pixels = sum(c.width * c.height for c, r in zip(cameras, rgb or [False] * len(cameras), strict=True) if r)
         if rgb_pixels > self.limits.max_rgb_pixels:
             raise EngineError(
-                "outputs.depth",
+                "cameras",
                 f"{rgb_pixels} depth pixels with rgb: true requested, over the limit of {self.limits.max_rgb_pixels}",
             )
 
@@ -565,7 +637,7 @@ class OccupancyEngine:
                 t_hit = self._depth_reference(scene, origins, dirs)
             else:
                 marcher, exact = self.depth_field(scene)
-                t_hit, _, _ = marcher.march(origins, dirs, exact)
+                t_hit, _, _ = marcher.march(origins, dirs, exact, DEPTH_MIN_EXACT_ALPHA)
             depth = (t_hit.numpy() * z_scale).astype(np.float32).reshape(camera.height, camera.width)
         out = DepthResult(depth)
         if rgb:
@@ -604,20 +676,18 @@ class OccupancyEngine:
             out.append(pixel)
         return (torch.cat(out).clamp(0, 1) * 255).round().to(torch.uint8).numpy()
 
-    def query(self, scene: EncodedScene, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """alpha (N,) float32 at world points (N, 3); points outside the workspace get 0 and inside=False."""
-        pts = np.asarray(points_world)
-        if pts.ndim != 2 or pts.shape[1] != 3:
-            raise EngineError("outputs.points", f"must be an N x 3 array, got shape {list(pts.shape)}")
-        if len(pts) > self.limits.max_points:
-            raise EngineError("outputs.points", f"{len(pts)} points, over the limit of {self.limits.max_points}")
-        if not np.all(np.isfinite(pts)):
-            raise EngineError("outputs.points", "contains non-finite values")
+    def query(
+        self, scene: EncodedScene, points_world: np.ndarray, reference: bool = False
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """alpha (N,) float32 at world points (N, 3); points outside the workspace get 0 and inside=False.
+
+        reference: the MLP in the reference path's precision."""
+        pts = self.check_points(points_world, "points")
         with _Timer(scene.timing_ms, "queries"):
             inside = self.workspace.contains(pts)
             alpha = np.zeros(len(pts), np.float32)
             if inside.any():
-                alpha[inside] = self.alpha_at(scene, torch.from_numpy(pts[inside]).float()).numpy()
+                alpha[inside] = self.alpha_at(scene, torch.from_numpy(pts[inside]).float(), reference).numpy()
         return alpha, inside
 
     # ---- distance fields and collision queries ----
@@ -672,9 +742,9 @@ class OccupancyEngine:
         bounds_min=None,
         bounds_max=None,
         voxel_size: float | None = None,
-        threshold: float = 0.5,
+        threshold: float = DEFAULT_THRESHOLD,
         max_distance: float = DEFAULT_MAX_DISTANCE,
-        unknown_as: str = "occupied",
+        unknown_as: str = DEFAULT_UNKNOWN_AS,
         gradient: bool = True,
         stage: str = "esdf",
     ) -> DistanceField:
@@ -718,15 +788,15 @@ class OccupancyEngine:
         scene.cache[key] = field
         return field
 
-    def check_points(self, points: np.ndarray, field_name: str) -> np.ndarray:
-        """Query points as float64 (N, 3); EngineError naming `field_name` unless N x 3, finite, N <= max_points."""
+    def check_points(self, points: np.ndarray, loc: Loc | str = "points") -> np.ndarray:
+        """Query points as float64 (N, 3); EngineError at `loc` unless N x 3, finite, N <= max_points."""
         pts = np.asarray(points, dtype=np.float64)
         if pts.ndim != 2 or pts.shape[1] != 3:
-            raise EngineError(field_name, f"must be an N x 3 array, got shape {list(pts.shape)}")
+            raise EngineError(loc, f"must be an N x 3 array, got shape {list(pts.shape)}")
         if len(pts) > self.limits.max_points:
-            raise EngineError(field_name, f"{len(pts)} points, over the limit of {self.limits.max_points}")
+            raise EngineError(loc, f"{len(pts)} points, over the limit of {self.limits.max_points}")
         if not np.all(np.isfinite(pts)):
-            raise EngineError(field_name, "contains non-finite values")
+            raise EngineError(loc, "contains non-finite values")
         return pts
 
     def esdf_at(
@@ -740,9 +810,9 @@ class OccupancyEngine:
             return field.at(pts, lambda _: scene.deadline.check("esdf"))
 
     def check_spheres(self, centers, radii, max_distance: float) -> tuple[np.ndarray, np.ndarray]:
-        """Sphere centres (S, 3) and radii (S,) as float64; EngineError naming `spheres` (count, shape) or
-        `spheres[i].center` / `spheres[i].radius` (not finite, negative, or not below max_distance: the field is
-        capped there, so a larger sphere's clearance cannot be told)."""
+        """Sphere centres (S, 3) and radii (S,) as float64; EngineError at spheres (count, shape) or
+        ("spheres", i, "center") / ("spheres", i, "radius") (not finite, negative, or not below max_distance: the
+        field is capped there, so a larger sphere's clearance cannot be told)."""
         c = np.asarray(centers, dtype=np.float64)
         r = np.asarray(radii, dtype=np.float64)
         if c.ndim != 2 or c.shape[1] != 3 or r.shape != (len(c),):
@@ -751,14 +821,14 @@ class OccupancyEngine:
             raise EngineError("spheres", f"{len(c)} spheres, over the limit of {self.limits.max_spheres}")
         bad = np.flatnonzero(~np.all(np.isfinite(c), axis=1))
         if len(bad):
-            raise EngineError(f"spheres[{bad[0]}].center", "must be 3 finite numbers")
+            raise EngineError(("spheres", int(bad[0]), "center"), "must be 3 finite numbers")
         bad = np.flatnonzero(~(np.isfinite(r) & (r >= 0)))
         if len(bad):
-            raise EngineError(f"spheres[{bad[0]}].radius", f"must be a finite number >= 0 m, got {r[bad[0]]}")
+            raise EngineError(("spheres", int(bad[0]), "radius"), f"must be a finite number >= 0 m, got {r[bad[0]]}")
         bad = np.flatnonzero(r >= max_distance)
         if len(bad):
             raise EngineError(
-                f"spheres[{bad[0]}].radius",
+                ("spheres", int(bad[0]), "radius"),
                 f"{r[bad[0]]:g} m is not below max_distance ({max_distance:g} m), where the field is capped, so "
                 "its clearance cannot be told; raise max_distance",
             )
@@ -770,9 +840,9 @@ class OccupancyEngine:
         centers,
         radii,
         voxel_size: float | None = None,
-        threshold: float = 0.5,
+        threshold: float = DEFAULT_THRESHOLD,
         max_distance: float = DEFAULT_MAX_DISTANCE,
-        unknown_as: str = "occupied",
+        unknown_as: str = DEFAULT_UNKNOWN_AS,
     ) -> CollisionResult:
         """Signed clearance of spheres (centres (S, 3), radii (S,), m) against the distance field of the whole
         workspace at `voxel_size` (`esdf`, the same field when the request computed it already): the trilinear
@@ -787,19 +857,31 @@ class OccupancyEngine:
             clearance, colliding, inside = field.clearance(c, r, lambda _: scene.deadline.check("collision"))
         return CollisionResult(field, clearance, colliding, inside)
 
+    def mesh_grid(self, voxel_size: float | None = None) -> WorkspaceGrid:
+        """The grid `mesh_ply` marches: the whole workspace at `voxel_size` (default MESH_VOXEL_SIZE); EngineError at
+        voxel_size when it is not a positive size or the grid holds over max_voxels voxels."""
+        grid = self._sub_grid(None, None, MESH_VOXEL_SIZE if voxel_size is None else voxel_size)
+        if grid.num_voxels > self.limits.max_voxels:
+            raise EngineError(
+                "voxel_size",
+                f"the mesh is marched over the whole workspace at {grid.voxel_size:g} m, {grid.num_voxels} voxels, "
+                f"over the limit of {self.limits.max_voxels}",
+            )
+        return grid
+
     def mesh_ply(
         self,
         scene: EncodedScene,
-        threshold: float = 0.5,
+        threshold: float = DEFAULT_THRESHOLD,
         voxel_size: float | None = None,
         transform: np.ndarray | None = None,
     ) -> bytes:
-        """Marching cubes of alpha at `threshold` over the workspace, world-frame vertices (or, with `transform`
-        (4, 4) rigid, vertices mapped by it: the caller's frame), binary PLY bytes."""
+        """Marching cubes of alpha at `threshold` over the workspace (`mesh_grid`), world-frame vertices (or, with
+        `transform` (4, 4) rigid, vertices mapped by it: the caller's frame), binary PLY bytes."""
         import trimesh
         from skimage.measure import marching_cubes
 
-        grid = self.voxel_grid(voxel_size=voxel_size)
+        grid = self.mesh_grid(voxel_size)
         scene.deadline.check("mesh")
         with _Timer(scene.timing_ms, "mesh"):
             alpha, _ = self.fast_alpha(scene, grid)
@@ -817,19 +899,18 @@ class OccupancyEngine:
         return buf.getvalue()
 
 
-def camera_from_request(
-    K, width, height, T_world_cam=None, T_cam_world=None, distortion=None, field_prefix: str = ""
-) -> Camera:
-    """Build a Camera from request fields, exactly one of the two poses; EngineError names the field."""
+def camera_from_request(K, width, height, T_world_cam=None, T_cam_world=None, distortion=None, loc: Loc = ()) -> Camera:
+    """Build a Camera from its fields, exactly one of the two poses; EngineError under `loc` (the camera's) names the
+    field (T_world_cam, K, ...)."""
     if (T_world_cam is None) == (T_cam_world is None):
         which = "both" if T_world_cam is not None else "neither"
-        raise EngineError(f"{field_prefix}T_world_cam", f"give exactly one of T_world_cam or T_cam_world, got {which}")
+        raise EngineError((*loc, "T_world_cam"), f"give exactly one of T_world_cam or T_cam_world, got {which}")
     try:
         if T_world_cam is not None:
             return Camera(np.asarray(K, float), width, height, np.asarray(T_world_cam, float), distortion)
         return Camera.from_T_cam_world(np.asarray(K, float), width, height, np.asarray(T_cam_world, float), distortion)
     except CameraError as e:
-        raise EngineError(f"{field_prefix}{e.field}", e.problem) from None
+        raise EngineError((*loc, e.field), e.problem) from None
 
 
 def _nbytes(obj, depth: int = 0) -> int:

@@ -1,7 +1,8 @@
 """Euclidean signed distance fields (ESDF) of a thresholded occupancy grid, and the queries planners make on them.
 
 Pure numpy / scipy: it knows nothing of the model or of HTTP. The engine (`OccupancyEngine.esdf`) thresholds its
-alpha grid, applies the unknown-voxel policy and hands the boolean grid to `signed_distance`.
+alpha grid, applies the unknown-voxel policy and hands the boolean grid to `signed_distance`; the policies, the caps
+and the voxel sizes a request may ask for are the protocol's (`occupancy_client.protocol`).
 
 The sign and the zero crossing (the convention of every function here, of the docs and of the tests): with voxel
 size v and voxel centres c(.) on the grid's lattice,
@@ -35,12 +36,6 @@ from scipy import ndimage
 
 from occupancy.grid import WorkspaceGrid
 
-UNKNOWN_POLICIES = ("occupied", "free")  # what a voxel seen by no source view counts as
-DEFAULT_MAX_DISTANCE = 0.2  # m
-MAX_MAX_DISTANCE = 10.0  # m; larger caps change nothing in a workspace this size
-MIN_MAX_DISTANCE = 0.001  # m; every |distance| is at least half a voxel (>= 2.5 mm), a smaller cap keeps the sign only
-MIN_ESDF_VOXEL_SIZE = 0.005  # m
-DEFAULT_ESDF_VOXEL_SIZE = 0.01  # m
 QUERY_CHUNK = 262_144  # point and sphere queries run in chunks of this many, checking the deadline between
 
 

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from occupancy.grid import WorkspaceGrid
+from occupancy_client.protocol import STATE_FREE, STATE_OCCUPIED
 
 POINTFIELD_FLOAT32 = 7  # sensor_msgs/PointField.FLOAT32
 POINTCLOUD2_FIELDS = tuple(
@@ -24,7 +25,6 @@ POINT_STEP = POINTCLOUD2_DTYPE.itemsize  # 16 bytes
 
 OCTOMAP_KEY_HALF = 2**15  # OctoMap's 16-level keys: cells -32768 .. 32767 voxels from the origin on each axis
 OCTOMAP_CHUNK = 65_536  # voxels inserted per call, checking the deadline between
-STATE_FREE, STATE_OCCUPIED = 0, 1
 
 
 def _no_check(stage: str) -> None:

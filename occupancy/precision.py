@@ -1,13 +1,20 @@
-"""Numeric precision choice: bf16 autocast where the hardware runs it fast, fp32 elsewhere."""
+"""Numeric precision names and choice: bf16 autocast where the hardware runs it fast, fp32 elsewhere.
+
+The names import without torch (the command line builds its choices from them); the functions import it on use.
+"""
 
 from __future__ import annotations
 
 import contextlib
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import torch
+if TYPE_CHECKING:
+    import torch
 
-PRECISIONS = ("auto", "bf16", "fp32")
+COMPUTE_PRECISIONS = ("bf16", "fp32")  # what the renderer MLP runs in
+PRECISIONS = ("auto", *COMPUTE_PRECISIONS)  # what a caller may ask for: auto resolves to one of COMPUTE_PRECISIONS
+ONNX_PRECISIONS = ("auto", "fp32", "int8")  # of the exported graphs: auto takes int8 where the model folder has it
 
 
 def cpu_has_bf16() -> bool:
@@ -21,8 +28,10 @@ def cpu_has_bf16() -> bool:
 
 def resolve_precision(requested: str, device: torch.device) -> str:
     """'auto' | 'bf16' | 'fp32' -> 'bf16' or 'fp32' for `device`."""
+    import torch
+
     if requested not in PRECISIONS:
-        raise ValueError(f"precision must be auto, bf16 or fp32, got {requested!r}")
+        raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {requested!r}")
     if requested != "auto":
         return requested
     if device.type == "cuda":
@@ -32,6 +41,8 @@ def resolve_precision(requested: str, device: torch.device) -> str:
 
 def autocast(precision: str, device: torch.device):
     """Context manager: bf16 autocast on `device`, or nothing for fp32."""
+    import torch
+
     if precision == "bf16":
         return torch.autocast(device.type, dtype=torch.bfloat16)
     return contextlib.nullcontext()
@@ -39,4 +50,6 @@ def autocast(precision: str, device: torch.device):
 
 def inference_dtype(precision: str) -> torch.dtype:
     """'bf16' | 'fp32' -> the dtype the renderer MLP's weights take at inference (`FrozenField`)."""
+    import torch
+
     return torch.bfloat16 if precision == "bf16" else torch.float32

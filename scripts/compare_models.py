@@ -1,11 +1,11 @@
 """Depth error of several models on the same scenes, paired per scene: a script that prints figures.
 
-    .venv/bin/python scripts/compare_models.py --models models/default/model.pt runs/seed5/model.pt \
+    .venv/bin/python scripts/compare_models.py --models occupancy/models/default/model.pt runs/seed5/model.pt \
         --data data/val [--split all] [--setting left_lmr] [--threads 2] [--precision auto]
 
 `--data` may instead name one dataset per model, each holding the same scene layouts (e.g. the same seed rendered
-on two rigs: `--models runs/m041/models/default/model.pt models/default/model.pt --data data/sim_0.4.1 data/sim
---split eval`, 0.4.1 on its rig against the shipped model); the scenes are paired by folder name.
+on two rigs: `--models runs/m041/models/default/model.pt occupancy/models/default/model.pt --data data/sim_0.4.1
+data/sim --split eval`, 0.4.1 on its rig against the shipped model); the scenes are paired by folder name.
 
 For each model, the depth MAE on the dataset's `--split` under one source `--setting` (left eye at the L+M+R poses
 by default, as training's validation), pooled over the object pixels of all scenes, and for every model after the

@@ -1,7 +1,7 @@
 """Depth error against a factor on the density logit: a script that prints figures (and can write the checkpoint).
 
-    .venv/bin/python scripts/density_logit_scale.py --model models/default/model.pt --data data/val --split all \
-        [--scales 1.25 1.5 2] [--write-scale 1.5 --out runs/cal/model.pt] [--threads 2]
+    .venv/bin/python scripts/density_logit_scale.py --model occupancy/models/default/model.pt --data data/val \
+        --split all [--scales 1.25 1.5 2] [--write-scale 1.5 --out runs/cal/model.pt] [--threads 2]
 
 `RendererMLP.scale_density_logit(f)` makes sigma = softplus(f * s): alpha >= 0.5 where s >= 0 as before, so the
 occupied set (IoU, completeness, Chamfer) stays, while faint alpha in front of surfaces, which makes the depth rule

@@ -1,6 +1,6 @@
 """Where the depth error comes from, and how good the fused depth labels are: a script that prints figures.
 
-    .venv/bin/python scripts/depth_diagnostics.py --model models/default/model.pt --data data/val [--scenes 6]
+    .venv/bin/python scripts/depth_diagnostics.py --model occupancy/models/default/model.pt --data data/val [--scenes 6]
 
 For the first `--scenes` scenes (all of the dataset's scenes count, as in training's validation):
 * hits: the signed error (predicted minus sensor z-depth) of the object pixels where D fires, at the 4 paper

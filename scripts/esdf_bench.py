@@ -5,8 +5,8 @@
 1. `occupancy.esdf.signed_distance` on a synthetic table-top grid (boxes on the table, 5 % occupied, plus an unseen
    band counted as occupied), one and two threads: wall-clock median and the CPU time of the one-thread run (which
    a busy machine inflates less than the wall clock).
-2. With the engine (models/default, one synthetic view): `OccupancyEngine.esdf` at 1 cm after a `voxels` call has
-   computed the request's 1 cm alpha grid, i.e. threshold + unknown policy + the field + the crop; and the
+2. With the engine (occupancy/models/default, one synthetic view): `OccupancyEngine.esdf` at 1 cm after a `voxels`
+   call has computed the request's 1 cm alpha grid, i.e. threshold + unknown policy + the field + the crop; and the
    queries a planner makes on it (100,000 points, 10,000 spheres).
 Prints the CPU's vector flags too, since the timings depend on them.
 """

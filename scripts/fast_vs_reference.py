@@ -41,9 +41,9 @@ def main() -> None:
         for setting in args.settings:
             views = [SourceView(scene.rgb(n), scene.camera(n)) for n in setting_cameras(scene, setting)]
             encoded = engine.encode(views)
-            fast = engine.voxels(encoded, encodings=("state_u8",)).state == 1
+            fast = engine.voxels(encoded, voxel_size=0.01, encodings=("state_u8",)).state == 1
             voxel_points = encoded.mlp_points
-            ref = engine.voxels(encoded, encodings=("state_u8",), reference=True).state == 1
+            ref = engine.voxels(encoded, voxel_size=0.01, encodings=("state_u8",), reference=True).state == 1
             ious.append((fast & ref).sum() / max((fast | ref).sum(), 1))
             row = []
             for cam in cams:

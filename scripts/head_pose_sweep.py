@@ -1,7 +1,7 @@
 """Depth error of one model with the left eye at three head poses, for several pans of the two side poses: a
 script that prints figures.
 
-    .venv/bin/python scripts/head_pose_sweep.py --model models/default/model.pt --data data/val \
+    .venv/bin/python scripts/head_pose_sweep.py --model occupancy/models/default/model.pt --data data/val \
         [--split all] [--offsets 1 2 3 4 5 6 7] [--threads 2] [--precision auto]
 
 Offset k puts the side views at head poses mid - k and mid + k (k = 7 on the 15-pose rig is the evaluation's

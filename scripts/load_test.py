@@ -49,7 +49,8 @@ from urllib.parse import urlsplit
 import httpx
 import numpy as np
 
-from occupancy.camera import intrinsics_from_fov, look_at
+from occupancy.camera import intrinsics_from_fov
+from occupancy_client.protocol import look_at
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "tests"))

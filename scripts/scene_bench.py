@@ -29,8 +29,8 @@ sys.path.insert(0, str(REPO / "scripts"))
 
 from load_test import start_server, stop_server  # noqa: E402
 
-from occupancy.camera import look_at  # noqa: E402
 from occupancy_client import OccupancyClient, View, views_from_scene  # noqa: E402
+from occupancy_client.protocol import look_at  # noqa: E402
 
 
 def source_views(scene: Path | None) -> list[View]:

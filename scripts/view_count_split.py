@@ -1,8 +1,8 @@
 """Depth error of two source settings on the same pixels, split by how many views of each setting see them: a
 script that prints figures.
 
-    .venv/bin/python scripts/view_count_split.py --model models/default/model.pt --data data/sim --split eval \
-        [--settings stereo_mid left_lmr] [--threads 2] [--precision auto]
+    .venv/bin/python scripts/view_count_split.py --model occupancy/models/default/model.pt --data data/sim \
+        --split eval [--settings stereo_mid left_lmr] [--threads 2] [--precision auto]
 
 For every object pixel of the paper's 4 target viewpoints (as `occupancy eval` scores them), each setting's view
 count: how many of its source views see the pixel's surface point (inside the image and not behind that view's

@@ -12,6 +12,7 @@ from fastapi import FastAPI
 
 from occupancy import __version__
 from occupancy.model_files import ModelFileError
+from occupancy_client.protocol import MAX_VIEWS, MIN_VIEWS
 from occupancy_service.engine_adapter import EngineAdapter
 from occupancy_service.errors import install_handlers
 from occupancy_service.middleware import RequestContextMiddleware
@@ -26,8 +27,9 @@ log = logging.getLogger("occupancy.service")
 # deadlines; a thread still running then is abandoned and the process exits anyway
 THREAD_EXIT_GRACE_S = 2.0
 
-DESCRIPTION = """World-frame occupancy of a robot workspace from 1..8 posed RGB views.
-
+DESCRIPTION = (
+    f"World-frame occupancy of a robot workspace from {MIN_VIEWS}..{MAX_VIEWS} posed RGB views.\n"
+    + """
 * Frames and units follow the project's conventions: world frame (x forward, y left, z up, metres), OpenCV optical
   camera frame, `T_world_cam` maps camera to world coordinates, 3x3 / 4x4 matrices are row-major nested lists.
 * Arrays come as `{"dtype", "shape", "data"}` with `data` the base64 of little-endian C-order bytes, or, with
@@ -37,6 +39,7 @@ DESCRIPTION = """World-frame occupancy of a robot workspace from 1..8 posed RGB 
   ready, or past the request deadline (`request_timeout_s`). Every answer carries `X-Request-ID`.
 * The model represents only what differs from the empty scene: the table itself is not occupied.
 """
+)
 
 
 @asynccontextmanager

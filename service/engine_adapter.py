@@ -1,8 +1,11 @@
 """Between the HTTP layer and the engine: validated request models in, numpy results out.
 
-It knows nothing of HTTP (no status codes, no headers) and the routes know nothing of tensors. Every problem a
-client can cause surfaces as `InputError` naming the field (``views[2].T_world_cam``), raised either by `prepare`
-(cheap checks, run before a request takes a compute slot) or by `run` (image decoding, inside the slot).
+It knows nothing of HTTP (no status codes, no headers) and the routes know nothing of tensors. The engine validates
+every input (its `check_*` methods, run here before a request takes a compute slot, and again in the methods that
+compute); this module parses what is the API's own (base64 images, the array form, the caller's frame) and maps the
+engine's error locations to the API's field paths (``views[2].T_world_cam``, ``outputs.depth[0].K``,
+``image_2``). Every problem a client can cause surfaces as `InputError` naming the field, raised by `prepare` (the
+checks that need no pixels) or by `run` (image decoding, inside the slot).
 """
 
 from __future__ import annotations
@@ -10,12 +13,14 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
+from collections.abc import Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from occupancy.camera import Camera, CameraError, FrameTransform, look_at, validate_pose
+from occupancy.camera import Camera, CameraError, FrameTransform, validate_pose
 from occupancy.deadline import NO_DEADLINE, Deadline
 from occupancy.engine import (
     CollisionResult,
@@ -29,12 +34,22 @@ from occupancy.engine import (
     scene_cache_nbytes,
     scene_nbytes,
 )
-from occupancy.esdf import DEFAULT_ESDF_VOXEL_SIZE, DEFAULT_MAX_DISTANCE, DistanceField
+from occupancy.esdf import DistanceField
 from occupancy.formats import POINTCLOUD2_DTYPE, pointcloud2
 from occupancy.grid import GridError, WorkspaceGrid
-from occupancy.images import ImageError, inspect_image
 from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError, load_manifest
-from occupancy_service.arrays import ArrayError, b64decode, decode_array
+from occupancy_client.protocol import (
+    DEFAULT_ESDF_VOXEL_SIZE,
+    DEFAULT_MAX_DISTANCE,
+    DEFAULT_THRESHOLD,
+    DEFAULT_UNKNOWN_AS,
+    ArrayError,
+    Loc,
+    b64decode,
+    decode_array,
+    field_path,
+    look_at,
+)
 from occupancy_service.schemas import (
     CollisionSpec,
     DepthSpec,
@@ -70,8 +85,19 @@ class InputError(ValueError):
         self.errors = [(field_name, problem)]
 
 
-def _engine_field(prefix: str, e: EngineError) -> InputError:
-    return InputError(f"{prefix}{e.field}", e.problem)
+@contextmanager
+def engine_errors(prefix: Loc = (), renames: Sequence[tuple[Loc, Loc]] = ()):
+    """Raise an EngineError of the block as InputError naming the API's field: the first of `renames` (the start of
+    an engine location -> the API's) that starts the error's loc replaces that start, then `prefix` goes in front."""
+    try:
+        yield
+    except EngineError as e:
+        loc = e.loc
+        for old, new in renames:
+            if loc[: len(old)] == old:
+                loc = (*new, *loc[len(old) :])
+                break
+        raise InputError(field_path((*prefix, *loc)), e.problem) from None
 
 
 @dataclass
@@ -80,8 +106,18 @@ class PreparedView:
     name: str | None
     image: bytes
     camera: Camera
-    pose_given: str
-    image_field: str  # what errors about the image name: views[i].image (JSON) or image_i (multipart)
+    pose_given: str  # the pose field the request gave: T_world_cam or T_cam_world
+    image_loc: Loc  # what errors about the image name: views[i].image (JSON) or image_i (multipart)
+
+    @property
+    def renames(self) -> tuple[tuple[Loc, Loc], ...]:
+        return _view_renames(self.index, self.pose_given, self.image_loc)
+
+
+def _view_renames(index: int, pose_given: str, image_loc: Loc) -> tuple[tuple[Loc, Loc], ...]:
+    """The engine's locations of source view `index`'s image and pose -> the request's fields."""
+    loc = ("views", index)
+    return ((*loc, "image"), image_loc), ((*loc, "T_world_cam"), (*loc, pose_given))
 
 
 @dataclass
@@ -166,19 +202,18 @@ class EngineAdapter:
         )
         self.manifest = self.engine.manifest
         self.frame_id = str(self.manifest.get("frame_id", "world"))
-        self.native_voxel_size = float(self.manifest["cost_volume_voxel_size"])
+        self.native_voxel_size = self.engine.native_voxel_size
 
     @staticmethod
     def verify(model_dir: Path | str | None, onnx_precision: str = "auto") -> dict:
-        """Read the manifest and verify every checksum (ModelFileError names the bad file), and that the folder
-        has the int8 files when `onnx_precision` asks for them."""
+        """Read the manifest and verify every checksum (ModelFileError names the bad file), and that the engine can
+        serve it in `onnx_precision` (ModelFileError naming the setting, e.g. int8 for a folder without int8 files)."""
         model_dir = Path(model_dir) if model_dir else DEFAULT_MODEL_DIR
         manifest = load_manifest(model_dir)
-        if onnx_precision == "int8" and not manifest.get("int8"):
-            raise ModelFileError(
-                model_dir / "manifest.json",
-                "lists no int8 files, but ONNX_PRECISION=int8 asks for them (export with --int8-calibration)",
-            )
+        try:
+            OccupancyEngine.check_onnx_precision(manifest, onnx_precision)
+        except EngineError as e:  # the engine's argument is the setting of the same name
+            raise ModelFileError(model_dir / "manifest.json", f"{e.field.upper()}: {e.problem}") from None
         return manifest
 
     @property
@@ -198,32 +233,25 @@ class EngineAdapter:
         """Validate the frame and the views of a request (POST /occupancy or POST /scenes), but not the pixels."""
         t0 = time.perf_counter()
         frame = self.frame(req.frame_id, req.T_frame_workspace)
-        if not 1 <= len(req.views) <= self.limits.max_views:
-            raise InputError("views", f"must hold 1..{self.limits.max_views} views, got {len(req.views)}")
+        with engine_errors():
+            self.engine.check_view_count(len(req.views))
         views = []
         for i, v in enumerate(req.views):
-            cam, given = self._camera(v, f"views[{i}].", frame)
-            where = f"views[{i}].image" if images is None else f"image_{i}"
-            if v.width * v.height > self.limits.max_image_pixels:
-                raise InputError(
-                    where,
-                    f"{v.width}x{v.height} = {v.width * v.height} pixels, over the limit of "
-                    f"{self.limits.max_image_pixels}",
-                )
+            cam, given = self._camera(v, ("views", i), frame)
+            image_loc = ("views", i, "image") if images is None else (f"image_{i}",)
+            renames = _view_renames(i, given, image_loc)
+            with engine_errors(renames=renames):
+                self.engine.check_source(cam, ("views", i))  # the declared size first: nothing decoded before
             if images is None:
                 try:
-                    data = b64decode(v.image, where)
+                    data = b64decode(v.image, field_path(image_loc))
                 except ArrayError as e:
-                    raise InputError(where, e.problem) from None
+                    raise InputError(e.field, e.problem) from None
             else:
                 data = images[i]
-            self._check_image_header(data, v, where)
-            try:
-                self.engine.check_camera_placement(cam, f"views[{i}].{given}")  # names the pose field given
-                self.engine.check_source_camera(cam, f"views[{i}].")
-            except EngineError as e:
-                raise InputError(e.field, e.problem) from None
-            views.append(PreparedView(i, v.name, data, cam, given, where))
+            with engine_errors(renames=renames):
+                self.engine.check_image(data, cam, ("views", i, "image"))
+            views.append(PreparedView(i, v.name, data, cam, given, image_loc))
         out = PreparedRequest(req.frame_id, views, frame=frame)
         out.timing_ms["decode"] = 1000.0 * (time.perf_counter() - t0)
         return out
@@ -253,101 +281,67 @@ class EngineAdapter:
 
     def prepare_outputs(self, outputs, out: PreparedRequest) -> PreparedRequest:
         """Validate `outputs` (an OutputsSpec, or None for the default grid) into `out`'s plans."""
+        eng = self.engine
         if outputs is None:  # the default: a state grid of the whole workspace at the native resolution
-            out.voxels = VoxelPlan(
-                self._grid(None, None, self.native_voxel_size, "outputs.voxels."), 0.5, ("state_u8",)
-            )
+            with engine_errors(("outputs", "voxels")):
+                out.voxels = VoxelPlan(eng.check_voxels(), DEFAULT_THRESHOLD, ("state_u8",))
             return out
         if outputs.voxels is not None:
             vx = outputs.voxels
-            size = self.native_voxel_size if vx.voxel_size is None else vx.voxel_size
-            grid = self._grid(vx.bounds_min, vx.bounds_max, size, "outputs.voxels.")
             encodings = tuple(dict.fromkeys(vx.encoding))
-            if "octomap_bt" in encodings:
-                try:
-                    self.engine.check_octomap(grid)
-                except EngineError as e:
-                    raise _engine_field("outputs.voxels.", e) from None
+            with engine_errors(("outputs", "voxels")):
+                grid = eng.check_voxels(vx.bounds_min, vx.bounds_max, vx.voxel_size, vx.threshold, encodings)
             out.voxels = VoxelPlan(grid, vx.threshold, encodings)
         frame = out.frame
+        given = []
         for j, d in enumerate(outputs.depth):
-            cam, given = self._camera(d, f"outputs.depth[{j}].", frame)
-            try:
-                self.engine.check_camera_placement(cam, f"outputs.depth[{j}].{given}")
-            except EngineError as e:
-                raise InputError(e.field, e.problem) from None
+            cam, pose = self._camera(d, ("outputs", "depth", j), frame)
             out.depth.append((cam, d.rgb))
+            given.append(pose)
         if out.depth:
-            try:
-                self.engine.validate_depth_cameras([c for c, _ in out.depth], [r for _, r in out.depth])
-            except EngineError as e:
-                raise InputError(e.field, e.problem) from None
+            renames = [(("cameras", j, "T_world_cam"), ("outputs", "depth", j, pose)) for j, pose in enumerate(given)]
+            with engine_errors(renames=[*renames, (("cameras",), ("outputs", "depth"))]):
+                eng.validate_depth_cameras([c for c, _ in out.depth], [r for _, r in out.depth])
         if outputs.points is not None:
-            out.points = frame.points_in(self._points(outputs.points, "outputs.points"))
+            out.points = self._points(outputs.points, ("outputs", "points"), frame)
         if outputs.esdf is not None:
             out.esdf = self._esdf(outputs.esdf, frame)
         if outputs.collision is not None:
             out.collision = self._collision(outputs.collision, outputs.esdf, frame)
-        if outputs.mesh:  # marched over the whole workspace at the engine's default resolution: no field to change
-            grid = self.engine.workspace.sub_grid(voxel_size=self.engine.default_voxel_size)
-            if grid.num_voxels > self.limits.max_voxels:
-                raise InputError(
-                    "outputs.mesh",
-                    f"the mesh is marched over the whole workspace at {grid.voxel_size:g} m, {grid.num_voxels} "
-                    f"voxels, over the limit of {self.limits.max_voxels}",
-                )
+        if outputs.mesh:  # marched over the whole workspace at the engine's mesh resolution: no field to change
+            with engine_errors(renames=[(("voxel_size",), ("outputs", "mesh"))]):
+                eng.mesh_grid()
             out.mesh = True
         return out
 
-    def _camera(self, spec: ViewSpec | DepthSpec, prefix: str, frame: FrameTransform) -> tuple[Camera, str]:
-        """The camera in the workspace frame, from a pose given in the request's frame."""
+    def _camera(self, spec: ViewSpec | DepthSpec, loc: Loc, frame: FrameTransform) -> tuple[Camera, str]:
+        """The camera at `loc` of the request in the workspace frame, from a pose given in the request's frame, and
+        the name of the pose field given."""
         T_world_cam, T_cam_world = spec.T_world_cam, spec.T_cam_world
         given = "T_world_cam" if T_world_cam is not None else "T_cam_world"
         try:
             if not frame.is_identity and (T_world_cam is None) != (T_cam_world is None):
-                pose = validate_pose(T_world_cam if T_world_cam is not None else T_cam_world, f"{prefix}{given}")
+                pose = validate_pose(T_world_cam if T_world_cam is not None else T_cam_world, field_path((*loc, given)))
                 if T_world_cam is not None:
                     T_world_cam = frame.pose_in(pose)
                 else:
                     T_cam_world = frame.inverse_pose_in(pose)
-            cam = camera_from_request(
-                spec.K,
-                spec.width,
-                spec.height,
-                T_world_cam,
-                T_cam_world,
-                spec.distortion,
-                field_prefix=prefix,
-            )
-        except EngineError as e:
-            raise InputError(e.field, e.problem) from None
+            with engine_errors():
+                cam = camera_from_request(
+                    spec.K, spec.width, spec.height, T_world_cam, T_cam_world, spec.distortion, loc
+                )
         except CameraError as e:
             raise InputError(e.field, e.problem) from None
         return cam, given
 
-    def _check_image_header(self, data: bytes, v: ViewSpec, where: str) -> None:
-        try:
-            size = inspect_image(data, self.limits.max_image_pixels)
-        except ImageError as e:
-            raise InputError(where, e.problem) from None
-        if size != (v.width, v.height):
-            raise InputError(where, f"is {size[0]}x{size[1]} but the view declares width={v.width}, height={v.height}")
-
-    def _grid(self, bounds_min, bounds_max, voxel_size, prefix: str) -> WorkspaceGrid:
-        try:
-            return self.engine.voxel_grid(bounds_min, bounds_max, voxel_size)
-        except EngineError as e:
-            raise InputError(f"{prefix}{e.field}", e.problem) from None
-
-    def _field(self, bounds_min, bounds_max, voxel_size, threshold, max_distance, unknown_as, prefix: str) -> FieldPlan:
-        try:
+    def _field(self, bounds_min, bounds_max, voxel_size, threshold, max_distance, unknown_as, prefix: Loc) -> FieldPlan:
+        with engine_errors(prefix):
             self.engine.check_field_options(threshold, max_distance, unknown_as)
             grid, source = self.engine.esdf_grids(bounds_min, bounds_max, voxel_size, max_distance)
-        except EngineError as e:
-            raise _engine_field(prefix, e) from None
         return FieldPlan(grid, source, threshold, max_distance, unknown_as)
 
     def _esdf(self, spec: EsdfSpec, frame: FrameTransform) -> EsdfPlan:
+        prefix = ("outputs", "esdf")
         plan = EsdfPlan(
             self._field(
                 spec.bounds_min,
@@ -356,12 +350,12 @@ class EngineAdapter:
                 spec.threshold,
                 spec.max_distance,
                 spec.unknown_as,
-                "outputs.esdf.",
+                prefix,
             ),
             tuple(dict.fromkeys(spec.encoding)),
         )
         if spec.points is not None:
-            plan.points = frame.points_in(self._points(spec.points, "outputs.esdf.points"))
+            plan.points = self._points(spec.points, (*prefix, "points"), frame)
         return plan
 
     def _collision(self, spec: CollisionSpec, esdf: EsdfSpec | None, frame: FrameTransform) -> CollisionPlan:
@@ -374,46 +368,39 @@ class EngineAdapter:
                 return given
             return getattr(esdf, name) if esdf is not None else default
 
-        prefix = "outputs.collision."
+        prefix = ("outputs", "collision")
         field_plan = self._field(
             None,
             None,
             setting("voxel_size", DEFAULT_ESDF_VOXEL_SIZE),
-            setting("threshold", 0.5),
+            setting("threshold", DEFAULT_THRESHOLD),
             setting("max_distance", DEFAULT_MAX_DISTANCE),
-            setting("unknown_as", "occupied"),
+            setting("unknown_as", DEFAULT_UNKNOWN_AS),
             prefix,
         )
-        if len(spec.spheres) > self.limits.max_spheres:
-            raise InputError(
-                f"{prefix}spheres", f"{len(spec.spheres)} spheres, over the limit of {self.limits.max_spheres}"
-            )
         centers = frame.points_in(np.array([s.center for s in spec.spheres], np.float64).reshape(-1, 3))
         radii = np.array([s.radius for s in spec.spheres], np.float64)
-        try:
+        with engine_errors(prefix):
             self.engine.check_spheres(centers, radii, field_plan.max_distance)
-        except EngineError as e:
-            raise _engine_field(prefix, e) from None
         return CollisionPlan(field_plan, centers, radii)
 
-    def _points(self, points, where: str) -> np.ndarray:
+    def _points(self, points, loc: Loc, frame: FrameTransform) -> np.ndarray:
+        """Points (N, 3) float64 in the workspace frame from the request's (a nested list or the array form, in the
+        request's frame), checked by the engine before they are transformed."""
         if isinstance(points, list):
             pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         else:
             try:
-                arr = decode_array(points.dtype, points.shape, points.data)
+                pts = decode_array(points.model_dump())
             except ArrayError as e:
-                raise InputError(f"{where}.{e.field}", e.problem) from None
-            if arr.dtype.kind not in "iuf":
-                raise InputError(f"{where}.dtype", f"must be a numeric dtype, got {arr.dtype.name}")
-            if arr.ndim != 2 or arr.shape[1] != 3:
-                raise InputError(f"{where}.shape", f"must be [N, 3], got {list(arr.shape)}")
-            pts = arr.astype(np.float64)
-        if len(pts) > self.limits.max_points:
-            raise InputError(where, f"{len(pts)} points, over the limit of {self.limits.max_points}")
-        if not np.all(np.isfinite(pts)):
-            raise InputError(where, "contains non-finite values")
-        return pts
+                raise InputError(field_path((*loc, e.field)), e.problem) from None
+            if pts.dtype.kind not in "iuf":
+                raise InputError(field_path((*loc, "dtype")), f"must be a numeric dtype, got {pts.dtype.name}")
+            if pts.ndim != 2 or pts.shape[1] != 3:
+                raise InputError(field_path((*loc, "shape")), f"must be [N, 3], got {list(pts.shape)}")
+        with engine_errors():
+            pts = self.engine.check_points(pts, loc)
+        return frame.points_in(pts)
 
     # ---------------------------------------------------------------- compute
 
@@ -424,24 +411,14 @@ class EngineAdapter:
         t0 = time.perf_counter()
         sources = []
         for v in req.views:
-            where = v.image_field
             deadline.check("decode")
-            try:
-                rgb = decode_image(v.image, where, self.limits.max_image_pixels)
-            except EngineError as e:
-                raise InputError(e.field, e.problem) from None
-            if (rgb.shape[1], rgb.shape[0]) != (v.camera.width, v.camera.height):
-                raise InputError(
-                    where,
-                    f"decodes to {rgb.shape[1]}x{rgb.shape[0]} but the view declares "
-                    f"width={v.camera.width}, height={v.camera.height}",
-                )
+            with engine_errors(renames=v.renames):
+                rgb = decode_image(v.image, ("views", v.index, "image"), self.limits.max_image_pixels)
             sources.append(SourceView(rgb, v.camera))
         timing["decode"] = timing.get("decode", 0.0) + 1000.0 * (time.perf_counter() - t0)
         try:
-            scene = eng.encode(sources, timing, deadline)
-        except EngineError as e:
-            raise InputError(e.field, e.problem) from None
+            with engine_errors(renames=[r for v in req.views for r in v.renames]):
+                scene = eng.encode(sources, timing, deadline)
         except (CameraError, GridError) as e:
             log.warning("engine rejected geometry after prepare", extra={"fields": {"error": str(e)}})
             raise InputError("views", f"{e.field}: {e.problem}") from None
@@ -472,14 +449,16 @@ class EngineAdapter:
         return result
 
     def compute(self, scene: EncodedScene, req: PreparedRequest, cameras: list[dict], timing: dict) -> InferenceResult:
-        """The outputs `req` plans, on an encoded scene."""
+        """The outputs `req` plans, on an encoded scene. The engine checks its arguments again; `prepare_outputs`
+        makes its errors unreachable, and they are still client errors, named like those of `prepare_outputs`."""
         eng = self.engine
+        result = InferenceResult(req, cameras, timing_ms=timing)
         try:
-            result = InferenceResult(req, cameras, timing_ms=timing)
             if req.voxels is not None:
                 p = req.voxels
                 g = p.grid
-                vr = eng.voxels(scene, g.bounds_min, g.bounds_max, g.voxel_size, p.threshold, p.encodings)
+                with engine_errors(("outputs", "voxels")):
+                    vr = eng.voxels(scene, g.bounds_min, g.bounds_max, g.voxel_size, p.threshold, p.encodings)
                 result.voxels = {
                     "grid": vr.grid,
                     "threshold": p.threshold,
@@ -491,38 +470,43 @@ class EngineAdapter:
                     "octomap_bt": vr.octomap_bt,
                 }
             for j, (cam, rgb) in enumerate(req.depth):
-                d = eng.depth(scene, cam, rgb=rgb)
+                with engine_errors(
+                    renames=[(("cameras", 0), ("outputs", "depth", j)), (("cameras",), ("outputs", "depth"))]
+                ):
+                    d = eng.depth(scene, cam, rgb=rgb)
                 result.depth.append({"index": j, "camera": cam, "depth": d.depth_m, "rgb": d.rgb})
             if req.points is not None:
-                result.points_alpha, result.points_inside = eng.query(scene, req.points)
+                with engine_errors(("outputs",)):
+                    result.points_alpha, result.points_inside = eng.query(scene, req.points)
             if req.mesh:
-                result.mesh_ply = eng.mesh_ply(
-                    scene, transform=None if req.frame.is_identity else req.frame.T_frame_workspace
-                )
+                with engine_errors(renames=[(("voxel_size",), ("outputs", "mesh"))]):
+                    result.mesh_ply = eng.mesh_ply(
+                        scene, transform=None if req.frame.is_identity else req.frame.T_frame_workspace
+                    )
             if req.esdf is not None:
                 p = req.esdf
                 f = p.field
-                result.esdf = eng.esdf(
-                    scene,
-                    f.grid.bounds_min,
-                    f.grid.bounds_max,
-                    f.grid.voxel_size,
-                    f.threshold,
-                    f.max_distance,
-                    f.unknown_as,
-                    gradient="gradient_f32" in p.encodings or p.points is not None,
-                )
+                with engine_errors(("outputs", "esdf")):
+                    result.esdf = eng.esdf(
+                        scene,
+                        f.grid.bounds_min,
+                        f.grid.bounds_max,
+                        f.grid.voxel_size,
+                        f.threshold,
+                        f.max_distance,
+                        f.unknown_as,
+                        gradient="gradient_f32" in p.encodings or p.points is not None,
+                    )
+                    if p.points is not None:
+                        result.esdf_points = eng.esdf_at(scene, result.esdf, p.points)
                 result.esdf_encodings = p.encodings
-                if p.points is not None:
-                    result.esdf_points = eng.esdf_at(scene, result.esdf, p.points)
             if req.collision is not None:
                 c = req.collision
                 f = c.field
-                result.collision = eng.collision(
-                    scene, c.centers, c.radii, f.grid.voxel_size, f.threshold, f.max_distance, f.unknown_as
-                )
-        except EngineError as e:  # the checks in `prepare` should make this unreachable; still a client error
-            raise InputError(e.field, e.problem) from None
+                with engine_errors(("outputs", "collision")):
+                    result.collision = eng.collision(
+                        scene, c.centers, c.radii, f.grid.voxel_size, f.threshold, f.max_distance, f.unknown_as
+                    )
         except (CameraError, GridError) as e:  # geometry the checks in `prepare` did not foresee
             log.warning("engine rejected geometry after prepare", extra={"fields": {"error": str(e)}})
             raise InputError("views", f"{e.field}: {e.problem}") from None
@@ -581,7 +565,7 @@ class EngineAdapter:
         rgb = np.random.default_rng(0).integers(0, 256, (h, w, 3), dtype=np.uint8)
         timing: dict[str, float] = {}
         scene = eng.encode([SourceView(rgb, cam)], timing)
-        eng.voxels(scene, voxel_size=self.native_voxel_size, encodings=("state_u8", "visibility_u8"))
+        eng.voxels(scene, encodings=("state_u8", "visibility_u8"))
         eng.depth(scene, cam.resized(max(w // 8, 1), max(h // 8, 1)))
         eng.query(scene, np.array([centre, lo, hi]))
         field = eng.esdf(scene, voxel_size=self.native_voxel_size)
@@ -618,7 +602,7 @@ class EngineAdapter:
             "native_voxel_size": self.native_voxel_size,
             "sample_spacing": float(m["sample_spacing"]),
             "image": {"width": self.engine.image_width, "height": self.engine.image_height},
-            "max_views": int(m.get("max_views", self.limits.max_views)),
+            "max_views": self.engine.model_max_views,
             "files": m["files"],
             "training": m.get("training"),
             "eval": m.get("eval"),

@@ -11,6 +11,7 @@ from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import Response
 
+from occupancy_client.protocol import field_path
 from occupancy_service.engine_adapter import InputError
 
 log = logging.getLogger("occupancy.service")
@@ -31,16 +32,9 @@ class ApiError(Exception):
 
 
 def format_loc(loc) -> str:
-    """('views', 2, 'T_world_cam', 0) -> 'views[2].T_world_cam[0]'; body-prefixes are dropped."""
-    out = ""
-    for part in loc:
-        if part in _UNION_TAGS:
-            continue
-        if isinstance(part, int):
-            out += f"[{part}]"
-        else:
-            out += f".{part}" if out else str(part)
-    return out or "body"
+    """A pydantic error location as the API's field path (`field_path`): ('views', 2, 'T_world_cam', 0) ->
+    'views[2].T_world_cam[0]'; union tags are dropped, and an empty path is the body."""
+    return field_path(part for part in loc if part not in _UNION_TAGS) or "body"
 
 
 def validation_items(exc: ValidationError | RequestValidationError, prefix: str = "") -> list[tuple[str, str]]:

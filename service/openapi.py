@@ -43,13 +43,9 @@ def build_openapi(app: FastAPI) -> dict:
     return schema
 
 
-def openapi_json(app: FastAPI | None = None) -> str:
-    """The document as committed to openapi/openapi.json (stable key order, trailing newline)."""
-    if app is None:
-        from occupancy_service.app import create_app
-        from occupancy_service.settings import Settings
-
-        app = create_app(Settings())
+def openapi_json(app: FastAPI) -> str:
+    """The app's document as committed to openapi/openapi.json (stable key order, trailing newline); the committed
+    one is that of `create_app(Settings())`."""
     return json.dumps(app.openapi(), indent=2, ensure_ascii=False) + "\n"
 
 

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import base64
 import io
 import json
 
 import numpy as np
 
-from occupancy_service.arrays import encode_array
+from occupancy_client.protocol import b64encode, encode_array
 from occupancy_service.engine_adapter import InferenceResult
 
 NPZ_MEDIA_TYPE = "application/x-npz"
@@ -105,14 +104,14 @@ def render_json(result: InferenceResult, request_id: str, model: dict) -> bytes:
     if result.mesh_ply is not None:
         out["mesh"] = {
             "format": "ply",
-            "data": base64.b64encode(result.mesh_ply).decode(),
+            "data": b64encode(result.mesh_ply),
             "bytes": len(result.mesh_ply),
         }
     if result.voxels is not None:
         if result.voxels.get("pointcloud2") is not None:
-            out["voxels"]["occupied_points_pc2"]["data"] = base64.b64encode(result.voxels["pointcloud2"].data).decode()
+            out["voxels"]["occupied_points_pc2"]["data"] = b64encode(result.voxels["pointcloud2"].data)
         if result.voxels.get("octomap_bt") is not None:
-            out["voxels"]["octomap"]["data"] = base64.b64encode(result.voxels["octomap_bt"]).decode()
+            out["voxels"]["octomap"]["data"] = b64encode(result.voxels["octomap_bt"])
     for key, a in _arrays(result).items():
         section, _, name = key.partition("_")
         if name.startswith("points_"):  # esdf_points_distance -> esdf.points.distance

@@ -18,12 +18,12 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import JSONResponse, Response
 
 from occupancy.deadline import Deadline, DeadlineExceeded
+from occupancy_client.protocol import MAX_VIEWS, MIN_VIEWS
 from occupancy_service.engine_adapter import InputError, PreparedRequest
 from occupancy_service.errors import ApiError, request_id_of, validation_items
 from occupancy_service.limiter import AtCapacity, Ticket
 from occupancy_service.responses import NPZ_MEDIA_TYPE, render_json, render_npz, wants_npz
 from occupancy_service.schemas import (
-    MAX_VIEWS,
     ErrorResponse,
     HealthResponse,
     ModelInfo,
@@ -242,7 +242,8 @@ async def _within(awaitable, deadline: Deadline, what: str):
 @router.post(
     "/occupancy",
     tags=["inference"],
-    summary="Occupancy, depth, point queries, a mesh, a distance field and sphere clearances from 1..8 views",
+    summary="Occupancy, depth, point queries, a mesh, a distance field and sphere clearances from "
+    f"{MIN_VIEWS}..{MAX_VIEWS} views",
     description="Encodes the views once, then computes the requested outputs. Arrays come in the array form "
     "`{dtype, shape, data}` (base64 of little-endian C-order bytes); send `Accept: application/x-npz` for the same "
     "arrays as one .npz (keys voxels_state, voxels_alpha, voxels_visibility, voxels_occupied_points, "
@@ -480,7 +481,7 @@ def _scene_gauges(svc: ServiceState) -> None:
     "/scenes",
     tags=["scenes"],
     status_code=201,
-    summary="Encode 1..8 views once and cache the scene for many queries",
+    summary=f"Encode {MIN_VIEWS}..{MAX_VIEWS} views once and cache the scene for many queries",
     description="Encodes the views (the same body as POST /occupancy, without `outputs`) and caches the neural "
     "volume on this instance until `expires_at`. Bounded by `max_scenes`, `max_scene_memory_bytes` and `scene_ttl_s`"
     ": a new scene evicts the least recently used ones; a scene that alone would pass the memory bound is refused "

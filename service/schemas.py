@@ -2,8 +2,9 @@
 
 Geometry follows CONVENTIONS.md: world frame in metres (x forward, y left, z up), OpenCV optical camera frame,
 `T_world_cam` maps camera to world coordinates, 4x4 and 3x3 matrices are row-major nested lists.
-Checks that need the model (workspace box, limits, pose rigidity, image decoding) happen in the engine adapter,
-which reports them in the same error format.
+The constants of the wire format (encodings, view-count bounds, limits) are the protocol's
+(`occupancy_client.protocol`), shared with the client. Checks that need the model (workspace box, limits, pose
+rigidity, image decoding) are the engine's; the engine adapter reports them in the same error format.
 """
 
 from __future__ import annotations
@@ -12,21 +13,25 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag
 
-from occupancy.engine import EngineLimits
-from occupancy.esdf import (
+from occupancy.limits import EngineLimits
+from occupancy_client.protocol import (
     DEFAULT_ESDF_VOXEL_SIZE,
     DEFAULT_MAX_DISTANCE,
+    DEFAULT_THRESHOLD,
+    DEFAULT_UNKNOWN_AS,
+    DTYPES,
+    ESDF_ENCODINGS,
+    MAX_DEPTH_CAMERAS,
+    MAX_IMAGE_SIDE,
     MAX_MAX_DISTANCE,
+    MAX_VIEWS,
     MIN_ESDF_VOXEL_SIZE,
     MIN_MAX_DISTANCE,
+    MIN_VIEWS,
+    MIN_VOXEL_SIZE,
     UNKNOWN_POLICIES,
+    VOXEL_ENCODINGS,
 )
-from occupancy_service.arrays import DTYPES
-
-ENCODINGS = ("alpha_f16", "state_u8", "visibility_u8", "occupied_points", "occupied_points_pc2", "octomap_bt")
-ESDF_ENCODINGS = ("distance_f32", "gradient_f32")
-MAX_VIEWS = 8
-MAX_IMAGE_SIDE = 16384
 
 # A 48 x 27 PNG used by the documentation examples (it decodes; the scene is meaningless).
 EXAMPLE_PNG_B64 = (
@@ -121,14 +126,17 @@ class VoxelsSpec(ApiModel):
     bounds_max: Vec3 | None = Field(default=None, description="max corner (m); default: the workspace's")
     voxel_size: FiniteFloat | None = Field(
         default=None,
-        ge=0.002,
-        description="edge length (m), 0.002 .. the workspace's largest side; default: the model's native resolution",
+        ge=MIN_VOXEL_SIZE,
+        description=f"edge length (m), {MIN_VOXEL_SIZE:g} .. the workspace's largest side; default: the model's native "
+        "resolution",
     )
-    threshold: FiniteFloat = Field(default=0.5, gt=0, le=1, description="alpha at or above which a voxel is occupied")
-    encoding: list[Literal[ENCODINGS]] = Field(
+    threshold: FiniteFloat = Field(
+        default=DEFAULT_THRESHOLD, gt=0, le=1, description="alpha at or above which a voxel is occupied"
+    )
+    encoding: list[Literal[VOXEL_ENCODINGS]] = Field(
         default=["state_u8"],
         min_length=1,
-        max_length=len(ENCODINGS),
+        max_length=len(VOXEL_ENCODINGS),
         description="alpha_f16: alpha float16 (nx, ny, nz); state_u8: 0 free, 1 occupied, 255 unknown; "
         "visibility_u8: number of source views that see each voxel; occupied_points: centres (N, 3) float32; "
         "occupied_points_pc2: the occupied centres and their alpha as a ROS PointCloud2 buffer (x, y, z, alpha "
@@ -169,12 +177,12 @@ class EsdfSpec(ApiModel):
         description=f"edge length (m), {MIN_ESDF_VOXEL_SIZE:g} .. the workspace's largest side; the box grown by "
         "max_distance (within the workspace) must hold at most max_voxels voxels",
     )
-    threshold: Threshold = Field(default=0.5, description="alpha at or above which a voxel is occupied")
+    threshold: Threshold = Field(default=DEFAULT_THRESHOLD, description="alpha at or above which a voxel is occupied")
     max_distance: MaxDistance = Field(
         default=DEFAULT_MAX_DISTANCE, description="cap (m): distances lie in [-max_distance, max_distance]"
     )
     unknown_as: UnknownAs = Field(
-        default="occupied",
+        default=DEFAULT_UNKNOWN_AS,
         description="what voxels seen by no source view (state 255) count as: occupied (the safe default) or free",
     )
     encoding: list[Literal[ESDF_ENCODINGS]] = Field(
@@ -217,7 +225,7 @@ class OutputsSpec(ApiModel):
     """What to compute from the encoded views. Everything is optional; an empty object asks only for the echo."""
 
     voxels: VoxelsSpec | None = Field(default=None, description="a voxel grid")
-    depth: list[DepthSpec] = Field(default=[], max_length=16, description="depth maps, one per camera")
+    depth: list[DepthSpec] = Field(default=[], max_length=MAX_DEPTH_CAMERAS, description="depth maps, one per camera")
     points: Points | None = Field(
         default=None,
         description="points (N x 3, the request's frame) to query alpha at: a nested list or the array form with "
@@ -276,14 +284,18 @@ class OccupancyRequest(OccupancyRequestBase):
             ]
         }
     )
-    views: list[View] = Field(min_length=1, max_length=MAX_VIEWS, description="1..8 posed source images")
+    views: list[View] = Field(
+        min_length=MIN_VIEWS, max_length=MAX_VIEWS, description=f"{MIN_VIEWS}..{MAX_VIEWS} posed source images"
+    )
 
 
 class OccupancyMultipartRequest(OccupancyRequestBase):
     """The `request` part of a multipart/form-data POST /occupancy: views without `image`; the image of view i is
     the file part `image_<i>`."""
 
-    views: list[ViewSpec] = Field(min_length=1, max_length=MAX_VIEWS, description="1..8 views, without images")
+    views: list[ViewSpec] = Field(
+        min_length=MIN_VIEWS, max_length=MAX_VIEWS, description=f"{MIN_VIEWS}..{MAX_VIEWS} views, without images"
+    )
 
 
 class SceneRequest(FrameSpec):
@@ -308,14 +320,18 @@ class SceneRequest(FrameSpec):
             ]
         }
     )
-    views: list[View] = Field(min_length=1, max_length=MAX_VIEWS, description="1..8 posed source images")
+    views: list[View] = Field(
+        min_length=MIN_VIEWS, max_length=MAX_VIEWS, description=f"{MIN_VIEWS}..{MAX_VIEWS} posed source images"
+    )
 
 
 class SceneMultipartRequest(FrameSpec):
     """The `request` part of a multipart/form-data POST /scenes: views without `image`; the image of view i is the
     file part `image_<i>`."""
 
-    views: list[ViewSpec] = Field(min_length=1, max_length=MAX_VIEWS, description="1..8 views, without images")
+    views: list[ViewSpec] = Field(
+        min_length=MIN_VIEWS, max_length=MAX_VIEWS, description=f"{MIN_VIEWS}..{MAX_VIEWS} views, without images"
+    )
 
 
 class SceneQueryRequest(ApiModel):

@@ -24,7 +24,7 @@ import httpx
 import numpy as np
 from PIL import Image
 
-from occupancy.camera import look_at
+from occupancy_client.protocol import look_at
 
 # ---------------------------------------------------------------- synthetic views (any test)
 

@@ -19,7 +19,7 @@ import pytest
 from request_builders import json_view, png_bytes, synthetic_view  # noqa: F401 - re-exported for the tests
 
 REPO = Path(__file__).resolve().parent.parent
-MODEL_DIR = REPO / "models" / "default"
+MODEL_DIR = REPO / "occupancy" / "models" / "default"
 TEST_API_KEY = "test-key-0123456789"
 START_TIMEOUT_S = float(os.environ.get("OCCUPANCY_TEST_START_TIMEOUT", "180"))
 

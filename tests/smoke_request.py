@@ -1,43 +1,20 @@
 """Container smoke check: POST one real /occupancy request to $SMOKE_URL and check the answer.
 
-Needs only httpx and numpy (the PNG is written with zlib). Exit 0 on success; run by .ci/run through
-container-smoke, or by hand: SMOKE_URL=http://127.0.0.1:8000 python tests/smoke_request.py
+Needs only the Python client (occupancy_client: httpx and numpy; the PNG is written with zlib). Exit 0 on success;
+run by .ci/run through container-smoke, or by hand: SMOKE_URL=http://127.0.0.1:8000 python tests/smoke_request.py
 """
 
 from __future__ import annotations
 
-import base64
 import os
-import struct
 import sys
 import time
-import zlib
 
 import httpx
 import numpy as np
 
-
-def png(rgb: np.ndarray) -> bytes:
-    h, w, _ = rgb.shape
-    raw = b"".join(b"\x00" + rgb[y].tobytes() for y in range(h))
-
-    def chunk(kind: bytes, data: bytes) -> bytes:
-        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
-
-    ihdr = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b"")
-
-
-def look_at(eye, target) -> list[list[float]]:
-    eye, target = np.asarray(eye, float), np.asarray(target, float)
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, eye
-    return T.tolist()
+from occupancy_client.encoding import encode_png
+from occupancy_client.protocol import b64encode, decode_array, look_at
 
 
 def camera(w: int, h: int, eye) -> dict:
@@ -46,12 +23,8 @@ def camera(w: int, h: int, eye) -> dict:
         "K": [[f, 0, w / 2], [0, f, h / 2], [0, 0, 1]],
         "width": w,
         "height": h,
-        "T_world_cam": look_at(eye, (0.0, 0.0, 0.1)),
+        "T_world_cam": look_at(eye, (0.0, 0.0, 0.1)).tolist(),
     }
-
-
-def decode(a: dict) -> np.ndarray:
-    return np.frombuffer(base64.b64decode(a["data"]), np.dtype(a["dtype"]).newbyteorder("<")).reshape(a["shape"])
 
 
 def main() -> int:
@@ -73,7 +46,7 @@ def main() -> int:
     w, h = 128, 72
     views = []
     for eye in ((-0.7, 0.0, 0.55), (-0.6, 0.3, 0.55)):
-        image = base64.b64encode(png(rng.integers(0, 256, (h, w, 3), dtype=np.uint8))).decode()
+        image = b64encode(encode_png(rng.integers(0, 256, (h, w, 3), dtype=np.uint8)))
         views.append({"image": image, **camera(w, h, eye)})
     points = rng.uniform(info["workspace"]["bounds_min"], info["workspace"]["bounds_max"], (100, 3))
     body = {
@@ -93,16 +66,17 @@ def main() -> int:
         return 1
     j = r.json()
     grid = j["voxels"]["grid"]
+    alpha = decode_array(j["voxels"]["alpha"])
     extent = np.asarray(info["workspace"]["bounds_max"]) - np.asarray(info["workspace"]["bounds_min"])
     checks = {
         "request id echoed": j["request_id"] == "smoke-1" == r.headers.get("x-request-id"),
         "grid origin": np.allclose(grid["origin"], info["workspace"]["bounds_min"]),
         "grid shape": grid["shape"] == [int(round(e / 0.02)) for e in extent],
-        "state array": decode(j["voxels"]["state"]).shape == tuple(grid["shape"]),
-        "state values": set(np.unique(decode(j["voxels"]["state"])).tolist()) <= {0, 1, 255},
-        "alpha range": bool(np.all((decode(j["voxels"]["alpha"]) >= 0) & (decode(j["voxels"]["alpha"]) <= 1))),
-        "depth map": decode(j["depth"][0]["depth"]).shape == (48, 64),
-        "points": decode(j["points"]["alpha"]).shape == (100,),
+        "state array": decode_array(j["voxels"]["state"]).shape == tuple(grid["shape"]),
+        "state values": set(np.unique(decode_array(j["voxels"]["state"])).tolist()) <= {0, 1, 255},
+        "alpha range": bool(np.all((alpha >= 0) & (alpha <= 1))),
+        "depth map": decode_array(j["depth"][0]["depth"]).shape == (48, 64),
+        "points": decode_array(j["points"]["alpha"]).shape == (100,),
         "camera echo": np.allclose(j["cameras"][1]["center_world"], (-0.6, 0.3, 0.55)),
         "timing": j["timing_ms"]["total"] > 0,
     }

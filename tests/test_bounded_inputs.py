@@ -11,21 +11,14 @@ import pytest
 import torch
 from PIL import Image
 
-from occupancy.camera import (
-    MAX_FOV_DEG,
-    MIN_FOV_DEG,
-    Camera,
-    CameraError,
-    look_at,
-    validate_distortion,
-    validate_intrinsics,
-)
+from occupancy.camera import MAX_FOV_DEG, MIN_FOV_DEG, Camera, CameraError, validate_distortion, validate_intrinsics
 from occupancy.deadline import Deadline, DeadlineExceeded
 from occupancy.engine import MAX_CAMERA_DISTANCE_M, EngineError, OccupancyEngine, SourceView
 from occupancy.grid import WorkspaceGrid
 from occupancy.images import MAX_JPEG_SCANS, ImageError, decode_rgb, jpeg_scan_count
 from occupancy.model_files import DEFAULT_MODEL_DIR
 from occupancy.render import AlphaGridMarch, max_samples_per_ray, sample_rays
+from occupancy_client.protocol import look_at
 
 W, H = 64, 36
 
@@ -166,10 +159,11 @@ def test_cameras_far_from_the_workspace_are_refused(engine):
     far = look_at(np.array([-(0.3 + MAX_CAMERA_DISTANCE_M + 0.5), 0.0, 0.55]), np.array([0.0, 0.0, 0.1]))
     with pytest.raises(EngineError) as err:
         engine.encode([SourceView(view.image_rgb, Camera(view.camera.K, W, H, far))])
-    assert err.value.field == "views[0].T_world_cam" and "must be within" in err.value.problem
-    with pytest.raises(EngineError) as err:
+    assert err.value.loc == ("views", 0, "T_world_cam") and "must be within" in err.value.problem
+    assert err.value.field == "views[0].T_world_cam"
+    with pytest.raises(EngineError) as err:  # the engine's own argument; the service names it outputs.depth[0]
         engine.validate_depth_cameras([Camera(view.camera.K, W, H, far)])
-    assert err.value.field == "outputs.depth[0].T_world_cam"
+    assert err.value.loc == ("cameras", 0, "T_world_cam") and "must be within" in err.value.problem
 
 
 def test_colour_pixels_have_their_own_limit(engine):

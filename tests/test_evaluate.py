@@ -15,7 +15,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from occupancy import metrics
-from occupancy.camera import Camera, intrinsics_from_fov, look_at
+from occupancy.camera import Camera, intrinsics_from_fov
 from occupancy.data import (
     EVAL_SETTING_PRESETS,
     EVAL_SETTINGS,
@@ -51,6 +51,7 @@ from occupancy.evaluate import (
 )
 from occupancy.grid import WorkspaceGrid
 from occupancy_cli.main import build_parser
+from occupancy_client.protocol import look_at
 
 WS_MIN, WS_MAX = (-0.3, -0.4, 0.0), (0.3, 0.4, 0.3)
 BOX_MIN, BOX_MAX = np.array([-0.06, -0.05, 0.0]), np.array([0.04, 0.07, 0.12])

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from occupancy.camera import Camera, CameraError, FrameTransform, invert_pose, look_at, pose_error
+from occupancy.camera import Camera, CameraError, FrameTransform, pose_error
+from occupancy_client.protocol import invert_pose, look_at
 
 
 def test_round_trips_and_poses():

@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 from occupancy import metrics
-from occupancy.camera import Camera, look_at
+from occupancy.camera import Camera
 from occupancy.grid import WorkspaceGrid
+from occupancy_client.protocol import look_at
 
 WS = WorkspaceGrid((-0.3, -0.4, 0.0), (0.3, 0.4, 0.3), 0.01)
 

@@ -22,7 +22,7 @@ from service_fixtures import (
     wait_until_computing,
 )
 
-from occupancy.camera import look_at
+from occupancy_client.protocol import look_at
 from occupancy_service.app import THREAD_EXIT_GRACE_S, create_app
 from occupancy_service.settings import Settings
 

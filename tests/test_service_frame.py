@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 from service_fixtures import json_view, synthetic_view
 
-from occupancy.camera import invert_pose, pose_error
+from occupancy.camera import pose_error
+from occupancy_client.protocol import invert_pose
 
 PNG0, CAM0 = synthetic_view(64, 36, seed=0)
 PNG1, CAM1 = synthetic_view(64, 36, seed=1, eye=(-0.6, 0.3, 0.6))

@@ -229,10 +229,13 @@ def test_missing_model_folder(tmp_path):
 
 
 def test_openapi_is_fresh():
+    from occupancy_service.app import create_app
     from occupancy_service.openapi import openapi_json
+    from occupancy_service.settings import Settings
 
     committed = (REPO / "openapi" / "openapi.json").read_text()
-    assert json.loads(committed) == json.loads(openapi_json()), "openapi/openapi.json is stale: run `make openapi`"
+    document = openapi_json(create_app(Settings()))
+    assert json.loads(committed) == json.loads(document), "openapi/openapi.json is stale: run `make openapi`"
 
 
 def test_openapi_cli_matches_file():

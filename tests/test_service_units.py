@@ -12,9 +12,8 @@ import pytest
 from fastapi.testclient import TestClient
 from service_fixtures import json_view, synthetic_view
 
-from occupancy.images import header_size, image_format
+from occupancy_client.protocol import ArrayError, b64decode, decode_array, encode_array, header_size, image_format
 from occupancy_service.app import create_app
-from occupancy_service.arrays import ArrayError, b64decode, decode_array, encode_array
 from occupancy_service.errors import format_loc
 from occupancy_service.logs import JsonFormatter
 from occupancy_service.responses import wants_npz
@@ -99,13 +98,13 @@ def test_array_roundtrip():
         np.arange(6, dtype=np.float16),
     ):
         e = encode_array(a)
-        b = decode_array(e["dtype"], e["shape"], e["data"])
+        b = decode_array(e)
         assert b.dtype == a.dtype and b.shape == a.shape and np.array_equal(a, b)
     big_endian = np.arange(3, dtype=">f4")
     e = encode_array(big_endian)
     assert base64.b64decode(e["data"]) == np.arange(3, dtype="<f4").tobytes()
     with pytest.raises(ArrayError, match="needs 12"):
-        decode_array("float32", [3], base64.b64encode(b"12345").decode())
+        decode_array({"dtype": "float32", "shape": [3], "data": base64.b64encode(b"12345").decode()})
     assert b64decode("data:image/png;base64,aGk=") == b"hi"
     assert b64decode("aGVs\nbG8=") == b"hello"
     with pytest.raises(ArrayError):

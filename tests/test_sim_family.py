@@ -351,9 +351,10 @@ def test_off_axis_principal_point_renders_where_K_says(tmp_path):
     """A camera's own principal-point offset moves the image by exactly that offset (off-axis frustum)."""
     import pybullet as pb
 
-    from occupancy.camera import Camera, look_at
+    from occupancy.camera import Camera
     from occupancy.sim.render import render
     from occupancy.sim.rig import principal_shift, rig_intrinsics
+    from occupancy_client.protocol import look_at
 
     rig = load_rig()
     light = Lighting((0.3, 0.2, 0.9), (1.0, 1.0, 1.0), 3.0, 0.6, 0.4, 0.0)

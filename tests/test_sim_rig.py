@@ -11,8 +11,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from occupancy.camera import Camera, look_at
+from occupancy.camera import Camera
 from occupancy.sim.rig import frustum_coverage, head_camera, load_rig, rig_cameras, rig_intrinsics, workspace_grid
+from occupancy_client.protocol import look_at
 
 pb = pytest.importorskip("pybullet")
 

@@ -112,7 +112,7 @@ def build_model(config: ModelConfig) -> OccupancyNet:
 def load_checkpoint(path: str | Path, map_location: str = "cpu") -> tuple[OccupancyNet, dict]:
     """Load a training checkpoint or shipped model file -> (model in eval mode, metadata dict)."""
     ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    config = ModelConfig.from_dict(ckpt["model_config"])
+    config = ModelConfig.from_dict(ckpt["model_config"], f"{path}: model_config")
     model = build_model(config)
     model.load_state_dict(ckpt["model"])
     model.eval()

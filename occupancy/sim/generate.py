@@ -33,6 +33,7 @@ from occupancy.grid import WorkspaceGrid
 from occupancy.sim import objects as so
 from occupancy.sim.render import Lighting, render
 from occupancy.sim.rig import load_rig, principal_shift, rig_cameras, workspace_grid
+from occupancy_client.protocol import SCENE_FILE
 
 ROUND = 8  # decimals of floats in cameras.json
 
@@ -345,7 +346,7 @@ def generate_scene(
         "cameras": [camera_record(sc) for sc in cams],
         "objects": records,
     }
-    write_json(root / "cameras.json", meta)
+    write_json(root / SCENE_FILE, meta)
     if family is not None:  # exact (not rounded): the rig file reproduces this scene's rig
         (root / "rig.json").write_text(json.dumps(rig, indent=1) + "\n")
     if preview:

@@ -1,6 +1,6 @@
 """The simulated rig: `rig.json` -> posed cameras for every head pose, plus the workspace grid.
 
-All geometry goes through occupancy.camera (look_at, intrinsics_from_fov, Camera). Camera names are
+All geometry goes through occupancy.camera (intrinsics_from_fov, Camera) and the protocol's look_at. Camera names are
 ``eye_left_{p:02d}``, ``eye_right_{p:02d}``, ``head_rgbd_{p:02d}`` for head pose p, and ``static_{i}``.
 """
 
@@ -10,9 +10,10 @@ from pathlib import Path
 
 import numpy as np
 
-from occupancy.camera import Camera, intrinsics_from_fov, look_at
+from occupancy.camera import Camera, intrinsics_from_fov
 from occupancy.data import SceneCamera
 from occupancy.grid import WorkspaceGrid
+from occupancy_client.protocol import look_at
 
 DEFAULT_RIG = Path(__file__).with_name("rig.json")
 HEAD_CAMERAS = ("eye_left", "eye_right", "head_rgbd")

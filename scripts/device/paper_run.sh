@@ -11,7 +11,7 @@
 #   occupancy eval --model FILES_AT/run/model.pt --data data/sim --out reports/paper_gpu
 # Settings (environment): BUDGET_S (seconds for the whole script, default 420), CONFIG (paper), DEVICE (cuda),
 # PYTHON (python3), SCENES (60), PROBE_STEPS (50). With DEVICE=cpu, a small CONFIG and PYTHON=.venv/bin/python the
-# same script runs on this machine, as a check of everything but the GPU (README, The paper config on a GPU).
+# same script runs on this machine, as a check of everything but the GPU (docs/model.md, The paper config on a GPU).
 set -euo pipefail
 start=$(date +%s)
 budget=${BUDGET_S:-420}

@@ -7,7 +7,6 @@ the no-torch subprocess test imports it too.
 
 from __future__ import annotations
 
-import base64
 import io
 import json
 from email.parser import BytesParser
@@ -16,40 +15,14 @@ from email.policy import HTTP
 import httpx
 import numpy as np
 
+from occupancy_client.protocol import b64decode, b64encode, decode_array, encode_array
+
 NPZ = "application/x-npz"
-
-
-def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """T_world_cam (4, 4) of an OpenCV camera at `eye` looking at `target` (x right, y down, z forward)."""
-    eye, target = np.asarray(eye, float), np.asarray(target, float)
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, z], 1)
-    T[:3, 3] = eye
-    return T
 
 
 EYE = (-0.59, 0.03, 0.59)
 CENTRE = (0.0, 0.0, 0.15)
 K = np.array([[50.0, 0.0, 24.0], [0.0, 50.0, 13.5], [0.0, 0.0, 1.0]])
-
-
-def enc(a: np.ndarray) -> dict:
-    a = np.asarray(a)
-    return {
-        "dtype": a.dtype.name,
-        "shape": list(a.shape),
-        "data": base64.b64encode(np.ascontiguousarray(a.astype(a.dtype.newbyteorder("<")))).decode(),
-    }
-
-
-def dec(obj: dict) -> np.ndarray:
-    dt = np.dtype(obj["dtype"]).newbyteorder("<")
-    return np.frombuffer(base64.b64decode(obj["data"]), dt).reshape(obj["shape"]).astype(dt.newbyteorder("="))
 
 
 def parse_request(request: httpx.Request) -> tuple[dict, list[bytes]]:
@@ -65,7 +38,7 @@ def parse_request(request: httpx.Request) -> tuple[dict, list[bytes]]:
         return meta, images
     assert media == "application/json", media
     meta = json.loads(body)
-    images = [base64.b64decode(v.pop("image")) for v in meta["views"]]
+    images = [b64decode(v.pop("image")) for v in meta["views"]]
     return meta, images
 
 
@@ -177,7 +150,7 @@ def answer(request: httpx.Request, shape=(6, 5, 4), request_id: str | None = Non
         )
     if outputs.get("points") is not None:
         pts = outputs["points"]
-        pts = dec(pts) if isinstance(pts, dict) else np.asarray(pts, float)
+        pts = decode_array(pts) if isinstance(pts, dict) else np.asarray(pts, float)
         arrays["points_alpha"] = pts[:, 0].astype(np.float32)
         arrays["points_inside"] = np.abs(pts).max(1) < 1
     if outputs.get("mesh"):
@@ -196,7 +169,7 @@ def answer(request: httpx.Request, shape=(6, 5, 4), request_id: str | None = Non
             arrays["esdf_gradient"] = np.tile(np.float32([1, 0, 0]), (n, 1)).reshape(*shape, 3)
         if esdf.get("points") is not None:
             pts = esdf["points"]
-            pts = dec(pts) if isinstance(pts, dict) else np.asarray(pts, float)
+            pts = decode_array(pts) if isinstance(pts, dict) else np.asarray(pts, float)
             arrays["esdf_points_distance"] = pts[:, 0].astype(np.float32)
             arrays["esdf_points_gradient"] = np.zeros((len(pts), 3), np.float32)
             arrays["esdf_points_inside"] = np.abs(pts).max(1) < 1
@@ -217,22 +190,22 @@ def answer(request: httpx.Request, shape=(6, 5, 4), request_id: str | None = Non
     for k, a in arrays.items():
         if k in ("voxels_occupied_points_pc2", "voxels_octomap_bt"):
             section = "occupied_points_pc2" if k.endswith("pc2") else "octomap"
-            body["voxels"][section]["data"] = base64.b64encode(a.tobytes()).decode()
+            body["voxels"][section]["data"] = b64encode(a.tobytes())
         elif k.startswith("voxels_"):
-            body["voxels"][k[len("voxels_") :]] = enc(a)
+            body["voxels"][k[len("voxels_") :]] = encode_array(a)
         elif k.startswith("esdf_points_"):
-            body["esdf"].setdefault("points", {})[k[len("esdf_points_") :]] = enc(a)
+            body["esdf"].setdefault("points", {})[k[len("esdf_points_") :]] = encode_array(a)
         elif k.startswith(("esdf_", "collision_")):
             section, _, name = k.partition("_")
-            body[section][name] = enc(a)
+            body[section][name] = encode_array(a)
         elif k.startswith("depth_"):
             j = int(k.split("_")[1])
-            body["depth"][j]["rgb" if k.endswith("_rgb") else "depth"] = enc(a)
+            body["depth"][j]["rgb" if k.endswith("_rgb") else "depth"] = encode_array(a)
     if "points_alpha" in arrays:
-        body["points"] = {"alpha": enc(arrays["points_alpha"]), "inside": enc(arrays["points_inside"])}
+        body["points"] = {k: encode_array(arrays[f"points_{k}"]) for k in ("alpha", "inside")}
     if "mesh_ply" in arrays:
         ply = arrays["mesh_ply"].tobytes()
-        body["mesh"] = {"format": "ply", "data": base64.b64encode(ply).decode(), "bytes": len(ply)}
+        body["mesh"] = {"format": "ply", "data": b64encode(ply), "bytes": len(ply)}
     return httpx.Response(200, json=body, headers=headers)
 
 

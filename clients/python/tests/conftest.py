@@ -10,9 +10,9 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))  # client_fakes
 
-from client_fakes import CENTRE, EYE, K, Recorder, look_at  # noqa: E402
+from client_fakes import CENTRE, EYE, K, Recorder  # noqa: E402
 
-from occupancy_client import OccupancyClient, View  # noqa: E402
+from occupancy_client import OccupancyClient, View, look_at  # noqa: E402
 
 
 @pytest.fixture

@@ -7,10 +7,10 @@ import json
 import httpx
 import numpy as np
 import pytest
-from client_fakes import CENTRE, EYE, Recorder, look_at
+from client_fakes import CENTRE, EYE, Recorder
 
 import occupancy_client.cli as cli
-from occupancy_client import invert_pose, pose_warnings
+from occupancy_client import invert_pose, look_at, pose_warnings
 from occupancy_client.encoding import decode_png
 from occupancy_client.geometry import OPENGL_TO_OPENCV
 

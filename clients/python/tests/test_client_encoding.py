@@ -9,7 +9,8 @@ import io
 import numpy as np
 import pytest
 
-from occupancy_client.encoding import decode_array, decode_png, encode_array, encode_jpeg, encode_png, image_info
+from occupancy_client.encoding import decode_png, encode_jpeg, encode_png, image_info
+from occupancy_client.protocol import decode_array, encode_array
 
 cv2 = pytest.importorskip("cv2")
 

@@ -45,7 +45,8 @@ import occupancy_client
 from occupancy_client import OccupancyClient, View, Voxels, InvalidRequest
 from occupancy_client.encoding import decode_png
 sys.path.insert(0, {tests!r})
-from client_fakes import Recorder, error, look_at, K, EYE, CENTRE
+from client_fakes import Recorder, error, K, EYE, CENTRE
+from occupancy_client.protocol import look_at
 
 rgb = np.random.default_rng(0).integers(0, 256, (27, 48, 3), dtype=np.uint8)
 view = View.from_array(rgb, K, T_world_cam=look_at(EYE, CENTRE))   # PNG without Pillow or cv2

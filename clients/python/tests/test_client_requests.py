@@ -9,9 +9,9 @@ import json
 import httpx
 import numpy as np
 import pytest
-from client_fakes import CENTRE, EYE, K, Recorder, look_at, parse_request
+from client_fakes import CENTRE, EYE, K, Recorder, parse_request
 
-from occupancy_client import AsyncOccupancyClient, Camera, View, Voxels, invert_pose
+from occupancy_client import AsyncOccupancyClient, Camera, View, Voxels, invert_pose, look_at
 
 cv2 = pytest.importorskip("cv2")
 

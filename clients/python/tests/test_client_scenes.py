@@ -8,9 +8,10 @@ import json
 import httpx
 import numpy as np
 import pytest
-from client_fakes import enc, error
+from client_fakes import error
 
 from occupancy_client import SceneHandle, SceneNotFound
+from occupancy_client.protocol import encode_array
 
 SCENE = {
     "scene_id": "ab" * 16,
@@ -32,7 +33,7 @@ def answer(_request: httpx.Request) -> httpx.Response:
         "frame_id": "world",
         "model": {"name": "m", "version": "1"},
         "cameras": [],
-        "points": {"alpha": enc(np.array([0.25], np.float32)), "inside": enc(np.array([True]))},
+        "points": {"alpha": encode_array(np.array([0.25], np.float32)), "inside": encode_array(np.array([True]))},
         "timing_ms": {"queries": 1.0},
     }
     return httpx.Response(200, json=body, headers={"x-request-id": "rid"})

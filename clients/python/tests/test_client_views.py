@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from client_fakes import CENTRE, EYE, K, look_at
+from client_fakes import CENTRE, EYE, K
 
-from occupancy_client import Camera, View, invert_pose, read_scene, rodrigues, views_from_scene
+from occupancy_client import Camera, View, invert_pose, look_at, read_scene, rodrigues, views_from_scene
 from occupancy_client.encoding import encode_png
 
 cv2 = pytest.importorskip("cv2")
@@ -78,7 +78,7 @@ def test_from_scene(scene_dir):
     assert [v.name for v in views] == ["eye_left_07", "eye_right_07"]
     assert views[0].image == (scene_dir / "rgb" / "eye_left_07.png").read_bytes()
     info = read_scene(scene_dir)
-    np.testing.assert_allclose(views[1].T_world_cam, info.cameras["eye_right_07"]["T_world_cam"])
+    np.testing.assert_allclose(views[1].T_world_cam, info.cameras["eye_right_07"].T_world_cam)
     one = View.from_scene(scene_dir, "eye_right_07")
     assert one.image == views[1].image
     with pytest.raises(KeyError, match="no camera 'eye_left_99'"):

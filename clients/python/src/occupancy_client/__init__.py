@@ -6,77 +6,56 @@
         result = client.occupancy(views_from_scene("data/sim/scene_0042"), voxels="all")
         print(result.grid.occupied.sum(), "occupied voxels")
 
-Dependencies: httpx and numpy only (Pillow, optional, for JPEG encoding).
+Dependencies: httpx and numpy only (Pillow, optional, for JPEG encoding). The names below load on first use, so that
+``import occupancy_client.protocol`` (the wire format, numpy only; the server imports it too) stays cheap.
 """
 
-from occupancy_client._version import __version__
-from occupancy_client.client import AsyncOccupancyClient, AsyncSceneHandle, OccupancyClient, SceneHandle
-from occupancy_client.core import Collision, Esdf, RetryPolicy, Voxels
-from occupancy_client.errors import (
-    FieldError,
-    InvalidRequest,
-    OccupancyError,
-    Overloaded,
-    ProtocolError,
-    SceneNotFound,
-    ServerError,
-    TransportError,
-    Unauthorized,
-)
-from occupancy_client.geometry import invert_pose, pose_warnings, rodrigues
-from occupancy_client.results import (
-    STATE_FREE,
-    STATE_OCCUPIED,
-    STATE_UNKNOWN,
-    CollisionResult,
-    DepthMap,
-    DistanceField,
-    EsdfPoints,
-    Grid,
-    ModelInfo,
-    OccupancyResult,
-    PointCloud2,
-    SceneRef,
-)
-from occupancy_client.views import Camera, SceneInfo, View, read_scene, views_from_scene
+from importlib import import_module
 
-__all__ = [
-    "STATE_FREE",
-    "STATE_OCCUPIED",
-    "STATE_UNKNOWN",
-    "AsyncOccupancyClient",
-    "AsyncSceneHandle",
-    "Camera",
-    "Collision",
-    "CollisionResult",
-    "DepthMap",
-    "DistanceField",
-    "Esdf",
-    "EsdfPoints",
-    "FieldError",
-    "Grid",
-    "InvalidRequest",
-    "ModelInfo",
-    "OccupancyClient",
-    "OccupancyError",
-    "OccupancyResult",
-    "Overloaded",
-    "PointCloud2",
-    "ProtocolError",
-    "RetryPolicy",
-    "SceneHandle",
-    "SceneInfo",
-    "SceneNotFound",
-    "SceneRef",
-    "ServerError",
-    "TransportError",
-    "Unauthorized",
-    "View",
-    "Voxels",
-    "__version__",
-    "invert_pose",
-    "pose_warnings",
-    "read_scene",
-    "rodrigues",
-    "views_from_scene",
-]
+from occupancy_client._version import __version__ as __version__
+
+_EXPORTS = {
+    "occupancy_client.client": ("AsyncOccupancyClient", "AsyncSceneHandle", "OccupancyClient", "SceneHandle"),
+    "occupancy_client.core": ("Collision", "Esdf", "RetryPolicy", "Voxels"),
+    "occupancy_client.errors": (
+        "FieldError",
+        "InvalidRequest",
+        "OccupancyError",
+        "Overloaded",
+        "ProtocolError",
+        "SceneNotFound",
+        "ServerError",
+        "TransportError",
+        "Unauthorized",
+    ),
+    "occupancy_client.geometry": ("pose_warnings", "rodrigues"),
+    "occupancy_client.protocol": ("STATE_FREE", "STATE_OCCUPIED", "STATE_UNKNOWN", "invert_pose", "look_at"),
+    "occupancy_client.results": (
+        "CollisionResult",
+        "DepthMap",
+        "DistanceField",
+        "EsdfPoints",
+        "Grid",
+        "ModelInfo",
+        "OccupancyResult",
+        "PointCloud2",
+        "SceneRef",
+    ),
+    "occupancy_client.views": ("Camera", "SceneInfo", "View", "read_scene", "views_from_scene"),
+}
+_MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
+
+__all__ = sorted([*_MODULE_OF, "__version__"])
+
+
+def __getattr__(name: str):
+    module = _MODULE_OF.get(name)
+    if module is None:
+        raise AttributeError(f"module 'occupancy_client' has no attribute {name!r}")
+    value = getattr(import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return __all__

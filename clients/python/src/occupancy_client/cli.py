@@ -16,10 +16,11 @@ from pathlib import Path
 import numpy as np
 
 from occupancy_client.client import OccupancyClient
-from occupancy_client.core import ENCODINGS, GRIDS, Voxels
+from occupancy_client.core import GRIDS, Voxels
 from occupancy_client.encoding import encode_png
 from occupancy_client.errors import OccupancyError
 from occupancy_client.geometry import pose_warnings
+from occupancy_client.protocol import VOXEL_ENCODINGS
 from occupancy_client.views import default_cameras, read_scene, views_from_scene
 
 
@@ -43,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="cameras of the scene to render depth for (default: the source cameras; none: no depth)",
     )
     p.add_argument("--voxel-size", type=float, default=None, help="grid voxel edge in m (default: the model's)")
-    p.add_argument("--encoding", nargs="+", choices=ENCODINGS, default=list(GRIDS), help="grid encodings")
+    p.add_argument("--encoding", nargs="+", choices=VOXEL_ENCODINGS, default=list(GRIDS), help="grid encodings")
     p.add_argument("--no-mesh", action="store_true", help="skip the PLY mesh")
     p.add_argument("--out", default=None, help="output folder (default: ./occupancy-<scene name>)")
     p.add_argument("--timeout", type=float, default=300.0, help="seconds per HTTP request")

@@ -22,7 +22,6 @@ import httpx
 import numpy as np
 
 from occupancy_client._version import __version__
-from occupancy_client.encoding import b64encode, encode_array
 from occupancy_client.errors import (
     FieldError,
     InvalidRequest,
@@ -34,15 +33,13 @@ from occupancy_client.errors import (
     TransportError,
     Unauthorized,
 )
+from occupancy_client.protocol import ESDF_ENCODINGS, UNKNOWN_POLICIES, VOXEL_ENCODINGS, b64encode, encode_array
 from occupancy_client.results import ModelInfo, OccupancyResult, SceneRef, parse_json_result, parse_npz_result
 from occupancy_client.views import Camera, View
 
 JSON = "application/json"
 NPZ = "application/x-npz"
-ENCODINGS = ("alpha_f16", "state_u8", "visibility_u8", "occupied_points", "occupied_points_pc2", "octomap_bt")
 GRIDS = ("state_u8", "alpha_f16", "visibility_u8")  # voxels="all"
-ESDF_ENCODINGS = ("distance_f32", "gradient_f32")
-UNKNOWN_AS = ("occupied", "free")
 MULTIPART_THRESHOLD_BYTES = 1 << 20  # upload="auto": multipart once the images add up to 1 MiB
 
 
@@ -66,9 +63,11 @@ class Voxels:
 
     def __post_init__(self):
         enc = (self.encoding,) if isinstance(self.encoding, str) else tuple(self.encoding)
-        bad = [e for e in enc if e not in ENCODINGS]
+        bad = [e for e in enc if e not in VOXEL_ENCODINGS]
         if bad or not enc:
-            raise ValueError(f"unknown voxel encoding {bad[0] if bad else '(none)'!r}; choose from {list(ENCODINGS)}")
+            raise ValueError(
+                f"unknown voxel encoding {bad[0] if bad else '(none)'!r}; choose from {list(VOXEL_ENCODINGS)}"
+            )
         object.__setattr__(self, "encoding", enc)
 
     def to_json(self) -> dict:
@@ -114,8 +113,8 @@ def _points_array(points, what: str) -> dict:
 
 
 def _unknown_as(value: str | None) -> None:
-    if value is not None and value not in UNKNOWN_AS:
-        raise ValueError(f"unknown_as must be one of {list(UNKNOWN_AS)}, got {value!r}")
+    if value is not None and value not in UNKNOWN_POLICIES:
+        raise ValueError(f"unknown_as must be one of {list(UNKNOWN_POLICIES)}, got {value!r}")
 
 
 @dataclass(frozen=True)

@@ -1,57 +1,16 @@
-"""Wire encodings shared by the sync and async clients: JSON arrays, PNG, image headers.
-
-Arrays in JSON are ``{"dtype": "float32", "shape": [..], "data": "<base64 of little-endian C-order bytes>"}``
-(see the project's CONVENTIONS.md). PNG encoding needs only zlib; JPEG needs Pillow (the ``jpeg`` extra).
+"""Image encodings of the client: PNG (zlib only), JPEG (Pillow, the ``jpeg`` extra) and the media type and size of
+encoded images. The array form and the header sniffing are the protocol's (`occupancy_client.protocol`).
 """
 
 from __future__ import annotations
 
-import base64
 import io
 import struct
 import zlib
 
 import numpy as np
 
-PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-
-
-# ---------------------------------------------------------------- arrays
-
-
-def encode_array(array) -> dict:
-    """numpy array (any shape) -> ``{"dtype", "shape", "data"}`` with little-endian C-order base64 bytes."""
-    a = np.asarray(array)
-    if a.dtype == object or a.dtype.kind in "USV":
-        raise TypeError(f"cannot send an array of dtype {a.dtype}; use a numeric or bool dtype")
-    le = a.astype(a.dtype.newbyteorder("<"), copy=False)
-    return {
-        "dtype": le.dtype.name,
-        "shape": list(a.shape),
-        "data": base64.b64encode(np.ascontiguousarray(le).tobytes()).decode("ascii"),
-    }
-
-
-def decode_array(obj: dict) -> np.ndarray:
-    """``{"dtype", "shape", "data"}`` -> numpy array in native byte order (a fresh, writable copy)."""
-    try:
-        dtype = np.dtype(obj["dtype"]).newbyteorder("<")
-        shape = tuple(int(n) for n in obj["shape"])
-        raw = base64.b64decode(obj["data"])
-    except (KeyError, TypeError, ValueError) as e:
-        raise ValueError(f"not an encoded array ({e}): keys {sorted(obj) if isinstance(obj, dict) else obj!r}") from e
-    count = int(np.prod(shape, dtype=np.int64))
-    if len(raw) != count * dtype.itemsize:
-        raise ValueError(
-            f"array data holds {len(raw)} bytes, dtype {dtype.name} x shape {list(shape)} needs "
-            f"{count * dtype.itemsize}"
-        )
-    return np.frombuffer(raw, dtype=dtype).reshape(shape).astype(dtype.newbyteorder("="))
-
-
-def is_encoded_array(obj) -> bool:
-    return isinstance(obj, dict) and {"dtype", "shape", "data"} <= obj.keys()
-
+from occupancy_client.protocol import MEDIA_TYPES, PNG_MAGIC, header_size, image_format
 
 # ---------------------------------------------------------------- PNG
 
@@ -86,7 +45,7 @@ def encode_png(image: np.ndarray, level: int = 6) -> bytes:
     rows = np.ascontiguousarray(a.astype(a.dtype.newbyteorder(">"), copy=False)).reshape(h, -1).view(np.uint8)
     raw = np.concatenate([np.zeros((h, 1), np.uint8), rows], axis=1).tobytes()
     header = struct.pack(">IIBBBBB", w, h, depth, color_type, 0, 0, 0)
-    return PNG_SIGNATURE + _chunk(b"IHDR", header) + _chunk(b"IDAT", zlib.compress(raw, level)) + _chunk(b"IEND", b"")
+    return PNG_MAGIC + _chunk(b"IHDR", header) + _chunk(b"IDAT", zlib.compress(raw, level)) + _chunk(b"IEND", b"")
 
 
 def encode_jpeg(image: np.ndarray, quality: int = 90) -> bytes:
@@ -113,31 +72,13 @@ def image_info(data: bytes) -> tuple[str, int, int]:
 
     Raises ValueError for anything else.
     """
-    if data[:8] == PNG_SIGNATURE:
-        if len(data) < 24 or data[12:16] != b"IHDR":
-            raise ValueError("truncated PNG (no IHDR chunk)")
-        w, h = struct.unpack(">II", data[16:24])
-        return "image/png", int(w), int(h)
-    if data[:2] == b"\xff\xd8":
-        i = 2
-        while i + 4 <= len(data):
-            if data[i] != 0xFF:
-                i += 1
-                continue
-            marker = data[i + 1]
-            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7 or marker == 0xFF:
-                i += 1 if marker == 0xFF else 2
-                continue
-            (length,) = struct.unpack(">H", data[i + 2 : i + 4])
-            # SOF0..SOF15 except DHT (C4), JPG (C8), DAC (CC) carry the frame size
-            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-                if i + 9 > len(data):
-                    break
-                h, w = struct.unpack(">HH", data[i + 5 : i + 9])
-                return "image/jpeg", int(w), int(h)
-            i += 2 + length
-        raise ValueError("JPEG without a frame header (SOF marker)")
-    raise ValueError("image bytes are neither PNG nor JPEG")
+    fmt = image_format(data)
+    if fmt is None:
+        raise ValueError("image bytes are neither PNG nor JPEG")
+    size = header_size(data)
+    if size is None:
+        raise ValueError(f"{fmt.upper()} header is truncated or unreadable")
+    return MEDIA_TYPES[fmt], *size
 
 
 def decode_png(data: bytes) -> np.ndarray:
@@ -146,7 +87,7 @@ def decode_png(data: bytes) -> np.ndarray:
     Returns (H, W) or (H, W, C) uint8 / uint16. Enough for what the service returns; not a general PNG library
     (palette and interlaced images raise ValueError).
     """
-    if data[:8] != PNG_SIGNATURE:
+    if data[:8] != PNG_MAGIC:
         raise ValueError("not a PNG")
     pos, idat, header = 8, [], None
     while pos + 8 <= len(data):
@@ -198,11 +139,3 @@ def decode_png(data: bytes) -> np.ndarray:
         prev = cur
     pixels = out.view(">u2").astype(np.uint16) if depth == 16 else out
     return pixels.reshape(h, w, channels) if channels > 1 else pixels.reshape(h, w)
-
-
-def b64encode(data: bytes) -> str:
-    return base64.b64encode(data).decode("ascii")
-
-
-def b64decode(text: str) -> bytes:
-    return base64.b64decode(text)

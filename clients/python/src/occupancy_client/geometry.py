@@ -1,12 +1,15 @@
-"""Pose helpers in numpy: Rodrigues, rigid inverses, and a sanity check of the poses the server echoes back.
+"""Pose helpers in numpy: Rodrigues, OpenCV extrinsics, and a sanity check of the poses the server echoes back.
 
 Frames follow the project's conventions: the camera frame is OpenCV's optical frame (x right, y down, z forward),
-``T_world_cam`` maps camera to world coordinates (``p_world = T_world_cam @ p_cam``), ``T_cam_world`` is its inverse.
+``T_world_cam`` maps camera to world coordinates (``p_world = T_world_cam @ p_cam``), ``T_cam_world`` is its inverse
+(`occupancy_client.protocol.invert_pose`).
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from occupancy_client.protocol import invert_pose
 
 OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])  # flips y and z: OpenGL camera (y up, z back) <-> optical frame
 
@@ -25,16 +28,6 @@ def rodrigues(rvec) -> np.ndarray:
     k = r / theta
     kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
     return np.cos(theta) * np.eye(3) + np.sin(theta) * kx + (1.0 - np.cos(theta)) * np.outer(k, k)
-
-
-def invert_pose(T) -> np.ndarray:
-    """Inverse of a rigid transform (4, 4)."""
-    T = np.asarray(T, dtype=np.float64)
-    R, t = T[:3, :3], T[:3, 3]
-    out = np.eye(4)
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ t
-    return out
 
 
 def pose_from_opencv(rvec, tvec) -> np.ndarray:

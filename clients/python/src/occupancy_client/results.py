@@ -6,7 +6,6 @@ Grid conventions (the project's): `origin` is the min corner of voxel [0, 0, 0],
 
 from __future__ import annotations
 
-import base64
 import io
 import json
 from dataclasses import dataclass, field
@@ -14,9 +13,8 @@ from datetime import datetime
 
 import numpy as np
 
-from occupancy_client.encoding import decode_array
+from occupancy_client.protocol import STATE_OCCUPIED, STATE_UNKNOWN, b64decode, decode_array
 
-STATE_FREE, STATE_OCCUPIED, STATE_UNKNOWN = 0, 1, 255
 # sensor_msgs/PointField datatypes -> numpy
 POINTFIELD_DTYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
 
@@ -373,7 +371,7 @@ def _binary(arrays: dict, key: str, meta: dict | None) -> bytes | None:
     if key in arrays:
         return np.asarray(arrays[key], np.uint8).tobytes()
     if meta is not None and meta.get("data") is not None:
-        return base64.b64decode(meta["data"])
+        return b64decode(meta["data"])
     return None
 
 
@@ -500,7 +498,7 @@ def parse_json_result(body: dict) -> OccupancyResult:
         out.alpha_at_points = decode_array(body["points"]["alpha"])
         out.points_inside = decode_array(body["points"]["inside"]).astype(bool)
     if body.get("mesh"):
-        out.mesh_ply = base64.b64decode(body["mesh"]["data"])
+        out.mesh_ply = b64decode(body["mesh"]["data"])
     if body.get("esdf"):
         e = body["esdf"]
         arrays = {k: decode_array(e[k]) for k in ("distance", "gradient") if e.get(k)}

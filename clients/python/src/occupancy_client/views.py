@@ -8,7 +8,6 @@ keyword: ``T_world_cam`` (camera -> world, ``p_world = T_world_cam @ p_cam``) or
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,7 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from occupancy_client.encoding import encode_jpeg, encode_png, image_info
-from occupancy_client.geometry import invert_pose, pose_from_opencv
+from occupancy_client.geometry import pose_from_opencv
+from occupancy_client.protocol import SceneFile, invert_pose
 
 
 def _matrix(value, shape: tuple[int, int], name: str) -> np.ndarray:
@@ -235,64 +235,30 @@ class View(Camera):
 
 
 @dataclass(frozen=True)
-class SceneInfo:
-    """What a scene folder's cameras.json says: the workspace box and the camera records, by name."""
-
-    root: Path
-    bounds_min: tuple[float, float, float]
-    bounds_max: tuple[float, float, float]
-    voxel_size: float | None
-    frame_id: str
-    cameras: dict[str, dict]
-
-    def find(self, role: str, head_pose: int | None = None) -> list[str]:
-        """Camera names with `role` (eye_left, eye_right, head_rgbd, static_rgbd), optionally at `head_pose`."""
-        return [
-            n
-            for n, c in self.cameras.items()
-            if c.get("role") == role and (head_pose is None or c.get("head_pose") == head_pose)
-        ]
+class SceneInfo(SceneFile):
+    """What a scene folder's cameras.json says (`occupancy_client.protocol.SceneFile`): the workspace box and the
+    camera entries, by name."""
 
     def camera(self, name: str, rgb: bool = False) -> Camera:
         """The camera `name` as a depth-render camera (no image)."""
-        c = self._record(name)
-        return Camera(
-            K=c["K"],
-            width=c["width"],
-            height=c["height"],
-            T_world_cam=c["T_world_cam"],
-            distortion=c.get("distortion"),
-            rgb=rgb,
-            name=name,
-        )
+        return Camera(**self.camera_fields(name), rgb=rgb)
 
-    def _record(self, name: str) -> dict:
-        try:
-            return self.cameras[name]
-        except KeyError:
-            raise KeyError(f"{self.root / 'cameras.json'}: no camera {name!r}; it has {sorted(self.cameras)}") from None
+    def camera_fields(self, name: str) -> dict:
+        """The keyword fields of `Camera` and `View` for camera `name`: K, size, pose, distortion and name."""
+        c = self.entry(name)
+        return {
+            "K": c.K,
+            "width": c.width,
+            "height": c.height,
+            "T_world_cam": c.T_world_cam,
+            "distortion": c.distortion,
+            "name": name,
+        }
 
 
 def read_scene(folder) -> SceneInfo:
     """Parse a scene folder's cameras.json (the project's data format); ValueError names the file and problem."""
-    root = Path(folder)
-    path = root / "cameras.json"
-    try:
-        meta = json.loads(path.read_text())
-        ws = meta["workspace"]
-        cams = {str(c["name"]): c for c in meta["cameras"]}
-        return SceneInfo(
-            root,
-            tuple(float(v) for v in ws["bounds_min"]),
-            tuple(float(v) for v in ws["bounds_max"]),
-            float(ws["voxel_size"]) if ws.get("voxel_size") is not None else None,
-            str(meta.get("frame_id", "world")),
-            cams,
-        )
-    except FileNotFoundError:
-        raise ValueError(f"{path}: missing (not a scene folder)") from None
-    except (json.JSONDecodeError, KeyError, TypeError) as e:
-        raise ValueError(f"{path}: not a valid cameras.json ({type(e).__name__}: {e})") from None
+    return SceneInfo.read(folder)
 
 
 def views_from_scene(folder, names: Sequence[str] | str | None = None) -> list[View]:
@@ -302,23 +268,13 @@ def views_from_scene(folder, names: Sequence[str] | str | None = None) -> list[V
     names = default_cameras(scene) if names is None else ([names] if isinstance(names, str) else list(names))
     out = []
     for name in names:
-        c = scene._record(name)
+        fields = scene.camera_fields(name)
         path = scene.root / "rgb" / f"{name}.png"
         if not path.exists():
             raise ValueError(f"{path}: missing")
         try:
-            out.append(
-                View(
-                    image=path.read_bytes(),
-                    K=c["K"],
-                    width=c["width"],
-                    height=c["height"],
-                    T_world_cam=c["T_world_cam"],
-                    distortion=c.get("distortion"),
-                    name=name,
-                )
-            )
-        except (ValueError, KeyError) as e:
+            out.append(View(image=path.read_bytes(), **fields))
+        except ValueError as e:
             raise ValueError(f"{path}: {e}") from None
     return out
 
@@ -327,8 +283,8 @@ def default_cameras(scene: SceneInfo) -> list[str]:
     preferred = [n for n in ("eye_left_07", "eye_right_07") if n in scene.cameras]
     if preferred:
         return preferred
-    eyes = [n for n, c in scene.cameras.items() if str(c.get("role", "")).startswith("eye_")]
+    eyes = [n for n, c in scene.cameras.items() if str(c.role or "").startswith("eye_")]
     if eyes:
-        first = scene.cameras[eyes[0]].get("head_pose")
-        return [n for n in eyes if scene.cameras[n].get("head_pose") == first]
+        first = scene.cameras[eyes[0]].head_pose
+        return [n for n in eyes if scene.cameras[n].head_pose == first]
     return [next(iter(scene.cameras))]

@@ -1,0 +1,337 @@
+"""The wire format of the workspace-occupancy API, defined once for the service, the engine and this client.
+
+numpy only (no torch, no onnxruntime, no HTTP library), so that the client installs without the model's stack and
+the server imports the same definitions. Conventions are the project's (CONVENTIONS.md): metres, the world frame of
+the workspace, the OpenCV optical camera frame (x right, y down, z forward), ``T_world_cam`` maps camera to world
+coordinates (``p_world = T_world_cam @ p_cam``), 3x3 and 4x4 matrices are row-major.
+
+What lives here:
+  * arrays in JSON: ``{"dtype", "shape", "data"}`` with ``data`` the base64 of little-endian C-order bytes;
+  * the encodings an answer can carry, the view-count bounds and the limits a client must know before it sends;
+  * error field paths (``views[2].T_world_cam``) from location tuples;
+  * image sniffing: the format and the size from a PNG or JPEG header, without decoding;
+  * rigid poses in the optical-frame convention (`look_at`, `invert_pose`);
+  * the scene-folder format: `SceneFile.read` parses a folder's cameras.json.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import json
+import struct
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol, Self
+
+import numpy as np
+
+# ---------------------------------------------------------------- arrays
+
+DTYPES = ("bool", "uint8", "uint16", "int16", "int32", "int64", "float16", "float32", "float64")
+
+
+class ArrayError(ValueError):
+    """A malformed array payload; `field` names the offending part (dtype, shape or data: relative to the array's own
+    field) and `problem` says what is wrong."""
+
+    def __init__(self, field_name: str, problem: str):
+        super().__init__(f"{field_name}: {problem}")
+        self.field = field_name
+        self.problem = problem
+
+
+def b64encode(data: bytes) -> str:
+    """Standard base64 with padding, as ASCII text."""
+    return base64.b64encode(data).decode("ascii")
+
+
+def b64decode(text: str, field_name: str = "data") -> bytes:
+    """Strict base64 (standard alphabet, padding required); a ``data:...;base64,`` prefix and line breaks (as the
+    ``base64`` tool writes) are accepted. ArrayError naming `field_name` otherwise."""
+    if text.startswith("data:") and "," in text[:100]:
+        text = text.split(",", 1)[1]
+    try:
+        return base64.b64decode(text, validate=True)
+    except (binascii.Error, ValueError) as e:
+        squeezed = "".join(text.split())
+        if squeezed != text:
+            try:
+                return base64.b64decode(squeezed, validate=True)
+            except (binascii.Error, ValueError):
+                pass
+        raise ArrayError(field_name, f"is not valid base64 ({e})") from None
+
+
+def encode_array(array) -> dict:
+    """numpy array (any shape, a dtype of DTYPES) -> ``{"dtype", "shape", "data"}``; TypeError for other dtypes."""
+    a = np.asarray(array)
+    if a.dtype.name not in DTYPES:
+        raise TypeError(f"cannot send an array of dtype {a.dtype}; use one of {list(DTYPES)}")
+    le = a.astype(a.dtype.newbyteorder("<"), copy=False)
+    return {"dtype": a.dtype.name, "shape": list(a.shape), "data": b64encode(np.ascontiguousarray(le).tobytes())}
+
+
+def decode_array(obj: Mapping) -> np.ndarray:
+    """``{"dtype", "shape", "data"}`` -> a fresh ndarray in native byte order; ArrayError names dtype, shape or data."""
+    for key in ("dtype", "shape", "data"):
+        if key not in obj:
+            raise ArrayError(key, "missing: an array is {dtype, shape, data}")
+    dtype = obj["dtype"]
+    if dtype not in DTYPES:
+        raise ArrayError("dtype", f"unknown dtype {dtype!r}; choose from {list(DTYPES)}")
+    try:
+        dims = [int(n) for n in obj["shape"]]
+    except (TypeError, ValueError):
+        raise ArrayError("shape", f"must be a list of sizes, got {obj['shape']!r}") from None
+    if any(n < 0 for n in dims):
+        raise ArrayError("shape", f"must hold non-negative sizes, got {dims}")
+    if not isinstance(obj["data"], str):
+        raise ArrayError("data", f"must be base64 text, got {type(obj['data']).__name__}")
+    raw = b64decode(obj["data"], "data")
+    dt = np.dtype(dtype).newbyteorder("<")
+    count = int(np.prod(dims, dtype=np.int64))
+    if count * dt.itemsize != len(raw):
+        needs = count * dt.itemsize
+        raise ArrayError("data", f"holds {len(raw)} bytes, but dtype {dtype} with shape {dims} needs {needs}")
+    return np.frombuffer(raw, dt).reshape(dims).astype(dt.newbyteorder("="))
+
+
+# ---------------------------------------------------------------- what a request may ask for
+
+# outputs.voxels.encoding
+VOXEL_ENCODINGS = ("alpha_f16", "state_u8", "visibility_u8", "occupied_points", "occupied_points_pc2", "octomap_bt")
+# outputs.esdf.encoding
+ESDF_ENCODINGS = ("distance_f32", "gradient_f32")
+# what a voxel seen by no source view counts as in a distance field (outputs.esdf / outputs.collision unknown_as)
+UNKNOWN_POLICIES = ("occupied", "free")
+DEFAULT_UNKNOWN_AS = "occupied"
+# a state grid: free, occupied (alpha >= threshold), unknown (outside every source view's frustum)
+STATE_FREE, STATE_OCCUPIED, STATE_UNKNOWN = 0, 1, 255
+DEFAULT_THRESHOLD = 0.5  # alpha at or above which a voxel is occupied
+
+# ---------------------------------------------------------------- bounds every server enforces
+
+MIN_VIEWS, MAX_VIEWS = 1, 8  # source views of one request; a server may allow fewer (GET /model: limits.max_views)
+MAX_IMAGE_SIDE = 16384  # px, width and height of any camera
+MAX_DEPTH_CAMERAS = 16  # outputs.depth
+MAX_CAMERA_DISTANCE_M = 10.0  # camera centres lie within this distance of the workspace box
+MIN_VOXEL_SIZE = 0.002  # m, outputs.voxels.voxel_size
+MIN_ESDF_VOXEL_SIZE = 0.005  # m, outputs.esdf.voxel_size and outputs.collision.voxel_size
+DEFAULT_ESDF_VOXEL_SIZE = 0.01  # m
+MIN_MAX_DISTANCE = 0.001  # m; every |distance| is at least half a voxel (>= 2.5 mm), a smaller cap keeps the sign only
+MAX_MAX_DISTANCE = 10.0  # m; larger caps change nothing in a workspace this size
+DEFAULT_MAX_DISTANCE = 0.2  # m
+
+# ---------------------------------------------------------------- error locations
+
+Loc = tuple[str | int, ...]
+
+
+def field_path(loc: Iterable[str | int]) -> str:
+    """A location as the API's errors name it: ``("views", 2, "T_world_cam")`` -> ``"views[2].T_world_cam"``."""
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += f".{part}" if out else str(part)
+    return out
+
+
+# ---------------------------------------------------------------- images
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+JPEG_MAGIC = b"\xff\xd8\xff"
+MEDIA_TYPES = {"png": "image/png", "jpeg": "image/jpeg"}
+# JPEG start-of-frame markers, which carry the image size (not DHT c4, JPG c8, DAC cc)
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def image_format(data: bytes) -> str | None:
+    """ "png" or "jpeg" from the magic bytes; None for anything else."""
+    if data.startswith(PNG_MAGIC):
+        return "png"
+    if data.startswith(JPEG_MAGIC):
+        return "jpeg"
+    return None
+
+
+def header_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) in px from a PNG IHDR or a JPEG SOF segment; None when there is no readable header."""
+    fmt = image_format(data)
+    if fmt == "png":
+        if len(data) < 24 or data[12:16] != b"IHDR":
+            return None
+        width, height = struct.unpack(">II", data[16:24])
+        return int(width), int(height)
+    if fmt == "jpeg":
+        i, n = 2, len(data)
+        while i + 4 <= n:
+            if data[i] != 0xFF:
+                return None
+            marker = data[i + 1]
+            if marker == 0xFF:  # fill byte
+                i += 1
+                continue
+            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:  # markers without a length
+                i += 2
+                continue
+            (seg_len,) = struct.unpack(">H", data[i + 2 : i + 4])
+            if seg_len < 2:
+                return None
+            if marker in _JPEG_SOF:
+                if i + 9 > n:
+                    return None
+                height, width = struct.unpack(">HH", data[i + 5 : i + 9])
+                return int(width), int(height)
+            if marker == 0xDA:  # start of scan before any frame header
+                return None
+            i += 2 + seg_len
+    return None
+
+
+# ---------------------------------------------------------------- poses
+
+
+def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """`T_world_cam` (4, 4) of an optical frame at `eye` (3,) whose z axis points at `target` (3,), x right and y down
+    with respect to `up` (3,) (world, m)."""
+    eye = np.asarray(eye, dtype=np.float64)
+    z = np.asarray(target, dtype=np.float64) - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, np.asarray(up, dtype=np.float64))
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, eye
+    return T
+
+
+def invert_pose(T) -> np.ndarray:
+    """The inverse (4, 4) float64 of a rigid transform (4, 4): `T_cam_world = invert_pose(T_world_cam)` and back."""
+    T = np.asarray(T, dtype=np.float64)
+    R, t = T[:3, :3], T[:3, 3]
+    out = np.eye(4)
+    out[:3, :3] = R.T
+    out[:3, 3] = -R.T @ t
+    return out
+
+
+# ---------------------------------------------------------------- scene folders
+
+SCENE_FILE = "cameras.json"
+
+
+class SceneFileError(ValueError):
+    """A scene folder whose cameras.json cannot be read; the message starts with the file's path."""
+
+    def __init__(self, path: Path | str, problem: str):
+        super().__init__(f"{path}: {problem}")
+        self.path = str(path)
+        self.problem = problem
+
+
+@dataclass(frozen=True)
+class CameraEntry:
+    """One camera of cameras.json, as the file gives it: K (3, 3) px, the image size (px), `T_world_cam` (4, 4)
+    (camera -> world, m), OpenCV distortion (4, 5 or 8 numbers, or None), the role (eye_left, eye_right, head_rgbd,
+    static_rgbd) and the head-pose index. Values are not validated beyond their type: `occupancy.camera.Camera`
+    (or the server) checks the geometry."""
+
+    name: str
+    K: np.ndarray
+    width: int
+    height: int
+    T_world_cam: np.ndarray
+    distortion: np.ndarray | None
+    role: str | None
+    head_pose: int | None
+
+
+class _HasRole(Protocol):
+    role: str | None
+    head_pose: int | None
+
+
+def find_cameras(cameras: Mapping[str, _HasRole], role: str, head_pose: int | None = None) -> list[str]:
+    """Names of the cameras with `role` (and `head_pose`, when given), in order."""
+    return [n for n, c in cameras.items() if c.role == role and (head_pose is None or c.head_pose == head_pose)]
+
+
+@dataclass(frozen=True)
+class SceneFile:
+    """A scene folder's cameras.json: the workspace box (m, world frame), the ground-truth grid's voxel size when the
+    scene has one, the frame id, the cameras by name (in file order) and the objects (sim scenes)."""
+
+    root: Path
+    bounds_min: tuple[float, float, float]
+    bounds_max: tuple[float, float, float]
+    voxel_size: float | None
+    frame_id: str
+    cameras: dict[str, CameraEntry]
+    objects: tuple[dict, ...] = ()
+
+    @classmethod
+    def read(cls, folder: Path | str) -> Self:
+        """Parse `folder`/cameras.json; SceneFileError names the file and the problem."""
+        root = Path(folder)
+        path = root / SCENE_FILE
+        try:
+            meta = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise SceneFileError(path, "missing (not a scene folder)") from None
+        except json.JSONDecodeError as e:
+            raise SceneFileError(path, f"invalid JSON ({e})") from None
+        if not isinstance(meta, dict):
+            raise SceneFileError(path, f"must hold a JSON object, got {type(meta).__name__}")
+        try:
+            ws = meta["workspace"]
+            bounds_min = tuple(float(v) for v in ws["bounds_min"])
+            bounds_max = tuple(float(v) for v in ws["bounds_max"])
+            voxel_size = None if ws.get("voxel_size") is None else float(ws["voxel_size"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise SceneFileError(path, f"bad 'workspace' entry ({type(e).__name__}: {e})") from None
+        cameras: dict[str, CameraEntry] = {}
+        for i, c in enumerate(meta.get("cameras", [])):
+            try:
+                entry = CameraEntry(
+                    str(c["name"]),
+                    np.asarray(c["K"], dtype=np.float64),
+                    c["width"],
+                    c["height"],
+                    np.asarray(c["T_world_cam"], dtype=np.float64),
+                    None if c.get("distortion") is None else np.asarray(c["distortion"], dtype=np.float64),
+                    c.get("role"),
+                    c.get("head_pose"),
+                )
+            except (KeyError, TypeError, ValueError) as e:
+                raise SceneFileError(path, f"cameras[{i}]: malformed camera entry ({type(e).__name__}: {e})") from None
+            cameras[entry.name] = entry
+        if not cameras:
+            raise SceneFileError(path, "no cameras")
+        return cls(
+            root,
+            bounds_min,
+            bounds_max,
+            voxel_size,
+            str(meta.get("frame_id", "world")),
+            cameras,
+            tuple(meta.get("objects", [])),
+        )
+
+    @property
+    def path(self) -> Path:
+        return self.root / SCENE_FILE
+
+    def find(self, role: str, head_pose: int | None = None) -> list[str]:
+        """Camera names with `role` (eye_left, eye_right, head_rgbd, static_rgbd), optionally at `head_pose`."""
+        return find_cameras(self.cameras, role, head_pose)
+
+    def entry(self, name: str) -> CameraEntry:
+        """The camera `name`; KeyError naming the file and the cameras it has otherwise."""
+        try:
+            return self.cameras[name]
+        except KeyError:
+            raise KeyError(f"{self.path}: no camera {name!r}; it has {sorted(self.cameras)}") from None
