@@ -8,7 +8,6 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 # e.g. TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu for a CPU-only torch wheel
 TORCH_INDEX_URL ?=
-CLIENT := clients/python
 
 .PHONY: venv lint format test serve openapi
 
@@ -17,11 +16,11 @@ venv: $(STAMP)
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 
-# Reinstall whenever pyproject.toml (or the client's) changes.
-$(STAMP): pyproject.toml $(wildcard $(CLIENT)/pyproject.toml) | $(BIN)/python
+# Reinstall whenever pyproject.toml changes. It installs the client package too (occupancy_client, from
+# clients/python/src): the service speaks its protocol module.
+$(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/pip install $(if $(TORCH_INDEX_URL),--index-url $(TORCH_INDEX_URL) )torch==2.13.0
 	$(BIN)/pip install -e '.[test]'
-	if [ -f $(CLIENT)/pyproject.toml ]; then $(BIN)/pip install -e $(CLIENT); fi
 	touch $@
 
 lint: venv

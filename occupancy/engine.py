@@ -81,7 +81,7 @@ VISIBILITY_DOWNSCALE = 4
 VISIBILITY_VOXEL_SIZE = 0.01
 DEPTH_GRID_VOXEL_SIZE = 0.01
 # depth samples whose trilinear grid alpha is below this keep it (no MLP): on 4 eval scenes 13 % fewer MLP points
-# for the standard depth map, mean |depth - reference| 0.18 -> 0.22 mm
+# for the standard depth map (51.3k -> 44.5k), mean |depth - reference| 0.18 -> 0.22 mm
 DEPTH_MIN_EXACT_ALPHA = 0.01
 WORKSPACE_LEVELS = (0.02, 0.01, 0.005)  # cached full-workspace alpha grids, each refined from the next coarser
 MESH_VOXEL_SIZE = 0.01  # m: `mesh_ply` marches the whole workspace at this resolution

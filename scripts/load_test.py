@@ -29,7 +29,6 @@ poses 0, 7, 14 when present, else synthetic images), the full workspace at 1 cm 
 from __future__ import annotations
 
 import argparse
-import base64
 import json
 import os
 import random
@@ -50,7 +49,7 @@ import httpx
 import numpy as np
 
 from occupancy.camera import intrinsics_from_fov
-from occupancy_client.protocol import look_at
+from occupancy_client.protocol import SceneFile, b64encode, encode_array, look_at
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "tests"))
@@ -100,31 +99,25 @@ def standard_views() -> tuple[list[dict], dict, str]:
         from occupancy.data import load_split
 
         split = load_split(data)
-        root = data / (split.get("eval") or split["train"])[0]
-        meta = json.loads((root / "cameras.json").read_text())
-        cams = {c["name"]: c for c in meta["cameras"]}
-        views = []
-        for hp in (0, 7, 14):
-            c = next(c for c in meta["cameras"] if c["role"] == "eye_left" and c.get("head_pose") == hp)
-            png = (root / "rgb" / f"{c['name']}.png").read_bytes()
-            views.append(
-                {
-                    "image": base64.b64encode(png).decode(),
-                    "K": c["K"],
-                    "width": c["width"],
-                    "height": c["height"],
-                    "T_world_cam": c["T_world_cam"],
-                }
-            )
-        head = next(c for c in cams.values() if c["role"] == "head_rgbd")
-        depth = {"K": head["K"], "width": head["width"], "height": head["height"], "T_world_cam": head["T_world_cam"]}
+        scene = SceneFile.read(data / (split.get("eval") or split["train"])[0])
+
+        def camera(name: str) -> dict:
+            c = scene.entry(name)
+            return {"K": c.K.tolist(), "width": c.width, "height": c.height, "T_world_cam": c.T_world_cam.tolist()}
+
+        views = [
+            {"image": b64encode((scene.root / "rgb" / f"{name}.png").read_bytes()), **camera(name)}
+            for name in (scene.find("eye_left", hp)[0] for hp in (0, 7, 14))
+        ]
+        depth = camera(scene.find("head_rgbd")[0])
+        root = scene.root
         return views, depth, f"data/sim/{root.name}"
     except Exception:  # noqa: BLE001 - no dataset: synthetic images
         rng = np.random.default_rng(0)
         views = []
         for eye in ((-0.6, -0.2, 0.6), (-0.6, 0.0, 0.6), (-0.6, 0.2, 0.6)):
             png = _png(rng.integers(0, 256, (216, 384, 3), dtype=np.uint8))
-            views.append({"image": base64.b64encode(png).decode(), **_cam(384, 216, eye)})
+            views.append({"image": b64encode(png), **_cam(384, 216, eye)})
         return views, _cam(320, 240, (-0.5, 0.0, 0.7)), "synthetic"
 
 
@@ -136,7 +129,7 @@ def build_request(kind: str) -> tuple[dict, str]:
     outputs = {
         "voxels": {"voxel_size": 0.01, "encoding": ["state_u8", "alpha_f16", "visibility_u8"]},
         "depth": [depth],
-        "points": {"dtype": "float32", "shape": [10_000, 3], "data": base64.b64encode(pts.tobytes()).decode()},
+        "points": encode_array(pts),
     }
     return {"views": views, "outputs": outputs}, source
 
