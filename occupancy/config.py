@@ -362,6 +362,21 @@ def load_config(path_or_name: str | Path) -> TrainingConfig:
     return _load(config_path(path_or_name), ())
 
 
+def _base_path(path: Path, base: str) -> Path:
+    """The file a config at `path` names as its `base`: a file relative to the config's folder, else a shipped
+    config's name; ConfigError naming `path` when it is neither."""
+    relative = path.parent / base
+    if relative.exists():
+        return relative
+    shipped = CONFIG_DIR / (base if base.endswith(".json") else f"{base}.json")
+    if Path(base).name == base and shipped.exists():
+        return shipped
+    names = ", ".join(sorted(p.stem for p in CONFIG_DIR.glob("*.json")))
+    raise ConfigError(
+        path, [("base", f"{base!r} is neither a file next to this config nor a shipped config ({names})")]
+    )
+
+
 def _load(path: Path, chain: tuple[Path, ...]) -> TrainingConfig:
     if path.resolve() in chain:
         raise ConfigError(chain[-1], [("base", f"the base chain comes back to {path}")])
@@ -371,7 +386,9 @@ def _load(path: Path, chain: tuple[Path, ...]) -> TrainingConfig:
     base = data.pop("base", None)
     if base is not None:
         if not isinstance(base, str):
-            raise ConfigError(path, [("base", f"must be a file path relative to the config, got {base!r}")])
-        parent = _load(path.parent / base, (*chain, path.resolve())).to_dict()
+            raise ConfigError(
+                path, [("base", f"must be a file path relative to the config or a shipped name, got {base!r}")]
+            )
+        parent = _load(_base_path(path, base), (*chain, path.resolve())).to_dict()
         data = merge({**parent, "description": ""}, data)
     return validate(TrainingConfig, data, path)

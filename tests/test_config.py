@@ -91,13 +91,20 @@ def test_a_base_chain_names_the_file_that_holds_the_problem(tmp_path):
     e = _error(_config_file(tmp_path, {"name": "alone", "version": "1"}, "alone.json"))  # no base: must be complete
     assert e.path.endswith("alone.json") and e.problems == [(k, "missing key") for k in ("workspace", "model", "train")]
     e = _error(_config_file(tmp_path, {"base": "missing.json"}, "orphan.json"))
-    assert e.path == str(tmp_path / "missing.json") and (e.key, e.problem) == ("(file)", "no such file")
+    assert e.path == str(tmp_path / "orphan.json") and e.key == "base"
+    assert "'missing.json' is neither a file next to this config nor a shipped config" in e.problem
     _config_file(tmp_path, {"base": "loop_b.json"}, "loop_a.json")
     _config_file(tmp_path, {"base": "loop_a.json"}, "loop_b.json")
     e = _error(tmp_path / "loop_a.json")
     assert e.key == "base" and "comes back to" in e.problem
     e = _error("no_such_config")
     assert e.key == "(file)" and "not a shipped config (base, cpu, paper, rigs, tiny)" in e.problem
+
+
+def test_a_config_of_ones_own_extends_a_shipped_config_by_name(tmp_path):
+    mine = load_config(_config_file(tmp_path, {"base": "cpu", "train": {"steps": 7}}, "mine.json"))
+    cpu = load_config("cpu")
+    assert mine.train.steps == 7 and mine.model == cpu.model and mine.workspace == cpu.workspace
 
 
 def test_configs_are_frozen_and_updates_are_validated_again():
