@@ -97,7 +97,7 @@ def _export(args: argparse.Namespace) -> None:
 def _serve(args: argparse.Namespace) -> None:
     import os
 
-    from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError
+    from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError, load_manifest
 
     try:
         if args.service_missing:
@@ -122,6 +122,12 @@ def _serve(args: argparse.Namespace) -> None:
         sys.exit(
             f"occupancy serve: cannot serve the model: {e}\n"
             "point --model DIR or OCCUPANCY_MODEL_DIR at an exported model folder (occupancy export writes one)"
+        )
+    model_max_views = int(load_manifest(model_dir).get("max_views", settings.max_views))
+    if settings.max_views > model_max_views:
+        sys.exit(
+            f"occupancy serve: max_views {settings.max_views} is over the {model_max_views} views the model takes; "
+            f"pass --max-views {model_max_views} or set OCCUPANCY_MAX_VIEWS"
         )
     import uvicorn
 

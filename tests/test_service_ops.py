@@ -228,6 +228,18 @@ def test_missing_model_folder(tmp_path):
     assert proc.returncode != 0 and "manifest.json" in proc.stderr
 
 
+def test_serve_refuses_more_views_than_the_model_takes(tmp_path):
+    four = tmp_path / "model"
+    shutil.copytree(MODEL_DIR, four)
+    manifest = json.loads((four / "manifest.json").read_text())
+    (four / "manifest.json").write_text(json.dumps({**manifest, "max_views": 4}))
+    cmd = [sys.executable, "-m", "occupancy_cli", "serve", "--model", str(four), "--port", str(free_port())]
+    proc = subprocess.run(cmd, cwd=REPO, env=clean_env(), capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1
+    assert "max_views 8 is over the 4 views the model takes; pass --max-views 4" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
 def test_openapi_is_fresh():
     from occupancy_service.app import create_app
     from occupancy_service.openapi import openapi_json
