@@ -137,11 +137,11 @@ def test_overload_burst(overload_server):
 
 
 def heavy_request() -> dict:
-    """A request that computes for about a second: rendered colour runs the MLP at every ray sample."""
+    """A request that computes for a few seconds on 2 cores: rendered colour runs the MLP at every ray sample."""
     body = small_request(0.01)
     body["outputs"]["voxels"]["encoding"] = ["state_u8", "visibility_u8"]
     camera = {k: CAM[k] for k in ("K", "width", "height", "T_world_cam")}
-    body["outputs"]["depth"] = [{**camera, "rgb": True}] * 8
+    body["outputs"]["depth"] = [{**camera, "rgb": True}] * 2
     return body
 
 
@@ -158,7 +158,9 @@ def test_healthz_answers_during_compute(overload_server):
 
 
 def test_graceful_shutdown_finishes_in_flight(service_logs):
-    server = ServerProcess(service_logs, ["--request-timeout", "60"], name="shutdown").start()
+    # a drain longer than any load can make the request: the test is about finishing it, not about the timeout
+    args = ["--request-timeout", "60", "--graceful-timeout-s", "120"]
+    server = ServerProcess(service_logs, args, name="shutdown").start()
     with ThreadPoolExecutor(1) as pool:
         fut = pool.submit(httpx.post, server.url + "/occupancy", json=heavy_request(), timeout=300)
         wait_until_computing(server.url, fut)  # the request is computing
