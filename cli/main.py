@@ -97,7 +97,7 @@ def _export(args: argparse.Namespace) -> None:
 def _serve(args: argparse.Namespace) -> None:
     import os
 
-    from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError, load_manifest
+    from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError
 
     try:
         if args.service_missing:
@@ -108,6 +108,8 @@ def _serve(args: argparse.Namespace) -> None:
         sys.exit(
             f"occupancy serve: the service dependencies are missing ({e}); pip install 'workspace-occupancy[service]'"
         )
+    from occupancy.engine import EngineError, OccupancyEngine
+
     flags = {name: getattr(args, name) for name in Settings.model_fields if getattr(args, name, None) is not None}
     try:
         settings = Settings.from_env(**flags)
@@ -117,18 +119,16 @@ def _serve(args: argparse.Namespace) -> None:
     model_dir = Path(settings.model_dir or DEFAULT_MODEL_DIR).resolve()
     settings = settings.model_copy(update={"model_dir": str(model_dir)})  # absolute, in the workers' environment
     try:  # refuse to start on a corrupted model, naming the file, before any worker starts
-        EngineAdapter.verify(model_dir, settings.onnx_precision)
+        manifest = EngineAdapter.verify(model_dir, settings.onnx_precision)
     except ModelFileError as e:
         sys.exit(
             f"occupancy serve: cannot serve the model: {e}\n"
             "point --model DIR or OCCUPANCY_MODEL_DIR at an exported model folder (occupancy export writes one)"
         )
-    model_max_views = int(load_manifest(model_dir).get("max_views", settings.max_views))
-    if settings.max_views > model_max_views:
-        sys.exit(
-            f"occupancy serve: max_views {settings.max_views} is over the {model_max_views} views the model takes; "
-            f"pass --max-views {model_max_views} or set OCCUPANCY_MAX_VIEWS"
-        )
+    try:
+        OccupancyEngine.check_max_views(manifest, settings.max_views)
+    except EngineError as e:
+        sys.exit(f"occupancy serve: {e}; pass a smaller --max-views or OCCUPANCY_MAX_VIEWS")
     import uvicorn
 
     from occupancy_service.logs import logging_config

@@ -205,11 +205,7 @@ class OccupancyEngine:
         int8 = self.manifest.get("int8")
         self.onnx_precision = "int8" if onnx_precision == "int8" or (onnx_precision == "auto" and int8) else "fp32"
         self.limits = limits or EngineLimits()
-        self.model_max_views = int(self.manifest.get("max_views", MAX_VIEWS))  # the most views the graphs take
-        if self.limits.max_views > self.model_max_views:
-            raise EngineError(
-                ("limits", "max_views"), f"{self.limits.max_views} is over the model's {self.model_max_views}"
-            )
+        self.model_max_views = self.check_max_views(self.manifest, self.limits.max_views)
         if threads:
             torch.set_num_threads(threads)
         self.threads = torch.get_num_threads()
@@ -262,6 +258,15 @@ class OccupancyEngine:
                 "int8 asks for the model's int8 files, but its manifest lists no int8 files (export with "
                 "--int8-calibration)",
             )
+
+    @staticmethod
+    def check_max_views(manifest: dict, max_views: int) -> int:
+        """The most views the model's graphs take (its manifest's max_views); EngineError at max_views when the
+        limit `max_views` is over it."""
+        model_max_views = int(manifest.get("max_views", MAX_VIEWS))
+        if max_views > model_max_views:
+            raise EngineError("max_views", f"{max_views} is over the {model_max_views} views the model takes")
+        return model_max_views
 
     @property
     def native_voxel_size(self) -> float:

@@ -238,7 +238,7 @@ def test_serve_refuses_more_views_than_the_model_takes(tmp_path):
     cmd = [sys.executable, "-m", "occupancy_cli", "serve", "--model", str(four), "--port", str(free_port())]
     proc = subprocess.run(cmd, cwd=REPO, env=clean_env(), capture_output=True, text=True, timeout=120)
     assert proc.returncode == 1
-    assert "max_views 8 is over the 4 views the model takes; pass --max-views 4" in proc.stderr
+    assert "max_views: 8 is over the 4 views the model takes; pass a smaller --max-views" in proc.stderr
     assert "Traceback" not in proc.stderr
 
 
