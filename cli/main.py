@@ -94,6 +94,20 @@ def _export(args: argparse.Namespace) -> None:
     )
 
 
+def _distill(args: argparse.Namespace) -> None:
+    from occupancy_export.distill import DistillOptions, distill_density
+
+    given = {name: getattr(args, name) for name in DISTILL_OPTIONS if getattr(args, name) is not None}
+    opts = DistillOptions(**given)
+    try:
+        path = distill_density(
+            args.model, args.data, args.out, opts, args.threads, args.version, int8_eval_results=args.int8_eval
+        )
+    except ValueError as e:
+        sys.exit(f"occupancy distill: {e}")
+    print(path)
+
+
 def _serve(args: argparse.Namespace) -> None:
     import os
 
@@ -175,6 +189,16 @@ def _bench(args: argparse.Namespace) -> None:
     )
 
 
+# occupancy_export.distill.DistillOptions' integer fields (that module loads torch; --help does not)
+DISTILL_OPTIONS = {
+    "width": "channels of the head's layers (default 64)",
+    "layers": "trunk layers of the head (default 5)",
+    "steps": "optimiser steps (default 20000)",
+    "batch": "points per optimiser step (default 8192)",
+    "train_scenes": "training scenes it learns on (default 12)",
+    "parity_scenes": "eval scenes the served answers are compared on (default 4)",
+    "seed": "(default 0)",
+}
 SERVE_FLAG_ALIASES = {"model_dir": "--model", "request_timeout_s": "--request-timeout"}  # short names kept
 SECRET_SETTINGS = ("api_key",)  # never a flag: every user of the machine can read a command line
 
@@ -297,6 +321,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--calibration-scenes", type=int, default=8, help="training scenes that calibrate int8")
     p.add_argument("--int8-eval", default=None, help="results.json of the folder served in int8, for the manifest")
     p.set_defaults(func=_export)
+
+    p = sub.add_parser(
+        "distill", help="copy a model folder and add a narrower density head distilled from its renderer MLP"
+    )
+    p.add_argument("--model", required=True, help="model folder (its renderer MLP is the teacher)")
+    p.add_argument("--data", required=True, help="dataset folder: its training scenes teach, its eval scenes check")
+    p.add_argument("--out", required=True, help="output model folder (not --model)")
+    for name, help_text in DISTILL_OPTIONS.items():
+        p.add_argument(f"--{name.replace('_', '-')}", type=int, default=None, help=help_text)
+    p.add_argument("--threads", type=int, default=2, help="torch threads (the head's bytes depend on it)")
+    p.add_argument("--version", default=None, help="model version for the manifest (default: the folder's)")
+    p.add_argument("--int8-eval", default=None, help="results.json of the distilled folder served in int8")
+    p.set_defaults(func=_distill)
 
     p = sub.add_parser("bench", help="engine latency, speed-up over the reference path, onnxruntime vs torch")
     p.add_argument("--model", default=None, help="model folder (default: the shipped model)")

@@ -15,7 +15,7 @@ from torch import nn
 from occupancy.evaluate import json_safe
 from occupancy.model import load_checkpoint
 from occupancy.model.network import OccupancyNet
-from occupancy.model_files import MODEL_FILES, sha256_file
+from occupancy.model_files import DENSITY_HEAD_FILE, MODEL_FILES, sha256_file
 
 OPSET = 20
 CHECKPOINT_FILE = "model.pt"
@@ -174,6 +174,7 @@ def export_model(
     if Path(model_path).resolve() != (out / CHECKPOINT_FILE).resolve():
         shutil.copyfile(model_path, out / CHECKPOINT_FILE)  # the torch model, for parity checks and benchmarks
     (out / CONFIG_FILE).write_text(json.dumps(ckpt.get("config", {}), indent=2) + "\n")
+    (out / DENSITY_HEAD_FILE).unlink(missing_ok=True)  # a head distilled from an earlier export's MLP
     int8 = quantize_int8(out, net, int8_calibration, calibration_scenes) if int8_calibration else None
     if int8 is None:
         for name in INT8_FILES.values():

@@ -45,8 +45,8 @@ from occupancy.grid import GridError, WorkspaceGrid
 from occupancy.images import ImageError, decode_rgb, inspect_image
 from occupancy.limits import EngineLimits
 from occupancy.model.network import SourceViews, prepare_views
-from occupancy.model.renderer import FrozenField, NeuralField
-from occupancy.model_files import DEFAULT_MODEL_DIR, load_manifest
+from occupancy.model.renderer import DensityMLP, FrozenField, NeuralField
+from occupancy.model_files import DEFAULT_MODEL_DIR, DENSITY_HEAD_FILE, ModelFileError, load_manifest
 from occupancy.precision import COMPUTE_PRECISIONS, ONNX_PRECISIONS, autocast, inference_dtype, resolve_precision
 from occupancy.render import (
     AlphaGridMarch,
@@ -86,6 +86,20 @@ DEPTH_MIN_EXACT_ALPHA = 0.01
 WORKSPACE_LEVELS = (0.02, 0.01, 0.005)  # cached full-workspace alpha grids, each refined from the next coarser
 MESH_VOXEL_SIZE = 0.01  # m: `mesh_ply` marches the whole workspace at this resolution
 MLP_CHUNK_POINTS = 65536  # the renderer MLP runs in chunks of this many points, checking the deadline between
+
+
+def load_density_head(model_dir: Path, manifest: dict, in_channels: int) -> DensityMLP | None:
+    """The folder's distilled density head (manifest "density_head", file density.pt), or None without one."""
+    spec = manifest.get("density_head")
+    if spec is None:
+        return None
+    path = model_dir / DENSITY_HEAD_FILE
+    try:
+        head = DensityMLP(in_channels, int(spec["width"]), int(spec["layers"]))
+        head.load_state_dict(torch.load(path, weights_only=True))
+    except (KeyError, TypeError, ValueError, RuntimeError, OSError) as e:
+        raise ModelFileError(path, f"not the density head manifest.json describes ({e})") from None
+    return head.eval()
 
 
 class EngineError(ValueError):
@@ -192,13 +206,16 @@ class OccupancyEngine:
         limits: EngineLimits | None = None,
         onnx_precision: str = "auto",
         reference_precision: str = "fp32",
+        density_head: bool = True,
     ):
         """precision: of the renderer MLP (auto: bf16 where the CPU computes it natively, else fp32).
         reference_precision: of the reference path's MLP, 'fp32' (the oracle) or 'bf16' (for benchmarks that
         separate the bf16 lever from the others).
         onnx_precision: of the exported graphs, 'fp32' (parity-tested against torch), 'int8' (the int8 copies
         the folder has, `occupancy export --int8-calibration`: the U-Net's), or 'auto' (int8 where the folder
-        has it)."""
+        has it).
+        density_head: answer density with the folder's distilled density head where it has one (`occupancy
+        distill`); False: with the renderer MLP's own density layers, the head's teacher."""
         self.model_dir = Path(model_dir) if model_dir else DEFAULT_MODEL_DIR
         self.manifest = load_manifest(self.model_dir)
         self.check_onnx_precision(self.manifest, onnx_precision)
@@ -224,6 +241,9 @@ class OccupancyEngine:
         model_config = ModelConfig.from_dict(self.manifest["model_config"], f"{manifest_path}: model_config")
         self.field = NeuralField.from_config(model_config)
         self.field.load_state_dict(torch.load(self.model_dir / "renderer.pt", weights_only=True))
+        head = load_density_head(self.model_dir, self.manifest, self.field.mlp.in_channels) if density_head else None
+        if head is not None:
+            self.field.use_density_head(head)
         self.field.eval()
         self.precision = resolve_precision(precision, torch.device("cpu"))
         self.frozen = FrozenField(self.field, inference_dtype(self.precision))

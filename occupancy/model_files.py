@@ -1,4 +1,5 @@
-"""The serving model folder: encoder.onnx, volume.onnx, renderer.pt and manifest.json with sha256 of each.
+"""The serving model folder: encoder.onnx, volume.onnx, renderer.pt (and a distilled density.pt) and manifest.json
+with sha256 of each.
 
 `load_manifest` verifies every checksum and refuses a corrupted, missing or mismatched file with a message naming it.
 The shipped model is package data of `occupancy` (occupancy/models/default), so an installed wheel serves it as a
@@ -13,6 +14,7 @@ from importlib import resources
 from pathlib import Path
 
 MODEL_FILES = ("encoder.onnx", "volume.onnx", "renderer.pt")
+DENSITY_HEAD_FILE = "density.pt"  # optional: a distilled density head, listed in files and in "density_head"
 # A folder on disk (the engine opens its files by path): pip installs packages as files, not zipped.
 DEFAULT_MODEL_DIR = Path(str(resources.files("occupancy") / "models" / "default"))
 
@@ -44,7 +46,8 @@ def load_manifest(model_dir: Path | str) -> dict:
     except json.JSONDecodeError as e:
         raise ModelFileError(path, f"invalid JSON ({e})") from None
     files = manifest.get("files", {})
-    for name in MODEL_FILES:
+    required = MODEL_FILES + ((DENSITY_HEAD_FILE,) if "density_head" in manifest else ())
+    for name in required:
         if name not in files:
             raise ModelFileError(path, f"lists no sha256 for {name}")
     for name, entry in files.items():

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import ctypes
 import datetime
+import gc
 import hashlib
 import json
 import math
@@ -761,6 +762,10 @@ def train(
         if rank == 0:
             with open(out_dir / "log.jsonl", "a") as f:
                 f.write(json.dumps({"event": "ddp_weight_check", "sha256_per_rank": digests}) + "\n")
+        # The DDP reducer holds gloo work objects; freed after destroy, they can abort the interpreter at exit.
+        del model
+        gc.collect()
+        dist.barrier()
         dist.destroy_process_group()
         if len(set(digests)) != 1:
             raise RuntimeError(f"ranks ended with different weights: {digests}")

@@ -80,9 +80,13 @@ class RendererMLP(nn.Module):
         self.sigma.weight.mul_(factor)
         self.sigma.bias.mul_(factor)
 
+    def density_logit(self, features: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
+        """features (N, in_channels - 3), position (N, 3) in [-1, 1] -> density logit s (N,), sigma = softplus(s)."""
+        return self.sigma(self.trunk_features(features, position)).squeeze(-1)
+
     def density(self, features: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
         """features (N, in_channels - 3), position (N, 3) in [-1, 1] -> sigma (N,) >= 0."""
-        return F.softplus(self.sigma(self.trunk_features(features, position)).squeeze(-1).float())
+        return F.softplus(self.density_logit(features, position).float())
 
     def forward(
         self, features: torch.Tensor, position: torch.Tensor, view_dir: torch.Tensor
@@ -93,6 +97,32 @@ class RendererMLP(nn.Module):
         sigma = F.softplus(self.sigma(h).squeeze(-1).float())
         rgb = torch.sigmoid(self.color(torch.cat([h, view_dir.to(h.dtype)], dim=-1)).float())
         return sigma, rgb
+
+
+class DensityMLP(nn.Module):
+    """A narrower density head on RendererMLP's inputs: `layers` trunk layers of `width` channels and the density
+    logit, distilled from a trained RendererMLP's density (`occupancy_export.distill`). A model folder with one
+    (density.pt) answers every occupancy, depth and query with it; the colour still comes from the full MLP."""
+
+    def __init__(self, in_channels: int, width: int = 64, layers: int = 5):
+        super().__init__()
+        if width < 1 or layers < 1:
+            raise ValueError(f"a density head needs width >= 1 and layers >= 1, got {width} and {layers}")
+        self.in_channels, self.width, self.layers = in_channels, width, layers
+        dims = [in_channels] + [width] * layers
+        trunk: list[nn.Module] = []
+        for a, b in zip(dims[:-1], dims[1:], strict=True):
+            trunk += [nn.Linear(a, b), nn.ReLU(inplace=True)]
+        self.trunk = nn.Sequential(*trunk)
+        self.sigma = nn.Linear(width, 1)
+
+    def density_logit(self, features: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
+        """features (N, in_channels - 3), position (N, 3) in [-1, 1] -> the density logit s (N,)."""
+        return self.sigma(self.trunk(torch.cat([features, position], dim=-1))).squeeze(-1)
+
+    def density(self, features: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
+        """features (N, in_channels - 3), position (N, 3) in [-1, 1] -> sigma (N,) >= 0."""
+        return F.softplus(self.density_logit(features, position).float())
 
 
 def padded_rows(n: int) -> int:
@@ -136,6 +166,7 @@ class NeuralField(nn.Module):
         self.point_colour_share_of = point_colour_share_of
         point_channels = point_colour_channels(point_colour_patch_px, point_colour_share_of > 0) if point_colours else 0
         self.mlp = RendererMLP(volume_channels, width, point_channels)
+        self.density_head: DensityMLP | None = None  # set by `use_density_head`; not in training checkpoints
         self.register_buffer("volume_origin", torch.tensor(origin, dtype=torch.float32), persistent=False)
         self.register_buffer("volume_extent", torch.tensor(extent, dtype=torch.float32), persistent=False)
 
@@ -152,6 +183,17 @@ class NeuralField(nn.Module):
             config.point_colour_patch_px,
             config.max_views if config.point_colour_view_share else 0,
         )
+
+    def use_density_head(self, head: DensityMLP) -> None:
+        """Answer density (and the alpha of rendered colour) with `head` instead of the MLP's own density layers."""
+        if head.in_channels != self.mlp.in_channels:
+            raise ValueError(f"the density head reads {head.in_channels} inputs, the MLP {self.mlp.in_channels}")
+        self.density_head = head
+
+    @property
+    def density_mlp(self) -> RendererMLP | DensityMLP:
+        """What answers density: the density head where the field has one, else the renderer MLP."""
+        return self.mlp if self.density_head is None else self.density_head
 
     @staticmethod
     def mlp_input_names(config: ModelConfig) -> list[str]:
@@ -199,7 +241,7 @@ class NeuralField(nn.Module):
     def density(self, volume: torch.Tensor, points_world: torch.Tensor, views=None) -> torch.Tensor:
         """sigma (N,) at world points (N, 3)."""
         pos = self.normalized_position(points_world)
-        return self.mlp.density(self.point_features(volume, pos, points_world, views), pos)
+        return self.density_mlp.density(self.point_features(volume, pos, points_world, views), pos)
 
     def alpha(self, volume: torch.Tensor, points_world: torch.Tensor, views=None) -> torch.Tensor:
         """Occupancy alpha = 1 - exp(-sigma) (N,) at world points (N, 3)."""
@@ -208,11 +250,16 @@ class NeuralField(nn.Module):
     def radiance(self, volume: torch.Tensor, points_world: torch.Tensor, view_dirs: torch.Tensor, views=None):
         """sigma (N,), rgb (N, 3) at world points (N, 3) seen along unit directions (N, 3)."""
         pos = self.normalized_position(points_world)
-        return self.mlp(self.point_features(volume, pos, points_world, views), pos, view_dirs)
+        features = self.point_features(volume, pos, points_world, views)
+        sigma, rgb = self.mlp(features, pos, view_dirs)
+        if self.density_head is not None:
+            sigma = self.density_head.density(features, pos)
+        return sigma, rgb
 
 
 class FrozenField:
-    """Inference-only alpha of a NeuralField, its MLP weights snapshotted once in one dtype (bf16 or fp32).
+    """Inference-only alpha of a NeuralField, the weights of what answers its density (`NeuralField.density_mlp`)
+    snapshotted once in one dtype (bf16 or fp32).
 
     The same function as `NeuralField.alpha` (under bf16 autocast for bf16), about 2x faster on the CPU: the weights are
     cast once instead of at every call, each trunk layer is one fused linear + ReLU kernel (`linear_relu`), and the
@@ -221,10 +268,11 @@ class FrozenField:
     """
 
     def __init__(self, field: NeuralField, dtype: torch.dtype):
-        linears = [m for m in field.mlp.trunk if isinstance(m, nn.Linear)]
+        mlp = field.density_mlp
+        linears = [m for m in mlp.trunk if isinstance(m, nn.Linear)]
         self.field, self.dtype = field, dtype
         self.trunk = [(m.weight.detach().to(dtype).contiguous(), m.bias.detach().to(dtype)) for m in linears]
-        self.sigma = (field.mlp.sigma.weight.detach().to(dtype).contiguous(), field.mlp.sigma.bias.detach().to(dtype))
+        self.sigma = (mlp.sigma.weight.detach().to(dtype).contiguous(), mlp.sigma.bias.detach().to(dtype))
 
     def density(self, features: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
         """features (N, C) float32, position (N, 3) in [-1, 1] -> sigma (N,) float32 >= 0.

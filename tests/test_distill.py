@@ -1,0 +1,153 @@
+"""The distilled density head: `occupancy distill`'s folder, how the engine and the loader use it, and the shipped
+head's served answers against its teacher's."""
+
+import hashlib
+import json
+import shutil
+import subprocess
+import sys
+from dataclasses import fields
+
+import numpy as np
+import pytest
+import torch
+
+from cli.main import DISTILL_OPTIONS
+from occupancy.data import Scene, head_pose_index
+from occupancy.engine import OccupancyEngine, SourceView
+from occupancy.model.renderer import DensityMLP, NeuralField
+from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError, load_manifest
+from occupancy_export.distill import DistillOptions, distill_density
+
+TINY = DistillOptions(width=16, layers=2, steps=60, batch=1024, train_scenes=1, parity_scenes=1)
+
+
+@pytest.fixture(scope="module")
+def distilled(tmp_path_factory, sim_dataset):
+    out = tmp_path_factory.mktemp("distill") / "model"
+    distill_density(DEFAULT_MODEL_DIR, sim_dataset, out, TINY, threads=2, version="9.9.9", log=lambda _: None)
+    return out
+
+
+def _sha(path):
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_the_folder_is_the_model_plus_a_checksummed_head(distilled):
+    manifest = load_manifest(distilled)  # verifies every checksum
+    source = load_manifest(DEFAULT_MODEL_DIR)
+    assert manifest["version"] == "9.9.9"
+    assert set(manifest["files"]) == set(source["files"]) | {"density.pt"}
+    for name in source["files"]:
+        if name != "density.pt":
+            assert _sha(distilled / name) == _sha(DEFAULT_MODEL_DIR / name), name
+    spec = manifest["density_head"]
+    assert (spec["width"], spec["layers"]) == (16, 2)
+    assert spec["teacher"]["sha256"] == source["files"]["renderer.pt"]["sha256"]
+    parity = spec["parity"]
+    assert 0.0 <= parity["occupied_iou_min"] <= parity["occupied_iou_mean"] <= 1.0
+    assert spec["mlp_us_per_point"]["head"] > 0
+    assert "eval" not in manifest.get("int8", {}), "the teacher's served figures do not describe the new folder"
+
+
+def test_the_same_arguments_write_the_same_head(distilled, sim_dataset, tmp_path):
+    distill_density(DEFAULT_MODEL_DIR, sim_dataset, tmp_path / "again", TINY, threads=2, log=lambda _: None)
+    assert _sha(tmp_path / "again" / "density.pt") == _sha(distilled / "density.pt")
+
+
+def test_the_engine_answers_density_with_the_head_and_colour_with_the_mlp(distilled, sim_dataset):
+    scene = Scene.load(sim_dataset / "scene_0002")
+    sources = [SourceView(scene.rgb(n), scene.camera(n)) for n in (scene.find("eye_left", p)[0] for p in (0, 7, 14))]
+    student = OccupancyEngine(distilled, precision="fp32")
+    teacher = OccupancyEngine(distilled, precision="fp32", density_head=False)
+    assert isinstance(student.field.density_head, DensityMLP) and teacher.field.density_head is None
+    encoded = student.encode(sources)
+    rng = np.random.default_rng(0)
+    lo, hi = np.asarray(student.workspace.bounds_min), np.asarray(student.workspace.bounds_max)
+    points = torch.from_numpy(rng.uniform(lo, hi, (4096, 3))).float()
+    field = student.field
+    pos = field.normalized_position(points)
+    features = field.point_features(encoded.volume, pos, points, encoded.views)
+    with torch.inference_mode():
+        head_alpha = 1 - torch.exp(-field.density_head.density(features, pos))
+        mlp_alpha = 1 - torch.exp(-field.mlp.density(features, pos))
+        served = student.alpha_at(encoded, points)
+        assert torch.allclose(served, head_alpha, atol=1e-5)
+        assert torch.allclose(teacher.alpha_at(encoded, points), mlp_alpha, atol=1e-5)
+        assert not torch.allclose(served, mlp_alpha, atol=1e-3), "a 60-step head cannot equal its teacher"
+        dirs = torch.nn.functional.normalize(torch.randn(len(points), 3), dim=-1)
+        sigma, rgb = field.radiance(encoded.volume, points, dirs, encoded.views)
+        _, rgb_mlp = field.mlp(features, pos, dirs)
+        assert torch.allclose(sigma, field.density_head.density(features, pos), atol=1e-5)
+        assert torch.allclose(rgb, rgb_mlp, atol=1e-6)
+
+
+def test_a_head_the_manifest_describes_must_be_there_and_intact(distilled, tmp_path):
+    model = tmp_path / "model"
+    shutil.copytree(distilled, model)
+    data = bytearray((model / "density.pt").read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (model / "density.pt").write_bytes(bytes(data))
+    with pytest.raises(ModelFileError, match="density.pt: corrupted"):
+        OccupancyEngine(model)
+    manifest = json.loads((model / "manifest.json").read_text())
+    del manifest["files"]["density.pt"]
+    (model / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ModelFileError, match="lists no sha256 for density.pt"):
+        load_manifest(model)
+
+
+def test_a_head_of_another_shape_is_refused_naming_the_file(distilled, tmp_path):
+    model = tmp_path / "model"
+    shutil.copytree(distilled, model)
+    manifest = json.loads((model / "manifest.json").read_text())
+    manifest["density_head"]["width"] = 32  # the file holds a 16-channel head
+    (model / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ModelFileError, match="density.pt: not the density head manifest.json describes"):
+        OccupancyEngine(model)
+
+
+def test_a_head_must_read_the_mlps_inputs():
+    field = NeuralField((0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
+    with pytest.raises(ValueError, match="reads 5 inputs, the MLP 11"):
+        field.use_density_head(DensityMLP(5))
+
+
+def test_distill_refuses_to_overwrite_its_teacher_and_names_the_flag(tmp_path):
+    model = tmp_path / "model"
+    shutil.copytree(DEFAULT_MODEL_DIR, model)
+    run = subprocess.run(
+        [sys.executable, "-m", "occupancy_cli", "distill", "--model", str(model), "--data", "x", "--out", str(model)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert run.returncode == 1
+    assert "--out" in run.stderr and "is the model folder itself" in run.stderr
+
+
+def test_the_command_lines_options_are_the_distill_options():
+    ints = {f.name: f.default for f in fields(DistillOptions) if f.type in ("int", int)}
+    assert set(DISTILL_OPTIONS) == set(ints)
+    for name, default in ints.items():
+        assert f"(default {default})" in DISTILL_OPTIONS[name], name
+
+
+@pytest.mark.skipif("density_head" not in load_manifest(DEFAULT_MODEL_DIR), reason="the shipped model has no head")
+def test_the_shipped_heads_served_answers_are_its_teachers(sim_dataset):
+    """The shipped head against the renderer MLP it was distilled from, served: occupied 1 cm voxels IoU >= 0.98
+    and depth within 2 mm (the bounds of every fast path against the reference), from one view, three and eight."""
+    scene = Scene.load(sim_dataset / "scene_0002")
+    student = OccupancyEngine(DEFAULT_MODEL_DIR, precision="fp32")
+    teacher = OccupancyEngine(DEFAULT_MODEL_DIR, precision="fp32", density_head=False)
+    camera = scene.camera(scene.find("head_rgbd", head_pose_index(scene, "mid"))[0])
+    for poses in ((7,), (0, 7, 14), (0, 2, 4, 6, 8, 10, 12, 14)):
+        sources = [SourceView(scene.rgb(n), scene.camera(n)) for n in (scene.find("eye_left", p)[0] for p in poses)]
+        a, b = teacher.encode(sources), student.encode(sources)
+        occ_a = teacher.workspace_alpha(a, 0.01)[0] >= 0.5
+        occ_b = student.workspace_alpha(b, 0.01)[0] >= 0.5
+        assert int((occ_a & occ_b).sum()) / int((occ_a | occ_b).sum()) >= 0.98, poses
+        d_a, d_b = teacher.depth(a, camera).depth_m, student.depth(b, camera).depth_m
+        both = np.isfinite(d_a) & np.isfinite(d_b)
+        assert both.sum() > 1000
+        assert np.abs(d_a - d_b)[both].mean() <= 0.002, poses
