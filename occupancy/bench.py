@@ -5,8 +5,9 @@ right, mid and left head poses) at the model size, the full workspace at 1 cm wi
 one 320x240 depth map (head RGB-D camera, mid pose) and 10k query points. It is timed repeated on one scene, and
 once each on other eval scenes and source settings, as a server sees requests. Each speed-up over the reference
 path (the MLP in fp32 at every voxel and every ray sample) compares a reference request with the fast request run
-just before it. Where the fast path's MLP runs in bf16, the pairs are repeated against a bf16 reference, which
-separates the bf16 lever from the others.
+just before it. Where the model folder has a distilled density head, the pairs are repeated against the reference
+of the renderer MLP it was distilled from, which shows the head's lever; where the fast path's MLP runs in bf16,
+against a bf16 reference, which separates the bf16 lever from the others.
 """
 
 from __future__ import annotations
@@ -186,7 +187,31 @@ def _run_bench(
         print("  (no other scene to vary the request over: the dataset has one)")
 
     pair_count = max(3, runs // 2)
+    teacher = None
+    if engine.field.density_head is not None:
+        # the same request with the renderer MLP the head was distilled from, in turn with the head: its lever
+        teacher = OccupancyEngine(
+            model_dir, threads=threads, precision=precision, onnx_precision=onnx_precision, density_head=False
+        )
+        standard_request(teacher, request, depth_cam, points)  # warm-up
+        pairs = [
+            (
+                standard_request(engine, request, depth_cam, points)[0],
+                standard_request(teacher, request, depth_cam, points)[0],
+            )
+            for _ in range(runs)
+        ]
+        print(f"  in turn with the renderer MLP's own density (the head's teacher), {runs} pairs:")
+        for stage in ("voxels", "visibility", "depth", "queries", "total"):
+            head_ms, teacher_ms = [h[stage] for h, _ in pairs], [t[stage] for _, t in pairs]
+            print(
+                f"    {stage:11s} head median {np.median(head_ms):7.1f} ms, teacher median {np.median(teacher_ms):7.1f}"
+                f" ms; teacher / head {np.median([t / h for h, t in zip(head_ms, teacher_ms, strict=True)]):.2f}x"
+            )
     _speed_ups(engine, request, views, depth_cam, points, pair_count, runs)
+    if teacher is not None:
+        # the same pairs against the reference of the renderer MLP the head was distilled from
+        _speed_ups(engine, request, views, depth_cam, points, pair_count, runs, teacher)
     if engine.reference_precision != engine.precision:
         # the same pairs with the reference MLP in the fast path's precision: the levers besides bf16
         same = OccupancyEngine(
@@ -224,22 +249,38 @@ def _run_bench(
         print(f"  {100 * size:.1f} cm ({np.prod(g.grid.shape)} voxels): {_stats(times)}")
 
 
-def _speed_ups(engine: OccupancyEngine, request, views, depth_cam, points, pair_count: int, runs: int) -> None:
+def _speed_ups(
+    engine: OccupancyEngine,
+    request,
+    views,
+    depth_cam,
+    points,
+    pair_count: int,
+    runs: int,
+    reference_engine: OccupancyEngine | None = None,
+) -> None:
     """Print the reference path's stage times, its speed-ups against the fast path and the fast against the
-    reference results of the last pair; `request` as PNG views (`png_views`), `views` the same decoded."""
+    reference results of the last pair; `request` as PNG views (`png_views`), `views` the same decoded. The
+    reference runs on `reference_engine` (default: `engine`)."""
+    ref_engine = reference_engine or engine
     # each reference request right after a fast one, so that every ratio compares two requests seconds apart:
     # this machine's speed drifts by 20 % and more within minutes
     pairs = [
         (
             standard_request(engine, request, depth_cam, points),
-            standard_request(engine, request, depth_cam, points, reference=True),
+            standard_request(ref_engine, request, depth_cam, points, reference=True),
         )
         for _ in range(pair_count)
     ]
     ref = [r[0] for _, r in pairs]
+
+    def density_of(e: OccupancyEngine) -> str:
+        return "the density head" if e.field.density_head is not None else "the renderer MLP"
+
     print(
-        f"\nreference path (MLP in {engine.reference_precision} at every voxel and every ray sample; fast path MLP in "
-        f"{engine.precision}; {pair_count} runs):"
+        f"\nreference path (MLP in {ref_engine.reference_precision} at every voxel and every ray sample, density from "
+        f"{density_of(ref_engine)}; fast path MLP in {engine.precision}, density from {density_of(engine)}; "
+        f"{pair_count} runs):"
     )
     for stage in ("voxels", "depth", "queries", "total"):
         print(f"  {stage:11s} {_stats([t.get(stage, 0.0) for t in ref])}")
@@ -258,7 +299,7 @@ def _speed_ups(engine: OccupancyEngine, request, views, depth_cam, points, pair_
         f"({ref_points / max(fast_points, 1):.0f}x fewer)"
     )
     print(f"  speed-up of the voxels stage within those requests: {speed_up('voxels')}")
-    fast_vox, ref_vox = _voxels_alone(engine, views, runs)
+    fast_vox, ref_vox = _voxels_alone(engine, ref_engine, views, runs)
     print(
         f"  the voxel output alone (1 cm state + alpha of a new request, fast and dense MLP at every voxel in turn, "
         f"{runs} runs each): fast {_stats(fast_vox)}, dense {_stats(ref_vox)}; speed-up "
@@ -277,13 +318,16 @@ def _speed_ups(engine: OccupancyEngine, request, views, depth_cam, points, pair_
     )
 
 
-def _voxels_alone(engine: OccupancyEngine, views, runs: int) -> tuple[list[float], list[float]]:
-    """ms of the 1 cm state + alpha grid of a freshly encoded request, fast and reference in turn, `runs` each."""
+def _voxels_alone(
+    engine: OccupancyEngine, ref_engine: OccupancyEngine, views, runs: int
+) -> tuple[list[float], list[float]]:
+    """ms of the 1 cm state + alpha grid of a freshly encoded request, fast (`engine`) and reference
+    (`ref_engine`) in turn, `runs` each."""
     times: dict[bool, list[float]] = {False: [], True: []}
     for _ in range(runs):
-        for reference in (False, True):
-            scene = engine.encode(views)
-            engine.voxels(scene, voxel_size=0.01, encodings=("state_u8", "alpha_f16"), reference=reference)
+        for reference, e in ((False, engine), (True, ref_engine)):
+            scene = e.encode(views)
+            e.voxels(scene, voxel_size=0.01, encodings=("state_u8", "alpha_f16"), reference=reference)
             times[reference].append(scene.timing_ms["voxels"])
     return times[False], times[True]
 

@@ -51,3 +51,7 @@ def test_bench_runs_on_a_one_scene_dataset(tmp_path):
     assert "standard request, fast path (1 runs)" in out.stdout
     assert "no other scene to vary the request over" in out.stdout
     assert "V=8 minus V=1" in out.stdout
+    # the shipped model has a density head: the bench pairs it with its teacher, fast and reference
+    assert "in turn with the renderer MLP's own density (the head's teacher), 1 pairs:" in out.stdout
+    assert "density from the renderer MLP; fast path MLP in " in out.stdout
+    assert "density from the density head;" in out.stdout
