@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 import torch
 
-from cli.main import DISTILL_OPTIONS
 from occupancy.data import Scene, head_pose_index
 from occupancy.engine import OccupancyEngine, SourceView
 from occupancy.model.renderer import DensityMLP, NeuralField
 from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError, load_manifest
+from occupancy_cli.main import DISTILL_OPTIONS
 from occupancy_export.distill import DistillOptions, distill_density
 
 TINY = DistillOptions(width=16, layers=2, steps=60, batch=1024, train_scenes=1, parity_scenes=1)
