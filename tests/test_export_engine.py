@@ -73,9 +73,14 @@ def test_onnx_matches_torch(shipped, scene, views):
     rng = np.random.default_rng(views)
     lo, hi = np.asarray(engine.workspace.bounds_min), np.asarray(engine.workspace.bounds_max)
     pts = torch.from_numpy(rng.uniform(lo, hi, (10_000, 3))).float()
+    teacher = OccupancyEngine(DEFAULT_MODEL_DIR, precision="fp32", onnx_precision="fp32", density_head=False)
     with torch.no_grad():
-        alpha_t = net.alpha(vol_t, pts, sv)
-    assert np.abs(engine.alpha_at(encoded, pts).numpy() - alpha_t.numpy()).max() <= 1e-3
+        alpha_t = net.alpha(vol_t, pts, sv)  # the checkpoint's own MLP
+        pos = net.field.normalized_position(pts)
+        head_sigma_t = engine.field.density_head.density(net.field.point_features(vol_t, pos, pts, sv), pos)
+    assert np.abs(teacher.alpha_at(teacher.encode(sources), pts).numpy() - alpha_t.numpy()).max() <= 1e-3
+    head_alpha_t = 1.0 - torch.exp(-head_sigma_t)  # the shipped density head on the torch volume
+    assert np.abs(engine.alpha_at(encoded, pts).numpy() - head_alpha_t.numpy()).max() <= 1e-3
 
 
 def test_manifest_describes_the_files(shipped):
