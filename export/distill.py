@@ -12,6 +12,7 @@ release writes the folder that was evaluated (CONTRIBUTING.md).
 
 from __future__ import annotations
 
+import copy
 import json
 import shutil
 import time
@@ -26,7 +27,7 @@ from occupancy.data import head_pose_index, load_dataset, setting_cameras, setti
 from occupancy.engine import EncodedScene, OccupancyEngine, SourceView
 from occupancy.evaluate import json_safe
 from occupancy.model.renderer import DensityMLP, FrozenField
-from occupancy.model_files import DENSITY_HEAD_FILE, sha256_file
+from occupancy.model_files import DENSITY_HEAD_FILE, file_entry
 
 LOGIT_RANGE = 6.0  # beyond +-6 only the side matters: alpha < 0.0025 or > 0.9975
 TRAIN_SETTINGS = ("left_mid", "stereo_mid", "left_lmr", "left_n5", "left_n8", "static_only")
@@ -176,11 +177,12 @@ def distill_density(
     head = fit_head(x, logit, opts, log)
 
     out.mkdir(parents=True, exist_ok=True)
-    manifest = json.loads((model_dir / "manifest.json").read_text())
+    manifest = copy.deepcopy(teacher.manifest)  # its files' checksums verified as the teacher loaded them
+    manifest["files"] = {name: entry for name, entry in manifest["files"].items() if name != DENSITY_HEAD_FILE}
     for name in manifest["files"]:
-        if name != DENSITY_HEAD_FILE:
-            shutil.copyfile(model_dir / name, out / name)
+        shutil.copyfile(model_dir / name, out / name)
     torch.save({k: v.clone() for k, v in head.state_dict().items()}, out / DENSITY_HEAD_FILE)
+    manifest["files"][DENSITY_HEAD_FILE] = file_entry(out / DENSITY_HEAD_FILE)
     spec = {
         "file": DENSITY_HEAD_FILE,
         "width": opts.width,
@@ -193,8 +195,7 @@ def distill_density(
         "logit_range": LOGIT_RANGE,
     }
     manifest["density_head"] = spec
-    manifest["files"][DENSITY_HEAD_FILE] = {}
-    _write_manifest(out, manifest)
+    _write_manifest(out, manifest)  # the student engine below loads the folder
 
     student = OccupancyEngine(out, threads=threads, precision="fp32")
     with torch.inference_mode():
@@ -227,6 +228,4 @@ def distill_density(
 
 
 def _write_manifest(out: Path, manifest: dict) -> None:
-    for name in manifest["files"]:
-        manifest["files"][name] = {"sha256": sha256_file(out / name), "bytes": (out / name).stat().st_size}
     (out / "manifest.json").write_text(json.dumps(json_safe(manifest), indent=2, allow_nan=False) + "\n")

@@ -15,7 +15,7 @@ from torch import nn
 from occupancy.evaluate import json_safe
 from occupancy.model import load_checkpoint
 from occupancy.model.network import OccupancyNet
-from occupancy.model_files import DENSITY_HEAD_FILE, MODEL_FILES, sha256_file
+from occupancy.model_files import DENSITY_HEAD_FILE, MODEL_FILES, file_entry
 
 OPSET = 20
 CHECKPOINT_FILE = "model.pt"
@@ -209,7 +209,7 @@ def export_model(
         "eval": json_safe(json.loads(Path(eval_results).read_text())) if eval_results else None,
         "int8": int8,
         "files": {
-            name: {"sha256": sha256_file(out / name), "bytes": (out / name).stat().st_size}
+            name: file_entry(out / name)
             for name in (*MODEL_FILES, CHECKPOINT_FILE, CONFIG_FILE, *(int8["files"].values() if int8 else ()))
         },
     }

@@ -35,6 +35,11 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
+def file_entry(path: Path) -> dict:
+    """The manifest's entry for one model file: its sha256 and size."""
+    return {"sha256": sha256_file(path), "bytes": path.stat().st_size}
+
+
 def load_manifest(model_dir: Path | str) -> dict:
     """Read manifest.json and verify the sha256 of every listed file."""
     model_dir = Path(model_dir)

@@ -94,9 +94,11 @@ class RendererMLP(nn.Module):
         """features (N, in_channels - 3), position (N, 3) in [-1, 1], view_dir (N, 3) unit -> sigma (N,), rgb (N, 3)
         in [0, 1]."""
         h = self.trunk_features(features, position)
-        sigma = F.softplus(self.sigma(h).squeeze(-1).float())
-        rgb = torch.sigmoid(self.color(torch.cat([h, view_dir.to(h.dtype)], dim=-1)).float())
-        return sigma, rgb
+        return F.softplus(self.sigma(h).squeeze(-1).float()), self.colour(h, view_dir)
+
+    def colour(self, trunk: torch.Tensor, view_dir: torch.Tensor) -> torch.Tensor:
+        """rgb (N, 3) in [0, 1] from trunk features (N, width) and unit view directions (N, 3)."""
+        return torch.sigmoid(self.color(torch.cat([trunk, view_dir.to(trunk.dtype)], dim=-1)).float())
 
 
 class DensityMLP(nn.Module):
@@ -251,10 +253,10 @@ class NeuralField(nn.Module):
         """sigma (N,), rgb (N, 3) at world points (N, 3) seen along unit directions (N, 3)."""
         pos = self.normalized_position(points_world)
         features = self.point_features(volume, pos, points_world, views)
-        sigma, rgb = self.mlp(features, pos, view_dirs)
-        if self.density_head is not None:
-            sigma = self.density_head.density(features, pos)
-        return sigma, rgb
+        if self.density_head is None:
+            return self.mlp(features, pos, view_dirs)
+        rgb = self.mlp.colour(self.mlp.trunk_features(features, pos), view_dirs)
+        return self.density_head.density(features, pos), rgb
 
 
 class FrozenField:
