@@ -95,16 +95,27 @@ def _export(args: argparse.Namespace) -> None:
 
 
 def _distill(args: argparse.Namespace) -> None:
-    from occupancy_export.distill import DistillOptions, distill_density
+    from occupancy_export.distill import DistillOptions, distill_model
 
     given = {name: getattr(args, name) for name in DISTILL_OPTIONS if getattr(args, name) is not None}
-    opts = DistillOptions(**given)
+    opts = DistillOptions(encoder=args.encoder, **given)
     try:
-        path = distill_density(
+        path = distill_model(
             args.model, args.data, args.out, opts, args.threads, args.version, int8_eval_results=args.int8_eval
         )
     except ValueError as e:
         sys.exit(f"occupancy distill: {e}")
+    print(path)
+
+
+def _record_eval(args: argparse.Namespace) -> None:
+    from occupancy.model_files import ModelFileError
+    from occupancy_export.distill import record_int8_eval
+
+    try:
+        path = record_int8_eval(args.model, args.int8_eval)
+    except (ValueError, OSError, ModelFileError) as e:
+        sys.exit(f"occupancy record-eval: {e}")
     print(path)
 
 
@@ -198,6 +209,11 @@ DISTILL_OPTIONS = {
     "train_scenes": "training scenes it learns on (default 12)",
     "parity_scenes": "eval scenes the served answers are compared on (default 4)",
     "seed": "(default 0)",
+    "encoder_feature_steps": "with --encoder: steps matching the teacher's features (default 3000)",
+    "encoder_volume_steps": "with --encoder: steps matching the teacher's neural volume (default 3000)",
+    "encoder_batch": "images per feature step (default 8)",
+    "encoder_scenes": "training scenes per dataset of the feature phase (default 40)",
+    "encoder_volume_scenes": "training scenes per dataset of the volume phase (default 20)",
 }
 SERVE_FLAG_ALIASES = {"model_dir": "--model", "request_timeout_s": "--request-timeout"}  # short names kept
 SECRET_SETTINGS = ("api_key",)  # never a flag: every user of the machine can read a command line
@@ -323,17 +339,39 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_export)
 
     p = sub.add_parser(
-        "distill", help="copy a model folder and add a narrower density head distilled from its renderer MLP"
+        "distill",
+        help="copy a model folder and add a narrower density head (and a lighter encoder) distilled from its own",
     )
-    p.add_argument("--model", required=True, help="model folder (its renderer MLP is the teacher)")
-    p.add_argument("--data", required=True, help="dataset folder: its training scenes teach, its eval scenes check")
+    p.add_argument("--model", required=True, help="model folder (its encoder and renderer MLP are the teachers)")
+    p.add_argument(
+        "--data",
+        required=True,
+        nargs="+",
+        help="dataset folder(s): the encoder learns on the training scenes of all, the head on the first's; the "
+        "first's eval scenes check",
+    )
     p.add_argument("--out", required=True, help="output model folder (not --model)")
+    p.add_argument(
+        "--encoder",
+        action="store_true",
+        help="also distil a lighter encoder (encoder.distilled.onnx, served in its place): 2.3x faster, and on the "
+        "shipped model 0.3-1.1 mm more depth error (docs/engine.md)",
+    )
     for name, help_text in DISTILL_OPTIONS.items():
         p.add_argument(f"--{name.replace('_', '-')}", type=int, default=None, help=help_text)
-    p.add_argument("--threads", type=int, default=2, help="torch threads (the head's bytes depend on it)")
+    p.add_argument("--threads", type=int, default=2, help="torch threads (the weights' bytes depend on it)")
     p.add_argument("--version", default=None, help="model version for the manifest (default: the folder's)")
     p.add_argument("--int8-eval", default=None, help="results.json of the distilled folder served in int8")
     p.set_defaults(func=_distill)
+
+    p = sub.add_parser(
+        "record-eval", help="record a model folder's served int8 evaluation in its manifest (a release's last step)"
+    )
+    p.add_argument("--model", required=True, help="model folder")
+    p.add_argument(
+        "--int8-eval", required=True, help="results.json of `occupancy eval --served MODEL --onnx-precision int8`"
+    )
+    p.set_defaults(func=_record_eval)
 
     p = sub.add_parser("bench", help="engine latency, speed-up over the reference path, onnxruntime vs torch")
     p.add_argument("--model", default=None, help="model folder (default: the shipped model)")

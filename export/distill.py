@@ -1,4 +1,11 @@
-"""`occupancy distill`: a model folder plus a narrower density head (density.pt) distilled from its renderer MLP.
+"""`occupancy distill`: a model folder plus a lighter encoder distilled from its encoder and a narrower density head
+(density.pt) distilled from its renderer MLP.
+
+The encoder (`LightEncoder`, encoder.distilled.onnx and its weights encoder_distilled.pt) learns in two phases:
+the teacher's features image by image (every camera of the training scenes, scene and empty-scene images), then
+the neural volume those features give through the teacher's own cost volume and U-Net (model.pt), on whole source
+sets (the TRAIN_SETTINGS and random sets of 1 to 8 of a scene's cameras). The volume is what the renderer reads,
+so the second phase spends the student's capacity where the answers depend on it.
 
 The head (`DensityMLP`) reads the MLP's inputs (volume features, source colour statistics, position) and is fitted
 to the MLP's density logit s (alpha = 1 - exp(-softplus(s))), clamped to +-LOGIT_RANGE, on points of training
@@ -6,14 +13,16 @@ scenes encoded from several source settings (1 to 8 eye views, the eye pair, the
 voxel centre, the 1 cm centres near surfaces jittered by up to half a voxel, and uniform points. The folder it
 writes answers occupancy, depth, visibility and queries with the head; colour still comes from the full MLP.
 
-Deterministic for a given machine and thread count: the same arguments write the same density.pt again, so a
-release writes the folder that was evaluated (CONTRIBUTING.md).
+The head is fitted on volumes of the new folder's own encoder. Deterministic for a given machine and thread count:
+the same arguments write the same weights again, so a release writes the folder that was evaluated
+(CONTRIBUTING.md).
 """
 
 from __future__ import annotations
 
 import copy
 import json
+import math
 import shutil
 import time
 from dataclasses import asdict, dataclass
@@ -26,8 +35,19 @@ import torch.nn.functional as F
 from occupancy.data import head_pose_index, load_dataset, setting_cameras, setting_source_cameras
 from occupancy.engine import EncodedScene, OccupancyEngine, SourceView
 from occupancy.evaluate import json_safe
+from occupancy.model import load_checkpoint
+from occupancy.model.encoder import LightEncoder
+from occupancy.model.network import OccupancyNet, prepare_views
 from occupancy.model.renderer import DensityMLP, FrozenField
-from occupancy.model_files import DENSITY_HEAD_FILE, file_entry
+from occupancy.model_files import (
+    DENSITY_HEAD_FILE,
+    DISTILLED_ENCODER_FILE,
+    DISTILLED_ENCODER_WEIGHTS,
+    DISTILLED_FILES,
+    file_entry,
+    load_manifest,
+)
+from occupancy_export.onnx_export import CHECKPOINT_FILE, export_encoder
 
 LOGIT_RANGE = 6.0  # beyond +-6 only the side matters: alpha < 0.0025 or > 0.9975
 TRAIN_SETTINGS = ("left_mid", "stereo_mid", "left_lmr", "left_n5", "left_n8", "static_only")
@@ -38,7 +58,7 @@ JITTER_COPIES = 3
 
 @dataclass(frozen=True)
 class DistillOptions:
-    """How a density head is distilled (all recorded in the manifest)."""
+    """How a density head, and with `encoder` an encoder, are distilled (all recorded in the manifest)."""
 
     width: int = 64
     layers: int = 5
@@ -48,6 +68,16 @@ class DistillOptions:
     train_scenes: int = 12
     parity_scenes: int = 4
     seed: int = 0
+    encoder: bool = False
+    encoder_channels: tuple[int, ...] = (24, 32, 64, 64, 64, 64)
+    encoder_strides: tuple[int, ...] = (2, 2, 1, 1, 1, 1)
+    encoder_feature_steps: int = 3000
+    encoder_volume_steps: int = 3000
+    encoder_batch: int = 8
+    encoder_scenes: int = 40
+    encoder_volume_scenes: int = 20
+    encoder_feature_lr: float = 2e-3
+    encoder_volume_lr: float = 5e-4
 
 
 def mlp_inputs(engine: OccupancyEngine, scene: EncodedScene, points_world: torch.Tensor) -> torch.Tensor:
@@ -138,9 +168,247 @@ def served_parity(teacher: OccupancyEngine, student: OccupancyEngine, scenes, se
     }
 
 
-def distill_density(
+EMPTY_IMAGE_EVERY = 4  # every 4th camera of a scene also gives its empty-scene image to the feature phase
+RANDOM_SUBSETS = 6  # per scene in the volume phase, besides TRAIN_SETTINGS: random sets of any of its cameras
+RANDOM_SUBSET_VIEWS = (1, 2, 3, 3, 4, 5, 8)  # their sizes, drawn uniformly from this list
+LR_FLOOR = 0.05  # the encoder's cosine schedules end at this share of their initial rate
+VOLUME_FEATURE_WEIGHT = 0.1  # volume phase loss: volume error + this x feature error (each per-channel normalised)
+# the volume error weighs SURFACE_WEIGHT times more within one voxel of a voxel where the teacher's alpha exceeds
+# SURFACE_ALPHA: there the answers (the 0.5 crossing, the occupied voxels) move with the volume
+SURFACE_WEIGHT = 5.0
+SURFACE_ALPHA = 0.02
+
+
+@dataclass
+class VolumeSample:
+    """One source set of the encoder's volume phase: images (V, 3, H, W) uint8 at the model size, their projection
+    (V, 3, 4) and image_size (V, 2) (`SourceViews`), the teacher's features (V, C, H/4, W/4) and neural volume
+    (1, C', nx, ny, nz) on them, float16, and the volume error's weight (1, 1, nx, ny, nz) (SURFACE_WEIGHT)."""
+
+    images: torch.Tensor
+    projection: torch.Tensor
+    image_size: torch.Tensor
+    features: torch.Tensor
+    volume: torch.Tensor
+    weight: torch.Tensor
+
+
+def _normalise(engine: OccupancyEngine, images_u8: torch.Tensor) -> torch.Tensor:
+    """images (V, 3, H, W) uint8 -> the encoder's input, normalised as the engine normalises."""
+    return (images_u8.float() / 255.0 - torch.from_numpy(engine.mean)) / torch.from_numpy(engine.std)
+
+
+def _model_size_views(engine: OccupancyEngine, scene, names: list[str], images: list[np.ndarray]):
+    """(images uint8 (V, 3, H, W) at the model size, their SourceViews) of `names`' images of `scene`."""
+    views = prepare_views([scene.camera(n) for n in names], images, engine.image_width, engine.image_height)
+    return (views.images * 255).round().to(torch.uint8), views
+
+
+def teacher_features(engine: OccupancyEngine, images_u8: torch.Tensor) -> torch.Tensor:
+    """The engine's encoder.onnx on images (V, 3, H, W) uint8 -> features (V, C, H/4, W/4) float32."""
+    return torch.from_numpy(engine.encoder.run(None, {"images": _normalise(engine, images_u8).numpy()})[0])
+
+
+def feature_set(engine: OccupancyEngine, datasets, opts: DistillOptions) -> tuple[torch.Tensor, torch.Tensor]:
+    """The feature phase's images (N, 3, H, W) uint8 and the teacher's features (N, C, H/4, W/4) float16: every
+    camera of the first `opts.encoder_scenes` training scenes of each dataset, scene and empty-scene images."""
+    images, features = [], []
+    for data in datasets:
+        for scene in load_dataset(data, "train", limit=opts.encoder_scenes):
+            names = list(scene.cameras)
+            pairs = [(n, scene.rgb(n)) for n in names] + [(n, scene.empty(n)) for n in names[::EMPTY_IMAGE_EVERY]]
+            for s in range(0, len(pairs), 8):
+                chunk = pairs[s : s + 8]
+                u8, _ = _model_size_views(engine, scene, [n for n, _ in chunk], [im for _, im in chunk])
+                images.append(u8)
+                features.append(teacher_features(engine, u8).half())
+    return torch.cat(images), torch.cat(features)
+
+
+def volume_set(engine: OccupancyEngine, scenes, rng: np.random.Generator | None) -> list[VolumeSample]:
+    """The teacher's features and volumes on source sets of `scenes`: each of TRAIN_SETTINGS, and with `rng`
+    RANDOM_SUBSETS random sets of any of a scene's cameras."""
+    samples = []
+    for scene in scenes:
+        names = list(scene.cameras)
+        subsets = [setting_cameras(scene, setting) for setting in TRAIN_SETTINGS]
+        if rng is not None:
+            sizes = rng.choice(RANDOM_SUBSET_VIEWS, RANDOM_SUBSETS)
+            subsets += [list(rng.choice(names, min(int(v), len(names)), replace=False)) for v in sizes]
+        for subset in subsets:
+            u8, views = _model_size_views(engine, scene, subset, [scene.rgb(n) for n in subset])
+            features = teacher_features(engine, u8)
+            volume = engine.volume_net.run(
+                None,
+                {
+                    "features": features.numpy(),
+                    "images": views.images.numpy(),
+                    "projection": views.projection.numpy(),
+                    "image_size": views.image_size.numpy(),
+                },
+            )[0]
+            # the cost volume's grid is the workspace at the native voxel size: the teacher's alpha on it
+            encoded = EncodedScene(torch.from_numpy(volume), views)
+            alpha = engine.workspace_alpha(encoded, engine.native_voxel_size)[0]
+            near = F.max_pool3d((alpha > SURFACE_ALPHA).float()[None, None], 3, stride=1, padding=1)
+            samples.append(
+                VolumeSample(
+                    u8,
+                    views.projection,
+                    views.image_size,
+                    features.half(),
+                    torch.from_numpy(volume).half(),
+                    1.0 + SURFACE_WEIGHT * near,
+                )
+            )
+    return samples
+
+
+def _cosine(opt: torch.optim.Optimizer, steps: int) -> torch.optim.lr_scheduler.LambdaLR:
+    return torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: LR_FLOOR + (1 - LR_FLOOR) * 0.5 * (1 + math.cos(math.pi * min(s, steps) / max(steps, 1)))
+    )
+
+
+def _channel_scale(x: torch.Tensor) -> torch.Tensor:
+    """Per-channel standard deviation (1, C, 1, ...) of x (N, C, ...), the loss's normalisation."""
+    dims = [0, *range(2, x.dim())]
+    return x.float().std(dim=dims, keepdim=True) + 1e-3
+
+
+def fit_encoder_features(
+    engine: OccupancyEngine, student: LightEncoder, images, features, opts: DistillOptions, log=print
+) -> None:
+    """Phase 1, in place: the student's features against the teacher's on single images (batches of
+    opts.encoder_batch), per-channel normalised squared error, Adam with a cosine schedule."""
+    gen = torch.Generator().manual_seed(opts.seed)
+    scale = _channel_scale(features[:256])
+    opt = torch.optim.Adam(student.parameters(), lr=opts.encoder_feature_lr)
+    sched = _cosine(opt, opts.encoder_feature_steps)
+    t0 = time.perf_counter()
+    for step in range(opts.encoder_feature_steps):
+        idx = torch.randint(0, len(images), (opts.encoder_batch,), generator=gen)
+        loss = (((student(_normalise(engine, images[idx])) - features[idx].float()) / scale) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        if (step + 1) % 500 == 0 or step + 1 == opts.encoder_feature_steps:
+            log(
+                f"  features step {step + 1}/{opts.encoder_feature_steps}: loss {loss.item():.4f} "
+                f"({time.perf_counter() - t0:.0f} s)"
+            )
+
+
+def _student_volume(engine, net: OccupancyNet, student: LightEncoder, sample: VolumeSample):
+    """(student features, neural volume) of one sample through the teacher's torch cost volume and U-Net."""
+    features = student(_normalise(engine, sample.images))
+    images = sample.images.float() / 255.0
+    return features, net.unet(net.cost_volume(features, images, sample.projection, sample.image_size))
+
+
+def fit_encoder_volume(
+    engine: OccupancyEngine, net: OccupancyNet, student: LightEncoder, samples, opts: DistillOptions, log=print
+) -> None:
+    """Phase 2, in place: the neural volume of the student's features (through the teacher's frozen cost volume and
+    U-Net) against the teacher's, weighted towards surfaces (SURFACE_WEIGHT), plus VOLUME_FEATURE_WEIGHT x the
+    feature error, one source set per step."""
+    for p in net.parameters():
+        p.requires_grad_(False)
+    volume_scale = _channel_scale(torch.cat([s.volume for s in samples[:32]]))
+    feature_scale = _channel_scale(torch.cat([s.features for s in samples[:32]]))
+    order = torch.randint(
+        0, len(samples), (opts.encoder_volume_steps,), generator=torch.Generator().manual_seed(opts.seed)
+    )
+    opt = torch.optim.Adam(student.parameters(), lr=opts.encoder_volume_lr)
+    sched = _cosine(opt, opts.encoder_volume_steps)
+    t0 = time.perf_counter()
+    for step, i in enumerate(order.tolist()):
+        sample = samples[i]
+        features, volume = _student_volume(engine, net, student, sample)
+        volume_error = (((volume - sample.volume.float()) / volume_scale) ** 2 * sample.weight).sum(1)
+        feature_error = (((features - sample.features.float()) / feature_scale) ** 2).mean()
+        loss = volume_error.mean() / sample.weight.mean() / volume.shape[1] + VOLUME_FEATURE_WEIGHT * feature_error
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        if (step + 1) % 500 == 0 or step + 1 == opts.encoder_volume_steps:
+            log(
+                f"  volume step {step + 1}/{opts.encoder_volume_steps}: loss {loss.item():.4f} "
+                f"({time.perf_counter() - t0:.0f} s)"
+            )
+
+
+@torch.no_grad()
+def encoder_errors(engine, net: OccupancyNet, student: LightEncoder, samples) -> dict:
+    """Relative squared error, sum (student - teacher)^2 / sum teacher^2, of the features and of the volume."""
+    f_err = f_ref = v_err = v_ref = 0.0
+    for s in samples:
+        features, volume = _student_volume(engine, net, student, s)
+        f_err += float(((features - s.features.float()) ** 2).sum())
+        f_ref += float((s.features.float() ** 2).sum())
+        v_err += float(((volume - s.volume.float()) ** 2).sum())
+        v_ref += float((s.volume.float() ** 2).sum())
+    return {"sources": len(samples), "feature_rel_sq_error": f_err / f_ref, "volume_rel_sq_error": v_err / v_ref}
+
+
+def encoder_ms(session, images: np.ndarray, runs: int = 7) -> float:
+    """Median ms of an onnxruntime encoder session on normalised images (V, 3, H, W)."""
+    session.run(None, {"images": images})
+    times = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        session.run(None, {"images": images})
+        times.append(1000 * (time.perf_counter() - t0))
+    return float(np.median(times))
+
+
+def distill_encoder(
+    model_dir: Path, datasets, opts: DistillOptions, threads: int, log=print
+) -> tuple[LightEncoder, dict]:
+    """A LightEncoder distilled from the folder's encoder (its fp32 ONNX graph, and model.pt's cost volume and
+    U-Net for the volume phase) on the training scenes of `datasets`, and its manifest description (without the
+    file entries). Phase 1 matches features image by image, phase 2 the neural volume of whole source sets."""
+    teacher = OccupancyEngine(
+        model_dir, threads=threads, onnx_precision="fp32", density_head=False, distilled_encoder=False
+    )
+    checkpoint = model_dir / CHECKPOINT_FILE
+    if not checkpoint.exists():
+        raise ValueError(f"{checkpoint}: missing; distilling an encoder needs the folder's training checkpoint")
+    net, _ = load_checkpoint(checkpoint)
+    torch.manual_seed(opts.seed)
+    student = LightEncoder(opts.encoder_channels, opts.encoder_strides, net.config.feature_channels)
+    t0 = time.perf_counter()
+    images, features = feature_set(teacher, datasets, opts)
+    log(f"encoder, features: {len(images)} images ({time.perf_counter() - t0:.0f} s)")
+    fit_encoder_features(teacher, student, images, features, opts, log)
+    del images, features
+    rng = np.random.default_rng(opts.seed)
+    scenes = [s for data in datasets for s in load_dataset(data, "train", limit=opts.encoder_volume_scenes)]
+    samples = volume_set(teacher, scenes, rng)
+    log(f"encoder, volume: {len(samples)} source sets from {len(scenes)} scenes")
+    fit_encoder_volume(teacher, net, student, samples, opts, log)
+    student.eval()
+    held_out = volume_set(teacher, load_dataset(datasets[0], "eval", limit=opts.parity_scenes), None)
+    spec = {
+        "file": DISTILLED_ENCODER_FILE,
+        "weights": DISTILLED_ENCODER_WEIGHTS,
+        "channels": list(opts.encoder_channels),
+        "strides": list(opts.encoder_strides),
+        "teacher": {"file": "encoder.onnx", "sha256": teacher.manifest["files"]["encoder.onnx"]["sha256"]},
+        "data": [str(d) for d in datasets],
+        "train_settings": list(TRAIN_SETTINGS),
+        "random_subsets_per_scene": RANDOM_SUBSETS,
+        "volume_source_sets": len(samples),
+        "held_out": {"split": "eval", "scenes": opts.parity_scenes, **encoder_errors(teacher, net, student, held_out)},
+    }
+    return student, spec
+
+
+def distill_model(
     model_dir: str | Path,
-    data: str | Path,
+    data,
     out: str | Path,
     opts: DistillOptions = DistillOptions(),
     threads: int = 2,
@@ -148,39 +416,68 @@ def distill_density(
     int8_eval_results: str | Path | None = None,
     log=print,
 ) -> Path:
-    """Write `model_dir`'s files and a density head distilled from its renderer MLP into `out` (not `model_dir`);
-    returns the manifest path. The head learns on the first `opts.train_scenes` training scenes of `data` and is
-    checked on its first `opts.parity_scenes` eval scenes. The folder's served evaluation (the int8 rows) no longer
-    describes it and is dropped unless `int8_eval_results` gives the distilled folder's own
-    (`occupancy eval --served OUT --onnx-precision int8`)."""
+    """Write `model_dir`'s files, a density head distilled from its renderer MLP and, with `opts.encoder`, an
+    encoder distilled from its trained encoder into `out` (not `model_dir`); returns the manifest path.
+
+    data: one dataset folder or several. The encoder learns on the training scenes of all of them; the head learns
+    on the first `opts.train_scenes` training scenes of the first, encoded by the new encoder, and the new folder's
+    served answers are checked against `model_dir`'s on the first `opts.parity_scenes` eval scenes of the first.
+    The folder's served evaluation (the int8 rows) no longer describes it and is dropped unless
+    `int8_eval_results` gives the distilled folder's own (`occupancy eval --served OUT --onnx-precision int8`)."""
     model_dir, out = Path(model_dir), Path(out)
+    datasets = [Path(d) for d in ([data] if isinstance(data, str | Path) else data)]
     if out.resolve() == model_dir.resolve():
         raise ValueError(f"--out {out} is the model folder itself: write the distilled folder elsewhere")
+    if not datasets:
+        raise ValueError("--data: give at least one dataset folder")
     torch.set_num_threads(threads)
-    teacher = OccupancyEngine(model_dir, threads=threads, precision="fp32", density_head=False)
-    rng = np.random.default_rng(opts.seed)
-    train = load_dataset(data, "train", limit=opts.train_scenes)
-    parity = load_dataset(data, "eval", limit=opts.parity_scenes)
+    teacher = OccupancyEngine(model_dir, threads=threads, precision="fp32", density_head=False, distilled_encoder=False)
+    train = load_dataset(datasets[0], "train", limit=opts.train_scenes)
+    parity = load_dataset(datasets[0], "eval", limit=opts.parity_scenes)
     if not train or not parity:
-        raise ValueError(f"{data}: needs training and eval scenes (split.json), found {len(train)} and {len(parity)}")
+        raise ValueError(
+            f"{datasets[0]}: needs training and eval scenes (split.json), found {len(train)} and {len(parity)}"
+        )
+
+    out.mkdir(parents=True, exist_ok=True)
+    manifest = copy.deepcopy(teacher.manifest)  # its files' checksums verified as the teacher loaded them
+    for key in ("density_head", "distilled_encoder"):
+        manifest.pop(key, None)
+    manifest["files"] = {name: entry for name, entry in manifest["files"].items() if name not in DISTILLED_FILES}
+    for name in manifest["files"]:
+        shutil.copyfile(model_dir / name, out / name)
+    for name in DISTILLED_FILES:
+        (out / name).unlink(missing_ok=True)
+    if opts.encoder:
+        encoder, encoder_spec = distill_encoder(model_dir, datasets, opts, threads, log)
+        torch.save({k: v.clone() for k, v in encoder.state_dict().items()}, out / DISTILLED_ENCODER_WEIGHTS)
+        cfg = teacher.manifest["model_config"]
+        export_encoder(encoder, out / DISTILLED_ENCODER_FILE, cfg["image_height"], cfg["image_width"], cfg["max_views"])
+        for name in (DISTILLED_ENCODER_FILE, DISTILLED_ENCODER_WEIGHTS):
+            manifest["files"][name] = file_entry(out / name)
+        manifest["distilled_encoder"] = encoder_spec
+        _write_manifest(out, manifest)  # the engine below encodes with the new encoder
+    # the head learns the MLP on the volumes it will serve: those of the folder's encoder, distilled or not
+    encoding = OccupancyEngine(
+        out if opts.encoder else model_dir,
+        threads=threads,
+        precision="fp32",
+        density_head=False,
+        distilled_encoder=opts.encoder,
+    )
+    rng = np.random.default_rng(opts.seed)
     xs, logits = [], []
     t0 = time.perf_counter()
     with torch.inference_mode():
         for scene in train:
             for setting in TRAIN_SETTINGS:
-                encoded = encode_setting(teacher, scene, setting)
-                x = mlp_inputs(teacher, encoded, teacher_points(teacher, encoded, rng))
+                encoded = encode_setting(encoding, scene, setting)
+                x = mlp_inputs(encoding, encoded, teacher_points(encoding, encoded, rng))
                 xs.append(x)
-                logits.append(teacher.field.mlp.density_logit(x[:, :-3], x[:, -3:]))
+                logits.append(encoding.field.mlp.density_logit(x[:, :-3], x[:, -3:]))
     x, logit = torch.cat(xs), torch.cat(logits)
     log(f"{len(x)} points from {len(train)} scenes x {len(TRAIN_SETTINGS)} settings ({time.perf_counter() - t0:.0f} s)")
     head = fit_head(x, logit, opts, log)
-
-    out.mkdir(parents=True, exist_ok=True)
-    manifest = copy.deepcopy(teacher.manifest)  # its files' checksums verified as the teacher loaded them
-    manifest["files"] = {name: entry for name, entry in manifest["files"].items() if name != DENSITY_HEAD_FILE}
-    for name in manifest["files"]:
-        shutil.copyfile(model_dir / name, out / name)
     torch.save({k: v.clone() for k, v in head.state_dict().items()}, out / DENSITY_HEAD_FILE)
     manifest["files"][DENSITY_HEAD_FILE] = file_entry(out / DENSITY_HEAD_FILE)
     spec = {
@@ -189,13 +486,14 @@ def distill_density(
         "layers": opts.layers,
         "teacher": {"file": "renderer.pt", "sha256": manifest["files"]["renderer.pt"]["sha256"]},
         "options": asdict(opts),
-        "data": str(data),
+        "data": str(datasets[0]),
         "train_settings": list(TRAIN_SETTINGS),
         "points": len(x),
         "logit_range": LOGIT_RANGE,
     }
     manifest["density_head"] = spec
     _write_manifest(out, manifest)  # the student engine below loads the folder
+    # parity: the new folder's served answers against model_dir's (its encoder, where distilled, and its MLP)
 
     student = OccupancyEngine(out, threads=threads, precision="fp32")
     with torch.inference_mode():
@@ -207,24 +505,53 @@ def distill_density(
             "threads": threads,
             "precision": "fp32",
         }
+        if opts.encoder:
+            names = setting_cameras(parity[0], "left_lmr")
+            u8, _ = _model_size_views(student, parity[0], names, [parity[0].rgb(n) for n in names])
+            normalised = _normalise(student, u8).numpy()
+            manifest["distilled_encoder"]["ms_per_request"] = {
+                "views": len(names),
+                "teacher": encoder_ms(teacher.encoder, normalised),
+                "student": encoder_ms(student.encoder, normalised),
+                "threads": threads,
+            }
     if version:
         manifest["version"] = version
     if manifest.get("int8"):
-        if int8_eval_results:
-            manifest["int8"]["eval"] = json_safe(json.loads(Path(int8_eval_results).read_text()))
-        else:
-            manifest["int8"].pop("eval", None)
+        manifest["int8"].pop("eval", None)
     _write_manifest(out, manifest)
+    if int8_eval_results:
+        record_int8_eval(out, int8_eval_results)
     p = spec["parity"]
     us = spec["mlp_us_per_point"]
     log(
-        f"served parity on {p['scenes']} eval scenes x {len(p['settings'])} settings: occupied IoU min "
-        f"{p['occupied_iou_min']:.4f} mean {p['occupied_iou_mean']:.4f}; depth |diff| mean "
+        f"served parity with {model_dir} on {p['scenes']} eval scenes x {len(p['settings'])} settings: occupied IoU "
+        f"min {p['occupied_iou_min']:.4f} mean {p['occupied_iou_mean']:.4f}; depth |diff| mean "
         f"{p['depth_abs_diff_mm_mean']:.2f} mm (max {p['depth_abs_diff_mm_max']:.2f}), hit disagreement "
         f"{100 * p['depth_hit_disagreement']:.2f} %; MLP {us['teacher']:.2f} -> {us['head']:.2f} us/point "
         f"({us['teacher'] / us['head']:.1f}x, fp32, {threads} threads)"
     )
     return out / "manifest.json"
+
+
+def record_int8_eval(model_dir: str | Path, results: str | Path) -> Path:
+    """Record `occupancy eval --served model_dir --onnx-precision int8`'s results.json as the folder's served
+    evaluation (manifest int8.eval, what the README's figures and GET /model report); returns the manifest path.
+    A release evaluates the folder it wrote, then records the figures without writing the weights again."""
+    model_dir = Path(model_dir)
+    manifest = load_manifest(model_dir)
+    if not manifest.get("int8"):
+        raise ValueError(f"{model_dir}: has no int8 graphs, so no served int8 evaluation to record")
+    evaluation = json.loads(Path(results).read_text())
+    paths = {str(Path(row.get("model_path", "")).resolve()) for row in evaluation.get("rows", [])}
+    if paths != {str(model_dir.resolve())}:
+        raise ValueError(f"{results}: its rows evaluate {sorted(paths)}, not {model_dir}")
+    precisions = {row.get("onnx_precision") for row in evaluation["rows"]}
+    if precisions != {"int8"}:
+        raise ValueError(f"{results}: its rows were served in {sorted(map(str, precisions))}, not int8")
+    manifest["int8"]["eval"] = json_safe(evaluation)
+    _write_manifest(model_dir, manifest)
+    return model_dir / "manifest.json"
 
 
 def _write_manifest(out: Path, manifest: dict) -> None:

@@ -15,22 +15,11 @@ from torch import nn
 from occupancy.evaluate import json_safe
 from occupancy.model import load_checkpoint
 from occupancy.model.network import OccupancyNet
-from occupancy.model_files import DENSITY_HEAD_FILE, MODEL_FILES, file_entry
+from occupancy.model_files import DISTILLED_FILES, MODEL_FILES, file_entry
 
 OPSET = 20
 CHECKPOINT_FILE = "model.pt"
 CONFIG_FILE = "training_config.json"
-
-
-class EncoderGraph(nn.Module):
-    """images (V, 3, H, W) normalised as in training -> features (V, 32, H/4, W/4)."""
-
-    def __init__(self, net: OccupancyNet):
-        super().__init__()
-        self.encoder = net.encoder
-
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        return self.encoder(images)
 
 
 class VolumeGraph(nn.Module):
@@ -44,6 +33,22 @@ class VolumeGraph(nn.Module):
 
     def forward(self, features, images, projection, image_size):
         return self.unet(self.cost_volume(features, images, projection, image_size))
+
+
+def export_encoder(encoder: nn.Module, path: Path, height: int, width: int, max_views: int) -> None:
+    """Write an encoder (images (V, 3, height, width) normalised -> features) as an ONNX graph (opset OPSET) with a
+    dynamic view count up to `max_views`: the trained FeatureEncoder or a distilled LightEncoder."""
+    views = torch.export.Dim("views", min=1, max=max_views)
+    with torch.no_grad():
+        torch.onnx.export(
+            encoder.eval(),
+            (torch.rand(2, 3, height, width) * 2 - 1,),
+            dynamo=True,
+            opset_version=OPSET,
+            input_names=["images"],
+            output_names=["features"],
+            dynamic_shapes=({0: views},),
+        ).save(str(path))
 
 
 def example_inputs(net: OccupancyNet, views: int = 2) -> tuple[torch.Tensor, ...]:
@@ -152,15 +157,7 @@ def export_model(
     views = torch.export.Dim("views", min=1, max=cfg.max_views)  # the most views the cost volume takes
     with torch.no_grad():
         features, images, projection, size = example_inputs(net)
-        torch.onnx.export(
-            EncoderGraph(net).eval(),
-            (net.normalize(images),),
-            dynamo=True,
-            opset_version=OPSET,
-            input_names=["images"],
-            output_names=["features"],
-            dynamic_shapes=({0: views},),
-        ).save(str(out / "encoder.onnx"))
+        export_encoder(net.encoder, out / "encoder.onnx", cfg.image_height, cfg.image_width, cfg.max_views)
         torch.onnx.export(
             VolumeGraph(net).eval(),
             (features, images, projection, size),
@@ -174,7 +171,8 @@ def export_model(
     if Path(model_path).resolve() != (out / CHECKPOINT_FILE).resolve():
         shutil.copyfile(model_path, out / CHECKPOINT_FILE)  # the torch model, for parity checks and benchmarks
     (out / CONFIG_FILE).write_text(json.dumps(ckpt.get("config", {}), indent=2) + "\n")
-    (out / DENSITY_HEAD_FILE).unlink(missing_ok=True)  # a head distilled from an earlier export's MLP
+    for name in DISTILLED_FILES:  # a head or encoder distilled from an earlier export's network
+        (out / name).unlink(missing_ok=True)
     int8 = quantize_int8(out, net, int8_calibration, calibration_scenes) if int8_calibration else None
     if int8 is None:
         for name in INT8_FILES.values():

@@ -193,21 +193,15 @@ def _run_bench(
         teacher = OccupancyEngine(
             model_dir, threads=threads, precision=precision, onnx_precision=onnx_precision, density_head=False
         )
-        standard_request(teacher, request, depth_cam, points)  # warm-up
-        pairs = [
-            (
-                standard_request(engine, request, depth_cam, points)[0],
-                standard_request(teacher, request, depth_cam, points)[0],
-            )
-            for _ in range(runs)
-        ]
         print(f"  in turn with the renderer MLP's own density (the head's teacher), {runs} pairs:")
-        for stage in ("voxels", "visibility", "depth", "queries", "total"):
-            head_ms, teacher_ms = [h[stage] for h, _ in pairs], [t[stage] for _, t in pairs]
-            print(
-                f"    {stage:11s} head median {np.median(head_ms):7.1f} ms, teacher median {np.median(teacher_ms):7.1f}"
-                f" ms; teacher / head {np.median([t / h for h, t in zip(head_ms, teacher_ms, strict=True)]):.2f}x"
-            )
+        _in_turn(engine, teacher, request, depth_cam, points, runs, ("voxels", "visibility", "depth", "queries"))
+    if engine.distilled_encoder:
+        # the same request encoded by the trained encoder the distilled one learned from, in turn: its lever
+        trained = OccupancyEngine(
+            model_dir, threads=threads, precision=precision, onnx_precision=onnx_precision, distilled_encoder=False
+        )
+        print(f"  in turn with the trained encoder (the distilled encoder's teacher), {runs} pairs:")
+        _in_turn(engine, trained, request, depth_cam, points, runs, ("encoder",))
     _speed_ups(engine, request, views, depth_cam, points, pair_count, runs)
     if teacher is not None:
         # the same pairs against the reference of the renderer MLP the head was distilled from
@@ -247,6 +241,25 @@ def _run_bench(
             g = engine.voxels(engine.encode(views), voxel_size=size)
             times.append(1000 * (time.perf_counter() - t0))
         print(f"  {100 * size:.1f} cm ({np.prod(g.grid.shape)} voxels): {_stats(times)}")
+
+
+def _in_turn(engine: OccupancyEngine, teacher: OccupancyEngine, request, depth_cam, points, runs: int, stages) -> None:
+    """Print the stage times of `engine` (a distilled part) and `teacher` (its teacher) on the standard request,
+    each run of one right after the other's, and their per-pair ratios."""
+    standard_request(teacher, request, depth_cam, points)  # warm-up
+    pairs = [
+        (
+            standard_request(engine, request, depth_cam, points)[0],
+            standard_request(teacher, request, depth_cam, points)[0],
+        )
+        for _ in range(runs)
+    ]
+    for stage in (*stages, "total"):
+        ours, theirs = [a[stage] for a, _ in pairs], [b[stage] for _, b in pairs]
+        print(
+            f"    {stage:11s} distilled median {np.median(ours):7.1f} ms, teacher median {np.median(theirs):7.1f}"
+            f" ms; teacher / distilled {np.median([b / a for a, b in zip(ours, theirs, strict=True)]):.2f}x"
+        )
 
 
 def _speed_ups(
@@ -374,12 +387,13 @@ def _onnx_vs_torch(engine: OccupancyEngine, model_dir: Path, views, runs: int) -
     print(f"\nexported parts, 3 views (served in onnxruntime {engine.onnx_precision}):")
     feeds = {"encoder.onnx": {"images": norm.numpy()}, "volume.onnx": {"features": feats.numpy(), **inputs}}
     for name, feed in feeds.items():
-        for onnx_precision in ("fp32", "int8") if engine.onnx_file(name, "int8") != name else ("fp32",):
-            session = engine.onnx_session(name, onnx_precision)
+        # the trained graph, and the distilled or int8 graph that serves it
+        for file in sorted({name, engine.onnx_file(name, "fp32"), engine.onnx_file(name, "int8")}):
+            session = engine.onnx_session_of(file)
             times = timed(lambda s=session, f=feed: s.run(None, f))
-            print(f"  {name:12s} onnxruntime {onnx_precision} {_stats(times)}")
-    print(f"  encoder      torch fp32       {_stats(t_enc)}")
-    print(f"  volume       torch fp32       {_stats(t_vol)}")
+            print(f"  {file:22s} onnxruntime {_stats(times)}")
+    print(f"  encoder (trained), torch fp32 {_stats(t_enc)}")
+    print(f"  volume, torch fp32           {_stats(t_vol)}")
     if engine.precision == "bf16":  # what torch's bf16 would give these parts (served by onnxruntime)
         with torch.inference_mode(), autocast("bf16", torch.device("cpu")):
             b_enc = timed(lambda: net.encoder(norm))

@@ -46,7 +46,13 @@ from occupancy.images import ImageError, decode_rgb, inspect_image
 from occupancy.limits import EngineLimits
 from occupancy.model.network import SourceViews, prepare_views
 from occupancy.model.renderer import DensityMLP, FrozenField, NeuralField
-from occupancy.model_files import DEFAULT_MODEL_DIR, DENSITY_HEAD_FILE, ModelFileError, load_manifest
+from occupancy.model_files import (
+    DEFAULT_MODEL_DIR,
+    DENSITY_HEAD_FILE,
+    DISTILLED_ENCODER_FILE,
+    ModelFileError,
+    load_manifest,
+)
 from occupancy.precision import COMPUTE_PRECISIONS, ONNX_PRECISIONS, autocast, inference_dtype, resolve_precision
 from occupancy.render import (
     AlphaGridMarch,
@@ -207,6 +213,7 @@ class OccupancyEngine:
         onnx_precision: str = "auto",
         reference_precision: str = "fp32",
         density_head: bool = True,
+        distilled_encoder: bool = True,
     ):
         """precision: of the renderer MLP (auto: bf16 where the CPU computes it natively, else fp32).
         reference_precision: of the reference path's MLP, 'fp32' (the oracle) or 'bf16' (for benchmarks that
@@ -215,7 +222,9 @@ class OccupancyEngine:
         the folder has, `occupancy export --int8-calibration`: the U-Net's), or 'auto' (int8 where the folder
         has it).
         density_head: answer density with the folder's distilled density head where it has one (`occupancy
-        distill`); False: with the renderer MLP's own density layers, the head's teacher."""
+        distill`); False: with the renderer MLP's own density layers, the head's teacher.
+        distilled_encoder: encode with the folder's distilled encoder (encoder.distilled.onnx) where it has one;
+        False: with the trained encoder it was distilled from (encoder.onnx)."""
         self.model_dir = Path(model_dir) if model_dir else DEFAULT_MODEL_DIR
         self.manifest = load_manifest(self.model_dir)
         self.check_onnx_precision(self.manifest, onnx_precision)
@@ -223,6 +232,7 @@ class OccupancyEngine:
         self.onnx_precision = "int8" if onnx_precision == "int8" or (onnx_precision == "auto" and int8) else "fp32"
         self.limits = limits or EngineLimits()
         self.model_max_views = self.check_max_views(self.manifest, self.limits.max_views)
+        self.distilled_encoder = distilled_encoder and "distilled_encoder" in self.manifest
         if threads:
             torch.set_num_threads(threads)
         self.threads = torch.get_num_threads()
@@ -294,13 +304,20 @@ class OccupancyEngine:
         return self.workspace.voxel_size
 
     def onnx_file(self, name: str, onnx_precision: str) -> str:
-        """The file that serves exported graph `name` (encoder.onnx or volume.onnx) in `onnx_precision`: in int8
-        its int8 copy where the folder has one, else the graph itself."""
+        """The file that serves exported graph `name` (encoder.onnx or volume.onnx) in `onnx_precision`: the
+        encoder's distilled student where the engine uses one; in int8 the graph's int8 copy where the folder has
+        one; else the graph itself."""
+        if name == "encoder.onnx" and self.distilled_encoder:
+            return DISTILLED_ENCODER_FILE
         return (self.manifest.get("int8") or {}).get("files", {}).get(name, name) if onnx_precision == "int8" else name
 
     def onnx_session(self, name: str, onnx_precision: str):
-        """An onnxruntime session of `onnx_file(name, onnx_precision)`, tuned for this engine: full graph
-        optimisation, the engine's threads, no spin-waiting."""
+        """An onnxruntime session of `onnx_file(name, onnx_precision)` (`onnx_session_of`)."""
+        return self.onnx_session_of(self.onnx_file(name, onnx_precision))
+
+    def onnx_session_of(self, file: str):
+        """An onnxruntime session of the folder's graph `file`, tuned for this engine: full graph optimisation, the
+        engine's threads, no spin-waiting."""
         import onnxruntime as ort
 
         opts = ort.SessionOptions()
@@ -309,8 +326,7 @@ class OccupancyEngine:
         opts.inter_op_num_threads = 1
         # no spin-waiting after a run: spinning onnxruntime threads would compete with the torch stages that follow
         opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        path = self.model_dir / self.onnx_file(name, onnx_precision)
-        return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        return ort.InferenceSession(str(self.model_dir / file), opts, providers=["CPUExecutionProvider"])
 
     # ---- source views ----
 

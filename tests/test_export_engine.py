@@ -17,6 +17,7 @@ from occupancy.data import Scene
 from occupancy.engine import EngineError, OccupancyEngine, SourceView, camera_from_request, decode_image
 from occupancy.limits import EngineLimits
 from occupancy.model import load_checkpoint
+from occupancy.model.encoder import LightEncoder
 from occupancy.model.network import prepare_views
 from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError, load_manifest
 from occupancy.precision import resolve_precision
@@ -48,18 +49,31 @@ def _max_relative_diff(onnx_out: np.ndarray, torch_out: torch.Tensor) -> float:
     return float(np.abs(onnx_out - ref).max() / max(1.0, np.abs(ref).max()))
 
 
+def _light_encoder(manifest: dict) -> LightEncoder:
+    spec = manifest["distilled_encoder"]
+    encoder = LightEncoder(tuple(spec["channels"]), tuple(spec["strides"]))
+    encoder.load_state_dict(torch.load(DEFAULT_MODEL_DIR / spec["weights"], weights_only=True))
+    return encoder.eval()
+
+
 @pytest.mark.parametrize("views", [1, 3, 5])
 def test_onnx_matches_torch(shipped, scene, views):
+    """Each exported graph against its torch module on the same input, then the serving chains end to end: the
+    trained encoder and the renderer MLP against the checkpoint, and what the folder serves (its distilled encoder
+    and density head, where it has them) against the same modules in torch."""
     net, engine = shipped
     sources = _sources(scene, views)
     cfg = net.config
     sv = prepare_views([s.camera for s in sources], [s.image_rgb for s in sources], cfg.image_width, cfg.image_height)
+    teacher = OccupancyEngine(
+        DEFAULT_MODEL_DIR, precision="fp32", onnx_precision="fp32", density_head=False, distilled_encoder=False
+    )
+    normalised = net.normalize(sv.images)
     with torch.no_grad():
-        feats_t = net.encoder(net.normalize(sv.images))
+        feats_t = net.encoder(normalised)
         vol_t = net.unet(net.cost_volume(feats_t, sv.images, sv.projection, sv.image_size))
-    feats_o = engine.encoder.run(None, {"images": net.normalize(sv.images).numpy()})[0]
-    assert _max_relative_diff(feats_o, feats_t) <= 1e-4
-    vol_o = engine.volume_net.run(
+    assert _max_relative_diff(teacher.encoder.run(None, {"images": normalised.numpy()})[0], feats_t) <= 1e-4
+    vol_o = teacher.volume_net.run(
         None,
         {
             "features": feats_t.numpy(),
@@ -68,19 +82,25 @@ def test_onnx_matches_torch(shipped, scene, views):
             "image_size": sv.image_size.numpy(),
         },
     )[0]
-    assert np.abs(vol_o - vol_t.numpy()).max() <= 1e-4  # each exported part against torch on the same input
-    encoded = engine.encode(sources)  # the serving chain end to end: ONNX features into ONNX volume
+    assert np.abs(vol_o - vol_t.numpy()).max() <= 1e-4
     rng = np.random.default_rng(views)
     lo, hi = np.asarray(engine.workspace.bounds_min), np.asarray(engine.workspace.bounds_max)
     pts = torch.from_numpy(rng.uniform(lo, hi, (10_000, 3))).float()
-    teacher = OccupancyEngine(DEFAULT_MODEL_DIR, precision="fp32", onnx_precision="fp32", density_head=False)
     with torch.no_grad():
         alpha_t = net.alpha(vol_t, pts, sv)  # the checkpoint's own MLP
-        pos = net.field.normalized_position(pts)
-        head_sigma_t = engine.field.density_head.density(net.field.point_features(vol_t, pos, pts, sv), pos)
     assert np.abs(teacher.alpha_at(teacher.encode(sources), pts).numpy() - alpha_t.numpy()).max() <= 1e-3
-    head_alpha_t = 1.0 - torch.exp(-head_sigma_t)  # the shipped density head on the torch volume
-    assert np.abs(engine.alpha_at(encoded, pts).numpy() - head_alpha_t.numpy()).max() <= 1e-3
+
+    served_vol_t = vol_t
+    if engine.distilled_encoder:
+        with torch.no_grad():
+            light_t = _light_encoder(engine.manifest)(normalised)
+            served_vol_t = net.unet(net.cost_volume(light_t, sv.images, sv.projection, sv.image_size))
+        assert _max_relative_diff(engine.encoder.run(None, {"images": normalised.numpy()})[0], light_t) <= 1e-4
+    with torch.no_grad():
+        pos = net.field.normalized_position(pts)
+        served_sigma_t = engine.field.density_mlp.density(net.field.point_features(served_vol_t, pos, pts, sv), pos)
+    served_alpha_t = 1.0 - torch.exp(-served_sigma_t)
+    assert np.abs(engine.alpha_at(engine.encode(sources), pts).numpy() - served_alpha_t.numpy()).max() <= 1e-3
 
 
 def test_manifest_describes_the_files(shipped):
