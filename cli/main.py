@@ -95,6 +95,7 @@ def _export(args: argparse.Namespace) -> None:
 
 
 def _distill(args: argparse.Namespace) -> None:
+    from occupancy.model_files import ModelFileError
     from occupancy_export.distill import DistillOptions, distill_model
 
     given = {name: getattr(args, name) for name in DISTILL_OPTIONS if getattr(args, name) is not None}
@@ -103,7 +104,7 @@ def _distill(args: argparse.Namespace) -> None:
         path = distill_model(
             args.model, args.data, args.out, opts, args.threads, args.version, int8_eval_results=args.int8_eval
         )
-    except ValueError as e:
+    except (ValueError, OSError, ModelFileError) as e:
         sys.exit(f"occupancy distill: {e}")
     print(path)
 
@@ -211,9 +212,9 @@ DISTILL_OPTIONS = {
     "seed": "(default 0)",
     "encoder_feature_steps": "with --encoder: steps matching the teacher's features (default 3000)",
     "encoder_volume_steps": "with --encoder: steps matching the teacher's neural volume (default 3000)",
-    "encoder_batch": "images per feature step (default 8)",
-    "encoder_scenes": "training scenes per dataset of the feature phase (default 40)",
-    "encoder_volume_scenes": "training scenes per dataset of the volume phase (default 20)",
+    "encoder_batch": "with --encoder: images per feature step (default 8)",
+    "encoder_scenes": "with --encoder: training scenes per dataset of the feature phase (default 40)",
+    "encoder_volume_scenes": "with --encoder: training scenes per dataset of the volume phase (default 20)",
 }
 SERVE_FLAG_ALIASES = {"model_dir": "--model", "request_timeout_s": "--request-timeout"}  # short names kept
 SECRET_SETTINGS = ("api_key",)  # never a flag: every user of the machine can read a command line
@@ -354,8 +355,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--encoder",
         action="store_true",
-        help="also distil a lighter encoder (encoder.distilled.onnx, served in its place): 2.3x faster, and on the "
-        "shipped model 0.3-1.1 mm more depth error (docs/engine.md)",
+        help="also distil a lighter encoder (encoder.distilled.onnx, served in its place): on the shipped model twice "
+        "as fast (70 -> 35 ms for 3 views) and 0.3-1.1 mm more depth error (docs/engine.md)",
     )
     for name, help_text in DISTILL_OPTIONS.items():
         p.add_argument(f"--{name.replace('_', '-')}", type=int, default=None, help=help_text)

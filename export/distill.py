@@ -373,10 +373,7 @@ def distill_encoder(
     teacher = OccupancyEngine(
         model_dir, threads=threads, onnx_precision="fp32", density_head=False, distilled_encoder=False
     )
-    checkpoint = model_dir / CHECKPOINT_FILE
-    if not checkpoint.exists():
-        raise ValueError(f"{checkpoint}: missing; distilling an encoder needs the folder's training checkpoint")
-    net, _ = load_checkpoint(checkpoint)
+    net, _ = load_checkpoint(model_dir / CHECKPOINT_FILE)
     torch.manual_seed(opts.seed)
     student = LightEncoder(opts.encoder_channels, opts.encoder_strides, net.config.feature_channels)
     t0 = time.perf_counter()
@@ -396,6 +393,7 @@ def distill_encoder(
         "weights": DISTILLED_ENCODER_WEIGHTS,
         "channels": list(opts.encoder_channels),
         "strides": list(opts.encoder_strides),
+        "out_channels": student.out_channels,
         "teacher": {"file": "encoder.onnx", "sha256": teacher.manifest["files"]["encoder.onnx"]["sha256"]},
         "data": [str(d) for d in datasets],
         "train_settings": list(TRAIN_SETTINGS),
@@ -430,6 +428,9 @@ def distill_model(
         raise ValueError(f"--out {out} is the model folder itself: write the distilled folder elsewhere")
     if not datasets:
         raise ValueError("--data: give at least one dataset folder")
+    int8_eval = json.loads(Path(int8_eval_results).read_text()) if int8_eval_results else None
+    if opts.encoder and not (model_dir / CHECKPOINT_FILE).exists():
+        raise ValueError(f"{model_dir / CHECKPOINT_FILE}: missing; distilling an encoder needs the training checkpoint")
     torch.set_num_threads(threads)
     teacher = OccupancyEngine(model_dir, threads=threads, precision="fp32", density_head=False, distilled_encoder=False)
     train = load_dataset(datasets[0], "train", limit=opts.train_scenes)
@@ -443,6 +444,8 @@ def distill_model(
     manifest = copy.deepcopy(teacher.manifest)  # its files' checksums verified as the teacher loaded them
     for key in ("density_head", "distilled_encoder"):
         manifest.pop(key, None)
+    if manifest.get("int8"):
+        manifest["int8"].pop("eval", None)  # the teacher's served figures do not describe the new folder
     manifest["files"] = {name: entry for name, entry in manifest["files"].items() if name not in DISTILLED_FILES}
     for name in manifest["files"]:
         shutil.copyfile(model_dir / name, out / name)
@@ -517,11 +520,9 @@ def distill_model(
             }
     if version:
         manifest["version"] = version
-    if manifest.get("int8"):
-        manifest["int8"].pop("eval", None)
+    if manifest.get("int8") and int8_eval:
+        manifest["int8"]["eval"] = json_safe(int8_eval)
     _write_manifest(out, manifest)
-    if int8_eval_results:
-        record_int8_eval(out, int8_eval_results)
     p = spec["parity"]
     us = spec["mlp_us_per_point"]
     log(
@@ -537,18 +538,23 @@ def distill_model(
 def record_int8_eval(model_dir: str | Path, results: str | Path) -> Path:
     """Record `occupancy eval --served model_dir --onnx-precision int8`'s results.json as the folder's served
     evaluation (manifest int8.eval, what the README's figures and GET /model report); returns the manifest path.
-    A release evaluates the folder it wrote, then records the figures without writing the weights again."""
+    A release evaluates the folder where it lies, then records the figures without writing the weights again.
+    Refused: results whose model rows name another folder (a relative model_path read from the current
+    directory, as eval wrote it) or another precision."""
     model_dir = Path(model_dir)
     manifest = load_manifest(model_dir)
     if not manifest.get("int8"):
         raise ValueError(f"{model_dir}: has no int8 graphs, so no served int8 evaluation to record")
     evaluation = json.loads(Path(results).read_text())
-    paths = {str(Path(row.get("model_path", "")).resolve()) for row in evaluation.get("rows", [])}
+    rows = [row for row in evaluation.get("rows", []) if row.get("predictor") == "model"]
+    if not rows:
+        raise ValueError(f"{results}: has no rows of the model (predictor 'model')")
+    paths = {str(Path(str(row.get("model_path"))).resolve()) for row in rows}  # relative to this directory
     if paths != {str(model_dir.resolve())}:
-        raise ValueError(f"{results}: its rows evaluate {sorted(paths)}, not {model_dir}")
-    precisions = {row.get("onnx_precision") for row in evaluation["rows"]}
+        raise ValueError(f"{results}: its model rows evaluate {sorted(paths)}, not {model_dir}")
+    precisions = {row.get("onnx_precision") for row in rows}
     if precisions != {"int8"}:
-        raise ValueError(f"{results}: its rows were served in {sorted(map(str, precisions))}, not int8")
+        raise ValueError(f"{results}: its model rows were served in {sorted(map(str, precisions))}, not int8")
     manifest["int8"]["eval"] = json_safe(evaluation)
     _write_manifest(model_dir, manifest)
     return model_dir / "manifest.json"

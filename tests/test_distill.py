@@ -83,7 +83,7 @@ def test_the_engine_encodes_with_the_distilled_encoder_its_onnx_graph_of_the_wei
     assert student.onnx_files["encoder.onnx"] == "encoder.distilled.onnx"
     assert teacher.onnx_files["encoder.onnx"] == "encoder.onnx"
     spec = student.manifest["distilled_encoder"]
-    encoder = LightEncoder(tuple(spec["channels"]), tuple(spec["strides"]))
+    encoder = LightEncoder(tuple(spec["channels"]), tuple(spec["strides"]), spec["out_channels"])
     encoder.load_state_dict(torch.load(distilled / spec["weights"], weights_only=True))
     scene = Scene.load(sim_dataset / "scene_0002")
     names = [scene.find("eye_left", p)[0] for p in (0, 7, 14)]
@@ -224,7 +224,11 @@ def test_record_eval_writes_the_folders_own_served_figures_and_refuses_others(di
     run = subprocess.run([*cli, str(good)], capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr
     assert load_manifest(model)["int8"]["eval"]["rows"] == rows
-    for problem, row in (("evaluate", {"model_path": str(distilled)}), ("served in", {"onnx_precision": "fp32"})):
+    for problem, row in (
+        ("evaluate", {"model_path": str(distilled)}),
+        ("served in", {"onnx_precision": "fp32"}),
+        ("no rows of the model", {"predictor": "sgbm"}),
+    ):
         bad = tmp_path / "bad.json"
         bad.write_text(json.dumps({"rows": [{**rows[0], **row}]}))
         run = subprocess.run([*cli, str(bad)], capture_output=True, text=True, timeout=120)

@@ -51,7 +51,7 @@ def _max_relative_diff(onnx_out: np.ndarray, torch_out: torch.Tensor) -> float:
 
 def _light_encoder(manifest: dict) -> LightEncoder:
     spec = manifest["distilled_encoder"]
-    encoder = LightEncoder(tuple(spec["channels"]), tuple(spec["strides"]))
+    encoder = LightEncoder(tuple(spec["channels"]), tuple(spec["strides"]), spec["out_channels"])
     encoder.load_state_dict(torch.load(DEFAULT_MODEL_DIR / spec["weights"], weights_only=True))
     return encoder.eval()
 

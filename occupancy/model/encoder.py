@@ -1,5 +1,5 @@
 """2-D feature encoders: the trained FeatureEncoder (9 conv layers, two stride-2 stages, 32 channels at H/4 x W/4)
-and LightEncoder, its norm-free distilled student."""
+and LightEncoder, its distilled student with GroupNorm only at H/4."""
 
 from __future__ import annotations
 
