@@ -1,5 +1,5 @@
-"""`occupancy distill`: a model folder plus a lighter encoder distilled from its encoder and a narrower density head
-(density.pt) distilled from its renderer MLP.
+"""`occupancy distill`: a model folder plus a narrower density head (density.pt) distilled from its renderer MLP
+and, with `--encoder`, a lighter encoder distilled from its trained encoder.
 
 The encoder (`LightEncoder`, encoder.distilled.onnx and its weights encoder_distilled.pt) learns in two phases:
 the teacher's features image by image (every camera of the training scenes, scene and empty-scene images), then
@@ -129,15 +129,20 @@ def fit_head(x: torch.Tensor, logit: torch.Tensor, opts: DistillOptions, log=pri
     return head.eval()
 
 
-def per_point_us(frozen: FrozenField, x: torch.Tensor, runs: int = 5) -> float:
-    """Median time per point (microseconds) of `frozen`'s MLP on inputs x (N, C + 3)."""
-    frozen.density(x[:, :-3], x[:, -3:])
+def _median_s(fn, runs: int) -> float:
+    """Median seconds of `runs` calls of fn(), after one call to warm up."""
+    fn()
     times = []
     for _ in range(runs):
         t0 = time.perf_counter()
-        frozen.density(x[:, :-3], x[:, -3:])
+        fn()
         times.append(time.perf_counter() - t0)
-    return 1e6 * float(np.median(times)) / len(x)
+    return float(np.median(times))
+
+
+def per_point_us(frozen: FrozenField, x: torch.Tensor, runs: int = 5) -> float:
+    """Median time per point (microseconds) of `frozen`'s MLP on inputs x (N, C + 3)."""
+    return 1e6 * _median_s(lambda: frozen.density(x[:, :-3], x[:, -3:]), runs) / len(x)
 
 
 def served_parity(teacher: OccupancyEngine, student: OccupancyEngine, scenes, settings=PARITY_SETTINGS) -> dict:
@@ -355,13 +360,7 @@ def encoder_errors(engine, net: OccupancyNet, student: LightEncoder, samples) ->
 
 def encoder_ms(session, images: np.ndarray, runs: int = 7) -> float:
     """Median ms of an onnxruntime encoder session on normalised images (V, 3, H, W)."""
-    session.run(None, {"images": images})
-    times = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        session.run(None, {"images": images})
-        times.append(1000 * (time.perf_counter() - t0))
-    return float(np.median(times))
+    return 1000 * _median_s(lambda: session.run(None, {"images": images}), runs)
 
 
 def distill_encoder(
