@@ -111,10 +111,10 @@ def _distill(args: argparse.Namespace) -> None:
 
 def _record_eval(args: argparse.Namespace) -> None:
     from occupancy.model_files import ModelFileError
-    from occupancy_export.distill import record_int8_eval
+    from occupancy_export.distill import record_eval
 
     try:
-        path = record_int8_eval(args.model, args.int8_eval)
+        path = record_eval(args.model, args.eval, args.int8_eval)
     except (ValueError, OSError, ModelFileError) as e:
         sys.exit(f"occupancy record-eval: {e}")
     print(path)
@@ -198,6 +198,7 @@ def _bench(args: argparse.Namespace) -> None:
         threads=args.threads,
         precision=args.precision,
         onnx_precision=args.onnx_precision,
+        against=args.against,
     )
 
 
@@ -355,8 +356,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--encoder",
         action="store_true",
-        help="also distil a lighter encoder (encoder.distilled.onnx, served in its place): on the shipped model twice "
-        "as fast (70 -> 35 ms for 3 views) and 0.3-1.1 mm more depth error (docs/engine.md)",
+        help="also distil a lighter encoder: the folder serves the network with it in place of the trained one (on "
+        "the shipped model twice as fast, 70 -> 35 ms for 3 views, and 0.3-1.1 mm more depth error; docs/engine.md)",
     )
     for name, help_text in DISTILL_OPTIONS.items():
         p.add_argument(f"--{name.replace('_', '-')}", type=int, default=None, help=help_text)
@@ -366,11 +367,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_distill)
 
     p = sub.add_parser(
-        "record-eval", help="record a model folder's served int8 evaluation in its manifest (a release's last step)"
+        "record-eval", help="record a model folder's evaluations in its manifest (a release's last step)"
     )
     p.add_argument("--model", required=True, help="model folder")
     p.add_argument(
-        "--int8-eval", required=True, help="results.json of `occupancy eval --served MODEL --onnx-precision int8`"
+        "--eval", default=None, help="results.json of `occupancy eval --model MODEL/model.pt` (baselines too)"
+    )
+    p.add_argument(
+        "--int8-eval", default=None, help="results.json of `occupancy eval --served MODEL --onnx-precision int8`"
     )
     p.set_defaults(func=_record_eval)
 
@@ -390,6 +394,12 @@ def build_parser() -> argparse.ArgumentParser:
         choices=ONNX_PRECISIONS,
         default="auto",
         help="of the ONNX graphs (int8: the U-Net's int8 copy)",
+    )
+    p.add_argument(
+        "--against",
+        default=None,
+        help="another model folder (a distilled network's teacher, the last release): the standard request served "
+        "by both in turn, stage by stage",
     )
     p.set_defaults(func=_bench)
 

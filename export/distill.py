@@ -1,11 +1,13 @@
 """`occupancy distill`: a model folder plus a narrower density head (density.pt) distilled from its renderer MLP
-and, with `--encoder`, a lighter encoder distilled from its trained encoder.
+and, with `--encoder`, the folder's network with a lighter encoder distilled from its own.
 
-The encoder (`LightEncoder`, encoder.distilled.onnx and its weights encoder_distilled.pt) learns in two phases:
-the teacher's features image by image (every camera of the training scenes, scene and empty-scene images), then
-the neural volume those features give through the teacher's own cost volume and U-Net (model.pt), on whole source
-sets (the TRAIN_SETTINGS and random sets of 1 to 8 of a scene's cameras). The volume is what the renderer reads,
-so the second phase spends the student's capacity where the answers depend on it.
+The student network (a `LightEncoder` in place of the trained encoder; model.pt's cost volume, U-Net and renderer)
+learns in two phases: the teacher's features image by image (every camera of the training scenes, scene and
+empty-scene images), then the neural volume those features give through the teacher's frozen U-Net, on whole
+source sets (the TRAIN_SETTINGS and random sets of 1 to 8 of a scene's cameras). The volume is what the renderer
+reads, so the second phase spends the student's capacity where the answers depend on it. The new folder is a model
+of its own: model.pt of the student network, exported as `occupancy export` exports (its int8 U-Net calibrated on
+the first dataset), with the distillation in the manifest's `distilled_encoder`.
 
 The head (`DensityMLP`) reads the MLP's inputs (volume features, source colour statistics, position) and is fitted
 to the MLP's density logit s (alpha = 1 - exp(-softplus(s))), clamped to +-LOGIT_RANGE, on points of training
@@ -13,7 +15,7 @@ scenes encoded from several source settings (1 to 8 eye views, the eye pair, the
 voxel centre, the 1 cm centres near surfaces jittered by up to half a voxel, and uniform points. The folder it
 writes answers occupancy, depth, visibility and queries with the head; colour still comes from the full MLP.
 
-The head is fitted on volumes of the new folder's own encoder. Deterministic for a given machine and thread count:
+The head is fitted on volumes of the new folder's own network. Deterministic for a given machine and thread count:
 the same arguments write the same weights again, so a release writes the folder that was evaluated
 (CONTRIBUTING.md).
 """
@@ -35,19 +37,12 @@ import torch.nn.functional as F
 from occupancy.data import head_pose_index, load_dataset, setting_cameras, setting_source_cameras
 from occupancy.engine import EncodedScene, OccupancyEngine, SourceView
 from occupancy.evaluate import json_safe
+from occupancy.grid import WorkspaceGrid
 from occupancy.model import load_checkpoint
-from occupancy.model.encoder import LightEncoder
-from occupancy.model.network import OccupancyNet, prepare_views
+from occupancy.model.network import OccupancyNet, SourceViews, prepare_views
 from occupancy.model.renderer import DensityMLP, FrozenField
-from occupancy.model_files import (
-    DENSITY_HEAD_FILE,
-    DISTILLED_ENCODER_FILE,
-    DISTILLED_ENCODER_WEIGHTS,
-    DISTILLED_FILES,
-    file_entry,
-    load_manifest,
-)
-from occupancy_export.onnx_export import CHECKPOINT_FILE, export_encoder
+from occupancy.model_files import DENSITY_HEAD_FILE, file_entry, load_manifest
+from occupancy_export.onnx_export import CHECKPOINT_FILE, export_model
 
 LOGIT_RANGE = 6.0  # beyond +-6 only the side matters: alpha < 0.0025 or > 0.9975
 TRAIN_SETTINGS = ("left_mid", "stereo_mid", "left_lmr", "left_n5", "left_n8", "static_only")
@@ -186,9 +181,9 @@ SURFACE_ALPHA = 0.02
 
 @dataclass
 class VolumeSample:
-    """One source set of the encoder's volume phase: images (V, 3, H, W) uint8 at the model size, their projection
-    (V, 3, 4) and image_size (V, 2) (`SourceViews`), the teacher's features (V, C, H/4, W/4) and neural volume
-    (1, C', nx, ny, nz) on them, float16, and the volume error's weight (1, 1, nx, ny, nz) (SURFACE_WEIGHT)."""
+    """One source set of the encoder's volume and joint phases: images (V, 3, H, W) uint8 at the model size, their
+    projection (V, 3, 4) and image_size (V, 2) (`SourceViews`), the teacher's features (V, C, H/4, W/4) and neural
+    volume (1, C', nx, ny, nz) on them, float16, and the volume error's weight (1, 1, nx, ny, nz) (SURFACE_WEIGHT)."""
 
     images: torch.Tensor
     projection: torch.Tensor
@@ -196,6 +191,9 @@ class VolumeSample:
     features: torch.Tensor
     volume: torch.Tensor
     weight: torch.Tensor
+
+    def views(self) -> SourceViews:
+        return SourceViews(self.images.float() / 255.0, self.projection, self.image_size, [])
 
 
 def _normalise(engine: OccupancyEngine, images_u8: torch.Tensor) -> torch.Tensor:
@@ -281,56 +279,69 @@ def _channel_scale(x: torch.Tensor) -> torch.Tensor:
     return x.float().std(dim=dims, keepdim=True) + 1e-3
 
 
+def student_network(net: OccupancyNet, opts: DistillOptions) -> OccupancyNet:
+    """`net` with a fresh LightEncoder of `opts`' layers in place of its encoder: the same cost volume, U-Net (a
+    copy) and renderer."""
+    config = net.config.updated(
+        {"encoder_channels": list(opts.encoder_channels), "encoder_strides": list(opts.encoder_strides)},
+        "distill options",
+    )
+    torch.manual_seed(opts.seed)
+    student = OccupancyNet(config)
+    student.load_state_dict({k: v for k, v in net.state_dict().items() if not k.startswith("encoder.")}, strict=False)
+    return student
+
+
+def _log_step(log, phase: str, step: int, steps: int, loss: float, t0: float) -> None:
+    if (step + 1) % 500 == 0 or step + 1 == steps:
+        log(f"  {phase} step {step + 1}/{steps}: loss {loss:.4f} ({time.perf_counter() - t0:.0f} s)")
+
+
 def fit_encoder_features(
-    engine: OccupancyEngine, student: LightEncoder, images, features, opts: DistillOptions, log=print
+    engine: OccupancyEngine, student: OccupancyNet, images, features, opts: DistillOptions, log=print
 ) -> None:
-    """Phase 1, in place: the student's features against the teacher's on single images (batches of
+    """Phase 1, in place: the student's encoder features against the teacher's on single images (batches of
     opts.encoder_batch), per-channel normalised squared error, Adam with a cosine schedule."""
     gen = torch.Generator().manual_seed(opts.seed)
     scale = _channel_scale(features[:256])
-    opt = torch.optim.Adam(student.parameters(), lr=opts.encoder_feature_lr)
+    encoder = student.encoder.train()
+    opt = torch.optim.Adam(encoder.parameters(), lr=opts.encoder_feature_lr)
     sched = _cosine(opt, opts.encoder_feature_steps)
     t0 = time.perf_counter()
     for step in range(opts.encoder_feature_steps):
         idx = torch.randint(0, len(images), (opts.encoder_batch,), generator=gen)
-        loss = (((student(_normalise(engine, images[idx])) - features[idx].float()) / scale) ** 2).mean()
+        loss = (((encoder(_normalise(engine, images[idx])) - features[idx].float()) / scale) ** 2).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
         sched.step()
-        if (step + 1) % 500 == 0 or step + 1 == opts.encoder_feature_steps:
-            log(
-                f"  features step {step + 1}/{opts.encoder_feature_steps}: loss {loss.item():.4f} "
-                f"({time.perf_counter() - t0:.0f} s)"
-            )
+        _log_step(log, "features", step, opts.encoder_feature_steps, loss.item(), t0)
 
 
-def _student_volume(engine, net: OccupancyNet, student: LightEncoder, sample: VolumeSample):
-    """(student features, neural volume) of one sample through the teacher's torch cost volume and U-Net."""
-    features = student(_normalise(engine, sample.images))
-    images = sample.images.float() / 255.0
-    return features, net.unet(net.cost_volume(features, images, sample.projection, sample.image_size))
+def _student_volume(student: OccupancyNet, sample: VolumeSample) -> tuple[torch.Tensor, torch.Tensor, SourceViews]:
+    """(student features, neural volume, source views) of one sample through the student network."""
+    views = sample.views()
+    features = student.encoder(student.normalize(views.images))
+    volume = student.unet(student.cost_volume(features, views.images, views.projection, views.image_size))
+    return features, volume, views
 
 
-def fit_encoder_volume(
-    engine: OccupancyEngine, net: OccupancyNet, student: LightEncoder, samples, opts: DistillOptions, log=print
-) -> None:
-    """Phase 2, in place: the neural volume of the student's features (through the teacher's frozen cost volume and
-    U-Net) against the teacher's, weighted towards surfaces (SURFACE_WEIGHT), plus VOLUME_FEATURE_WEIGHT x the
-    feature error, one source set per step."""
-    for p in net.parameters():
-        p.requires_grad_(False)
+def fit_encoder_volume(student: OccupancyNet, samples, opts: DistillOptions, log=print) -> None:
+    """Phase 2, in place: the neural volume of the student's features (through its frozen copy of the teacher's
+    U-Net) against the teacher's, weighted towards surfaces (SURFACE_WEIGHT), plus VOLUME_FEATURE_WEIGHT
+    x the feature error, one source set per step."""
+    student.unet.requires_grad_(False)
     volume_scale = _channel_scale(torch.cat([s.volume for s in samples[:32]]))
     feature_scale = _channel_scale(torch.cat([s.features for s in samples[:32]]))
     order = torch.randint(
         0, len(samples), (opts.encoder_volume_steps,), generator=torch.Generator().manual_seed(opts.seed)
     )
-    opt = torch.optim.Adam(student.parameters(), lr=opts.encoder_volume_lr)
+    opt = torch.optim.Adam(student.encoder.parameters(), lr=opts.encoder_volume_lr)
     sched = _cosine(opt, opts.encoder_volume_steps)
     t0 = time.perf_counter()
     for step, i in enumerate(order.tolist()):
         sample = samples[i]
-        features, volume = _student_volume(engine, net, student, sample)
+        features, volume, _ = _student_volume(student, sample)
         volume_error = (((volume - sample.volume.float()) / volume_scale) ** 2 * sample.weight).sum(1)
         feature_error = (((features - sample.features.float()) / feature_scale) ** 2).mean()
         loss = volume_error.mean() / sample.weight.mean() / volume.shape[1] + VOLUME_FEATURE_WEIGHT * feature_error
@@ -338,24 +349,44 @@ def fit_encoder_volume(
         loss.backward()
         opt.step()
         sched.step()
-        if (step + 1) % 500 == 0 or step + 1 == opts.encoder_volume_steps:
-            log(
-                f"  volume step {step + 1}/{opts.encoder_volume_steps}: loss {loss.item():.4f} "
-                f"({time.perf_counter() - t0:.0f} s)"
-            )
+        _log_step(log, "volume", step, opts.encoder_volume_steps, loss.item(), t0)
+    student.unet.requires_grad_(True)
+
+
+def _density_logit(student: OccupancyNet, volume, points_world, views) -> torch.Tensor:
+    field = student.field
+    pos = field.normalized_position(points_world)
+    return field.mlp.density_logit(field.point_features(volume, pos, points_world, views), pos)
 
 
 @torch.no_grad()
-def encoder_errors(engine, net: OccupancyNet, student: LightEncoder, samples) -> dict:
-    """Relative squared error, sum (student - teacher)^2 / sum teacher^2, of the features and of the volume."""
+def student_errors(engine: OccupancyEngine, student: OccupancyNet, samples) -> dict:
+    """The student against the teacher on held-out samples: relative squared error, sum (student - teacher)^2 /
+    sum teacher^2, of the features and of the volume; and at the 1 cm workspace centres the IoU of their occupied
+    voxels (alpha >= 0.5: logit > 0), mean and least, and the mean |logit difference| (clamped to +-LOGIT_RANGE)."""
     f_err = f_ref = v_err = v_ref = 0.0
+    ious, logit_diff = [], []
+    ws = engine.workspace
+    centres = torch.from_numpy(WorkspaceGrid(ws.bounds_min, ws.bounds_max, 0.01).centers()).float()
     for s in samples:
-        features, volume = _student_volume(engine, net, student, s)
+        features, volume, views = _student_volume(student, s)
         f_err += float(((features - s.features.float()) ** 2).sum())
         f_ref += float((s.features.float() ** 2).sum())
         v_err += float(((volume - s.volume.float()) ** 2).sum())
         v_ref += float((s.volume.float() ** 2).sum())
-    return {"sources": len(samples), "feature_rel_sq_error": f_err / f_ref, "volume_rel_sq_error": v_err / v_ref}
+        mine = _density_logit(student, volume, centres, views).clamp(-LOGIT_RANGE, LOGIT_RANGE)
+        theirs = _density_logit(student, s.volume.float(), centres, views).clamp(-LOGIT_RANGE, LOGIT_RANGE)
+        both, either = int(((mine > 0) & (theirs > 0)).sum()), int(((mine > 0) | (theirs > 0)).sum())
+        ious.append(both / max(either, 1))
+        logit_diff.append(float((mine - theirs).abs().mean()))
+    return {
+        "sources": len(samples),
+        "feature_rel_sq_error": f_err / f_ref,
+        "volume_rel_sq_error": v_err / v_ref,
+        "occupied_iou_mean": float(np.mean(ious)),
+        "occupied_iou_min": min(ious),
+        "logit_abs_diff_mean": float(np.mean(logit_diff)),
+    }
 
 
 def encoder_ms(session, images: np.ndarray, runs: int = 7) -> float:
@@ -363,18 +394,14 @@ def encoder_ms(session, images: np.ndarray, runs: int = 7) -> float:
     return 1000 * _median_s(lambda: session.run(None, {"images": images}), runs)
 
 
-def distill_encoder(
+def distill_network(
     model_dir: Path, datasets, opts: DistillOptions, threads: int, log=print
-) -> tuple[LightEncoder, dict]:
-    """A LightEncoder distilled from the folder's encoder (its fp32 ONNX graph, and model.pt's cost volume and
-    U-Net for the volume phase) on the training scenes of `datasets`, and its manifest description (without the
-    file entries). Phase 1 matches features image by image, phase 2 the neural volume of whole source sets."""
-    teacher = OccupancyEngine(
-        model_dir, threads=threads, onnx_precision="fp32", density_head=False, distilled_encoder=False
-    )
+) -> tuple[OccupancyNet, dict]:
+    """The folder's network with a LightEncoder distilled from its encoder (`student_network`), in two phases on
+    the training scenes of `datasets` (module docstring), and the manifest's description of the distillation."""
+    teacher = OccupancyEngine(model_dir, threads=threads, onnx_precision="fp32", density_head=False)
     net, _ = load_checkpoint(model_dir / CHECKPOINT_FILE)
-    torch.manual_seed(opts.seed)
-    student = LightEncoder(opts.encoder_channels, opts.encoder_strides, net.config.feature_channels)
+    student = student_network(net, opts)
     t0 = time.perf_counter()
     images, features = feature_set(teacher, datasets, opts)
     log(f"encoder, features: {len(images)} images ({time.perf_counter() - t0:.0f} s)")
@@ -384,23 +411,48 @@ def distill_encoder(
     scenes = [s for data in datasets for s in load_dataset(data, "train", limit=opts.encoder_volume_scenes)]
     samples = volume_set(teacher, scenes, rng)
     log(f"encoder, volume: {len(samples)} source sets from {len(scenes)} scenes")
-    fit_encoder_volume(teacher, net, student, samples, opts, log)
+    fit_encoder_volume(student, samples, opts, log)
     student.eval()
+    del samples
     held_out = volume_set(teacher, load_dataset(datasets[0], "eval", limit=opts.parity_scenes), None)
     spec = {
-        "file": DISTILLED_ENCODER_FILE,
-        "weights": DISTILLED_ENCODER_WEIGHTS,
         "channels": list(opts.encoder_channels),
         "strides": list(opts.encoder_strides),
-        "out_channels": student.out_channels,
-        "teacher": {"file": "encoder.onnx", "sha256": teacher.manifest["files"]["encoder.onnx"]["sha256"]},
+        "teacher": {
+            name: teacher.manifest["files"][name]["sha256"] for name in (CHECKPOINT_FILE, "encoder.onnx", "volume.onnx")
+        },
         "data": [str(d) for d in datasets],
         "train_settings": list(TRAIN_SETTINGS),
         "random_subsets_per_scene": RANDOM_SUBSETS,
-        "volume_source_sets": len(samples),
-        "held_out": {"split": "eval", "scenes": opts.parity_scenes, **encoder_errors(teacher, net, student, held_out)},
+        "source_sets": len(scenes) * (len(TRAIN_SETTINGS) + RANDOM_SUBSETS),
+        "held_out": {"split": "eval", "scenes": opts.parity_scenes, **student_errors(teacher, student, held_out)},
     }
     return student, spec
+
+
+def write_student(model_dir: Path, student: OccupancyNet, out: Path, version: str | None, datasets) -> dict:
+    """Write the student network as a model folder of its own into `out`: model.pt (the teacher checkpoint's
+    training record, the student's weights and model config, `distilled_from` the teacher's sha256), exported as
+    `occupancy export` exports, its int8 U-Net calibrated on the first dataset where the teacher has one. Returns
+    the new manifest (its `eval` empty until `occupancy record-eval --eval`)."""
+    teacher_manifest = load_manifest(model_dir)
+    ckpt = torch.load(model_dir / CHECKPOINT_FILE, map_location="cpu", weights_only=True)
+    ckpt.update(
+        model={k: v.clone() for k, v in student.state_dict().items()},
+        model_config=student.config.to_dict(),
+        optimizer=None,
+        distilled_from={"file": CHECKPOINT_FILE, "sha256": teacher_manifest["files"][CHECKPOINT_FILE]["sha256"]},
+    )
+    torch.save(ckpt, out / CHECKPOINT_FILE)
+    int8 = teacher_manifest.get("int8")
+    export_model(
+        out / CHECKPOINT_FILE,
+        out,
+        version=version or teacher_manifest["version"],
+        int8_calibration=datasets[0] if int8 else None,
+        calibration_scenes=int8["calibration"]["scenes"] if int8 else 8,
+    )
+    return load_manifest(out)
 
 
 def distill_model(
@@ -413,14 +465,15 @@ def distill_model(
     int8_eval_results: str | Path | None = None,
     log=print,
 ) -> Path:
-    """Write `model_dir`'s files, a density head distilled from its renderer MLP and, with `opts.encoder`, an
-    encoder distilled from its trained encoder into `out` (not `model_dir`); returns the manifest path.
+    """Write `model_dir`'s files, or with `opts.encoder` a student network's (`distill_network`), and a density
+    head distilled from the renderer MLP into `out` (not `model_dir`); returns the manifest path.
 
     data: one dataset folder or several. The encoder learns on the training scenes of all of them; the head learns
-    on the first `opts.train_scenes` training scenes of the first, encoded by the new encoder, and the new folder's
-    served answers are checked against `model_dir`'s on the first `opts.parity_scenes` eval scenes of the first.
-    The folder's served evaluation (the int8 rows) no longer describes it and is dropped unless
-    `int8_eval_results` gives the distilled folder's own (`occupancy eval --served OUT --onnx-precision int8`)."""
+    on the first `opts.train_scenes` training scenes of the first, encoded by the new folder's network, and the new
+    folder's served answers are checked against `model_dir`'s on the first `opts.parity_scenes` eval scenes of the
+    first. The folder's served evaluation (the int8 rows) no longer describes it and is dropped unless
+    `int8_eval_results` gives the distilled folder's own (`occupancy eval --served OUT --onnx-precision int8`);
+    with `opts.encoder` the checkpoint's evaluation (`eval`) is dropped too (`occupancy record-eval --eval`)."""
     model_dir, out = Path(model_dir), Path(out)
     datasets = [Path(d) for d in ([data] if isinstance(data, str | Path) else data)]
     if out.resolve() == model_dir.resolve():
@@ -431,7 +484,7 @@ def distill_model(
     if opts.encoder and not (model_dir / CHECKPOINT_FILE).exists():
         raise ValueError(f"{model_dir / CHECKPOINT_FILE}: missing; distilling an encoder needs the training checkpoint")
     torch.set_num_threads(threads)
-    teacher = OccupancyEngine(model_dir, threads=threads, precision="fp32", density_head=False, distilled_encoder=False)
+    teacher = OccupancyEngine(model_dir, threads=threads, precision="fp32", density_head=False)
     train = load_dataset(datasets[0], "train", limit=opts.train_scenes)
     parity = load_dataset(datasets[0], "eval", limit=opts.parity_scenes)
     if not train or not parity:
@@ -440,33 +493,22 @@ def distill_model(
         )
 
     out.mkdir(parents=True, exist_ok=True)
-    manifest = copy.deepcopy(teacher.manifest)  # its files' checksums verified as the teacher loaded them
-    for key in ("density_head", "distilled_encoder"):
-        manifest.pop(key, None)
-    if manifest.get("int8"):
-        manifest["int8"].pop("eval", None)  # the teacher's served figures do not describe the new folder
-    manifest["files"] = {name: entry for name, entry in manifest["files"].items() if name not in DISTILLED_FILES}
-    for name in manifest["files"]:
-        shutil.copyfile(model_dir / name, out / name)
-    for name in DISTILLED_FILES:
-        (out / name).unlink(missing_ok=True)
+    (out / DENSITY_HEAD_FILE).unlink(missing_ok=True)
     if opts.encoder:
-        encoder, encoder_spec = distill_encoder(model_dir, datasets, opts, threads, log)
-        torch.save({k: v.clone() for k, v in encoder.state_dict().items()}, out / DISTILLED_ENCODER_WEIGHTS)
-        cfg = teacher.manifest["model_config"]
-        export_encoder(encoder, out / DISTILLED_ENCODER_FILE, cfg["image_height"], cfg["image_width"], cfg["max_views"])
-        for name in (DISTILLED_ENCODER_FILE, DISTILLED_ENCODER_WEIGHTS):
-            manifest["files"][name] = file_entry(out / name)
+        student, encoder_spec = distill_network(model_dir, datasets, opts, threads, log)
+        manifest = write_student(model_dir, student, out, version, datasets)
         manifest["distilled_encoder"] = encoder_spec
-        _write_manifest(out, manifest)  # the engine below encodes with the new encoder
-    # the head learns the MLP on the volumes it will serve: those of the folder's encoder, distilled or not
-    encoding = OccupancyEngine(
-        out if opts.encoder else model_dir,
-        threads=threads,
-        precision="fp32",
-        density_head=False,
-        distilled_encoder=opts.encoder,
-    )
+    else:
+        manifest = copy.deepcopy(teacher.manifest)  # its files' checksums verified as the teacher loaded them
+        manifest.pop("density_head", None)
+        if manifest.get("int8"):
+            manifest["int8"].pop("eval", None)  # the teacher's served figures do not describe the new folder
+        manifest["files"] = {name: entry for name, entry in manifest["files"].items() if name != DENSITY_HEAD_FILE}
+        for name in manifest["files"]:
+            shutil.copyfile(model_dir / name, out / name)
+    _write_manifest(out, manifest)  # the engine below encodes with the new folder's network
+    # the head learns the MLP on the volumes it will serve: those of the new folder's network
+    encoding = OccupancyEngine(out, threads=threads, precision="fp32", density_head=False)
     rng = np.random.default_rng(opts.seed)
     xs, logits = [], []
     t0 = time.perf_counter()
@@ -495,26 +537,25 @@ def distill_model(
     }
     manifest["density_head"] = spec
     _write_manifest(out, manifest)  # the student engine below loads the folder
-    # parity: the new folder's served answers against model_dir's (its encoder, where distilled, and its MLP)
-
-    student = OccupancyEngine(out, threads=threads, precision="fp32")
+    # parity: the new folder's served answers against model_dir's (its network and MLP)
+    student_engine = OccupancyEngine(out, threads=threads, precision="fp32")
     with torch.inference_mode():
-        spec["parity"] = served_parity(teacher, student, parity)
+        spec["parity"] = served_parity(teacher, student_engine, parity)
         probe = x[:16384].contiguous()
         spec["mlp_us_per_point"] = {
             "teacher": per_point_us(teacher.frozen, probe),
-            "head": per_point_us(student.frozen, probe),
+            "head": per_point_us(student_engine.frozen, probe),
             "threads": threads,
             "precision": "fp32",
         }
         if opts.encoder:
             names = setting_cameras(parity[0], "left_lmr")
-            u8, _ = _model_size_views(student, parity[0], names, [parity[0].rgb(n) for n in names])
-            normalised = _normalise(student, u8).numpy()
+            u8, _ = _model_size_views(student_engine, parity[0], names, [parity[0].rgb(n) for n in names])
+            normalised = _normalise(student_engine, u8).numpy()
             manifest["distilled_encoder"]["ms_per_request"] = {
                 "views": len(names),
                 "teacher": encoder_ms(teacher.encoder, normalised),
-                "student": encoder_ms(student.encoder, normalised),
+                "student": encoder_ms(student_engine.encoder, normalised),
                 "threads": threads,
             }
     if version:
@@ -534,27 +575,58 @@ def distill_model(
     return out / "manifest.json"
 
 
-def record_int8_eval(model_dir: str | Path, results: str | Path) -> Path:
-    """Record `occupancy eval --served model_dir --onnx-precision int8`'s results.json as the folder's served
-    evaluation (manifest int8.eval, what the README's figures and GET /model report); returns the manifest path.
-    A release evaluates the folder where it lies, then records the figures without writing the weights again.
-    Refused: results whose model rows name another folder (a relative model_path read from the current
-    directory, as eval wrote it) or another precision."""
-    model_dir = Path(model_dir)
-    manifest = load_manifest(model_dir)
-    if not manifest.get("int8"):
-        raise ValueError(f"{model_dir}: has no int8 graphs, so no served int8 evaluation to record")
-    evaluation = json.loads(Path(results).read_text())
+def _model_rows(results: Path, evaluation: dict) -> list[dict]:
     rows = [row for row in evaluation.get("rows", []) if row.get("predictor") == "model"]
     if not rows:
         raise ValueError(f"{results}: has no rows of the model (predictor 'model')")
-    paths = {str(Path(str(row.get("model_path"))).resolve()) for row in rows}  # relative to this directory
-    if paths != {str(model_dir.resolve())}:
-        raise ValueError(f"{results}: its model rows evaluate {sorted(paths)}, not {model_dir}")
-    precisions = {row.get("onnx_precision") for row in rows}
-    if precisions != {"int8"}:
-        raise ValueError(f"{results}: its model rows were served in {sorted(map(str, precisions))}, not int8")
-    manifest["int8"]["eval"] = json_safe(evaluation)
+    return rows
+
+
+def _evaluated_paths(rows: list[dict]) -> set[str]:
+    return {str(Path(str(row.get("model_path"))).resolve()) for row in rows}  # relative to this directory
+
+
+def record_eval(
+    model_dir: str | Path, eval_results: str | Path | None = None, int8_eval_results: str | Path | None = None
+) -> Path:
+    """Record evaluations in the folder's manifest without writing its weights again; returns the manifest path.
+
+    eval_results: `occupancy eval --model DIR/model.pt`'s results.json, the checkpoint's evaluation with its
+    baselines (manifest `eval`, as `occupancy export --eval` records it). int8_eval_results: `occupancy eval
+    --served DIR --onnx-precision int8`'s, the folder as served (manifest int8.eval, what the README's figures and
+    GET /model report). A release evaluates the folder where it lies, then records the figures. Refused: results
+    whose model rows evaluate another checkpoint or folder (a relative model_path read from the current
+    directory, as eval wrote it), or served ones in another precision."""
+    model_dir = Path(model_dir)
+    if eval_results is None and int8_eval_results is None:
+        raise ValueError("give --eval, --int8-eval or both")
+    manifest = load_manifest(model_dir)
+    if eval_results is not None:
+        evaluation = json.loads(Path(eval_results).read_text())
+        rows = _model_rows(Path(eval_results), evaluation)
+        if _evaluated_paths(rows) != {str((model_dir / CHECKPOINT_FILE).resolve())}:
+            raise ValueError(
+                f"{eval_results}: its model rows evaluate {sorted(_evaluated_paths(rows))}, not "
+                f"{model_dir / CHECKPOINT_FILE}"
+            )
+        if any("onnx_precision" in row for row in rows):
+            raise ValueError(f"{eval_results}: its model rows are of a served folder, not of the checkpoint")
+        manifest["eval"] = json_safe(evaluation)
+    if int8_eval_results is not None:
+        if not manifest.get("int8"):
+            raise ValueError(f"{model_dir}: has no int8 graphs, so no served int8 evaluation to record")
+        evaluation = json.loads(Path(int8_eval_results).read_text())
+        rows = _model_rows(Path(int8_eval_results), evaluation)
+        if _evaluated_paths(rows) != {str(model_dir.resolve())}:
+            raise ValueError(
+                f"{int8_eval_results}: its model rows evaluate {sorted(_evaluated_paths(rows))}, not {model_dir}"
+            )
+        precisions = {row.get("onnx_precision") for row in rows}
+        if precisions != {"int8"}:
+            raise ValueError(
+                f"{int8_eval_results}: its model rows were served in {sorted(map(str, precisions))}, not int8"
+            )
+        manifest["int8"]["eval"] = json_safe(evaluation)
     _write_manifest(model_dir, manifest)
     return model_dir / "manifest.json"
 

@@ -15,7 +15,7 @@ from torch import nn
 from occupancy.evaluate import json_safe
 from occupancy.model import load_checkpoint
 from occupancy.model.network import OccupancyNet
-from occupancy.model_files import DISTILLED_FILES, MODEL_FILES, file_entry
+from occupancy.model_files import DENSITY_HEAD_FILE, MODEL_FILES, file_entry
 
 OPSET = 20
 CHECKPOINT_FILE = "model.pt"
@@ -171,8 +171,7 @@ def export_model(
     if Path(model_path).resolve() != (out / CHECKPOINT_FILE).resolve():
         shutil.copyfile(model_path, out / CHECKPOINT_FILE)  # the torch model, for parity checks and benchmarks
     (out / CONFIG_FILE).write_text(json.dumps(ckpt.get("config", {}), indent=2) + "\n")
-    for name in DISTILLED_FILES:  # a head or encoder distilled from an earlier export's network
-        (out / name).unlink(missing_ok=True)
+    (out / DENSITY_HEAD_FILE).unlink(missing_ok=True)  # a head distilled from an earlier export's network
     int8 = quantize_int8(out, net, int8_calibration, calibration_scenes) if int8_calibration else None
     if int8 is None:
         for name in INT8_FILES.values():

@@ -7,7 +7,8 @@ once each on other eval scenes and source settings, as a server sees requests. E
 path (the MLP in fp32 at every voxel and every ray sample) compares a reference request with the fast request run
 just before it. Where the model folder has a distilled density head, the pairs are repeated against the reference
 of the renderer MLP it was distilled from, which shows the head's lever; where the fast path's MLP runs in bf16,
-against a bf16 reference, which separates the bf16 lever from the others.
+against a bf16 reference, which separates the bf16 lever from the others. With `against`, another model folder (a
+distilled network's teacher, the release before) serves the same request in turn with this one, stage by stage.
 """
 
 from __future__ import annotations
@@ -135,9 +136,11 @@ def run_bench(
     threads: int | None = None,
     precision: str = "auto",
     onnx_precision: str = "auto",
+    against: str | None = None,
 ) -> None:
     """Print the bench's figures for the model in `model_dir` (None: the shipped model) on the scenes of `data`
-    (`bench_scenes`; None: one simulated scene, in a temporary folder removed at the end)."""
+    (`bench_scenes`; None: one simulated scene, in a temporary folder removed at the end); with `against`, also
+    the same request served in turn by that model folder."""
     with tempfile.TemporaryDirectory(prefix="occupancy-bench-") as workdir:
         scenes, source = bench_scenes(data, Path(workdir))
         _run_bench(
@@ -148,11 +151,19 @@ def run_bench(
             threads,
             precision,
             onnx_precision,
+            Path(against) if against else None,
         )
 
 
 def _run_bench(
-    model_dir: Path, scenes: list, source: str, runs: int, threads: int | None, precision: str, onnx_precision: str
+    model_dir: Path,
+    scenes: list,
+    source: str,
+    runs: int,
+    threads: int | None,
+    precision: str,
+    onnx_precision: str,
+    against: Path | None,
 ) -> None:
     engine = OccupancyEngine(model_dir, threads=threads, precision=precision, onnx_precision=onnx_precision)
     scene = scenes[0]
@@ -194,14 +205,15 @@ def _run_bench(
             model_dir, threads=threads, precision=precision, onnx_precision=onnx_precision, density_head=False
         )
         print(f"  in turn with the renderer MLP's own density (the head's teacher), {runs} pairs:")
-        _in_turn(engine, teacher, request, depth_cam, points, runs, ("voxels", "visibility", "depth", "queries"))
-    if engine.distilled_encoder:
-        # the same request encoded by the trained encoder the distilled one learned from, in turn: its lever
-        trained = OccupancyEngine(
-            model_dir, threads=threads, precision=precision, onnx_precision=onnx_precision, distilled_encoder=False
+        stages = ("voxels", "visibility", "depth", "queries")
+        _in_turn(engine, teacher, request, depth_cam, points, runs, stages, ("head", "MLP"))
+    if against is not None:
+        other = OccupancyEngine(against, threads=threads, precision=precision, onnx_precision=onnx_precision)
+        print(
+            f"  in turn with {other.manifest['name']} {other.manifest['version']} from {against} "
+            f"(its {other.onnx_precision} graphs), {runs} pairs:"
         )
-        print(f"  in turn with the trained encoder (the distilled encoder's teacher), {runs} pairs:")
-        _in_turn(engine, trained, request, depth_cam, points, runs, ("encoder",))
+        _in_turn(engine, other, request, depth_cam, points, runs, STAGES, ("this", "other"))
     _speed_ups(engine, request, views, depth_cam, points, pair_count, runs)
     if teacher is not None:
         # the same pairs against the reference of the renderer MLP the head was distilled from
@@ -243,22 +255,26 @@ def _run_bench(
         print(f"  {100 * size:.1f} cm ({np.prod(g.grid.shape)} voxels): {_stats(times)}")
 
 
-def _in_turn(engine: OccupancyEngine, teacher: OccupancyEngine, request, depth_cam, points, runs: int, stages) -> None:
-    """Print the stage times of `engine` (a distilled part) and `teacher` (its teacher) on the standard request,
-    each run of one right after the other's, and their per-pair ratios."""
-    standard_request(teacher, request, depth_cam, points)  # warm-up
+def _in_turn(
+    engine: OccupancyEngine, other: OccupancyEngine, request, depth_cam, points, runs: int, stages, labels
+) -> None:
+    """Print the stage times of `engine` and `other` (labelled `labels`) on the standard request, each run of one
+    right after the other's, and their per-pair ratios."""
+    standard_request(other, request, depth_cam, points)  # warm-up
     pairs = [
         (
             standard_request(engine, request, depth_cam, points)[0],
-            standard_request(teacher, request, depth_cam, points)[0],
+            standard_request(other, request, depth_cam, points)[0],
         )
         for _ in range(runs)
     ]
+    mine, theirs_label = labels
     for stage in (*stages, "total"):
         ours, theirs = [a[stage] for a, _ in pairs], [b[stage] for _, b in pairs]
+        ratio = np.median([b / a for a, b in zip(ours, theirs, strict=True)])
         print(
-            f"    {stage:11s} distilled median {np.median(ours):7.1f} ms, teacher median {np.median(theirs):7.1f}"
-            f" ms; teacher / distilled {np.median([b / a for a, b in zip(ours, theirs, strict=True)]):.2f}x"
+            f"    {stage:11s} {mine} median {np.median(ours):7.1f} ms, {theirs_label} median "
+            f"{np.median(theirs):7.1f} ms; {theirs_label} / {mine} {ratio:.2f}x"
         )
 
 
@@ -387,12 +403,12 @@ def _onnx_vs_torch(engine: OccupancyEngine, model_dir: Path, views, runs: int) -
     print(f"\nexported parts, 3 views (served in onnxruntime {engine.onnx_precision}):")
     feeds = {"encoder.onnx": {"images": norm.numpy()}, "volume.onnx": {"features": feats.numpy(), **inputs}}
     for name, feed in feeds.items():
-        # the trained graph, and the distilled or int8 graph that serves it
+        # the fp32 graph, and the int8 copy that serves it where there is one
         for file in sorted({name, engine.onnx_file(name, "fp32"), engine.onnx_file(name, "int8")}):
             session = engine.onnx_session_of(file)
             times = timed(lambda s=session, f=feed: s.run(None, f))
             print(f"  {file:22s} onnxruntime {_stats(times)}")
-    print(f"  encoder (trained), torch fp32 {_stats(t_enc)}")
+    print(f"  encoder, torch fp32          {_stats(t_enc)}")
     print(f"  volume, torch fp32           {_stats(t_vol)}")
     if engine.precision == "bf16":  # what torch's bf16 would give these parts (served by onnxruntime)
         with torch.inference_mode(), autocast("bf16", torch.device("cpu")):

@@ -12,12 +12,22 @@ from __future__ import annotations
 
 import difflib
 import json
+import math
 import typing
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Literal, Self, TypeVar
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from occupancy.precision import PRECISIONS
 
@@ -182,6 +192,18 @@ class NetworkConfig(FrozenConfig):
         strict=False, description="per-channel standard deviation the mean-free RGB images are divided by"
     )
     feature_channels: Count = Field(description="channels of the 2-D image features (model.encoder)")
+    encoder_channels: tuple[Count, ...] | None = Field(
+        None,
+        strict=False,
+        description="null: the trained FeatureEncoder; else a LightEncoder (model.encoder) of 3x3 convolutions with "
+        "these output channels, then a 1x1 convolution to feature_channels (`occupancy distill --encoder`)",
+    )
+    encoder_strides: tuple[Literal[1, 2], ...] | None = Field(
+        None,
+        strict=False,
+        description="with encoder_channels: each convolution's stride, 1 or 2, multiplying to 4 (features at "
+        "H/4 x W/4); null without encoder_channels",
+    )
     volume_channels: Count = Field(description="channels of the neural volume that the 3-D U-Net returns")
     unet_channels: tuple[Count, Count, Count, Count] = Field(
         strict=False, description="channels of the 3-D U-Net's four levels (model.unet)"
@@ -207,6 +229,18 @@ class NetworkConfig(FrozenConfig):
     point_colour_view_share: bool = Field(
         False, description="with point_colours: also the share of the max_views source views that see the point"
     )
+
+    @model_validator(mode="after")
+    def _encoder_layers(self) -> Self:
+        channels, strides = self.encoder_channels, self.encoder_strides
+        if (channels is None) != (strides is None):
+            raise ValueError("give both encoder_channels and encoder_strides, or neither")
+        if strides is not None and (len(strides) != len(channels) or math.prod(strides) != 4):
+            raise ValueError(
+                f"encoder_strides: needs one stride per encoder channel, multiplying to 4, got {list(strides)} "
+                f"for {len(channels)} channels"
+            )
+        return self
 
 
 class ModelConfig(WorkspaceConfig, NetworkConfig):

@@ -49,7 +49,6 @@ from occupancy.model.renderer import DensityMLP, FrozenField, NeuralField
 from occupancy.model_files import (
     DEFAULT_MODEL_DIR,
     DENSITY_HEAD_FILE,
-    DISTILLED_ENCODER_FILE,
     ModelFileError,
     load_manifest,
 )
@@ -213,7 +212,6 @@ class OccupancyEngine:
         onnx_precision: str = "auto",
         reference_precision: str = "fp32",
         density_head: bool = True,
-        distilled_encoder: bool = True,
     ):
         """precision: of the renderer MLP (auto: bf16 where the CPU computes it natively, else fp32).
         reference_precision: of the reference path's MLP, 'fp32' (the oracle) or 'bf16' (for benchmarks that
@@ -222,9 +220,7 @@ class OccupancyEngine:
         the folder has, `occupancy export --int8-calibration`: the U-Net's), or 'auto' (int8 where the folder
         has it).
         density_head: answer density with the folder's distilled density head where it has one (`occupancy
-        distill`); False: with the renderer MLP's own density layers, the head's teacher.
-        distilled_encoder: encode with the folder's distilled encoder (encoder.distilled.onnx) where it has one;
-        False: with the trained encoder it was distilled from (encoder.onnx)."""
+        distill`); False: with the renderer MLP's own density layers, the head's teacher."""
         self.model_dir = Path(model_dir) if model_dir else DEFAULT_MODEL_DIR
         self.manifest = load_manifest(self.model_dir)
         self.check_onnx_precision(self.manifest, onnx_precision)
@@ -232,7 +228,6 @@ class OccupancyEngine:
         self.onnx_precision = "int8" if onnx_precision == "int8" or (onnx_precision == "auto" and int8) else "fp32"
         self.limits = limits or EngineLimits()
         self.model_max_views = self.check_max_views(self.manifest, self.limits.max_views)
-        self.distilled_encoder = distilled_encoder and "distilled_encoder" in self.manifest
         if threads:
             torch.set_num_threads(threads)
         self.threads = torch.get_num_threads()
@@ -304,11 +299,8 @@ class OccupancyEngine:
         return self.workspace.voxel_size
 
     def onnx_file(self, name: str, onnx_precision: str) -> str:
-        """The file that serves exported graph `name` (encoder.onnx or volume.onnx) in `onnx_precision`: the
-        encoder's distilled student where the engine uses one; in int8 the graph's int8 copy where the folder has
-        one; else the graph itself."""
-        if name == "encoder.onnx" and self.distilled_encoder:
-            return DISTILLED_ENCODER_FILE
+        """The file that serves exported graph `name` (encoder.onnx or volume.onnx) in `onnx_precision`: in int8
+        the graph's int8 copy where the folder has one, else the graph itself."""
         return (self.manifest.get("int8") or {}).get("files", {}).get(name, name) if onnx_precision == "int8" else name
 
     def onnx_session(self, name: str, onnx_precision: str):

@@ -1,5 +1,5 @@
-"""The serving model folder: encoder.onnx, volume.onnx, renderer.pt (and a distilled density.pt and encoder) and
-manifest.json with sha256 of each.
+"""The serving model folder: encoder.onnx, volume.onnx, renderer.pt (and a distilled density.pt) and manifest.json
+with sha256 of each.
 
 `load_manifest` verifies every checksum and refuses a corrupted, missing or mismatched file with a message naming it.
 The shipped model is package data of `occupancy` (occupancy/models/default), so an installed wheel serves it as a
@@ -15,10 +15,6 @@ from pathlib import Path
 
 MODEL_FILES = ("encoder.onnx", "volume.onnx", "renderer.pt")
 DENSITY_HEAD_FILE = "density.pt"  # optional: a distilled density head, listed in files and in "density_head"
-# optional: a distilled encoder (its ONNX graph, served, and its torch weights), in files and in "distilled_encoder"
-DISTILLED_ENCODER_FILE = "encoder.distilled.onnx"
-DISTILLED_ENCODER_WEIGHTS = "encoder_distilled.pt"
-DISTILLED_FILES = (DENSITY_HEAD_FILE, DISTILLED_ENCODER_FILE, DISTILLED_ENCODER_WEIGHTS)  # `occupancy distill` adds
 # A folder on disk (the engine opens its files by path): pip installs packages as files, not zipped.
 DEFAULT_MODEL_DIR = Path(str(resources.files("occupancy") / "models" / "default"))
 
@@ -56,8 +52,6 @@ def load_manifest(model_dir: Path | str) -> dict:
         raise ModelFileError(path, f"invalid JSON ({e})") from None
     files = manifest.get("files", {})
     required = MODEL_FILES + ((DENSITY_HEAD_FILE,) if "density_head" in manifest else ())
-    if "distilled_encoder" in manifest:
-        required += (DISTILLED_ENCODER_FILE, DISTILLED_ENCODER_WEIGHTS)
     for name in required:
         if name not in files:
             raise ModelFileError(path, f"lists no sha256 for {name}")

@@ -13,6 +13,7 @@ from test_evaluate import write_tiny_dataset
 
 from occupancy.bench import DEPTH_SIZE, bench_scenes, request_cameras
 from occupancy.data import DataError, load_dataset
+from occupancy.model_files import DEFAULT_MODEL_DIR
 
 
 def test_a_dataset_without_eval_scenes_benches_its_other_scenes(tmp_path):
@@ -46,7 +47,7 @@ def test_the_request_on_the_simulated_rig_and_on_any_other(tmp_path):
 def test_bench_runs_on_a_one_scene_dataset(tmp_path):
     root = write_tiny_dataset(tmp_path / "d", num_poses=3)
     cmd = [sys.executable, "-m", "occupancy_cli", "bench", "--data", str(root), "--runs", "1", "--threads", "1"]
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    out = subprocess.run([*cmd, "--against", str(DEFAULT_MODEL_DIR)], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "standard request, fast path (1 runs)" in out.stdout
     assert "no other scene to vary the request over" in out.stdout
@@ -55,3 +56,8 @@ def test_bench_runs_on_a_one_scene_dataset(tmp_path):
     assert "in turn with the renderer MLP's own density (the head's teacher), 1 pairs:" in out.stdout
     assert "density from the renderer MLP; fast path MLP in " in out.stdout
     assert "density from the density head;" in out.stdout
+    # --against: the same request served by another folder (here the same one) in turn, every stage
+    manifest = json.loads((DEFAULT_MODEL_DIR / "manifest.json").read_text())
+    assert f"in turn with {manifest['name']} {manifest['version']} from {DEFAULT_MODEL_DIR}" in out.stdout
+    for stage in ("encoder", "depth", "total"):
+        assert f"    {stage:11s} this median " in out.stdout and "other / this" in out.stdout, stage

@@ -141,7 +141,9 @@ def test_the_shipped_models_config_loads_and_model_configs_reject_unknown_keys()
     manifest = json.loads(SHIPPED_MANIFEST.read_text())
     shipped = ModelConfig.from_dict(manifest["model_config"])
     assert shipped == ModelConfig.from_config(load_config("cpu"))
-    assert ModelConfig.from_dict(shipped.to_dict()) == shipped and shipped.to_dict() == manifest["model_config"]
+    assert ModelConfig.from_dict(shipped.to_dict()) == shipped
+    # the shipped manifest predates the encoder options: they load as null, the trained FeatureEncoder
+    assert shipped.to_dict() == {**manifest["model_config"], "encoder_channels": None, "encoder_strides": None}
     older = {k: v for k, v in manifest["model_config"].items() if not k.startswith("point_colour_")}
     assert ModelConfig.from_dict(older).point_colour_patch_px == 0.0  # files from before the option: its default
     with pytest.raises(ConfigError) as e:

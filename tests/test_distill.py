@@ -1,5 +1,5 @@
-"""The distilled encoder and density head: `occupancy distill`'s folder, how the engine and the loader use them, and
-the shipped folder's served answers against its teachers'."""
+"""The distilled network and density head: `occupancy distill`'s folder, how the engine and the loader use them,
+`occupancy record-eval`, and the shipped folder's served answers against its teachers'."""
 
 import hashlib
 import json
@@ -12,9 +12,11 @@ import numpy as np
 import pytest
 import torch
 
+from occupancy.config import ConfigError
 from occupancy.data import Scene, head_pose_index
 from occupancy.engine import OccupancyEngine, SourceView
-from occupancy.model.encoder import LightEncoder
+from occupancy.model import load_checkpoint
+from occupancy.model.encoder import FeatureEncoder, LightEncoder
 from occupancy.model.network import prepare_views
 from occupancy.model.renderer import DensityMLP, NeuralField
 from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError, load_manifest
@@ -37,7 +39,6 @@ TINY = DistillOptions(
     encoder_scenes=1,
     encoder_volume_scenes=1,
 )
-ENCODER_FILES = {"encoder.distilled.onnx", "encoder_distilled.pt"}
 
 
 @pytest.fixture(scope="module")
@@ -51,69 +52,90 @@ def _sha(path):
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def test_the_folder_is_the_model_plus_a_checksummed_encoder_and_head(distilled):
+def test_the_folder_is_the_student_network_exported_plus_a_checksummed_head(distilled):
     manifest = load_manifest(distilled)  # verifies every checksum
     source = load_manifest(DEFAULT_MODEL_DIR)
     assert manifest["version"] == "9.9.9"
-    assert set(manifest["files"]) == set(source["files"]) | {"density.pt"} | ENCODER_FILES
-    for name in set(source["files"]) - {"density.pt"} - ENCODER_FILES:
-        assert _sha(distilled / name) == _sha(DEFAULT_MODEL_DIR / name), name
+    assert set(manifest["files"]) == set(source["files"]) | {"density.pt"}
+    for name in ("encoder.onnx", "model.pt"):
+        assert _sha(distilled / name) != _sha(DEFAULT_MODEL_DIR / name), name
+    assert (manifest["model_config"]["encoder_channels"], manifest["model_config"]["encoder_strides"]) == (
+        [8, 8, 16, 16],
+        [2, 2, 1, 1],
+    )
     encoder = manifest["distilled_encoder"]
-    assert (encoder["channels"], encoder["strides"]) == ([8, 8, 16, 16], [2, 2, 1, 1])
-    assert encoder["teacher"]["sha256"] == source["files"]["encoder.onnx"]["sha256"]
-    assert 0.0 < encoder["held_out"]["volume_rel_sq_error"] and encoder["ms_per_request"]["student"] > 0
+    assert encoder["teacher"]["model.pt"] == source["files"]["model.pt"]["sha256"]
+    held_out = encoder["held_out"]
+    assert 0.0 < held_out["volume_rel_sq_error"] and 0.0 <= held_out["occupied_iou_min"] <= 1.0
+    assert encoder["ms_per_request"]["student"] > 0
     spec = manifest["density_head"]
     assert (spec["width"], spec["layers"]) == (16, 2)
-    assert spec["teacher"]["sha256"] == source["files"]["renderer.pt"]["sha256"]
+    assert spec["teacher"]["sha256"] == manifest["files"]["renderer.pt"]["sha256"]
     parity = spec["parity"]
     assert 0.0 <= parity["occupied_iou_min"] <= parity["occupied_iou_mean"] <= 1.0
     assert spec["mlp_us_per_point"]["head"] > 0
-    assert "eval" not in manifest.get("int8", {}), "the teacher's served figures do not describe the new folder"
+    assert manifest["eval"] is None, "the teacher's checkpoint evaluation does not describe the student"
+    assert "eval" not in manifest["int8"], "the teacher's served figures do not describe the new folder"
+    net, ckpt = load_checkpoint(distilled / "model.pt")
+    assert ckpt["distilled_from"]["sha256"] == source["files"]["model.pt"]["sha256"]
+    assert isinstance(net.encoder, LightEncoder)
+    teacher, _ = load_checkpoint(DEFAULT_MODEL_DIR / "model.pt")
+    for name, value in teacher.field.state_dict().items():
+        assert torch.equal(net.field.state_dict()[name], value), "the renderer stays the teacher's"
+    for name, value in teacher.unet.state_dict().items():
+        assert torch.equal(net.unet.state_dict()[name], value), "the U-Net stays the teacher's"
 
 
 def test_the_same_arguments_write_the_same_weights(distilled, sim_dataset, tmp_path):
     distill_model(DEFAULT_MODEL_DIR, sim_dataset, tmp_path / "again", TINY, threads=2, log=lambda _: None)
-    for name in ("density.pt", "encoder_distilled.pt"):
-        assert _sha(tmp_path / "again" / name) == _sha(distilled / name), name
+    assert _sha(tmp_path / "again" / "density.pt") == _sha(distilled / "density.pt")
+    again = torch.load(tmp_path / "again" / "model.pt", weights_only=True)["model"]
+    first = torch.load(distilled / "model.pt", weights_only=True)["model"]
+    assert again.keys() == first.keys() and all(torch.equal(again[k], first[k]) for k in first)
 
 
-def test_the_engine_encodes_with_the_distilled_encoder_its_onnx_graph_of_the_weights(distilled, sim_dataset):
+def test_the_folder_serves_its_student_the_onnx_graphs_of_its_checkpoint(distilled, sim_dataset):
     student = OccupancyEngine(distilled, precision="fp32", onnx_precision="fp32")
-    teacher = OccupancyEngine(distilled, precision="fp32", onnx_precision="fp32", distilled_encoder=False)
-    assert student.onnx_files["encoder.onnx"] == "encoder.distilled.onnx"
-    assert teacher.onnx_files["encoder.onnx"] == "encoder.onnx"
-    spec = student.manifest["distilled_encoder"]
-    encoder = LightEncoder(tuple(spec["channels"]), tuple(spec["strides"]), spec["out_channels"])
-    encoder.load_state_dict(torch.load(distilled / spec["weights"], weights_only=True))
+    teacher = OccupancyEngine(DEFAULT_MODEL_DIR, precision="fp32", onnx_precision="fp32")
+    net, _ = load_checkpoint(distilled / "model.pt")
     scene = Scene.load(sim_dataset / "scene_0002")
     names = [scene.find("eye_left", p)[0] for p in (0, 7, 14)]
     views = prepare_views([scene.camera(n) for n in names], [scene.rgb(n) for n in names], 384, 216)
     images = (views.images.numpy() - student.mean) / student.std
     with torch.no_grad():
-        expected = encoder.eval()(torch.from_numpy(images)).numpy()
+        expected = net.encoder(torch.from_numpy(images))
+        volume = net.unet(net.cost_volume(expected, views.images, views.projection, views.image_size))
     served = student.encoder.run(None, {"images": images})[0]
-    assert served.shape == expected.shape == (3, 32, 54, 96)
-    assert np.abs(served - expected).max() <= 1e-4 * max(1.0, np.abs(expected).max())
+    assert served.shape == tuple(expected.shape) == (3, 32, 54, 96)
+    assert np.abs(served - expected.numpy()).max() <= 1e-4 * max(1.0, float(expected.abs().max()))
     assert not np.allclose(teacher.encoder.run(None, {"images": images})[0], served, atol=1e-2)
+    feeds = {
+        "features": served,
+        "images": views.images.numpy(),
+        "projection": views.projection.numpy(),
+        "image_size": views.image_size.numpy(),
+    }
+    assert np.abs(student.volume_net.run(None, feeds)[0] - volume.numpy()).max() <= 1e-3
 
 
-def test_a_distilled_encoder_the_manifest_describes_must_be_listed(distilled, tmp_path):
-    model = tmp_path / "model"
-    shutil.copytree(distilled, model)
-    manifest = json.loads((model / "manifest.json").read_text())
-    del manifest["files"]["encoder.distilled.onnx"]
-    (model / "manifest.json").write_text(json.dumps(manifest))
-    with pytest.raises(ModelFileError, match="lists no sha256 for encoder.distilled.onnx"):
-        load_manifest(model)
+def test_a_model_config_encoder_needs_both_layer_lists():
+    config = load_checkpoint(DEFAULT_MODEL_DIR / "model.pt")[0].config
+    assert isinstance(load_checkpoint(DEFAULT_MODEL_DIR / "model.pt")[0].encoder, FeatureEncoder)
+    with pytest.raises(ConfigError, match="give both encoder_channels and encoder_strides"):
+        config.updated({"encoder_channels": [8, 16]})
+    with pytest.raises(ConfigError, match="multiplying to 4, got \\[2, 1\\] for 3 channels"):
+        config.updated({"encoder_channels": [8, 16, 16], "encoder_strides": [2, 1]})
+    with pytest.raises(ConfigError, match="encoder_strides"):
+        config.updated({"encoder_channels": [8, 16], "encoder_strides": [4, 1]})
 
 
-def test_without_encoder_the_folder_keeps_the_teachers_encoder(sim_dataset, tmp_path):
+def test_without_encoder_the_folder_keeps_the_teachers_network(sim_dataset, tmp_path):
     opts = replace(TINY, encoder=False)
     distill_model(DEFAULT_MODEL_DIR, sim_dataset, tmp_path / "head", opts, threads=2, log=lambda _: None)
     manifest = load_manifest(tmp_path / "head")
-    assert "distilled_encoder" not in manifest and not ENCODER_FILES & set(manifest["files"])
-    assert not any((tmp_path / "head" / name).exists() for name in ENCODER_FILES)
-    assert OccupancyEngine(tmp_path / "head").onnx_files["encoder.onnx"] == "encoder.onnx"
+    assert "distilled_encoder" not in manifest
+    for name in ("encoder.onnx", "volume.onnx", "volume.int8.onnx", "model.pt"):
+        assert _sha(tmp_path / "head" / name) == _sha(DEFAULT_MODEL_DIR / name), name
 
 
 def test_the_engine_answers_density_with_the_head_and_colour_with_the_mlp(distilled, sim_dataset):
@@ -214,23 +236,33 @@ def test_the_shipped_heads_served_answers_are_its_teachers(sim_dataset):
         assert np.abs(d_a - d_b)[both].mean() <= 0.002, poses
 
 
-def test_record_eval_writes_the_folders_own_served_figures_and_refuses_others(distilled, tmp_path):
+def test_record_eval_writes_the_folders_own_figures_and_refuses_others(distilled, tmp_path):
     model = tmp_path / "model"
     shutil.copytree(distilled, model)
-    rows = [{"predictor": "model", "setting": "left_lmr", "model_path": str(model), "onnx_precision": "int8"}]
-    good = tmp_path / "good.json"
-    good.write_text(json.dumps({"rows": rows}))
-    cli = [sys.executable, "-m", "occupancy_cli", "record-eval", "--model", str(model), "--int8-eval"]
-    run = subprocess.run([*cli, str(good)], capture_output=True, text=True, timeout=120)
+    served = [{"predictor": "model", "setting": "left_lmr", "model_path": str(model), "onnx_precision": "int8"}]
+    checkpoint = [
+        {"predictor": "model", "setting": "left_lmr", "model_path": str(model / "model.pt")},
+        {"predictor": "sgbm", "setting": "left_lmr"},
+    ]
+    good, good_int8 = tmp_path / "good.json", tmp_path / "good_int8.json"
+    good.write_text(json.dumps({"rows": checkpoint}))
+    good_int8.write_text(json.dumps({"rows": served}))
+    cli = [sys.executable, "-m", "occupancy_cli", "record-eval", "--model", str(model)]
+    run = subprocess.run([*cli, "--eval", str(good), "--int8-eval", str(good_int8)], capture_output=True, text=True)
     assert run.returncode == 0, run.stderr
-    assert load_manifest(model)["int8"]["eval"]["rows"] == rows
-    for problem, row in (
-        ("evaluate", {"model_path": str(distilled)}),
-        ("served in", {"onnx_precision": "fp32"}),
-        ("no rows of the model", {"predictor": "sgbm"}),
+    assert load_manifest(model)["int8"]["eval"]["rows"] == served
+    assert load_manifest(model)["eval"]["rows"] == checkpoint
+    for flag, problem, row in (
+        ("--int8-eval", "evaluate", {"model_path": str(distilled)}),
+        ("--int8-eval", "served in", {"onnx_precision": "fp32"}),
+        ("--int8-eval", "no rows of the model", {"predictor": "sgbm"}),
+        ("--eval", "evaluate", {"model_path": str(model)}),
+        ("--eval", "of a served folder", {"model_path": str(model / "model.pt"), "onnx_precision": "fp32"}),
     ):
         bad = tmp_path / "bad.json"
-        bad.write_text(json.dumps({"rows": [{**rows[0], **row}]}))
-        run = subprocess.run([*cli, str(bad)], capture_output=True, text=True, timeout=120)
-        assert run.returncode == 1 and problem in run.stderr and "bad.json" in run.stderr
-    assert load_manifest(model)["int8"]["eval"]["rows"] == rows
+        bad.write_text(json.dumps({"rows": [{**served[0], **row}]}))
+        run = subprocess.run([*cli, flag, str(bad)], capture_output=True, text=True, timeout=120)
+        assert run.returncode == 1 and problem in run.stderr and "bad.json" in run.stderr, (flag, run.stderr)
+    run = subprocess.run(cli, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 1 and "give --eval, --int8-eval or both" in run.stderr
+    assert load_manifest(model)["int8"]["eval"]["rows"] == served

@@ -17,7 +17,6 @@ from occupancy.data import Scene
 from occupancy.engine import EngineError, OccupancyEngine, SourceView, camera_from_request, decode_image
 from occupancy.limits import EngineLimits
 from occupancy.model import load_checkpoint
-from occupancy.model.encoder import LightEncoder
 from occupancy.model.network import prepare_views
 from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError, load_manifest
 from occupancy.precision import resolve_precision
@@ -49,25 +48,16 @@ def _max_relative_diff(onnx_out: np.ndarray, torch_out: torch.Tensor) -> float:
     return float(np.abs(onnx_out - ref).max() / max(1.0, np.abs(ref).max()))
 
 
-def _light_encoder(manifest: dict) -> LightEncoder:
-    spec = manifest["distilled_encoder"]
-    encoder = LightEncoder(tuple(spec["channels"]), tuple(spec["strides"]), spec["out_channels"])
-    encoder.load_state_dict(torch.load(DEFAULT_MODEL_DIR / spec["weights"], weights_only=True))
-    return encoder.eval()
-
-
 @pytest.mark.parametrize("views", [1, 3, 5])
 def test_onnx_matches_torch(shipped, scene, views):
-    """Each exported graph against its torch module on the same input, then the serving chains end to end: the
-    trained encoder and the renderer MLP against the checkpoint, and what the folder serves (its distilled encoder
-    and density head, where it has them) against the same modules in torch."""
+    """Each exported graph against its torch module on the same input, then the serving chains end to end: encoder,
+    U-Net and renderer MLP against the checkpoint, and what the folder serves (its density head, where it has one)
+    against the same modules in torch."""
     net, engine = shipped
     sources = _sources(scene, views)
     cfg = net.config
     sv = prepare_views([s.camera for s in sources], [s.image_rgb for s in sources], cfg.image_width, cfg.image_height)
-    teacher = OccupancyEngine(
-        DEFAULT_MODEL_DIR, precision="fp32", onnx_precision="fp32", density_head=False, distilled_encoder=False
-    )
+    teacher = OccupancyEngine(DEFAULT_MODEL_DIR, precision="fp32", onnx_precision="fp32", density_head=False)
     normalised = net.normalize(sv.images)
     with torch.no_grad():
         feats_t = net.encoder(normalised)
@@ -90,15 +80,9 @@ def test_onnx_matches_torch(shipped, scene, views):
         alpha_t = net.alpha(vol_t, pts, sv)  # the checkpoint's own MLP
     assert np.abs(teacher.alpha_at(teacher.encode(sources), pts).numpy() - alpha_t.numpy()).max() <= 1e-3
 
-    served_vol_t = vol_t
-    if engine.distilled_encoder:
-        with torch.no_grad():
-            light_t = _light_encoder(engine.manifest)(normalised)
-            served_vol_t = net.unet(net.cost_volume(light_t, sv.images, sv.projection, sv.image_size))
-        assert _max_relative_diff(engine.encoder.run(None, {"images": normalised.numpy()})[0], light_t) <= 1e-4
     with torch.no_grad():
         pos = net.field.normalized_position(pts)
-        served_sigma_t = engine.field.density_mlp.density(net.field.point_features(served_vol_t, pos, pts, sv), pos)
+        served_sigma_t = engine.field.density_mlp.density(net.field.point_features(vol_t, pos, pts, sv), pos)
     served_alpha_t = 1.0 - torch.exp(-served_sigma_t)
     assert np.abs(engine.alpha_at(engine.encode(sources), pts).numpy() - served_alpha_t.numpy()).max() <= 1e-3
 

@@ -8,6 +8,8 @@ import math
 import torch
 from torch import nn
 
+from occupancy.config import NetworkConfig
+
 
 def _conv(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
     return nn.Sequential(
@@ -71,3 +73,10 @@ class LightEncoder(nn.Module):
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         return self.layers(images)
+
+
+def build_encoder(config: NetworkConfig) -> FeatureEncoder | LightEncoder:
+    """The encoder a model config describes: a LightEncoder where it has encoder_channels, else a FeatureEncoder."""
+    if config.encoder_channels is None:
+        return FeatureEncoder(config.feature_channels)
+    return LightEncoder(config.encoder_channels, config.encoder_strides, config.feature_channels)

@@ -17,7 +17,7 @@ from occupancy.camera import Camera
 from occupancy.config import ModelConfig
 from occupancy.grid import WorkspaceGrid
 from occupancy.model.cost_volume import CostVolume, cost_volume_channels
-from occupancy.model.encoder import FeatureEncoder
+from occupancy.model.encoder import build_encoder
 from occupancy.model.renderer import NeuralField
 from occupancy.model.unet import UNet3D
 
@@ -75,7 +75,7 @@ class OccupancyNet(nn.Module):
             torch.tensor(np.asarray(self.grid.shape) * self.grid.voxel_size, dtype=torch.float32),
             persistent=False,
         )
-        self.encoder = FeatureEncoder(config.feature_channels)
+        self.encoder = build_encoder(config)
         self.cost_volume = CostVolume(torch.from_numpy(self.grid.centers()), self.grid.shape, config.max_views)
         self.unet = UNet3D(cost_volume_channels(config.feature_channels), config.volume_channels, config.unet_channels)
         self.field = NeuralField.from_config(config)
