@@ -1,0 +1,45 @@
+"""The shipped model's accuracy against ground truth on scenes no model of ours trained or was chosen on: fresh
+scenes of the default rig and of the held-out rig family (occupancy/sim/rig_family_heldout.json), served as
+`occupancy serve` serves it, against OpenCV StereoSGBM on the same scenes and targets.
+
+Training drew its scenes from seeds 0, 2 and 3 and validation from seed 1 (docs/model.md); a scene is fixed by its
+seed and index alone, so seed FRESH_SEED gives scenes none of them has seen. The bounds are the 3-view depth errors
+measured on these scenes with 0.11.0 (docs/results.md), plus about a quarter for the next release to move in.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from occupancy.evaluate import SGBM_NAME, run_eval
+from occupancy.model_files import DEFAULT_MODEL_DIR
+
+FRESH_SEED = 7
+SCENES = 4
+SETTING = "left_n3"  # the left eye at three evenly spaced head poses (L+M+R on the default rig)
+# 0.11.0, served in int8: 19.3 mm (SGBM 24.7) on the default rig, 76.6 mm (SGBM 128.7) on the held-out rigs
+BOUND_MM = {"default_rig": 25.0, "heldout_rigs": 90.0}
+
+
+@pytest.fixture(scope="module")
+def fresh_datasets(tmp_path_factory):
+    pytest.importorskip("pybullet")
+    from occupancy.sim.family import HELDOUT_FAMILY
+    from occupancy.sim.generate import generate_dataset
+
+    root = tmp_path_factory.mktemp("fresh")
+    generate_dataset(root / "default_rig", SCENES, FRESH_SEED, workers=2)
+    generate_dataset(root / "heldout_rigs", SCENES, FRESH_SEED, workers=2, family_path=HELDOUT_FAMILY)
+    return root
+
+
+@pytest.mark.parametrize("kind", sorted(BOUND_MM))
+def test_the_shipped_model_beats_stereo_on_scenes_it_never_saw(fresh_datasets, kind):
+    results = run_eval(
+        None, fresh_datasets / kind, split="all", settings=[SETTING], progress=False, served=str(DEFAULT_MODEL_DIR)
+    )
+    rows = {row["predictor"]: row for row in results["rows"] if row["setting"] == SETTING}
+    model_mm, sgbm_mm = 1000 * rows["model"]["mae_depth_m"], 1000 * rows[SGBM_NAME]["mae_depth_m"]
+    assert rows["model"]["scenes"] == SCENES
+    assert model_mm <= BOUND_MM[kind], f"{kind}: 3-view depth MAE {model_mm:.1f} mm (SGBM {sgbm_mm:.1f} mm)"
+    assert model_mm < sgbm_mm, f"{kind}: 3-view depth MAE {model_mm:.1f} mm, SGBM {sgbm_mm:.1f} mm"
