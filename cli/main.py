@@ -190,16 +190,20 @@ def _openapi(args: argparse.Namespace) -> None:
 
 def _bench(args: argparse.Namespace) -> None:
     from occupancy.bench import run_bench
+    from occupancy.model_files import ModelFileError
 
-    run_bench(
-        args.model,
-        args.data,
-        runs=args.runs,
-        threads=args.threads,
-        precision=args.precision,
-        onnx_precision=args.onnx_precision,
-        against=args.against,
-    )
+    try:
+        run_bench(
+            args.model,
+            args.data,
+            runs=args.runs,
+            threads=args.threads,
+            precision=args.precision,
+            onnx_precision=args.onnx_precision,
+            against=args.against,
+        )
+    except ModelFileError as e:
+        sys.exit(f"occupancy bench: {e}")
 
 
 # occupancy_export.distill.DistillOptions' integer fields (that module loads torch; --help does not)
@@ -342,7 +346,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "distill",
-        help="copy a model folder and add a narrower density head (and a lighter encoder) distilled from its own",
+        help="a model folder with a narrower density head distilled from its own (with --encoder: its network with a "
+        "lighter encoder, distilled and exported)",
     )
     p.add_argument("--model", required=True, help="model folder (its encoder and renderer MLP are the teachers)")
     p.add_argument(

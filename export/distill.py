@@ -7,7 +7,7 @@ empty-scene images), then the neural volume those features give through the teac
 source sets (the TRAIN_SETTINGS and random sets of 1 to 8 of a scene's cameras). The volume is what the renderer
 reads, so the second phase spends the student's capacity where the answers depend on it. The new folder is a model
 of its own: model.pt of the student network, exported as `occupancy export` exports (its int8 U-Net calibrated on
-the first dataset), with the distillation in the manifest's `distilled_encoder`.
+the first dataset, where the teacher has one), with the distillation in the manifest's `distilled_encoder`.
 
 The head (`DensityMLP`) reads the MLP's inputs (volume features, source colour statistics, position) and is fitted
 to the MLP's density logit s (alpha = 1 - exp(-softplus(s))), clamped to +-LOGIT_RANGE, on points of training
@@ -288,7 +288,11 @@ def student_network(net: OccupancyNet, opts: DistillOptions) -> OccupancyNet:
     )
     torch.manual_seed(opts.seed)
     student = OccupancyNet(config)
-    student.load_state_dict({k: v for k, v in net.state_dict().items() if not k.startswith("encoder.")}, strict=False)
+    missing, unexpected = student.load_state_dict(
+        {k: v for k, v in net.state_dict().items() if not k.startswith("encoder.")}, strict=False
+    )
+    if unexpected or any(not k.startswith("encoder.") for k in missing):
+        raise ValueError(f"the student network does not take the teacher's weights: {unexpected or missing}")
     return student
 
 
@@ -413,6 +417,7 @@ def distill_network(
     log(f"encoder, volume: {len(samples)} source sets from {len(scenes)} scenes")
     fit_encoder_volume(student, samples, opts, log)
     student.eval()
+    source_sets = len(samples)
     del samples
     held_out = volume_set(teacher, load_dataset(datasets[0], "eval", limit=opts.parity_scenes), None)
     spec = {
@@ -424,7 +429,7 @@ def distill_network(
         "data": [str(d) for d in datasets],
         "train_settings": list(TRAIN_SETTINGS),
         "random_subsets_per_scene": RANDOM_SUBSETS,
-        "source_sets": len(scenes) * (len(TRAIN_SETTINGS) + RANDOM_SUBSETS),
+        "source_sets": source_sets,
         "held_out": {"split": "eval", "scenes": opts.parity_scenes, **student_errors(teacher, student, held_out)},
     }
     return student, spec
@@ -432,11 +437,18 @@ def distill_network(
 
 def write_student(model_dir: Path, student: OccupancyNet, out: Path, version: str | None, datasets) -> dict:
     """Write the student network as a model folder of its own into `out`: model.pt (the teacher checkpoint's
-    training record, the student's weights and model config, `distilled_from` the teacher's sha256), exported as
+    training record and config with the student's encoder, the student's weights and model config, `distilled_from`
+    the teacher's sha256), exported as
     `occupancy export` exports, its int8 U-Net calibrated on the first dataset where the teacher has one. Returns
     the new manifest (its `eval` empty until `occupancy record-eval --eval`)."""
     teacher_manifest = load_manifest(model_dir)
     ckpt = torch.load(model_dir / CHECKPOINT_FILE, map_location="cpu", weights_only=True)
+    if isinstance(ckpt.get("config"), dict) and isinstance(ckpt["config"].get("model"), dict):
+        # the training config's model section describes the network the folder holds
+        cfg = student.config
+        ckpt["config"]["model"].update(
+            encoder_channels=list(cfg.encoder_channels), encoder_strides=list(cfg.encoder_strides)
+        )
     ckpt.update(
         model={k: v.clone() for k, v in student.state_dict().items()},
         model_config=student.config.to_dict(),
@@ -450,7 +462,7 @@ def write_student(model_dir: Path, student: OccupancyNet, out: Path, version: st
         out,
         version=version or teacher_manifest["version"],
         int8_calibration=datasets[0] if int8 else None,
-        calibration_scenes=int8["calibration"]["scenes"] if int8 else 8,
+        calibration_scenes=int(int8.get("calibration", {}).get("scenes", 8)) if int8 else 8,
     )
     return load_manifest(out)
 
@@ -480,11 +492,13 @@ def distill_model(
         raise ValueError(f"--out {out} is the model folder itself: write the distilled folder elsewhere")
     if not datasets:
         raise ValueError("--data: give at least one dataset folder")
-    int8_eval = json.loads(Path(int8_eval_results).read_text()) if int8_eval_results else None
+    int8_eval = _read_results(int8_eval_results) if int8_eval_results else None
     if opts.encoder and not (model_dir / CHECKPOINT_FILE).exists():
         raise ValueError(f"{model_dir / CHECKPOINT_FILE}: missing; distilling an encoder needs the training checkpoint")
     torch.set_num_threads(threads)
     teacher = OccupancyEngine(model_dir, threads=threads, precision="fp32", density_head=False)
+    if opts.encoder and CHECKPOINT_FILE not in teacher.manifest["files"]:
+        raise ValueError(f"{model_dir / 'manifest.json'}: lists no sha256 for {CHECKPOINT_FILE}, the teacher network")
     train = load_dataset(datasets[0], "train", limit=opts.train_scenes)
     parity = load_dataset(datasets[0], "eval", limit=opts.parity_scenes)
     if not train or not parity:
@@ -575,6 +589,17 @@ def distill_model(
     return out / "manifest.json"
 
 
+def _read_results(path: str | Path) -> dict:
+    """An eval results.json, or ValueError naming the file."""
+    try:
+        evaluation = json.loads(Path(path).read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(evaluation, dict):
+        raise ValueError(f"{path}: not an eval results object")
+    return evaluation
+
+
 def _model_rows(results: Path, evaluation: dict) -> list[dict]:
     rows = [row for row in evaluation.get("rows", []) if row.get("predictor") == "model"]
     if not rows:
@@ -602,7 +627,7 @@ def record_eval(
         raise ValueError("give --eval, --int8-eval or both")
     manifest = load_manifest(model_dir)
     if eval_results is not None:
-        evaluation = json.loads(Path(eval_results).read_text())
+        evaluation = _read_results(eval_results)
         rows = _model_rows(Path(eval_results), evaluation)
         if _evaluated_paths(rows) != {str((model_dir / CHECKPOINT_FILE).resolve())}:
             raise ValueError(
@@ -615,7 +640,7 @@ def record_eval(
     if int8_eval_results is not None:
         if not manifest.get("int8"):
             raise ValueError(f"{model_dir}: has no int8 graphs, so no served int8 evaluation to record")
-        evaluation = json.loads(Path(int8_eval_results).read_text())
+        evaluation = _read_results(int8_eval_results)
         rows = _model_rows(Path(int8_eval_results), evaluation)
         if _evaluated_paths(rows) != {str(model_dir.resolve())}:
             raise ValueError(

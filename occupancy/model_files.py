@@ -51,6 +51,12 @@ def load_manifest(model_dir: Path | str) -> dict:
     except json.JSONDecodeError as e:
         raise ModelFileError(path, f"invalid JSON ({e})") from None
     files = manifest.get("files", {})
+    if "file" in (manifest.get("distilled_encoder") or {}):
+        raise ModelFileError(
+            path,
+            f"distilled_encoder names {manifest['distilled_encoder']['file']}, a side graph no longer served: distil "
+            "the encoder again (occupancy distill --encoder writes the student network as a model of its own)",
+        )
     required = MODEL_FILES + ((DENSITY_HEAD_FILE,) if "density_head" in manifest else ())
     for name in required:
         if name not in files:

@@ -70,10 +70,10 @@ def bench_latency(path: Path = BENCH) -> dict:
 
 def _rows(manifest: dict, path: Path) -> tuple[list[dict], str]:
     """The model rows as served (int8 U-Net where the folder has one) and how they were served."""
-    int8 = manifest.get("int8", {}).get("eval", {}).get("rows")
+    int8 = ((manifest.get("int8") or {}).get("eval") or {}).get("rows")
     if int8:
         return int8, "int8 U-Net, as `occupancy serve` serves it by default"
-    rows = [r for r in manifest.get("eval", {}).get("rows", []) if r.get("predictor") == "model"]
+    rows = [r for r in (manifest.get("eval") or {}).get("rows", []) if r.get("predictor") == "model"]
     if not rows:
         raise ReportFormatError(
             f"{path}: expected evaluation rows under 'eval.rows' (written by `occupancy export --eval`)"
@@ -99,7 +99,7 @@ def headline_table(manifest: dict, bench: dict, manifest_path: Path, bench_path:
         )
     model_rows, served = _rows(manifest, manifest_path)
     model = _by_setting(model_rows, "model", manifest_path)
-    sgbm = _by_setting(manifest.get("eval", {}).get("rows", []), SGBM, manifest_path)
+    sgbm = _by_setting((manifest.get("eval") or {}).get("rows", []), SGBM, manifest_path)
     scenes = model[SETTINGS[0]]["scenes"]
 
     def cells(key: str, fmt) -> list[str]:

@@ -78,6 +78,8 @@ def test_the_folder_is_the_student_network_exported_plus_a_checksummed_head(dist
     assert "eval" not in manifest["int8"], "the teacher's served figures do not describe the new folder"
     net, ckpt = load_checkpoint(distilled / "model.pt")
     assert ckpt["distilled_from"]["sha256"] == source["files"]["model.pt"]["sha256"]
+    training_config = json.loads((distilled / "training_config.json").read_text())
+    assert training_config["model"]["encoder_channels"] == [8, 8, 16, 16]
     assert isinstance(net.encoder, LightEncoder)
     teacher, _ = load_checkpoint(DEFAULT_MODEL_DIR / "model.pt")
     for name, value in teacher.field.state_dict().items():
@@ -118,6 +120,16 @@ def test_the_folder_serves_its_student_the_onnx_graphs_of_its_checkpoint(distill
     assert np.abs(student.volume_net.run(None, feeds)[0] - volume.numpy()).max() <= 1e-3
 
 
+def test_a_folder_of_the_side_graph_design_is_refused_naming_its_graph(tmp_path):
+    model = tmp_path / "model"
+    shutil.copytree(DEFAULT_MODEL_DIR, model)
+    manifest = json.loads((model / "manifest.json").read_text())
+    manifest["distilled_encoder"] = {"file": "encoder.distilled.onnx", "weights": "encoder_distilled.pt"}
+    (model / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ModelFileError, match="distilled_encoder names encoder.distilled.onnx, a side graph"):
+        OccupancyEngine(model)
+
+
 def test_a_model_config_encoder_needs_both_layer_lists():
     config = load_checkpoint(DEFAULT_MODEL_DIR / "model.pt")[0].config
     assert isinstance(load_checkpoint(DEFAULT_MODEL_DIR / "model.pt")[0].encoder, FeatureEncoder)
@@ -132,8 +144,10 @@ def test_a_model_config_encoder_needs_both_layer_lists():
 def test_without_encoder_the_folder_keeps_the_teachers_network(sim_dataset, tmp_path):
     opts = replace(TINY, encoder=False)
     distill_model(DEFAULT_MODEL_DIR, sim_dataset, tmp_path / "head", opts, threads=2, log=lambda _: None)
-    manifest = load_manifest(tmp_path / "head")
-    assert "distilled_encoder" not in manifest
+    manifest, source = load_manifest(tmp_path / "head"), load_manifest(DEFAULT_MODEL_DIR)
+    assert "distilled_encoder" not in manifest and set(manifest["files"]) == set(source["files"])
+    for key in set(source) - {"density_head", "int8", "version"}:
+        assert manifest[key] == source[key], key
     for name in ("encoder.onnx", "volume.onnx", "volume.int8.onnx", "model.pt"):
         assert _sha(tmp_path / "head" / name) == _sha(DEFAULT_MODEL_DIR / name), name
 

@@ -4,7 +4,8 @@ scenes of the default rig and of the held-out rig family (occupancy/sim/rig_fami
 
 Training drew its scenes from seeds 0, 2 and 3 and validation from seed 1 (docs/model.md); a scene is fixed by its
 seed and index alone, so seed FRESH_SEED gives scenes none of them has seen. The bounds are the 3-view depth errors
-measured on these scenes with 0.11.0 (docs/results.md), plus about a quarter for the next release to move in.
+measured on these scenes with 0.11.0 (docs/results.md), plus 17-30 % for the next release to move in; the U-Net in
+int8 and the MLP as served (bf16 where the CPU computes it natively; the figures are fp32's).
 """
 
 from __future__ import annotations
@@ -36,7 +37,13 @@ def fresh_datasets(tmp_path_factory):
 @pytest.mark.parametrize("kind", sorted(BOUND_MM))
 def test_the_shipped_model_beats_stereo_on_scenes_it_never_saw(fresh_datasets, kind):
     results = run_eval(
-        None, fresh_datasets / kind, split="all", settings=[SETTING], progress=False, served=str(DEFAULT_MODEL_DIR)
+        None,
+        fresh_datasets / kind,
+        split="all",
+        settings=[SETTING],
+        progress=False,
+        served=str(DEFAULT_MODEL_DIR),
+        onnx_precision="int8",
     )
     rows = {row["predictor"]: row for row in results["rows"] if row["setting"] == SETTING}
     model_mm, sgbm_mm = 1000 * rows["model"]["mae_depth_m"], 1000 * rows[SGBM_NAME]["mae_depth_m"]
