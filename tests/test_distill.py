@@ -21,7 +21,7 @@ from occupancy.model.network import prepare_views
 from occupancy.model.renderer import DensityMLP, NeuralField
 from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError, load_manifest
 from occupancy_cli.main import DISTILL_OPTIONS
-from occupancy_export.distill import DistillOptions, distill_model
+from occupancy_export.distill import DistillOptions, distill_model, distill_network
 
 TINY = DistillOptions(
     width=16,
@@ -88,11 +88,11 @@ def test_the_folder_is_the_student_network_exported_plus_a_checksummed_head(dist
         assert torch.equal(net.unet.state_dict()[name], value), "the U-Net stays the teacher's"
 
 
-def test_the_same_arguments_write_the_same_weights(distilled, sim_dataset, tmp_path):
-    distill_model(DEFAULT_MODEL_DIR, sim_dataset, tmp_path / "again", TINY, threads=2, log=lambda _: None)
-    assert _sha(tmp_path / "again" / "density.pt") == _sha(distilled / "density.pt")
-    again = torch.load(tmp_path / "again" / "model.pt", weights_only=True)["model"]
+def test_the_same_arguments_give_the_same_student(distilled, sim_dataset):
+    """The student network's weights again from the same arguments (the export of them is checked against them)."""
+    student, _ = distill_network(DEFAULT_MODEL_DIR, [sim_dataset], TINY, threads=2, log=lambda _: None)
     first = torch.load(distilled / "model.pt", weights_only=True)["model"]
+    again = student.state_dict()
     assert again.keys() == first.keys() and all(torch.equal(again[k], first[k]) for k in first)
 
 
@@ -143,11 +143,15 @@ def test_a_model_config_encoder_needs_both_layer_lists():
 
 def test_without_encoder_the_folder_keeps_the_teachers_network(sim_dataset, tmp_path):
     opts = replace(TINY, encoder=False)
-    distill_model(DEFAULT_MODEL_DIR, sim_dataset, tmp_path / "head", opts, threads=2, log=lambda _: None)
+    for out in ("head", "again"):
+        distill_model(DEFAULT_MODEL_DIR, sim_dataset, tmp_path / out, opts, threads=2, log=lambda _: None)
+    assert _sha(tmp_path / "again" / "density.pt") == _sha(tmp_path / "head" / "density.pt"), "the same head again"
     manifest, source = load_manifest(tmp_path / "head"), load_manifest(DEFAULT_MODEL_DIR)
     assert "distilled_encoder" not in manifest and set(manifest["files"]) == set(source["files"])
-    for key in set(source) - {"density_head", "int8", "version"}:
+    for key in set(source) - {"density_head", "int8", "version", "files"}:
         assert manifest[key] == source[key], key
+    head_free = {name: entry for name, entry in source["files"].items() if name != "density.pt"}
+    assert {name: entry for name, entry in manifest["files"].items() if name != "density.pt"} == head_free
     for name in ("encoder.onnx", "volume.onnx", "volume.int8.onnx", "model.pt"):
         assert _sha(tmp_path / "head" / name) == _sha(DEFAULT_MODEL_DIR / name), name
 
