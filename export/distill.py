@@ -435,13 +435,14 @@ def distill_network(
     return student, spec
 
 
-def write_student(model_dir: Path, student: OccupancyNet, out: Path, version: str | None, datasets) -> dict:
+def write_student(
+    model_dir: Path, teacher_manifest: dict, student: OccupancyNet, out: Path, version: str | None, datasets
+) -> dict:
     """Write the student network as a model folder of its own into `out`: model.pt (the teacher checkpoint's
     training record and config with the student's encoder, the student's weights and model config, `distilled_from`
-    the teacher's sha256), exported as
-    `occupancy export` exports, its int8 U-Net calibrated on the first dataset where the teacher has one. Returns
-    the new manifest (its `eval` empty until `occupancy record-eval --eval`)."""
-    teacher_manifest = load_manifest(model_dir)
+    the teacher's sha256 from its verified `teacher_manifest`), exported as `occupancy export` exports, its int8
+    U-Net calibrated on the first dataset where the teacher has one. Returns the new manifest (its `eval` empty
+    until `occupancy record-eval --eval`)."""
     ckpt = torch.load(model_dir / CHECKPOINT_FILE, map_location="cpu", weights_only=True)
     if isinstance(ckpt.get("config"), dict) and isinstance(ckpt["config"].get("model"), dict):
         # the training config's model section describes the network the folder holds
@@ -510,7 +511,7 @@ def distill_model(
     (out / DENSITY_HEAD_FILE).unlink(missing_ok=True)
     if opts.encoder:
         student, encoder_spec = distill_network(model_dir, datasets, opts, threads, log)
-        manifest = write_student(model_dir, student, out, version, datasets)
+        manifest = write_student(model_dir, teacher.manifest, student, out, version, datasets)
         manifest["distilled_encoder"] = encoder_spec
     else:
         manifest = copy.deepcopy(teacher.manifest)  # its files' checksums verified as the teacher loaded them
