@@ -8,9 +8,33 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 _SNAP = 1e-6
+
+
+@numba.njit(nogil=True)
+def _slab_test(origins, dirs, lo, hi, t_near, t_far, hit):  # pragma: no cover - compiled; see ray_intersect
+    """`WorkspaceGrid.ray_intersect` ray by ray into t_near, t_far, hit (N,)."""
+    for r in range(len(origins)):
+        near, far = 0.0, np.inf
+        usable = True
+        for a in range(3):
+            o, d = origins[r, a], dirs[r, a]
+            if not (np.isfinite(o) and np.isfinite(d)):
+                usable = False
+            elif d == 0.0:
+                # parallel to the slab: inside it for all t or for none (on its plane counts as inside)
+                if o < lo[a] or o > hi[a]:
+                    far = -np.inf
+            else:
+                t0, t1 = (lo[a] - o) / d, (hi[a] - o) / d
+                near = max(near, min(t0, t1))
+                far = min(far, max(t0, t1))
+        moving = dirs[r, 0] != 0.0 or dirs[r, 1] != 0.0 or dirs[r, 2] != 0.0
+        t_near[r], t_far[r] = near, far
+        hit[r] = usable and moving and far > near and np.isfinite(far)
 
 
 class GridError(ValueError):
@@ -118,23 +142,14 @@ class WorkspaceGrid:
         A ray with a non-finite origin or a zero or non-finite direction never hits, so every hit has a finite
         t_far and a march along it ends.
         """
-        lo, hi = np.asarray(self.bounds_min), np.asarray(self.bounds_max)
-        origins = np.asarray(origins, dtype=np.float64)
-        dirs = np.asarray(dirs, dtype=np.float64)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t0 = (lo - origins) / dirs
-            t1 = (hi - origins) / dirs
-        # A zero direction component never crosses that slab: the ray is inside it for all t or for none
-        # (origin on the slab's plane counts as inside, as in `contains`; 0 / 0 would otherwise give NaN).
-        parallel = dirs == 0
-        in_slab = (origins >= lo) & (origins <= hi)
-        tmin = np.where(parallel, np.where(in_slab, -np.inf, np.inf), np.minimum(t0, t1))
-        tmax = np.where(parallel, np.where(in_slab, np.inf, -np.inf), np.maximum(t0, t1))
-        # column by column: numpy reduces a short last axis many times slower
-        t_near = np.maximum(np.maximum(np.maximum(tmin[:, 0], tmin[:, 1]), tmin[:, 2]), 0.0)
-        t_far = np.minimum(np.minimum(tmax[:, 0], tmax[:, 1]), tmax[:, 2])
-        usable = np.all(np.isfinite(origins), axis=1) & np.all(np.isfinite(dirs), axis=1) & np.any(dirs != 0, axis=1)
-        hit = (t_far > t_near) & np.isfinite(t_far) & usable
+        origins = np.ascontiguousarray(origins, dtype=np.float64).reshape(-1, 3)
+        dirs = np.ascontiguousarray(dirs, dtype=np.float64).reshape(-1, 3)
+        if len(origins) != len(dirs):
+            raise ValueError(f"{len(origins)} origins and {len(dirs)} directions")
+        t_near, t_far = np.empty(len(origins)), np.empty(len(origins))
+        hit = np.empty(len(origins), dtype=np.bool_)
+        _slab_test(origins, dirs, np.asarray(self.bounds_min, np.float64), np.asarray(self.bounds_max, np.float64),
+                   t_near, t_far, hit)
         return t_near, t_far, hit
 
     def to_dict(self) -> dict:

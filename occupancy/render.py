@@ -155,19 +155,18 @@ def settled_upsampling(coarse_alpha: torch.Tensor, fine_shape: tuple[int, int, i
     return block.contiguous()
 
 
-SKIP_MARGIN_VOXELS = 1.5 * np.sqrt(3)  # nearest lookup: within sqrt(3)/2 voxel; trilinear reads within sqrt(3)
+SKIP_MARGIN_VOXELS = 1.5  # per axis: a sample's nearest voxel is within 0.5, its trilinear lookup within 1 more
 
 
 def skip_samples(active: torch.Tensor, voxel_size: float, spacing: float) -> torch.Tensor:
     """(nx, ny, nz) float: ray samples that may be skipped from any point whose nearest voxel is this one.
 
-    From the Euclidean distance transform of ~`active` (voxels): every sample skipped lies more than sqrt(3)
-    voxels from any active voxel centre, so all 8 voxels of its trilinear lookup are inactive.
+    From the chessboard distance transform of ~`active` (voxels), a lower bound of the Euclidean one and 5x
+    cheaper: the samples a jump passes over lie less than (distance - 1) voxels from the nearest voxel along
+    every axis, so the 8 voxels of each one's trilinear lookup lie nearer than `distance` and are inactive.
     """
-    dist = ndimage.distance_transform_edt(~active.numpy())
-    return torch.from_numpy(
-        np.floor(np.maximum(dist - SKIP_MARGIN_VOXELS, 0.0) * (voxel_size / spacing)).astype(np.float32)
-    )
+    dist = ndimage.distance_transform_cdt(~active.numpy(), metric="chessboard").astype(np.float32)
+    return torch.from_numpy(np.floor(np.maximum(dist - SKIP_MARGIN_VOXELS, 0.0) * (voxel_size / spacing)))
 
 
 MARCH_GRID, MARCH_COLLECT, MARCH_EXACT = 0, 1, 2
@@ -266,7 +265,7 @@ def _march_rays(
 
 class AlphaGridMarch:
     """What ray marching reads from one alpha grid (nx, ny, nz) on `grid`, built once for any number of cameras:
-    the grid as float32 and the samples a ray may jump over (`skip_samples`: more than sqrt(3) voxels from any
+    the grid as float32 and the samples a ray may jump over (`skip_samples`: more than a voxel per axis from any
     alpha > ALPHA_SKIP, so alpha 0). Rays run through a compiled loop (`_march_rays`), one ray at a time, in
     parts on torch's thread count (the loop releases the GIL).
     """
@@ -341,8 +340,8 @@ class AlphaGridMarch:
 
 
 def compile_march() -> None:
-    """Compile `_march_rays` (about 2 s, once per process) by marching one ray through a tiny grid, so that a
-    server's first request does not pay for it."""
+    """Compile `_march_rays` and the slab test (about 2 s, once per process) by marching one ray through a tiny
+    grid, so that a server's first request does not pay for it."""
     grid = WorkspaceGrid((0.0, 0.0, 0.0), (0.04, 0.04, 0.04), 0.01)
     alpha = torch.zeros(grid.shape)
     alpha[2:, :, :] = 0.5

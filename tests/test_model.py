@@ -10,7 +10,7 @@ from occupancy.model import build_model
 from occupancy.model.cost_volume import point_colour_channels, point_colour_stats
 from occupancy.model.network import SourceViews, prepare_views
 from occupancy.model.renderer import FrozenField, linear_relu, padded_rows
-from occupancy.render import composite, depth_rule, march_alpha_grid, sample_rays
+from occupancy.render import composite, depth_rule, march_alpha_grid, sample_rays, skip_samples
 from occupancy_client.protocol import look_at
 
 
@@ -404,6 +404,26 @@ def test_march_skips_empty_space_without_changing_d():
     t_hit, hit, _ = march_alpha_grid(alpha, grid, origins, dirs, 0.005)
     assert torch.equal(hit, hit_ref)
     assert torch.allclose(t_hit[hit], t_ref[hit_ref], atol=1e-5)
+
+
+@pytest.mark.parametrize("spacing", [0.005, 0.01, 0.003])
+def test_skipped_samples_read_only_inactive_voxels(spacing):
+    """Every sample a jump passes over, in any direction, reads 8 inactive voxels in its trilinear lookup."""
+    rng = np.random.default_rng(4)
+    shape = np.array((20, 24, 16))
+    active = torch.from_numpy(rng.random(tuple(shape)) < 0.004)
+    skip = skip_samples(active, 0.01, spacing).numpy()
+    starts = rng.uniform(-0.5, shape - 0.5, (3000, 3))  # index space: voxel i's centre at i
+    dirs = rng.normal(size=(3000, 3))
+    dirs *= spacing / 0.01 / np.linalg.norm(dirs, axis=1, keepdims=True)
+    jumps = skip[tuple(np.rint(np.clip(starts, 0, shape - 1)).astype(int).T)].astype(int)
+    assert jumps.max() > 4
+    for p, d, jump in zip(starts, dirs, jumps, strict=True):
+        for m in range(jump):
+            u = np.clip(p + m * d, 0, shape - 1)
+            lo = np.floor(u).astype(int)
+            corners = [np.minimum(lo + c, shape - 1) for c in np.ndindex(2, 2, 2)]
+            assert not any(active[tuple(c)] for c in corners)
 
 
 def test_point_sampling_split_over_threads_matches_one_batch():
