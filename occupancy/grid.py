@@ -148,8 +148,15 @@ class WorkspaceGrid:
             raise ValueError(f"{len(origins)} origins and {len(dirs)} directions")
         t_near, t_far = np.empty(len(origins)), np.empty(len(origins))
         hit = np.empty(len(origins), dtype=np.bool_)
-        _slab_test(origins, dirs, np.asarray(self.bounds_min, np.float64), np.asarray(self.bounds_max, np.float64),
-                   t_near, t_far, hit)
+        _slab_test(
+            origins,
+            dirs,
+            np.asarray(self.bounds_min, np.float64),
+            np.asarray(self.bounds_max, np.float64),
+            t_near,
+            t_far,
+            hit,
+        )
         return t_near, t_far, hit
 
     def to_dict(self) -> dict:

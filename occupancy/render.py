@@ -7,7 +7,6 @@ transmittance takes the empty-scene background. Depth follows the paper: D = min
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numba
@@ -17,6 +16,7 @@ import torch.nn.functional as F
 from scipy import ndimage
 
 from occupancy.grid import WorkspaceGrid
+from occupancy.parallel import run_in_parts
 
 DEPTH_THRESHOLD = 0.5
 
@@ -278,12 +278,7 @@ class AlphaGridMarch:
         self.skip = None if self.empty else skip_samples(active, grid.voxel_size, spacing).numpy()
 
     def _run(self, rays: np.ndarray, *args) -> None:
-        parts = np.array_split(rays, max(min(torch.get_num_threads(), len(rays) // 1024), 1))
-        if len(parts) == 1:
-            _march_rays(rays, *args)
-            return
-        with ThreadPoolExecutor(len(parts)) as pool:
-            list(pool.map(lambda part: _march_rays(part, *args), parts))
+        run_in_parts(lambda lo, hi: _march_rays(rays[lo:hi], *args), len(rays))
 
     def march(
         self, origins: np.ndarray, dirs: np.ndarray, exact_alpha=None, min_exact_alpha: float = 0.0
