@@ -369,6 +369,26 @@ def compiled_point_features(field: NeuralField, volume: torch.Tensor, points_wor
     return torch.from_numpy(out)
 
 
+def compile_point_features() -> None:
+    """Compile `_point_features` (about 1 s, once per process) on one point, so that a server's first request
+    does not pay for it."""
+    one = np.zeros((1, 3), np.float32)
+    _point_features(
+        one,
+        np.zeros((1, 2, 2, 2), np.float32),
+        np.zeros(3),
+        np.ones(3),
+        np.zeros((1, 3, 2, 2), np.float32),
+        np.zeros((1, 3, 4)),
+        np.ones((1, 2)),
+        np.zeros((1, 2)),
+        0,
+        np.zeros((1, 7), np.float32),
+        0,
+        1,
+    )
+
+
 class FrozenField:
     """Inference-only alpha of a NeuralField, the weights of what answers its density (`NeuralField.density_mlp`)
     snapshotted once in one dtype (bf16 or fp32).
