@@ -45,7 +45,7 @@ from occupancy.grid import GridError, WorkspaceGrid
 from occupancy.images import ImageError, decode_rgb, inspect_image
 from occupancy.limits import EngineLimits
 from occupancy.model.network import SourceViews, prepare_views
-from occupancy.model.renderer import DensityMLP, FrozenField, NeuralField, compile_point_features
+from occupancy.model.renderer import DensityMLP, FrozenField, NeuralField
 from occupancy.model_files import (
     DEFAULT_MODEL_DIR,
     DENSITY_HEAD_FILE,
@@ -270,7 +270,6 @@ class OccupancyEngine:
         compile_march()
         compile_esdf()
         lattice_view_count([np.zeros(1)] * 3, np.zeros((1, 3, 4)), np.ones((1, 2)))  # compile it (0.7 s) now
-        compile_point_features()
 
     @staticmethod
     def check_onnx_precision(manifest: dict, onnx_precision: str) -> None:

@@ -7,6 +7,7 @@ transmittance takes the empty-scene background. Depth follows the paper: D = min
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numba
@@ -16,7 +17,6 @@ import torch.nn.functional as F
 from scipy import ndimage
 
 from occupancy.grid import WorkspaceGrid
-from occupancy.parallel import run_in_parts
 
 DEPTH_THRESHOLD = 0.5
 
@@ -300,7 +300,14 @@ class AlphaGridMarch:
 
     @staticmethod
     def _run(rays: np.ndarray, *args) -> None:
-        run_in_parts(_march_rays, len(rays), rays, *args)
+        """`_march_rays` over `rays` in contiguous parts, one per torch thread (at least 1024 rays each)."""
+        parts = max(min(torch.get_num_threads(), len(rays) // 1024), 1)
+        if parts == 1:
+            _march_rays(rays, *args, 0, len(rays))
+            return
+        bounds = np.linspace(0, len(rays), parts + 1).astype(np.int64)
+        with ThreadPoolExecutor(parts) as pool:
+            list(pool.map(lambda i: _march_rays(rays, *args, int(bounds[i]), int(bounds[i + 1])), range(parts)))
 
     def march(
         self, origins: np.ndarray, dirs: np.ndarray, exact_alpha=None, min_exact_alpha: float = 0.0

@@ -9,7 +9,7 @@ from occupancy.config import ModelConfig, load_config
 from occupancy.model import build_model
 from occupancy.model.cost_volume import point_colour_channels, point_colour_stats
 from occupancy.model.network import SourceViews, prepare_views
-from occupancy.model.renderer import FrozenField, compiled_point_features, linear_relu, padded_rows
+from occupancy.model.renderer import FrozenField, linear_relu, padded_rows
 from occupancy.render import composite, depth_rule, march_alpha_grid, sample_rays, skip_samples
 from occupancy_client.protocol import look_at
 
@@ -148,22 +148,6 @@ def test_frozen_field_is_the_field_alpha(tiny_net, tiny_colour_net, dtype, colou
             ref = net.alpha(volume, pts, views).float()
     assert frozen.shape == (40000,) and frozen.dtype == torch.float32
     assert (frozen - ref).abs().max().item() < (1e-6 if dtype == torch.float32 else 2e-3)
-
-
-@pytest.mark.parametrize("count", [1, 3])
-def test_compiled_point_features_are_the_fields(tiny_net, tiny_colour_net, count):
-    """Also off the volume (border clamp), off the images and behind a camera (zeros, not seen), one view or
-    several, whatever taps and view share the field reads."""
-    for net in (tiny_net, tiny_colour_net):
-        with torch.inference_mode():
-            views = _views(net, count, seed=count)
-            volume = net.encode_volume(views).float()
-            pts = torch.rand(5000, 3) * torch.tensor([1.6, 1.8, 1.3]) + torch.tensor([-0.8, -0.9, -0.5])
-            pts[:50] = torch.tensor([-0.9, 0.0, 0.6])  # behind the cameras (x < -0.55)
-            ref = net.field.point_features(volume, net.field.normalized_position(pts), pts, views)
-            got = compiled_point_features(net.field, volume, pts, views)
-        assert got.shape == ref.shape and got.dtype == torch.float32
-        assert (got - ref).abs().max().item() < 1e-4  # torch projects in float32: 1e-5 px
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])

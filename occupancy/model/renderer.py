@@ -5,22 +5,14 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from occupancy.camera import MIN_DEPTH_M
 from occupancy.config import ModelConfig
 from occupancy.grid import WorkspaceGrid
-from occupancy.model.cost_volume import (
-    point_colour_channels,
-    point_colour_names,
-    point_colour_stats,
-    point_colour_taps,
-)
-from occupancy.parallel import run_in_parts
+from occupancy.model.cost_volume import point_colour_channels, point_colour_names, point_colour_stats
 
 SIGMA_BIAS_INIT = -5.0
 MIN_POINTS_PER_THREAD = 4096
@@ -267,136 +259,14 @@ class NeuralField(nn.Module):
         return self.density_head.density(features, pos), rgb
 
 
-@numba.njit(nogil=True)
-def _point_features(
-    points, volume, origin, index_scale, images, projection, image_size, taps, share_of, out, lo, hi
-):  # pragma: no cover - compiled; covered through compiled_point_features
-    """`NeuralField.point_features` of points[lo:hi] (N, 3) into out[lo:hi] (N, C [+ 6K [+ 1]]), point by point:
-    trilinear volume (C, nx, ny, nz) features at index (p - origin) * index_scale - 0.5 (border clamp), then with
-    images (V, 3, H, W) the masked mean and variance of each view's bilinear RGB (zeros off the image) at each tap
-    (K, 2) pixel offset from its projection (V, 3, 4) into the (W, H) of image_size (V, 2), and with share_of > 0
-    the share of views that see the point."""
-    c_vol, nx, ny, nz = volume.shape
-    n_views, _, height, width = images.shape
-    n_taps = len(taps)
-    rgb = np.empty((n_views, 3 * n_taps))
-    seen = np.empty(n_views, dtype=np.bool_)
-    for n in range(lo, hi):
-        px, py, pz = points[n, 0], points[n, 1], points[n, 2]
-        ux = min(max((px - origin[0]) * index_scale[0] - 0.5, 0.0), nx - 1.0)
-        uy = min(max((py - origin[1]) * index_scale[1] - 0.5, 0.0), ny - 1.0)
-        uz = min(max((pz - origin[2]) * index_scale[2] - 0.5, 0.0), nz - 1.0)
-        x0, y0, z0 = int(ux), int(uy), int(uz)
-        fx, fy, fz = ux - x0, uy - y0, uz - z0
-        x1, y1, z1 = min(x0 + 1, nx - 1), min(y0 + 1, ny - 1), min(z0 + 1, nz - 1)
-        for c in range(c_vol):
-            v = volume[c]
-            out[n, c] = (1 - fx) * (
-                (1 - fy) * ((1 - fz) * v[x0, y0, z0] + fz * v[x0, y0, z1])
-                + fy * ((1 - fz) * v[x0, y1, z0] + fz * v[x0, y1, z1])
-            ) + fx * (
-                (1 - fy) * ((1 - fz) * v[x1, y0, z0] + fz * v[x1, y0, z1])
-                + fy * ((1 - fz) * v[x1, y1, z0] + fz * v[x1, y1, z1])
-            )
-        if n_views == 0:
-            continue
-        count = 0
-        for view in range(n_views):
-            P = projection[view]
-            xh = P[0, 0] * px + P[0, 1] * py + P[0, 2] * pz + P[0, 3]
-            yh = P[1, 0] * px + P[1, 1] * py + P[1, 2] * pz + P[1, 3]
-            zh = P[2, 0] * px + P[2, 1] * py + P[2, 2] * pz + P[2, 3]
-            u, w = xh / max(zh, MIN_DEPTH_M), yh / max(zh, MIN_DEPTH_M)
-            img_w, img_h = image_size[view, 0], image_size[view, 1]
-            seen[view] = zh > MIN_DEPTH_M and -0.5 <= u <= img_w - 0.5 and -0.5 <= w <= img_h - 0.5
-            if not seen[view]:
-                continue
-            count += 1
-            for k in range(n_taps):
-                iu = ((2.0 * (u + taps[k, 0]) + 1.0) / img_w * width - 1.0) * 0.5
-                iv = ((2.0 * (w + taps[k, 1]) + 1.0) / img_h * height - 1.0) * 0.5
-                u0, v0 = int(np.floor(iu)), int(np.floor(iv))
-                au, av = iu - u0, iv - v0
-                for ch in range(3):
-                    acc = 0.0
-                    for dv in range(2):
-                        row = v0 + dv
-                        if 0 <= row < height:
-                            wv = av if dv else 1.0 - av
-                            if 0 <= u0 < width:
-                                acc += wv * (1.0 - au) * images[view, ch, row, u0]
-                            if 0 <= u0 + 1 < width:
-                                acc += wv * au * images[view, ch, row, u0 + 1]
-                    rgb[view, ch * n_taps + k] = acc
-        denom = max(count, 1)
-        for j in range(3 * n_taps):
-            total = 0.0
-            for view in range(n_views):
-                if seen[view]:
-                    total += rgb[view, j]
-            mean = total / denom
-            spread = 0.0
-            for view in range(n_views):
-                if seen[view]:
-                    spread += (rgb[view, j] - mean) ** 2
-            out[n, c_vol + j] = mean
-            out[n, c_vol + 3 * n_taps + j] = spread / denom
-        if share_of > 0:
-            out[n, c_vol + 6 * n_taps] = count / share_of
-
-
-def compiled_point_features(field: NeuralField, volume: torch.Tensor, points_world: torch.Tensor, views=None):
-    """`field.point_features(volume, position, points_world, views)` (N, in_channels - 3) float32 for a float32
-    volume (1, C, nx, ny, nz), in one compiled pass over the points instead of torch's per-view tensors (3x faster
-    on the CPU; the same numbers to float32 rounding)."""
-    if field.point_colours and views is None:
-        raise ValueError("this field reads the source views' colours at every point: pass the source views")
-    points = np.ascontiguousarray(points_world.detach().cpu().numpy(), dtype=np.float32)
-    vol = np.ascontiguousarray(volume.detach()[0].cpu().float().numpy())
-    scale = np.asarray(vol.shape[1:], np.float64) / field.volume_extent.double().cpu().numpy()
-    if field.point_colours:
-        images = np.ascontiguousarray(views.images.detach().cpu().float().numpy())
-        projection = views.projection.detach().cpu().double().numpy()
-        image_size = views.image_size.detach().cpu().double().numpy()
-        taps = np.asarray(point_colour_taps(field.point_colour_patch_px), np.float64)
-    else:
-        images, projection = np.zeros((0, 3, 1, 1), np.float32), np.zeros((0, 3, 4))
-        image_size, taps = np.zeros((0, 2)), np.zeros((1, 2))
-    out = np.empty((len(points), field.mlp.in_channels - 3), np.float32)
-    origin = field.volume_origin.double().cpu().numpy()
-    args = (points, vol, origin, scale, images, projection, image_size, taps, field.point_colour_share_of, out)
-    run_in_parts(_point_features, len(points), *args)
-    return torch.from_numpy(out)
-
-
-def compile_point_features() -> None:
-    """Compile `_point_features` (about 1 s, once per process) on one point, so that a server's first request
-    does not pay for it."""
-    one = np.zeros((1, 3), np.float32)
-    _point_features(
-        one,
-        np.zeros((1, 2, 2, 2), np.float32),
-        np.zeros(3),
-        np.ones(3),
-        np.zeros((1, 3, 2, 2), np.float32),
-        np.zeros((1, 3, 4)),
-        np.ones((1, 2)),
-        np.zeros((1, 2)),
-        0,
-        np.zeros((1, 7), np.float32),
-        0,
-        1,
-    )
-
-
 class FrozenField:
     """Inference-only alpha of a NeuralField, the weights of what answers its density (`NeuralField.density_mlp`)
     snapshotted once in one dtype (bf16 or fp32).
 
     The same function as `NeuralField.alpha` (under bf16 autocast for bf16), about 2x faster on the CPU: the weights are
-    cast once instead of at every call, each trunk layer is one fused linear + ReLU kernel (`linear_relu`), the
-    points go through in cache-sized batches, and their features come from one compiled pass
-    (`compiled_point_features`), in fp32 (bf16 would round the positions).
+    cast once instead of at every call, each trunk layer is one fused linear + ReLU kernel (`linear_relu`), and the
+    points go through in cache-sized batches. The trilinear sampling of the volume stays fp32 (3x faster than bf16
+    on the CPU, and bf16 would round the positions).
     """
 
     def __init__(self, field: NeuralField, dtype: torch.dtype):
@@ -424,9 +294,9 @@ class FrozenField:
         """alpha (N,) float32 at world points (N, 3) of a float32 volume (1, C, nx, ny, nz) (and the source `views`
         where the field reads their colours)."""
         out = torch.empty(len(points_world), dtype=torch.float32)
-        features = compiled_point_features(self.field, volume, points_world, views)
-        pos = self.field.normalized_position(points_world.float())
         for s in range(0, len(points_world), INFERENCE_CHUNK):
-            sigma = self.density(features[s : s + INFERENCE_CHUNK], pos[s : s + INFERENCE_CHUNK])
+            chunk = points_world[s : s + INFERENCE_CHUNK].float()
+            pos = self.field.normalized_position(chunk)
+            sigma = self.density(self.field.point_features(volume, pos, chunk, views), pos)
             out[s : s + INFERENCE_CHUNK] = 1.0 - torch.exp(-sigma)
         return out
