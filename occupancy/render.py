@@ -170,55 +170,34 @@ def skip_samples(active: torch.Tensor, voxel_size: float, spacing: float) -> tor
 
 
 MARCH_GRID, MARCH_COLLECT, MARCH_EXACT = 0, 1, 2
-EXACT_PER_ROUND = 16  # unsettled samples per ray in the first round; each later round takes twice as many
-EXACT_PER_ROUND_MAX = 256
+EXACT_PAST_ESTIMATE = 0  # unsettled samples collected past where the grid's own alpha crosses, per round
+EXACT_PER_ROUND = 16  # at most this many unsettled samples per ray and round
 
 
 @numba.njit(nogil=True)
 def _march_rays(
-    rays,
-    u0,
-    du,
-    t0,
-    t_exit,
-    k_end,
-    spacing,
-    alpha,
-    skip,
-    min_exact,
-    mode,
-    per_round,
-    past_estimate,
-    k_state,
-    cum_state,
-    counts,
-    collected,
-    t_hit,
-    lo,
-    hi,
+    rays, u0, du, t0, t_exit, k_end, spacing, alpha, skip, min_exact, mode, k_state, cum_state, counts, collected, t_hit
 ):  # pragma: no cover - compiled; covered through AlphaGridMarch
-    """March each ray r = rays[i], i in [lo, hi), from sample k_state[r] with cumulative alpha cum_state[r].
-    Sample k lies at t0[r] + k * spacing (valid below t_exit[r] and k < k_end[r], the bound of the loop) and at
-    index-space position u0[r] + k * du[r] (voxel i's centre at i), with trilinear alpha from `alpha` (nx, ny,
-    nz) float32 (border clamp); a sample jumps `skip` (nx, ny, nz) samples ahead from its nearest voxel. t_hit[r]
-    gets the t of the D-rule hit.
+    """March each ray r of `rays` from sample k_state[r] with cumulative alpha cum_state[r]. Sample k lies at
+    t0[r] + k * spacing (valid below t_exit[r] and k < k_end[r], the bound of the loop) and at index-space
+    position u0[r] + k * du[r] (voxel i's centre at i), with trilinear alpha from `alpha` (nx, ny, nz) float32
+    (border clamp); a sample jumps `skip` (nx, ny, nz) samples ahead from its nearest voxel. t_hit[r] gets the t
+    of the D-rule hit.
 
     A sample is settled when its 8 trilinear neighbours are all below CERTAIN_FREE or all above
     CERTAIN_OCCUPIED, or its trilinear alpha is below `min_exact`; only unsettled samples need the exact
     field. Per mode:
       MARCH_GRID: every sample takes the grid's alpha;
-      MARCH_COLLECT: settled samples take the grid's alpha; collected[i, j] = k of the j-th unsettled sample,
-        up to `per_round` of them, `past_estimate` past where the grid's alpha alone crosses the threshold, or
-        as far as settled samples alone reach it; counts[r] = how many. With some, k_state and cum_state move
-        to the first of them; without, the ray ends here (hit or not);
-      MARCH_EXACT: from there, unsettled samples take collected[i, j] (now their exact alpha) in order; past
-        the last of them, at the next unsettled sample, k_state and cum_state are saved and counts[r] = -1
-        (live).
+      MARCH_COLLECT: settled samples take the grid's alpha; collected[r, j] = k of the j-th unsettled sample,
+        up to EXACT_PER_ROUND of them, EXACT_PAST_ESTIMATE past where the grid's alpha alone crosses the
+        threshold, or as far as settled samples alone reach it; counts[r] = how many. With some, k_state and
+        cum_state move to the first of them; without, the ray ends here (hit or not);
+      MARCH_EXACT: from there, unsettled samples take collected[r, j] (now their exact alpha) in order; past the
+        last of them, at the next unsettled sample, k_state and cum_state are saved and counts[r] = -1 (live).
     A ray that leaves the box without a hit keeps t_hit NaN.
     """
     nx, ny, nz = alpha.shape
-    for i in range(lo, hi):
-        r = rays[i]
+    for r in rays:
         k = k_state[r]
         cum = cum_state[r]
         est = cum
@@ -254,17 +233,17 @@ def _march_rays(
                         if j == counts[r]:
                             live = True
                             break
-                        a = collected[i, j]
+                        a = collected[r, j]
                         j += 1
                     else:
                         if j == 0:
                             k_state[r] = k
                             cum_state[r] = cum
-                        collected[i, j] = k
+                        collected[r, j] = k
                         j += 1
                         est += a
                         past += est >= DEPTH_THRESHOLD
-                        if j == per_round or past > past_estimate:
+                        if j == EXACT_PER_ROUND or past > EXACT_PAST_ESTIMATE:
                             break
                         k += 1
                         continue
@@ -298,16 +277,13 @@ class AlphaGridMarch:
         self.empty = not bool(active.any())
         self.skip = None if self.empty else skip_samples(active, grid.voxel_size, spacing).numpy()
 
-    @staticmethod
-    def _run(rays: np.ndarray, *args) -> None:
-        """`_march_rays` over `rays` in contiguous parts, one per torch thread (at least 1024 rays each)."""
-        parts = max(min(torch.get_num_threads(), len(rays) // 1024), 1)
-        if parts == 1:
-            _march_rays(rays, *args, 0, len(rays))
+    def _run(self, rays: np.ndarray, *args) -> None:
+        parts = np.array_split(rays, max(min(torch.get_num_threads(), len(rays) // 1024), 1))
+        if len(parts) == 1:
+            _march_rays(rays, *args)
             return
-        bounds = np.linspace(0, len(rays), parts + 1).astype(np.int64)
-        with ThreadPoolExecutor(parts) as pool:
-            list(pool.map(lambda i: _march_rays(rays, *args, int(bounds[i]), int(bounds[i + 1])), range(parts)))
+        with ThreadPoolExecutor(len(parts)) as pool:
+            list(pool.map(lambda part: _march_rays(part, *args), parts))
 
     def march(
         self, origins: np.ndarray, dirs: np.ndarray, exact_alpha=None, min_exact_alpha: float = 0.0
@@ -319,9 +295,8 @@ class AlphaGridMarch:
         neighbours are not all settled alike take the field's own alpha, so D is the D rule on the field wherever
         the grid could be off; with `min_exact_alpha` > 0, those whose trilinear alpha is below it keep the grid's
         (a tolerance: fewer field evaluations where a sample adds little to the cumulative alpha). The field runs
-        in rounds, each on the unsettled samples of every live ray up to where the grid's alpha would hit (the
-        first round up to EXACT_PER_ROUND of them; each later one twice as many, and 1, 3, 7, ... past that hit);
-        rays the exact alpha does not stop go on next round.
+        in rounds, each on the unsettled samples of every live ray up to where the grid's alpha would hit (and
+        EXACT_PAST_ESTIMATE samples past it); rays the exact alpha does not stop go on next round.
         Returns t_hit (R,) (NaN where D never reaches 0.5), hit (R,) bool, t_exit (R,) where rays leave the box.
         """
         origins = np.asarray(origins, np.float64)
@@ -345,28 +320,22 @@ class AlphaGridMarch:
         ).astype(np.int64)
         fixed = (u0, du, t0, t_exit, k_end, float(self.spacing), self.alpha, self.skip, float(min_exact_alpha))
         if exact_alpha is None:
-            self._run(rays, *fixed, MARCH_GRID, 0, 0, k_state, cum_state, counts, np.zeros((1, 1)), t_hit)
+            self._run(rays, *fixed, MARCH_GRID, k_state, cum_state, counts, np.zeros((1, 1)), t_hit)
             return torch.from_numpy(t_hit).float(), torch.from_numpy(np.isfinite(t_hit)), t_exit_out
-        per_round, past_estimate = EXACT_PER_ROUND, 0
+        collected = np.zeros((len(origins), EXACT_PER_ROUND))
         while len(rays):  # rays not yet ended
-            collected = np.zeros((len(rays), per_round))  # row i: ray rays[i]
-            state = (k_state, cum_state, counts, collected, t_hit)
-            self._run(rays, *fixed, MARCH_COLLECT, per_round, past_estimate, *state)
-            need = counts[rays] > 0  # the others ended without needing the field
-            rays, collected = rays[need], collected[need]
+            self._run(rays, *fixed, MARCH_COLLECT, k_state, cum_state, counts, collected, t_hit)
+            rays = rays[counts[rays] > 0]  # the others ended without needing the field
             if not len(rays):
                 break
             n = counts[rays]
-            row = np.repeat(np.arange(len(rays)), n)
-            slot = np.arange(len(row)) - np.repeat(np.cumsum(n) - n, n)
-            ray_of = rays[row]
-            t = t0[ray_of] + collected[row, slot] * self.spacing
+            ray_of = np.repeat(rays, n)
+            slot = np.arange(len(ray_of)) - np.repeat(np.cumsum(n) - n, n)
+            t = t0[ray_of] + collected[ray_of, slot] * self.spacing
             points = torch.from_numpy(origins[ray_of] + t[:, None] * dirs[ray_of]).float()
-            collected[row, slot] = exact_alpha(points).float().numpy()
-            self._run(rays, *fixed, MARCH_EXACT, per_round, past_estimate, k_state, cum_state, counts, collected, t_hit)
+            collected[ray_of, slot] = exact_alpha(points).float().numpy()
+            self._run(rays, *fixed, MARCH_EXACT, k_state, cum_state, counts, collected, t_hit)
             rays = rays[counts[rays] == -1]
-            # the rays left are those the grid's alpha misjudged: later rounds take more of their samples at once
-            per_round, past_estimate = min(2 * per_round, EXACT_PER_ROUND_MAX), 2 * past_estimate + 1
         return torch.from_numpy(t_hit).float(), torch.from_numpy(np.isfinite(t_hit)), t_exit_out
 
 
