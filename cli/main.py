@@ -208,8 +208,8 @@ def _bench(args: argparse.Namespace) -> None:
 
 # occupancy_export.distill.DistillOptions' integer fields (that module loads torch; --help does not)
 DISTILL_OPTIONS = {
-    "width": "channels of the head's layers (default 64)",
-    "layers": "trunk layers of the head (default 5)",
+    "width": "channels of the head's layers (default 48)",
+    "layers": "trunk layers of the head (default 4)",
     "steps": "optimiser steps (default 20000)",
     "batch": "points per optimiser step (default 8192)",
     "train_scenes": "training scenes it learns on (default 12)",

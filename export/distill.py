@@ -55,8 +55,8 @@ JITTER_COPIES = 3
 class DistillOptions:
     """How a density head, and with `encoder` an encoder, are distilled (all recorded in the manifest)."""
 
-    width: int = 64
-    layers: int = 5
+    width: int = 48
+    layers: int = 4
     steps: int = 20_000
     batch: int = 8192
     lr: float = 1e-3

@@ -4,8 +4,9 @@ scenes of the default rig and of the held-out rig family (occupancy/sim/rig_fami
 
 Training drew its scenes from seeds 0, 2 and 3 and validation from seed 1 (docs/model.md); a scene is fixed by its
 seed and index alone, so seed FRESH_SEED gives scenes none of them has seen. The bounds are the 3-view depth errors
-measured on these scenes with 0.11.0 (docs/results.md), plus 17-30 % for the next release to move in; the U-Net in
-int8 and the MLP as served (bf16 where the CPU computes it natively; the figures are fp32's).
+measured on these scenes with 0.11.0 (docs/results.md; 0.12.0 measures within 0.1 mm of them), plus 17-30 % for
+the next release to move in; the U-Net in int8 and the MLP as served (bf16 where the CPU computes it natively; the
+figures are fp32's).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from occupancy.model_files import DEFAULT_MODEL_DIR
 FRESH_SEED = 7
 SCENES = 4
 SETTING = "left_n3"  # the left eye at three evenly spaced head poses (L+M+R on the default rig)
-# 0.11.0, served in int8: 19.3 mm (SGBM 24.7) on the default rig, 76.6 mm (SGBM 128.7) on the held-out rigs
+# served in int8, default rig / held-out rigs: 0.11.0 19.3 / 76.6 mm, 0.12.0 19.4 / 76.5 mm (SGBM 24.7 / 128.7)
 BOUND_MM = {"default_rig": 25.0, "heldout_rigs": 90.0}
 
 
