@@ -211,7 +211,7 @@ def test_a_head_of_another_shape_is_refused_naming_the_file(distilled, tmp_path)
 def test_a_head_must_read_the_mlps_inputs():
     field = NeuralField((0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
     with pytest.raises(ValueError, match="reads 5 inputs, the MLP 11"):
-        field.use_density_head(DensityMLP(5))
+        field.use_density_head(DensityMLP(5, width=48, layers=4))
 
 
 def test_distill_refuses_to_overwrite_its_teacher_and_names_the_flag(tmp_path):

@@ -106,7 +106,7 @@ class DensityMLP(nn.Module):
     logit, distilled from a trained RendererMLP's density (`occupancy_export.distill`). A model folder with one
     (density.pt) answers every occupancy, depth and query with it; the colour still comes from the full MLP."""
 
-    def __init__(self, in_channels: int, width: int = 48, layers: int = 4):
+    def __init__(self, in_channels: int, width: int, layers: int):
         super().__init__()
         if width < 1 or layers < 1:
             raise ValueError(f"a density head needs width >= 1 and layers >= 1, got {width} and {layers}")
