@@ -46,6 +46,7 @@ def _train(args: argparse.Namespace) -> None:
         val=args.val,
         init=args.init,
         device=args.device,
+        anchor=args.anchor,
     )
     print(path)
 
@@ -292,6 +293,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--val", default=None, help="separate validation dataset: model.pt is the step with its lowest depth MAE"
     )
     p.add_argument("--init", default=None, help="model.pt / checkpoint whose weights start a fresh run (fine-tuning)")
+    p.add_argument(
+        "--anchor",
+        nargs="+",
+        default=None,
+        help="datasets of --data on whose evaluation-setting steps the run also fits the --init model's alpha "
+        "(train.anchor_weight)",
+    )
     p.add_argument("--precision", choices=PRECISIONS, default=None)
     p.add_argument("--device", choices=DEVICES, default=None, help="default: config (auto: CUDA if torch sees it)")
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: config, 0 = all)")

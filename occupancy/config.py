@@ -326,6 +326,14 @@ class TrainOptions(FrozenConfig):
     augment_pose_error_deg: NonNegative = Field(
         description="calibration error: and by a rotation of up to this many degrees; 0: exact orientations"
     )
+    anchor_weight: NonNegative = Field(
+        description="weight of the anchor term on the steps of --anchor datasets whose sources are an evaluation "
+        "setting at exact poses: binary cross-entropy of alpha against the --init model's alpha at the same "
+        "samples (train.RenderLoss), so that a fine-tune keeps what the --init model does on those scenes; 0: none"
+    )
+    augment_pose_error_share: Fraction = Field(
+        description="share of steps whose source poses get the calibration error; the others keep exact poses"
+    )
     augment_mirror_probability: Fraction = Field(
         description="per step, the scene is mirrored in y = 0 with this probability, images flipped left-right "
         "(train.Augmentation)"

@@ -120,22 +120,32 @@ class TrainBatch:
     scene: Scene
     augmentation: Augmentation = Augmentation()
     source_pose_errors: list[np.ndarray] | None = None  # per source view, T_cam_cam_err (4, 4); None: exact poses
+    anchored: bool = False  # the anchor term applies: an anchor scene, an evaluation setting, exact poses
 
 
 class TrainSampler:
     """Draws (scene, source views, target camera, rays) per step from its own RNG."""
 
-    def __init__(self, scenes: list[Scene], options: TrainOptions, seed: int, augment: bool = True):
+    def __init__(
+        self,
+        scenes: list[Scene],
+        options: TrainOptions,
+        seed: int,
+        augment: bool = True,
+        anchor_scenes: frozenset[str] = frozenset(),
+    ):
         """options: the train config. Its eval_setting_shares give the share of steps whose source views are each
         evaluation setting (EVAL_SOURCE_SETTINGS); the other steps draw 1..max_source_views views from its
-        source_pool. Source poses get its augment_pose_error_*; with `augment`, each step also draws an
-        Augmentation from its augment_* keys."""
+        source_pool. Source poses get its augment_pose_error_* on augment_pose_error_share of the steps; with
+        `augment`, each step also draws an Augmentation from its augment_* keys. anchor_scenes: the folders (str)
+        of the scenes whose steps with an evaluation setting and exact poses are `anchored`."""
         shares = options.eval_setting_shares
         self.settings = list(shares)
         self.setting_bounds = np.cumsum(list(shares.values()))
         self.scenes = scenes
         self.options = options
         self.augment = augment
+        self.anchor_scenes = anchor_scenes
         self.rng = np.random.default_rng(seed)
         self.masks: dict[tuple[str, str], np.ndarray] = {}
         self.sensors: dict[str, DepthSensors] = {}
@@ -168,13 +178,15 @@ class TrainSampler:
             target = str(self.rng.choice(scene.find("head_rgbd")) if pick == "head" else pick)
         errors = None
         max_m, max_deg = self.options.augment_pose_error_m, self.options.augment_pose_error_deg
-        if max_m > 0 or max_deg > 0:
+        share = self.options.augment_pose_error_share
+        if (max_m > 0 or max_deg > 0) and (share == 1.0 or self.rng.random() < share):
             errors = [pose_error(self.rng, self.rng.uniform(0, max_m), self.rng.uniform(0, max_deg)) for _ in sources]
+        anchored = setting < len(self.settings) and errors is None and str(scene.root) in self.anchor_scenes
         if not self.augment:
-            return TrainBatch(sources, target, scene, source_pose_errors=errors)
+            return TrainBatch(sources, target, scene, source_pose_errors=errors, anchored=anchored)
         undistorted = all(scene.camera(n).distortion is None for n in [*sources, target])
         augmentation = Augmentation.draw(self.rng, self.options, undistorted)
-        return TrainBatch(sources, target, scene, augmentation, errors)
+        return TrainBatch(sources, target, scene, augmentation, errors, anchored)
 
     def _any_sources(self, scene: Scene, target: str) -> list[str]:
         """1..max_source_views colour views from any cameras of the scene but `target` (eyes, head RGB-D colour,
@@ -327,6 +339,8 @@ class RenderLoss(nn.Module):
     settles at w p / (w p + 1 - p) for an occupied share p. depth_weight 0 is the paper's RGB-only loss.
     termination_weight adds `termination_nll` to the depth term, over the rays whose sensor surface is an object,
     with `window` (R, S) the samples within termination_window_m of that surface (`termination_window`).
+    anchor_weight adds the mean binary cross-entropy of alpha against `anchor_alpha` (R, S), another model's
+    alpha at the same samples, over the valid samples: a fine-tune keeps that model's answers where it is given.
     """
 
     def __init__(
@@ -336,15 +350,17 @@ class RenderLoss(nn.Module):
         depth_weight: float,
         occupied_weight: float = 1.0,
         termination_weight: float = 0.0,
+        anchor_weight: float = 0.0,
     ):
         super().__init__()
         self.net = net
+        self.anchor_weight = anchor_weight
         self.beta_weight = beta_weight
         self.depth_weight = depth_weight
         self.occupied_weight = occupied_weight
         self.termination_weight = termination_weight
 
-    def forward(self, views, samples, dirs, background, target, free, occupied, window=None):
+    def forward(self, views, samples, dirs, background, target, free, occupied, window=None, anchor_alpha=None):
         volume = self.net.encode_volume(views)
         out = render_rays(self.net, volume, samples, dirs, background, views)
         mse = torch.mean((out["rgb"] - target) ** 2)
@@ -357,7 +373,12 @@ class RenderLoss(nn.Module):
             depth = bce / labelled
         if self.termination_weight and window is not None and bool(window.any()):
             depth = depth + self.termination_weight * termination_nll(out["alpha"].float(), window)
-        return mse + self.beta_weight * beta + self.depth_weight * depth, mse, beta, depth
+        loss = mse + self.beta_weight * beta + self.depth_weight * depth
+        if self.anchor_weight and anchor_alpha is not None and a.numel():
+            a_ref = anchor_alpha[samples.valid]
+            bce = -a_ref * torch.log(a + 1e-6) + (1.0 - a_ref) * out["sigma"][samples.valid]
+            loss = loss + self.anchor_weight * bce.mean()
+        return loss, mse, beta, depth
 
 
 def prepare_batch(batch: TrainBatch, sampler: TrainSampler, cfg: TrainOptions, net: OccupancyNet, gen: torch.Generator):
@@ -578,6 +599,7 @@ def train(
     val: str | None = None,
     init: str | None = None,
     device: str | None = None,
+    anchor: str | Path | list | None = None,
 ) -> Path:
     """Train (or resume) a model; returns the path of RUN/model.pt.
 
@@ -598,6 +620,9 @@ def train(
 
     device (train.device): auto takes CUDA where torch sees a GPU, else the CPU. Batches are drawn on the CPU and
     moved there; validation runs on the CPU.
+
+    anchor: datasets among `data` whose steps with an evaluation setting at exact poses also fit the --init
+    model's alpha (train.anchor_weight; both or neither).
     """
     data_dirs = [data] if isinstance(data, (str, Path)) else list(data)
     if not data_dirs:
@@ -608,10 +633,19 @@ def train(
             raise DataError(data_dirs[i], "given twice as a training dataset")
     if val is not None and Path(val).resolve() in resolved:
         raise DataError(val, "--val is a training dataset itself; give a separate validation dataset")
+    anchor_list = [] if anchor is None else [anchor] if isinstance(anchor, (str, Path)) else list(anchor)
+    anchor_dirs = {Path(d).resolve() for d in anchor_list}
+    for d in anchor_list:
+        if Path(d).resolve() not in resolved:
+            raise DataError(d, "--anchor: not one of the --data datasets")
     options = dict(steps=steps, train_scenes=train_scenes, precision=precision, threads=threads, device=device)
     overrides = {k: v for k, v in options.items() if v is not None}
     cfg = load_config(config).updated({"train": overrides}, "command line")
     tcfg = cfg.train
+    if bool(tcfg.anchor_weight) != bool(anchor_list):
+        raise ConfigError(None, [("train.anchor_weight", "an anchor term needs both anchor_weight > 0 and --anchor")])
+    if anchor_list and init is None:
+        raise DataError(anchor_list[0], "--anchor: the anchor is the --init model; give --init")
     rank, world, device = _dist_setup(tcfg.device)
     if tcfg.threads:
         torch.set_num_threads(tcfg.threads)
@@ -646,17 +680,33 @@ def train(
     if ckpt_path.exists():
         average.load_state_dict(ckpt.get("weight_average"))
     prec = resolve_precision(tcfg.precision, device)
-    model = RenderLoss(net, tcfg.beta_weight, tcfg.depth_weight, tcfg.depth_occupied_weight, tcfg.termination_weight)
+    model = RenderLoss(
+        net,
+        tcfg.beta_weight,
+        tcfg.depth_weight,
+        tcfg.depth_occupied_weight,
+        tcfg.termination_weight,
+        tcfg.anchor_weight,
+    )
+    teacher = None
+    if tcfg.anchor_weight:
+        teacher = build_model(mcfg).to(device)
+        teacher.load_state_dict(init_ckpt["model"])
+        teacher.requires_grad_(False)
     if world > 1:
         model = nn.parallel.DistributedDataParallel(model)
     limit = tcfg.train_scenes
     scenes: list[Scene] = []
+    anchor_scenes: set[str] = set()
     for d in data_dirs:
         if limit is not None and len(scenes) >= limit:
             break
-        scenes += load_dataset(d, "train", limit=None if limit is None else limit - len(scenes))
+        loaded = load_dataset(d, "train", limit=None if limit is None else limit - len(scenes))
+        scenes += loaded
+        if Path(d).resolve() in anchor_dirs:
+            anchor_scenes |= {str(sc.root) for sc in loaded}
     val_scenes = load_dataset(val, "all") if val is not None and rank == 0 else []
-    sampler = TrainSampler(scenes, tcfg, tcfg.seed * 1000 + rank + 7919 * start)
+    sampler = TrainSampler(scenes, tcfg, tcfg.seed * 1000 + rank + 7919 * start, anchor_scenes=frozenset(anchor_scenes))
     gen = torch.Generator().manual_seed(tcfg.seed * 1000 + rank + 7919 * start)
     saved_rngs = ckpt.get("rng_per_rank") if ckpt_path.exists() else None
     if saved_rngs is not None and len(saved_rngs) == world:
@@ -699,7 +749,14 @@ def train(
     for step in bar:
         for g in opt.param_groups:
             g["lr"] = lr_at(step, tcfg)
-        inputs = batch_to(prepare_batch(sampler.draw(), sampler, tcfg, net, gen), device)
+        batch = sampler.draw()
+        inputs = batch_to(prepare_batch(batch, sampler, tcfg, net, gen), device)
+        if teacher is not None and batch.anchored:
+            with torch.no_grad(), autocast(prec, device):
+                views, samples, dirs, background = inputs[:4]
+                volume = teacher.encode_volume(views)
+                anchor_alpha = render_rays(teacher, volume, samples, dirs, background, views)["alpha"].float()
+            inputs = (*inputs, anchor_alpha)
         with autocast(prec, device):
             loss, mse, beta, depth = model(*inputs)
         opt.zero_grad(set_to_none=True)

@@ -19,7 +19,7 @@ from occupancy.config import DEPTH_LABEL_SOURCES, ConfigError, ModelConfig, load
 from occupancy.data import DataError, Scene, load_split, setting_cameras
 from occupancy.model import build_model
 from occupancy.model.network import load_checkpoint, prepare_views
-from occupancy.render import RaySamples
+from occupancy.render import RaySamples, render_rays
 from occupancy.train import (
     FREE_MARGIN_M,
     SURFACE_SHELL_M,
@@ -630,3 +630,90 @@ def test_pose_errors_move_each_source_pose_within_the_configured_bounds(sim_data
             angles.append(np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1, 1))))
     assert 0 < max(shifts) <= 0.004 + 1e-12 and 0 < max(angles) <= 0.5 + 1e-6
     assert TrainSampler([scene], TINY.train, seed=0).draw().source_pose_errors is None
+
+
+def test_pose_error_share_leaves_the_other_steps_exact(sim_dataset):
+    scene = Scene.load(sim_dataset / "scene_0000")
+    errors = {**NO_SETTING_SHARES, "augment_pose_error_m": 0.004, "augment_pose_error_deg": 0.5}
+    sampler = TrainSampler([scene], TINY.train.updated({**errors, "augment_pose_error_share": 0.5}), seed=0)
+    perturbed = sum(sampler.draw().source_pose_errors is not None for _ in range(200))
+    assert 70 < perturbed < 130
+    none = TrainSampler([scene], TINY.train.updated({**errors, "augment_pose_error_share": 0.0}), seed=0)
+    assert all(none.draw().source_pose_errors is None for _ in range(20))
+
+
+def test_anchor_term_pulls_alpha_towards_the_anchor_and_is_flat_at_it(sim_dataset):
+    """The anchor term is the binary cross-entropy of alpha against another model's alpha: zero gradient where the
+    two agree, a positive term that lowers alpha where the anchor says free."""
+    torch.manual_seed(0)
+    net = build_model(ModelConfig.from_config(TINY))
+    scene = Scene.load(sim_dataset / "scene_0000")
+    batch = TrainBatch(setting_cameras(scene, "left_lmr"), "static_0", scene)
+    inputs = prepare_batch(batch, _rays_sampler(scene), TINY.train, net, torch.Generator().manual_seed(0))
+    plain = RenderLoss(net, 0.1, 1.0)
+    anchored = RenderLoss(net, 0.1, 1.0, anchor_weight=1.0)
+    with torch.no_grad():
+        views, samples, dirs, background = inputs[:4]
+        own_alpha = render_rays(net, net.encode_volume(views), samples, dirs, background, views)["alpha"]
+
+    def grads(model, *extra):
+        net.zero_grad()
+        loss = model(*inputs, *extra)[0]
+        loss.backward()
+        return loss.item(), torch.cat([p.grad.flatten() for p in net.parameters() if p.grad is not None])
+
+    base_loss, base_grad = grads(plain)
+    own_loss, own_grad = grads(anchored, own_alpha)
+    assert torch.allclose(own_grad, base_grad, atol=1e-5)
+    assert own_loss > base_loss  # the entropy of alpha itself
+    free_loss, free_grad = grads(anchored, torch.zeros_like(own_alpha))
+    assert free_loss > base_loss and not torch.allclose(free_grad, base_grad, atol=1e-5)
+
+
+def test_sampler_anchors_only_anchor_scenes_at_evaluation_settings_and_exact_poses(sim_dataset):
+    scenes = [Scene.load(sim_dataset / n) for n in ("scene_0000", "scene_0001")]
+    shares = {"eval_setting_shares": {"left_mid": 0.2, "stereo_mid": 0.2, "left_lmr": 0.2}}
+    cfg = TINY.train.updated(
+        {**shares, "augment_pose_error_m": 0.002, "augment_pose_error_deg": 0.3, "augment_pose_error_share": 0.5}
+    )
+    sampler = TrainSampler(scenes, cfg, seed=0, anchor_scenes=frozenset({str(scenes[0].root)}))
+    settings = [set(setting_cameras(scenes[0], s)) for s in ("left_mid", "stereo_mid", "left_lmr")]
+    anchored = 0
+    for _ in range(200):
+        batch = sampler.draw()
+        if batch.anchored:
+            anchored += 1
+            assert batch.scene is scenes[0] and batch.source_pose_errors is None
+            assert set(batch.source_names) in settings
+    assert 15 < anchored < 60  # about half the scenes x 0.6 evaluation settings x half the steps exact
+
+
+def test_anchor_needs_its_weight_an_init_model_and_one_of_the_training_datasets(sim_dataset, tmp_path):
+    base = train("tiny", str(sim_dataset), str(tmp_path / "base"), steps=1, progress=False)
+    cfg = TINY.updated({"train": {"anchor_weight": 1.0}})
+    (tmp_path / "anchored.json").write_text(json.dumps(cfg.to_dict()))
+    with pytest.raises(ConfigError, match="anchor_weight"):
+        train("tiny", str(sim_dataset), str(tmp_path / "a"), steps=1, init=str(base), anchor=str(sim_dataset))
+    with pytest.raises(ConfigError, match="anchor_weight"):
+        train(str(tmp_path / "anchored.json"), str(sim_dataset), str(tmp_path / "b"), steps=1, init=str(base))
+    with pytest.raises(DataError, match="--init"):
+        train(str(tmp_path / "anchored.json"), str(sim_dataset), str(tmp_path / "c"), steps=1, anchor=str(sim_dataset))
+    with pytest.raises(DataError, match="not one of the --data"):
+        train(
+            str(tmp_path / "anchored.json"),
+            str(sim_dataset),
+            str(tmp_path / "d"),
+            steps=1,
+            init=str(base),
+            anchor=str(tmp_path),
+        )
+    tuned = train(
+        str(tmp_path / "anchored.json"),
+        str(sim_dataset),
+        str(tmp_path / "e"),
+        steps=2,
+        progress=False,
+        init=str(base),
+        anchor=str(sim_dataset),
+    )
+    assert tuned.is_file()
