@@ -722,6 +722,7 @@ def train(
                     "resolved_precision": prec,
                     "train_scene_count": len(scenes),
                     "train_data": [str(d) for d in data_dirs],
+                    "anchor_data": [str(d) for d in anchor_list],
                     "init": init_info,
                 },
                 indent=2,
