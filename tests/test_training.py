@@ -690,7 +690,8 @@ def test_sampler_anchors_only_anchor_scenes_at_evaluation_settings_and_exact_pos
 
 def test_anchor_needs_its_weight_an_init_model_and_one_of_the_training_datasets(sim_dataset, tmp_path):
     base = train("tiny", str(sim_dataset), str(tmp_path / "base"), steps=1, progress=False)
-    cfg = TINY.updated({"train": {"anchor_weight": 1.0}})
+    every_step_anchored = {"left_mid": 0.0, "stereo_mid": 0.0, "left_lmr": 1.0}  # so the 2-step run runs the teacher
+    cfg = TINY.updated({"train": {"anchor_weight": 1.0, "eval_setting_shares": every_step_anchored}})
     (tmp_path / "anchored.json").write_text(json.dumps(cfg.to_dict()))
     with pytest.raises(ConfigError, match="anchor_weight"):
         train("tiny", str(sim_dataset), str(tmp_path / "a"), steps=1, init=str(base), anchor=str(sim_dataset))
