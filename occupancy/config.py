@@ -262,11 +262,11 @@ class ModelConfig(WorkspaceConfig, NetworkConfig):
 
 
 def _known_settings(shares: dict[str, float]) -> dict[str, float]:
-    from occupancy.data import EVAL_SOURCE_SETTINGS  # here: occupancy.data imports torch, this module does not
+    from occupancy.data import TRAIN_SETTINGS  # here: occupancy.data imports torch, this module does not
 
-    unknown = sorted(set(shares) - set(EVAL_SOURCE_SETTINGS))
+    unknown = sorted(set(shares) - set(TRAIN_SETTINGS))
     if unknown:
-        raise ValueError(f"unknown evaluation settings {unknown} (known: {', '.join(EVAL_SOURCE_SETTINGS)})")
+        raise ValueError(f"unknown evaluation settings {unknown} (known: {', '.join(TRAIN_SETTINGS)})")
     if sum(shares.values()) > 1.0:
         raise ValueError(f"the shares sum to {sum(shares.values()):g}, more than 1")
     return shares
@@ -308,8 +308,9 @@ class TrainOptions(FrozenConfig):
     max_source_views: Count = Field(description="the most source views of a step; at most model.max_views")
     eval_setting_shares: Annotated[dict[str, Fraction], AfterValidator(_known_settings)] = Field(
         description="share of steps whose source views are exactly each evaluation setting "
-        "(data.EVAL_SOURCE_SETTINGS: left_mid, stereo_mid, left_lmr), summing to at most 1; the other steps draw "
-        "1..max_source_views views from source_pool (train.TrainSampler)"
+        "(data.TRAIN_SETTINGS: left_mid, stereo_mid, left_lmr, left_n1..left_n8, static_only; static_only's "
+        "target is a head RGB-D camera), summing to at most 1; the other steps draw 1..max_source_views views from "
+        "source_pool (train.TrainSampler)"
     )
     source_pool: Literal[SOURCE_POOLS] = Field(
         description="where the steps outside eval_setting_shares draw their source views: eyes (the eye cameras at "
@@ -327,9 +328,15 @@ class TrainOptions(FrozenConfig):
         description="calibration error: and by a rotation of up to this many degrees; 0: exact orientations"
     )
     anchor_weight: NonNegative = Field(
-        description="weight of the anchor term on the steps of --anchor datasets whose sources are an evaluation "
-        "setting at exact poses: binary cross-entropy of alpha against the --init model's alpha at the same "
-        "samples (train.RenderLoss), so that a fine-tune keeps what the --init model does on those scenes; 0: none"
+        description="weight of the anchor term on the steps of --anchor datasets whose sources are one of the "
+        "--init model's own settings (data.EVAL_SOURCE_SETTINGS: left_mid, stereo_mid, left_lmr) at exact poses: "
+        "binary cross-entropy of alpha against the --init model's alpha at the same samples (train.RenderLoss), so "
+        "that a fine-tune keeps what the --init model does on those scenes; 0: none"
+    )
+    anchor_pose_error: bool = Field(
+        description="the anchor term also applies to those steps when their source poses have the calibration "
+        "error; the --init model then sees the exact poses, so the fine-tune learns its answer from the perturbed "
+        "ones"
     )
     augment_pose_error_share: Fraction = Field(
         description="share of steps whose source poses get the calibration error; the others keep exact poses"

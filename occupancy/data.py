@@ -58,6 +58,7 @@ EVAL_VIEW_SETTINGS = {
     "true poses",
 }
 EVAL_SETTINGS = (*EVAL_SOURCE_SETTINGS, *EVAL_VIEW_SETTINGS)
+TRAIN_SETTINGS = (*EVAL_SOURCE_SETTINGS, *(s for s in EVAL_VIEW_SETTINGS if s != "left_lmr_pose_error"))
 EVAL_SETTING_PRESETS = {"views": (*(f"left_n{n}" for n in LEFT_VIEW_COUNTS), "static_only", "left_lmr_pose_error")}
 
 

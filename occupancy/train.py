@@ -28,11 +28,11 @@ from tqdm import tqdm
 
 from occupancy.camera import Camera, in_image_mask, pose_error, project_points_torch
 from occupancy.config import ConfigError, ModelConfig, TrainingConfig, TrainOptions, load_config
-from occupancy.data import RGBD_ROLES, DataError, Scene, load_dataset, setting_cameras
+from occupancy.data import EVAL_SOURCE_SETTINGS, RGBD_ROLES, DataError, Scene, load_dataset, setting_cameras
 from occupancy.evaluate import json_safe, validate
 from occupancy.metrics import OBJECT_MIN_HEIGHT_M
 from occupancy.model import build_model
-from occupancy.model.network import OccupancyNet, prepare_views
+from occupancy.model.network import OccupancyNet, SourceViews, prepare_views
 from occupancy.model.renderer import NeuralField
 from occupancy.precision import autocast, resolve_precision
 from occupancy.render import RaySamples, render_rays, sample_rays
@@ -120,7 +120,7 @@ class TrainBatch:
     scene: Scene
     augmentation: Augmentation = Augmentation()
     source_pose_errors: list[np.ndarray] | None = None  # per source view, T_cam_cam_err (4, 4); None: exact poses
-    anchored: bool = False  # the anchor term applies: an anchor scene, an evaluation setting, exact poses
+    anchored: bool = False  # the anchor term applies: an anchor scene, one of the --init model's settings
 
 
 class TrainSampler:
@@ -135,10 +135,11 @@ class TrainSampler:
         anchor_scenes: frozenset[str] = frozenset(),
     ):
         """options: the train config. Its eval_setting_shares give the share of steps whose source views are each
-        evaluation setting (EVAL_SOURCE_SETTINGS); the other steps draw 1..max_source_views views from its
-        source_pool. Source poses get its augment_pose_error_* on augment_pose_error_share of the steps; with
-        `augment`, each step also draws an Augmentation from its augment_* keys. anchor_scenes: the folders (str)
-        of the scenes whose steps with an evaluation setting and exact poses are `anchored`."""
+        evaluation setting (TRAIN_SETTINGS); the other steps draw 1..max_source_views views from its source_pool.
+        Source poses get its augment_pose_error_* on augment_pose_error_share of the steps; with `augment`, each
+        step also draws an Augmentation from its augment_* keys. anchor_scenes: the folders (str) of the scenes
+        whose steps with one of EVAL_SOURCE_SETTINGS are `anchored`: those at exact poses, and with
+        anchor_pose_error also those with the calibration error."""
         shares = options.eval_setting_shares
         self.settings = list(shares)
         self.setting_bounds = np.cumsum(list(shares.values()))
@@ -160,19 +161,24 @@ class TrainSampler:
     def draw(self) -> TrainBatch:
         scene = self.scenes[self.rng.integers(len(self.scenes))]
         r = self.rng.random()
-        setting = int(np.searchsorted(self.setting_bounds, r, side="right"))
+        index = int(np.searchsorted(self.setting_bounds, r, side="right"))
+        setting = self.settings[index] if index < len(self.settings) else None
         if self.options.source_pool == "any":  # the target first: an RGB-D camera, then sources from the others
             targets = scene.find("head_rgbd") + scene.find("static_rgbd")
             target = str(targets[self.rng.integers(len(targets))])
-        if setting < len(self.settings):
-            sources = setting_cameras(scene, self.settings[setting])
+        if setting == "static_only":  # the static cameras are the sources: a head target
+            sources = setting_cameras(scene, setting)
+            heads = scene.find("head_rgbd")
+            target = str(heads[self.rng.integers(len(heads))])
+        elif setting is not None:
+            sources = setting_cameras(scene, setting)
         elif self.options.source_pool == "any":
             sources = self._any_sources(scene, target)
         else:
             eyes = scene.find("eye_left") + scene.find("eye_right")
             k = int(self.rng.integers(1, self.options.max_source_views + 1))
             sources = [eyes[i] for i in self.rng.choice(len(eyes), size=k, replace=False)]
-        if self.options.source_pool != "any":
+        if self.options.source_pool != "any" and setting != "static_only":
             rgbd = ["head"] + scene.find("static_rgbd")
             pick = rgbd[self.rng.integers(len(rgbd))]
             target = str(self.rng.choice(scene.find("head_rgbd")) if pick == "head" else pick)
@@ -181,7 +187,11 @@ class TrainSampler:
         share = self.options.augment_pose_error_share
         if (max_m > 0 or max_deg > 0) and (share == 1.0 or self.rng.random() < share):
             errors = [pose_error(self.rng, self.rng.uniform(0, max_m), self.rng.uniform(0, max_deg)) for _ in sources]
-        anchored = setting < len(self.settings) and errors is None and str(scene.root) in self.anchor_scenes
+        anchored = (
+            setting in EVAL_SOURCE_SETTINGS
+            and (errors is None or self.options.anchor_pose_error)
+            and str(scene.root) in self.anchor_scenes
+        )
         if not self.augment:
             return TrainBatch(sources, target, scene, source_pose_errors=errors, anchored=anchored)
         undistorted = all(scene.camera(n).distortion is None for n in [*sources, target])
@@ -381,20 +391,23 @@ class RenderLoss(nn.Module):
         return loss, mse, beta, depth
 
 
+def step_views(batch: TrainBatch, net: OccupancyNet, exact_poses: bool = False) -> SourceViews:
+    """The step's source views at the network's input size, with the step's calibration error unless
+    `exact_poses`."""
+    scene, aug = batch.scene, batch.augmentation
+    cameras = [scene.camera(n) for n in batch.source_names]
+    if batch.source_pose_errors is not None and not exact_poses:
+        cameras = [c.perturbed(e) for c, e in zip(cameras, batch.source_pose_errors, strict=True)]
+    images = [aug.image(scene.rgb(n)) for n in batch.source_names]
+    return prepare_views([aug.camera(c) for c in cameras], images, net.config.image_width, net.config.image_height)
+
+
 def prepare_batch(batch: TrainBatch, sampler: TrainSampler, cfg: TrainOptions, net: OccupancyNet, gen: torch.Generator):
     """Source views, ray samples, ray directions, background and target colours (R, 3) and the free / occupied
     sample labels (R, S) of one step."""
     mcfg = net.config
     scene, aug = batch.scene, batch.augmentation
-    cameras = [scene.camera(n) for n in batch.source_names]
-    if batch.source_pose_errors is not None:
-        cameras = [c.perturbed(e) for c, e in zip(cameras, batch.source_pose_errors, strict=True)]
-    views = prepare_views(
-        [aug.camera(c) for c in cameras],
-        [aug.image(scene.rgb(n)) for n in batch.source_names],
-        mcfg.image_width,
-        mcfg.image_height,
-    )
+    views = step_views(batch, net)
     uv = sampler.rays(batch, cfg.rays_per_step, cfg.changed_ray_fraction)
     cam = aug.camera(scene.camera(batch.target_name))
     origins, dirs, z_scale = cam.rays(aug.pixels(uv, cam.width))
@@ -644,6 +657,8 @@ def train(
     tcfg = cfg.train
     if bool(tcfg.anchor_weight) != bool(anchor_list):
         raise ConfigError(None, [("train.anchor_weight", "an anchor term needs both anchor_weight > 0 and --anchor")])
+    if tcfg.anchor_pose_error and not tcfg.anchor_weight:
+        raise ConfigError(None, [("train.anchor_pose_error", "applies to the anchor term; set anchor_weight > 0")])
     if anchor_list and init is None:
         raise DataError(anchor_list[0], "--anchor: the anchor is the --init model; give --init")
     rank, world, device = _dist_setup(tcfg.device)
@@ -753,8 +768,10 @@ def train(
         batch = sampler.draw()
         inputs = batch_to(prepare_batch(batch, sampler, tcfg, net, gen), device)
         if teacher is not None and batch.anchored:
+            views, samples, dirs, background = inputs[:4]
+            if batch.source_pose_errors is not None:  # the teacher's answer from the exact poses
+                views = step_views(batch, net, exact_poses=True).to(device)
             with torch.no_grad(), autocast(prec, device):
-                views, samples, dirs, background = inputs[:4]
                 volume = teacher.encode_volume(views)
                 anchor_alpha = render_rays(teacher, volume, samples, dirs, background, views)["alpha"].float()
             inputs = (*inputs, anchor_alpha)

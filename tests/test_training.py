@@ -33,6 +33,7 @@ from occupancy.train import (
     fused_depth_labels,
     lr_at,
     prepare_batch,
+    step_views,
     termination_nll,
     termination_window,
     train,
@@ -594,6 +595,29 @@ def test_train_refuses_cuda_without_a_gpu_and_an_unknown_device(sim_dataset, tmp
     assert bad.returncode != 0 and "no CUDA device" in bad.stderr
 
 
+@pytest.mark.parametrize("pool", ["eyes", "any"])
+def test_static_only_and_view_count_steps_take_their_evaluation_sources_and_static_only_a_head_target(
+    sim_dataset, pool
+):
+    scene = Scene.load(sim_dataset / "scene_0000")
+    shares = {"left_mid": 0.0, "stereo_mid": 0.0, "left_lmr": 0.0, "static_only": 0.5, "left_n8": 0.5}
+    cfg = TINY.train.updated({"eval_setting_shares": shares, "source_pool": pool, "max_source_views": 8})
+    sampler = TrainSampler([scene], cfg, seed=0, augment=False)
+    static, eight = set(setting_cameras(scene, "static_only")), set(setting_cameras(scene, "left_n8"))
+    heads = set(scene.find("head_rgbd"))
+    counts = {"static_only": 0, "left_n8": 0}
+    for _ in range(200):
+        batch = sampler.draw()
+        sources = set(batch.source_names)
+        assert sources in (static, eight) and batch.target_name not in sources
+        if sources == static:
+            counts["static_only"] += 1
+            assert batch.target_name in heads
+        else:
+            counts["left_n8"] += 1
+    assert min(counts.values()) > 70, counts
+
+
 def test_any_pool_draws_sources_from_every_camera_and_never_the_target(sim_dataset):
     scene = Scene.load(sim_dataset / "scene_0000")
     cfg = TINY.train.updated(
@@ -686,6 +710,32 @@ def test_sampler_anchors_only_anchor_scenes_at_evaluation_settings_and_exact_pos
             assert batch.scene is scenes[0] and batch.source_pose_errors is None
             assert set(batch.source_names) in settings
     assert 15 < anchored < 60  # about half the scenes x 0.6 evaluation settings x half the steps exact
+    shares = {"eval_setting_shares": {"left_mid": 0.2, "stereo_mid": 0.2, "left_lmr": 0.2, "static_only": 0.2}}
+    cfg = cfg.updated({**shares, "anchor_weight": 1.0, "anchor_pose_error": True})
+    sampler = TrainSampler(scenes, cfg, seed=0, anchor_scenes=frozenset({str(scenes[0].root)}))
+    static = set(setting_cameras(scenes[0], "static_only"))
+    anchored, perturbed, static_steps = 0, 0, 0
+    for _ in range(200):
+        batch = sampler.draw()
+        static_steps += batch.scene is scenes[0] and set(batch.source_names) == static
+        if batch.anchored:
+            anchored += 1
+            perturbed += batch.source_pose_errors is not None
+            assert batch.scene is scenes[0] and set(batch.source_names) in settings  # never static_only
+    assert 40 < anchored < 80 and 15 < perturbed < anchored - 15 and static_steps > 10
+
+
+def test_the_teachers_views_of_a_perturbed_step_are_the_exact_ones(sim_dataset):
+    scene = Scene.load(sim_dataset / "scene_0000")
+    net = build_model(ModelConfig.from_config(TINY))
+    sources = setting_cameras(scene, "left_lmr")
+    errors = [np.eye(4) for _ in sources]
+    for e in errors:
+        e[:3, 3] = [0.003, 0.0, 0.0]
+    perturbed = TrainBatch(sources, "static_0", scene, source_pose_errors=errors)
+    exact = step_views(TrainBatch(sources, "static_0", scene), net)
+    assert torch.equal(step_views(perturbed, net, exact_poses=True).projection, exact.projection)
+    assert not torch.allclose(step_views(perturbed, net).projection, exact.projection)
 
 
 def test_anchor_needs_its_weight_an_init_model_and_one_of_the_training_datasets(sim_dataset, tmp_path):
@@ -697,6 +747,9 @@ def test_anchor_needs_its_weight_an_init_model_and_one_of_the_training_datasets(
         train("tiny", str(sim_dataset), str(tmp_path / "a"), steps=1, init=str(base), anchor=str(sim_dataset))
     with pytest.raises(ConfigError, match="anchor_weight"):
         train(str(tmp_path / "anchored.json"), str(sim_dataset), str(tmp_path / "b"), steps=1, init=str(base))
+    (tmp_path / "pose.json").write_text(json.dumps(TINY.updated({"train": {"anchor_pose_error": True}}).to_dict()))
+    with pytest.raises(ConfigError, match="anchor_pose_error"):
+        train(str(tmp_path / "pose.json"), str(sim_dataset), str(tmp_path / "p"), steps=1)
     with pytest.raises(DataError, match="--init"):
         train(str(tmp_path / "anchored.json"), str(sim_dataset), str(tmp_path / "c"), steps=1, anchor=str(sim_dataset))
     with pytest.raises(DataError, match="not one of the --data"):
