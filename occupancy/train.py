@@ -141,6 +141,13 @@ class TrainSampler:
         whose steps with one of EVAL_SOURCE_SETTINGS are `anchored`: those at exact poses, and with
         anchor_pose_error also those with the calibration error."""
         shares = options.eval_setting_shares
+        if shares.get("static_only"):
+            for scene in scenes:
+                if not scene.find("static_rgbd"):
+                    raise DataError(
+                        scene.root / "cameras.json",
+                        "train.eval_setting_shares.static_only: this scene has no static camera to be the sources",
+                    )
         self.settings = list(shares)
         self.setting_bounds = np.cumsum(list(shares.values()))
         self.scenes = scenes

@@ -725,6 +725,18 @@ def test_sampler_anchors_only_anchor_scenes_at_evaluation_settings_and_exact_pos
     assert 40 < anchored < 80 and 15 < perturbed < anchored - 15 and static_steps > 10
 
 
+def test_static_only_steps_need_static_cameras_in_every_scene(sim_dataset, tmp_path):
+    cfg = TINY.train.updated({"eval_setting_shares": {"static_only": 0.1}})
+    TrainSampler([Scene.load(sim_dataset / "scene_0000")], cfg, seed=0)
+    root = tmp_path / "scene_0000"
+    shutil.copytree(sim_dataset / "scene_0000", root)
+    meta = json.loads((root / "cameras.json").read_text())
+    meta["cameras"] = [c for c in meta["cameras"] if c["role"] != "static_rgbd"]
+    (root / "cameras.json").write_text(json.dumps(meta))
+    with pytest.raises(DataError, match="cameras.json: train.eval_setting_shares.static_only: .* no static camera"):
+        TrainSampler([Scene.load(root)], cfg, seed=0)
+
+
 def test_the_teachers_views_of_a_perturbed_step_are_the_exact_ones(sim_dataset):
     scene = Scene.load(sim_dataset / "scene_0000")
     net = build_model(ModelConfig.from_config(TINY))
@@ -741,7 +753,8 @@ def test_the_teachers_views_of_a_perturbed_step_are_the_exact_ones(sim_dataset):
 def test_anchor_needs_its_weight_an_init_model_and_one_of_the_training_datasets(sim_dataset, tmp_path):
     base = train("tiny", str(sim_dataset), str(tmp_path / "base"), steps=1, progress=False)
     every_step_anchored = {"left_mid": 0.0, "stereo_mid": 0.0, "left_lmr": 1.0}  # so the 2-step run runs the teacher
-    cfg = TINY.updated({"train": {"anchor_weight": 1.0, "eval_setting_shares": every_step_anchored}})
+    perturbed = {"anchor_pose_error": True, "augment_pose_error_m": 0.002, "augment_pose_error_deg": 0.3}
+    cfg = TINY.updated({"train": {"anchor_weight": 1.0, "eval_setting_shares": every_step_anchored, **perturbed}})
     (tmp_path / "anchored.json").write_text(json.dumps(cfg.to_dict()))
     with pytest.raises(ConfigError, match="anchor_weight"):
         train("tiny", str(sim_dataset), str(tmp_path / "a"), steps=1, init=str(base), anchor=str(sim_dataset))
