@@ -173,11 +173,7 @@ class TrainSampler:
         if self.options.source_pool == "any":  # the target first: an RGB-D camera, then sources from the others
             targets = scene.find("head_rgbd") + scene.find("static_rgbd")
             target = str(targets[self.rng.integers(len(targets))])
-        if setting == "static_only":  # the static cameras are the sources: a head target
-            sources = setting_cameras(scene, setting)
-            heads = scene.find("head_rgbd")
-            target = str(heads[self.rng.integers(len(heads))])
-        elif setting is not None:
+        if setting is not None:
             sources = setting_cameras(scene, setting)
         elif self.options.source_pool == "any":
             sources = self._any_sources(scene, target)
@@ -185,7 +181,10 @@ class TrainSampler:
             eyes = scene.find("eye_left") + scene.find("eye_right")
             k = int(self.rng.integers(1, self.options.max_source_views + 1))
             sources = [eyes[i] for i in self.rng.choice(len(eyes), size=k, replace=False)]
-        if self.options.source_pool != "any" and setting != "static_only":
+        if setting == "static_only":  # the static cameras are the sources: a head target
+            heads = scene.find("head_rgbd")
+            target = str(heads[self.rng.integers(len(heads))])
+        elif self.options.source_pool != "any":
             rgbd = ["head"] + scene.find("static_rgbd")
             pick = rgbd[self.rng.integers(len(rgbd))]
             target = str(self.rng.choice(scene.find("head_rgbd")) if pick == "head" else pick)
