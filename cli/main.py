@@ -55,6 +55,7 @@ def _eval(args: argparse.Namespace) -> None:
     import json
 
     from occupancy.evaluate import merge_results, results_markdown, run_eval, write_results
+    from occupancy.pose_refinement import PosePrior
 
     results = run_eval(
         args.model,
@@ -66,6 +67,7 @@ def _eval(args: argparse.Namespace) -> None:
         progress=not args.no_progress,
         served=args.served,
         onnx_precision=args.onnx_precision,
+        pose_prior=PosePrior() if args.pose_refinement else None,
     )
     results = merge_results(results, [json.loads(Path(f).read_text()) for f in args.include])
     if args.out:
@@ -331,6 +333,12 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["left_mid", "stereo_mid", "left_lmr", *views, "views"],
         help="source settings to evaluate (default: left_mid stereo_mid left_lmr); the preset views = "
         + " ".join(views),
+    )
+    p.add_argument(
+        "--pose-refinement",
+        action="store_true",
+        help="the model refines its source poses from the images in every setting (prior 2 mm / 0.3 deg), as a "
+        "request with pose_refinement does",
     )
     p.add_argument("--include", nargs="*", default=[], help="results.json files whose rows are appended")
     p.add_argument("--figures", type=int, default=0, help="write figures for the first N scenes into OUT/figures")

@@ -52,6 +52,7 @@ from occupancy.model_files import (
     ModelFileError,
     load_manifest,
 )
+from occupancy.pose_refinement import PosePrior, PoseRefinement, refine_views
 from occupancy.precision import COMPUTE_PRECISIONS, ONNX_PRECISIONS, autocast, inference_dtype, resolve_precision
 from occupancy.render import (
     AlphaGridMarch,
@@ -168,6 +169,7 @@ class EncodedScene:
     cache: dict = field(default_factory=dict)
     mlp_points: int = 0  # points the renderer MLP has evaluated for this request
     deadline: Deadline = NO_DEADLINE  # checked at stage and chunk boundaries (DeadlineExceeded)
+    pose_refinement: PoseRefinement | None = None  # what refining the source poses did, when asked
 
     @property
     def cameras(self) -> list[Camera]:
@@ -335,10 +337,15 @@ class OccupancyEngine:
             )
 
     def encode(
-        self, views: list[SourceView], timing: dict | None = None, deadline: Deadline = NO_DEADLINE
+        self,
+        views: list[SourceView],
+        timing: dict | None = None,
+        deadline: Deadline = NO_DEADLINE,
+        pose_prior: PosePrior | None = None,
     ) -> EncodedScene:
-        """Undistort/resize the views to the model size, run encoder.onnx and volume.onnx once. The returned
-        scene carries `deadline` into every later output."""
+        """Undistort/resize the views to the model size, with `pose_prior` refine their poses from the images
+        (`pose_refinement`), run encoder.onnx and volume.onnx once. The returned scene carries `deadline` into
+        every later output."""
         timing = {} if timing is None else timing
         self.check_view_count(len(views))
         for i, v in enumerate(views):
@@ -353,6 +360,11 @@ class OccupancyEngine:
                 [v.camera for v in views], [v.image_rgb for v in views], self.image_width, self.image_height
             )
             images = sv.images.numpy()
+        refinement = None
+        if pose_prior is not None:
+            deadline.check("pose_refinement")
+            with _Timer(timing, "pose_refinement"):
+                sv, refinement = refine_views(sv, pose_prior, deadline)
         deadline.check("encoder")
         with _Timer(timing, "encoder"):
             features = self.encoder.run(None, {"images": (images - self.mean) / self.std})[0]
@@ -367,7 +379,7 @@ class OccupancyEngine:
                     "image_size": sv.image_size.numpy(),
                 },
             )[0]
-        return EncodedScene(torch.from_numpy(volume), sv, timing, deadline=deadline)
+        return EncodedScene(torch.from_numpy(volume), sv, timing, deadline=deadline, pose_refinement=refinement)
 
     def scene_nbytes_estimate(self, n_views: int) -> int:
         """`scene_nbytes` of a scene of `n_views` views, known before encoding: the float32 volume (channels x

@@ -11,6 +11,7 @@ so a block may mix rigs. `acceptance_lines` reads the issue's acceptance questio
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -41,6 +42,7 @@ from occupancy.grid import WorkspaceGrid
 from occupancy.model import load_checkpoint
 from occupancy.model.network import OccupancyNet, SourceViews, prepare_views
 from occupancy.model.renderer import FrozenField, NeuralField
+from occupancy.pose_refinement import PosePrior, refine_views
 from occupancy.precision import autocast, inference_dtype, resolve_precision
 from occupancy.render import AlphaGridMarch, render_rays, sample_rays
 
@@ -112,8 +114,9 @@ class ServedPredictor:
 
     name = "model"
 
-    def __init__(self, engine):
+    def __init__(self, engine, pose_prior: PosePrior | None = None):
         self.engine = engine
+        self.pose_prior = pose_prior
 
     def predict(
         self, scene: Scene, sources: list[str], metric_grid: WorkspaceGrid, cameras: list[Camera] | None = None
@@ -123,7 +126,8 @@ class ServedPredictor:
 
         engine = self.engine
         cameras = [scene.camera(n) for n in sources] if cameras is None else cameras
-        encoded = engine.encode([SourceView(scene.rgb(n), c) for n, c in zip(sources, cameras, strict=True)])
+        views = [SourceView(scene.rgb(n), c) for n, c in zip(sources, cameras, strict=True)]
+        encoded = engine.encode(views, pose_prior=self.pose_prior)
         return field_prediction(
             encoded.volume,
             engine.field,
@@ -142,9 +146,10 @@ class ModelPredictor:
 
     name = "model"
 
-    def __init__(self, net: OccupancyNet, precision: str):
+    def __init__(self, net: OccupancyNet, precision: str, pose_prior: PosePrior | None = None):
         self.net = net
         self.precision = precision
+        self.pose_prior = pose_prior
 
     @torch.inference_mode()
     def predict(
@@ -154,6 +159,8 @@ class ModelPredictor:
         cfg = self.net.config
         cameras = [scene.camera(n) for n in sources] if cameras is None else cameras
         views = prepare_views(cameras, [scene.rgb(n) for n in sources], cfg.image_width, cfg.image_height)
+        if self.pose_prior is not None:
+            views, _ = refine_views(views, self.pose_prior)
         volume = self.net.encode_volume(views).float()
         frozen = FrozenField(self.net.field, inference_dtype(self.precision))
         return field_prediction(
@@ -380,16 +387,28 @@ def validate(net: OccupancyNet, scenes: list[Scene], precision: str, setting: st
 
 
 def build_predictors(
-    model_path: str | None, served: str | None, onnx_precision: str, baselines: bool
+    model_path: str | None,
+    served: str | None,
+    onnx_precision: str,
+    baselines: bool,
+    pose_prior: PosePrior | None = None,
 ) -> tuple[list[tuple[object, dict]], float]:
-    """(predictor, row info) pairs of `run_eval` and the sample spacing (the model's; 5 mm for the baselines alone)."""
+    """(predictor, row info) pairs of `run_eval` and the sample spacing (the model's; 5 mm for the baselines alone).
+    With `pose_prior` the model refines its source poses from the images (`pose_refinement`)."""
     spacing = 0.005
     predictors: list[tuple[object, dict]] = []
+    refinement = {} if pose_prior is None else {"pose_refinement": dataclasses.asdict(pose_prior)}
     if model_path is not None:
         net, ckpt = load_checkpoint(model_path)
         spacing = net.config.sample_spacing
-        info = {"n_train": ckpt.get("train_scene_count"), "steps": ckpt.get("step"), "model_path": str(model_path)}
-        predictors.append((ModelPredictor(net, resolve_precision("auto", torch.device("cpu"))), info))
+        info = {
+            "n_train": ckpt.get("train_scene_count"),
+            "steps": ckpt.get("step"),
+            "model_path": str(model_path),
+            **refinement,
+        }
+        precision = resolve_precision("auto", torch.device("cpu"))
+        predictors.append((ModelPredictor(net, precision, pose_prior), info))
     if served is not None:
         from occupancy.engine import OccupancyEngine
 
@@ -400,8 +419,9 @@ def build_predictors(
             "steps": engine.manifest["training"].get("steps"),
             "model_path": str(served),
             "onnx_precision": engine.onnx_precision,
+            **refinement,
         }
-        predictors.append((ServedPredictor(engine), info))
+        predictors.append((ServedPredictor(engine, pose_prior), info))
     if baselines:
         predictors += [(StereoSGBMPredictor(), {}), (EmptyPredictor(), {}), (OraclePredictor(), {})]
     return predictors, spacing
@@ -479,6 +499,7 @@ def run_eval(
     progress: bool = True,
     served: str | None = None,
     onnx_precision: str = "auto",
+    pose_prior: PosePrior | None = None,
 ) -> dict:
     """Evaluate the model (if given) and the baselines under every source setting; returns the result rows.
 
@@ -491,7 +512,8 @@ def run_eval(
     three (left_mid, stereo_mid, left_lmr).
 
     model_path: a checkpoint, run in torch (encoder and U-Net fp32, MLP as served); or `served`, an exported model
-    folder run through the engine with its ONNX files in `onnx_precision`.
+    folder run through the engine with its ONNX files in `onnx_precision`. With `pose_prior` the model refines its
+    source poses from the images in every setting (`occupancy.pose_refinement`; the baselines read no poses).
 
     A setting fixes the source views: the model's input, and for every predictor the views that define
     "occluded" (hidden from all of them) and the targets (the RGB-D targets less the sources). SGBM always reads the
@@ -504,7 +526,7 @@ def run_eval(
         if datasets.count(root) > 1:
             raise DataError(root, "named twice in the datasets to evaluate")
     settings = expand_settings(list(settings or EVAL_SOURCE_SETTINGS))
-    predictors, spacing = build_predictors(model_path, served, onnx_precision, baselines)
+    predictors, spacing = build_predictors(model_path, served, onnx_precision, baselines, pose_prior)
     rows, blocks = [], []
     for root in datasets:
         scenes = load_dataset(root, split, limit=limit)
@@ -661,6 +683,13 @@ def results_markdown(results: dict) -> str:
         "of the GT-free voxels of the grid, seen or not, predicted occupied; (table px): share of the targets' "
         "bare-table pixels where the prediction hits >= 1 cm above the table.",
     ]
+    priors = {tuple(r["pose_refinement"].values()) for r in results["rows"] if r.get("pose_refinement")}
+    for position_m, rotation_deg in sorted(priors):
+        lines += [
+            "",
+            f"The model refined its source poses from the images in every setting (`occupancy.pose_refinement`, "
+            f"prior {1000 * position_m:g} mm / {rotation_deg:g} deg).",
+        ]
     acceptance = acceptance_lines(results)
     if acceptance:
         lines += ["", "Acceptance:", "", *(f"    {a}" for a in acceptance)]

@@ -38,6 +38,7 @@ from occupancy.esdf import DistanceField
 from occupancy.formats import POINTCLOUD2_DTYPE, pointcloud2
 from occupancy.grid import GridError, WorkspaceGrid
 from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError, load_manifest
+from occupancy.pose_refinement import PosePrior
 from occupancy_client.protocol import (
     DEFAULT_ESDF_VOXEL_SIZE,
     DEFAULT_MAX_DISTANCE,
@@ -98,6 +99,10 @@ def engine_errors(prefix: Loc = (), renames: Sequence[tuple[Loc, Loc]] = ()):
                 loc = (*new, *loc[len(old) :])
                 break
         raise InputError(field_path((*prefix, *loc)), e.problem) from None
+
+
+def _finite_or_none(value: float) -> float | None:
+    return float(value) if np.isfinite(value) else None
 
 
 @dataclass
@@ -167,6 +172,7 @@ class PreparedRequest:
     collision: CollisionPlan | None = None
     timing_ms: dict[str, float] = field(default_factory=dict)
     frame: FrameTransform = field(default_factory=FrameTransform.identity)  # poses and points came in this frame
+    pose_prior: PosePrior | None = None  # refine the source poses under this prior (request field pose_refinement)
 
 
 @dataclass
@@ -252,7 +258,9 @@ class EngineAdapter:
             with engine_errors(renames=renames):
                 self.engine.check_image(data, cam, ("views", i, "image"))
             views.append(PreparedView(i, v.name, data, cam, given, image_loc))
-        out = PreparedRequest(req.frame_id, views, frame=frame)
+        spec = req.pose_refinement
+        prior = None if spec is None else PosePrior(spec.position_sigma_m, spec.rotation_sigma_deg)
+        out = PreparedRequest(req.frame_id, views, frame=frame, pose_prior=prior)
         out.timing_ms["decode"] = 1000.0 * (time.perf_counter() - t0)
         return out
 
@@ -418,7 +426,7 @@ class EngineAdapter:
         timing["decode"] = timing.get("decode", 0.0) + 1000.0 * (time.perf_counter() - t0)
         try:
             with engine_errors(renames=[r for v in req.views for r in v.renames]):
-                scene = eng.encode(sources, timing, deadline)
+                scene = eng.encode(sources, timing, deadline, req.pose_prior)
         except (CameraError, GridError) as e:
             log.warning("engine rejected geometry after prepare", extra={"fields": {"error": str(e)}})
             raise InputError("views", f"{e.field}: {e.problem}") from None
@@ -429,7 +437,7 @@ class EngineAdapter:
         DeadlineExceeded once `deadline` has passed, at the next stage or chunk boundary."""
         t_start = time.perf_counter()
         scene, timing = self.encode(req, deadline)
-        result = self.compute(scene, req, [self.echo(v, req.frame) for v in req.views], timing)
+        result = self.compute(scene, req, self.echoes(req, scene), timing)
         timing["compute"] = 1000.0 * (time.perf_counter() - t_start)
         return result
 
@@ -539,15 +547,33 @@ class EngineAdapter:
             result.esdf_points = (distance, frame.vectors_out(gradient), inside)
 
     @staticmethod
-    def echo(v: PreparedView, frame: FrameTransform) -> dict:
-        """A source view as understood, in the request's frame."""
-        return {
-            "index": v.index,
-            "name": v.name,
-            "center_world": frame.points_out(v.camera.center_world).tolist(),
-            "T_world_cam": frame.pose_out(v.camera.T_world_cam).tolist(),
-            "pose_given": v.pose_given,
-        }
+    def echoes(req: PreparedRequest, scene: EncodedScene) -> list[dict]:
+        """The source views as understood, in the request's frame: their poses as used (refined where the scene
+        refined them) and what the refinement did."""
+        refinement = scene.pose_refinement
+        out = []
+        for k, v in enumerate(req.views):
+            camera = v.camera
+            echo: dict = {"index": v.index, "name": v.name}
+            if refinement is not None:
+                T = refinement.T_given_refined[k]
+                camera = camera.perturbed(T)
+                cos_angle = np.clip((np.trace(T[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+                echo["pose_refinement"] = {
+                    "status": refinement.status,
+                    "refined": refinement.refined[k],
+                    "matches": refinement.matches[k],
+                    "T_given_refined": T.tolist(),
+                    "translation_m": float(np.linalg.norm(T[:3, 3])),
+                    "rotation_deg": float(np.rad2deg(np.arccos(cos_angle))),
+                    "residual_px": _finite_or_none(refinement.residual_px),
+                    "given_residual_px": _finite_or_none(refinement.given_residual_px),
+                }
+            echo["center_world"] = req.frame.points_out(camera.center_world).tolist()
+            echo["T_world_cam"] = req.frame.pose_out(camera.T_world_cam).tolist()
+            echo["pose_given"] = v.pose_given
+            out.append(echo)
+        return out
 
     # ---------------------------------------------------------------- start-up
 

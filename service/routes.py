@@ -527,7 +527,7 @@ async def _create_scene(request: Request, svc: ServiceState, ticket: Ticket, dea
     except Exception:
         log.exception("scene encoding failed", extra={"fields": {"request_id": request_id}})
         raise ApiError(500, "server", "internal error; the request id is in the server log", "internal") from None
-    cameras = [svc.adapter.echo(v, prepared.frame) for v in prepared.views]
+    cameras = svc.adapter.echoes(prepared, scene)
     entry = svc.scenes.add(request.state.key_owner, scene, prepared.frame, cameras, svc.adapter.scene_nbytes(scene))
     _scene_gauges(svc)
     timing["total"] = 1000.0 * (time.perf_counter() - t_arrival)

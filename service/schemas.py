@@ -17,6 +17,8 @@ from occupancy.limits import EngineLimits
 from occupancy_client.protocol import (
     DEFAULT_ESDF_VOXEL_SIZE,
     DEFAULT_MAX_DISTANCE,
+    DEFAULT_POSE_SIGMA_DEG,
+    DEFAULT_POSE_SIGMA_M,
     DEFAULT_THRESHOLD,
     DEFAULT_UNKNOWN_AS,
     DTYPES,
@@ -24,6 +26,8 @@ from occupancy_client.protocol import (
     MAX_DEPTH_CAMERAS,
     MAX_IMAGE_SIDE,
     MAX_MAX_DISTANCE,
+    MAX_POSE_SIGMA_DEG,
+    MAX_POSE_SIGMA_M,
     MAX_VIEWS,
     MIN_ESDF_VOXEL_SIZE,
     MIN_MAX_DISTANCE,
@@ -253,7 +257,35 @@ class FrameSpec(ApiModel):
     )
 
 
-class OccupancyRequestBase(FrameSpec):
+class PoseRefinementSpec(ApiModel):
+    """Refine the source poses from the images before encoding: SIFT matches between the views and each view's
+    rigid correction under a Gaussian prior of the calibration error. For poses known to a few mm and tenths of a
+    degree (kinematics, hand-eye calibration); it needs 2 or more views with texture in common, and costs about
+    0.2 s for 3 views and 1 s for 8 on 2 CPU cores. Each camera echo reports the correction."""
+
+    position_sigma_m: FiniteFloat = Field(
+        default=DEFAULT_POSE_SIGMA_M,
+        gt=0.0,
+        le=MAX_POSE_SIGMA_M,
+        description="RMS size of each source position's error (m)",
+    )
+    rotation_sigma_deg: FiniteFloat = Field(
+        default=DEFAULT_POSE_SIGMA_DEG,
+        gt=0.0,
+        le=MAX_POSE_SIGMA_DEG,
+        description="RMS angle of each source rotation's error (degrees)",
+    )
+
+
+class SourcesSpec(FrameSpec):
+    pose_refinement: PoseRefinementSpec | None = Field(
+        default=None,
+        description="omitted or null: the source poses are used as given; an object (may be {}): refined from "
+        "the images first",
+    )
+
+
+class OccupancyRequestBase(SourcesSpec):
     outputs: OutputsSpec | None = Field(
         default=None, description="omitted or null: a state_u8 grid of the whole workspace at the native resolution"
     )
@@ -298,7 +330,7 @@ class OccupancyMultipartRequest(OccupancyRequestBase):
     )
 
 
-class SceneRequest(FrameSpec):
+class SceneRequest(SourcesSpec):
     """POST /scenes as application/json: the views of /occupancy, without `outputs` (ask them of
     POST /scenes/{scene_id}/query; an `outputs` field is refused, 422)."""
 
@@ -325,7 +357,7 @@ class SceneRequest(FrameSpec):
     )
 
 
-class SceneMultipartRequest(FrameSpec):
+class SceneMultipartRequest(SourcesSpec):
     """The `request` part of a multipart/form-data POST /scenes: views without `image`; the image of view i is the
     file part `image_<i>`."""
 
@@ -447,14 +479,41 @@ class CollisionOut(FieldSettings):
     inside: Array = Field(description="bool (S,) whether each centre lies in the field's box (outside: free)")
 
 
+class PoseRefinementEcho(BaseModel):
+    """What refining a source pose did (request field pose_refinement)."""
+
+    status: Literal["refined", "consistent", "too_few_matches", "rejected"] = Field(
+        description="of the whole request: refined; consistent (the given poses fit the matches within 3x the "
+        "refined ones' residual: kept as given); too_few_matches (no view had 30 matches: as given); rejected (a "
+        "correction beyond 4 sigma of the prior, a failed fit: as given)"
+    )
+    refined: bool = Field(description="whether this view's pose moved (false: fewer than 30 matches, or as given)")
+    matches: int = Field(description="inlier matches this view takes part in")
+    T_given_refined: list[list[float]] = Field(
+        description="4x4 rigid correction in the camera's own frame: T_world_cam (as used) = given @ this"
+    )
+    translation_m: float = Field(description="length of the correction's translation (m)")
+    rotation_deg: float = Field(description="angle of the correction's rotation (degrees)")
+    residual_px: float | None = Field(
+        description="robust standard deviation of the request's matches off their epipolar lines after the fit "
+        "(px at the model's image size); null without a fit"
+    )
+    given_residual_px: float | None = Field(description="the same under the given poses; null without a fit")
+
+
 class CameraEcho(BaseModel):
     """How the service understood a camera, in the response's frame (`world` below is the response's frame_id)."""
 
     index: int
     name: str | None = None
     center_world: list[float] = Field(description="optical centre (x, y, z) in the response's frame (m)")
-    T_world_cam: list[list[float]] = Field(description="the pose as used (4x4, camera -> the response's frame)")
+    T_world_cam: list[list[float]] = Field(
+        description="the pose as used (4x4, camera -> the response's frame): the given one, or refined"
+    )
     pose_given: Literal["T_world_cam", "T_cam_world"] = Field(description="which pose field the request used")
+    pose_refinement: PoseRefinementEcho | None = Field(
+        default=None, description="present when the request asked for pose_refinement"
+    )
 
 
 class DepthOut(BaseModel):

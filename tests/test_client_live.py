@@ -294,3 +294,55 @@ def test_cli_against_the_server(service_url, views, tmp_path, capsys):
     )
     err = capsys.readouterr().err
     assert err.count("WARNING") == 2 and "inverted" in err
+
+
+def _perturbed_lmr_views(sim_dataset) -> tuple[list[View], list[np.ndarray]]:
+    """The left eye at three head poses of a simulated scene, each pose off by 2 mm / 0.3 deg; and the given poses."""
+    from occupancy.camera import pose_error
+    from occupancy.data import Scene, setting_cameras
+
+    scene = Scene.load(sim_dataset / "scene_0000")
+    rng = np.random.default_rng(11)
+    out, given = [], []
+    for name in setting_cameras(scene, "left_lmr"):
+        camera = scene.camera(name)
+        T = camera.T_world_cam @ pose_error(rng, 0.002, 0.3)
+        out.append(View.from_file(sim_dataset / "scene_0000" / "rgb" / f"{name}.png", camera.K, T_world_cam=T))
+        given.append(T)
+    return out, given
+
+
+def test_pose_refinement_over_http_reports_and_uses_the_corrections(client, sim_dataset):
+    views, given = _perturbed_lmr_views(sim_dataset)
+    plain = client.occupancy(views, voxels=None, points=[[0.0, 0.0, 0.05]])
+    refined = client.occupancy(views, voxels=None, points=[[0.0, 0.0, 0.05]], pose_refinement=True)
+    assert all(c.pose_refinement is None for c in plain.cameras)
+    assert "pose_refinement" not in plain.timing_ms and refined.timing_ms["pose_refinement"] > 0
+    for echo, T in zip(refined.cameras, given, strict=True):
+        r = echo.pose_refinement
+        assert r.status == "refined" and r.refined and r.matches >= 30 and 0 <= r.residual_px < 0.5
+        np.testing.assert_allclose(echo.T_world_cam, T @ r.T_given_refined, atol=1e-9)
+        assert r.translation_m == pytest.approx(np.linalg.norm(r.T_given_refined[:3, 3]))
+        assert 0 < r.rotation_deg < 1.0
+    loose = client.occupancy(views, voxels=None, points=[[0.0, 0.0, 0.05]], pose_refinement={"rotation_sigma_deg": 0.6})
+    assert all(c.pose_refinement.status == "refined" for c in loose.cameras)
+    with client.create_scene(views, pose_refinement=True) as scene:
+        answer = scene.query(points=[[0.0, 0.0, 0.05]])
+    for a, b in zip(answer.cameras, refined.cameras, strict=True):
+        np.testing.assert_allclose(a.T_world_cam, b.T_world_cam, atol=1e-12)
+    np.testing.assert_allclose(answer.alpha_at_points, refined.alpha_at_points, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("refinement", "field"),
+    [
+        ({"rotation_sigma_deg": 5.0}, "pose_refinement.rotation_sigma_deg"),
+        ({"position_sigma_m": 0.0}, "pose_refinement.position_sigma_m"),
+        ({"position_sigma_m": 0.5}, "pose_refinement.position_sigma_m"),
+        ({"sigma": 0.1}, "pose_refinement.sigma"),
+    ],
+)
+def test_a_bad_pose_refinement_is_a_422_naming_the_field(client, views, refinement, field):
+    with pytest.raises(InvalidRequest) as info:
+        client.occupancy(views, voxels=None, points=[[0.0, 0.0, 0.05]], pose_refinement=refinement)
+    assert field in [e.field for e in info.value.errors], info.value.errors

@@ -38,6 +38,11 @@ class SourceViews:
     def to(self, device: torch.device) -> SourceViews:
         return SourceViews(self.images.to(device), self.projection.to(device), self.image_size.to(device), self.cameras)
 
+    def with_cameras(self, cameras: list[Camera]) -> SourceViews:
+        """The same images seen from `cameras` (the model's image size, undistorted), e.g. with refined poses."""
+        projection = torch.stack([torch.from_numpy(c.projection_matrix).float() for c in cameras])
+        return SourceViews(self.images, projection.to(self.projection.device), self.image_size, cameras)
+
 
 def prepare_views(cameras: list[Camera], images_rgb: list[np.ndarray], width: int, height: int) -> SourceViews:
     """Undistort (cv2) and resize RGB uint8 images (H, W, 3) to (width, height), adjusting K by the half-pixel rule."""

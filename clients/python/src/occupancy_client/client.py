@@ -118,6 +118,7 @@ class OccupancyClient:
         collision=None,
         frame_id: str = "world",
         T_frame_workspace=None,
+        pose_refinement=None,
         upload: str = "auto",
         response_format: str = "auto",
         request_id: str | None = None,
@@ -134,6 +135,9 @@ class OccupancyClient:
             or a (centers (S, 3), radii (S,)) pair.
         :param frame_id, T_frame_workspace: the frame of every pose, point and answer: the model's (``"world"``),
             or yours (e.g. ``"base_link"``) with T_frame_workspace (4, 4), the workspace's pose in it.
+        :param pose_refinement: True (prior 2 mm / 0.3 deg) or a dict of position_sigma_m and rotation_sigma_deg:
+            the server refines the source poses from the images first; ``result.cameras[i].pose_refinement`` says
+            what it did.
         """
         return self._run(
             self.core.occupancy_flow(
@@ -146,6 +150,7 @@ class OccupancyClient:
                 collision=collision,
                 frame_id=frame_id,
                 T_frame_workspace=T_frame_workspace,
+                pose_refinement=pose_refinement,
                 upload=upload,
                 response_format=response_format,
                 request_id=request_id,
@@ -158,6 +163,7 @@ class OccupancyClient:
         *,
         frame_id: str = "world",
         T_frame_workspace=None,
+        pose_refinement=None,
         upload: str = "auto",
         request_id: str | None = None,
     ) -> SceneHandle:
@@ -166,7 +172,12 @@ class OccupancyClient:
         server instance's memory until `handle.expires_at`; see docs/api.md for load balancers."""
         ref = self._run(
             self.core.scene_flow(
-                views, frame_id=frame_id, T_frame_workspace=T_frame_workspace, upload=upload, request_id=request_id
+                views,
+                frame_id=frame_id,
+                T_frame_workspace=T_frame_workspace,
+                pose_refinement=pose_refinement,
+                upload=upload,
+                request_id=request_id,
             )
         )
         return SceneHandle(self, ref)
@@ -249,6 +260,7 @@ class AsyncOccupancyClient:
         collision=None,
         frame_id: str = "world",
         T_frame_workspace=None,
+        pose_refinement=None,
         upload: str = "auto",
         response_format: str = "auto",
         request_id: str | None = None,
@@ -265,6 +277,7 @@ class AsyncOccupancyClient:
                 collision=collision,
                 frame_id=frame_id,
                 T_frame_workspace=T_frame_workspace,
+                pose_refinement=pose_refinement,
                 upload=upload,
                 response_format=response_format,
                 request_id=request_id,
@@ -277,13 +290,19 @@ class AsyncOccupancyClient:
         *,
         frame_id: str = "world",
         T_frame_workspace=None,
+        pose_refinement=None,
         upload: str = "auto",
         request_id: str | None = None,
     ) -> AsyncSceneHandle:
         """POST /scenes (see `OccupancyClient.create_scene`); the handle is an async context manager."""
         ref = await self._run(
             self.core.scene_flow(
-                views, frame_id=frame_id, T_frame_workspace=T_frame_workspace, upload=upload, request_id=request_id
+                views,
+                frame_id=frame_id,
+                T_frame_workspace=T_frame_workspace,
+                pose_refinement=pose_refinement,
+                upload=upload,
+                request_id=request_id,
             )
         )
         return AsyncSceneHandle(self, ref)

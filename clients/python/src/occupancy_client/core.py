@@ -425,6 +425,18 @@ def _frame_field(T_frame_workspace) -> dict:
     return {"T_frame_workspace": T.tolist()}
 
 
+def _pose_refinement_field(pose_refinement) -> dict:
+    """The request's pose_refinement: None or False (poses as given), True (the default prior), or a dict with
+    position_sigma_m and/or rotation_sigma_deg."""
+    if pose_refinement is None or pose_refinement is False:
+        return {}
+    if pose_refinement is True:
+        return {"pose_refinement": {}}
+    if isinstance(pose_refinement, dict):
+        return {"pose_refinement": dict(pose_refinement)}
+    raise TypeError(f"pose_refinement must be None, a bool or a dict, got {type(pose_refinement).__name__}")
+
+
 def _as_views(views) -> list[View]:
     views = [views] if isinstance(views, View) else list(views)
     if not views:
@@ -507,12 +519,16 @@ class ClientCore:
         response_format: str = "auto",
         request_id: str | None = None,
         T_frame_workspace=None,
+        pose_refinement=None,
     ) -> httpx.Request:
         """Build POST /occupancy.
 
         Frame: poses, points and sphere centres are in `frame_id`, the model's frame (``"world"``) unless
         `T_frame_workspace` (4, 4) gives the workspace's pose in your frame (e.g. base_link); the answer comes back
         in that frame.
+
+        Poses: as given, or with ``pose_refinement`` (True, or a dict of position_sigma_m and rotation_sigma_deg)
+        refined by the server from the images first; the answer's camera echoes report the corrections.
 
         Body: JSON with base64 images, or multipart/form-data (a "request" JSON part plus raw "image_<i>" parts) when
         ``upload="multipart"``, or with ``upload="auto"`` once the encoded images add up to 1 MiB.
@@ -521,7 +537,7 @@ class ClientCore:
         """
         views = _as_views(views)
         outputs, want_npz = self.outputs(voxels, depth, points, mesh, esdf, collision, response_format)
-        extra = {"outputs": outputs, **_frame_field(T_frame_workspace)}
+        extra = {"outputs": outputs, **_frame_field(T_frame_workspace), **_pose_refinement_field(pose_refinement)}
         return self._views_request("occupancy", views, extra, frame_id, upload, want_npz, request_id)
 
     @staticmethod
@@ -582,10 +598,11 @@ class ClientCore:
         upload: str = "auto",
         request_id: str | None = None,
         T_frame_workspace=None,
+        pose_refinement=None,
     ) -> httpx.Request:
-        """Build POST /scenes: encode `views` once on the server and cache the scene (body as `occupancy_request`;
-        its queries and answers are in `frame_id`)."""
-        extra = _frame_field(T_frame_workspace)
+        """Build POST /scenes: encode `views` once on the server and cache the scene (body and `pose_refinement` as
+        `occupancy_request`; its queries and answers are in `frame_id`)."""
+        extra = {**_frame_field(T_frame_workspace), **_pose_refinement_field(pose_refinement)}
         return self._views_request("scenes", _as_views(views), extra, frame_id, upload, False, request_id)
 
     def scene_query_request(

@@ -123,6 +123,10 @@ DEFAULT_ESDF_VOXEL_SIZE = 0.01  # m
 MIN_MAX_DISTANCE = 0.001  # m; every |distance| is at least half a voxel (>= 2.5 mm), a smaller cap keeps the sign only
 MAX_MAX_DISTANCE = 10.0  # m; larger caps change nothing in a workspace this size
 DEFAULT_MAX_DISTANCE = 0.2  # m
+# pose_refinement: the expected calibration error of each source pose (standard deviations); it corrects a few mm
+# and tenths of a degree, not unknown poses
+DEFAULT_POSE_SIGMA_M, MAX_POSE_SIGMA_M = 0.002, 0.01
+DEFAULT_POSE_SIGMA_DEG, MAX_POSE_SIGMA_DEG = 0.3, 1.0
 
 # ---------------------------------------------------------------- error locations
 

@@ -265,14 +265,34 @@ class DepthMap:
 
 
 @dataclass
+class PoseRefinementEcho:
+    """What refining a source pose did (``pose_refinement=`` in the request): status of the whole request
+    ("refined", "consistent": the given poses fit as well and were kept, "too_few_matches", "rejected"), whether
+    this view moved, its inlier matches, the rigid correction in its own frame (T_world_cam as used = given @
+    T_given_refined), its translation (m) and rotation (degrees), and the matches' robust epipolar residual after
+    the fit and under the given poses (px; None without a fit)."""
+
+    status: str
+    refined: bool
+    matches: int
+    T_given_refined: np.ndarray
+    translation_m: float
+    rotation_deg: float
+    residual_px: float | None
+    given_residual_px: float | None
+
+
+@dataclass
 class CameraEcho:
-    """How the server understood a source view."""
+    """How the server understood a source view: T_world_cam is the pose as used (refined where the request asked
+    for pose_refinement)."""
 
     index: int
     name: str | None
     center_world: np.ndarray
     T_world_cam: np.ndarray
     pose_given: str
+    pose_refinement: PoseRefinementEcho | None = None
 
 
 @dataclass
@@ -409,6 +429,26 @@ def _grid(meta_voxels: dict, frame_id: str, arrays: dict[str, np.ndarray]) -> Gr
     return grid
 
 
+def _pose_refinement(echo: dict | None) -> PoseRefinementEcho | None:
+    if echo is None:
+        return None
+
+    def px(key: str) -> float | None:
+        value = echo.get(key)
+        return None if value is None else float(value)
+
+    return PoseRefinementEcho(
+        str(echo["status"]),
+        bool(echo["refined"]),
+        int(echo["matches"]),
+        np.asarray(echo["T_given_refined"], dtype=np.float64),
+        float(echo["translation_m"]),
+        float(echo["rotation_deg"]),
+        px("residual_px"),
+        px("given_residual_px"),
+    )
+
+
 def _cameras(meta: dict) -> list[CameraEcho]:
     return [
         CameraEcho(
@@ -417,6 +457,7 @@ def _cameras(meta: dict) -> list[CameraEcho]:
             np.asarray(c["center_world"], dtype=np.float64),
             np.asarray(c["T_world_cam"], dtype=np.float64),
             c.get("pose_given", "T_world_cam"),
+            _pose_refinement(c.get("pose_refinement")),
         )
         for i, c in enumerate(meta.get("cameras", []))
     ]
