@@ -37,7 +37,7 @@ STAGES = ("decode", "preprocess", "encoder", "volume", "voxels", "visibility", "
 CPU_FLAGS = ("avx2", "fma", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_bf16")  # what the kernels use
 
 
-def _cpu() -> str:
+def cpu_description() -> str:
     """The CPU's model name, core count and which of CPU_FLAGS it has, from /proc/cpuinfo."""
     try:
         info = Path("/proc/cpuinfo").read_text()
@@ -179,7 +179,7 @@ def _run_bench(
         f"{', '.join(engine.onnx_files.values())}; threads: {engine.threads}; "
         f"sample spacing {1000 * engine.sample_spacing:.0f} mm; scene {scene.root.name} of {source}"
     )
-    print(f"CPU: {_cpu()}")
+    print(f"CPU: {cpu_description()}")
 
     standard_request(engine, request, depth_cam, points)  # warm-up
     fast = [standard_request(engine, request, depth_cam, points)[0] for _ in range(runs)]

@@ -17,8 +17,9 @@ Bounded: at most `MAX_FEATURES` features per view, V (V - 1) / 2 pairs of V <= m
 evaluations per pass, and the request's deadline checked between the stages. A view with fewer than
 `MIN_VIEW_MATCHES` matches keeps its given pose. Every given pose is kept where they fit the matches within
 `CONSISTENT_RATIO` times the fit's residual (the images cannot tell them from the fit's, and the fit would only add
-its own bias: 0.05-0.25 degrees on simulated views from exact poses), and where a correction goes beyond
-`MAX_PRIOR_SIGMAS` of the prior (a wrong fit).
+its own bias: 0.05-0.25 degrees on simulated views from exact poses). The second pass's fit is used unless one of
+its corrections goes beyond `MAX_PRIOR_SIGMAS` of the prior (the Cauchy pass can run off along a direction the
+matches barely constrain), then the first pass's; where both do, every given pose is kept (a wrong fit).
 """
 
 from __future__ import annotations
@@ -77,7 +78,8 @@ class PoseRefinement:
     the view's pose moved; residual_px: robust standard deviation of the inliers' Sampson distances after the fit
     (px at the model's image size, NaN without a fit); given_residual_px: the same under the given poses; status:
     "refined", "consistent" (the given poses fit within CONSISTENT_RATIO of the fit: kept), "too_few_matches" (no
-    view had enough) or "rejected" (a correction beyond MAX_PRIOR_SIGMAS of the prior: every given pose kept)."""
+    view had enough) or "rejected" (a correction beyond MAX_PRIOR_SIGMAS of the prior in both passes: every given
+    pose kept)."""
 
     T_given_refined: list[np.ndarray]
     matches: list[int]
@@ -261,18 +263,21 @@ def refine_source_poses(
         return PoseRefinement(identity, counts.tolist(), [False] * n, float("nan"), float("nan"), "too_few_matches")
     deadline.check("pose_refinement")
     first = _Problem(cameras, matches, free, prior, FIRST_SCALE_PX)
-    x = first.solve(np.zeros(6 * len(free)), "soft_l1", 3.0)
-    d = np.abs(first.distances(x))
+    x_first = first.solve(np.zeros(6 * len(free)), "soft_l1", 3.0)
+    d = np.abs(first.distances(x_first))
     scale = max(1.4826 * float(np.median(d)), MIN_SCALE_PX)
     deadline.check("pose_refinement")
     second = _Problem(cameras, matches.subset(d < 3.0 * scale), free, prior, scale)
-    x = second.solve(x, "cauchy", 1.0)
-    residual_px = 1.4826 * float(np.median(np.abs(second.distances(x))))
-    given_px = 1.4826 * float(np.median(np.abs(second.distances(np.zeros_like(x)))))
+    x_second = second.solve(x_first, "cauchy", 1.0)
+    # the second pass's fit, else the first's where the second ran beyond the prior's bound
+    x = next((x for x in (x_second, x_first) if np.all(np.abs(x) <= MAX_PRIOR_SIGMAS * second.sigma)), None)
     counts = second.matches.per_view(n).tolist()
     kept = [False] * n
-    if np.any(np.abs(x) > MAX_PRIOR_SIGMAS * second.sigma):
+    given_px = 1.4826 * float(np.median(np.abs(second.distances(np.zeros_like(x_first)))))
+    if x is None:
+        residual_px = 1.4826 * float(np.median(np.abs(second.distances(x_second))))
         return PoseRefinement(identity, counts, kept, residual_px, given_px, "rejected")
+    residual_px = 1.4826 * float(np.median(np.abs(second.distances(x))))
     if given_px <= CONSISTENT_RATIO * residual_px:
         return PoseRefinement(identity, counts, kept, residual_px, given_px, "consistent")
     refined = [v in free for v in range(n)]

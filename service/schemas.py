@@ -261,7 +261,7 @@ class PoseRefinementSpec(ApiModel):
     """Refine the source poses from the images before encoding: SIFT matches between the views and each view's
     rigid correction under a Gaussian prior of the calibration error. For poses known to a few mm and tenths of a
     degree (kinematics, hand-eye calibration); it needs 2 or more views with texture in common, and costs about
-    0.2 s for 3 views and 1 s for 8 on 2 CPU cores. Each camera echo reports the correction."""
+    0.2 s for 3 views and 0.7 s for 8 on 2 CPU cores. Each camera echo reports the correction."""
 
     position_sigma_m: FiniteFloat = Field(
         default=DEFAULT_POSE_SIGMA_M,
@@ -484,8 +484,8 @@ class PoseRefinementEcho(BaseModel):
 
     status: Literal["refined", "consistent", "too_few_matches", "rejected"] = Field(
         description="of the whole request: refined; consistent (the given poses fit the matches within 3x the "
-        "refined ones' residual: kept as given); too_few_matches (no view had 30 matches: as given); rejected (a "
-        "correction beyond 4 sigma of the prior, a failed fit: as given)"
+        "refined ones' residual: kept as given); too_few_matches (no view had 30 matches: as given); rejected (the "
+        "fit beyond 4 sigma of the prior, a failed fit: as given)"
     )
     refined: bool = Field(description="whether this view's pose moved (false: fewer than 30 matches, or as given)")
     matches: int = Field(description="inlier matches this view takes part in")

@@ -87,6 +87,15 @@ def test_one_textureless_view_keeps_its_pose_while_the_others_are_refined(lmr_vi
     assert np.array_equal(result.T_given_refined[2], np.eye(4))
 
 
+def test_a_fit_beyond_the_prior_keeps_every_given_pose(lmr_views):
+    images, truth = lmr_views
+    rng = np.random.default_rng(5)
+    given = [c.perturbed(pose_error(rng, 0.002, 0.6)) for c in truth]  # 12x the prior's rotation
+    result = refine_source_poses(given, images, PosePrior(position_m=0.0005, rotation_deg=0.05))
+    assert result.status == "rejected" and not any(result.refined)
+    assert all(np.array_equal(T, np.eye(4)) for T in result.T_given_refined)
+
+
 @pytest.mark.parametrize(
     ("kwargs", "field"),
     [

@@ -21,6 +21,8 @@ SCENES = 4
 SETTING = "left_n3"  # the left eye at three evenly spaced head poses (L+M+R on the default rig)
 # served in int8, default rig / held-out rigs: 0.11.0 19.3 / 76.6 mm, 0.12.0 19.4 / 76.5 mm (SGBM 24.7 / 128.7)
 BOUND_MM = {"default_rig": 25.0, "heldout_rigs": 90.0}
+# left_lmr_pose_error with pose_refinement / left_lmr on the 4 fresh default-rig scenes: 0.12.0 21.4 / 19.4 mm = 1.11
+POSE_ERROR_RATIO = 1.3
 
 
 @pytest.fixture(scope="module")
@@ -51,3 +53,26 @@ def test_the_shipped_model_beats_stereo_on_scenes_it_never_saw(fresh_datasets, k
     assert rows["model"]["scenes"] == SCENES
     assert model_mm <= BOUND_MM[kind], f"{kind}: 3-view depth MAE {model_mm:.1f} mm (SGBM {sgbm_mm:.1f} mm)"
     assert model_mm < sgbm_mm, f"{kind}: 3-view depth MAE {model_mm:.1f} mm, SGBM {sgbm_mm:.1f} mm"
+
+
+def test_pose_refinement_recovers_most_of_a_calibration_error(fresh_datasets):
+    """Every source pose off by 2 mm / 0.3 deg: refined from the images, the shipped model's 3-view error stays
+    within POSE_ERROR_RATIO of its error at exact poses (without refinement: 2.7x on 10 eval scenes)."""
+    from occupancy.pose_refinement import PosePrior
+
+    settings = ["left_lmr", "left_lmr_pose_error"]
+    results = run_eval(
+        None,
+        fresh_datasets / "default_rig",
+        split="all",
+        settings=settings,
+        baselines=False,
+        progress=False,
+        served=str(DEFAULT_MODEL_DIR),
+        onnx_precision="int8",
+        pose_prior=PosePrior(),
+    )
+    exact_mm, perturbed_mm = (
+        1000 * next(r for r in results["rows"] if r["setting"] == s)["mae_depth_m"] for s in settings
+    )
+    assert perturbed_mm <= POSE_ERROR_RATIO * exact_mm, f"{perturbed_mm:.1f} mm against {exact_mm:.1f} at exact poses"
