@@ -220,6 +220,11 @@ class Scene:
         poses = [c.head_pose for c in self.cameras.values() if c.head_pose is not None]
         return max(poses) + 1 if poses else 0
 
+    @property
+    def has_ground_truth(self) -> bool:
+        """Whether the scene carries its 3-D ground truth (occupancy.npz: simulated scenes; recorded ones do not)."""
+        return (self.root / "occupancy.npz").exists()
+
     def gt_labels(self) -> tuple[np.ndarray, WorkspaceGrid]:
         """Ground-truth object labels (nx, ny, nz) uint8 (0 free) and their grid."""
         path = self.root / "occupancy.npz"

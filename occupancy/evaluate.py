@@ -188,6 +188,7 @@ class EmptyPredictor(OccupancyGridPredictor):
 
 class OraclePredictor(OccupancyGridPredictor):
     name = "GT occupancy (oracle)"
+    needs_ground_truth = True  # scenes without it (recorded ones) are left out of its rows
 
     def predict(self, scene, sources, metric_grid, cameras=None):
         labels, _ = scene.gt_labels()
@@ -267,23 +268,11 @@ def marched_depth(march: AlphaGridMarch, pred: Prediction, camera: Camera) -> tu
 def evaluate_prediction(
     scene: Scene, sources: list[str], pred: Prediction, metric_grid: WorkspaceGrid, spacing: float, totals: Totals
 ) -> dict:
-    """Add this scene's figures to `totals`; returns per-scene depth maps for figures."""
+    """Add this scene's figures to `totals`; returns per-scene depth maps for figures. A scene without 3-D ground
+    truth (a recorded one) adds its depth-map figures only."""
     src = [(scene.camera(n), scene.depth(n)) for n in sources]  # the true poses: what is occluded in fact
-    labels, _ = scene.gt_labels()
-    gt = labels > 0
-    totals.add("iou", metrics.iou(pred.occupied, gt))
-    free = float((~gt).sum())
-    if free:  # pooled over the free voxels of all scenes
-        totals.add("free_voxel_fp", metrics.free_voxel_false_positive_rate(pred.occupied, gt) * free, free)
-    cd = metrics.chamfer_distance(pred.occupied, gt, metric_grid)
-    if np.isfinite(cd):
-        totals.add("chamfer_m", cd)
-    totals.add("completeness", metrics.completeness(pred.occupied, gt))
-    surf = metrics.surface_voxels(gt)
-    surf_pts = metric_grid.index_to_world(np.argwhere(surf))
-    hidden = ~metrics.visible_from_sources(surf_pts, src, OCCLUSION_TOL_M)
-    hidden_idx = np.argwhere(surf)[hidden]
-    totals.add("occluded_voxel_recall", float(pred.occupied[tuple(hidden_idx.T)].sum()), float(len(hidden_idx)))
+    if scene.has_ground_truth:
+        add_grid_figures(scene, src, pred, metric_grid, totals)
     depth_maps = {}
     march = AlphaGridMarch(pred.alpha, pred.grid, spacing)
     for name in target_cameras(scene, sources):
@@ -317,6 +306,28 @@ def evaluate_prediction(
             rgb = pred.render_rgb(cam, uv, bg)
             totals.add("psnr", metrics.psnr(rgb, scene.rgb(name)[vi, ui] / 255.0))
     return depth_maps
+
+
+def add_grid_figures(
+    scene: Scene, src: list[tuple[Camera, np.ndarray]], pred: Prediction, metric_grid: WorkspaceGrid, totals: Totals
+) -> None:
+    """The 3-D figures of a scene with ground truth: IoU, free-voxel FP, Chamfer, completeness and the recall of the
+    surface voxels no source (camera, sensor depth) sees."""
+    labels, _ = scene.gt_labels()
+    gt = labels > 0
+    totals.add("iou", metrics.iou(pred.occupied, gt))
+    free = float((~gt).sum())
+    if free:  # pooled over the free voxels of all scenes
+        totals.add("free_voxel_fp", metrics.free_voxel_false_positive_rate(pred.occupied, gt) * free, free)
+    cd = metrics.chamfer_distance(pred.occupied, gt, metric_grid)
+    if np.isfinite(cd):
+        totals.add("chamfer_m", cd)
+    totals.add("completeness", metrics.completeness(pred.occupied, gt))
+    surf = metrics.surface_voxels(gt)
+    surf_pts = metric_grid.index_to_world(np.argwhere(surf))
+    hidden = ~metrics.visible_from_sources(surf_pts, src, OCCLUSION_TOL_M)
+    hidden_idx = np.argwhere(surf)[hidden]
+    totals.add("occluded_voxel_recall", float(pred.occupied[tuple(hidden_idx.T)].sum()), float(len(hidden_idx)))
 
 
 def summarize(totals: Totals) -> dict:
@@ -443,8 +454,11 @@ def evaluate_dataset(
     scenes with fewer head poses than a left_nN setting asks for).
 
     Each scene's sources come from its own cameras (`setting_cameras`; `setting_source_cameras` the poses the
-    predictor is given); the baselines, which read no sources, predict once per scene for all settings."""
+    predictor is given); the baselines, which read no sources, predict once per scene for all settings. Scenes
+    without 3-D ground truth (recorded ones) give depth-map figures only, and the oracle leaves them out; each row
+    counts the scenes it scored."""
     totals = {(setting, k): Totals() for setting in settings for k in range(len(predictors))}
+    scored = dict.fromkeys(totals, 0)
     views: dict[str, list[int]] = {setting: [] for setting in settings}
     short: dict[str, list[str]] = {setting: [] for setting in settings}
     for scene in tqdm(scenes, desc=label or "eval", disable=not progress):
@@ -458,6 +472,8 @@ def evaluate_dataset(
             if wanted is not None and scene.num_head_poses < wanted:
                 short[setting].append(scene.root.name)
             for k, (predictor, _) in enumerate(predictors):
+                if getattr(predictor, "needs_ground_truth", False) and not scene.has_ground_truth:
+                    continue
                 if getattr(predictor, "uses_sources", True):
                     pred = predictor.predict(scene, sources, metric_grid, cameras)
                 else:
@@ -465,11 +481,12 @@ def evaluate_dataset(
                         fixed[k] = predictor.predict(scene, sources, metric_grid)
                     pred = fixed[k]
                 evaluate_prediction(scene, sources, pred, metric_grid, spacing, totals[(setting, k)])
+                scored[(setting, k)] += 1
     rows = [
         {
             "predictor": predictor.name,
             "setting": setting,
-            "scenes": len(scenes),
+            "scenes": scored[(setting, k)],
             "sample_spacing_m": spacing,
             **info,
             **summarize(totals[(setting, k)]),

@@ -558,8 +558,8 @@ class OccupancyResponse(BaseModel):
     esdf: EsdfOut | None = None
     collision: CollisionOut | None = None
     timing_ms: dict[str, float] = Field(
-        description="milliseconds per stage: decode, preprocess, encoder, volume, voxels, visibility, depth, "
-        "render_rgb, queries, mesh, esdf, collision, total"
+        description="milliseconds per stage: decode, preprocess, pose_refinement (when asked), encoder, volume, "
+        "voxels, visibility, depth, render_rgb, queries, mesh, esdf, collision, total"
     )
 
 
@@ -579,7 +579,7 @@ class SceneResponse(BaseModel):
     model: ModelRef
     cameras: list[CameraEcho] = Field(description="the source views as understood")
     timing_ms: dict[str, float] = Field(
-        description="milliseconds per stage: decode, preprocess, encoder, volume, total"
+        description="milliseconds per stage: decode, preprocess, pose_refinement (when asked), encoder, volume, total"
     )
 
 

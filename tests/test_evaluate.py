@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -453,3 +454,19 @@ def test_markdown_prints_acceptance_after_the_tables():
     results.update(sample_spacing_m=0.005, metric_voxel_size_m=0.01)
     text = results_markdown(results)
     assert text.index("### out") < text.index("Acceptance:") and "PASS in:" in text
+
+
+def test_a_recorded_scene_without_ground_truth_gets_its_depth_figures(tiny_datasets, tmp_path):
+    recorded = tmp_path / "recorded"
+    shutil.copytree(tiny_datasets[0], recorded)
+    (recorded / "scene_0000" / "occupancy.npz").unlink()
+    with_gt = run_eval(None, tiny_datasets[0], settings=["left_lmr"], progress=False)
+    without = run_eval(None, recorded, settings=["left_lmr"], progress=False)
+    rows = {(r["predictor"]): r for r in without["rows"]}
+    rows_gt = {(r["predictor"]): r for r in with_gt["rows"]}
+    for name in (SGBM_NAME, EmptyPredictor.name):
+        assert rows[name]["scenes"] == 1
+        assert rows[name]["mae_depth_m"] == rows_gt[name]["mae_depth_m"]  # the depth maps alone decide it
+        assert np.isnan(rows[name]["iou"]) and np.isnan(rows[name]["occluded_voxel_recall"])
+    assert rows[OraclePredictor.name]["scenes"] == 0 and np.isnan(rows[OraclePredictor.name]["mae_depth_m"])
+    assert "| GT occupancy (oracle)" in results_markdown(without)

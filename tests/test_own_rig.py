@@ -1,0 +1,54 @@
+"""The own-rig workflow of docs/own_rig.md, end to end on a small example, through the `occupancy` command:
+(a) the example rig file, (b) its simulated twin, (c) scenes in the scene-folder format without 3-D ground truth,
+as a robot records them, (d) training on both, (e) the evaluation of the recorded scenes (depth maps only), the
+export, and the exported folder served by the engine. The network is the tiny config, so that it fits the suite;
+`--init` from the shipped model is tested in tests/test_training.py."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from occupancy.data import Scene, setting_cameras
+from occupancy.engine import OccupancyEngine, SourceView
+from occupancy.model_files import load_manifest
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE_RIG = ROOT / "docs" / "examples" / "my_rig.json"
+
+
+def test_own_rig_from_rig_file_to_served_model(tmp_path):
+    pytest.importorskip("pybullet")
+    from occupancy_cli.main import main
+
+    twin = tmp_path / "my_twin"
+    main(["simulate", "--rig", str(EXAMPLE_RIG), "--out", str(twin), "--scenes", "2", "--seed", "5", "--workers", "1"])
+    recorded = tmp_path / "my_scenes"  # what a robot records: no occupancy.npz, no seg/
+    for name in ("scene_0000", "scene_0001"):
+        shutil.copytree(twin / name, recorded / name, ignore=shutil.ignore_patterns("occupancy.npz", "seg"))
+    (recorded / "split.json").write_text(json.dumps({"train": ["scene_0000"], "eval": ["scene_0001"]}))
+    scene = Scene.load(recorded / "scene_0001")
+    assert not scene.has_ground_truth
+
+    runs = tmp_path / "runs"
+    main(["train", "--config", "tiny", "--data", str(twin), str(recorded), "--out", str(runs), "--steps", "2"])
+    reports = tmp_path / "reports"
+    main(["eval", "--model", str(runs / "model.pt"), "--data", str(recorded), "--settings", "left_lmr",
+          "--no-progress", "--out", str(reports)])  # fmt: skip
+    results = json.loads((reports / "results.json").read_text())
+    rows = {r["predictor"]: r for r in results["rows"]}
+    assert rows["model"]["scenes"] == 1 and np.isfinite(rows["model"]["mae_depth_m"])
+    assert rows["model"]["iou"] is None  # no 3-D ground truth: depth figures only (NaN is null in the file)
+
+    served = tmp_path / "models" / "my_rig"
+    main(["export", "--model", str(runs / "model.pt"), "--out", str(served), "--eval", str(reports / "results.json")])
+    assert load_manifest(served)["eval"]
+    engine = OccupancyEngine(served, precision="fp32")
+    names = setting_cameras(scene, "left_lmr")
+    encoded = engine.encode([SourceView(scene.rgb(n), scene.camera(n)) for n in names])
+    voxels = engine.voxels(encoded, voxel_size=0.02)
+    assert voxels.state.shape == (30, 40, 15)
