@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -21,12 +23,16 @@ ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE_RIG = ROOT / "docs" / "examples" / "my_rig.json"
 
 
+def occupancy(*args: str) -> None:
+    """The `occupancy` command as a user runs it, in its own process (training sets process-wide float modes)."""
+    subprocess.run([sys.executable, "-m", "occupancy_cli", *args], check=True, timeout=600, capture_output=True)
+
+
 def test_own_rig_from_rig_file_to_served_model(tmp_path):
     pytest.importorskip("pybullet")
-    from occupancy_cli.main import main
-
     twin = tmp_path / "my_twin"
-    main(["simulate", "--rig", str(EXAMPLE_RIG), "--out", str(twin), "--scenes", "2", "--seed", "5", "--workers", "1"])
+    occupancy("simulate", "--rig", str(EXAMPLE_RIG), "--out", str(twin), "--scenes", "2", "--seed", "5",
+              "--workers", "1")  # fmt: skip
     recorded = tmp_path / "my_scenes"  # what a robot records: no occupancy.npz, no seg/
     for name in ("scene_0000", "scene_0001"):
         shutil.copytree(twin / name, recorded / name, ignore=shutil.ignore_patterns("occupancy.npz", "seg"))
@@ -35,17 +41,18 @@ def test_own_rig_from_rig_file_to_served_model(tmp_path):
     assert not scene.has_ground_truth
 
     runs = tmp_path / "runs"
-    main(["train", "--config", "tiny", "--data", str(twin), str(recorded), "--out", str(runs), "--steps", "2"])
+    occupancy("train", "--config", "tiny", "--data", str(twin), str(recorded), "--out", str(runs), "--steps", "2")
     reports = tmp_path / "reports"
-    main(["eval", "--model", str(runs / "model.pt"), "--data", str(recorded), "--settings", "left_lmr",
-          "--no-progress", "--out", str(reports)])  # fmt: skip
-    results = json.loads((reports / "results.json").read_text())
+    occupancy("eval", "--model", str(runs / "model.pt"), "--data", str(recorded), "--settings", "left_lmr",
+              "--no-progress", "--out", str(reports))  # fmt: skip
+    results_file = reports / "results.json"
+    results = json.loads(results_file.read_text())
     rows = {r["predictor"]: r for r in results["rows"]}
     assert rows["model"]["scenes"] == 1 and np.isfinite(rows["model"]["mae_depth_m"])
     assert rows["model"]["iou"] is None  # no 3-D ground truth: depth figures only (NaN is null in the file)
 
     served = tmp_path / "models" / "my_rig"
-    main(["export", "--model", str(runs / "model.pt"), "--out", str(served), "--eval", str(reports / "results.json")])
+    occupancy("export", "--model", str(runs / "model.pt"), "--out", str(served), "--eval", str(results_file))
     assert load_manifest(served)["eval"]
     engine = OccupancyEngine(served, precision="fp32")
     names = setting_cameras(scene, "left_lmr")
