@@ -68,6 +68,12 @@ def pose_error(rng: np.random.Generator, position_m: float, rotation_deg: float)
     return T
 
 
+def rotation_angle_deg(T: np.ndarray) -> float:
+    """The angle (degrees) of the rotation of a rigid transform (4, 4) or of a rotation matrix (3, 3)."""
+    R = np.asarray(T, dtype=np.float64)[:3, :3]
+    return float(np.rad2deg(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
 @dataclass(frozen=True)
 class FrameTransform:
     """The caller's frame: `T_frame_workspace` (4, 4) rigid, the pose of the model's workspace (world) frame in the

@@ -272,14 +272,14 @@ def refine_source_poses(
     # the second pass's fit, else the first's where the second ran beyond the prior's bound
     x = next((x for x in (x_second, x_first) if np.all(np.abs(x) <= MAX_PRIOR_SIGMAS * second.sigma)), None)
     counts = second.matches.per_view(n).tolist()
-    kept = [False] * n
+    unmoved = [False] * n
     given_px = 1.4826 * float(np.median(np.abs(second.distances(np.zeros_like(x_first)))))
     if x is None:
         residual_px = 1.4826 * float(np.median(np.abs(second.distances(x_second))))
-        return PoseRefinement(identity, counts, kept, residual_px, given_px, "rejected")
+        return PoseRefinement(identity, counts, unmoved, residual_px, given_px, "rejected")
     residual_px = 1.4826 * float(np.median(np.abs(second.distances(x))))
     if given_px <= CONSISTENT_RATIO * residual_px:
-        return PoseRefinement(identity, counts, kept, residual_px, given_px, "consistent")
+        return PoseRefinement(identity, counts, unmoved, residual_px, given_px, "consistent")
     refined = [v in free for v in range(n)]
     return PoseRefinement(list(second.corrections(x)), counts, refined, residual_px, given_px, "refined")
 

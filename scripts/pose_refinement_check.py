@@ -17,6 +17,7 @@ import time
 import numpy as np
 
 from occupancy.bench import cpu_description
+from occupancy.camera import rotation_angle_deg
 from occupancy.data import load_dataset, setting_cameras, source_pose_error
 from occupancy.model.network import prepare_views
 from occupancy.model_files import DEFAULT_MODEL_DIR, load_manifest
@@ -30,7 +31,7 @@ def relative_errors(T_world_cams: list[np.ndarray], T_true: list[np.ndarray]) ->
         for j in range(i + 1, len(T_true)):
             rel = np.linalg.inv(T_world_cams[i]) @ T_world_cams[j]
             D = np.linalg.inv(np.linalg.inv(T_true[i]) @ T_true[j]) @ rel
-            rot.append(np.rad2deg(np.arccos(np.clip((np.trace(D[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))))
+            rot.append(rotation_angle_deg(D))
             trans.append(1000.0 * np.linalg.norm(D[:3, 3]))
     return float(np.mean(rot)), float(np.mean(trans))
 

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from occupancy.camera import Camera, CameraError, FrameTransform, validate_pose
+from occupancy.camera import Camera, CameraError, FrameTransform, rotation_angle_deg, validate_pose
 from occupancy.deadline import NO_DEADLINE, Deadline
 from occupancy.engine import (
     CollisionResult,
@@ -558,14 +558,13 @@ class EngineAdapter:
             if refinement is not None:
                 T = refinement.T_given_refined[k]
                 camera = camera.perturbed(T)
-                cos_angle = np.clip((np.trace(T[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
                 echo["pose_refinement"] = {
                     "status": refinement.status,
                     "refined": refinement.refined[k],
                     "matches": refinement.matches[k],
                     "T_given_refined": T.tolist(),
                     "translation_m": float(np.linalg.norm(T[:3, 3])),
-                    "rotation_deg": float(np.rad2deg(np.arccos(cos_angle))),
+                    "rotation_deg": rotation_angle_deg(T),
                     "residual_px": _finite_or_none(refinement.residual_px),
                     "given_residual_px": _finite_or_none(refinement.given_residual_px),
                 }

@@ -7,12 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from occupancy.camera import Camera, pose_error
+from occupancy.camera import Camera, pose_error, rotation_angle_deg
 from occupancy.pose_refinement import PosePrior, refine_source_poses
-
-
-def rotation_deg(T: np.ndarray) -> float:
-    return float(np.rad2deg(np.arccos(np.clip((np.trace(T[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))))
 
 
 def relative_errors(cameras: list[Camera], truth: list[Camera]) -> tuple[float, float]:
@@ -23,7 +19,7 @@ def relative_errors(cameras: list[Camera], truth: list[Camera]) -> tuple[float, 
             rel = np.linalg.inv(cameras[i].T_world_cam) @ cameras[j].T_world_cam
             rel_true = np.linalg.inv(truth[i].T_world_cam) @ truth[j].T_world_cam
             D = np.linalg.inv(rel_true) @ rel
-            rot.append(rotation_deg(D))
+            rot.append(rotation_angle_deg(D))
             trans.append(float(np.linalg.norm(D[:3, 3])))
     return float(np.mean(rot)), float(np.mean(trans))
 
@@ -52,7 +48,7 @@ def test_refinement_removes_most_of_a_calibration_error(lmr_views):
     assert result.residual_px < 0.5 and result.given_residual_px > 3 * result.residual_px
     for T in result.T_given_refined:  # rigid, within the 4-sigma acceptance
         np.testing.assert_allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-9)
-        assert rotation_deg(T) <= 4 * 0.3 * np.sqrt(3) and np.linalg.norm(T[:3, 3]) <= 4 * 0.002 * np.sqrt(3)
+        assert rotation_angle_deg(T) <= 4 * 0.3 * np.sqrt(3) and np.linalg.norm(T[:3, 3]) <= 4 * 0.002 * np.sqrt(3)
 
 
 def test_exact_poses_are_kept(lmr_views):

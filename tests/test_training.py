@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from occupancy.camera import Camera, intrinsics_from_fov
+from occupancy.camera import Camera, intrinsics_from_fov, rotation_angle_deg
 from occupancy.config import DEPTH_LABEL_SOURCES, ConfigError, ModelConfig, load_config
 from occupancy.data import DataError, Scene, load_split, setting_cameras
 from occupancy.model import build_model
@@ -651,7 +651,7 @@ def test_pose_errors_move_each_source_pose_within_the_configured_bounds(sim_data
             moved = scene.camera(name).perturbed(err)
             delta = np.linalg.inv(scene.camera(name).T_world_cam) @ moved.T_world_cam
             shifts.append(np.linalg.norm(delta[:3, 3]))
-            angles.append(np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1, 1))))
+            angles.append(rotation_angle_deg(delta))
     assert 0 < max(shifts) <= 0.004 + 1e-12 and 0 < max(angles) <= 0.5 + 1e-6
     assert TrainSampler([scene], TINY.train, seed=0).draw().source_pose_errors is None
 
