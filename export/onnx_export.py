@@ -5,11 +5,16 @@ The folder also keeps the training checkpoint (model.pt) and config it came from
 
 from __future__ import annotations
 
+import copy
 import json
 import shutil
 from pathlib import Path
 
+import numpy as np
+import onnx
+import onnx.utils
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from occupancy.evaluate import json_safe
@@ -35,13 +40,42 @@ class VolumeGraph(nn.Module):
         return self.unet(self.cost_volume(features, images, projection, image_size))
 
 
+class GroupNormAsLayerNorm(nn.Module):
+    """The function of an nn.GroupNorm on (N, C, H, W), written as a LayerNormalization over each group and the
+    per-channel affine as a depthwise 1x1 convolution. torch exports GroupNorm as InstanceNormalization on a
+    reshaped tensor, then a Mul and an Add; onnxruntime runs this form in its blocked layout with the ReLU after it
+    fused into the convolution: the encoder 63 -> 54 ms for 3 views (docs/engine.md, "Fast paths")."""
+
+    def __init__(self, norm: nn.GroupNorm):
+        super().__init__()
+        self.groups, self.eps = norm.num_groups, norm.eps
+        self.weight, self.bias = norm.weight, norm.bias
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        n, c, h, w = x.shape
+        grouped = x.reshape(n, self.groups, (c // self.groups) * h * w)
+        y = F.layer_norm(grouped, grouped.shape[-1:], eps=self.eps).reshape(n, c, h, w)
+        return F.conv2d(y, self.weight.reshape(c, 1, 1, 1), self.bias, groups=c)
+
+
+def with_groupnorm_as_layernorm(module: nn.Module) -> nn.Module:
+    """A copy of `module` with every affine nn.GroupNorm replaced by a GroupNormAsLayerNorm."""
+    module = copy.deepcopy(module)
+    for name, child in list(module.named_modules()):
+        if isinstance(child, nn.GroupNorm) and child.affine:
+            parent_name, _, attr = name.rpartition(".")
+            setattr(module.get_submodule(parent_name), attr, GroupNormAsLayerNorm(child))
+    return module
+
+
 def export_encoder(encoder: nn.Module, path: Path, height: int, width: int, max_views: int) -> None:
     """Write an encoder (images (V, 3, height, width) normalised -> features) as an ONNX graph (opset OPSET) with a
-    dynamic view count up to `max_views`: the trained FeatureEncoder or a distilled LightEncoder."""
+    dynamic view count up to `max_views`: the trained FeatureEncoder or a distilled LightEncoder, its GroupNorms
+    as `GroupNormAsLayerNorm`."""
     views = torch.export.Dim("views", min=1, max=max_views)
     with torch.no_grad():
         torch.onnx.export(
-            encoder.eval(),
+            with_groupnorm_as_layernorm(encoder.eval()),
             (torch.rand(2, 3, height, width) * 2 - 1,),
             dynamo=True,
             opset_version=OPSET,
@@ -49,6 +83,40 @@ def export_encoder(encoder: nn.Module, path: Path, height: int, width: int, max_
             output_names=["features"],
             dynamic_shapes=({0: views},),
         ).save(str(path))
+    onnx.save(_with_layernorm_scales_from_shape(onnx.load(str(path))), str(path))
+
+
+def _with_layernorm_scales_from_shape(model: onnx.ModelProto) -> onnx.ModelProto:
+    """The graph with every LayerNormalization's Scale made at load time by a ConstantOfShape node. The exporter
+    writes GroupNormAsLayerNorm's unit scale as ones of the normalised size (up to 330k floats per layer), which
+    would only weigh down the file; onnxruntime's LayerNormalization is fast only with a Scale of the full
+    normalised size, so the ones are made, not broadcast. Nodes and initializers left unused are dropped."""
+    graph = model.graph
+    initializers = {i.name: i for i in graph.initializer}
+    made: dict[int, str] = {}
+    shape_nodes = []
+    for node in graph.node:
+        if node.op_type != "LayerNormalization" or node.input[1] not in initializers:
+            continue
+        size = int(np.prod(initializers[node.input[1]].dims))
+        if size not in made:
+            made[size] = f"layernorm_unit_scale_{size}"
+            shape = onnx.numpy_helper.from_array(np.array([size], np.int64), f"{made[size]}_shape")
+            graph.initializer.append(shape)
+            shape_nodes.append(
+                onnx.helper.make_node(
+                    "ConstantOfShape",
+                    [shape.name],
+                    [made[size]],
+                    value=onnx.numpy_helper.from_array(np.ones(1, np.float32)),
+                )
+            )
+        node.input[1] = made[size]
+    for node in reversed(shape_nodes):
+        graph.node.insert(0, node)
+    inputs = [i.name for i in graph.input]
+    outputs = [o.name for o in graph.output]
+    return onnx.utils.Extractor(model).extract_model(inputs, outputs)
 
 
 def example_inputs(net: OccupancyNet, views: int = 2) -> tuple[torch.Tensor, ...]:

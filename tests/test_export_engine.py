@@ -87,6 +87,22 @@ def test_onnx_matches_torch(shipped, scene, views):
     assert np.abs(engine.alpha_at(engine.encode(sources), pts).numpy() - served_alpha_t.numpy()).max() <= 1e-3
 
 
+def test_shipped_encoder_graph_normalises_with_layernorm(shipped):
+    """The shipped encoder.onnx writes its GroupNorms as LayerNormalization (the faster formulation), and the module
+    that export substitutes computes GroupNorm's function on the torch side too."""
+    from occupancy_export.onnx_export import GroupNormAsLayerNorm
+
+    ops = {node.op_type for node in onnx.load(str(DEFAULT_MODEL_DIR / "encoder.onnx")).graph.node}
+    assert "LayerNormalization" in ops and "InstanceNormalization" not in ops and "Mul" not in ops
+    torch.manual_seed(0)
+    norm = torch.nn.GroupNorm(4, 16)
+    torch.nn.init.normal_(norm.weight)
+    torch.nn.init.normal_(norm.bias)
+    x = 3 * torch.randn(2, 16, 9, 7) + 1
+    with torch.no_grad():
+        assert torch.allclose(GroupNormAsLayerNorm(norm)(x), norm(x), atol=1e-5)
+
+
 def test_manifest_describes_the_files(shipped):
     manifest = load_manifest(DEFAULT_MODEL_DIR)
     assert manifest["opset"] == 20
