@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from functools import cache
 
 import numba
 import numpy as np
@@ -263,6 +264,35 @@ def _march_rays(
             counts[r] = -1
 
 
+@numba.njit(nogil=True)
+def _collected_points(rays, counts, collected, t0, origins, dirs, spacing, points):  # pragma: no cover - compiled
+    """points (sum of counts[rays], 3) float32 <- the world positions of the samples collected[r, :counts[r]] of
+    each ray r of `rays` in order (sample k at t0[r] + k * spacing along origins[r], dirs[r], in float64)."""
+    m = 0
+    for r in rays:
+        for j in range(counts[r]):
+            t = t0[r] + collected[r, j] * spacing
+            for axis in range(3):
+                points[m, axis] = origins[r, axis] + t * dirs[r, axis]
+            m += 1
+
+
+@numba.njit(nogil=True)
+def _scatter_collected(rays, counts, alpha, collected):  # pragma: no cover - compiled
+    """collected[r, :counts[r]] <- alpha, the values of `_collected_points`' points in its order."""
+    m = 0
+    for r in rays:
+        for j in range(counts[r]):
+            collected[r, j] = alpha[m]
+            m += 1
+
+
+@cache
+def _march_pool(workers: int) -> ThreadPoolExecutor:
+    """The process's threads for marching rays in `workers` parts, made once (a new pool per march costs ~0.2 ms)."""
+    return ThreadPoolExecutor(workers, thread_name_prefix="march")
+
+
 class AlphaGridMarch:
     """What ray marching reads from one alpha grid (nx, ny, nz) on `grid`, built once for any number of cameras:
     the grid as float32 and the samples a ray may jump over (`skip_samples`: more than a voxel per axis from any
@@ -282,8 +312,7 @@ class AlphaGridMarch:
         if len(parts) == 1:
             _march_rays(rays, *args)
             return
-        with ThreadPoolExecutor(len(parts)) as pool:
-            list(pool.map(lambda part: _march_rays(part, *args), parts))
+        list(_march_pool(len(parts)).map(lambda part: _march_rays(part, *args), parts))
 
     def march(
         self, origins: np.ndarray, dirs: np.ndarray, exact_alpha=None, min_exact_alpha: float = 0.0
@@ -328,12 +357,10 @@ class AlphaGridMarch:
             rays = rays[counts[rays] > 0]  # the others ended without needing the field
             if not len(rays):
                 break
-            n = counts[rays]
-            ray_of = np.repeat(rays, n)
-            slot = np.arange(len(ray_of)) - np.repeat(np.cumsum(n) - n, n)
-            t = t0[ray_of] + collected[ray_of, slot] * self.spacing
-            points = torch.from_numpy(origins[ray_of] + t[:, None] * dirs[ray_of]).float()
-            collected[ray_of, slot] = exact_alpha(points).float().numpy()
+            points = np.empty((int(counts[rays].sum()), 3), np.float32)
+            _collected_points(rays, counts, collected, t0, origins, dirs, float(self.spacing), points)
+            alpha = exact_alpha(torch.from_numpy(points)).float().numpy()
+            _scatter_collected(rays, counts, alpha, collected)
             self._run(rays, *fixed, MARCH_EXACT, k_state, cum_state, counts, collected, t_hit)
             rays = rays[counts[rays] == -1]
         return torch.from_numpy(t_hit).float(), torch.from_numpy(np.isfinite(t_hit)), t_exit_out
