@@ -340,8 +340,10 @@ class Camera:
 
     def pixel_grid(self) -> np.ndarray:
         """Centres of all pixels (H*W, 2), row-major (v outer, u inner)."""
-        v, u = np.mgrid[0 : self.height, 0 : self.width]
-        return np.stack([u.reshape(-1), v.reshape(-1)], axis=1).astype(np.float64)
+        grid = np.empty((self.height, self.width, 2))
+        grid[..., 0] = np.arange(self.width)
+        grid[..., 1] = np.arange(self.height)[:, None]
+        return grid.reshape(-1, 2)
 
     def rays(self, uv: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Rays through pixels uv (N, 2) (default: all pixels, row-major).
@@ -350,13 +352,15 @@ class Camera:
         at distance t along the ray is t * z_scale.
         """
         uv = self.pixel_grid() if uv is None else uv
-        xy = self.pixels_to_normalized(uv)
-        d_cam = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
-        norm = np.linalg.norm(d_cam, axis=1)
-        d_cam /= norm[:, None]
-        dirs = d_cam @ self.T_world_cam[:3, :3].T
-        origins = np.broadcast_to(self.center_world, dirs.shape).copy()
-        return origins, dirs, 1.0 / norm
+        x, y = np.ascontiguousarray(self.pixels_to_normalized(uv).T)
+        inv_norm = 1.0 / np.sqrt(x * x + y * y + 1.0)
+        R = self.T_world_cam[:3, :3]
+        dirs = np.empty((len(x), 3))
+        for axis in range(3):  # R (x, y, 1) / norm, row by row: no (N, 3) temporaries
+            dirs[:, axis] = (R[axis, 0] * x + R[axis, 1] * y + R[axis, 2]) * inv_norm
+        origins = np.empty_like(dirs)
+        origins[:] = self.center_world
+        return origins, dirs, inv_norm
 
     def resized(self, width: int, height: int) -> Camera:
         """The same camera for an image resized to (width, height), half-pixel rule: cx' = (cx + .5) W'/W - .5."""
