@@ -51,11 +51,21 @@ def _train(args: argparse.Namespace) -> None:
     print(path)
 
 
+def _eval_pose_prior(args: argparse.Namespace):
+    """The eval's PosePrior: None without --pose-refinement; with --table-z, the table top z = Z of the world."""
+    from occupancy.pose_refinement import PosePrior
+
+    if not args.pose_refinement:
+        if args.table_z is not None:
+            raise SystemExit("occupancy eval: --table-z needs --pose-refinement")
+        return None
+    return PosePrior(table_plane_world=None if args.table_z is None else (0.0, 0.0, 1.0, args.table_z))
+
+
 def _eval(args: argparse.Namespace) -> None:
     import json
 
     from occupancy.evaluate import merge_results, results_markdown, run_eval, write_results
-    from occupancy.pose_refinement import PosePrior
 
     results = run_eval(
         args.model,
@@ -67,7 +77,7 @@ def _eval(args: argparse.Namespace) -> None:
         progress=not args.no_progress,
         served=args.served,
         onnx_precision=args.onnx_precision,
-        pose_prior=PosePrior() if args.pose_refinement else None,
+        pose_prior=_eval_pose_prior(args),
     )
     results = merge_results(results, [json.loads(Path(f).read_text()) for f in args.include])
     if args.out:
@@ -339,6 +349,14 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="the model refines its source poses from the images in every setting (prior 2 mm / 0.3 deg), as a "
         "request with pose_refinement does",
+    )
+    p.add_argument(
+        "--table-z",
+        type=float,
+        default=None,
+        metavar="Z",
+        help="with --pose-refinement: the refinement also knows the table top, the plane z = Z (m) of the scenes' "
+        "world (the simulator's table: 0)",
     )
     p.add_argument("--include", nargs="*", default=[], help="results.json files whose rows are appended")
     p.add_argument("--figures", type=int, default=0, help="write figures for the first N scenes into OUT/figures")

@@ -130,6 +130,20 @@ class FrameTransform:
         T = self.T_workspace_frame
         return p @ T[:3, :3].T + T[:3, 3]
 
+    def plane_in(self, plane_frame, field_name: str = "plane") -> tuple[float, float, float, float]:
+        """A plane a x + b y + c z = d given in the caller's frame as (a, b, c, d), (a, b, c) any normal of length
+        >= 1e-6 -> (n_x, n_y, n_z, d) in the workspace frame with n unit; CameraError naming `field_name` for a
+        shorter normal or a non-finite number."""
+        plane = np.asarray(plane_frame, dtype=np.float64).reshape(-1)
+        if plane.shape != (4,) or not np.all(np.isfinite(plane)):
+            raise CameraError(field_name, f"must be 4 finite numbers [a, b, c, d], got {plane.tolist()}")
+        length = float(np.linalg.norm(plane[:3]))
+        if not length >= 1e-6:
+            raise CameraError(field_name, f"the normal [a, b, c] must have a length >= 1e-6, got {plane[:3].tolist()}")
+        n_frame, d_frame = plane[:3] / length, plane[3] / length
+        n = self.rotation.T @ n_frame  # n_frame . (R p + t) = d_frame
+        return (*n.tolist(), float(d_frame - n_frame @ self.T_frame_workspace[:3, 3]))
+
     def points_out(self, points_workspace: np.ndarray) -> np.ndarray:
         """(..., 3) workspace points -> the caller's frame, in their own dtype."""
         p = np.asarray(points_workspace)

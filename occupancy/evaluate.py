@@ -700,12 +700,16 @@ def results_markdown(results: dict) -> str:
         "of the GT-free voxels of the grid, seen or not, predicted occupied; (table px): share of the targets' "
         "bare-table pixels where the prediction hits >= 1 cm above the table.",
     ]
-    priors = {tuple(r["pose_refinement"].values()) for r in results["rows"] if r.get("pose_refinement")}
-    for position_m, rotation_deg in sorted(priors):
+    priors = {json.dumps(r["pose_refinement"], sort_keys=True) for r in results["rows"] if r.get("pose_refinement")}
+    for prior in map(json.loads, sorted(priors)):
+        plane = prior.get("table_plane_world")
+        table = ""
+        if plane is not None:
+            table = f", with the table plane {plane[0]:g} x + {plane[1]:g} y + {plane[2]:g} z = {plane[3]:g}"
         lines += [
             "",
             f"The model refined its source poses from the images in every setting (`occupancy.pose_refinement`, "
-            f"prior {1000 * position_m:g} mm / {rotation_deg:g} deg).",
+            f"prior {1000 * prior['position_m']:g} mm / {prior['rotation_deg']:g} deg{table}).",
         ]
     acceptance = acceptance_lines(results)
     if acceptance:

@@ -259,7 +259,15 @@ class EngineAdapter:
                 self.engine.check_image(data, cam, ("views", i, "image"))
             views.append(PreparedView(i, v.name, data, cam, given, image_loc))
         spec = req.pose_refinement
-        prior = None if spec is None else PosePrior(spec.position_sigma_m, spec.rotation_sigma_deg)
+        prior = None
+        if spec is not None:
+            plane = None
+            if spec.table_plane is not None:
+                try:
+                    plane = frame.plane_in(spec.table_plane, "pose_refinement.table_plane")
+                except CameraError as e:
+                    raise InputError(e.field, e.problem) from None
+            prior = PosePrior(spec.position_sigma_m, spec.rotation_sigma_deg, plane)
         out = PreparedRequest(req.frame_id, views, frame=frame, pose_prior=prior)
         out.timing_ms["decode"] = 1000.0 * (time.perf_counter() - t0)
         return out
@@ -567,6 +575,7 @@ class EngineAdapter:
                     "rotation_deg": rotation_angle_deg(T),
                     "residual_px": _finite_or_none(refinement.residual_px),
                     "given_residual_px": _finite_or_none(refinement.given_residual_px),
+                    "plane_matches": None if refinement.plane_matches is None else refinement.plane_matches[k],
                 }
             echo["center_world"] = req.frame.points_out(camera.center_world).tolist()
             echo["T_world_cam"] = req.frame.pose_out(camera.T_world_cam).tolist()

@@ -261,7 +261,8 @@ class PoseRefinementSpec(ApiModel):
     """Refine the source poses from the images before encoding: SIFT matches between the views and each view's
     rigid correction under a Gaussian prior of the calibration error. For poses known to a few mm and tenths of a
     degree (kinematics, hand-eye calibration); it needs 2 or more views with texture in common, and costs about
-    0.2 s for 3 views and 0.7 s for 8 on 2 CPU cores. Each camera echo reports the correction."""
+    0.2 s for 3 views and 0.7 s for 8 on 2 CPU cores (0.3 and 1.1 s with a table_plane). Each camera echo reports
+    the correction."""
 
     position_sigma_m: FiniteFloat = Field(
         default=DEFAULT_POSE_SIGMA_M,
@@ -274,6 +275,15 @@ class PoseRefinementSpec(ApiModel):
         gt=0.0,
         le=MAX_POSE_SIGMA_DEG,
         description="RMS angle of each source rotation's error (degrees)",
+    )
+    table_plane: list[Annotated[FiniteFloat, Field(ge=-1000.0, le=1000.0)]] | None = Field(
+        default=None,
+        min_length=4,
+        max_length=4,
+        description="the table top the views see, as the plane a x + b y + c z = d of the request's frame: [a, b, "
+        "c, d], the normal (a, b, c) of any length >= 1e-6, d in metres times that length (the table z = 0.75 of "
+        "base_link: [0, 0, 1, 0.75]). Matches on the table then fix each camera's height and tilt over it, not "
+        "only the views' relative poses; null: no plane",
     )
 
 

@@ -324,8 +324,15 @@ def test_pose_refinement_over_http_reports_and_uses_the_corrections(client, sim_
         np.testing.assert_allclose(echo.T_world_cam, T @ r.T_given_refined, atol=1e-9)
         assert r.translation_m == pytest.approx(np.linalg.norm(r.T_given_refined[:3, 3]))
         assert 0 < r.rotation_deg < 1.0
+    assert all(echo.pose_refinement.plane_matches is None for echo in refined.cameras)
     loose = client.occupancy(views, voxels=None, points=[[0.0, 0.0, 0.05]], pose_refinement={"rotation_sigma_deg": 0.6})
     assert all(c.pose_refinement.status == "refined" for c in loose.cameras)
+    on_table = client.occupancy(
+        views, voxels=None, points=[[0.0, 0.0, 0.05]], pose_refinement={"table_plane": [0.0, 0.0, 2.0, 0.0]}
+    )
+    for echo in on_table.cameras:  # the simulated table top: z = 0 of the world
+        r = echo.pose_refinement
+        assert r.status == "refined" and r.refined and 30 <= r.plane_matches <= r.matches
     with client.create_scene(views, pose_refinement=True) as scene:
         answer = scene.query(points=[[0.0, 0.0, 0.05]])
     for a, b in zip(answer.cameras, refined.cameras, strict=True):
@@ -340,6 +347,9 @@ def test_pose_refinement_over_http_reports_and_uses_the_corrections(client, sim_
         ({"position_sigma_m": 0.0}, "pose_refinement.position_sigma_m"),
         ({"position_sigma_m": 0.5}, "pose_refinement.position_sigma_m"),
         ({"sigma": 0.1}, "pose_refinement.sigma"),
+        ({"table_plane": [0.0, 0.0, 0.0, 1.0]}, "pose_refinement.table_plane"),
+        ({"table_plane": [0.0, 0.0, 1.0]}, "pose_refinement.table_plane"),
+        ({"table_plane": [0.0, 0.0, 1.0, 5000.0]}, "pose_refinement.table_plane[3]"),
     ],
 )
 def test_a_bad_pose_refinement_is_a_422_naming_the_field(client, views, refinement, field):

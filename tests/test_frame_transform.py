@@ -40,3 +40,21 @@ def test_identity_is_free_and_bad_transforms_are_refused():
     with pytest.raises(CameraError) as e:
         FrameTransform.from_request("base_link", np.diag([1.0, 1.0, -1.0, 1.0]))
     assert e.value.field == "T_frame_workspace"
+
+
+def test_a_plane_in_the_callers_frame_is_the_same_plane_in_the_workspace():
+    T = pose_error(np.random.default_rng(5), 0.7, 61.0)
+    f = FrameTransform.from_request("base_link", T)
+    plane_frame = [0.3, -0.4, 2.0, 1.5]  # any normal length
+    n_frame = np.array(plane_frame[:3])
+    rng = np.random.default_rng(6)
+    points_frame = rng.normal(size=(10, 3))
+    points_frame -= ((points_frame @ n_frame - plane_frame[3]) / (n_frame @ n_frame))[:, None] * n_frame
+    *n, d = f.plane_in(plane_frame)
+    assert np.linalg.norm(n) == pytest.approx(1.0)
+    np.testing.assert_allclose(f.points_in(points_frame) @ np.array(n), d, atol=1e-12)
+    assert FrameTransform.identity().plane_in([0.0, 0.0, 4.0, 2.0]) == (0.0, 0.0, 1.0, 0.5)
+    for bad, problem in (([0.0, 0.0, 1e-9, 1.0], "length"), ([0.0, 0.0, float("nan"), 0.0], "finite")):
+        with pytest.raises(CameraError, match=problem) as e:
+            f.plane_in(bad, "pose_refinement.table_plane")
+        assert e.value.field == "pose_refinement.table_plane"

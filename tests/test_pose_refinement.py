@@ -125,3 +125,53 @@ def test_the_engine_encodes_from_the_refined_poses(lmr_views):
         np.testing.assert_allclose(camera.T_world_cam, expected, atol=1e-12)
         np.testing.assert_allclose(refined.views.projection[k].numpy(), camera.projection_matrix, rtol=1e-6)
     assert not np.allclose(plain.volume.numpy(), refined.volume.numpy())
+
+
+def test_plane_homography_transfers_points_of_the_plane_between_two_cameras():
+    """x_j ~ H x_i for points of the plane n . X = d seen by two cameras; points off the plane transfer elsewhere."""
+    from occupancy.pose_refinement import plane_homographies, transfer_errors
+    from occupancy_client.protocol import look_at
+
+    K = np.array([[300.0, 0.0, 190.0], [0.0, 310.0, 105.0], [0.0, 0.0, 1.0]])
+    cams = [
+        Camera(K, 384, 216, look_at(np.array(eye), np.array([0.02, 0.01, 0.0])))
+        for eye in ([-0.6, -0.05, 0.5], [-0.55, 0.07, 0.45])
+    ]
+    n = np.array([0.1, -0.2, 1.0])
+    n /= np.linalg.norm(n)
+    plane = (*n, 0.03)
+    rng = np.random.default_rng(0)
+    in_plane = rng.uniform(-0.1, 0.1, (50, 3))
+    in_plane -= (in_plane @ n - 0.03)[:, None] * n  # onto n . X = 0.03
+    above = in_plane + 0.05 * n
+    T = np.stack([c.T_world_cam for c in cams])
+    Ks = np.stack([K, K])
+    H = plane_homographies(Ks, np.linalg.inv(Ks), T, np.array([0]), np.array([1]), plane)
+    for points, on in ((in_plane, True), (above, False)):
+        x_i = np.c_[cams[0].project(points)[0], np.ones(len(points))]
+        x_j = np.c_[cams[1].project(points)[0], np.ones(len(points))]
+        err = np.linalg.norm(transfer_errors(np.repeat(H, len(points), axis=0), x_i, x_j), axis=1)
+        assert (err.max() < 1e-6) if on else (err.min() > 1.0)
+
+
+def test_the_table_plane_fixes_more_of_the_error_and_keeps_exact_poses(lmr_views):
+    """With the simulated table top (z = 0) in the prior the matches on it constrain each view too: the error
+    shrinks further, the exact poses are still kept."""
+    images, truth = lmr_views
+    rng = np.random.default_rng(3)
+    given = [c.perturbed(pose_error(rng, 0.002, 0.3)) for c in truth]
+    table = PosePrior(table_plane_world=(0.0, 0.0, 1.0, 0.0))
+    result = refine_source_poses(given, images, table)
+    assert result.status == "refined" and all(result.refined)
+    assert all(30 <= p <= m for p, m in zip(result.plane_matches, result.matches, strict=True))
+    rot_before, _ = relative_errors(given, truth)
+    rot_after, _ = relative_errors(result.apply(given), truth)
+    assert rot_after < 0.4 * rot_before, (rot_before, rot_after)
+    exact = refine_source_poses(truth, images, table)
+    assert exact.status == "consistent" and not any(exact.refined)
+    assert refine_source_poses(given, images, PosePrior()).plane_matches is None
+
+
+def test_a_table_plane_needs_a_unit_normal():
+    with pytest.raises(ValueError, match="table_plane_world"):
+        PosePrior(table_plane_world=(0.0, 0.0, 2.0, 0.0))

@@ -21,8 +21,10 @@ SCENES = 4
 SETTING = "left_n3"  # the left eye at three evenly spaced head poses (L+M+R on the default rig)
 # served in int8, default rig / held-out rigs: 0.11.0 19.3 / 76.6 mm, 0.12.0 19.4 / 76.5 mm (SGBM 24.7 / 128.7)
 BOUND_MM = {"default_rig": 25.0, "heldout_rigs": 90.0}
-# left_lmr_pose_error with pose_refinement / left_lmr on the 4 fresh default-rig scenes: 0.12.0 21.4 / 19.4 mm = 1.11
+# left_lmr_pose_error with pose_refinement / left_lmr on the 4 fresh default-rig scenes: 0.12.0 21.4 / 19.4 mm = 1.11;
+# with the table plane too: 20.9 / 19.4 mm = 1.08
 POSE_ERROR_RATIO = 1.3
+TABLE_POSE_ERROR_RATIO = 1.15  # the issue's bar
 
 
 @pytest.fixture(scope="module")
@@ -57,22 +59,25 @@ def test_the_shipped_model_beats_stereo_on_scenes_it_never_saw(fresh_datasets, k
 
 def test_pose_refinement_recovers_most_of_a_calibration_error(fresh_datasets):
     """Every source pose off by 2 mm / 0.3 deg: refined from the images, the shipped model's 3-view error stays
-    within POSE_ERROR_RATIO of its error at exact poses (without refinement: 2.7x on 10 eval scenes)."""
+    within POSE_ERROR_RATIO of its error at exact poses (without refinement: 2.7x on 10 eval scenes), and within
+    TABLE_POSE_ERROR_RATIO when the refinement also knows the table top (z = 0 of the simulated world)."""
     from occupancy.pose_refinement import PosePrior
 
-    settings = ["left_lmr", "left_lmr_pose_error"]
-    results = run_eval(
-        None,
-        fresh_datasets / "default_rig",
-        split="all",
-        settings=settings,
-        baselines=False,
-        progress=False,
-        served=str(DEFAULT_MODEL_DIR),
-        onnx_precision="int8",
-        pose_prior=PosePrior(),
-    )
-    exact_mm, perturbed_mm = (
-        1000 * next(r for r in results["rows"] if r["setting"] == s)["mae_depth_m"] for s in settings
-    )
+    def depth_mm(settings, prior):
+        results = run_eval(
+            None,
+            fresh_datasets / "default_rig",
+            split="all",
+            settings=settings,
+            baselines=False,
+            progress=False,
+            served=str(DEFAULT_MODEL_DIR),
+            onnx_precision="int8",
+            pose_prior=prior,
+        )
+        return [1000 * next(r for r in results["rows"] if r["setting"] == s)["mae_depth_m"] for s in settings]
+
+    exact_mm, perturbed_mm = depth_mm(["left_lmr", "left_lmr_pose_error"], PosePrior())
+    (table_mm,) = depth_mm(["left_lmr_pose_error"], PosePrior(table_plane_world=(0.0, 0.0, 1.0, 0.0)))
     assert perturbed_mm <= POSE_ERROR_RATIO * exact_mm, f"{perturbed_mm:.1f} mm against {exact_mm:.1f} at exact poses"
+    assert table_mm <= TABLE_POSE_ERROR_RATIO * exact_mm, f"{table_mm:.1f} mm against {exact_mm:.1f} at exact poses"

@@ -135,9 +135,9 @@ class OccupancyClient:
             or a (centers (S, 3), radii (S,)) pair.
         :param frame_id, T_frame_workspace: the frame of every pose, point and answer: the model's (``"world"``),
             or yours (e.g. ``"base_link"``) with T_frame_workspace (4, 4), the workspace's pose in it.
-        :param pose_refinement: True (prior 2 mm / 0.3 deg) or a dict of position_sigma_m and rotation_sigma_deg:
-            the server refines the source poses from the images first; ``result.cameras[i].pose_refinement`` says
-            what it did.
+        :param pose_refinement: True (prior 2 mm / 0.3 deg) or a dict of position_sigma_m, rotation_sigma_deg and
+            table_plane ([a, b, c, d]: the table top a x + b y + c z = d in the request's frame): the server
+            refines the source poses from the images first; ``result.cameras[i].pose_refinement`` says what it did.
         """
         return self._run(
             self.core.occupancy_flow(

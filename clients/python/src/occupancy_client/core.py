@@ -427,7 +427,7 @@ def _frame_field(T_frame_workspace) -> dict:
 
 def _pose_refinement_field(pose_refinement) -> dict:
     """The request's pose_refinement: None or False (poses as given), True (the default prior), or a dict with
-    position_sigma_m and/or rotation_sigma_deg."""
+    any of position_sigma_m, rotation_sigma_deg and table_plane."""
     if pose_refinement is None or pose_refinement is False:
         return {}
     if pose_refinement is True:
@@ -527,8 +527,9 @@ class ClientCore:
         `T_frame_workspace` (4, 4) gives the workspace's pose in your frame (e.g. base_link); the answer comes back
         in that frame.
 
-        Poses: as given, or with ``pose_refinement`` (True, or a dict of position_sigma_m and rotation_sigma_deg)
-        refined by the server from the images first; the answer's camera echoes report the corrections.
+        Poses: as given, or with ``pose_refinement`` (True, or a dict of position_sigma_m, rotation_sigma_deg and
+        table_plane) refined by the server from the images first; the answer's camera echoes report the
+        corrections.
 
         Body: JSON with base64 images, or multipart/form-data (a "request" JSON part plus raw "image_<i>" parts) when
         ``upload="multipart"``, or with ``upload="auto"`` once the encoded images add up to 1 MiB.

@@ -269,8 +269,9 @@ class PoseRefinementEcho:
     """What refining a source pose did (``pose_refinement=`` in the request): status of the whole request
     ("refined", "consistent": the given poses fit as well and were kept, "too_few_matches", "rejected"), whether
     this view moved, its inlier matches, the rigid correction in its own frame (T_world_cam as used = given @
-    T_given_refined), its translation (m) and rotation (degrees), and the matches' robust epipolar residual after
-    the fit and under the given poses (px; None without a fit)."""
+    T_given_refined), its translation (m) and rotation (degrees), the matches' robust residual after the fit and
+    under the given poses (px; None without a fit), and with a ``table_plane`` its inlier matches on the table
+    (None without one)."""
 
     status: str
     refined: bool
@@ -280,6 +281,7 @@ class PoseRefinementEcho:
     rotation_deg: float
     residual_px: float | None
     given_residual_px: float | None
+    plane_matches: int | None = None
 
 
 @dataclass
@@ -446,6 +448,7 @@ def _pose_refinement(echo: dict | None) -> PoseRefinementEcho | None:
         float(echo["rotation_deg"]),
         px("residual_px"),
         px("given_residual_px"),
+        None if echo.get("plane_matches") is None else int(echo["plane_matches"]),
     )
 
 
