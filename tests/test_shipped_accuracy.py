@@ -39,45 +39,62 @@ def fresh_datasets(tmp_path_factory):
     return root
 
 
+@pytest.fixture(scope="module")
+def stereo_rows(fresh_datasets):
+    """kind -> {predictor: row} of SETTING on that kind's fresh scenes, the model served in int8 beside SGBM."""
+
+    def rows(kind):
+        results = run_eval(
+            None,
+            fresh_datasets / kind,
+            split="all",
+            settings=[SETTING],
+            progress=False,
+            served=str(DEFAULT_MODEL_DIR),
+            onnx_precision="int8",
+        )
+        return {row["predictor"]: row for row in results["rows"] if row["setting"] == SETTING}
+
+    return {kind: rows(kind) for kind in BOUND_MM}
+
+
 @pytest.mark.parametrize("kind", sorted(BOUND_MM))
-def test_the_shipped_model_beats_stereo_on_scenes_it_never_saw(fresh_datasets, kind):
-    results = run_eval(
-        None,
-        fresh_datasets / kind,
-        split="all",
-        settings=[SETTING],
-        progress=False,
-        served=str(DEFAULT_MODEL_DIR),
-        onnx_precision="int8",
-    )
-    rows = {row["predictor"]: row for row in results["rows"] if row["setting"] == SETTING}
+def test_the_shipped_model_beats_stereo_on_scenes_it_never_saw(stereo_rows, kind):
+    rows = stereo_rows[kind]
     model_mm, sgbm_mm = 1000 * rows["model"]["mae_depth_m"], 1000 * rows[SGBM_NAME]["mae_depth_m"]
     assert rows["model"]["scenes"] == SCENES
     assert model_mm <= BOUND_MM[kind], f"{kind}: 3-view depth MAE {model_mm:.1f} mm (SGBM {sgbm_mm:.1f} mm)"
     assert model_mm < sgbm_mm, f"{kind}: 3-view depth MAE {model_mm:.1f} mm, SGBM {sgbm_mm:.1f} mm"
 
 
-def test_pose_refinement_recovers_most_of_a_calibration_error(fresh_datasets):
+def test_pose_refinement_recovers_most_of_a_calibration_error(fresh_datasets, stereo_rows):
     """Every source pose off by 2 mm / 0.3 deg: refined from the images, the shipped model's 3-view error stays
-    within POSE_ERROR_RATIO of its error at exact poses (without refinement: 2.7x on 10 eval scenes), and within
-    TABLE_POSE_ERROR_RATIO when the refinement also knows the table top (z = 0 of the simulated world)."""
+    within POSE_ERROR_RATIO of its error at exact poses (without refinement: 2.3x on the 20 eval scenes), and within
+    TABLE_POSE_ERROR_RATIO when the refinement also knows the table top (z = 0 of the simulated world). At exact
+    poses the refinement keeps the poses (test_pose_refinement), so the exact figure is SETTING's, whose views on
+    the default rig are left_lmr's."""
+    from occupancy.data import load_dataset, setting_cameras
     from occupancy.pose_refinement import PosePrior
 
-    def depth_mm(settings, prior):
+    scenes = load_dataset(fresh_datasets / "default_rig", "all")
+    assert all(sorted(setting_cameras(s, SETTING)) == sorted(setting_cameras(s, "left_lmr")) for s in scenes)
+
+    def depth_mm(prior):
         results = run_eval(
             None,
             fresh_datasets / "default_rig",
             split="all",
-            settings=settings,
+            settings=["left_lmr_pose_error"],
             baselines=False,
             progress=False,
             served=str(DEFAULT_MODEL_DIR),
             onnx_precision="int8",
             pose_prior=prior,
         )
-        return [1000 * next(r for r in results["rows"] if r["setting"] == s)["mae_depth_m"] for s in settings]
+        return 1000 * results["rows"][0]["mae_depth_m"]
 
-    exact_mm, perturbed_mm = depth_mm(["left_lmr", "left_lmr_pose_error"], PosePrior())
-    (table_mm,) = depth_mm(["left_lmr_pose_error"], PosePrior(table_plane_world=(0.0, 0.0, 1.0, 0.0)))
+    exact_mm = 1000 * stereo_rows["default_rig"]["model"]["mae_depth_m"]
+    perturbed_mm = depth_mm(PosePrior())
+    table_mm = depth_mm(PosePrior(table_plane_world=(0.0, 0.0, 1.0, 0.0)))
     assert perturbed_mm <= POSE_ERROR_RATIO * exact_mm, f"{perturbed_mm:.1f} mm against {exact_mm:.1f} at exact poses"
     assert table_mm <= TABLE_POSE_ERROR_RATIO * exact_mm, f"{table_mm:.1f} mm against {exact_mm:.1f} at exact poses"
