@@ -154,9 +154,9 @@ def test_plane_homography_transfers_points_of_the_plane_between_two_cameras():
         assert (err.max() < 1e-6) if on else (err.min() > 1.0)
 
 
-def test_the_table_plane_fixes_more_of_the_error_and_keeps_exact_poses(lmr_views):
-    """With the simulated table top (z = 0) in the prior the matches on it constrain each view too: the error
-    shrinks further, the exact poses are still kept."""
+def test_the_table_plane_takes_the_matches_on_the_table_and_keeps_exact_poses(lmr_views):
+    """With the simulated table top (z = 0) in the prior most matches of every view count as on it, the error
+    shrinks as without the plane (0.36 -> 0.078 degrees here; 0.087 without), and exact poses are still kept."""
     images, truth = lmr_views
     rng = np.random.default_rng(3)
     given = [c.perturbed(pose_error(rng, 0.002, 0.3)) for c in truth]
