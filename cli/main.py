@@ -78,6 +78,7 @@ def _eval(args: argparse.Namespace) -> None:
         served=args.served,
         onnx_precision=args.onnx_precision,
         pose_prior=_eval_pose_prior(args),
+        psnr=not args.no_psnr,
     )
     results = merge_results(results, [json.loads(Path(f).read_text()) for f in args.include])
     if args.out:
@@ -333,6 +334,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--limit", type=int, default=None, help="only the first N scenes of the split (of each dataset)")
     p.add_argument("--out", default=None, help="folder for results.json and results.md")
     p.add_argument("--no-baselines", action="store_true")
+    p.add_argument(
+        "--no-psnr", action="store_true", help="skip the colour renders behind PSNR (most of a served eval's time)"
+    )
     # occupancy.data's EVAL_SETTINGS and EVAL_SETTING_PRESETS, spelled out so that building the parser imports
     # nothing heavy (tests/test_evaluate.py checks that they agree)
     views = ["left_n1", "left_n2", "left_n3", "left_n5", "left_n8", "static_only", "left_lmr_pose_error"]

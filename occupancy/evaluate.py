@@ -266,10 +266,17 @@ def marched_depth(march: AlphaGridMarch, pred: Prediction, camera: Camera) -> tu
 
 
 def evaluate_prediction(
-    scene: Scene, sources: list[str], pred: Prediction, metric_grid: WorkspaceGrid, spacing: float, totals: Totals
+    scene: Scene,
+    sources: list[str],
+    pred: Prediction,
+    metric_grid: WorkspaceGrid,
+    spacing: float,
+    totals: Totals,
+    psnr: bool = True,
 ) -> dict:
     """Add this scene's figures to `totals`; returns per-scene depth maps for figures. A scene without 3-D ground
-    truth (a recorded one) adds its depth-map figures only."""
+    truth (a recorded one) adds its depth-map figures only. psnr=False skips the colour renders behind PSNR (about
+    nine tenths of a served scene's time)."""
     src = [(scene.camera(n), scene.depth(n)) for n in sources]  # the true poses: what is occluded in fact
     if scene.has_ground_truth:
         add_grid_figures(scene, src, pred, metric_grid, totals)
@@ -298,7 +305,7 @@ def evaluate_prediction(
         fp = metrics.free_space_false_positive_rate(cam, pred_depth, table)
         if np.isfinite(fp):
             totals.add("free_space_fp", fp * table.sum(), float(table.sum()))
-        if pred.render_rgb is not None:
+        if psnr and pred.render_rgb is not None:
             uv = cam.pixel_grid().reshape(cam.height, cam.width, 2)[::PSNR_PIXEL_STRIDE, ::PSNR_PIXEL_STRIDE]
             uv = uv.reshape(-1, 2)
             ui, vi = uv[:, 0].astype(int), uv[:, 1].astype(int)
@@ -371,9 +378,8 @@ def scene_totals(
         else:
             sources, cameras = setting_cameras(scene, setting), setting_source_cameras(scene, setting)
         pred = predictor.predict(scene, sources, metric_grid, cameras)
-        pred.render_rgb = None
         totals = Totals()
-        evaluate_prediction(scene, sources, pred, metric_grid, net.config.sample_spacing, totals)
+        evaluate_prediction(scene, sources, pred, metric_grid, net.config.sample_spacing, totals, psnr=False)
         per_scene.append(totals)
     return per_scene
 
@@ -449,6 +455,7 @@ def evaluate_dataset(
     spacing: float,
     progress: bool = False,
     label: str = "",
+    psnr: bool = True,
 ) -> tuple[list[dict], dict]:
     """Every predictor under every setting on `scenes`: (rows, per-setting info: definition, source view counts, the
     scenes with fewer head poses than a left_nN setting asks for).
@@ -480,7 +487,7 @@ def evaluate_dataset(
                     if k not in fixed:
                         fixed[k] = predictor.predict(scene, sources, metric_grid)
                     pred = fixed[k]
-                evaluate_prediction(scene, sources, pred, metric_grid, spacing, totals[(setting, k)])
+                evaluate_prediction(scene, sources, pred, metric_grid, spacing, totals[(setting, k)], psnr)
                 scored[(setting, k)] += 1
     rows = [
         {
@@ -517,6 +524,7 @@ def run_eval(
     served: str | None = None,
     onnx_precision: str = "auto",
     pose_prior: PosePrior | None = None,
+    psnr: bool = True,
 ) -> dict:
     """Evaluate the model (if given) and the baselines under every source setting; returns the result rows.
 
@@ -531,6 +539,7 @@ def run_eval(
     model_path: a checkpoint, run in torch (encoder and U-Net fp32, MLP as served); or `served`, an exported model
     folder run through the engine with its ONNX files in `onnx_precision`. With `pose_prior` the model refines its
     source poses from the images in every setting (`occupancy.pose_refinement`; the baselines read no poses).
+    psnr=False leaves the colour renders out (PSNR null): a served eval then takes about a tenth of the time.
 
     A setting fixes the source views: the model's input, and for every predictor the views that define
     "occluded" (hidden from all of them) and the targets (the RGB-D targets less the sources). SGBM always reads the
@@ -547,7 +556,7 @@ def run_eval(
     rows, blocks = [], []
     for root in datasets:
         scenes = load_dataset(root, split, limit=limit)
-        block_rows, info = evaluate_dataset(scenes, predictors, settings, spacing, progress, root)
+        block_rows, info = evaluate_dataset(scenes, predictors, settings, spacing, progress, root, psnr)
         rows += [{**r, "data": root} for r in block_rows]
         blocks.append(
             {

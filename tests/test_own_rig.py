@@ -44,12 +44,13 @@ def test_own_rig_from_rig_file_to_served_model(tmp_path):
     occupancy("train", "--config", "tiny", "--data", str(twin), str(recorded), "--out", str(runs), "--steps", "2")
     reports = tmp_path / "reports"
     occupancy("eval", "--model", str(runs / "model.pt"), "--data", str(recorded), "--settings", "left_lmr",
-              "--no-progress", "--out", str(reports))  # fmt: skip
+              "--no-progress", "--no-psnr", "--out", str(reports))  # fmt: skip
     results_file = reports / "results.json"
     results = json.loads(results_file.read_text())
     rows = {r["predictor"]: r for r in results["rows"]}
     assert rows["model"]["scenes"] == 1 and np.isfinite(rows["model"]["mae_depth_m"])
     assert rows["model"]["iou"] is None  # no 3-D ground truth: depth figures only (NaN is null in the file)
+    assert rows["model"]["psnr"] is None  # --no-psnr: no colour renders
 
     served = tmp_path / "models" / "my_rig"
     occupancy("export", "--model", str(runs / "model.pt"), "--out", str(served), "--eval", str(results_file))

@@ -11,6 +11,8 @@ figures are fp32's).
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from occupancy.evaluate import SGBM_NAME, run_eval
@@ -19,7 +21,7 @@ from occupancy.model_files import DEFAULT_MODEL_DIR
 FRESH_SEED = 7
 SCENES = 4
 SETTING = "left_n3"  # the left eye at three evenly spaced head poses (L+M+R on the default rig)
-# served in int8, default rig / held-out rigs: 0.11.0 19.3 / 76.6 mm, 0.12.0 19.4 / 76.5 mm (SGBM 24.7 / 128.7)
+# served in int8, default rig / held-out rigs: 0.11.0 19.3 / 76.6 mm, 0.12.0 19.4 / 76.7 mm (SGBM 24.7 / 128.7)
 BOUND_MM = {"default_rig": 25.0, "heldout_rigs": 90.0}
 # left_lmr_pose_error with pose_refinement / left_lmr on the 4 fresh default-rig scenes: 0.12.0 21.4 / 19.4 mm = 1.11;
 # with the table plane too: 20.9 / 19.4 mm = 1.08
@@ -52,6 +54,7 @@ def stereo_rows(fresh_datasets):
             progress=False,
             served=str(DEFAULT_MODEL_DIR),
             onnx_precision="int8",
+            psnr=False,  # the colour renders are nine tenths of a served scene's time, and no bound reads them
         )
         return {row["predictor"]: row for row in results["rows"] if row["setting"] == SETTING}
 
@@ -62,7 +65,7 @@ def stereo_rows(fresh_datasets):
 def test_the_shipped_model_beats_stereo_on_scenes_it_never_saw(stereo_rows, kind):
     rows = stereo_rows[kind]
     model_mm, sgbm_mm = 1000 * rows["model"]["mae_depth_m"], 1000 * rows[SGBM_NAME]["mae_depth_m"]
-    assert rows["model"]["scenes"] == SCENES
+    assert rows["model"]["scenes"] == SCENES and math.isnan(rows["model"]["psnr"])  # psnr=False: not rendered
     assert model_mm <= BOUND_MM[kind], f"{kind}: 3-view depth MAE {model_mm:.1f} mm (SGBM {sgbm_mm:.1f} mm)"
     assert model_mm < sgbm_mm, f"{kind}: 3-view depth MAE {model_mm:.1f} mm, SGBM {sgbm_mm:.1f} mm"
 
@@ -90,6 +93,7 @@ def test_pose_refinement_recovers_most_of_a_calibration_error(fresh_datasets, st
             served=str(DEFAULT_MODEL_DIR),
             onnx_precision="int8",
             pose_prior=prior,
+            psnr=False,
         )
         return 1000 * results["rows"][0]["mae_depth_m"]
 
