@@ -241,15 +241,9 @@ def volume_set(engine: OccupancyEngine, scenes, rng: np.random.Generator | None)
         for subset in subsets:
             u8, views = _model_size_views(engine, scene, subset, [scene.rgb(n) for n in subset])
             features = teacher_features(engine, u8)
-            volume = engine.volume_net.run(
-                None,
-                {
-                    "features": features.numpy(),
-                    "images": views.images.numpy(),
-                    "projection": views.projection.numpy(),
-                    "image_size": views.image_size.numpy(),
-                },
-            )[0]
+            volume = engine.neural_volume(
+                features.numpy(), views.images.numpy(), views.projection.numpy(), views.image_size.numpy()
+            )
             # the cost volume's grid is the workspace at the native voxel size: the teacher's alpha on it
             encoded = EncodedScene(torch.from_numpy(volume), views)
             alpha = engine.workspace_alpha(encoded, engine.native_voxel_size)[0]

@@ -408,6 +408,9 @@ def _onnx_vs_torch(engine: OccupancyEngine, model_dir: Path, views, runs: int) -
             session = engine.onnx_session_of(file)
             times = timed(lambda s=session, f=feed: s.run(None, f))
             print(f"  {file:22s} onnxruntime {_stats(times)}")
+    served = timed(lambda: engine.neural_volume(feats.numpy(), **inputs))
+    unet = f"{engine.onnx_files['volume.onnx']}'s U-Net"
+    print(f"  volume as served: the compiled cost volume, then {unet} {_stats(served)}")
     print(f"  encoder, torch fp32          {_stats(t_enc)}")
     print(f"  volume, torch fp32           {_stats(t_vol)}")
     if engine.precision == "bf16":  # what torch's bf16 would give these parts (served by onnxruntime)

@@ -1,5 +1,5 @@
-"""The inference engine: encoder + cost-volume U-Net in onnxruntime (fp32, or their int8 copies), renderer MLP in
-torch.
+"""The inference engine: encoder and U-Net in onnxruntime (fp32, or their int8 copies), the cost volume between
+them in one compiled pass, renderer MLP in torch.
 
 It knows nothing of HTTP. A request encodes its source views once (`encode`), then asks any mix of voxels (also
 as a PointCloud2 buffer or an OctoMap tree), depth maps, point queries, a mesh, signed distance fields (`esdf`, with
@@ -18,6 +18,8 @@ oracle of tests and the baseline of benchmarks):
     spacing with trilinear lookups, in a compiled loop (numba) that jumps over samples far from any alpha (a
     distance transform) and stops each ray at its hit; the MLP runs only at samples near voxels that are not
     clearly free or clearly occupied, batched over all rays;
+  * the cost volume: volume.onnx computes it as (V, C, N) tensors; the engine runs `cost_volume_numpy`, which
+    reads and reduces each voxel's samples at once, then volume.onnx's U-Net alone (`unet_graph`);
   * the MLP (`FrozenField`: weights cast once, fused linear + ReLU kernels, cache-sized batches) runs in bf16 where
     the CPU computes bf16 natively, in fp32 elsewhere. The reference path runs it in fp32 whatever the fast path
     runs (`reference_precision`), so that fast against reference measures every lever, bf16 included, against the
@@ -44,6 +46,7 @@ from occupancy.formats import PointCloud2, octomap_available, octomap_bt, octoma
 from occupancy.grid import GridError, WorkspaceGrid
 from occupancy.images import ImageError, decode_rgb, inspect_image
 from occupancy.limits import EngineLimits
+from occupancy.model.cost_volume import cost_volume_channels, cost_volume_numpy
 from occupancy.model.network import SourceViews, prepare_views
 from occupancy.model.renderer import DensityMLP, FrozenField, NeuralField
 from occupancy.model_files import (
@@ -239,13 +242,18 @@ class OccupancyEngine:
         threadpool_limits(1, user_api="blas")
         self.onnx_files = {n: self.onnx_file(n, self.onnx_precision) for n in ("encoder.onnx", "volume.onnx")}
         self.encoder = self.onnx_session("encoder.onnx", self.onnx_precision)
-        self.volume_net = self.onnx_session("volume.onnx", self.onnx_precision)
         ws = self.manifest["workspace"]
         self.workspace = WorkspaceGrid(
             tuple(ws["bounds_min"]), tuple(ws["bounds_max"]), self.manifest["cost_volume_voxel_size"]
         )
+        self.workspace_centers = self.workspace.centers().astype(np.float32)
         manifest_path = self.model_dir / "manifest.json"
         model_config = ModelConfig.from_dict(self.manifest["model_config"], f"{manifest_path}: model_config")
+        volume_file = self.model_dir / self.onnx_files["volume.onnx"]
+        cost_shape = (1, cost_volume_channels(model_config.feature_channels), *self.workspace.shape)
+        self.unet = self.onnx_session_of(unet_graph(volume_file, cost_shape))
+        self.unet_input = self.unet.get_inputs()[0].name
+        self.cost_volume_max_views = model_config.max_views  # the cost volume's view count is a share of it
         self.field = NeuralField.from_config(model_config)
         self.field.load_state_dict(torch.load(self.model_dir / "renderer.pt", weights_only=True))
         head = load_density_head(self.model_dir, self.manifest, self.field.mlp.in_channels) if density_head else None
@@ -309,9 +317,9 @@ class OccupancyEngine:
         """An onnxruntime session of `onnx_file(name, onnx_precision)` (`onnx_session_of`)."""
         return self.onnx_session_of(self.onnx_file(name, onnx_precision))
 
-    def onnx_session_of(self, file: str):
-        """An onnxruntime session of the folder's graph `file`, tuned for this engine: full graph optimisation, the
-        engine's threads, no spin-waiting."""
+    def onnx_session_of(self, file: str | bytes):
+        """An onnxruntime session of the folder's graph `file` (or of a serialized graph), tuned for this engine:
+        full graph optimisation, the engine's threads, no spin-waiting."""
         import onnxruntime as ort
 
         opts = ort.SessionOptions()
@@ -320,7 +328,24 @@ class OccupancyEngine:
         opts.inter_op_num_threads = 1
         # no spin-waiting after a run: spinning onnxruntime threads would compete with the torch stages that follow
         opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        return ort.InferenceSession(str(self.model_dir / file), opts, providers=["CPUExecutionProvider"])
+        graph = file if isinstance(file, bytes) else str(self.model_dir / file)
+        return ort.InferenceSession(graph, opts, providers=["CPUExecutionProvider"])
+
+    def neural_volume(
+        self, features: np.ndarray, images: np.ndarray, projection: np.ndarray, image_size: np.ndarray
+    ) -> np.ndarray:
+        """volume.onnx's function (its inputs, its output (1, volume_channels, nx, ny, nz)): the cost volume in
+        one compiled pass (`cost_volume_numpy`), then the graph's U-Net."""
+        cost = cost_volume_numpy(
+            features,
+            images,
+            projection,
+            image_size,
+            self.workspace_centers,
+            self.workspace.shape,
+            self.cost_volume_max_views,
+        )
+        return self.unet.run(None, {self.unet_input: cost})[0]
 
     # ---- source views ----
 
@@ -370,15 +395,7 @@ class OccupancyEngine:
             features = self.encoder.run(None, {"images": (images - self.mean) / self.std})[0]
         deadline.check("volume")
         with _Timer(timing, "volume"):
-            volume = self.volume_net.run(
-                None,
-                {
-                    "features": features,
-                    "images": images,
-                    "projection": sv.projection.numpy(),
-                    "image_size": sv.image_size.numpy(),
-                },
-            )[0]
+            volume = self.neural_volume(features, images, sv.projection.numpy(), sv.image_size.numpy())
         return EncodedScene(torch.from_numpy(volume), sv, timing, deadline=deadline, pose_refinement=refinement)
 
     def scene_nbytes_estimate(self, n_views: int) -> int:
@@ -942,6 +959,28 @@ class OccupancyEngine:
             buf = io.BytesIO()
             mesh.export(buf, file_type="ply")
         return buf.getvalue()
+
+
+def unet_graph(volume_file: Path, cost_shape: tuple[int, ...]) -> bytes:
+    """volume.onnx's U-Net alone, serialized: the graph from its cost volume (the float tensor of `cost_shape`
+    (1, C, nx, ny, nz) that a Reshape makes) to its output. ModelFileError where the graph has no such tensor."""
+    import onnx
+    from onnx.utils import Extractor
+
+    model = onnx.shape_inference.infer_shapes(onnx.load(str(volume_file)))
+    made_by_reshape = {out for node in model.graph.node if node.op_type == "Reshape" for out in node.output}
+    float_type = onnx.TensorProto.FLOAT
+    found = [
+        info.name
+        for info in model.graph.value_info
+        if info.name in made_by_reshape
+        and info.type.tensor_type.elem_type == float_type
+        and tuple(d.dim_value for d in info.type.tensor_type.shape.dim) == tuple(cost_shape)
+    ]
+    if len(found) != 1:
+        raise ModelFileError(volume_file, f"expected one cost volume of shape {cost_shape} in the graph, found {found}")
+    outputs = [out.name for out in model.graph.output]
+    return Extractor(model).extract_model(found, outputs).SerializeToString()
 
 
 def camera_from_request(K, width, height, T_world_cam=None, T_cam_world=None, distortion=None, loc: Loc = ()) -> Camera:

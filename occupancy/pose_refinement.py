@@ -126,12 +126,17 @@ def _rigid_inverse(T: np.ndarray) -> np.ndarray:
     return out
 
 
+def relative_poses(T_world_cam: np.ndarray, pairs_i: np.ndarray, pairs_j: np.ndarray) -> np.ndarray:
+    """T_j_i (P, 4, 4): camera i's frame in camera j's, for the pairs (pairs_i, pairs_j) (P,) of poses (V, 4, 4)."""
+    return _rigid_inverse(T_world_cam[pairs_j]) @ T_world_cam[pairs_i]
+
+
 def fundamental_matrices(
     K_inv: np.ndarray, T_world_cam: np.ndarray, pairs_i: np.ndarray, pairs_j: np.ndarray
 ) -> np.ndarray:
     """F (P, 3, 3) with x_j^T F x_i = 0 for pixels x_i of camera i and x_j of camera j seeing the same point, for
     the pairs (pairs_i, pairs_j) (P,) of cameras with inverse intrinsics K_inv (V, 3, 3) and poses (V, 4, 4)."""
-    T_j_i = _rigid_inverse(T_world_cam[pairs_j]) @ T_world_cam[pairs_i]
+    T_j_i = relative_poses(T_world_cam, pairs_i, pairs_j)
     t = T_j_i[:, :3, 3]
     skew = np.zeros((len(t), 3, 3))
     skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
@@ -146,7 +151,7 @@ def plane_homographies(
     plane n . X = d (`plane` (n_x, n_y, n_z, d), n unit), for the pairs (pairs_i, pairs_j) (P,) of cameras with
     intrinsics K, K_inv (V, 3, 3) and poses (V, 4, 4)."""
     n, d = np.asarray(plane[:3], np.float64), float(plane[3])
-    T_j_i = _rigid_inverse(T_world_cam[pairs_j]) @ T_world_cam[pairs_i]
+    T_j_i = relative_poses(T_world_cam, pairs_i, pairs_j)
     R_world_i = T_world_cam[pairs_i, :3, :3]
     n_i = np.einsum("pab,a->pb", R_world_i, n)  # the normal in camera i's frame
     d_i = d - T_world_cam[pairs_i, :3, 3] @ n  # n_i . X_i = d_i for the plane's points X_i in camera i's frame

@@ -7,9 +7,7 @@ transmittance takes the empty-scene background. Depth follows the paper: D = min
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from functools import cache
 
 import numba
 import numpy as np
@@ -18,6 +16,7 @@ import torch.nn.functional as F
 from scipy import ndimage
 
 from occupancy.grid import WorkspaceGrid
+from occupancy.threads import run_in_parts
 
 DEPTH_THRESHOLD = 0.5
 
@@ -287,12 +286,6 @@ def _scatter_collected(rays, counts, alpha, collected):  # pragma: no cover - co
             m += 1
 
 
-@cache
-def _march_pool(workers: int) -> ThreadPoolExecutor:
-    """The process's threads for marching rays in `workers` parts, made once (a new pool per march costs ~0.2 ms)."""
-    return ThreadPoolExecutor(workers, thread_name_prefix="march")
-
-
 class AlphaGridMarch:
     """What ray marching reads from one alpha grid (nx, ny, nz) on `grid`, built once for any number of cameras:
     the grid as float32 and the samples a ray may jump over (`skip_samples`: more than a voxel per axis from any
@@ -308,11 +301,7 @@ class AlphaGridMarch:
         self.skip = None if self.empty else skip_samples(active, grid.voxel_size, spacing).numpy()
 
     def _run(self, rays: np.ndarray, *args) -> None:
-        parts = np.array_split(rays, max(min(torch.get_num_threads(), len(rays) // 1024), 1))
-        if len(parts) == 1:
-            _march_rays(rays, *args)
-            return
-        list(_march_pool(len(parts)).map(lambda part: _march_rays(part, *args), parts))
+        run_in_parts(_march_rays, rays, *args)
 
     def march(
         self, origins: np.ndarray, dirs: np.ndarray, exact_alpha=None, min_exact_alpha: float = 0.0

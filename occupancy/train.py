@@ -579,11 +579,14 @@ def save_checkpoint(
 
 
 WIDENABLE_MODEL_KEYS = ("point_colour_patch_px", "point_colour_view_share")
+# the model image size: no weight depends on it (the encoder is convolutional, the projections are scaled to it)
+WEIGHT_FREE_MODEL_KEYS = ("image_width", "image_height")
 
 
 def widened_state(init_ckpt: dict, config: ModelConfig, path: str) -> dict:
-    """The state dict of a model file for a model of `config`: as it is where the model configs are equal; where
-    they differ only in the renderer's point colour inputs (`WIDENABLE_MODEL_KEYS`, both with `point_colours`),
+    """The state dict of a model file for a model of `config`: as it is where the model configs are equal but for
+    the image size (`WEIGHT_FREE_MODEL_KEYS`: fine-tuning at another resolution); where they differ only in the
+    renderer's point colour inputs (`WIDENABLE_MODEL_KEYS`, both with `point_colours`),
     the first MLP layer's weight columns are moved to their inputs' places (by `NeuralField.mlp_input_names`) and
     new inputs get zero weights, so the model starts as the same function of its old inputs."""
     try:
@@ -591,6 +594,7 @@ def widened_state(init_ckpt: dict, config: ModelConfig, path: str) -> dict:
         state = dict(init_ckpt["model"])
     except (KeyError, TypeError, ConfigError) as err:
         raise DataError(path, f"--init is not a model file of this project: {err}") from None
+    src = src.model_copy(update={k: getattr(config, k) for k in WEIGHT_FREE_MODEL_KEYS})
     if src == config:
         return state
     same_otherwise = {**src.to_dict(), **{k: getattr(config, k) for k in WIDENABLE_MODEL_KEYS}} == config.to_dict()

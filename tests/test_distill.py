@@ -117,7 +117,7 @@ def test_the_folder_serves_its_student_the_onnx_graphs_of_its_checkpoint(distill
         "projection": views.projection.numpy(),
         "image_size": views.image_size.numpy(),
     }
-    assert np.abs(student.volume_net.run(None, feeds)[0] - volume.numpy()).max() <= 1e-3
+    assert np.abs(student.neural_volume(**feeds) - volume.numpy()).max() <= 1e-3
 
 
 def test_a_folder_of_the_side_graph_design_is_refused_naming_its_graph(tmp_path):

@@ -63,16 +63,16 @@ def test_onnx_matches_torch(shipped, scene, views):
         feats_t = net.encoder(normalised)
         vol_t = net.unet(net.cost_volume(feats_t, sv.images, sv.projection, sv.image_size))
     assert _max_relative_diff(teacher.encoder.run(None, {"images": normalised.numpy()})[0], feats_t) <= 1e-4
-    vol_o = teacher.volume_net.run(
-        None,
-        {
-            "features": feats_t.numpy(),
-            "images": sv.images.numpy(),
-            "projection": sv.projection.numpy(),
-            "image_size": sv.image_size.numpy(),
-        },
-    )[0]
+    feeds = {
+        "features": feats_t.numpy(),
+        "images": sv.images.numpy(),
+        "projection": sv.projection.numpy(),
+        "image_size": sv.image_size.numpy(),
+    }
+    vol_o = teacher.onnx_session_of("volume.onnx").run(None, feeds)[0]
     assert np.abs(vol_o - vol_t.numpy()).max() <= 1e-4
+    # what the engine serves: the compiled cost volume, then the graph's U-Net
+    assert np.abs(teacher.neural_volume(**feeds) - vol_t.numpy()).max() <= 1e-4
     rng = np.random.default_rng(views)
     lo, hi = np.asarray(engine.workspace.bounds_min), np.asarray(engine.workspace.bounds_max)
     pts = torch.from_numpy(rng.uniform(lo, hi, (10_000, 3))).float()
@@ -101,6 +101,24 @@ def test_shipped_encoder_graph_normalises_with_layernorm(shipped):
     x = 3 * torch.randn(2, 16, 9, 7) + 1
     with torch.no_grad():
         assert torch.allclose(GroupNormAsLayerNorm(norm)(x), norm(x), atol=1e-5)
+
+
+def test_the_served_unet_is_volume_onnx_from_its_cost_volume_on(shipped):
+    """The engine serves volume.onnx's U-Net alone, cut at the cost volume; a graph without that tensor (here the
+    encoder's) is refused, naming the file."""
+    from occupancy.engine import unet_graph
+
+    _, engine = shipped
+    cost_shape = (1, 72, *engine.workspace.shape)
+    inputs = engine.unet.get_inputs()
+    assert [(i.name, tuple(i.shape)) for i in inputs] == [(engine.unet_input, cost_shape)]
+    ops = {
+        node.op_type
+        for node in onnx.load_from_string(unet_graph(DEFAULT_MODEL_DIR / "volume.onnx", cost_shape)).graph.node
+    }
+    assert "GridSample" not in ops and "ReduceSum" not in ops and "Conv" in ops
+    with pytest.raises(ModelFileError, match="encoder.onnx: expected one cost volume"):
+        unet_graph(DEFAULT_MODEL_DIR / "encoder.onnx", cost_shape)
 
 
 def test_manifest_describes_the_files(shipped):

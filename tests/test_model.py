@@ -7,7 +7,7 @@ import torch
 from occupancy.camera import Camera, intrinsics_from_fov
 from occupancy.config import ModelConfig, load_config
 from occupancy.model import build_model
-from occupancy.model.cost_volume import point_colour_channels, point_colour_stats
+from occupancy.model.cost_volume import cost_volume_numpy, point_colour_channels, point_colour_stats
 from occupancy.model.network import SourceViews, prepare_views
 from occupancy.model.renderer import FrozenField, linear_relu, padded_rows
 from occupancy.render import composite, depth_rule, march_alpha_grid, sample_rays, skip_samples
@@ -91,6 +91,37 @@ def test_one_and_five_views_same_weights(tiny_net):
         volume_1, volume_5 = tiny_net.encode_volume(one), tiny_net.encode_volume(five)
     assert volume_1.shape == volume_5.shape == (1, 8, *tiny_net.grid.shape)
     assert (volume_5 - volume_1).abs().amax() > 0.1
+
+
+@pytest.mark.parametrize("count", [1, 3, 8])
+def test_the_compiled_cost_volume_is_the_modules(tiny_net, count):
+    """`cost_volume_numpy` (the engine's) against `CostVolume.forward` (the network's, exported): every channel of
+    every voxel, with views that see only part of the grid and, from 3 views on, a camera facing away (it sees no
+    voxel)."""
+    views = _views(tiny_net, count, seed=count)
+    if count > 1:
+        cfg, cams = tiny_net.config, list(views.cameras)
+        up = look_at(np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 2.0]))
+        cams[-1] = Camera(cams[0].K, cfg.image_width, cfg.image_height, up)
+        images = [(views.images[i].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8) for i in range(count)]
+        views = prepare_views(cams, images, cfg.image_width, cfg.image_height)
+    with torch.no_grad():
+        features = tiny_net.encoder(tiny_net.normalize(views.images))
+        expected = tiny_net.cost_volume(features, views.images, views.projection, views.image_size).numpy()
+    module = tiny_net.cost_volume
+    served = cost_volume_numpy(
+        features.numpy(),
+        views.images.numpy(),
+        views.projection.numpy(),
+        views.image_size.numpy(),
+        module.centers_world.numpy(),
+        module.grid_shape,
+        module.max_views,
+    )
+    assert served.shape == expected.shape and served.dtype == np.float32
+    seen_by = np.rint(expected[0, -1] * module.max_views)
+    assert (seen_by == 0).any() and (seen_by == count - (count > 1)).any()
+    np.testing.assert_allclose(served, expected, rtol=0, atol=2e-5)
 
 
 def test_aggregation_invariant_to_view_order(tiny_net):

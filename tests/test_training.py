@@ -367,6 +367,33 @@ def test_init_widens_a_point_colour_model_to_a_cross_of_taps_as_the_same_functio
         train(str(tmp_path / "colour.json"), str(sim_dataset), str(tmp_path / "n"), steps=0, init=str(widened))
 
 
+def test_init_from_a_model_of_another_image_size_starts_from_its_weights(sim_dataset, tmp_path):
+    """No weight depends on the model image size: --init into a config at half the image size starts with the
+    --init model's weights, and the run's model takes the new size."""
+    from occupancy.train import save_checkpoint
+
+    torch.manual_seed(0)
+    base_net = build_model(ModelConfig.from_config(TINY))
+    save_checkpoint(tmp_path / "base.pt", base_net, None, 0, TINY)
+    width, height = TINY.model.image_width // 2, TINY.model.image_height // 2
+    half = TINY.updated({"model": {"image_width": width, "image_height": height}})
+    (tmp_path / "half.json").write_text(json.dumps(half.to_dict()))
+    run = train(
+        str(tmp_path / "half.json"), str(sim_dataset), str(tmp_path / "h"), steps=0, init=str(tmp_path / "base.pt")
+    )
+    net = load_checkpoint(run)[0]
+    assert (net.config.image_width, net.config.image_height) == (width, height)
+    base_state = base_net.state_dict()
+    for key, value in net.state_dict().items():
+        torch.testing.assert_close(value, base_state[key], rtol=0, atol=0, msg=key)
+    wider = TINY.updated({"model": {"feature_channels": TINY.model.feature_channels + 8}})
+    (tmp_path / "wider.json").write_text(json.dumps(wider.to_dict()))
+    with pytest.raises(DataError, match="--init holds a model of another model config"):
+        train(
+            str(tmp_path / "wider.json"), str(sim_dataset), str(tmp_path / "w"), steps=0, init=str(tmp_path / "base.pt")
+        )
+
+
 def test_weight_average_is_what_model_pt_holds_and_survives_a_resume(sim_dataset, tmp_path):
     """With ema_decay, model.pt is the running average (not the trained weights), and a resumed run continues the
     average of its checkpoint: average_3 = decay * average_2 + (1 - decay) * weights_3."""

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import numba
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from occupancy.camera import in_image_mask, pixels_to_grid_sample, project_points_torch
+from occupancy.camera import MIN_DEPTH_M, in_image_mask, pixels_to_grid_sample, project_points_torch
+from occupancy.threads import run_in_parts
 
 
 def cost_volume_channels(feature_channels: int) -> int:
@@ -124,3 +127,147 @@ class CostVolume(nn.Module):
         seen = (count > 0).to(mean.dtype)
         volume = torch.cat([mean * seen, var, seen.unsqueeze(0), (count / self.max_views).unsqueeze(0)], dim=0)
         return volume.reshape(1, -1, *self.grid_shape)
+
+
+BLOCK_VOXELS = 64
+
+
+@numba.njit(nogil=True)
+def _bilinear_taps(x, y, h, w, row, offsets, weights):  # pragma: no cover - compiled; covered through cost_volume_numpy
+    """grid_sample's bilinear rule (align_corners=False: pixel centres at integers) at (x, y) in pixel units of an
+    (h, w) map whose pixel (r, c) starts at (r * w + c) * row in a flat array: the 4 corners' offsets and weights,
+    0 for corners outside the map (which read 0)."""
+    x0f, y0f = np.floor(x), np.floor(y)
+    x0, y0 = int(x0f), int(y0f)
+    fx, fy = x - x0f, y - y0f
+    one = np.float32(1.0)
+    for k in range(4):
+        dx, dy = k & 1, k >> 1
+        xx, yy = x0 + dx, y0 + dy
+        inside = 0 <= xx < w and 0 <= yy < h
+        offsets[k] = (yy * w + xx) * row if inside else 0
+        weights[k] = ((fx if dx else one - fx) * (fy if dy else one - fy)) if inside else np.float32(0.0)
+
+
+@numba.njit(nogil=True)
+def _cost_volume_at(
+    indices, centers, features, feature_hw, images, image_hw, projection, image_size, max_views, out
+):  # pragma: no cover - compiled; covered through cost_volume_numpy
+    """CostVolume.forward at the voxels `indices` (a run of consecutive indices), in float32: out[:, i] for each
+    voxel i of centers (N, 3), written a block of voxels at a time (views that do not see a voxel add nothing to
+    its sums, as their zero mask does in `masked_mean_var`), from
+    features (V, h * w * C) flat channels-last, images (V, 3, H * W), feature_hw (h, w), image_hw (H, W),
+    projection (V, 3, 4), image_size (V, 2)."""
+    n_views = features.shape[0]
+    n_feat = features.shape[1] // (feature_hw[0] * feature_hw[1])
+    width = n_feat + 3
+    samples = np.zeros((n_views, width), np.float32)
+    mask = np.zeros(n_views, np.float32)
+    mean = np.zeros(width, np.float32)
+    spread = np.zeros(width, np.float32)
+    offsets = np.zeros(4, np.int64)
+    weights = np.zeros(4, np.float32)
+    block = np.zeros((2 * width + 2, BLOCK_VOXELS), np.float32)  # out's columns of a block of voxels
+    one, two, half, zero = np.float32(1.0), np.float32(2.0), np.float32(0.5), np.float32(0.0)
+    min_depth = np.float32(MIN_DEPTH_M)
+    fh, fw = np.float32(feature_hw[0]), np.float32(feature_hw[1])
+    ih, iw = np.float32(image_hw[0]), np.float32(image_hw[1])
+    start = indices[0]
+    for b in range(len(indices)):
+        i, r = start + b, b % BLOCK_VOXELS
+        px, py, pz = centers[i, 0], centers[i, 1], centers[i, 2]
+        count = zero
+        for v in range(n_views):
+            p = projection[v]
+            xs = p[0, 3] + p[0, 0] * px + p[0, 1] * py + p[0, 2] * pz
+            ys = p[1, 3] + p[1, 0] * px + p[1, 1] * py + p[1, 2] * pz
+            z = p[2, 3] + p[2, 0] * px + p[2, 1] * py + p[2, 2] * pz
+            zc = max(z, min_depth)
+            u, w_ = xs / zc, ys / zc
+            size_u, size_v = image_size[v, 0], image_size[v, 1]
+            if not (z > min_depth and -half <= u <= size_u - half and -half <= w_ <= size_v - half):
+                mask[v] = zero
+                continue
+            mask[v] = one
+            count += one
+            gu, gv = (two * u + one) / size_u - one, (two * w_ + one) / size_v - one
+            f = features[v]
+            _bilinear_taps(((gu + one) * fw - one) / two, ((gv + one) * fh - one) / two,
+                           feature_hw[0], feature_hw[1], n_feat, offsets, weights)  # fmt: skip
+            f0, f1 = f[offsets[0] : offsets[0] + n_feat], f[offsets[1] : offsets[1] + n_feat]
+            f2, f3 = f[offsets[2] : offsets[2] + n_feat], f[offsets[3] : offsets[3] + n_feat]
+            w0, w1, w2, w3 = weights[0], weights[1], weights[2], weights[3]
+            row = samples[v]
+            for c in range(n_feat):
+                row[c] = w0 * f0[c] + w1 * f1[c] + w2 * f2[c] + w3 * f3[c]
+            _bilinear_taps(((gu + one) * iw - one) / two, ((gv + one) * ih - one) / two,
+                           image_hw[0], image_hw[1], 1, offsets, weights)  # fmt: skip
+            for c in range(3):
+                g = images[v, c]
+                samples[v, n_feat + c] = (
+                    weights[0] * g[offsets[0]]
+                    + weights[1] * g[offsets[1]]
+                    + weights[2] * g[offsets[2]]
+                    + weights[3] * g[offsets[3]]
+                )
+        denom = max(count, one)
+        seen = one if count > zero else zero
+        # masked_mean_var's sums, in its order of views
+        mean[:] = zero
+        spread[:] = zero
+        for v in range(n_views):
+            if mask[v] > zero:
+                row = samples[v]
+                for c in range(width):
+                    mean[c] += row[c]
+        for c in range(width):
+            mean[c] /= denom
+        for v in range(n_views):
+            if mask[v] > zero:
+                row = samples[v]
+                for c in range(width):
+                    d = row[c] - mean[c]
+                    spread[c] += d * d
+        for c in range(width):
+            block[c, r] = mean[c] * seen
+            block[width + c, r] = spread[c] / denom
+        block[2 * width, r] = seen
+        block[2 * width + 1, r] = count / np.float32(max_views)
+        if r == BLOCK_VOXELS - 1 or b == len(indices) - 1:
+            first = start + b - r
+            for c in range(2 * width + 2):
+                out[c, first : first + r + 1] = block[c, : r + 1]
+
+
+def cost_volume_numpy(
+    features: np.ndarray,
+    images: np.ndarray,
+    projection: np.ndarray,
+    image_size: np.ndarray,
+    centers_world: np.ndarray,
+    grid_shape: tuple[int, int, int],
+    max_views: int,
+) -> np.ndarray:
+    """`CostVolume.forward` as one compiled pass over the voxels (float32, in parts on torch's threads): each
+    voxel's samples of each view are read once and reduced at once, where the graph makes (V, C, N) tensors.
+    features (V, C, h, w), images (V, 3, H, W) in [0, 1], projection (V, 3, 4) in pixels of the (W, H) images,
+    image_size (V, 2), centers_world (N, 3) in the order of grid_shape -> (1, 2(C+3)+2, nx, ny, nz) float32."""
+    n_views = len(features)
+    features_hwc = np.ascontiguousarray(np.asarray(features, np.float32).transpose(0, 2, 3, 1)).reshape(n_views, -1)
+    images_flat = np.ascontiguousarray(images, np.float32).reshape(n_views, 3, -1)
+    centers = np.ascontiguousarray(centers_world, np.float32)
+    out = np.empty((cost_volume_channels(features.shape[1]), len(centers)), np.float32)
+    run_in_parts(
+        _cost_volume_at,
+        np.arange(len(centers)),
+        centers,
+        features_hwc,
+        np.array(features.shape[2:], np.int64),
+        images_flat,
+        np.array(images.shape[2:], np.int64),
+        np.ascontiguousarray(projection, np.float32),
+        np.ascontiguousarray(image_size, np.float32),
+        int(max_views),
+        out,
+    )
+    return out.reshape(1, -1, *grid_shape)
