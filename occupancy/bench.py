@@ -175,8 +175,8 @@ def _run_bench(
     points = rng.uniform(lo, hi, (10_000, 3))
     print(f"model {engine.manifest['name']} {engine.manifest['version']} from {model_dir}")
     print(
-        f"precision of the renderer MLP: {engine.precision}; onnxruntime serves "
-        f"{', '.join(engine.onnx_files.values())}; threads: {engine.threads}; "
+        f"precision of the renderer MLP: {engine.precision}; onnxruntime serves {engine.served_graphs}; "
+        f"threads: {engine.threads}; "
         f"sample spacing {1000 * engine.sample_spacing:.0f} mm; scene {scene.root.name} of {source}"
     )
     print(f"CPU: {cpu_description()}")

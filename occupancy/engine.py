@@ -46,7 +46,7 @@ from occupancy.formats import PointCloud2, octomap_available, octomap_bt, octoma
 from occupancy.grid import GridError, WorkspaceGrid
 from occupancy.images import ImageError, decode_rgb, inspect_image
 from occupancy.limits import EngineLimits
-from occupancy.model.cost_volume import cost_volume_channels, cost_volume_numpy
+from occupancy.model.cost_volume import compile_cost_volume, cost_volume_channels, cost_volume_numpy
 from occupancy.model.network import SourceViews, prepare_views
 from occupancy.model.renderer import DensityMLP, FrozenField, NeuralField
 from occupancy.model_files import (
@@ -246,14 +246,17 @@ class OccupancyEngine:
         self.workspace = WorkspaceGrid(
             tuple(ws["bounds_min"]), tuple(ws["bounds_max"]), self.manifest["cost_volume_voxel_size"]
         )
-        self.workspace_centers = self.workspace.centers().astype(np.float32)
         manifest_path = self.model_dir / "manifest.json"
         model_config = ModelConfig.from_dict(self.manifest["model_config"], f"{manifest_path}: model_config")
+        # the cost volume's voxels as the network built them (OccupancyNet.grid)
+        cost_grid = WorkspaceGrid(model_config.bounds_min, model_config.bounds_max, model_config.cost_volume_voxel_size)
+        self.cost_volume_centers = cost_grid.centers().astype(np.float32)
+        self.cost_volume_shape = cost_grid.shape
+        self.cost_volume_max_views = model_config.max_views  # the view-count channel is a share of it
         volume_file = self.model_dir / self.onnx_files["volume.onnx"]
-        cost_shape = (1, cost_volume_channels(model_config.feature_channels), *self.workspace.shape)
+        cost_shape = (1, cost_volume_channels(model_config.feature_channels), *cost_grid.shape)
         self.unet = self.onnx_session_of(unet_graph(volume_file, cost_shape))
-        self.unet_input = self.unet.get_inputs()[0].name
-        self.cost_volume_max_views = model_config.max_views  # the cost volume's view count is a share of it
+        self.unet_input_name = self.unet.get_inputs()[0].name
         self.field = NeuralField.from_config(model_config)
         self.field.load_state_dict(torch.load(self.model_dir / "renderer.pt", weights_only=True))
         head = load_density_head(self.model_dir, self.manifest, self.field.mlp.in_channels) if density_head else None
@@ -279,6 +282,7 @@ class OccupancyEngine:
         self.sample_spacing = float(self.manifest["sample_spacing"])
         compile_march()
         compile_esdf()
+        compile_cost_volume()
         lattice_view_count([np.zeros(1)] * 3, np.zeros((1, 3, 4)), np.ones((1, 2)))  # compile it (0.7 s) now
 
     @staticmethod
@@ -302,6 +306,11 @@ class OccupancyEngine:
         if max_views > model_max_views:
             raise EngineError("max_views", f"{max_views} is over the {model_max_views} views the model takes")
         return model_max_views
+
+    @property
+    def served_graphs(self) -> str:
+        """What onnxruntime runs, in words: the encoder graph, then the U-Net of the volume graph."""
+        return f"{self.onnx_files['encoder.onnx']} and the U-Net of {self.onnx_files['volume.onnx']}"
 
     @property
     def native_voxel_size(self) -> float:
@@ -334,18 +343,20 @@ class OccupancyEngine:
     def neural_volume(
         self, features: np.ndarray, images: np.ndarray, projection: np.ndarray, image_size: np.ndarray
     ) -> np.ndarray:
-        """volume.onnx's function (its inputs, its output (1, volume_channels, nx, ny, nz)): the cost volume in
-        one compiled pass (`cost_volume_numpy`), then the graph's U-Net."""
+        """volume.onnx's function: features (V, C, h, w) of encoder.onnx, images (V, 3, H, W) in [0, 1] at the
+        model size, projection (V, 3, 4) in their pixels, image_size (V, 2) as (W, H) -> the neural volume
+        (1, volume_channels, nx, ny, nz); the cost volume in one compiled pass (`cost_volume_numpy`), then the
+        graph's U-Net."""
         cost = cost_volume_numpy(
             features,
             images,
             projection,
             image_size,
-            self.workspace_centers,
-            self.workspace.shape,
+            self.cost_volume_centers,
+            self.cost_volume_shape,
             self.cost_volume_max_views,
         )
-        return self.unet.run(None, {self.unet_input: cost})[0]
+        return self.unet.run(None, {self.unet_input_name: cost})[0]
 
     # ---- source views ----
 
@@ -369,7 +380,7 @@ class OccupancyEngine:
         pose_prior: PosePrior | None = None,
     ) -> EncodedScene:
         """Undistort/resize the views to the model size, with `pose_prior` refine their poses from the images
-        (`pose_refinement`), run encoder.onnx and volume.onnx once. The returned scene carries `deadline` into
+        (`pose_refinement`), run encoder.onnx and `neural_volume` once. The returned scene carries `deadline` into
         every later output."""
         timing = {} if timing is None else timing
         self.check_view_count(len(views))
@@ -962,25 +973,39 @@ class OccupancyEngine:
 
 
 def unet_graph(volume_file: Path, cost_shape: tuple[int, ...]) -> bytes:
-    """volume.onnx's U-Net alone, serialized: the graph from its cost volume (the float tensor of `cost_shape`
-    (1, C, nx, ny, nz) that a Reshape makes) to its output. ModelFileError where the graph has no such tensor."""
+    """volume.onnx's U-Net alone, serialized: the graph from its cost volume to its output. The cost volume is the
+    first tensor (in the graph's topological order) that a Reshape makes, float, of `cost_shape` (1, C, nx, ny, nz):
+    the U-Net's own Reshapes (its GroupNorms) come after it. ModelFileError where the graph has no such tensor or
+    the part after it reads anything else than it and the weights."""
     import onnx
     from onnx.utils import Extractor
 
     model = onnx.shape_inference.infer_shapes(onnx.load(str(volume_file)))
-    made_by_reshape = {out for node in model.graph.node if node.op_type == "Reshape" for out in node.output}
-    float_type = onnx.TensorProto.FLOAT
-    found = [
-        info.name
+    shapes = {
+        info.name: tuple(d.dim_value for d in info.type.tensor_type.shape.dim)
         for info in model.graph.value_info
-        if info.name in made_by_reshape
-        and info.type.tensor_type.elem_type == float_type
-        and tuple(d.dim_value for d in info.type.tensor_type.shape.dim) == tuple(cost_shape)
-    ]
-    if len(found) != 1:
-        raise ModelFileError(volume_file, f"expected one cost volume of shape {cost_shape} in the graph, found {found}")
-    outputs = [out.name for out in model.graph.output]
-    return Extractor(model).extract_model(found, outputs).SerializeToString()
+        if info.type.tensor_type.elem_type == onnx.TensorProto.FLOAT
+    }
+    found = next(
+        (
+            out
+            for node in model.graph.node
+            if node.op_type == "Reshape"
+            for out in node.output
+            if shapes.get(out) == cost_shape
+        ),
+        None,
+    )
+    if found is None:
+        raise ModelFileError(volume_file, f"no cost volume of shape {cost_shape} in the graph")
+    unet = Extractor(model).extract_model([found], [out.name for out in model.graph.output])
+    try:
+        onnx.checker.check_model(unet)  # every node's inputs come from the cut, the weights or other nodes
+    except onnx.checker.ValidationError as err:
+        raise ModelFileError(
+            volume_file, f"the graph after its cost volume {found!r} is not a U-Net alone: {err}"
+        ) from None
+    return unet.SerializeToString()
 
 
 def camera_from_request(K, width, height, T_world_cam=None, T_cam_world=None, distortion=None, loc: Loc = ()) -> Camera:

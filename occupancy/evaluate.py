@@ -463,7 +463,7 @@ def evaluate_dataset(
     Each scene's sources come from its own cameras (`setting_cameras`; `setting_source_cameras` the poses the
     predictor is given); the baselines, which read no sources, predict once per scene for all settings. Scenes
     without 3-D ground truth (recorded ones) give depth-map figures only, and the oracle leaves them out; each row
-    counts the scenes it scored."""
+    counts the scenes it scored. psnr=False leaves the colour renders behind PSNR out."""
     totals = {(setting, k): Totals() for setting in settings for k in range(len(predictors))}
     scored = dict.fromkeys(totals, 0)
     views: dict[str, list[int]] = {setting: [] for setting in settings}
@@ -487,7 +487,7 @@ def evaluate_dataset(
                     if k not in fixed:
                         fixed[k] = predictor.predict(scene, sources, metric_grid)
                     pred = fixed[k]
-                evaluate_prediction(scene, sources, pred, metric_grid, spacing, totals[(setting, k)], psnr)
+                evaluate_prediction(scene, sources, pred, metric_grid, spacing, totals[(setting, k)], psnr=psnr)
                 scored[(setting, k)] += 1
     rows = [
         {
@@ -556,7 +556,7 @@ def run_eval(
     rows, blocks = [], []
     for root in datasets:
         scenes = load_dataset(root, split, limit=limit)
-        block_rows, info = evaluate_dataset(scenes, predictors, settings, spacing, progress, root, psnr)
+        block_rows, info = evaluate_dataset(scenes, predictors, settings, spacing, progress, root, psnr=psnr)
         rows += [{**r, "data": root} for r in block_rows]
         blocks.append(
             {
@@ -573,6 +573,7 @@ def run_eval(
         "sample_spacing_m": spacing,
         "metric_voxel_size_m": METRIC_VOXEL_SIZE,
         "split": split,
+        "psnr": psnr,  # False: rendered without colour (--no-psnr), PSNR null
     }
     return structured(results)
 

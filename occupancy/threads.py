@@ -1,26 +1,34 @@
-"""Threads for the compiled loops (numba, nogil): one pool per process, the work split into parts."""
+"""Threads for the compiled loops (numba, nogil): the work split into parts, run side by side."""
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from functools import cache
 
 import numpy as np
 import torch
 
+_pools: dict[int, ThreadPoolExecutor] = {}
+_pools_lock = threading.Lock()
 
-@cache
+
 def worker_pool(workers: int) -> ThreadPoolExecutor:
-    """The process's `workers` threads, made once (a new pool per call costs ~0.2 ms)."""
-    return ThreadPoolExecutor(workers, thread_name_prefix="compiled")
+    """The process's pool of `workers` threads, made once per size (a new pool per call costs ~0.2 ms)."""
+    with _pools_lock:
+        if workers not in _pools:
+            _pools[workers] = ThreadPoolExecutor(workers, thread_name_prefix="compiled")
+        return _pools[workers]
 
 
 def run_in_parts(loop: Callable, items: np.ndarray, *args, min_part: int = 1024) -> None:
-    """loop(part, *args) on parts of the index array `items`, one part per torch thread (none under min_part
-    items), side by side; the loop must release the GIL and write only its own items' outputs."""
+    """loop(part, *args) on consecutive parts of the index array `items`, one part per torch thread and each of at
+    least min_part items (one part when there are fewer), the first on the calling thread and the others in
+    `worker_pool`. The loop must release the GIL, write only its own items' outputs and not call run_in_parts."""
     parts = np.array_split(items, max(min(torch.get_num_threads(), len(items) // min_part), 1))
-    if len(parts) == 1:
-        loop(items, *args)
-        return
-    list(worker_pool(len(parts)).map(lambda part: loop(part, *args), parts))
+    others = [worker_pool(len(parts) - 1).submit(loop, part, *args) for part in parts[1:]] if len(parts) > 1 else []
+    try:
+        loop(parts[0], *args)
+    finally:  # the other parts end before the caller goes on, whatever the first one did
+        for future in others:
+            future.result()

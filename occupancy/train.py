@@ -634,8 +634,8 @@ def train(
     keeps the first N of the joined list).
 
     init: a model or checkpoint file whose weights start a fresh run (fine-tuning with a new optimiser and
-    schedule); ignored when RUN holds a checkpoint to resume. Its model config must equal this config's, or differ
-    only in the point colours the renderer reads (`widened_state`).
+    schedule); ignored when RUN holds a checkpoint to resume. Its model config must equal this config's but for the
+    image size, or differ only in the point colours the renderer reads (`widened_state`).
 
     val: a separate dataset folder (every scene in its split.json). Every `val_every` steps the model's depth MAE
     on it (left eye, L+M+R poses) is logged, the best checkpoint is kept as RUN/best.pt, and model.pt is that
@@ -688,6 +688,11 @@ def train(
         if not Path(init).is_file():
             raise DataError(init, "--init: no such model file")
         init_ckpt = torch.load(init, map_location="cpu", weights_only=True)
+        init_size = [init_ckpt.get("model_config", {}).get(k) for k in WEIGHT_FREE_MODEL_KEYS]
+        if anchor_list and init_size != [getattr(mcfg, k) for k in WEIGHT_FREE_MODEL_KEYS]:
+            raise DataError(
+                init, "--anchor fits the --init model's answers at its own image size: give --config that size"
+            )
         init_ckpt["model"] = widened_state(init_ckpt, mcfg, init)
         init_info = {"path": str(init), "trained_steps": init_ckpt.get("trained_steps", init_ckpt.get("step"))}
     start = 0

@@ -32,7 +32,7 @@ def main() -> None:
     engine = OccupancyEngine(args.model, threads=args.threads, precision=args.precision)
     print(
         f"MLP {engine.precision} (reference path {engine.reference_precision}), onnxruntime serves "
-        f"{', '.join(engine.onnx_files.values())}"
+        f"{engine.served_graphs}"
     )
     ious, diffs, disagree = [], [], []
     for scene in load_dataset(args.data, "eval", limit=args.scenes):

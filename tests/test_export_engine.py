@@ -103,22 +103,63 @@ def test_shipped_encoder_graph_normalises_with_layernorm(shipped):
         assert torch.allclose(GroupNormAsLayerNorm(norm)(x), norm(x), atol=1e-5)
 
 
-def test_the_served_unet_is_volume_onnx_from_its_cost_volume_on(shipped):
-    """The engine serves volume.onnx's U-Net alone, cut at the cost volume; a graph without that tensor (here the
-    encoder's) is refused, naming the file."""
+@pytest.mark.parametrize("onnx_precision", ["fp32", "int8"])
+def test_the_engine_serves_volume_onnx_cut_at_its_cost_volume(shipped, scene, onnx_precision):
+    """The engine runs the compiled cost volume, then volume.onnx's U-Net alone (or its int8 copy's): the graph's
+    answer on the same inputs (to the bit on the AMD EPYC the figures come from; held here within float rounding
+    of the cost volume's sums); a graph without the cost volume (here the encoder's) is refused, naming the file."""
+    from occupancy.engine import unet_graph
+    from occupancy.model.cost_volume import cost_volume_channels
+
+    net, _ = shipped
+    engine = OccupancyEngine(DEFAULT_MODEL_DIR, precision="fp32", onnx_precision=onnx_precision)
+    cost_shape = (1, cost_volume_channels(net.config.feature_channels), *net.grid.shape)
+    assert [tuple(i.shape) for i in engine.unet.get_inputs()] == [cost_shape]
+    unet = onnx.load_from_string(unet_graph(DEFAULT_MODEL_DIR / engine.onnx_files["volume.onnx"], cost_shape))
+    ops = {node.op_type for node in unet.graph.node}
+    assert "GridSample" not in ops and "ReduceSum" not in ops and "Conv" in ops
+    sources = _sources(scene, 3)
+    sv = prepare_views(
+        [s.camera for s in sources], [s.image_rgb for s in sources], engine.image_width, engine.image_height
+    )
+    feeds = {
+        "features": engine.encoder.run(None, {"images": (sv.images.numpy() - engine.mean) / engine.std})[0],
+        "images": sv.images.numpy(),
+        "projection": sv.projection.numpy(),
+        "image_size": sv.image_size.numpy(),
+    }
+    whole = engine.onnx_session_of(engine.onnx_files["volume.onnx"]).run(None, feeds)[0]
+    served = engine.neural_volume(**feeds)
+    # fp32: float rounding only; int8: a cost-volume value on a quantisation step's edge may round the other way
+    assert np.abs(served - whole).max() <= (1e-5 if onnx_precision == "fp32" else 0.1) * np.abs(whole).max()
+    assert np.abs(served - whole).mean() <= 1e-6 * np.abs(whole).max()
+    with pytest.raises(ModelFileError, match="encoder.onnx: no cost volume of shape"):
+        unet_graph(DEFAULT_MODEL_DIR / "encoder.onnx", cost_shape)
+
+
+def test_a_volume_graph_whose_unet_reads_more_than_the_cost_volume_is_refused(tmp_path):
+    from onnx import TensorProto, helper
+
     from occupancy.engine import unet_graph
 
-    _, engine = shipped
-    cost_shape = (1, 72, *engine.workspace.shape)
-    inputs = engine.unet.get_inputs()
-    assert [(i.name, tuple(i.shape)) for i in inputs] == [(engine.unet_input, cost_shape)]
-    ops = {
-        node.op_type
-        for node in onnx.load_from_string(unet_graph(DEFAULT_MODEL_DIR / "volume.onnx", cost_shape)).graph.node
-    }
-    assert "GridSample" not in ops and "ReduceSum" not in ops and "Conv" in ops
-    with pytest.raises(ModelFileError, match="encoder.onnx: expected one cost volume"):
-        unet_graph(DEFAULT_MODEL_DIR / "encoder.onnx", cost_shape)
+    shape = (1, 2, 1, 1, 1)
+    graph = helper.make_graph(
+        [
+            helper.make_node("Reshape", ["flat", "shape"], ["cost"]),
+            helper.make_node("Add", ["cost", "other"], ["volume"]),
+        ],
+        "volume",
+        [
+            helper.make_tensor_value_info("flat", TensorProto.FLOAT, [2]),
+            helper.make_tensor_value_info("other", TensorProto.FLOAT, list(shape)),
+        ],
+        [helper.make_tensor_value_info("volume", TensorProto.FLOAT, list(shape))],
+        [helper.make_tensor("shape", TensorProto.INT64, [5], list(shape))],
+    )
+    path = tmp_path / "volume.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 20)]), str(path))
+    with pytest.raises(ModelFileError, match="is not a U-Net alone"):
+        unet_graph(path, shape)
 
 
 def test_manifest_describes_the_files(shipped):

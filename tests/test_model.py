@@ -96,28 +96,33 @@ def test_one_and_five_views_same_weights(tiny_net):
 @pytest.mark.parametrize("count", [1, 3, 8])
 def test_the_compiled_cost_volume_is_the_modules(tiny_net, count):
     """`cost_volume_numpy` (the engine's) against `CostVolume.forward` (the network's, exported): every channel of
-    every voxel, with views that see only part of the grid and, from 3 views on, a camera facing away (it sees no
-    voxel)."""
+    every voxel, with views that see only part of the grid and, with more than one view, a camera facing away (it
+    sees no voxel); on 2 threads, so that the voxels run in parts."""
     views = _views(tiny_net, count, seed=count)
     if count > 1:
         cfg, cams = tiny_net.config, list(views.cameras)
-        up = look_at(np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 2.0]))
-        cams[-1] = Camera(cams[0].K, cfg.image_width, cfg.image_height, up)
+        T_world_up = look_at(np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 2.0]))
+        cams[-1] = Camera(cams[0].K, cfg.image_width, cfg.image_height, T_world_up)
         images = [(views.images[i].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8) for i in range(count)]
         views = prepare_views(cams, images, cfg.image_width, cfg.image_height)
     with torch.no_grad():
         features = tiny_net.encoder(tiny_net.normalize(views.images))
         expected = tiny_net.cost_volume(features, views.images, views.projection, views.image_size).numpy()
     module = tiny_net.cost_volume
-    served = cost_volume_numpy(
-        features.numpy(),
-        views.images.numpy(),
-        views.projection.numpy(),
-        views.image_size.numpy(),
-        module.centers_world.numpy(),
-        module.grid_shape,
-        module.max_views,
-    )
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        served = cost_volume_numpy(
+            features.numpy(),
+            views.images.numpy(),
+            views.projection.numpy(),
+            views.image_size.numpy(),
+            module.centers_world.numpy(),
+            module.grid_shape,
+            module.max_views,
+        )
+    finally:
+        torch.set_num_threads(threads)
     assert served.shape == expected.shape and served.dtype == np.float32
     seen_by = np.rint(expected[0, -1] * module.max_views)
     assert (seen_by == 0).any() and (seen_by == count - (count > 1)).any()

@@ -50,7 +50,7 @@ def test_own_rig_from_rig_file_to_served_model(tmp_path):
     rows = {r["predictor"]: r for r in results["rows"]}
     assert rows["model"]["scenes"] == 1 and np.isfinite(rows["model"]["mae_depth_m"])
     assert rows["model"]["iou"] is None  # no 3-D ground truth: depth figures only (NaN is null in the file)
-    assert rows["model"]["psnr"] is None  # --no-psnr: no colour renders
+    assert rows["model"]["psnr"] is None and results["psnr"] is False  # --no-psnr: no colour renders, and it says so
 
     served = tmp_path / "models" / "my_rig"
     occupancy("export", "--model", str(runs / "model.pt"), "--out", str(served), "--eval", str(results_file))

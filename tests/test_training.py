@@ -369,7 +369,8 @@ def test_init_widens_a_point_colour_model_to_a_cross_of_taps_as_the_same_functio
 
 def test_init_from_a_model_of_another_image_size_starts_from_its_weights(sim_dataset, tmp_path):
     """No weight depends on the model image size: --init into a config at half the image size starts with the
-    --init model's weights, and the run's model takes the new size."""
+    --init model's weights, and the run's model takes the new size; the anchor term, which fits the --init model's
+    answers, refuses another size."""
     from occupancy.train import save_checkpoint
 
     torch.manual_seed(0)
@@ -386,6 +387,17 @@ def test_init_from_a_model_of_another_image_size_starts_from_its_weights(sim_dat
     base_state = base_net.state_dict()
     for key, value in net.state_dict().items():
         torch.testing.assert_close(value, base_state[key], rtol=0, atol=0, msg=key)
+    anchored = half.updated({"train": {"anchor_weight": 1.0}})  # the anchor answers at the --init model's size
+    (tmp_path / "anchored.json").write_text(json.dumps(anchored.to_dict()))
+    with pytest.raises(DataError, match="--anchor fits the --init model's answers at its own image size"):
+        train(
+            str(tmp_path / "anchored.json"),
+            str(sim_dataset),
+            str(tmp_path / "a"),
+            steps=0,
+            init=str(tmp_path / "base.pt"),
+            anchor=str(sim_dataset),
+        )
     wider = TINY.updated({"model": {"feature_channels": TINY.model.feature_channels + 8}})
     (tmp_path / "wider.json").write_text(json.dumps(wider.to_dict()))
     with pytest.raises(DataError, match="--init holds a model of another model config"):

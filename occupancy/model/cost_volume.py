@@ -129,14 +129,16 @@ class CostVolume(nn.Module):
         return volume.reshape(1, -1, *self.grid_shape)
 
 
-BLOCK_VOXELS = 64
+BLOCK_VOXELS = 64  # voxels whose channels `_cost_volume_at` writes to the output at once, row by row
 
 
 @numba.njit(nogil=True)
-def _bilinear_taps(x, y, h, w, row, offsets, weights):  # pragma: no cover - compiled; covered through cost_volume_numpy
+def _bilinear_taps(
+    x, y, h, w, pixel_stride, offsets, weights
+):  # pragma: no cover - compiled; covered through cost_volume_numpy
     """grid_sample's bilinear rule (align_corners=False: pixel centres at integers) at (x, y) in pixel units of an
-    (h, w) map whose pixel (r, c) starts at (r * w + c) * row in a flat array: the 4 corners' offsets and weights,
-    0 for corners outside the map (which read 0)."""
+    (h, w) map whose pixel (r, c) starts at (r * w + c) * pixel_stride in a flat array: the 4 corners' offsets and
+    weights, 0 for corners outside the map (which read 0)."""
     x0f, y0f = np.floor(x), np.floor(y)
     x0, y0 = int(x0f), int(y0f)
     fx, fy = x - x0f, y - y0f
@@ -145,7 +147,7 @@ def _bilinear_taps(x, y, h, w, row, offsets, weights):  # pragma: no cover - com
         dx, dy = k & 1, k >> 1
         xx, yy = x0 + dx, y0 + dy
         inside = 0 <= xx < w and 0 <= yy < h
-        offsets[k] = (yy * w + xx) * row if inside else 0
+        offsets[k] = (yy * w + xx) * pixel_stride if inside else 0
         weights[k] = ((fx if dx else one - fx) * (fy if dy else one - fy)) if inside else np.float32(0.0)
 
 
@@ -173,6 +175,8 @@ def _cost_volume_at(
     fh, fw = np.float32(feature_hw[0]), np.float32(feature_hw[1])
     ih, iw = np.float32(image_hw[0]), np.float32(image_hw[1])
     start = indices[0]
+    if indices[-1] - start != len(indices) - 1:
+        raise ValueError("_cost_volume_at: indices must be a run of consecutive voxels")
     for b in range(len(indices)):
         i, r = start + b, b % BLOCK_VOXELS
         px, py, pz = centers[i, 0], centers[i, 1], centers[i, 2]
@@ -182,24 +186,26 @@ def _cost_volume_at(
             xs = p[0, 3] + p[0, 0] * px + p[0, 1] * py + p[0, 2] * pz
             ys = p[1, 3] + p[1, 0] * px + p[1, 1] * py + p[1, 2] * pz
             z = p[2, 3] + p[2, 0] * px + p[2, 1] * py + p[2, 2] * pz
-            zc = max(z, min_depth)
-            u, w_ = xs / zc, ys / zc
+            if not z > min_depth:
+                mask[v] = zero
+                continue
+            u_px, v_px = xs / z, ys / z
             size_u, size_v = image_size[v, 0], image_size[v, 1]
-            if not (z > min_depth and -half <= u <= size_u - half and -half <= w_ <= size_v - half):
+            if not (-half <= u_px <= size_u - half and -half <= v_px <= size_v - half):
                 mask[v] = zero
                 continue
             mask[v] = one
             count += one
-            gu, gv = (two * u + one) / size_u - one, (two * w_ + one) / size_v - one
+            gu, gv = (two * u_px + one) / size_u - one, (two * v_px + one) / size_v - one
             f = features[v]
             _bilinear_taps(((gu + one) * fw - one) / two, ((gv + one) * fh - one) / two,
                            feature_hw[0], feature_hw[1], n_feat, offsets, weights)  # fmt: skip
             f0, f1 = f[offsets[0] : offsets[0] + n_feat], f[offsets[1] : offsets[1] + n_feat]
             f2, f3 = f[offsets[2] : offsets[2] + n_feat], f[offsets[3] : offsets[3] + n_feat]
             w0, w1, w2, w3 = weights[0], weights[1], weights[2], weights[3]
-            row = samples[v]
+            sample = samples[v]
             for c in range(n_feat):
-                row[c] = w0 * f0[c] + w1 * f1[c] + w2 * f2[c] + w3 * f3[c]
+                sample[c] = w0 * f0[c] + w1 * f1[c] + w2 * f2[c] + w3 * f3[c]
             _bilinear_taps(((gu + one) * iw - one) / two, ((gv + one) * ih - one) / two,
                            image_hw[0], image_hw[1], 1, offsets, weights)  # fmt: skip
             for c in range(3):
@@ -217,16 +223,16 @@ def _cost_volume_at(
         spread[:] = zero
         for v in range(n_views):
             if mask[v] > zero:
-                row = samples[v]
+                sample = samples[v]
                 for c in range(width):
-                    mean[c] += row[c]
+                    mean[c] += sample[c]
         for c in range(width):
             mean[c] /= denom
         for v in range(n_views):
             if mask[v] > zero:
-                row = samples[v]
+                sample = samples[v]
                 for c in range(width):
-                    d = row[c] - mean[c]
+                    d = sample[c] - mean[c]
                     spread[c] += d * d
         for c in range(width):
             block[c, r] = mean[c] * seen
@@ -248,10 +254,12 @@ def cost_volume_numpy(
     grid_shape: tuple[int, int, int],
     max_views: int,
 ) -> np.ndarray:
-    """`CostVolume.forward` as one compiled pass over the voxels (float32, in parts on torch's threads): each
-    voxel's samples of each view are read once and reduced at once, where the graph makes (V, C, N) tensors.
+    """`CostVolume.forward` as one compiled pass over the voxels (float32, `threads.run_in_parts`): each voxel's
+    samples of each view are read once and reduced at once, where the graph makes (V, C, N) tensors.
     features (V, C, h, w), images (V, 3, H, W) in [0, 1], projection (V, 3, 4) in pixels of the (W, H) images,
-    image_size (V, 2), centers_world (N, 3) in the order of grid_shape -> (1, 2(C+3)+2, nx, ny, nz) float32."""
+    image_size (V, 2) as (W, H), centers_world (N, 3) the voxel centres (m, world) in the order of grid_shape,
+    max_views the model's (the view-count channel is count / max_views) -> (1, 2(C+3)+2, nx, ny, nz) float32.
+    The projections must be finite (the engine's poses are validated)."""
     n_views = len(features)
     features_hwc = np.ascontiguousarray(np.asarray(features, np.float32).transpose(0, 2, 3, 1)).reshape(n_views, -1)
     images_flat = np.ascontiguousarray(images, np.float32).reshape(n_views, 3, -1)
@@ -270,4 +278,18 @@ def cost_volume_numpy(
         int(max_views),
         out,
     )
-    return out.reshape(1, -1, *grid_shape)
+    return out.reshape(1, len(out), *grid_shape)
+
+
+def compile_cost_volume() -> None:
+    """Compile `_cost_volume_at` (a few seconds, once per process) on a one-voxel volume, so that a server's first
+    request does not pay for it."""
+    cost_volume_numpy(
+        np.zeros((1, 1, 2, 2), np.float32),
+        np.zeros((1, 3, 2, 2), np.float32),
+        np.array([[[1.0, 0.0, 1.0, 0.0], [0.0, 1.0, 1.0, 0.0], [0.0, 0.0, 1.0, 0.0]]], np.float32),
+        np.array([[2.0, 2.0]], np.float32),
+        np.array([[0.0, 0.0, 1.0]], np.float32),
+        (1, 1, 1),
+        1,
+    )
