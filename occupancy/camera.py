@@ -14,10 +14,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import numba
 import numpy as np
 import torch
 
+from occupancy.compiled import compiled
 from occupancy_client.protocol import invert_pose
 
 ORTHONORMAL_TOL = 1e-4
@@ -468,7 +468,7 @@ def project_points_torch(points_world: torch.Tensor, projection: torch.Tensor) -
     return p[..., :2] / z.clamp(min=MIN_DEPTH_M).unsqueeze(-1), z
 
 
-@numba.njit(nogil=True)
+@compiled
 def _count_lattice_views(
     x, y, z, projection, image_size, surface, surface_offset, surface_tol, out
 ):  # pragma: no cover - compiled; covered through lattice_view_count

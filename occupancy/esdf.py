@@ -30,10 +30,10 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 from scipy import ndimage
 
+from occupancy.compiled import compiled
 from occupancy.grid import WorkspaceGrid
 
 QUERY_CHUNK = 262_144  # point and sphere queries run in chunks of this many, checking the deadline between
@@ -113,7 +113,7 @@ def _side(occ, region, sign, v, cap, distance, grad, with_grad) -> None:
     _fill_side(nearest, mine, offset, sign, v, cap, distance, grad, with_grad)
 
 
-@numba.njit(nogil=True)
+@compiled
 def _fill_side(
     nearest, mine, offset, sign, v, cap, distance, grad, with_grad
 ):  # pragma: no cover - compiled; covered through signed_distance
@@ -171,7 +171,7 @@ def trilinear(values: np.ndarray, grid: WorkspaceGrid, points: np.ndarray) -> np
     return out.reshape(len(pts), *vals.shape[3:])
 
 
-@numba.njit(nogil=True)
+@compiled
 def _trilinear(values, origin, v, points, out):  # pragma: no cover - compiled; covered through trilinear
     """out[p, c] = the trilinear interpolation of values[..., c] at points[p], indices clamped to the grid."""
     nx, ny, nz, nc = values.shape

@@ -8,13 +8,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numba
 import numpy as np
+
+from occupancy.compiled import compiled
 
 _SNAP = 1e-6
 
 
-@numba.njit(nogil=True)
+@compiled
 def _slab_test(origins, dirs, lo, hi, t_near, t_far, hit):  # pragma: no cover - compiled; see ray_intersect
     """`WorkspaceGrid.ray_intersect` ray by ray into t_near, t_far, hit (N,)."""
     for r in range(len(origins)):

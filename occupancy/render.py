@@ -9,14 +9,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 import torch
 import torch.nn.functional as F
 from scipy import ndimage
 
+from occupancy.compiled import compiled, run_in_parts
 from occupancy.grid import WorkspaceGrid
-from occupancy.threads import run_in_parts
 
 DEPTH_THRESHOLD = 0.5
 
@@ -174,7 +173,7 @@ EXACT_PAST_ESTIMATE = 0  # unsettled samples collected past where the grid's own
 EXACT_PER_ROUND = 16  # at most this many unsettled samples per ray and round
 
 
-@numba.njit(nogil=True)
+@compiled
 def _march_rays(
     rays, u0, du, t0, t_exit, k_end, spacing, alpha, skip, min_exact, mode, k_state, cum_state, counts, collected, t_hit
 ):  # pragma: no cover - compiled; covered through AlphaGridMarch
@@ -263,7 +262,7 @@ def _march_rays(
             counts[r] = -1
 
 
-@numba.njit(nogil=True)
+@compiled
 def _collected_points(rays, counts, collected, t0, origins, dirs, spacing, points):  # pragma: no cover - compiled
     """points (sum of counts[rays], 3) float32 <- the world positions of the samples collected[r, :counts[r]] of
     each ray r of `rays` in order (sample k at t0[r] + k * spacing along origins[r], dirs[r], in float64)."""
@@ -276,7 +275,7 @@ def _collected_points(rays, counts, collected, t0, origins, dirs, spacing, point
             m += 1
 
 
-@numba.njit(nogil=True)
+@compiled
 def _scatter_collected(rays, counts, alpha, collected):  # pragma: no cover - compiled
     """collected[r, :counts[r]] <- alpha, the values of `_collected_points`' points in its order."""
     m = 0

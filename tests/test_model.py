@@ -129,6 +129,16 @@ def test_the_compiled_cost_volume_is_the_modules(tiny_net, count):
     np.testing.assert_allclose(served, expected, rtol=0, atol=2e-5)
 
 
+def test_a_compiled_loop_runs_where_numba_finds_no_place_for_its_cache():
+    """`compiled` falls back to numba without its on-disk cache: here a function whose source is no file (numba
+    refuses to cache it, as it does where no cache folder is writable)."""
+    from occupancy.compiled import compiled
+
+    namespace = {}
+    exec(compile("def add_one(x):\n    return x + 1\n", "<no file>", "exec"), namespace)
+    assert compiled(namespace["add_one"])(1) == 2
+
+
 def test_aggregation_invariant_to_view_order(tiny_net):
     views = _views(tiny_net, 4)
     perm = [2, 0, 3, 1]

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from occupancy.camera import MIN_DEPTH_M, in_image_mask, pixels_to_grid_sample, project_points_torch
-from occupancy.threads import run_in_parts
+from occupancy.compiled import compiled, run_in_parts
 
 
 def cost_volume_channels(feature_channels: int) -> int:
@@ -132,7 +131,7 @@ class CostVolume(nn.Module):
 BLOCK_VOXELS = 64  # voxels whose channels `_cost_volume_at` writes to the output at once, row by row
 
 
-@numba.njit(nogil=True)
+@compiled
 def _bilinear_taps(
     x, y, h, w, pixel_stride, offsets, weights
 ):  # pragma: no cover - compiled; covered through cost_volume_numpy
@@ -151,15 +150,16 @@ def _bilinear_taps(
         weights[k] = ((fx if dx else one - fx) * (fy if dy else one - fy)) if inside else np.float32(0.0)
 
 
-@numba.njit(nogil=True)
+@compiled
 def _cost_volume_at(
-    indices, centers, features, feature_hw, images, image_hw, projection, image_size, max_views, out
+    indices, centers, features, feature_hw, images, image_hw, projection, image_size, max_views, min_depth, out
 ):  # pragma: no cover - compiled; covered through cost_volume_numpy
     """CostVolume.forward at the voxels `indices` (a run of consecutive indices), in float32: out[:, i] for each
     voxel i of centers (N, 3), written a block of voxels at a time (views that do not see a voxel add nothing to
     its sums, as their zero mask does in `masked_mean_var`), from
     features (V, h * w * C) flat channels-last, images (V, 3, H * W), feature_hw (h, w), image_hw (H, W),
-    projection (V, 3, 4), image_size (V, 2)."""
+    projection (V, 3, 4), image_size (V, 2); min_depth camera.MIN_DEPTH_M (an argument: the compiled cache keys
+    on this file alone)."""
     n_views = features.shape[0]
     n_feat = features.shape[1] // (feature_hw[0] * feature_hw[1])
     width = n_feat + 3
@@ -171,7 +171,6 @@ def _cost_volume_at(
     weights = np.zeros(4, np.float32)
     block = np.zeros((2 * width + 2, BLOCK_VOXELS), np.float32)  # out's columns of a block of voxels
     one, two, half, zero = np.float32(1.0), np.float32(2.0), np.float32(0.5), np.float32(0.0)
-    min_depth = np.float32(MIN_DEPTH_M)
     fh, fw = np.float32(feature_hw[0]), np.float32(feature_hw[1])
     ih, iw = np.float32(image_hw[0]), np.float32(image_hw[1])
     start = indices[0]
@@ -276,6 +275,7 @@ def cost_volume_numpy(
         np.ascontiguousarray(projection, np.float32),
         np.ascontiguousarray(image_size, np.float32),
         int(max_views),
+        np.float32(MIN_DEPTH_M),
         out,
     )
     return out.reshape(1, len(out), *grid_shape)

@@ -1,4 +1,5 @@
-"""Threads for the compiled loops (numba, nogil): the work split into parts, run side by side."""
+"""The compiled loops (numba): the decorator, with an on-disk cache where one can be written, and the threads
+they run on (the work split into parts, side by side)."""
 
 from __future__ import annotations
 
@@ -6,8 +7,21 @@ import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 
+import numba
 import numpy as np
 import torch
+
+
+def compiled(loop: Callable) -> Callable:
+    """numba.njit(nogil=True) with numba's on-disk cache, so that each new process (a server, a worker) loads the
+    machine code instead of compiling it again (about 7 s for the engine's loops); without the cache where numba
+    finds no writable place for it (a read-only install and home). numba keys the cache on the loop's own source
+    file: values the loop reads from other modules must come in as arguments."""
+    try:
+        return numba.njit(nogil=True, cache=True)(loop)
+    except RuntimeError:  # numba: "cannot cache function ...: no locator available"
+        return numba.njit(nogil=True)(loop)
+
 
 _pools: dict[int, ThreadPoolExecutor] = {}
 _pools_lock = threading.Lock()
