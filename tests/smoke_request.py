@@ -30,7 +30,8 @@ def camera(w: int, h: int, eye) -> dict:
 def main() -> int:
     url = os.environ.get("SMOKE_URL", "http://127.0.0.1:8000").rstrip("/")
     headers = {"Authorization": f"Bearer {os.environ['SMOKE_API_KEY']}"} if os.environ.get("SMOKE_API_KEY") else {}
-    deadline = time.monotonic() + float(os.environ.get("SMOKE_READY_TIMEOUT", "180"))
+    started = time.monotonic()
+    deadline = started + float(os.environ.get("SMOKE_READY_TIMEOUT", "180"))
     while True:  # /healthz answers before the model is loaded; wait for readiness
         try:
             if httpx.get(url + "/readyz", timeout=5).status_code == 200:
@@ -40,7 +41,8 @@ def main() -> int:
         if time.monotonic() > deadline:
             print("smoke: server never became ready", file=sys.stderr)
             return 1
-        time.sleep(1)
+        time.sleep(0.2)
+    ready_s = time.monotonic() - started
     info = httpx.get(url + "/model", headers=headers, timeout=30).json()
     rng = np.random.default_rng(0)
     w, h = 128, 72
@@ -86,7 +88,8 @@ def main() -> int:
     if failed:
         print(f"smoke: failed checks: {failed}", file=sys.stderr)
         return 1
-    print(f"smoke: ok ({ms:.0f} ms for 2 views, grid {grid['shape']}, model {j['model']})")
+    timing = f"ready {ready_s:.1f} s after the check started; {ms:.0f} ms for 2 views"
+    print(f"smoke: ok ({timing}, grid {grid['shape']}, model {j['model']})")
     return 0
 
 
