@@ -27,13 +27,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
 
-from occupancy.compiled import compiled
+from occupancy.compiled import compiled, worker_pool
 from occupancy.grid import WorkspaceGrid
 
 QUERY_CHUNK = 262_144  # point and sphere queries run in chunks of this many, checking the deadline between
@@ -93,9 +92,11 @@ def signed_distance(
         jobs.append((occ, region, sign, v, cap, distance, out_grad, grad is not None))
     check("esdf")
     if threads > 1:  # scipy's feature transform and the numba kernel release the GIL: one side per thread
-        with ThreadPoolExecutor(2) as pool:
-            for f in [pool.submit(_side, *job) for job in jobs]:
-                f.result()
+        other = worker_pool(1).submit(_side, *jobs[1])
+        try:
+            _side(*jobs[0])
+        finally:
+            other.result()
     else:
         for job in jobs:
             _side(*job)
