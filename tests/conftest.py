@@ -1,8 +1,11 @@
 """Shared fixtures. The HTTP service's fixtures (real uvicorn subprocesses) live in tests/service_fixtures.py.
 
-`sim_dataset`: three simulated scenes (seed 0), generated once per test session.
+`sim_dataset`: three simulated scenes (seed 0), generated once per test session. The simulator's on-disk cache of
+mesh voxelisations is a folder of the session, shared with the processes the tests start, so that the suite neither
+reads nor writes the user's cache.
 """
 
+import os
 from pathlib import Path
 
 import pytest
@@ -11,6 +14,15 @@ pytest_plugins = ["service_fixtures"]
 
 SIM_SEED = 0
 SIM_SCENES = 3
+
+
+@pytest.fixture(scope="session", autouse=True)
+def sim_cache_dir(tmp_path_factory):
+    from occupancy.sim.objects import FINE_OCCUPANCY_CACHE_ENV
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv(FINE_OCCUPANCY_CACHE_ENV, str(tmp_path_factory.mktemp("sim-cache")))
+        yield Path(os.environ[FINE_OCCUPANCY_CACHE_ENV])
 
 
 @pytest.fixture(scope="session")

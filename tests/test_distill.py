@@ -21,6 +21,7 @@ from occupancy.model.network import prepare_views
 from occupancy.model.renderer import DensityMLP, NeuralField
 from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError, load_manifest
 from occupancy_cli.main import DISTILL_OPTIONS
+from occupancy_cli.main import main as occupancy_main
 from occupancy_export.distill import DistillOptions, distill_model, distill_network
 
 TINY = DistillOptions(
@@ -270,7 +271,7 @@ def test_record_eval_writes_the_folders_own_figures_and_refuses_others(distilled
     assert run.returncode == 0, run.stderr
     assert load_manifest(model)["int8"]["eval"]["rows"] == served
     assert load_manifest(model)["eval"]["rows"] == checkpoint
-    for flag, problem, row in (
+    for flag, problem, row in (  # the refusals in this process: the same main() as the command's
         ("--int8-eval", "evaluate", {"model_path": str(distilled)}),
         ("--int8-eval", "served in", {"onnx_precision": "fp32"}),
         ("--int8-eval", "no rows of the model", {"predictor": "sgbm"}),
@@ -279,8 +280,11 @@ def test_record_eval_writes_the_folders_own_figures_and_refuses_others(distilled
     ):
         bad = tmp_path / "bad.json"
         bad.write_text(json.dumps({"rows": [{**served[0], **row}]}))
-        run = subprocess.run([*cli, flag, str(bad)], capture_output=True, text=True, timeout=120)
-        assert run.returncode == 1 and problem in run.stderr and "bad.json" in run.stderr, (flag, run.stderr)
-    run = subprocess.run(cli, capture_output=True, text=True, timeout=120)
-    assert run.returncode == 1 and "give --eval, --int8-eval or both" in run.stderr
+        with pytest.raises(SystemExit) as refused:
+            occupancy_main(["record-eval", "--model", str(model), flag, str(bad)])
+        message = str(refused.value.code)
+        assert message.startswith("occupancy record-eval: ") and problem in message and "bad.json" in message, flag
+    with pytest.raises(SystemExit) as refused:
+        occupancy_main(["record-eval", "--model", str(model)])
+    assert "give --eval, --int8-eval or both" in str(refused.value.code)
     assert load_manifest(model)["int8"]["eval"]["rows"] == served

@@ -332,25 +332,33 @@ def test_engine_errors_name_the_field_and_the_problem(limited_engine, scene, wha
     assert re.search(problem, err.value.problem), err.value.problem
 
 
-def test_export_cli_writes_a_checksummed_model_whose_graphs_take_one_to_eight_views(tmp_path):
-    """`occupancy export` on a random tiny-config checkpoint: the manifest lists every file with its sha256, and the
-    served graphs take a dynamic view count: for 1 and for 8 different views the engine's neural volume is the
-    torch model's."""
+@pytest.fixture(scope="module")
+def tiny_export(tmp_path_factory):
+    """(checkpoint, folder): a random tiny-config checkpoint and its `occupancy export` without int8."""
     from occupancy.config import ModelConfig, load_config
     from occupancy.model import build_model
     from occupancy.train import save_checkpoint
 
+    root = tmp_path_factory.mktemp("tiny_export")
     cfg = load_config("tiny")
     torch.manual_seed(0)
-    net = build_model(ModelConfig.from_config(cfg)).eval()
-    save_checkpoint(tmp_path / "model.pt", net, None, 0, cfg)
-    out = tmp_path / "export"
+    save_checkpoint(root / "model.pt", build_model(ModelConfig.from_config(cfg)), None, 0, cfg)
+    out = root / "export"
     subprocess.run(
-        [sys.executable, "-m", "occupancy_cli", "export", "--model", str(tmp_path / "model.pt"), "--out", str(out)],
+        [sys.executable, "-m", "occupancy_cli", "export", "--model", str(root / "model.pt"), "--out", str(out)],
         check=True,
         timeout=300,
         capture_output=True,
     )
+    return root / "model.pt", out
+
+
+def test_export_cli_writes_a_checksummed_model_whose_graphs_take_one_to_eight_views(tiny_export):
+    """`occupancy export` on a random tiny-config checkpoint: the manifest lists every file with its sha256, and the
+    served graphs take a dynamic view count: for 1 and for 8 different views the engine's neural volume is the
+    torch model's."""
+    checkpoint, out = tiny_export
+    net, _ = load_checkpoint(checkpoint)
     files = load_manifest(out)["files"]
     assert {"encoder.onnx", "volume.onnx", "renderer.pt"} <= set(files)
     for name, entry in files.items():
@@ -406,21 +414,17 @@ def test_engine_serves_a_model_that_reads_the_source_colours(tmp_path, scene, co
     assert engine.voxels(encoded, encodings=("state_u8",), voxel_size=0.02).state.shape == (30, 40, 15)
 
 
-def test_int8_export_is_checksummed_close_to_fp32_and_chosen_by_auto(tmp_path, sim_dataset):
+def test_int8_export_is_checksummed_close_to_fp32_and_chosen_by_auto(tmp_path, sim_dataset, tiny_export):
     """`occupancy export --int8-calibration`: an int8 copy of the U-Net's graph, listed with its sha256,
     calibrated on the training scenes; the engine serves it on request (and by default), close to the fp32 graph;
     asking int8 of a folder without it is refused, naming the setting."""
-    from occupancy.config import ModelConfig, load_config
-    from occupancy.model import build_model
-    from occupancy.train import save_checkpoint
-
-    cfg = load_config("tiny")
-    torch.manual_seed(0)
-    save_checkpoint(tmp_path / "model.pt", build_model(ModelConfig.from_config(cfg)), None, 0, cfg)
-    export = [sys.executable, "-m", "occupancy_cli", "export", "--model", str(tmp_path / "model.pt")]
+    checkpoint, plain = tiny_export
     out = tmp_path / "int8"
     subprocess.run(
-        [*export, "--out", str(out), "--int8-calibration", str(sim_dataset), "--calibration-scenes", "1"],
+        [
+            *(sys.executable, "-m", "occupancy_cli", "export", "--model", str(checkpoint), "--out", str(out)),
+            *("--int8-calibration", str(sim_dataset), "--calibration-scenes", "1"),
+        ],
         check=True,
         timeout=300,
         capture_output=True,
@@ -443,8 +447,6 @@ def test_int8_export_is_checksummed_close_to_fp32_and_chosen_by_auto(tmp_path, s
     (out / "volume.int8.onnx").write_bytes(b"corrupt")
     with pytest.raises(ModelFileError, match="volume.int8.onnx"):
         OccupancyEngine(out)
-    plain = tmp_path / "fp32"
-    subprocess.run([*export, "--out", str(plain)], check=True, timeout=300, capture_output=True)
     assert OccupancyEngine(plain).onnx_precision == "fp32"
     with pytest.raises(EngineError, match="onnx_precision"):
         OccupancyEngine(plain, onnx_precision="int8")

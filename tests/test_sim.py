@@ -197,3 +197,29 @@ def test_mug_interior_stays_free():
     assert occ[(r < 0.025) & (z < 0.01)].all()  # its bottom is solid
     wall = (r > 0.034) & (r < 0.04) & (z > 0.02) & (z < 0.09)
     assert occ[wall].mean() > 0.5
+
+
+def test_mesh_voxelisation_is_cached_on_disk(tmp_path, monkeypatch):
+    pytest.importorskip("pybullet")
+    from occupancy.sim import objects as so
+
+    monkeypatch.setenv(so.FINE_OCCUPANCY_CACHE_ENV, str(tmp_path))
+    so.mesh_fine_occupancy.cache_clear()
+    computed = so.mesh_fine_occupancy("domino/domino.obj")
+    (cached,) = tmp_path.glob("*.npz")
+    so.mesh_fine_occupancy.cache_clear()
+    read = so.mesh_fine_occupancy("domino/domino.obj")
+    assert read[0].dtype == bool and read[0].any()
+    for a, b in zip(computed, read, strict=True):
+        np.testing.assert_array_equal(a, b)
+    cached.write_bytes(b"not a zip")  # a damaged file is computed again and replaced
+    so.mesh_fine_occupancy.cache_clear()
+    np.testing.assert_array_equal(so.mesh_fine_occupancy("domino/domino.obj")[0], computed[0])
+    with np.load(cached) as z:
+        assert tuple(z["shape"]) == computed[0].shape
+    assert not list(tmp_path.glob("*.part"))
+    monkeypatch.setenv(so.FINE_OCCUPANCY_CACHE_ENV, str(tmp_path / "a_file"))
+    (tmp_path / "a_file").write_text("")  # an unusable cache folder only costs the computation
+    so.mesh_fine_occupancy.cache_clear()
+    np.testing.assert_array_equal(so.mesh_fine_occupancy("domino/domino.obj")[0], computed[0])
+    so.mesh_fine_occupancy.cache_clear()

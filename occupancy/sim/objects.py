@@ -8,6 +8,10 @@ bounding-box centre is the origin and their largest extent is 1, then scaled uni
 
 from __future__ import annotations
 
+import hashlib
+import os
+import tempfile
+import zipfile
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
@@ -410,20 +414,56 @@ def object_mesh(spec: ObjectSpec) -> MeshData:
 # ---------------------------------------------------------------- ground truth
 
 
+FINE_OCCUPANCY_CACHE_ENV = "OCCUPANCY_SIM_CACHE_DIR"
+FINE_OCCUPANCY_FORMAT = 1  # bump when mesh_asset's normalisation or the voxelisation below changes
+
+
+def fine_occupancy_cache_dir() -> Path:
+    """Where `mesh_fine_occupancy` keeps its results across processes: $OCCUPANCY_SIM_CACHE_DIR, else
+    $XDG_CACHE_HOME/workspace-occupancy/mesh-occupancy (~/.cache when XDG_CACHE_HOME is unset)."""
+    if os.environ.get(FINE_OCCUPANCY_CACHE_ENV):
+        return Path(os.environ[FINE_OCCUPANCY_CACHE_ENV])
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "workspace-occupancy" / "mesh-occupancy"
+
+
 @cache
 def mesh_fine_occupancy(mesh_file: str) -> tuple[np.ndarray, np.ndarray, float]:
     """Solid occupancy of a normalised mesh asset: (matrix (a, b, c) bool, centre of voxel [0,0,0] (3,), pitch).
 
     trimesh's surface voxelisation at `1 / MESH_VOXELS_PER_EXTENT`, then fill(): only cavities enclosed by the
-    surface are filled, so a mug's open interior stays free. Cached per process (a few seconds per asset).
+    surface are filled, so a mug's open interior stays free. A few seconds per asset (up to 10 s), so the result
+    is kept per process and on disk (`fine_occupancy_cache_dir`), keyed by the asset's bytes, the pitch and the
+    trimesh version; a missing, unreadable or unwritable cache only costs the computation.
     """
     import trimesh
 
+    pitch = 1.0 / MESH_VOXELS_PER_EXTENT
+    digest = hashlib.sha256((pybullet_data_path() / mesh_file).read_bytes())
+    digest.update(f"{FINE_OCCUPANCY_FORMAT} {MESH_VOXELS_PER_EXTENT} {trimesh.__version__}".encode())
+    cached = fine_occupancy_cache_dir() / f"{digest.hexdigest()}.npz"
+    try:
+        with np.load(cached) as z:
+            shape = tuple(int(n) for n in z["shape"])
+            matrix = np.unpackbits(z["bits"], count=int(np.prod(shape))).reshape(shape).astype(bool)
+            return matrix, np.asarray(z["origin"], float), float(z["pitch"])
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile):
+        pass
     md = mesh_asset(mesh_file)
     m = trimesh.Trimesh(md.vertices, md.faces, process=True)
-    pitch = 1.0 / MESH_VOXELS_PER_EXTENT
     vox = m.voxelized(pitch).fill()
-    return np.asarray(vox.matrix, bool), np.asarray(vox.transform[:3, 3], float), float(pitch)
+    matrix, origin = np.asarray(vox.matrix, bool), np.asarray(vox.transform[:3, 3], float)
+    partial = None
+    try:
+        cached.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=cached.parent, suffix=".part", delete=False) as f:
+            partial = Path(f.name)
+            np.savez(f, bits=np.packbits(matrix), shape=np.asarray(matrix.shape), origin=origin, pitch=pitch)
+        os.replace(partial, cached)  # atomic: processes drawing scenes in parallel never read half a file
+    except OSError:
+        if partial is not None:
+            partial.unlink(missing_ok=True)
+    return matrix, origin, float(pitch)
 
 
 def inside_object(spec: ObjectSpec, points_obj: np.ndarray) -> np.ndarray:
