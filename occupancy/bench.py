@@ -383,7 +383,8 @@ def _onnx_vs_torch(engine: OccupancyEngine, model_dir: Path, views, runs: int) -
         return
     net, _ = load_checkpoint(ckpt)
     cfg = net.config
-    sv = prepare_views([v.camera for v in views], [v.image_rgb for v in views], cfg.image_width, cfg.image_height)
+    cameras, images = [v.camera for v in views], [v.image_rgb for v in views]
+    sv = prepare_views(cameras, images, cfg.image_width, cfg.image_height, (cfg.bounds_min, cfg.bounds_max))
     norm = net.normalize(sv.images)
     inputs = {"images": sv.images.numpy(), "projection": sv.projection.numpy(), "image_size": sv.image_size.numpy()}
 

@@ -172,6 +172,7 @@ MIN_FOV_DEG = 1.0  # horizontal and vertical field of view, 2 atan(size / 2f)
 MAX_FOV_DEG = 179.0
 PRINCIPAL_POINT_MARGIN = 2.0  # cx in [-m W, (1 + m) W], cy likewise: m image sizes beyond each edge
 MAX_SKEW_RATIO = 1.0  # |s| <= fx
+MAX_WINDOW_ZOOM = 4.0  # workspace_window: the smallest window is the image over this, per axis
 MAX_RADIAL_COEFF = 100.0  # |k1|..|k6|
 MAX_TANGENTIAL_COEFF = 1.0  # |p1|, |p2|
 
@@ -387,6 +388,16 @@ class Camera:
         K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
         return Camera(K, width, height, self.T_world_cam, self.distortion, self.name)
 
+    def cropped(self, x0: int, y0: int, width: int, height: int) -> Camera:
+        """The same camera for the window of its image from pixel (x0, y0), width x height px (integers): the
+        principal point moves by (-x0, -y0). Only for cameras without distortion."""
+        if self.distortion is not None:
+            raise CameraError("distortion", "cropping is only defined for undistorted cameras")
+        K = self.K.copy()
+        K[0, 2] -= x0
+        K[1, 2] -= y0
+        return Camera(K, width, height, self.T_world_cam, None, self.name)
+
     def perturbed(self, T_cam_cam_err: np.ndarray) -> Camera:
         """The same camera with its pose off by a rigid error in its own frame (4, 4): T_world_cam @ T_cam_cam_err,
         as a calibration error moves a camera's believed pose while its image stays the same."""
@@ -442,6 +453,36 @@ class Camera:
         if self.distortion is not None:
             out["distortion"] = self.distortion.tolist()
         return out
+
+
+def workspace_window(
+    camera: Camera, bounds_min, bounds_max, aspect: float, max_zoom: float = MAX_WINDOW_ZOOM
+) -> tuple[int, int, int, int] | None:
+    """The pixel window (x0, y0, width, height) of an undistorted camera's image that holds the image of the box
+    [bounds_min, bounds_max] (m, world; its part inside the image), widened towards `aspect` (width / height) as
+    far as the image allows and to at most `max_zoom` times smaller than the image. None where that window is the
+    whole image, where part of the box lies behind the camera (its image is unbounded) or where none of it is in
+    the image."""
+    if camera.distortion is not None:
+        raise CameraError("distortion", "the workspace window is only defined for undistorted cameras")
+    corners = np.array([[x, y, z] for x in (bounds_min[0], bounds_max[0]) for y in (bounds_min[1], bounds_max[1])
+                        for z in (bounds_min[2], bounds_max[2])])  # fmt: skip
+    uv, z = camera.project(corners)
+    if np.any(z <= MIN_DEPTH_M):
+        return None
+    size = np.array([camera.width, camera.height], dtype=np.float64)
+    lo, hi = np.floor(np.clip(uv.min(0), 0, size)), np.ceil(np.clip(uv.max(0), 0, size))
+    if np.any(hi <= lo):
+        return None
+    w, h = hi - lo + 2  # a pixel of slack each side for the rounding below
+    w, h = max(w, h * aspect), max(h, w / aspect)
+    w = int(min(max(w, size[0] / max_zoom), size[0]))
+    h = int(min(max(h, size[1] / max_zoom), size[1]))
+    if (w, h) == (camera.width, camera.height):
+        return None
+    x0 = int(np.clip(np.floor((lo[0] + hi[0] - w) / 2), 0, camera.width - w))
+    y0 = int(np.clip(np.floor((lo[1] + hi[1] - h) / 2), 0, camera.height - h))
+    return x0, y0, w, h
 
 
 def intrinsics_from_fov(width: int, height: int, hfov_deg: float, cx: float, cy: float) -> np.ndarray:

@@ -393,7 +393,11 @@ class OccupancyEngine:
         deadline.check("preprocess")
         with _Timer(timing, "preprocess"):
             sv = prepare_views(
-                [v.camera for v in views], [v.image_rgb for v in views], self.image_width, self.image_height
+                [v.camera for v in views],
+                [v.image_rgb for v in views],
+                self.image_width,
+                self.image_height,
+                (self.workspace.bounds_min, self.workspace.bounds_max),
             )
             images = sv.images.numpy()
         refinement = None

@@ -158,7 +158,8 @@ class ModelPredictor:
         """cameras: the poses the sources are given with (default: the scene's), e.g. perturbed ones."""
         cfg = self.net.config
         cameras = [scene.camera(n) for n in sources] if cameras is None else cameras
-        views = prepare_views(cameras, [scene.rgb(n) for n in sources], cfg.image_width, cfg.image_height)
+        images = [scene.rgb(n) for n in sources]
+        views = prepare_views(cameras, images, cfg.image_width, cfg.image_height, (cfg.bounds_min, cfg.bounds_max))
         if self.pose_prior is not None:
             views, _ = refine_views(views, self.pose_prior)
         volume = self.net.encode_volume(views).float()

@@ -405,7 +405,9 @@ def step_views(batch: TrainBatch, net: OccupancyNet, exact_poses: bool = False) 
     if batch.source_pose_errors is not None and not exact_poses:
         cameras = [c.perturbed(e) for c, e in zip(cameras, batch.source_pose_errors, strict=True)]
     images = [aug.image(scene.rgb(n)) for n in batch.source_names]
-    return prepare_views([aug.camera(c) for c in cameras], images, net.config.image_width, net.config.image_height)
+    cfg = net.config
+    cameras = [aug.camera(c) for c in cameras]
+    return prepare_views(cameras, images, cfg.image_width, cfg.image_height, (cfg.bounds_min, cfg.bounds_max))
 
 
 def prepare_batch(batch: TrainBatch, sampler: TrainSampler, cfg: TrainOptions, net: OccupancyNet, gen: torch.Generator):

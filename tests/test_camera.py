@@ -18,6 +18,7 @@ from occupancy.camera import (
     project_points_torch,
     validate_intrinsics,
     validate_pose,
+    workspace_window,
 )
 from occupancy.grid import WorkspaceGrid
 from occupancy_client.protocol import invert_pose, look_at
@@ -675,3 +676,49 @@ def test_mirrored_camera_sees_the_mirrored_world_in_the_flipped_image(seed):
     assert np.linalg.det(mirrored.T_world_cam[:3, :3]) == pytest.approx(1.0)
     with pytest.raises(CameraError, match="distortion"):
         make_camera(rng, "5").mirrored_y()
+
+
+BOX_MIN, BOX_MAX = np.array([-0.3, -0.4, 0.0]), np.array([0.3, 0.4, 0.3])
+BOX_CORNERS = np.array([[x, y, z] for x in (-0.3, 0.3) for y in (-0.4, 0.4) for z in (0.0, 0.3)])
+
+
+def _box_camera(hfov_deg: float, distance_m: float, width: int = 640, height: int = 480) -> Camera:
+    K = intrinsics_from_fov(width, height, hfov_deg, width / 2, height / 2)
+    eye = np.array([-distance_m, 0.1, 0.6 * distance_m])
+    return Camera(K, width, height, look_at(eye, np.array([0.0, 0.0, 0.1])))
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_cropped_camera_sees_every_point_shifted_by_the_window(seed):
+    rng = np.random.default_rng(seed)
+    cam = _box_camera(70.0, 1.2)
+    x0, y0 = int(rng.integers(0, 200)), int(rng.integers(0, 150))
+    crop = cam.cropped(x0, y0, 300, 200)
+    points = rng.uniform(BOX_MIN, BOX_MAX, (50, 3))
+    np.testing.assert_allclose(crop.project(points)[0], cam.project(points)[0] - [x0, y0], atol=1e-9)
+    assert (crop.width, crop.height) == (300, 200) and np.array_equal(crop.T_world_cam, cam.T_world_cam)
+    with pytest.raises(CameraError, match="distortion"):
+        Camera(K0, W, H, cam.T_world_cam, DISTORTIONS["5"]).cropped(0, 0, 10, 10)
+
+
+@pytest.mark.parametrize(("hfov_deg", "distance_m"), [(100.0, 0.9), (60.0, 2.0), (40.0, 2.6)])
+def test_workspace_window_holds_the_box_at_the_models_aspect(hfov_deg, distance_m):
+    cam = _box_camera(hfov_deg, distance_m)
+    x0, y0, w, h = workspace_window(cam, BOX_MIN, BOX_MAX, 16 / 9)
+    uv = cam.project(BOX_CORNERS)[0]
+    assert 0 <= x0 and 0 <= y0 and x0 + w <= cam.width and y0 + h <= cam.height
+    assert np.all(uv >= [x0, y0]) and np.all(uv <= [x0 + w, y0 + h])  # all of the box's image
+    assert w < cam.width and abs(w / h - 16 / 9) < 0.02  # smaller than the image, at the aspect asked
+    assert w * h < 2.5 * np.prod(np.ptp(uv, axis=0))  # and not much larger than the box's image
+
+
+def test_workspace_window_leaves_views_that_frame_the_box_whole_and_zooms_at_most_max_zoom():
+    assert workspace_window(_box_camera(60.0, 0.3), BOX_MIN, BOX_MAX, 16 / 9) is None  # the box overflows the image
+    K = intrinsics_from_fov(W, H, 60.0, W / 2, H / 2)
+    inside = Camera(K, W, H, look_at(np.array([0.0, 0.0, 0.15]), np.array([1.0, 0.0, 0.15])))
+    assert workspace_window(inside, BOX_MIN, BOX_MAX, 16 / 9) is None  # part of the box behind the camera
+    away = Camera(K, W, H, look_at(np.array([-1.0, 0.0, 0.3]), np.array([-2.0, 0.0, 0.3])))
+    assert workspace_window(away, BOX_MIN, BOX_MAX, 16 / 9) is None  # all of it
+    far = _box_camera(60.0, 30.0)
+    x0, y0, w, h = workspace_window(far, BOX_MIN, BOX_MAX, 16 / 9, max_zoom=4.0)
+    assert (w, h) == (W // 4, H // 4)

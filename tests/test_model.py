@@ -512,3 +512,31 @@ def test_settled_upsampling_reads_exactly_the_eight_coarse_neighbours(fine_shape
             block = np.take(block, picks, axis=axis)
         want = bool((block < CERTAIN_FREE).all() or (block > CERTAIN_OCCUPIED).all())
         assert got[idx] == want, idx
+
+
+def test_prepare_views_crops_a_far_wide_view_to_the_workspace_and_leaves_a_framing_view_whole():
+    """A view whose image holds the workspace box with room to spare is cropped to the box's window before the
+    resize: the box's corners then span most of the model image, and every pixel keeps its colour at the projection
+    of the same world point; a view that the box overflows is the same with and without the workspace."""
+    box = ((-0.3, -0.4, 0.0), (0.3, 0.4, 0.3))
+    corners = np.array([[x, y, z] for x in (-0.3, 0.3) for y in (-0.4, 0.4) for z in (0.0, 0.3)])
+    width, height = 192, 108
+    wide = Camera(intrinsics_from_fov(1280, 720, 100.0, 640, 360), 1280, 720,
+                  look_at(np.array([-1.1, 0.0, 0.7]), np.array([0.0, 0.0, 0.1])))  # fmt: skip
+    u, v = np.meshgrid(np.arange(1280), np.arange(720))
+    image = np.stack([u % 256, v % 256, (u // 256) * 32 + v // 256], axis=-1).astype(np.uint8)  # pixel coordinates
+    cropped = prepare_views([wide], [image], width, height, box)
+    whole = prepare_views([wide], [image], width, height)
+    span = [np.ptp(c.project(corners)[0], axis=0) / [width, height] for c in (cropped.cameras[0], whole.cameras[0])]
+    assert np.all(span[0] > 0.8) and np.all(span[0] > 1.5 * span[1])
+    centre = np.array([[0.0, 0.0, 0.1]])  # the same world point: the same source pixel's colour in both
+    for views in (cropped, whole):
+        (uc, vc) = np.round(views.cameras[0].project(centre)[0][0]).astype(int)
+        colour = views.images[0, :, vc, uc].numpy() * 255
+        (us, vs) = wide.project(centre)[0][0]
+        assert abs(colour[0] - us % 256) < 12 and abs(colour[1] - vs % 256) < 12
+    framing = Camera(intrinsics_from_fov(384, 216, 65.0, 192, 107), 384, 216,
+                     look_at(np.array([-0.45, 0.0, 0.45]), np.array([0.0, 0.0, 0.05])))  # fmt: skip
+    rgb = np.random.default_rng(0).integers(0, 256, (216, 384, 3), dtype=np.uint8)
+    a, b = prepare_views([framing], [rgb], width, height, box), prepare_views([framing], [rgb], width, height)
+    assert torch.equal(a.images, b.images) and torch.equal(a.projection, b.projection)

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from occupancy.camera import Camera
+from occupancy.camera import Camera, CameraError, workspace_window
 from occupancy.config import ModelConfig
 from occupancy.grid import WorkspaceGrid
 from occupancy.model.cost_volume import CostVolume, cost_volume_channels
@@ -44,15 +44,29 @@ class SourceViews:
         return SourceViews(self.images, projection.to(self.projection.device), self.image_size, cameras)
 
 
-def prepare_views(cameras: list[Camera], images_rgb: list[np.ndarray], width: int, height: int) -> SourceViews:
-    """Undistort (cv2) and resize RGB uint8 images (H, W, 3) to (width, height), adjusting K by the half-pixel rule."""
+def prepare_views(
+    cameras: list[Camera], images_rgb: list[np.ndarray], width: int, height: int, workspace=None
+) -> SourceViews:
+    """Undistort (cv2), crop and resize RGB uint8 images (H, W, 3) to (width, height), adjusting K (resize by the
+    half-pixel rule). workspace: (bounds_min, bounds_max) of the model's box (m, world): each view is first cropped
+    to the window of its image that holds the box (`camera.workspace_window`, at the model's aspect ratio), so that
+    a far or wide-angle camera shows the box at the scale of one that frames it; a view that frames the box already
+    is left whole. None: whole images."""
     tensors, projections, model_cams = [], [], []
     for cam, rgb in zip(cameras, images_rgb, strict=True):
         rgb = cam.undistort_image(rgb)
         cam = cam.undistorted()
+        window = None if workspace is None else workspace_window(cam, *workspace, width / height)
+        if window is not None:
+            x0, y0, w, h = window
+            try:
+                cam = cam.cropped(x0, y0, w, h)
+                rgb = rgb[y0 : y0 + h, x0 : x0 + w]
+            except CameraError:  # a window whose intrinsics are out of range: the whole image
+                pass
         if (cam.width, cam.height) != (width, height):
             interp = cv2.INTER_AREA if width < cam.width else cv2.INTER_LINEAR
-            rgb = cv2.resize(rgb, (width, height), interpolation=interp)
+            rgb = cv2.resize(np.ascontiguousarray(rgb), (width, height), interpolation=interp)
             cam = cam.resized(width, height)
         tensors.append(torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float() / 255.0)
         projections.append(torch.from_numpy(cam.projection_matrix).float())
