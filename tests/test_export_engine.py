@@ -450,3 +450,22 @@ def test_int8_export_is_checksummed_close_to_fp32_and_chosen_by_auto(tmp_path, s
     assert OccupancyEngine(plain).onnx_precision == "fp32"
     with pytest.raises(EngineError, match="onnx_precision"):
         OccupancyEngine(plain, onnx_precision="int8")
+
+
+def test_the_engine_reads_a_wide_angle_view_through_its_workspace_window(shipped):
+    """A 100-degree 1280x720 view from 1.3 m: the engine's model-size camera is the window of the image that holds
+    the workspace box (`camera.workspace_window`), so the box spans most of the encoder's input."""
+    from occupancy.camera import intrinsics_from_fov
+
+    _, engine = shipped
+    cam = Camera(intrinsics_from_fov(1280, 720, 100.0, 640, 360), 1280, 720,
+                 look_at(np.array([-1.1, 0.0, 0.7]), np.array([0.0, 0.0, 0.1])))  # fmt: skip
+    image = np.random.default_rng(0).integers(0, 256, (720, 1280, 3), dtype=np.uint8)
+    model_cam = engine.encode([SourceView(image, cam)]).cameras[0]
+    lo, hi = engine.workspace.bounds_min, engine.workspace.bounds_max
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    span = np.ptp(model_cam.project(corners)[0], axis=0) / [model_cam.width, model_cam.height]
+    whole = cam.resized(model_cam.width, model_cam.height)
+    assert np.all(span > 0.8) and np.all(
+        span > 1.5 * np.ptp(whole.project(corners)[0], axis=0) / [whole.width, whole.height]
+    )
