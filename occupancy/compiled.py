@@ -35,14 +35,21 @@ def worker_pool(workers: int) -> ThreadPoolExecutor:
         return _pools[workers]
 
 
-def run_in_parts(loop: Callable, items: np.ndarray, *args, min_part: int = 1024) -> None:
-    """loop(part, *args) on consecutive parts of the index array `items`, one part per torch thread and each of at
-    least min_part items (one part when there are fewer), the first on the calling thread and the others in
-    `worker_pool`. The loop must release the GIL, write only its own items' outputs and not call run_in_parts."""
-    parts = np.array_split(items, max(min(torch.get_num_threads(), len(items) // min_part), 1))
-    others = [worker_pool(len(parts) - 1).submit(loop, part, *args) for part in parts[1:]] if len(parts) > 1 else []
+def side_by_side(loop: Callable, arg_lists: list[tuple]) -> None:
+    """loop(*args) for each of `arg_lists` at once: the first on the calling thread, the others in `worker_pool`.
+    The calls must release the GIL, write only their own outputs and not call side_by_side."""
+    others = (
+        [worker_pool(len(arg_lists) - 1).submit(loop, *args) for args in arg_lists[1:]] if len(arg_lists) > 1 else []
+    )
     try:
-        loop(parts[0], *args)
-    finally:  # the other parts end before the caller goes on, whatever the first one did
+        loop(*arg_lists[0])
+    finally:  # the other calls end before the caller goes on, whatever the first one did
         for future in others:
             future.result()
+
+
+def run_in_parts(loop: Callable, items: np.ndarray, *args, min_part: int = 1024) -> None:
+    """loop(part, *args) on consecutive parts of the index array `items`, side by side (`side_by_side`), one part
+    per torch thread and each of at least min_part items (one part when there are fewer)."""
+    parts = np.array_split(items, max(min(torch.get_num_threads(), len(items) // min_part), 1))
+    side_by_side(loop, [(part, *args) for part in parts])

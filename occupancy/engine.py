@@ -248,13 +248,10 @@ class OccupancyEngine:
         )
         manifest_path = self.model_dir / "manifest.json"
         model_config = ModelConfig.from_dict(self.manifest["model_config"], f"{manifest_path}: model_config")
-        # the cost volume's voxels as the network built them (OccupancyNet.grid)
-        cost_grid = WorkspaceGrid(model_config.bounds_min, model_config.bounds_max, model_config.cost_volume_voxel_size)
-        self.cost_volume_centers = cost_grid.centers().astype(np.float32)
-        self.cost_volume_shape = cost_grid.shape
+        self.cost_volume_centers = self.workspace.centers().astype(np.float32)  # the voxels of OccupancyNet.grid
         self.cost_volume_max_views = model_config.max_views  # the view-count channel is a share of it
         volume_file = self.model_dir / self.onnx_files["volume.onnx"]
-        cost_shape = (1, cost_volume_channels(model_config.feature_channels), *cost_grid.shape)
+        cost_shape = (1, cost_volume_channels(model_config.feature_channels), *self.workspace.shape)
         self.unet = self.onnx_session_of(unet_graph(volume_file, cost_shape))
         self.unet_input_name = self.unet.get_inputs()[0].name
         self.field = NeuralField.from_config(model_config)
@@ -353,7 +350,7 @@ class OccupancyEngine:
             projection,
             image_size,
             self.cost_volume_centers,
-            self.cost_volume_shape,
+            self.workspace.shape,
             self.cost_volume_max_views,
         )
         return self.unet.run(None, {self.unet_input_name: cost})[0]

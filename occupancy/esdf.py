@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from occupancy.compiled import compiled, worker_pool
+from occupancy.compiled import compiled, side_by_side
 from occupancy.grid import WorkspaceGrid
 
 QUERY_CHUNK = 262_144  # point and sphere queries run in chunks of this many, checking the deadline between
@@ -92,11 +92,7 @@ def signed_distance(
         jobs.append((occ, region, sign, v, cap, distance, out_grad, grad is not None))
     check("esdf")
     if threads > 1:  # scipy's feature transform and the numba kernel release the GIL: one side per thread
-        other = worker_pool(1).submit(_side, *jobs[1])
-        try:
-            _side(*jobs[0])
-        finally:
-            other.result()
+        side_by_side(_side, jobs)
     else:
         for job in jobs:
             _side(*job)

@@ -253,7 +253,7 @@ def cost_volume_numpy(
     grid_shape: tuple[int, int, int],
     max_views: int,
 ) -> np.ndarray:
-    """`CostVolume.forward` as one compiled pass over the voxels (float32, `threads.run_in_parts`): each voxel's
+    """`CostVolume.forward` as one compiled pass over the voxels (float32, `compiled.run_in_parts`): each voxel's
     samples of each view are read once and reduced at once, where the graph makes (V, C, N) tensors.
     features (V, C, h, w), images (V, 3, H, W) in [0, 1], projection (V, 3, 4) in pixels of the (W, H) images,
     image_size (V, 2) as (W, H), centers_world (N, 3) the voxel centres (m, world) in the order of grid_shape,
