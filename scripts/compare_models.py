@@ -13,9 +13,9 @@ first its per-scene change against the first: mean, standard deviation, standard
 is lower. The standard error says how far a difference between two models stands out from the scene-to-scene
 noise of the set; the pooled MAE is the figure training's validation and `occupancy eval` report.
 
-`--setting` may name several settings (`--setting left_lmr stereo_mid left_mid`): the models are compared under each
-in turn, and then, per model, every later setting against the first, paired per scene: whether the order of the
-settings stands out from the noise.
+`--setting` may name several settings (`--setting left_lmr stereo_mid left_mid`, or the view counts `--setting left_n2
+left_n3`): the models are compared under each in turn, and then, per model, every later setting against the first,
+paired per scene: whether the order of the settings stands out from the noise.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import argparse
 
 import torch
 
-from occupancy.data import EVAL_SOURCE_SETTINGS, load_dataset
+from occupancy.data import EVAL_SOURCE_SETTINGS, EVAL_VIEW_SETTINGS, load_dataset
 from occupancy.evaluate import pooled, scene_depth_mae, scene_totals
 from occupancy.metrics import paired_change
 from occupancy.model.network import load_checkpoint
@@ -36,7 +36,9 @@ def main() -> None:
     ap.add_argument("--models", nargs="+", required=True, help="checkpoints; the first is the base of the pairs")
     ap.add_argument("--data", nargs="+", required=True, help="one dataset, or one per model (paired by scene name)")
     ap.add_argument("--split", default="all")
-    ap.add_argument("--setting", nargs="+", default=["left_lmr"], choices=sorted(EVAL_SOURCE_SETTINGS))
+    ap.add_argument(
+        "--setting", nargs="+", default=["left_lmr"], choices=sorted({**EVAL_SOURCE_SETTINGS, **EVAL_VIEW_SETTINGS})
+    )
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--precision", choices=PRECISIONS, default="auto", help="of the renderer MLP")
     args = ap.parse_args()

@@ -46,7 +46,7 @@ def test_the_request_on_the_simulated_rig_and_on_any_other(tmp_path):
 
 def test_bench_runs_on_a_one_scene_dataset(tmp_path):
     root = write_tiny_dataset(tmp_path / "d", num_poses=3)
-    cmd = [sys.executable, "-m", "occupancy_cli", "bench", "--data", str(root), "--runs", "1", "--threads", "1"]
+    cmd = [sys.executable, "-m", "occupancy_cli", "bench", "--data", str(root), "--runs", "1", "--threads", "2"]
     out = subprocess.run([*cmd, "--against", str(DEFAULT_MODEL_DIR)], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "standard request, fast path (1 runs)" in out.stdout

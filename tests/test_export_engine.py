@@ -3,8 +3,6 @@
 import hashlib
 import re
 import shutil
-import subprocess
-import sys
 
 import numpy as np
 import onnx
@@ -20,6 +18,7 @@ from occupancy.model import load_checkpoint
 from occupancy.model.network import prepare_views
 from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError, load_manifest
 from occupancy.precision import resolve_precision
+from occupancy_cli.main import main as occupancy_main
 from occupancy_client.protocol import look_at
 
 SOURCE_POSES = (0, 7, 14, 3, 10)
@@ -344,12 +343,7 @@ def tiny_export(tmp_path_factory):
     torch.manual_seed(0)
     save_checkpoint(root / "model.pt", build_model(ModelConfig.from_config(cfg)), None, 0, cfg)
     out = root / "export"
-    subprocess.run(
-        [sys.executable, "-m", "occupancy_cli", "export", "--model", str(root / "model.pt"), "--out", str(out)],
-        check=True,
-        timeout=300,
-        capture_output=True,
-    )
+    occupancy_main(["export", "--model", str(root / "model.pt"), "--out", str(out)])
     return root / "model.pt", out
 
 
@@ -398,8 +392,7 @@ def test_engine_serves_a_model_that_reads_the_source_colours(tmp_path, scene, co
     net = build_model(ModelConfig.from_config(cfg)).eval()
     save_checkpoint(tmp_path / "model.pt", net, None, 0, cfg)
     out = tmp_path / "export"
-    export = [sys.executable, "-m", "occupancy_cli", "export", "--model", str(tmp_path / "model.pt"), "--out", str(out)]
-    subprocess.run(export, check=True, timeout=300, capture_output=True)
+    occupancy_main(["export", "--model", str(tmp_path / "model.pt"), "--out", str(out)])  # the command's main()
     assert load_manifest(out)["model_config"]["point_colours"] is True
     engine = OccupancyEngine(out, precision="fp32", onnx_precision="fp32")
     sources = _sources(scene, 3)
@@ -420,14 +413,11 @@ def test_int8_export_is_checksummed_close_to_fp32_and_chosen_by_auto(tmp_path, s
     asking int8 of a folder without it is refused, naming the setting."""
     checkpoint, plain = tiny_export
     out = tmp_path / "int8"
-    subprocess.run(
+    occupancy_main(
         [
-            *(sys.executable, "-m", "occupancy_cli", "export", "--model", str(checkpoint), "--out", str(out)),
+            *("export", "--model", str(checkpoint), "--out", str(out)),
             *("--int8-calibration", str(sim_dataset), "--calibration-scenes", "1"),
-        ],
-        check=True,
-        timeout=300,
-        capture_output=True,
+        ]
     )
     manifest = load_manifest(out)
     assert manifest["int8"]["files"] == {"volume.onnx": "volume.int8.onnx"}
