@@ -202,8 +202,10 @@ def _normalise(engine: OccupancyEngine, images_u8: torch.Tensor) -> torch.Tensor
 
 
 def _model_size_views(engine: OccupancyEngine, scene, names: list[str], images: list[np.ndarray]):
-    """(images uint8 (V, 3, H, W) at the model size, their SourceViews) of `names`' images of `scene`."""
-    views = prepare_views([scene.camera(n) for n in names], images, engine.image_width, engine.image_height)
+    """(images uint8 (V, 3, H, W) at the model size, cropped as the engine crops them, their SourceViews) of
+    `names`' images of `scene`."""
+    cameras = [scene.camera(n) for n in names]
+    views = prepare_views(cameras, images, engine.image_width, engine.image_height, engine.workspace)
     return (views.images * 255).round().to(torch.uint8), views
 
 

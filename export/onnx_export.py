@@ -163,9 +163,8 @@ def quantize_int8(out: Path, net: OccupancyNet, data: str | Path, scenes: int) -
     for scene in load_dataset(data, "train", limit=scenes):
         for setting in EVAL_SOURCE_SETTINGS:
             names = setting_cameras(scene, setting)
-            sv = prepare_views(
-                [scene.camera(n) for n in names], [scene.rgb(n) for n in names], cfg.image_width, cfg.image_height
-            )
+            cameras, images = [scene.camera(n) for n in names], [scene.rgb(n) for n in names]
+            sv = prepare_views(cameras, images, cfg.image_width, cfg.image_height, net.grid)  # as the engine serves
             normalised = net.normalize(sv.images).numpy()
             sample = {
                 "encoder.onnx": {"images": normalised},

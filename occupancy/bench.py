@@ -384,7 +384,7 @@ def _onnx_vs_torch(engine: OccupancyEngine, model_dir: Path, views, runs: int) -
     net, _ = load_checkpoint(ckpt)
     cfg = net.config
     cameras, images = [v.camera for v in views], [v.image_rgb for v in views]
-    sv = prepare_views(cameras, images, cfg.image_width, cfg.image_height, (cfg.bounds_min, cfg.bounds_max))
+    sv = prepare_views(cameras, images, cfg.image_width, cfg.image_height, net.grid)
     norm = net.normalize(sv.images)
     inputs = {"images": sv.images.numpy(), "projection": sv.projection.numpy(), "image_size": sv.image_size.numpy()}
 

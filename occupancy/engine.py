@@ -394,7 +394,7 @@ class OccupancyEngine:
                 [v.image_rgb for v in views],
                 self.image_width,
                 self.image_height,
-                (self.workspace.bounds_min, self.workspace.bounds_max),
+                self.workspace,
             )
             images = sv.images.numpy()
         refinement = None

@@ -159,7 +159,7 @@ class ModelPredictor:
         cfg = self.net.config
         cameras = [scene.camera(n) for n in sources] if cameras is None else cameras
         images = [scene.rgb(n) for n in sources]
-        views = prepare_views(cameras, images, cfg.image_width, cfg.image_height, (cfg.bounds_min, cfg.bounds_max))
+        views = prepare_views(cameras, images, cfg.image_width, cfg.image_height, self.net.grid)
         if self.pose_prior is not None:
             views, _ = refine_views(views, self.pose_prior)
         volume = self.net.encode_volume(views).float()

@@ -407,7 +407,7 @@ def step_views(batch: TrainBatch, net: OccupancyNet, exact_poses: bool = False) 
     images = [aug.image(scene.rgb(n)) for n in batch.source_names]
     cfg = net.config
     cameras = [aug.camera(c) for c in cameras]
-    return prepare_views(cameras, images, cfg.image_width, cfg.image_height, (cfg.bounds_min, cfg.bounds_max))
+    return prepare_views(cameras, images, cfg.image_width, cfg.image_height, net.grid)
 
 
 def prepare_batch(batch: TrainBatch, sampler: TrainSampler, cfg: TrainOptions, net: OccupancyNet, gen: torch.Generator):

@@ -288,3 +288,25 @@ def test_record_eval_writes_the_folders_own_figures_and_refuses_others(distilled
         occupancy_main(["record-eval", "--model", str(model)])
     assert "give --eval, --int8-eval or both" in str(refused.value.code)
     assert load_manifest(model)["int8"]["eval"]["rows"] == served
+
+
+def test_the_students_views_are_cropped_as_the_engine_crops_them(sim_dataset):
+    """A far, wide-angle source (the box fills a small part of its image): the distiller's model-size views are the
+    engine's, crop included, so the student learns from the inputs it will be served."""
+    from occupancy.camera import intrinsics_from_fov
+    from occupancy_client.protocol import look_at
+    from occupancy_export.distill import _model_size_views
+
+    engine = OccupancyEngine(DEFAULT_MODEL_DIR, precision="fp32", onnx_precision="fp32")
+    scene = Scene.load(sim_dataset / "scene_0002")
+    name = scene.find("eye_left", 7)[0]
+    eye = scene.camera(name)
+    K = intrinsics_from_fov(eye.width, eye.height, 100.0, eye.width / 2, eye.height / 2)
+    wide = replace(eye, K=K, T_world_cam=look_at(np.array([-1.1, 0.0, 0.7]), np.array([0.0, 0.0, 0.1])))
+    scene.cameras[name] = replace(scene.cameras[name], camera=wide)
+    images_u8, views = _model_size_views(engine, scene, [name], [scene.rgb(name)])
+    served = engine.encode([SourceView(scene.rgb(name), wide)]).views
+    whole = wide.resized(engine.image_width, engine.image_height)
+    assert not np.allclose(views.cameras[0].K, whole.K), "the view is cropped before the resize"
+    assert torch.equal(views.projection, served.projection)
+    assert torch.equal(images_u8, (served.images * 255).round().to(torch.uint8))

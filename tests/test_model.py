@@ -518,7 +518,9 @@ def test_prepare_views_crops_a_far_wide_view_to_the_workspace_and_leaves_a_frami
     """A view whose image holds the workspace box with room to spare is cropped to the box's window before the
     resize: the box's corners then span most of the model image, and every pixel keeps its colour at the projection
     of the same world point; a view that the box overflows is the same with and without the workspace."""
-    box = ((-0.3, -0.4, 0.0), (0.3, 0.4, 0.3))
+    from occupancy.grid import WorkspaceGrid
+
+    box = WorkspaceGrid((-0.3, -0.4, 0.0), (0.3, 0.4, 0.3), 0.02)
     corners = np.array([[x, y, z] for x in (-0.3, 0.3) for y in (-0.4, 0.4) for z in (0.0, 0.3)])
     width, height = 192, 108
     wide = Camera(intrinsics_from_fov(1280, 720, 100.0, 640, 360), 1280, 720,

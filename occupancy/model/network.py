@@ -45,10 +45,11 @@ class SourceViews:
 
 
 def prepare_views(
-    cameras: list[Camera], images_rgb: list[np.ndarray], width: int, height: int, workspace=None
+    cameras: list[Camera], images_rgb: list[np.ndarray], width: int, height: int, workspace: WorkspaceGrid | None = None
 ) -> SourceViews:
     """Undistort (cv2), crop and resize RGB uint8 images (H, W, 3) to (width, height), adjusting K (resize by the
-    half-pixel rule). workspace: (bounds_min, bounds_max) of the model's box (m, world): each view is first cropped
+    half-pixel rule). workspace: the model's grid (its box, m, world; `OccupancyNet.grid`, the engine's
+    `workspace`): each view is first cropped
     to the window of its image that holds the box (`camera.workspace_window`, at the model's aspect ratio), so that
     a far or wide-angle camera shows the box at the scale of one that frames it; a view that frames the box already
     is left whole. None: whole images."""
@@ -56,7 +57,9 @@ def prepare_views(
     for cam, rgb in zip(cameras, images_rgb, strict=True):
         rgb = cam.undistort_image(rgb)
         cam = cam.undistorted()
-        window = None if workspace is None else workspace_window(cam, *workspace, width / height)
+        window = None
+        if workspace is not None:
+            window = workspace_window(cam, workspace.bounds_min, workspace.bounds_max, width / height)
         if window is not None:
             x0, y0, w, h = window
             try:
