@@ -48,8 +48,11 @@ def side_by_side(loop: Callable, arg_lists: list[tuple]) -> None:
             future.result()
 
 
-def run_in_parts(loop: Callable, items: np.ndarray, *args, min_part: int = 1024) -> None:
-    """loop(part, *args) on consecutive parts of the index array `items`, side by side (`side_by_side`), one part
-    per torch thread and each of at least min_part items (one part when there are fewer)."""
-    parts = np.array_split(items, max(min(torch.get_num_threads(), len(items) // min_part), 1))
+def run_in_parts(loop: Callable, items: np.ndarray, *args, min_part: int = 1024, interleaved: bool = False) -> None:
+    """loop(part, *args) on parts of the index array `items`, side by side (`side_by_side`), one part per torch
+    thread and each of at least min_part items (one part when there are fewer). The parts are consecutive runs of
+    `items`, or with `interleaved` every n-th item (part i: items[i::n]), which balances the threads where the work
+    per item varies smoothly along `items` (rays in pixel order: the image's lower half may hold all the objects)."""
+    n = max(min(torch.get_num_threads(), len(items) // min_part), 1)
+    parts = [items[i::n] for i in range(n)] if interleaved else np.array_split(items, n)
     side_by_side(loop, [(part, *args) for part in parts])

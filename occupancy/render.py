@@ -289,7 +289,7 @@ class AlphaGridMarch:
     """What ray marching reads from one alpha grid (nx, ny, nz) on `grid`, built once for any number of cameras:
     the grid as float32 and the samples a ray may jump over (`skip_samples`: more than a voxel per axis from any
     alpha > ALPHA_SKIP, so alpha 0). Rays run through a compiled loop (`_march_rays`), one ray at a time, in
-    parts on torch's thread count (the loop releases the GIL).
+    interleaved parts on torch's thread count (the loop releases the GIL).
     """
 
     def __init__(self, alpha_grid: torch.Tensor, grid: WorkspaceGrid, spacing: float):
@@ -300,7 +300,7 @@ class AlphaGridMarch:
         self.skip = None if self.empty else skip_samples(active, grid.voxel_size, spacing).numpy()
 
     def _run(self, rays: np.ndarray, *args) -> None:
-        run_in_parts(_march_rays, rays, *args)
+        run_in_parts(_march_rays, rays, *args, interleaved=True)
 
     def march(
         self, origins: np.ndarray, dirs: np.ndarray, exact_alpha=None, min_exact_alpha: float = 0.0

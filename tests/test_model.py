@@ -7,7 +7,12 @@ import torch
 from occupancy.camera import Camera, intrinsics_from_fov
 from occupancy.config import ModelConfig, load_config
 from occupancy.model import build_model
-from occupancy.model.cost_volume import cost_volume_numpy, point_colour_channels, point_colour_stats
+from occupancy.model.cost_volume import (
+    cost_volume_numpy,
+    mlp_input_rows,
+    point_colour_channels,
+    point_colour_stats,
+)
 from occupancy.model.network import SourceViews, prepare_views
 from occupancy.model.renderer import FrozenField, linear_relu, padded_rows
 from occupancy.render import composite, depth_rule, march_alpha_grid, sample_rays, skip_samples
@@ -264,6 +269,37 @@ def test_point_colour_stats_at_a_cross_of_taps_with_the_view_share():
     assert stats[1, 15:30].abs().max() == 0  # one view: no variance
     single = point_colour_stats(points, images, projection, size)
     torch.testing.assert_close(single, stats[:, [0, 5, 10, 15, 20, 25]], atol=0, rtol=0)
+
+
+@pytest.mark.parametrize("colours", [False, True])
+def test_compiled_mlp_rows_are_the_fields_features_and_position(tiny_net, tiny_colour_net, colours):
+    """`mlp_input_rows` gives the columns `NeuralField.point_features` and `normalized_position` give, at points inside
+    the box, past its faces (border clamp) and behind the cameras (no colour), at the field's taps and view share."""
+    net = tiny_colour_net if colours else tiny_net
+    field = net.field
+    views = _views(net, 3)
+    with torch.inference_mode():
+        volume = net.encode_volume(views).float()
+        inside = torch.rand(3000, 3) * torch.tensor([0.6, 0.8, 0.3]) + torch.tensor([-0.3, -0.4, 0.0])
+        outside = torch.tensor([[-0.5, 0.0, 0.1], [0.0, 0.6, -0.2], [0.31, -0.41, 0.35], [-3.0, 0.0, 0.5]])
+        points = torch.cat([inside, outside])
+        pos = field.normalized_position(points)
+        expected = torch.cat([field.point_features(volume, pos, points, views), pos], dim=-1).numpy()
+    xyzc = np.ascontiguousarray(volume[0].permute(1, 2, 3, 0).numpy())
+    colour_args = (views.images.numpy(), views.projection.numpy(), views.image_size.numpy()) if colours else ()
+    rows = mlp_input_rows(
+        points.numpy(),
+        xyzc,
+        field.volume_origin.numpy(),
+        field.volume_extent.numpy(),
+        *colour_args,
+        patch_px=field.point_colour_patch_px,
+        share_of_views=field.point_colour_share_of,
+    )
+    assert rows.shape == expected.shape == (len(points), field.mlp.in_channels)
+    np.testing.assert_allclose(rows, expected, atol=2e-5, rtol=0)
+    with pytest.raises(ValueError, match="rows must be"):
+        mlp_input_rows(points.numpy(), xyzc, field.volume_origin.numpy(), field.volume_extent.numpy(), rows=rows[:10])
 
 
 def test_colour_field_is_invariant_to_view_order_and_runs_one_to_five_views(tiny_colour_net):

@@ -281,9 +281,170 @@ def cost_volume_numpy(
     return out.reshape(1, len(out), *grid_shape)
 
 
+@compiled
+def _mlp_rows_at(
+    indices, points, volume, lo, size, images, image_hw, projection, image_size, taps, share_of_views, min_depth, rows
+):  # pragma: no cover - compiled; covered through mlp_input_rows
+    """rows[i] for each point i of `indices` of points (N, 3) float32 (world): the trilinear features of `volume`
+    (nx, ny, nz, C) channels-last over the box lo (3,) + size (3,) (grid_sample's trilinear rule, border padding,
+    align_corners=False),
+    then with V > 0 views `point_colour_stats`' columns at the K pixel offsets `taps` (K, 2), then the position
+    normalised to [-1, 1] over the box. images (V, 3, H * W) flat with image_hw their (H, W), projection (V, 3, 4)
+    in pixels of the (W, H) of image_size (V, 2). float32 throughout, in the torch path's order of operations."""
+    nx, ny, nz, n_ch = volume.shape
+    flat = volume.reshape(-1)
+    n_views, n_taps = projection.shape[0], taps.shape[0]
+    n_stats = 3 * n_taps
+    ih, iw = np.float32(image_hw[0]), np.float32(image_hw[1])
+    samples = np.zeros((max(n_views, 1), max(n_stats, 1)), np.float32)
+    seen = np.zeros(max(n_views, 1), np.bool_)
+    offsets = np.zeros(4, np.int64)
+    weights = np.zeros(4, np.float32)
+    one, two, half, zero = np.float32(1.0), np.float32(2.0), np.float32(0.5), np.float32(0.0)
+    # grid_sample's voxel coordinate ((p_normalised + 1) n - 1) / 2 is (p - lo) n / size - 1/2, clamped (border)
+    sx, sy, sz = np.float32(nx) / size[0], np.float32(ny) / size[1], np.float32(nz) / size[2]
+    mx, my, mz = np.float32(nx - 1), np.float32(ny - 1), np.float32(nz - 1)
+    for i in indices:
+        row = rows[i]
+        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+        cx = min(max((px - lo[0]) * sx - half, zero), mx)
+        cy = min(max((py - lo[1]) * sy - half, zero), my)
+        cz = min(max((pz - lo[2]) * sz - half, zero), mz)
+        x0, y0, z0 = int(cx), int(cy), int(cz)
+        fx, fy, fz = cx - np.float32(x0), cy - np.float32(y0), cz - np.float32(z0)
+        gx, gy, gz = one - fx, one - fy, one - fz
+        x1, y1, z1 = min(x0 + 1, nx - 1), min(y0 + 1, ny - 1), min(z0 + 1, nz - 1)
+        b000, b001 = ((x0 * ny + y0) * nz + z0) * n_ch, ((x0 * ny + y0) * nz + z1) * n_ch
+        b010, b011 = ((x0 * ny + y1) * nz + z0) * n_ch, ((x0 * ny + y1) * nz + z1) * n_ch
+        b100, b101 = ((x1 * ny + y0) * nz + z0) * n_ch, ((x1 * ny + y0) * nz + z1) * n_ch
+        b110, b111 = ((x1 * ny + y1) * nz + z0) * n_ch, ((x1 * ny + y1) * nz + z1) * n_ch
+        w000, w001, w010, w011 = gx * gy * gz, gx * gy * fz, gx * fy * gz, gx * fy * fz
+        w100, w101, w110, w111 = fx * gy * gz, fx * gy * fz, fx * fy * gz, fx * fy * fz
+        for ch in range(n_ch):
+            row[ch] = (
+                w000 * flat[b000 + ch]
+                + w001 * flat[b001 + ch]
+                + w010 * flat[b010 + ch]
+                + w011 * flat[b011 + ch]
+                + w100 * flat[b100 + ch]
+                + w101 * flat[b101 + ch]
+                + w110 * flat[b110 + ch]
+                + w111 * flat[b111 + ch]
+            )
+        col = n_ch
+        if n_views > 0:
+            count = zero
+            for v in range(n_views):
+                p = projection[v]
+                xs = p[0, 3] + p[0, 0] * px + p[0, 1] * py + p[0, 2] * pz
+                ys = p[1, 3] + p[1, 0] * px + p[1, 1] * py + p[1, 2] * pz
+                zs = p[2, 3] + p[2, 0] * px + p[2, 1] * py + p[2, 2] * pz
+                u_px, v_px = xs / max(zs, min_depth), ys / max(zs, min_depth)
+                size_u, size_v = image_size[v, 0], image_size[v, 1]
+                seen[v] = zs > min_depth and -half <= u_px <= size_u - half and -half <= v_px <= size_v - half
+                if not seen[v]:
+                    continue
+                count += one
+                for k in range(n_taps):
+                    gu = (two * (u_px + taps[k, 0]) + one) / size_u - one
+                    gv = (two * (v_px + taps[k, 1]) + one) / size_v - one
+                    _bilinear_taps(((gu + one) * iw - one) / two, ((gv + one) * ih - one) / two,
+                                   image_hw[0], image_hw[1], 1, offsets, weights)  # fmt: skip
+                    for c in range(3):
+                        g = images[v, c]
+                        samples[v, c * n_taps + k] = (
+                            weights[0] * g[offsets[0]]
+                            + weights[1] * g[offsets[1]]
+                            + weights[2] * g[offsets[2]]
+                            + weights[3] * g[offsets[3]]
+                        )
+            denom = max(count, one)
+            for s in range(n_stats):  # masked_mean_var's sums, in its order of views
+                total = zero
+                for v in range(n_views):
+                    if seen[v]:
+                        total += samples[v, s]
+                mean = total / denom
+                spread = zero
+                for v in range(n_views):
+                    if seen[v]:
+                        d = samples[v, s] - mean
+                        spread += d * d
+                row[col + s] = mean
+                row[col + n_stats + s] = spread / denom
+            col += 2 * n_stats
+            if share_of_views > 0:
+                row[col] = count / np.float32(share_of_views)
+                col += 1
+        row[col] = (px - lo[0]) / size[0] * two - one
+        row[col + 1] = (py - lo[1]) / size[1] * two - one
+        row[col + 2] = (pz - lo[2]) / size[2] * two - one
+
+
+def mlp_input_rows(
+    points_world: np.ndarray,
+    volume_xyzc: np.ndarray,
+    lo: np.ndarray,
+    size: np.ndarray,
+    images: np.ndarray | None = None,
+    projection: np.ndarray | None = None,
+    image_size: np.ndarray | None = None,
+    patch_px: float = 0.0,
+    share_of_views: int = 0,
+    rows: np.ndarray | None = None,
+) -> np.ndarray:
+    """The renderer MLP's input rows at world points (N, 3), in one compiled pass (`compiled.run_in_parts`): the
+    trilinear features of the neural volume as `NeuralField.sample_volume` reads them, from its channels-last copy
+    volume_xyzc (nx, ny, nz, C) over the box lo + size (m, world); with images (V, 3, H, W) in [0, 1],
+    projection (V, 3, 4) and image_size (V, 2), `point_colour_stats(patch_px, share_of_views)`; then the position
+    normalised to [-1, 1] -> (N, C [+ colour columns] + 3) float32, the first N rows of `rows` where given."""
+    colours = images is not None
+    n_views = len(images) if colours else 0
+    taps = np.array(point_colour_taps(patch_px) if colours else np.zeros((0, 2)), np.float32).reshape(-1, 2)
+    n_cols = volume_xyzc.shape[3] + (point_colour_channels(patch_px, share_of_views > 0) if colours else 0) + 3
+    points = np.ascontiguousarray(points_world, np.float32)
+    out = np.empty((len(points), n_cols), np.float32) if rows is None else rows
+    if out.shape[0] < len(points) or out.shape[1] != n_cols or out.dtype != np.float32 or not out.flags.c_contiguous:
+        raise ValueError(f"rows must be C-contiguous float32 (>= {len(points)}, {n_cols}), got {out.dtype} {out.shape}")
+    if colours:
+        images_flat = np.ascontiguousarray(images, np.float32).reshape(n_views, 3, -1)
+        image_hw = np.array(images.shape[2:], np.int64)
+        projection = np.ascontiguousarray(projection, np.float32)
+        image_size = np.ascontiguousarray(image_size, np.float32)
+    else:
+        images_flat, image_hw = np.zeros((0, 3, 1), np.float32), np.ones(2, np.int64)
+        projection, image_size = np.zeros((0, 3, 4), np.float32), np.zeros((0, 2), np.float32)
+    run_in_parts(
+        _mlp_rows_at,
+        np.arange(len(points)),
+        points,
+        np.ascontiguousarray(volume_xyzc, np.float32),
+        np.ascontiguousarray(lo, np.float32),
+        np.ascontiguousarray(size, np.float32),
+        images_flat,
+        image_hw,
+        projection,
+        image_size,
+        taps,
+        int(share_of_views),
+        np.float32(MIN_DEPTH_M),
+        out,
+    )
+    return out[: len(points)]
+
+
 def compile_cost_volume() -> None:
-    """Compile `_cost_volume_at` (a few seconds, once per process) on a one-voxel volume, so that a server's first
-    request does not pay for it."""
+    """Compile `_cost_volume_at` and `_mlp_rows_at` (a few seconds, once per process) on a one-voxel volume, so that a
+    server's first request does not pay for them."""
+    mlp_input_rows(
+        np.zeros((1, 3), np.float32),
+        np.zeros((1, 1, 1, 1), np.float32),
+        np.zeros(3, np.float32),
+        np.ones(3, np.float32),
+        np.zeros((1, 3, 2, 2), np.float32),
+        np.array([[[1.0, 0.0, 1.0, 0.0], [0.0, 1.0, 1.0, 0.0], [0.0, 0.0, 1.0, 0.0]]], np.float32),
+        np.array([[2.0, 2.0]], np.float32),
+    )
     cost_volume_numpy(
         np.zeros((1, 1, 2, 2), np.float32),
         np.zeros((1, 3, 2, 2), np.float32),

@@ -12,7 +12,12 @@ from torch import nn
 
 from occupancy.config import ModelConfig
 from occupancy.grid import WorkspaceGrid
-from occupancy.model.cost_volume import point_colour_channels, point_colour_names, point_colour_stats
+from occupancy.model.cost_volume import (
+    mlp_input_rows,
+    point_colour_channels,
+    point_colour_names,
+    point_colour_stats,
+)
 
 SIGMA_BIAS_INIT = -5.0
 MIN_POINTS_PER_THREAD = 4096
@@ -263,10 +268,11 @@ class FrozenField:
     """Inference-only alpha of a NeuralField, the weights of what answers its density (`NeuralField.density_mlp`)
     snapshotted once in one dtype (bf16 or fp32).
 
-    The same function as `NeuralField.alpha` (under bf16 autocast for bf16), about 2x faster on the CPU: the weights are
-    cast once instead of at every call, each trunk layer is one fused linear + ReLU kernel (`linear_relu`), and the
-    points go through in cache-sized batches. The trilinear sampling of the volume stays fp32 (3x faster than bf16
-    on the CPU, and bf16 would round the positions).
+    The same function as `NeuralField.alpha` (under bf16 autocast for bf16), several times faster on the CPU: the
+    MLP's input rows (volume features, source colour statistics, position) come from one compiled pass
+    (`cost_volume.mlp_input_rows`) instead of a dozen tensor operations, the weights are cast once instead of at every
+    call, each trunk layer is one fused linear + ReLU kernel (`linear_relu`), and the points go through in
+    cache-sized batches. The inputs stay fp32 until the MLP (bf16 would round the positions).
     """
 
     def __init__(self, field: NeuralField, dtype: torch.dtype):
@@ -275,28 +281,67 @@ class FrozenField:
         self.field, self.dtype = field, dtype
         self.trunk = [(m.weight.detach().to(dtype).contiguous(), m.bias.detach().to(dtype)) for m in linears]
         self.sigma = (mlp.sigma.weight.detach().to(dtype).contiguous(), mlp.sigma.bias.detach().to(dtype))
+        self.n_inputs = mlp.in_channels
+        self._channels_last: tuple[torch.Tensor, np.ndarray] | None = None  # the last volume and its copy
 
     def density(self, features: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
-        """features (N, C) float32, position (N, 3) in [-1, 1] -> sigma (N,) float32 >= 0.
+        """features (N, C) float32, position (N, 3) in [-1, 1] -> sigma (N,) float32 >= 0."""
+        return self.density_of_rows(torch.cat([features, position], dim=-1).float().numpy(), len(features))
 
-        The rows are padded to `padded_rows(N)`: oneDNN builds a kernel for every new row count (about 0.4 ms per
-        layer), and a request's MLP calls come in ever new sizes.
+    def density_of_rows(self, rows: np.ndarray, n: int) -> torch.Tensor:
+        """sigma (n,) float32 >= 0 of the MLP's first n input rows (>= n, inputs) float32.
+
+        The batch is padded to `padded_rows(n)` rows (zeros past `rows`): oneDNN builds a kernel for every new row
+        count (about 0.4 ms per layer), and a request's MLP calls come in ever new sizes.
         """
-        n = len(features)
-        h = torch.cat([features, position], dim=-1).to(self.dtype)
-        h = F.pad(h, (0, 0, 0, padded_rows(n) - n))
+        h = torch.from_numpy(rows)
+        padded = padded_rows(n)
+        h = F.pad(h[:n], (0, 0, 0, padded - n)) if len(h) < padded else h[:padded]
+        h = h.to(self.dtype)
         for weight, bias in self.trunk:
             h = linear_relu(h, weight, bias)
         return F.softplus(F.linear(h, *self.sigma)[:n].squeeze(-1).float())
 
+    def volume_channels_last(self, volume: torch.Tensor) -> np.ndarray:
+        """The float32 (nx, ny, nz, C) copy of a neural volume (1, C, nx, ny, nz) that `mlp_input_rows` reads,
+        made once per volume (the last one is kept; volumes are not changed in place once encoded)."""
+        cached = self._channels_last
+        if cached is not None and cached[0] is volume:
+            return cached[1]
+        xyzc = np.ascontiguousarray(volume[0].detach().float().permute(1, 2, 3, 0).numpy())
+        self._channels_last = (volume, xyzc)
+        return xyzc
+
     @torch.inference_mode()
     def alpha(self, volume: torch.Tensor, points_world: torch.Tensor, views=None) -> torch.Tensor:
         """alpha (N,) float32 at world points (N, 3) of a float32 volume (1, C, nx, ny, nz) (and the source `views`
-        where the field reads their colours)."""
-        out = torch.empty(len(points_world), dtype=torch.float32)
-        for s in range(0, len(points_world), INFERENCE_CHUNK):
-            chunk = points_world[s : s + INFERENCE_CHUNK].float()
-            pos = self.field.normalized_position(chunk)
-            sigma = self.density(self.field.point_features(volume, pos, chunk, views), pos)
-            out[s : s + INFERENCE_CHUNK] = 1.0 - torch.exp(-sigma)
+        where the field reads their colours). CPU tensors only."""
+        field = self.field
+        if field.point_colours and views is None:
+            raise ValueError("this field reads the source views' colours at every point: pass the source views")
+        xyzc = self.volume_channels_last(volume)
+        colours = (
+            (views.images.numpy(), views.projection.numpy(), views.image_size.numpy()) if field.point_colours else ()
+        )
+        lo, size = field.volume_origin.numpy(), field.volume_extent.numpy()
+        points = points_world.detach().float().numpy()
+        n_points = len(points)
+        out = torch.empty(n_points, dtype=torch.float32)
+        rows = np.zeros((padded_rows(min(n_points, INFERENCE_CHUNK)), self.n_inputs), np.float32)
+        for s in range(0, n_points, INFERENCE_CHUNK):
+            chunk = points[s : s + INFERENCE_CHUNK]
+            n = len(chunk)
+            mlp_input_rows(
+                chunk,
+                xyzc,
+                lo,
+                size,
+                *colours,
+                patch_px=field.point_colour_patch_px,
+                share_of_views=field.point_colour_share_of,
+                rows=rows,
+            )
+            rows[n : padded_rows(n)] = 0.0
+            sigma = self.density_of_rows(rows, n)
+            out[s : s + n] = 1.0 - torch.exp(-sigma)
         return out
