@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from occupancy.camera import Camera
+from occupancy.compiled import map_side_by_side
 from occupancy.data import DataError, head_pose_index, load_dataset, load_split, setting_cameras
 from occupancy.engine import OccupancyEngine, SourceView, decode_image
 from occupancy.model_files import DEFAULT_MODEL_DIR
@@ -64,8 +65,10 @@ def png_views(scene, names: list[str]) -> list[tuple[bytes, Camera]]:
 
 
 def decoded(views: list[tuple[bytes, Camera]]) -> list[SourceView]:
-    """`png_views` decoded as the service decodes a request's images."""
-    return [SourceView(decode_image(data, ("views", i, "image")), cam) for i, (data, cam) in enumerate(views)]
+    """`png_views` decoded as the service decodes a request's images (side by side)."""
+    items = [(data, ("views", i, "image")) for i, (data, _) in enumerate(views)]
+    images = map_side_by_side(lambda item: decode_image(*item), items)
+    return [SourceView(rgb, cam) for rgb, (_, cam) in zip(images, views, strict=True)]
 
 
 def standard_request(engine: OccupancyEngine, views, depth_cam, points, reference: bool = False):

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from occupancy.compiled import compiled
+from occupancy.compiled import compiled, run_in_parts
 from occupancy_client.protocol import invert_pose
 
 ORTHONORMAL_TOL = 1e-4
@@ -511,17 +511,18 @@ def project_points_torch(points_world: torch.Tensor, projection: torch.Tensor) -
 
 @compiled
 def _count_lattice_views(
-    x, y, z, projection, image_size, surface, surface_offset, surface_tol, out
+    rows, x, y, z, projection, image_size, surface, surface_offset, surface_tol, out
 ):  # pragma: no cover - compiled; covered through lattice_view_count
-    """out[i, j, k] += the views v whose image area holds lattice point (x[i], y[j], z[k]), in front of the camera;
-    with a non-empty `surface`, only where the point's z-depth is at most surface[surface_offset[v] + row * W + col]
-    + surface_tol at its nearest pixel. float32 throughout, summed in project_points_torch's order."""
+    """out[i, j, k] += the views v whose image area holds lattice point (x[i], y[j], z[k]), in front of the camera,
+    for i in `rows`; with a non-empty `surface`, only where the point's z-depth is at most
+    surface[surface_offset[v] + row * W + col] + surface_tol at its nearest pixel. float32 throughout, summed in
+    project_points_torch's order."""
     half, min_depth = np.float32(0.5), np.float32(MIN_DEPTH_M)
     for v in range(projection.shape[0]):
         p = projection[v]
         w, h = image_size[v, 0], image_size[v, 1]
         u_max, v_max = w - half, h - half
-        for i in range(x.shape[0]):
+        for i in rows:
             a0 = p[0, 3] + p[0, 0] * x[i]
             a1 = p[1, 3] + p[1, 0] * x[i]
             a2 = p[2, 3] + p[2, 0] * x[i]
@@ -557,8 +558,9 @@ def lattice_view_count(
     (nx, ny, nz) int32.
 
     The same float32 arithmetic, in the same order, as `in_image_mask` of `project_points_torch` at every point, in
-    one compiled pass without (V, N) temporaries. With `surface_depth`, V z-depth maps (H_v, W_v) (inf where
-    nothing), a view counts only where the point's z-depth is at most its nearest pixel's depth + surface_tol.
+    one compiled pass without (V, N) temporaries, its x rows split over the threads. With `surface_depth`, V z-depth
+    maps (H_v, W_v) (inf where nothing), a view counts only where the point's z-depth is at most its nearest pixel's
+    depth + surface_tol.
     """
     x, y, z = (np.ascontiguousarray(a, np.float32) for a in axes_world)
     out = np.zeros((len(x), len(y), len(z)), np.int32)
@@ -568,8 +570,19 @@ def lattice_view_count(
     else:
         surface = np.concatenate([np.asarray(d, np.float32).ravel() for d in surface_depth])
         offset = np.cumsum([0] + [d.size for d in surface_depth[:-1]]).astype(np.int64)
-    _count_lattice_views(
-        x, y, z, np.ascontiguousarray(projection, np.float32), sizes, surface, offset, np.float32(surface_tol), out
+    run_in_parts(
+        _count_lattice_views,
+        np.arange(len(x)),
+        x,
+        y,
+        z,
+        np.ascontiguousarray(projection, np.float32),
+        sizes,
+        surface,
+        offset,
+        np.float32(surface_tol),
+        out,
+        min_part=8,
     )
     return out
 

@@ -1,10 +1,10 @@
 """The compiled loops (numba): the decorator, with an on-disk cache where one can be written, and the threads
-they run on (the work split into parts, side by side)."""
+they run on (the work split into parts, side by side), which also run other calls that release the GIL."""
 
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 
 import numba
@@ -56,3 +56,17 @@ def run_in_parts(loop: Callable, items: np.ndarray, *args, min_part: int = 1024,
     n = max(min(torch.get_num_threads(), len(items) // min_part), 1)
     parts = [items[i::n] for i in range(n)] if interleaved else np.array_split(items, n)
     side_by_side(loop, [(part, *args) for part in parts])
+
+
+def map_side_by_side(call: Callable, items: Sequence) -> list:
+    """[call(item) for item in items], up to torch's thread count at once (`worker_pool`), for calls that release the
+    GIL (image decoders). All calls end before it returns; an exception is the first item's, in the items' order."""
+    workers = max(min(torch.get_num_threads(), len(items)), 1)
+    if workers == 1:
+        return [call(item) for item in items]
+    futures = [worker_pool(workers).submit(call, item) for item in items]
+    errors = [f.exception() for f in futures]  # waits for each
+    first = next((e for e in errors if e is not None), None)
+    if first is not None:
+        raise first
+    return [f.result() for f in futures]

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from occupancy.camera import Camera, CameraError, FrameTransform, rotation_angle_deg, validate_pose
+from occupancy.compiled import map_side_by_side
 from occupancy.deadline import NO_DEADLINE, Deadline
 from occupancy.engine import (
     CollisionResult,
@@ -425,12 +426,14 @@ class EngineAdapter:
         timing = dict(req.timing_ms)
         eng = self.engine
         t0 = time.perf_counter()
-        sources = []
-        for v in req.views:
-            deadline.check("decode")
+        deadline.check("decode")
+
+        def decode(v) -> np.ndarray:
             with engine_errors(renames=v.renames):
-                rgb = decode_image(v.image, ("views", v.index, "image"), self.limits.max_image_pixels)
-            sources.append(SourceView(rgb, v.camera))
+                return decode_image(v.image, ("views", v.index, "image"), self.limits.max_image_pixels)
+
+        images = map_side_by_side(decode, req.views)  # the decoders release the GIL
+        sources = [SourceView(rgb, v.camera) for rgb, v in zip(images, req.views, strict=True)]
         timing["decode"] = timing.get("decode", 0.0) + 1000.0 * (time.perf_counter() - t0)
         try:
             with engine_errors(renames=[r for v in req.views for r in v.renames]):

@@ -144,6 +144,41 @@ def test_a_compiled_loop_runs_where_numba_finds_no_place_for_its_cache():
     assert compiled(namespace["add_one"])(1) == 2
 
 
+def test_parts_and_maps_side_by_side_cover_every_item_once_and_report_the_first_error():
+    """run_in_parts (consecutive or interleaved) hands each item to exactly one part; map_side_by_side keeps the
+    items' order and, where calls fail, raises the earliest item's error after every call has ended."""
+    import threading
+    import time
+
+    from occupancy.compiled import map_side_by_side, run_in_parts
+
+    torch.set_num_threads(2)
+    lock = threading.Lock()
+
+    def count(part, out):
+        with lock:
+            out[part] += 1
+
+    for interleaved in (False, True):
+        seen = np.zeros(5000, np.int64)
+        run_in_parts(count, np.arange(5000), seen, interleaved=interleaved)
+        assert (seen == 1).all()
+
+    assert map_side_by_side(lambda x: x * x, list(range(7))) == [x * x for x in range(7)]
+    ended = []
+
+    def fail_some(i):
+        time.sleep(0.02 * (3 - i) if i < 3 else 0)
+        ended.append(i)
+        if i in (1, 2):
+            raise ValueError(f"item {i}")
+        return i
+
+    with pytest.raises(ValueError, match="item 1"):
+        map_side_by_side(fail_some, list(range(4)))
+    assert sorted(ended) == [0, 1, 2, 3]
+
+
 def test_aggregation_invariant_to_view_order(tiny_net):
     views = _views(tiny_net, 4)
     perm = [2, 0, 3, 1]
