@@ -63,6 +63,9 @@ def _eval_pose_prior(args: argparse.Namespace):
 
 
 def _eval(args: argparse.Namespace) -> None:
+    from occupancy.openmp import prefer_passive_workers
+
+    prefer_passive_workers()  # before torch loads
     import json
 
     from occupancy.evaluate import merge_results, results_markdown, run_eval, write_results
@@ -135,6 +138,9 @@ def _record_eval(args: argparse.Namespace) -> None:
 
 
 def _serve(args: argparse.Namespace) -> None:
+    from occupancy.openmp import prefer_passive_workers
+
+    prefer_passive_workers()  # before torch loads
     import os
 
     from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError
@@ -203,6 +209,9 @@ def _openapi(args: argparse.Namespace) -> None:
 
 
 def _bench(args: argparse.Namespace) -> None:
+    from occupancy.openmp import prefer_passive_workers
+
+    prefer_passive_workers()  # before torch loads
     from occupancy.bench import run_bench
     from occupancy.model_files import ModelFileError
 

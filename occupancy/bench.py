@@ -183,7 +183,7 @@ def _run_bench(
         f"sample spacing {1000 * engine.sample_spacing:.0f} mm; scene {scene.root.name} of {source}"
     )
     print(f"CPU: {cpu_description()}")
-    print(f"OpenMP wait policy: {os.environ.get('OMP_WAIT_POLICY', 'unset (workers spin after each parallel region)')}")
+    print(f"OpenMP wait policy: {os.environ.get('OMP_WAIT_POLICY', 'unset (the workers spin between stages)')}")
 
     standard_request(engine, request, depth_cam, points)  # warm-up
     fast = [standard_request(engine, request, depth_cam, points)[0] for _ in range(runs)]

@@ -29,6 +29,7 @@ oracle of tests and the baseline of benchmarks):
 from __future__ import annotations
 
 import io
+import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,6 +56,7 @@ from occupancy.model_files import (
     ModelFileError,
     load_manifest,
 )
+from occupancy.openmp import passive_workers
 from occupancy.pose_refinement import PosePrior, PoseRefinement, refine_views
 from occupancy.precision import COMPUTE_PRECISIONS, ONNX_PRECISIONS, autocast, inference_dtype, resolve_precision
 from occupancy.render import (
@@ -85,6 +87,8 @@ from occupancy_client.protocol import (
     Loc,
     field_path,
 )
+
+log = logging.getLogger(__name__)
 
 VISIBILITY_DOWNSCALE = 4
 VISIBILITY_VOXEL_SIZE = 0.01
@@ -236,6 +240,11 @@ class OccupancyEngine:
         if threads:
             torch.set_num_threads(threads)
         self.threads = torch.get_num_threads()
+        if self.threads > 1 and not passive_workers():
+            log.warning(
+                "OMP_WAIT_POLICY is not PASSIVE: torch's OpenMP workers spin between the engine's stages and slow them "
+                "(occupancy.openmp); set it in the environment, or call prefer_passive_workers() before torch loads"
+            )
         # numpy's BLAS on one thread, for the whole process: the engine's numpy products are (N, 3) x (3, 3), and
         # after each threaded call OpenBLAS's workers spin for about 0.1 s, taking the cores from torch's threads
         # (a 320x240 depth map after Camera.rays: 128 -> 79 ms at 2 threads)

@@ -14,3 +14,7 @@ with one JSON part `request` (the same document without `views[i].image`) and on
 
 Errors always look like {"detail": [{"field": "views[2].T_world_cam", "problem": "..."}], "request_id": "..."}.
 """
+
+from occupancy.openmp import prefer_passive_workers
+
+prefer_passive_workers()  # before any module of the service loads torch

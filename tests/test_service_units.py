@@ -173,3 +173,26 @@ def test_the_liveness_timeout_follows_the_deadline():
     assert Settings(request_timeout_s=30).liveness_timeout_s == 120
     with pytest.raises(SettingsError, match="LIVENESS_TIMEOUT_S"):
         Settings(request_timeout_s=30, liveness_timeout_s=31)
+
+
+@pytest.mark.parametrize(
+    ("given", "first_import", "expected"),
+    [(None, "occupancy_service", "PASSIVE"), ("ACTIVE", "occupancy_service", "ACTIVE"), (None, "torch", "unset")],
+)
+def test_the_service_makes_openmp_passive_before_torch_loads_unless_told_otherwise(given, first_import, expected):
+    """A fresh process that imports the service first runs torch's OpenMP passive; a policy the environment sets is
+    kept; where torch loaded first the policy is left alone."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    if given:
+        env["OMP_WAIT_POLICY"] = given
+    code = (
+        f"import {first_import}, os, occupancy_service, occupancy.openmp as o, torch; "
+        "print(os.environ.get('OMP_WAIT_POLICY', 'unset'), o.passive_workers())"
+    )
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120, check=True)
+    policy, passive = out.stdout.split()
+    assert policy == expected and passive == str(expected == "PASSIVE")
