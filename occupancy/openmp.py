@@ -2,9 +2,10 @@
 
 The engine's stages alternate between thread pools on few cores (torch's OpenMP, onnxruntime's, the compiled loops'
 threads). OpenMP workers that spin-wait after each parallel region (libgomp's default, for milliseconds) take the
-cores from the stage that follows: the standard request ran 1.1-1.2x slower so, and a depth map up to 1.7x. OpenMP
-reads OMP_WAIT_POLICY once, when torch loads it, so the processes that serve (`occupancy serve`, `bench`, `eval` and
-the service package) set it before they load torch. This module must not import torch.
+cores from the stage that follows (2 cores, 5 processes of each alternated: the standard request 208-272 ms with
+spinning workers against 185-238 passive, 22-34 ms less in every pair). OpenMP reads OMP_WAIT_POLICY once, when torch
+loads it, so the processes that serve (`occupancy serve`, `bench`, `eval` and the service package) set it before
+they load torch. This module must not import torch.
 """
 
 from __future__ import annotations
