@@ -15,9 +15,10 @@ import sys
 
 
 def prefer_passive_workers() -> None:
-    """OMP_WAIT_POLICY=PASSIVE for this process where torch is not loaded yet and the environment sets no policy."""
-    if "torch" not in sys.modules:
-        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    """OMP_WAIT_POLICY=PASSIVE for this process where torch is not loaded yet and the environment sets no policy (an
+    empty value sets none)."""
+    if "torch" not in sys.modules and not os.environ.get("OMP_WAIT_POLICY", "").strip():
+        os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
 
 
 def passive_workers() -> bool:
