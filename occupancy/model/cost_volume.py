@@ -151,6 +151,28 @@ def _bilinear_taps(
 
 
 @compiled
+def _project(p, x, y, z):  # pragma: no cover - compiled; covered through cost_volume_numpy and mlp_input_rows
+    """(x_s, y_s, z) of world point (x, y, z) under P (3, 4): one multiply-add per column, project_points_torch's
+    order of sums; the pixel is (x_s / z, y_s / z)."""
+    return (
+        p[0, 3] + p[0, 0] * x + p[0, 1] * y + p[0, 2] * z,
+        p[1, 3] + p[1, 0] * x + p[1, 1] * y + p[1, 2] * z,
+        p[2, 3] + p[2, 0] * x + p[2, 1] * y + p[2, 2] * z,
+    )
+
+
+@compiled
+def _tap_sum(values, offsets, weights):  # pragma: no cover - compiled; covered through its callers
+    """The bilinear value of a flat single-channel map at the 4 corners `_bilinear_taps` gave."""
+    return (
+        weights[0] * values[offsets[0]]
+        + weights[1] * values[offsets[1]]
+        + weights[2] * values[offsets[2]]
+        + weights[3] * values[offsets[3]]
+    )
+
+
+@compiled
 def _cost_volume_at(
     indices, centers, features, feature_hw, images, image_hw, projection, image_size, max_views, min_depth, out
 ):  # pragma: no cover - compiled; covered through cost_volume_numpy
@@ -182,9 +204,7 @@ def _cost_volume_at(
         count = zero
         for v in range(n_views):
             p = projection[v]
-            xs = p[0, 3] + p[0, 0] * px + p[0, 1] * py + p[0, 2] * pz
-            ys = p[1, 3] + p[1, 0] * px + p[1, 1] * py + p[1, 2] * pz
-            z = p[2, 3] + p[2, 0] * px + p[2, 1] * py + p[2, 2] * pz
+            xs, ys, z = _project(p, px, py, pz)
             if not z > min_depth:
                 mask[v] = zero
                 continue
@@ -208,13 +228,7 @@ def _cost_volume_at(
             _bilinear_taps(((gu + one) * iw - one) / two, ((gv + one) * ih - one) / two,
                            image_hw[0], image_hw[1], 1, offsets, weights)  # fmt: skip
             for c in range(3):
-                g = images[v, c]
-                samples[v, n_feat + c] = (
-                    weights[0] * g[offsets[0]]
-                    + weights[1] * g[offsets[1]]
-                    + weights[2] * g[offsets[2]]
-                    + weights[3] * g[offsets[3]]
-                )
+                samples[v, n_feat + c] = _tap_sum(images[v, c], offsets, weights)
         denom = max(count, one)
         seen = one if count > zero else zero
         # masked_mean_var's sums, in its order of views
@@ -336,9 +350,7 @@ def _mlp_rows_at(
             count = zero
             for v in range(n_views):
                 p = projection[v]
-                xs = p[0, 3] + p[0, 0] * px + p[0, 1] * py + p[0, 2] * pz
-                ys = p[1, 3] + p[1, 0] * px + p[1, 1] * py + p[1, 2] * pz
-                zs = p[2, 3] + p[2, 0] * px + p[2, 1] * py + p[2, 2] * pz
+                xs, ys, zs = _project(p, px, py, pz)
                 u_px, v_px = xs / max(zs, min_depth), ys / max(zs, min_depth)
                 size_u, size_v = image_size[v, 0], image_size[v, 1]
                 seen[v] = zs > min_depth and -half <= u_px <= size_u - half and -half <= v_px <= size_v - half
@@ -351,13 +363,7 @@ def _mlp_rows_at(
                     _bilinear_taps(((gu + one) * iw - one) / two, ((gv + one) * ih - one) / two,
                                    image_hw[0], image_hw[1], 1, offsets, weights)  # fmt: skip
                     for c in range(3):
-                        g = images[v, c]
-                        samples[v, c * n_taps + k] = (
-                            weights[0] * g[offsets[0]]
-                            + weights[1] * g[offsets[1]]
-                            + weights[2] * g[offsets[2]]
-                            + weights[3] * g[offsets[3]]
-                        )
+                        samples[v, c * n_taps + k] = _tap_sum(images[v, c], offsets, weights)
             denom = max(count, one)
             for s in range(n_stats):  # masked_mean_var's sums, in its order of views
                 total = zero
