@@ -17,6 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from occupancy.data import trained_view_count
 from occupancy.evaluate import json_safe
 from occupancy.model import load_checkpoint
 from occupancy.model.network import OccupancyNet
@@ -262,6 +263,7 @@ def export_model(
         },
         "model_config": cfg.to_dict(),
         "max_views": cfg.max_views,
+        **({"scene_views": trained_view_count(train_cfg["train"], cfg.max_views)} if "train" in train_cfg else {}),
         "opset": OPSET,
         "torch_version": torch.__version__,
         "onnxruntime_version": onnxruntime.__version__,

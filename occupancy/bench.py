@@ -235,20 +235,30 @@ def _run_bench(
 
     _onnx_vs_torch(engine, model_dir, views, runs)
 
-    print("\nlatency vs number of views (encode + 1 cm state grid):")
+    print(
+        f"\nlatency vs number of views (encode + 1 cm state grid; a scene is built from at most "
+        f"{engine.scene_views} of them, engine.scene_views):"
+    )
     pool = scene.find("eye_left") + scene.find("eye_right") or sorted(scene.cameras)
-    medians = {}
+    medians, used = {}, {}
     for v in (1, 2, 3, 5, 8):
         step = max(len(pool) // v, 1)
         vs = [SourceView(scene.rgb(n), scene.camera(n)) for n in (pool[(i * step) % len(pool)] for i in range(v))]
         times = []
         for _ in range(max(3, runs // 2)):
             t0 = time.perf_counter()
-            engine.voxels(engine.encode(vs), voxel_size=0.01)
+            encoded = engine.encode(vs)
+            engine.voxels(encoded, voxel_size=0.01)
             times.append(1000 * (time.perf_counter() - t0))
-        medians[v] = float(np.median(times))
-        print(f"  V={v}: {_stats(times)}")
+        medians[v], used[v] = float(np.median(times)), len(encoded.source_indices)
+        print(f"  V={v} ({used[v]} in the scene): {_stats(times)}")
     print(f"  V=8 minus V=1: {medians[8] - medians[1]:.1f} ms ({(medians[8] - medians[1]) / 7:.1f} ms per extra view)")
+    widest = max(v for v in medians if used[v] == v)
+    if widest > 1:
+        print(
+            f"  V={widest} minus V=1, every view in the scene: {medians[widest] - medians[1]:.1f} ms "
+            f"({(medians[widest] - medians[1]) / (widest - 1):.1f} ms per extra view)"
+        )
     print("\nlatency vs resolution (3 views, encode + state grid):")
     for size in (0.02, 0.01, 0.005):
         times = []

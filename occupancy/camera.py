@@ -485,6 +485,30 @@ def workspace_window(
     return x0, y0, w, h
 
 
+def most_spread_views(cameras: list[Camera], centre_world, count: int) -> list[int]:
+    """Indices (ascending) of `count` of `cameras` spread out as far as they go around the point centre_world (3,)
+    (m, world): farthest-point selection under the angle the two camera centres subtend at the point (parallax)
+    plus the angle between their optical axes (coverage), both in radians, from the two cameras farthest apart;
+    ties go to the lower index. All indices where count >= len(cameras)."""
+    if count >= len(cameras):
+        return list(range(len(cameras)))
+    if count < 1:
+        raise ValueError(f"count must be >= 1, got {count}")
+    towards = np.stack([c.center_world for c in cameras]) - np.asarray(centre_world, np.float64)
+    towards /= np.maximum(np.linalg.norm(towards, axis=1, keepdims=True), 1e-12)
+    axes = np.stack([c.T_world_cam[:3, 2] for c in cameras])
+    distance = sum(np.arccos(np.clip(u @ u.T, -1.0, 1.0)) for u in (towards, axes))
+    first, second = (int(i) for i in np.unravel_index(np.argmax(distance), distance.shape))
+    chosen = sorted({first, second})[:count]
+    nearest = distance[chosen].min(axis=0)
+    while len(chosen) < count:
+        nearest[chosen] = -1.0
+        pick = int(np.argmax(nearest))
+        chosen.append(pick)
+        nearest = np.minimum(nearest, distance[pick])
+    return sorted(chosen)
+
+
 def intrinsics_from_fov(width: int, height: int, hfov_deg: float, cx: float, cy: float) -> np.ndarray:
     """K (3, 3) with square pixels and the given horizontal field of view."""
     f = 0.5 * width / np.tan(np.deg2rad(hfov_deg) / 2)

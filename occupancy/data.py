@@ -305,6 +305,20 @@ def setting_view_count(setting: str) -> int | None:
     return None
 
 
+def trained_view_count(train_options: dict, max_views: int) -> int:
+    """The most source views a training step of a train config (`TrainingConfig.to_dict()["train"]`) gives:
+    max_source_views, or an evaluation setting's among its eval_setting_shares with more (static_only, every static
+    camera of a scene, and settings of no fixed count: max_views)."""
+    counts = [int(train_options["max_source_views"])]
+    for setting, share in train_options.get("eval_setting_shares", {}).items():
+        if share > 0:
+            fixed = (
+                len(EVAL_SOURCE_SETTINGS[setting]) if setting in EVAL_SOURCE_SETTINGS else setting_view_count(setting)
+            )
+            counts.append(max_views if fixed is None else fixed)
+    return min(max(counts), max_views)
+
+
 def setting_cameras(scene: Scene, setting: str) -> list[str]:
     """Camera names of one of the evaluation's source settings (`EVAL_SETTINGS`), from this scene's own cameras."""
     if setting in EVAL_SOURCE_SETTINGS:

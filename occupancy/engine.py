@@ -39,7 +39,7 @@ import torch
 import torch.nn.functional as F
 from threadpoolctl import threadpool_limits
 
-from occupancy.camera import Camera, CameraError, lattice_view_count
+from occupancy.camera import Camera, CameraError, lattice_view_count, most_spread_views
 from occupancy.config import ModelConfig
 from occupancy.deadline import NO_DEADLINE, Deadline
 from occupancy.esdf import DistanceField, compile_esdf, signed_distance
@@ -177,6 +177,7 @@ class EncodedScene:
     mlp_points: int = 0  # points the renderer MLP has evaluated for this request
     deadline: Deadline = NO_DEADLINE  # checked at stage and chunk boundaries (DeadlineExceeded)
     pose_refinement: PoseRefinement | None = None  # what refining the source poses did, when asked
+    source_indices: tuple[int, ...] = ()  # the given views `views` holds (OccupancyEngine.encode), in order
 
     @property
     def cameras(self) -> list[Camera]:
@@ -237,6 +238,7 @@ class OccupancyEngine:
         self.onnx_precision = "int8" if onnx_precision == "int8" or (onnx_precision == "auto" and int8) else "fp32"
         self.limits = limits or EngineLimits()
         self.model_max_views = self.check_max_views(self.manifest, self.limits.max_views)
+        self.scene_views = self.check_scene_views(self.manifest, self.model_max_views)
         if threads:
             torch.set_num_threads(threads)
         self.threads = torch.get_num_threads()
@@ -257,6 +259,7 @@ class OccupancyEngine:
         )
         manifest_path = self.model_dir / "manifest.json"
         model_config = ModelConfig.from_dict(self.manifest["model_config"], f"{manifest_path}: model_config")
+        self.workspace_centre = (np.asarray(self.workspace.bounds_min) + np.asarray(self.workspace.bounds_max)) / 2
         self.cost_volume_centers = self.workspace.centers().astype(np.float32)  # the voxels of OccupancyNet.grid
         self.cost_volume_max_views = model_config.max_views  # the view-count channel is a share of it
         volume_file = self.model_dir / self.onnx_files["volume.onnx"]
@@ -312,6 +315,16 @@ class OccupancyEngine:
         if max_views > model_max_views:
             raise EngineError("max_views", f"{max_views} is over the {model_max_views} views the model takes")
         return model_max_views
+
+    @staticmethod
+    def check_scene_views(manifest: dict, model_max_views: int) -> int:
+        """The most source views a scene is built from (`encode`): the manifest's scene_views (`occupancy export`
+        writes the most views a training step gave the network), without it the graphs' max_views. EngineError at
+        scene_views outside 1..model_max_views."""
+        views = manifest.get("scene_views", model_max_views)
+        if not isinstance(views, int) or isinstance(views, bool) or not 1 <= views <= model_max_views:
+            raise EngineError("scene_views", f"must be an integer in 1..{model_max_views}, got {views!r}")
+        return views
 
     @property
     def served_graphs(self) -> str:
@@ -387,7 +400,12 @@ class OccupancyEngine:
     ) -> EncodedScene:
         """Undistort/resize the views to the model size, with `pose_prior` refine their poses from the images
         (`pose_refinement`), run encoder.onnx and `neural_volume` once. The returned scene carries `deadline` into
-        every later output."""
+        every later output.
+
+        Every view is checked, but a scene is built from at most `scene_views` of them: with more, from the
+        `camera.most_spread_views` around the workspace centre (the scene's `source_indices`). The shipped
+        network, trained on up to 4 views, answers 8 views of one camera at evenly spaced head poses with twice
+        the depth error of 3 when it reads them all (docs/engine.md, "How many views a scene is built from")."""
         timing = {} if timing is None else timing
         self.check_view_count(len(views))
         for i, v in enumerate(views):
@@ -396,6 +414,8 @@ class OccupancyEngine:
                 raise EngineError(("views", i, "image"), f"must be RGB uint8 (H, W, 3), got {img.dtype} {img.shape}")
             self._check_image_size((img.shape[1], img.shape[0]), v.camera, ("views", i, "image"))
             self.check_source(v.camera, ("views", i))
+        source_indices = most_spread_views([v.camera for v in views], self.workspace_centre, self.scene_views)
+        views = [views[i] for i in source_indices]
         deadline.check("preprocess")
         with _Timer(timing, "preprocess"):
             sv = prepare_views(
@@ -417,7 +437,14 @@ class OccupancyEngine:
         deadline.check("volume")
         with _Timer(timing, "volume"):
             volume = self.neural_volume(features, images, sv.projection.numpy(), sv.image_size.numpy())
-        return EncodedScene(torch.from_numpy(volume), sv, timing, deadline=deadline, pose_refinement=refinement)
+        return EncodedScene(
+            torch.from_numpy(volume),
+            sv,
+            timing,
+            deadline=deadline,
+            pose_refinement=refinement,
+            source_indices=tuple(source_indices),
+        )
 
     def scene_nbytes_estimate(self, n_views: int) -> int:
         """`scene_nbytes` of a scene of `n_views` views, known before encoding: the float32 volume (channels x

@@ -560,13 +560,15 @@ class EngineAdapter:
     @staticmethod
     def echoes(req: PreparedRequest, scene: EncodedScene) -> list[dict]:
         """The source views as understood, in the request's frame: their poses as used (refined where the scene
-        refined them) and what the refinement did."""
+        refined them), what the refinement did and whether the scene was built from them."""
         refinement = scene.pose_refinement
+        position = {given: k for k, given in enumerate(scene.source_indices)}
         out = []
-        for k, v in enumerate(req.views):
+        for i, v in enumerate(req.views):
             camera = v.camera
-            echo: dict = {"index": v.index, "name": v.name}
-            if refinement is not None:
+            k = position.get(i)
+            echo: dict = {"index": v.index, "name": v.name, "used": k is not None}
+            if refinement is not None and k is not None:
                 T = refinement.T_given_refined[k]
                 camera = camera.perturbed(T)
                 echo["pose_refinement"] = {
@@ -640,6 +642,7 @@ class EngineAdapter:
             "sample_spacing": float(m["sample_spacing"]),
             "image": {"width": self.engine.image_width, "height": self.engine.image_height},
             "max_views": self.engine.model_max_views,
+            "scene_views": self.engine.scene_views,
             "files": m["files"],
             "training": m.get("training"),
             "eval": m.get("eval"),

@@ -521,8 +521,12 @@ class CameraEcho(BaseModel):
         description="the pose as used (4x4, camera -> the response's frame): the given one, or refined"
     )
     pose_given: Literal["T_world_cam", "T_cam_world"] = Field(description="which pose field the request used")
+    used: bool = Field(
+        description="whether the answer was built from this view: of more views than the model's scene_views (GET "
+        "/model), the answer is built from the scene_views given views spread out the most around the workspace"
+    )
     pose_refinement: PoseRefinementEcho | None = Field(
-        default=None, description="present when the request asked for pose_refinement"
+        default=None, description="present when the request asked for pose_refinement and the view was used"
     )
 
 
@@ -618,6 +622,10 @@ class ModelInfo(BaseModel):
     sample_spacing: float
     image: dict[str, Any] = Field(description="the size the model resizes every view to")
     max_views: int
+    scene_views: int = Field(
+        description="the most source views an answer is built from; a request may send up to limits.max_views, and "
+        "of more than scene_views the answer is built from the ones spread out the most (cameras[].used)"
+    )
     files: dict[str, dict[str, Any]] = Field(description="sha256 and size of each model file, verified at start")
     training: dict[str, Any] | None = None
     eval: dict[str, Any] | None = None

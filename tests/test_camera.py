@@ -14,6 +14,7 @@ from occupancy.camera import (
     in_image_mask,
     intrinsics_from_fov,
     lattice_view_count,
+    most_spread_views,
     pixels_to_grid_sample,
     project_points_torch,
     validate_intrinsics,
@@ -722,3 +723,39 @@ def test_workspace_window_leaves_views_that_frame_the_box_whole_and_zooms_at_mos
     far = _box_camera(60.0, 30.0)
     x0, y0, w, h = workspace_window(far, BOX_MIN, BOX_MAX, 16 / 9, max_zoom=4.0)
     assert (w, h) == (W // 4, H // 4)
+
+
+def _arc_cameras(count: int, radius: float = 0.8, span_deg: float = 60.0) -> list[Camera]:
+    """`count` cameras on a horizontal arc around the origin, evenly spaced over span_deg, all looking at it."""
+    angles = np.deg2rad(np.linspace(-span_deg / 2, span_deg / 2, count))
+    eyes = np.stack([-radius * np.cos(angles), radius * np.sin(angles), np.full(count, 0.5)], axis=1)
+    return [Camera(K0, W, H, look_at(eye, np.zeros(3))) for eye in eyes]
+
+
+def test_most_spread_views_keeps_the_ends_of_an_arc_and_then_halves_the_gaps():
+    cameras = _arc_cameras(9)
+    assert most_spread_views(cameras, np.zeros(3), 2) == [0, 8]
+    assert most_spread_views(cameras, np.zeros(3), 3) == [0, 4, 8]
+    assert most_spread_views(cameras, np.zeros(3), 5) == [0, 2, 4, 6, 8]
+    # the order the cameras come in does not change which are kept
+    order = np.random.default_rng(0).permutation(9)
+    kept = most_spread_views([cameras[i] for i in order], np.zeros(3), 3)
+    assert sorted(int(order[i]) for i in kept) == [0, 4, 8]
+
+
+def test_most_spread_views_counts_the_viewing_direction_of_cameras_at_one_place():
+    """Cameras that pan about one centre (no parallax) are told apart by where they look."""
+    eye = np.array([-0.8, 0.0, 0.5])
+    targets = [np.array([0.0, y, 0.0]) for y in (-0.3, -0.1, 0.0, 0.1, 0.3)]
+    cameras = [Camera(K0, W, H, look_at(eye, t)) for t in targets]
+    assert most_spread_views(cameras, np.zeros(3), 3) == [0, 2, 4]
+
+
+def test_most_spread_views_keeps_every_view_when_there_are_few_and_never_repeats_one():
+    cameras = _arc_cameras(3)
+    assert most_spread_views(cameras, np.zeros(3), 4) == [0, 1, 2]
+    same = [cameras[0]] * 5
+    assert most_spread_views(same, np.zeros(3), 3) == [0, 1, 2]
+    assert most_spread_views(cameras, np.zeros(3), 1) == [0]
+    with pytest.raises(ValueError, match="count"):
+        most_spread_views(cameras, np.zeros(3), 0)

@@ -1,6 +1,7 @@
 """ONNX export parity, the checked model loader, the engine's fast paths against its reference path, bad input."""
 
 import hashlib
+import json
 import re
 import shutil
 
@@ -348,6 +349,8 @@ def tiny_export(tmp_path_factory):
 
 
 def test_export_cli_writes_a_checksummed_model_whose_graphs_take_one_to_eight_views(tiny_export):
+    from occupancy.config import load_config
+
     """`occupancy export` on a random tiny-config checkpoint: the manifest lists every file with its sha256, and the
     served graphs take a dynamic view count: for 1 and for 8 different views the engine's neural volume is the
     torch model's."""
@@ -369,13 +372,19 @@ def test_export_cli_writes_a_checksummed_model_whose_graphs_take_one_to_eight_vi
             )
             for i in range(count)
         ]
-        encoded = engine.encode(sources)
         sv = prepare_views([s.camera for s in sources], [s.image_rgb for s in sources], width, height)
+        images = sv.images.numpy()
+        features = engine.encoder.run(None, {"images": (images - engine.mean) / engine.std})[0]
+        volume = engine.neural_volume(features, images, sv.projection.numpy(), sv.image_size.numpy())
         with torch.no_grad():
             volume_t = net.encode_volume(sv)
-        assert encoded.views.images.shape[0] == count
-        assert encoded.volume.shape == volume_t.shape == (1, net.config.volume_channels, *net.grid.shape)
-        assert np.abs(encoded.volume.numpy() - volume_t.numpy()).max() <= 1e-4
+        assert volume.shape == volume_t.shape == (1, net.config.volume_channels, *net.grid.shape)
+        assert np.abs(volume - volume_t.numpy()).max() <= 1e-4
+    # `occupancy export` has a scene built from at most the views a training step gave (the tiny config's
+    # max_source_views), the ones spread out the most
+    trained = load_manifest(out)["scene_views"]
+    assert trained == load_config("tiny").train.max_source_views < 8
+    assert engine.encode(sources).views.images.shape[0] == trained
 
 
 @pytest.mark.parametrize("colour_options", [{}, {"point_colour_patch_px": 1.0, "point_colour_view_share": True}])
@@ -459,3 +468,34 @@ def test_the_engine_reads_a_wide_angle_view_through_its_workspace_window(shipped
     assert np.all(span > 0.8) and np.all(
         span > 1.5 * np.ptp(whole.project(corners)[0], axis=0) / [whole.width, whole.height]
     )
+
+
+def test_a_scene_is_built_from_the_most_spread_views_the_model_was_trained_with(shipped, scene, tmp_path):
+    """The shipped folder builds a scene from at most 3 views: of 8 views of the left eye at evenly spaced head
+    poses the scene holds the 3 `most_spread_views`, and its volume is that of encoding those 3 alone. A folder whose
+    manifest names no scene_views builds it from all of them; one with a bad scene_views is refused."""
+    from occupancy.camera import most_spread_views
+
+    _, engine = shipped
+    assert engine.scene_views == load_manifest(DEFAULT_MODEL_DIR)["scene_views"] == 3
+    names = [scene.find("eye_left", p)[0] for p in range(0, scene.num_head_poses, 2)][:8]
+    sources = [SourceView(scene.rgb(n), scene.camera(n)) for n in names]
+    encoded = engine.encode(sources)
+    kept = most_spread_views([s.camera for s in sources], engine.workspace_centre, 3)
+    assert encoded.source_indices == tuple(kept) and len(kept) == 3
+    assert kept[0] == 0 and kept[-1] == len(sources) - 1  # both ends of the head's sweep
+    alone = engine.encode([sources[i] for i in kept])
+    assert alone.source_indices == (0, 1, 2)
+    assert torch.equal(encoded.volume, alone.volume)
+
+    folder = tmp_path / "model"
+    shutil.copytree(DEFAULT_MODEL_DIR, folder)
+    manifest = json.loads((folder / "manifest.json").read_text())
+    del manifest["scene_views"]
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    untrained = OccupancyEngine(folder, precision="fp32", onnx_precision="fp32")
+    assert untrained.scene_views == 8
+    assert untrained.encode(sources).source_indices == tuple(range(len(sources)))
+    (folder / "manifest.json").write_text(json.dumps({**manifest, "scene_views": 9}))
+    with pytest.raises(EngineError, match="scene_views: must be an integer in 1..8, got 9"):
+        OccupancyEngine(folder)

@@ -292,3 +292,23 @@ def test_mesh_and_rgb(service_url, standard, http_answer):
     assert rgb.shape == (60, 80, 3) and rgb.dtype == np.uint8
     assert rgb.reshape(-1, 3).std(0).min() > 5
     assert j["timing_ms"]["mesh"] > 0
+
+
+def test_more_views_than_the_model_was_trained_with_are_echoed_as_unused(service_url):
+    """Six views on an arc around the workspace: the answer is built from the model's scene_views of them (the
+    ends of the arc among them), and every view is echoed with whether it was used."""
+    from request_builders import json_view, synthetic_view
+
+    info = httpx.get(service_url + "/model", timeout=30).json()
+    trained = info["scene_views"]
+    count = trained + 2
+    angles = np.linspace(-0.6, 0.6, count)
+    views = [
+        json_view(*synthetic_view(seed=i, eye=(-0.7 * np.cos(a), 0.7 * np.sin(a), 0.55))) for i, a in enumerate(angles)
+    ]
+    body = {"views": views, "outputs": {"voxels": {"voxel_size": 0.05}}}
+    r = httpx.post(service_url + "/occupancy", json=body, timeout=300)
+    assert r.status_code == 200, r.text[:1000]
+    used = [c["used"] for c in r.json()["cameras"]]
+    assert [c["index"] for c in r.json()["cameras"]] == list(range(count))
+    assert sum(used) == trained and used[0] and used[-1]

@@ -16,7 +16,7 @@ import torch
 
 from occupancy.camera import Camera, intrinsics_from_fov, rotation_angle_deg
 from occupancy.config import DEPTH_LABEL_SOURCES, ConfigError, ModelConfig, load_config
-from occupancy.data import DataError, Scene, load_split, setting_cameras
+from occupancy.data import DataError, Scene, load_split, setting_cameras, trained_view_count
 from occupancy.model import build_model
 from occupancy.model.network import load_checkpoint, prepare_views
 from occupancy.render import RaySamples, render_rays
@@ -823,3 +823,14 @@ def test_anchor_needs_its_weight_an_init_model_and_one_of_the_training_datasets(
         anchor=str(sim_dataset),
     )
     assert tuned.is_file()
+
+
+def test_the_most_views_a_training_step_gives():
+    """`trained_view_count`: max_source_views, or more where a fixed evaluation setting with a share has more;
+    static_only (every static camera of a scene) counts as the model's max_views."""
+    train = TINY.to_dict()["train"]
+    base = {**train, "max_source_views": 3, "eval_setting_shares": {"left_lmr": 0.2, "left_n8": 0.0}}
+    assert trained_view_count(base, 8) == 3
+    assert trained_view_count({**base, "eval_setting_shares": {"left_n5": 0.1}}, 8) == 5
+    assert trained_view_count({**base, "eval_setting_shares": {"static_only": 0.1}}, 8) == 8
+    assert trained_view_count({**base, "max_source_views": 6}, 4) == 4

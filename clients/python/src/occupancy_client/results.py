@@ -287,7 +287,8 @@ class PoseRefinementEcho:
 @dataclass
 class CameraEcho:
     """How the server understood a source view: T_world_cam is the pose as used (refined where the request asked
-    for pose_refinement)."""
+    for pose_refinement); used: whether the answer was built from it (the server builds it from at most its
+    model's scene_views, the ones spread out the most)."""
 
     index: int
     name: str | None
@@ -295,6 +296,7 @@ class CameraEcho:
     T_world_cam: np.ndarray
     pose_given: str
     pose_refinement: PoseRefinementEcho | None = None
+    used: bool = True
 
 
 @dataclass
@@ -461,6 +463,7 @@ def _cameras(meta: dict) -> list[CameraEcho]:
             np.asarray(c["T_world_cam"], dtype=np.float64),
             c.get("pose_given", "T_world_cam"),
             _pose_refinement(c.get("pose_refinement")),
+            bool(c.get("used", True)),
         )
         for i, c in enumerate(meta.get("cameras", []))
     ]
