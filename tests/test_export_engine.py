@@ -52,7 +52,7 @@ def _max_relative_diff(onnx_out: np.ndarray, torch_out: torch.Tensor) -> float:
 def test_onnx_matches_torch(shipped, scene, views):
     """Each exported graph against its torch module on the same input, then the serving chains end to end: encoder,
     U-Net and renderer MLP against the checkpoint, and what the folder serves (its density head, where it has one)
-    against the same modules in torch."""
+    against the same modules in torch, on the views the engine builds the scene from (at most its scene_views)."""
     net, engine = shipped
     sources = _sources(scene, views)
     cfg = net.config
@@ -76,7 +76,11 @@ def test_onnx_matches_torch(shipped, scene, views):
     rng = np.random.default_rng(views)
     lo, hi = np.asarray(engine.workspace.bounds_min), np.asarray(engine.workspace.bounds_max)
     pts = torch.from_numpy(rng.uniform(lo, hi, (10_000, 3))).float()
+    used = [sources[i] for i in engine.encode(sources).source_indices]
+    assert len(used) == min(views, engine.scene_views)
+    sv = prepare_views([s.camera for s in used], [s.image_rgb for s in used], cfg.image_width, cfg.image_height)
     with torch.no_grad():
+        vol_t = net.encode_volume(sv)
         alpha_t = net.alpha(vol_t, pts, sv)  # the checkpoint's own MLP
     assert np.abs(teacher.alpha_at(teacher.encode(sources), pts).numpy() - alpha_t.numpy()).max() <= 1e-3
 
