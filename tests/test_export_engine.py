@@ -474,7 +474,7 @@ def test_the_engine_reads_a_wide_angle_view_through_its_workspace_window(shipped
     )
 
 
-def test_a_scene_is_built_from_the_most_spread_views_the_model_was_trained_with(shipped, scene, tmp_path):
+def test_a_scene_is_built_from_the_most_spread_views_up_to_the_folders_scene_views(shipped, scene, tmp_path):
     """The shipped folder builds a scene from at most 3 views: of 8 views of the left eye at evenly spaced head
     poses the scene holds the 3 `most_spread_views`, and its volume is that of encoding those 3 alone. A folder whose
     manifest names no scene_views builds it from all of them; one with a bad scene_views is refused."""
@@ -497,9 +497,9 @@ def test_a_scene_is_built_from_the_most_spread_views_the_model_was_trained_with(
     manifest = json.loads((folder / "manifest.json").read_text())
     del manifest["scene_views"]
     (folder / "manifest.json").write_text(json.dumps(manifest))
-    untrained = OccupancyEngine(folder, precision="fp32", onnx_precision="fp32")
-    assert untrained.scene_views == 8
-    assert untrained.encode(sources).source_indices == tuple(range(len(sources)))
+    uncapped = OccupancyEngine(folder, precision="fp32", onnx_precision="fp32")
+    assert uncapped.scene_views == 8
+    assert uncapped.encode(sources).source_indices == tuple(range(len(sources)))
     (folder / "manifest.json").write_text(json.dumps({**manifest, "scene_views": 9}))
     with pytest.raises(EngineError, match="scene_views: must be an integer in 1..8, got 9"):
         OccupancyEngine(folder)
