@@ -47,6 +47,7 @@ def _train(args: argparse.Namespace) -> None:
         init=args.init,
         device=args.device,
         anchor=args.anchor,
+        anchor_model=args.anchor_model,
     )
     print(path)
 
@@ -98,8 +99,8 @@ def _eval(args: argparse.Namespace) -> None:
 def _export(args: argparse.Namespace) -> None:
     from occupancy_export.onnx_export import export_model
 
-    print(
-        export_model(
+    try:
+        path = export_model(
             args.model,
             args.out,
             eval_results=args.eval,
@@ -107,8 +108,11 @@ def _export(args: argparse.Namespace) -> None:
             int8_calibration=args.int8_calibration,
             calibration_scenes=args.calibration_scenes,
             int8_eval_results=args.int8_eval,
+            scene_views=args.scene_views,
         )
-    )
+    except ValueError as e:
+        sys.exit(f"occupancy export: {e}")
+    print(path)
 
 
 def _distill(args: argparse.Namespace) -> None:
@@ -116,6 +120,11 @@ def _distill(args: argparse.Namespace) -> None:
     from occupancy_export.distill import DistillOptions, distill_model
 
     given = {name: getattr(args, name) for name in DISTILL_OPTIONS if getattr(args, name) is not None}
+    for name in ("encoder_channels", "encoder_strides"):
+        if getattr(args, name) is not None:
+            if not args.encoder:
+                sys.exit(f"occupancy distill: --{name.replace('_', '-')} applies with --encoder")
+            given[name] = tuple(getattr(args, name))
     opts = DistillOptions(encoder=args.encoder, **given)
     try:
         path = distill_model(
@@ -322,6 +331,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="datasets of --data on whose evaluation-setting steps the run also fits the --init model's alpha "
         "(train.anchor_weight)",
     )
+    p.add_argument(
+        "--anchor-model",
+        default=None,
+        help="model.pt whose alpha the anchor term fits instead of --init's (the same model config but for the "
+        "encoder: the model a lighter encoder replaces)",
+    )
     p.add_argument("--precision", choices=PRECISIONS, default=None)
     p.add_argument("--device", choices=DEVICES, default=None, help="default: config (auto: CUDA if torch sees it)")
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: config, 0 = all)")
@@ -389,6 +404,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--calibration-scenes", type=int, default=8, help="training scenes that calibrate int8")
     p.add_argument("--int8-eval", default=None, help="results.json of the folder served in int8, for the manifest")
+    p.add_argument(
+        "--scene-views",
+        type=int,
+        default=None,
+        help="the most views the engine builds a scene from (default: the most a training step gave the network)",
+    )
     p.set_defaults(func=_export)
 
     p = sub.add_parser(
@@ -413,6 +434,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     for name, help_text in DISTILL_OPTIONS.items():
         p.add_argument(f"--{name.replace('_', '-')}", type=int, default=None, help=help_text)
+    p.add_argument(
+        "--encoder-channels",
+        type=int,
+        nargs="+",
+        default=None,
+        help="with --encoder: the light encoder's convolutions' channels (default 24 32 64 64 64 64)",
+    )
+    p.add_argument(
+        "--encoder-strides",
+        type=int,
+        nargs="+",
+        default=None,
+        help="with --encoder: each convolution's stride, 1 or 2, multiplying to 4 (default 2 2 1 1 1 1)",
+    )
     p.add_argument("--threads", type=int, default=2, help="torch threads (the weights' bytes depend on it)")
     p.add_argument("--version", default=None, help="model version for the manifest (default: the folder's)")
     p.add_argument("--int8-eval", default=None, help="results.json of the distilled folder served in int8")

@@ -209,19 +209,23 @@ def export_model(
     int8_calibration: str | Path | None = None,
     calibration_scenes: int = 8,
     int8_eval_results: str | Path | None = None,
+    scene_views: int | None = None,
 ) -> Path:
     """Write the serving folder for the checkpoint at `model_path` into `out`; returns the manifest path.
 
     `version` overrides the version of the training config (a release number given at export).
     `int8_calibration`: a dataset folder whose training scenes calibrate an int8 copy of the U-Net's ONNX file
     (`quantize_int8`); `int8_eval_results` is the eval JSON of the folder served with them
-    (`occupancy eval --served DIR --onnx-precision int8`)."""
+    (`occupancy eval --served DIR --onnx-precision int8`). `scene_views`: the most views the engine builds a
+    scene from (1..max_views; default: the most a training step gave the network, `data.trained_view_count`)."""
     import onnxruntime
 
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     net, ckpt = load_checkpoint(model_path)
     cfg = net.config
+    if scene_views is not None and not 1 <= scene_views <= cfg.max_views:
+        raise ValueError(f"scene_views: must be in 1..{cfg.max_views} (the model's max_views), got {scene_views}")
+    out.mkdir(parents=True, exist_ok=True)
     views = torch.export.Dim("views", min=1, max=cfg.max_views)  # the most views the cost volume takes
     with torch.no_grad():
         features, images, projection, size = example_inputs(net)
@@ -247,6 +251,8 @@ def export_model(
     elif int8_eval_results:
         int8["eval"] = json_safe(json.loads(Path(int8_eval_results).read_text()))
     train_cfg = ckpt.get("config", {})
+    if scene_views is None and "train" in train_cfg:
+        scene_views = trained_view_count(train_cfg["train"], cfg.max_views)
     manifest = {
         "name": train_cfg.get("name", "workspace-occupancy"),
         "version": version or train_cfg.get("version", "0.0.0"),
@@ -263,7 +269,7 @@ def export_model(
         },
         "model_config": cfg.to_dict(),
         "max_views": cfg.max_views,
-        **({"scene_views": trained_view_count(train_cfg["train"], cfg.max_views)} if "train" in train_cfg else {}),
+        **({"scene_views": scene_views} if scene_views is not None else {}),
         "opset": OPSET,
         "torch_version": torch.__version__,
         "onnxruntime_version": onnxruntime.__version__,

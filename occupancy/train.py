@@ -13,6 +13,7 @@ import hashlib
 import json
 import math
 import os
+import pickle
 import shutil
 import time
 from collections.abc import Sequence
@@ -583,6 +584,26 @@ def save_checkpoint(
 WIDENABLE_MODEL_KEYS = ("point_colour_patch_px", "point_colour_view_share")
 # the model image size: no weight depends on it (the encoder is convolutional, the projections are scaled to it)
 WEIGHT_FREE_MODEL_KEYS = ("image_width", "image_height")
+# the encoder's architecture: the anchor model may read the images with another encoder than the run's model
+ENCODER_MODEL_KEYS = ("encoder_channels", "encoder_strides")
+
+
+def anchor_teacher(path: str, config: ModelConfig) -> OccupancyNet:
+    """The frozen model of a model file whose alpha the anchor term fits (`--anchor-model`). Its model config must
+    equal `config` but for the encoder (`ENCODER_MODEL_KEYS`): it answers at the run's rays, samples and images."""
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        src = ModelConfig.from_dict(ckpt["model_config"])
+        state = ckpt["model"]
+    except (OSError, KeyError, TypeError, ValueError, ConfigError, RuntimeError, pickle.UnpicklingError) as err:
+        raise DataError(path, f"--anchor-model is not a model file of this project: {err}") from None
+    if src.model_copy(update={k: getattr(config, k) for k in ENCODER_MODEL_KEYS}) != config:
+        raise DataError(
+            path, "--anchor-model holds a model of another model config than --config's but for the encoder"
+        )
+    teacher = build_model(src)
+    teacher.load_state_dict(state)
+    return teacher.requires_grad_(False)
 
 
 def widened_state(init_ckpt: dict, config: ModelConfig, path: str) -> dict:
@@ -625,6 +646,7 @@ def train(
     init: str | None = None,
     device: str | None = None,
     anchor: str | Path | list | None = None,
+    anchor_model: str | None = None,
 ) -> Path:
     """Train (or resume) a model; returns the path of RUN/model.pt.
 
@@ -648,6 +670,9 @@ def train(
 
     anchor: datasets among `data` whose steps with an evaluation setting at exact poses also fit the --init
     model's alpha (train.anchor_weight; both or neither).
+
+    anchor_model: a model file whose alpha the anchor term fits instead of the --init model's (`anchor_teacher`:
+    the run's model config but for the encoder), e.g. the model whose encoder a lighter one replaces.
     """
     data_dirs = [data] if isinstance(data, (str, Path)) else list(data)
     if not data_dirs:
@@ -671,8 +696,10 @@ def train(
         raise ConfigError(None, [("train.anchor_weight", "an anchor term needs both anchor_weight > 0 and --anchor")])
     if tcfg.anchor_pose_error and not tcfg.anchor_weight:
         raise ConfigError(None, [("train.anchor_pose_error", "applies to the anchor term; set anchor_weight > 0")])
-    if anchor_list and init is None:
-        raise DataError(anchor_list[0], "--anchor: the anchor is the --init model; give --init")
+    if anchor_list and init is None and anchor_model is None:
+        raise DataError(anchor_list[0], "--anchor: the anchor is the --init model; give --init or --anchor-model")
+    if anchor_model is not None and not anchor_list:
+        raise DataError(anchor_model, "--anchor-model: the anchor term applies to --anchor datasets; give --anchor")
     rank, world, device = _dist_setup(tcfg.device)
     if tcfg.threads:
         torch.set_num_threads(tcfg.threads)
@@ -691,7 +718,7 @@ def train(
             raise DataError(init, "--init: no such model file")
         init_ckpt = torch.load(init, map_location="cpu", weights_only=True)
         init_size = [init_ckpt.get("model_config", {}).get(k) for k in WEIGHT_FREE_MODEL_KEYS]
-        if anchor_list and init_size != [getattr(mcfg, k) for k in WEIGHT_FREE_MODEL_KEYS]:
+        if anchor_list and anchor_model is None and init_size != [getattr(mcfg, k) for k in WEIGHT_FREE_MODEL_KEYS]:
             raise DataError(
                 init, "--anchor fits the --init model's answers at its own image size: give --config that size"
             )
@@ -721,7 +748,9 @@ def train(
         tcfg.anchor_weight,
     )
     teacher = None
-    if tcfg.anchor_weight:
+    if anchor_model is not None:
+        teacher = anchor_teacher(anchor_model, mcfg).to(device)
+    elif tcfg.anchor_weight:
         teacher = build_model(mcfg).to(device)
         teacher.load_state_dict(init_ckpt["model"])
         teacher.requires_grad_(False)
@@ -755,6 +784,7 @@ def train(
                     "train_scene_count": len(scenes),
                     "train_data": [str(d) for d in data_dirs],
                     "anchor_data": [str(d) for d in anchor_list],
+                    "anchor_model": anchor_model,
                     "init": init_info,
                 },
                 indent=2,

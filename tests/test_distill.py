@@ -228,6 +228,19 @@ def test_distill_refuses_to_overwrite_its_teacher_and_names_the_flag(tmp_path):
     assert "--out" in run.stderr and "is the model folder itself" in run.stderr
 
 
+def test_the_light_encoders_layers_are_command_line_options_with_encoder_only(sim_dataset, tmp_path):
+    """--encoder-channels / --encoder-strides set the student's layers; without --encoder they are refused, and
+    layers the model config refuses stop the command with the key before any distillation step."""
+    base = ["distill", "--model", str(DEFAULT_MODEL_DIR), "--data", str(sim_dataset)]
+    cases = [
+        (["--encoder-channels", "8", "16"], "--encoder-channels applies with --encoder"),
+        (["--encoder", "--encoder-channels", "8", "16", "--encoder-strides", "4", "1"], "encoder_strides"),
+    ]
+    for i, (options, problem) in enumerate(cases):
+        with pytest.raises(SystemExit, match=problem):
+            occupancy_main([*base, "--out", str(tmp_path / str(i)), *options])
+
+
 def test_the_command_lines_options_are_the_distill_options():
     ints = {f.name: f.default for f in fields(DistillOptions) if f.type in ("int", int)}
     assert set(DISTILL_OPTIONS) == set(ints)

@@ -391,6 +391,18 @@ def test_export_cli_writes_a_checksummed_model_whose_graphs_take_one_to_eight_vi
     assert engine.encode(sources).views.images.shape[0] == trained
 
 
+def test_export_scene_views_is_a_choice_in_one_to_max_views(tiny_export, tmp_path):
+    """`occupancy export --scene-views N` writes N (a cap chosen on validation scenes) in place of the trained view
+    count; outside 1..max_views it stops with the option and the range before it writes a file."""
+    checkpoint, _ = tiny_export
+    occupancy_main(["export", "--model", str(checkpoint), "--out", str(tmp_path / "two"), "--scene-views", "2"])
+    assert load_manifest(tmp_path / "two")["scene_views"] == 2
+    assert OccupancyEngine(tmp_path / "two", precision="fp32", onnx_precision="fp32").scene_views == 2
+    with pytest.raises(SystemExit, match=r"scene_views: must be in 1\.\.8 \(the model's max_views\), got 9"):
+        occupancy_main(["export", "--model", str(checkpoint), "--out", str(tmp_path / "nine"), "--scene-views", "9"])
+    assert not (tmp_path / "nine").exists()
+
+
 @pytest.mark.parametrize("colour_options", [{}, {"point_colour_patch_px": 1.0, "point_colour_view_share": True}])
 def test_engine_serves_a_model_that_reads_the_source_colours(tmp_path, scene, colour_options):
     """A `point_colours` model (tiny config, random weights; at the point's pixel, or at a 5-tap cross with the share

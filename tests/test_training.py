@@ -733,6 +733,54 @@ def test_anchor_term_pulls_alpha_towards_the_anchor_and_is_flat_at_it(sim_datase
     assert free_loss > base_loss and not torch.allclose(free_grad, base_grad, atol=1e-5)
 
 
+def test_anchor_model_may_have_another_encoder_but_no_other_difference(sim_dataset, tmp_path):
+    """--anchor-model: the anchor term fits a model file of the run's model config but for its encoder (a lighter
+    encoder learning to answer as the one it replaces); any other difference, or no --anchor, is refused."""
+    from occupancy.model.encoder import FeatureEncoder, LightEncoder
+    from occupancy.train import anchor_teacher, save_checkpoint
+
+    torch.manual_seed(0)
+    teacher_net = build_model(ModelConfig.from_config(TINY))
+    save_checkpoint(tmp_path / "teacher.pt", teacher_net, None, 0, TINY)
+    light = TINY.updated(
+        {
+            "model": {"encoder_channels": [8, 8, 16, 16], "encoder_strides": [1, 2, 1, 2]},
+            "train": {"anchor_weight": 1.0},
+        }
+    )
+    teacher = anchor_teacher(str(tmp_path / "teacher.pt"), ModelConfig.from_config(light))
+    assert isinstance(teacher.encoder, FeatureEncoder) and not any(p.requires_grad for p in teacher.parameters())
+    for key, value in teacher.state_dict().items():
+        torch.testing.assert_close(value, teacher_net.state_dict()[key], rtol=0, atol=0, msg=key)
+    (tmp_path / "light.json").write_text(json.dumps(light.to_dict()))
+    run = train(
+        str(tmp_path / "light.json"),
+        str(sim_dataset),
+        str(tmp_path / "l"),
+        steps=2,
+        anchor=str(sim_dataset),
+        anchor_model=str(tmp_path / "teacher.pt"),
+        progress=False,
+    )
+    assert isinstance(load_checkpoint(run)[0].encoder, LightEncoder)
+    assert json.loads((tmp_path / "l" / "config.json").read_text())["anchor_model"] == str(tmp_path / "teacher.pt")
+    (tmp_path / "plain.json").write_text(json.dumps(light.updated({"train": {"anchor_weight": 0.0}}).to_dict()))
+    with pytest.raises(DataError, match="--anchor-model: the anchor term applies to --anchor datasets"):
+        train(
+            str(tmp_path / "plain.json"),
+            str(sim_dataset),
+            str(tmp_path / "n"),
+            steps=0,
+            anchor_model=str(tmp_path / "teacher.pt"),
+        )
+    wider = TINY.updated({"model": {"feature_channels": TINY.model.feature_channels + 8}})
+    save_checkpoint(tmp_path / "wider.pt", build_model(ModelConfig.from_config(wider)), None, 0, wider)
+    with pytest.raises(DataError, match="another model config than --config's but for the encoder"):
+        anchor_teacher(str(tmp_path / "wider.pt"), ModelConfig.from_config(light))
+    with pytest.raises(DataError, match="--anchor-model is not a model file of this project"):
+        anchor_teacher(str(tmp_path / "light.json"), ModelConfig.from_config(light))
+
+
 def test_sampler_anchors_only_anchor_scenes_at_evaluation_settings_and_exact_poses(sim_dataset):
     scenes = [Scene.load(sim_dataset / n) for n in ("scene_0000", "scene_0001")]
     shares = {"eval_setting_shares": {"left_mid": 0.2, "stereo_mid": 0.2, "left_lmr": 0.2}}
