@@ -41,8 +41,10 @@ def test_shipped_configs_load_complete_and_inherit_from_their_base():
     assert all(isinstance(c, TrainingConfig) for c in configs.values())
     cpu, rigs = configs["cpu"], configs["rigs"]
     assert (cpu.model.point_colours, cpu.train.seed, cpu.train.steps) == (True, 1, 8000)
-    # rigs names cpu as its base: cpu's model and seed, its own schedule and source views
-    assert rigs.model == cpu.model and rigs.train.seed == 1
+    # rigs names cpu as its base: cpu's model but for the shipped model's encoder, cpu's seed, its own schedule and
+    # source views
+    assert rigs.model.updated({"encoder_channels": None, "encoder_strides": None}) == cpu.model
+    assert rigs.model.encoder_channels is not None and rigs.train.seed == 1
     assert (rigs.train.steps, rigs.train.max_source_views, rigs.train.source_pool) == (2000, 8, "any")
     assert rigs.train.depth_weight == configs["base"].train.depth_weight
     assert configs["paper"].train.depth_weight == 0.0
@@ -140,10 +142,13 @@ def test_train_options_go_through_the_config_validation(tmp_path, capsys):
 def test_the_shipped_models_config_loads_and_model_configs_reject_unknown_keys():
     manifest = json.loads(SHIPPED_MANIFEST.read_text())
     shipped = ModelConfig.from_dict(manifest["model_config"])
-    assert shipped == ModelConfig.from_config(load_config("cpu"))
+    assert shipped == ModelConfig.from_config(load_config("rigs"))  # the config that fine-tunes it (own_rig.md)
     assert ModelConfig.from_dict(shipped.to_dict()) == shipped
-    # the shipped manifest predates the encoder options: they load as null, the trained FeatureEncoder
-    assert shipped.to_dict() == {**manifest["model_config"], "encoder_channels": None, "encoder_strides": None}
+    # the cpu config's network but for the encoder: a full-resolution LightEncoder
+    assert shipped.updated({"encoder_channels": None, "encoder_strides": None}) == ModelConfig.from_config(
+        load_config("cpu")
+    )
+    assert shipped.encoder_channels == (16, 32, 32, 64, 64, 64) and shipped.encoder_strides == (1, 2, 1, 2, 1, 1)
     older = {k: v for k, v in manifest["model_config"].items() if not k.startswith("point_colour_")}
     assert ModelConfig.from_dict(older).point_colour_patch_px == 0.0  # files from before the option: its default
     with pytest.raises(ConfigError) as e:

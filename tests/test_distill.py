@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 import torch
 
-from occupancy.config import ConfigError
+from occupancy.config import ConfigError, ModelConfig, load_config
 from occupancy.data import Scene, head_pose_index
 from occupancy.engine import OccupancyEngine, SourceView
 from occupancy.model import load_checkpoint
-from occupancy.model.encoder import FeatureEncoder, LightEncoder
+from occupancy.model.encoder import LightEncoder
 from occupancy.model.network import prepare_views
 from occupancy.model.renderer import DensityMLP, NeuralField
 from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError, load_manifest
@@ -132,8 +132,8 @@ def test_a_folder_of_the_side_graph_design_is_refused_naming_its_graph(tmp_path)
 
 
 def test_a_model_config_encoder_needs_both_layer_lists():
-    config = load_checkpoint(DEFAULT_MODEL_DIR / "model.pt")[0].config
-    assert isinstance(load_checkpoint(DEFAULT_MODEL_DIR / "model.pt")[0].encoder, FeatureEncoder)
+    config = ModelConfig.from_config(load_config("cpu"))
+    assert config.encoder_channels is None and config.encoder_strides is None  # the trained FeatureEncoder
     with pytest.raises(ConfigError, match="give both encoder_channels and encoder_strides"):
         config.updated({"encoder_channels": [8, 16]})
     with pytest.raises(ConfigError, match="multiplying to 4, got \\[2, 1\\] for 3 channels"):

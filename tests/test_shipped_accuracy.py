@@ -2,8 +2,9 @@
 scenes of the default rig and of the held-out rig family (occupancy/sim/rig_family_heldout.json), served as
 `occupancy serve` serves it, against OpenCV StereoSGBM on the same scenes and targets.
 
-Training drew its scenes from seeds 0, 2 and 3 and validation from seed 1 (docs/model.md); a scene is fixed by its
-seed and index alone, so seed FRESH_SEED gives scenes none of them has seen. The bounds are the 3-view depth errors
+Training drew its scenes from seeds 0, 2 and 3 of the default rig and 101 and 102 of the default rig family, and
+validation from seed 1 and seed 22 of the held-out family (docs/model.md); a scene is fixed by its seed and index
+alone, so seed FRESH_SEED gives scenes none of them has seen. The bounds are the 3-view depth errors
 measured on these scenes with 0.11.0 (docs/results.md; 0.12.0 measures within 0.1 mm of them), plus 17-30 % for
 the next release to move in; the U-Net in int8 and the MLP as served (bf16 where the CPU computes it natively; the
 figures are fp32's).
@@ -22,7 +23,8 @@ FRESH_SEED = 7
 SCENES = 4
 SETTING = "left_n3"  # the left eye at three evenly spaced head poses (L+M+R on the default rig)
 # served in int8, default rig / held-out rigs: 0.11.0 19.3 / 76.6 mm, 0.12.0 19.4 / 76.7 mm (SGBM 24.7 / 128.7);
-# 0.12.0 with the source views cropped to the workspace 19.4 / 78.0 mm (these 4 scenes; on 30 others 47.3 -> 34.9)
+# 0.12.0 with the source views cropped to the workspace 19.4 / 78.0 mm (these 4 scenes; on 30 others 47.3 -> 34.9);
+# 0.14.0 18.6 / 66.4 mm
 BOUND_MM = {"default_rig": 25.0, "heldout_rigs": 90.0}
 # left_lmr_pose_error with pose_refinement / left_lmr on the 4 fresh default-rig scenes: 0.12.0 21.4 / 19.4 mm = 1.11;
 # with the table plane too: 20.9 / 19.4 mm = 1.08
