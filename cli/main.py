@@ -140,7 +140,7 @@ def _record_eval(args: argparse.Namespace) -> None:
     from occupancy_export.distill import record_eval
 
     try:
-        path = record_eval(args.model, args.eval, args.int8_eval)
+        path = record_eval(args.model, args.eval, args.int8_eval, args.any_rig_eval)
     except (ValueError, OSError, ModelFileError) as e:
         sys.exit(f"occupancy record-eval: {e}")
     print(path)
@@ -462,6 +462,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--int8-eval", default=None, help="results.json of `occupancy eval --served MODEL --onnx-precision int8`"
+    )
+    p.add_argument(
+        "--any-rig-eval",
+        default=None,
+        help="results.json of the same on the default rig's and held-out rigs' scenes (`--settings views`)",
     )
     p.set_defaults(func=_record_eval)
 

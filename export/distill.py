@@ -609,19 +609,24 @@ def _evaluated_paths(rows: list[dict]) -> set[str]:
 
 
 def record_eval(
-    model_dir: str | Path, eval_results: str | Path | None = None, int8_eval_results: str | Path | None = None
+    model_dir: str | Path,
+    eval_results: str | Path | None = None,
+    int8_eval_results: str | Path | None = None,
+    any_rig_eval_results: str | Path | None = None,
 ) -> Path:
     """Record evaluations in the folder's manifest without writing its weights again; returns the manifest path.
 
     eval_results: `occupancy eval --model DIR/model.pt`'s results.json, the checkpoint's evaluation with its
     baselines (manifest `eval`, as `occupancy export --eval` records it). int8_eval_results: `occupancy eval
     --served DIR --onnx-precision int8`'s, the folder as served (manifest int8.eval, what the README's figures and
-    GET /model report). A release evaluates the folder where it lies, then records the figures. Refused: results
-    whose model rows evaluate another checkpoint or folder (a relative model_path read from the current
-    directory, as eval wrote it), or served ones in another precision."""
+    GET /model report). any_rig_eval_results: the same on the default rig's and a held-out rig set's scenes with
+    the `views` settings (manifest int8.any_rig_eval; GET /model's `accuracy` reports both). A release evaluates
+    the folder where it lies, then records the figures. Refused: results whose model rows evaluate another
+    checkpoint or folder (a relative model_path read from the current directory, as eval wrote it), or served ones
+    in another precision."""
     model_dir = Path(model_dir)
-    if eval_results is None and int8_eval_results is None:
-        raise ValueError("give --eval, --int8-eval or both")
+    if eval_results is None and int8_eval_results is None and any_rig_eval_results is None:
+        raise ValueError("give --eval, --int8-eval, --any-rig-eval or several")
     manifest = load_manifest(model_dir)
     if eval_results is not None:
         evaluation = _read_results(eval_results)
@@ -634,23 +639,26 @@ def record_eval(
         if any("onnx_precision" in row for row in rows):
             raise ValueError(f"{eval_results}: its model rows are of a served folder, not of the checkpoint")
         manifest["eval"] = json_safe(evaluation)
-    if int8_eval_results is not None:
-        if not manifest.get("int8"):
-            raise ValueError(f"{model_dir}: has no int8 graphs, so no served int8 evaluation to record")
-        evaluation = _read_results(int8_eval_results)
-        rows = _model_rows(Path(int8_eval_results), evaluation)
-        if _evaluated_paths(rows) != {str(model_dir.resolve())}:
-            raise ValueError(
-                f"{int8_eval_results}: its model rows evaluate {sorted(_evaluated_paths(rows))}, not {model_dir}"
-            )
-        precisions = {row.get("onnx_precision") for row in rows}
-        if precisions != {"int8"}:
-            raise ValueError(
-                f"{int8_eval_results}: its model rows were served in {sorted(map(str, precisions))}, not int8"
-            )
-        manifest["int8"]["eval"] = json_safe(evaluation)
+    for key, results in (("eval", int8_eval_results), ("any_rig_eval", any_rig_eval_results)):
+        if results is not None:
+            manifest_int8 = manifest.get("int8")
+            if not manifest_int8:
+                raise ValueError(f"{model_dir}: has no int8 graphs, so no served int8 evaluation to record")
+            manifest_int8[key] = json_safe(_served_int8_results(model_dir, results))
     _write_manifest(model_dir, manifest)
     return model_dir / "manifest.json"
+
+
+def _served_int8_results(model_dir: Path, results: str | Path) -> dict:
+    """The eval results.json `results`, refused unless its model rows serve `model_dir` in int8."""
+    evaluation = _read_results(results)
+    rows = _model_rows(Path(results), evaluation)
+    if _evaluated_paths(rows) != {str(model_dir.resolve())}:
+        raise ValueError(f"{results}: its model rows evaluate {sorted(_evaluated_paths(rows))}, not {model_dir}")
+    precisions = {row.get("onnx_precision") for row in rows}
+    if precisions != {"int8"}:
+        raise ValueError(f"{results}: its model rows were served in {sorted(map(str, precisions))}, not int8")
+    return evaluation
 
 
 def _write_manifest(out: Path, manifest: dict) -> None:

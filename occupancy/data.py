@@ -253,6 +253,17 @@ def load_split(root: Path | str) -> dict[str, list[str]]:
     return split
 
 
+def dataset_rig_family(root: Path | str) -> str | None:
+    """The rig family file a simulated dataset's scenes were drawn from (`occupancy simulate --rig-family`, in its
+    dataset.json), or None: one rig for every scene, or a dataset without a readable dataset.json (recorded)."""
+    try:
+        summary = json.loads((Path(root) / "dataset.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    family = summary.get("rig_family_file") if isinstance(summary, dict) else None
+    return str(family) if family else None
+
+
 def load_dataset(root: Path | str, split: str, limit: int | None = None, check_images: bool = True) -> list[Scene]:
     """Scenes of `split` ("train" / "eval", or "all": every listed scene), the first `limit` if given, validated."""
     splits = load_split(root)

@@ -71,3 +71,48 @@ def load_manifest(model_dir: Path | str) -> dict:
                 f, f"corrupted or mismatched: sha256 {digest[:12]}... != manifest {entry['sha256'][:12]}..."
             )
     return manifest
+
+
+SGBM_PREDICTOR_PREFIX = "OpenCV StereoSGBM"  # the eval's StereoSGBM rows (occupancy.evaluate)
+
+
+def accuracy_summary(manifest: dict) -> list[dict]:
+    """The depth errors recorded in a model folder's manifest, one entry per evaluated dataset: those of int8.eval
+    (the folder as served, on the default rig's eval scenes) and of int8.any_rig_eval (the default rig and a
+    held-out rig set: 1 to 8 views, static cameras only, pose error); without int8 figures, the checkpoint's
+    (`eval`). Each entry: {"evaluation": the manifest key, "data", "rig_family_file" (None: one rig), "scenes",
+    "settings": {setting: {"model_mae_depth_m", "model_mae_occluded_m", "model_iou", "sgbm_mae_depth_m"}}} in
+    metres, None where the evaluation holds no such figure."""
+    int8 = manifest.get("int8") or {}
+    sources = [("int8.eval", int8.get("eval")), ("int8.any_rig_eval", int8.get("any_rig_eval"))]
+    if not any(results for _, results in sources):
+        sources = [("eval", manifest.get("eval"))]
+    return [entry for key, results in sources if results for entry in _dataset_figures(key, results)]
+
+
+def _dataset_figures(key: str, results: dict) -> list[dict]:
+    metas = {meta.get("data"): meta for meta in results.get("datasets") or [] if isinstance(meta, dict)}
+    entries: dict = {}
+    for row in results.get("rows") or []:
+        data, setting, predictor = row.get("data"), row.get("setting"), str(row.get("predictor"))
+        entry = entries.setdefault(
+            data,
+            {
+                "evaluation": key,
+                "data": data,
+                "rig_family_file": metas.get(data, {}).get("rig_family_file"),
+                "scenes": metas.get(data, {}).get("scenes", row.get("scenes")),
+                "settings": {},
+            },
+        )
+        figures = entry["settings"].setdefault(
+            setting,
+            {"model_mae_depth_m": None, "model_mae_occluded_m": None, "model_iou": None, "sgbm_mae_depth_m": None},
+        )
+        if predictor == "model":
+            figures["model_mae_depth_m"] = row.get("mae_depth_m")
+            figures["model_mae_occluded_m"] = row.get("mae_occluded_m")
+            figures["model_iou"] = row.get("iou")
+        elif predictor.startswith(SGBM_PREDICTOR_PREFIX):
+            figures["sgbm_mae_depth_m"] = row.get("mae_depth_m")
+    return list(entries.values())

@@ -169,14 +169,17 @@ def skip_samples(active: torch.Tensor, voxel_size: float, spacing: float) -> tor
 
 
 MARCH_GRID, MARCH_COLLECT, MARCH_EXACT = 0, 1, 2
-EXACT_PAST_ESTIMATE = 0  # unsettled samples collected past where the grid's own alpha crosses, per round
 EXACT_PER_ROUND = 16  # at most this many unsettled samples per ray and round
+# unsettled samples collected past where the grid's own alpha crosses: none in the first round; one more in later
+# rounds, for rays that read less alpha than the grid promised (fewer rounds: 5 against 9 on the bench's request)
+EXACT_PAST_ESTIMATE_FIRST, EXACT_PAST_ESTIMATE_LATER = 0, 1
 
 
 @compiled
 def _march_rays(
-    rays, u0, du, t0, t_exit, k_end, spacing, alpha, skip, min_exact, mode, k_state, cum_state, counts, collected, t_hit
-):  # pragma: no cover - compiled; covered through AlphaGridMarch
+    rays, u0, du, t0, t_exit, k_end, spacing, alpha, skip, min_exact, mode, past_estimate, k_state, cum_state,
+    counts, collected, t_hit
+):  # pragma: no cover - compiled; covered through AlphaGridMarch  # fmt: skip
     """March each ray r of `rays` from sample k_state[r] with cumulative alpha cum_state[r]. Sample k lies at
     t0[r] + k * spacing (valid below t_exit[r] and k < k_end[r], the bound of the loop) and at index-space
     position u0[r] + k * du[r] (voxel i's centre at i), with trilinear alpha from `alpha` (nx, ny, nz) float32
@@ -188,9 +191,9 @@ def _march_rays(
     field. Per mode:
       MARCH_GRID: every sample takes the grid's alpha;
       MARCH_COLLECT: settled samples take the grid's alpha; collected[r, j] = k of the j-th unsettled sample,
-        up to EXACT_PER_ROUND of them, EXACT_PAST_ESTIMATE past where the grid's alpha alone crosses the
-        threshold, or as far as settled samples alone reach it; counts[r] = how many. With some, k_state and
-        cum_state move to the first of them; without, the ray ends here (hit or not);
+        up to EXACT_PER_ROUND of them, `past_estimate` past where the grid's alpha alone crosses the threshold,
+        or as far as settled samples alone reach it; counts[r] = how many. With some, k_state and cum_state move
+        to the first of them; without, the ray ends here (hit or not);
       MARCH_EXACT: from there, unsettled samples take collected[r, j] (now their exact alpha) in order; past the
         last of them, at the next unsettled sample, k_state and cum_state are saved and counts[r] = -1 (live).
     A ray that leaves the box without a hit keeps t_hit NaN.
@@ -242,7 +245,7 @@ def _march_rays(
                         j += 1
                         est += a
                         past += est >= DEPTH_THRESHOLD
-                        if j == EXACT_PER_ROUND or past > EXACT_PAST_ESTIMATE:
+                        if j == EXACT_PER_ROUND or past > past_estimate:
                             break
                         k += 1
                         continue
@@ -313,7 +316,8 @@ class AlphaGridMarch:
         the grid could be off; with `min_exact_alpha` > 0, those whose trilinear alpha is below it keep the grid's
         (a tolerance: fewer field evaluations where a sample adds little to the cumulative alpha). The field runs
         in rounds, each on the unsettled samples of every live ray up to where the grid's alpha would hit (and
-        EXACT_PAST_ESTIMATE samples past it); rays the exact alpha does not stop go on next round.
+        EXACT_PAST_ESTIMATE_FIRST samples past it; EXACT_PAST_ESTIMATE_LATER in later rounds); rays the exact
+        alpha does not stop go on next round.
         Returns t_hit (R,) (NaN where D never reaches 0.5), hit (R,) bool, t_exit (R,) where rays leave the box.
         """
         origins = np.asarray(origins, np.float64)
@@ -337,11 +341,13 @@ class AlphaGridMarch:
         ).astype(np.int64)
         fixed = (u0, du, t0, t_exit, k_end, float(self.spacing), self.alpha, self.skip, float(min_exact_alpha))
         if exact_alpha is None:
-            self._run(rays, *fixed, MARCH_GRID, k_state, cum_state, counts, np.zeros((1, 1)), t_hit)
+            self._run(rays, *fixed, MARCH_GRID, 0, k_state, cum_state, counts, np.zeros((1, 1)), t_hit)
             return torch.from_numpy(t_hit).float(), torch.from_numpy(np.isfinite(t_hit)), t_exit_out
         collected = np.zeros((len(origins), EXACT_PER_ROUND))
+        past_estimate = EXACT_PAST_ESTIMATE_FIRST
         while len(rays):  # rays not yet ended
-            self._run(rays, *fixed, MARCH_COLLECT, k_state, cum_state, counts, collected, t_hit)
+            self._run(rays, *fixed, MARCH_COLLECT, past_estimate, k_state, cum_state, counts, collected, t_hit)
+            past_estimate = EXACT_PAST_ESTIMATE_LATER
             rays = rays[counts[rays] > 0]  # the others ended without needing the field
             if not len(rays):
                 break
@@ -349,7 +355,7 @@ class AlphaGridMarch:
             _collected_points(rays, counts, collected, t0, origins, dirs, float(self.spacing), points)
             alpha = exact_alpha(torch.from_numpy(points)).float().numpy()
             _scatter_collected(rays, counts, alpha, collected)
-            self._run(rays, *fixed, MARCH_EXACT, k_state, cum_state, counts, collected, t_hit)
+            self._run(rays, *fixed, MARCH_EXACT, 0, k_state, cum_state, counts, collected, t_hit)
             rays = rays[counts[rays] == -1]
         return torch.from_numpy(t_hit).float(), torch.from_numpy(np.isfinite(t_hit)), t_exit_out
 

@@ -38,7 +38,7 @@ from occupancy.engine import (
 from occupancy.esdf import DistanceField
 from occupancy.formats import POINTCLOUD2_DTYPE, pointcloud2
 from occupancy.grid import GridError, WorkspaceGrid
-from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError, load_manifest
+from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError, accuracy_summary, load_manifest
 from occupancy.pose_refinement import PosePrior
 from occupancy_client.protocol import (
     DEFAULT_ESDF_VOXEL_SIZE,
@@ -646,6 +646,7 @@ class EngineAdapter:
             "files": m["files"],
             "training": m.get("training"),
             "eval": m.get("eval"),
+            "accuracy": accuracy_summary(m),
             "precision": self.engine.precision,
             "onnx_precision": self.engine.onnx_precision,
             "threads": self.engine.threads,

@@ -629,6 +629,13 @@ class ModelInfo(BaseModel):
     files: dict[str, dict[str, Any]] = Field(description="sha256 and size of each model file, verified at start")
     training: dict[str, Any] | None = None
     eval: dict[str, Any] | None = None
+    accuracy: list[dict[str, Any]] = Field(
+        default_factory=list,
+        description="depth errors (m) recorded for this folder, one entry per evaluated dataset: the default rig's "
+        "eval scenes as served, then the default rig and a held-out rig set (rig_family_file) at 1 to 8 views, "
+        "static cameras only and pose error; per setting the model's depth and occluded-surface MAE, IoU and "
+        "StereoSGBM's depth MAE on the same scenes",
+    )
     limits: dict[str, int | float] = Field(
         description="enforced limits (body bytes, views, pixels, voxels, points, ..., request_timeout_s)"
     )

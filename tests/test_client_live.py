@@ -84,6 +84,7 @@ def test_ready_and_model(client, manifest):
     assert m.bounds_min == tuple(manifest["workspace"]["bounds_min"])
     assert m.native_voxel_size == manifest["cost_volume_voxel_size"] and m.max_views >= 2
     assert m.limits["max_voxels"] > 0
+    assert any(entry["rig_family_file"] for entry in m.accuracy)  # the held-out rigs' figures
 
 
 def test_grid_geometry_and_echo(full, views, manifest):

@@ -19,7 +19,7 @@ from occupancy.model import load_checkpoint
 from occupancy.model.encoder import LightEncoder
 from occupancy.model.network import prepare_views
 from occupancy.model.renderer import DensityMLP, NeuralField
-from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError, load_manifest
+from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError, accuracy_summary, load_manifest
 from occupancy_cli.main import DISTILL_OPTIONS
 from occupancy_cli.main import main as occupancy_main
 from occupancy_export.distill import DistillOptions, distill_model, distill_network
@@ -276,18 +276,28 @@ def test_record_eval_writes_the_folders_own_figures_and_refuses_others(distilled
         {"predictor": "model", "setting": "left_lmr", "model_path": str(model / "model.pt")},
         {"predictor": "sgbm", "setting": "left_lmr"},
     ]
-    good, good_int8 = tmp_path / "good.json", tmp_path / "good_int8.json"
+    any_rig = [{**served[0], "data": "heldout", "setting": "left_n3"}]
+    good, good_int8, good_rigs = tmp_path / "good.json", tmp_path / "good_int8.json", tmp_path / "good_rigs.json"
     good.write_text(json.dumps({"rows": checkpoint}))
     good_int8.write_text(json.dumps({"rows": served}))
+    good_rigs.write_text(json.dumps({"rows": any_rig, "datasets": [{"data": "heldout", "rig_family_file": "f.json"}]}))
     cli = [sys.executable, "-m", "occupancy_cli", "record-eval", "--model", str(model)]
-    run = subprocess.run([*cli, "--eval", str(good), "--int8-eval", str(good_int8)], capture_output=True, text=True)
+    every = ["--eval", str(good), "--int8-eval", str(good_int8), "--any-rig-eval", str(good_rigs)]
+    run = subprocess.run([*cli, *every], capture_output=True, text=True)
     assert run.returncode == 0, run.stderr
     assert load_manifest(model)["int8"]["eval"]["rows"] == served
+    assert load_manifest(model)["int8"]["any_rig_eval"]["rows"] == any_rig
     assert load_manifest(model)["eval"]["rows"] == checkpoint
+    assert [(e["evaluation"], e["rig_family_file"]) for e in accuracy_summary(load_manifest(model))] == [
+        ("int8.eval", None),
+        ("int8.any_rig_eval", "f.json"),
+    ]
     for flag, problem, row in (  # the refusals in this process: the same main() as the command's
         ("--int8-eval", "evaluate", {"model_path": str(distilled)}),
         ("--int8-eval", "served in", {"onnx_precision": "fp32"}),
         ("--int8-eval", "no rows of the model", {"predictor": "sgbm"}),
+        ("--any-rig-eval", "evaluate", {"model_path": str(distilled)}),
+        ("--any-rig-eval", "served in", {"onnx_precision": "fp32"}),
         ("--eval", "evaluate", {"model_path": str(model)}),
         ("--eval", "of a served folder", {"model_path": str(model / "model.pt"), "onnx_precision": "fp32"}),
     ):
@@ -299,7 +309,7 @@ def test_record_eval_writes_the_folders_own_figures_and_refuses_others(distilled
         assert message.startswith("occupancy record-eval: ") and problem in message and "bad.json" in message, flag
     with pytest.raises(SystemExit) as refused:
         occupancy_main(["record-eval", "--model", str(model)])
-    assert "give --eval, --int8-eval or both" in str(refused.value.code)
+    assert "give --eval, --int8-eval, --any-rig-eval or several" in str(refused.value.code)
     assert load_manifest(model)["int8"]["eval"]["rows"] == served
 
 

@@ -51,6 +51,7 @@ from occupancy.evaluate import (
     write_results,
 )
 from occupancy.grid import WorkspaceGrid
+from occupancy.model_files import accuracy_summary
 from occupancy_cli.main import build_parser
 from occupancy_client.protocol import look_at
 
@@ -280,8 +281,20 @@ def test_predictors_get_the_perturbed_poses_and_the_true_ones_define_occlusion(t
 def test_run_eval_one_block_per_dataset(tiny_datasets, tmp_path):
     default, heldout = tiny_datasets
     settings = ["left_n3", "left_n8", "static_only", "left_lmr"]
+    (heldout / "dataset.json").write_text(json.dumps({"rig_family_file": "held_out_family.json"}))
     results = run_eval(None, [default, heldout], settings=settings, progress=False)
     assert [b["data"] for b in results["datasets"]] == [str(default), str(heldout)]
+    assert [b["rig_family_file"] for b in results["datasets"]] == [None, "held_out_family.json"]
+    summary = accuracy_summary({"eval": results})  # what GET /model reports of a folder with these figures
+    assert [(e["data"], e["rig_family_file"], e["scenes"]) for e in summary] == [
+        (str(default), None, 1),
+        (str(heldout), "held_out_family.json", 1),
+    ]
+    for entry, (_, rows) in zip(summary, dataset_blocks(results), strict=True):
+        assert list(entry["settings"]) == settings
+        for setting, figures in entry["settings"].items():
+            sgbm = next(r for r in rows if r["setting"] == setting and r["predictor"] == SGBM_NAME)
+            assert figures["sgbm_mae_depth_m"] == sgbm["mae_depth_m"] and figures["model_mae_depth_m"] is None
     assert len(results["rows"]) == 2 * len(settings) * 3  # SGBM, empty, oracle per setting per dataset
     blocks = dataset_blocks(results)
     for (meta, rows), root in zip(blocks, (default, heldout), strict=True):

@@ -13,6 +13,7 @@ from torch import nn
 from occupancy.config import ModelConfig
 from occupancy.grid import WorkspaceGrid
 from occupancy.model.cost_volume import (
+    images_channels_last,
     mlp_input_rows,
     point_colour_channels,
     point_colour_names,
@@ -283,6 +284,7 @@ class FrozenField:
         self.sigma = (mlp.sigma.weight.detach().to(dtype).contiguous(), mlp.sigma.bias.detach().to(dtype))
         self.n_inputs = mlp.in_channels
         self._channels_last: tuple[torch.Tensor, np.ndarray] | None = None  # the last volume and its copy
+        self._images_last: tuple[torch.Tensor, np.ndarray] | None = None  # the last source images and their copy
 
     def density(self, features: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
         """features (N, C) float32, position (N, 3) in [-1, 1] -> sigma (N,) float32 >= 0."""
@@ -312,6 +314,16 @@ class FrozenField:
         self._channels_last = (volume, xyzc)
         return xyzc
 
+    def images_channels_last(self, images: torch.Tensor) -> np.ndarray:
+        """The float32 (V, H, W, 3) copy of source images (V, 3, H, W) that `mlp_input_rows` reads, made once per
+        images tensor (the last one is kept), as `volume_channels_last`."""
+        cached = self._images_last
+        if cached is not None and cached[0] is images:
+            return cached[1]
+        hwc = images_channels_last(images.detach().numpy())
+        self._images_last = (images, hwc)
+        return hwc
+
     @torch.inference_mode()
     def alpha(self, volume: torch.Tensor, points_world: torch.Tensor, views=None) -> torch.Tensor:
         """alpha (N,) float32 at world points (N, 3) of a float32 volume (1, C, nx, ny, nz) (and the source `views`
@@ -321,7 +333,9 @@ class FrozenField:
             raise ValueError("this field reads the source views' colours at every point: pass the source views")
         xyzc = self.volume_channels_last(volume)
         colours = (
-            (views.images.numpy(), views.projection.numpy(), views.image_size.numpy()) if field.point_colours else ()
+            (self.images_channels_last(views.images), views.projection.numpy(), views.image_size.numpy())
+            if field.point_colours
+            else ()
         )
         lo, size = field.volume_origin.numpy(), field.volume_extent.numpy()
         points = points_world.detach().float().numpy()

@@ -336,6 +336,7 @@ class ModelInfo:
     max_views: int
     limits: dict
     eval: dict | None
+    accuracy: list[dict]  # per evaluated dataset (default rig, held-out rigs): depth errors in m, by setting
     raw: dict
 
     @classmethod
@@ -354,6 +355,7 @@ class ModelInfo:
             max_views=int(body.get("max_views", 0)),
             limits=dict(body.get("limits") or {}),
             eval=body.get("eval"),
+            accuracy=list(body.get("accuracy") or []),
             raw=body,
         )
 
