@@ -41,7 +41,7 @@ from occupancy.grid import WorkspaceGrid
 from occupancy.model import load_checkpoint
 from occupancy.model.network import OccupancyNet, SourceViews, prepare_views
 from occupancy.model.renderer import DensityMLP, FrozenField
-from occupancy.model_files import DENSITY_HEAD_FILE, file_entry, load_manifest
+from occupancy.model_files import DENSITY_HEAD_FILE, accuracy_summary, file_entry, load_manifest
 from occupancy_export.onnx_export import CHECKPOINT_FILE, export_model
 
 LOGIT_RANGE = 6.0  # beyond +-6 only the side matters: alpha < 0.0025 or > 0.9975
@@ -480,8 +480,8 @@ def distill_model(
     data: one dataset folder or several. The encoder learns on the training scenes of all of them; the head learns
     on the first `opts.train_scenes` training scenes of the first, encoded by the new folder's network, and the new
     folder's served answers are checked against `model_dir`'s on the first `opts.parity_scenes` eval scenes of the
-    first. The folder's served evaluation (the int8 rows) no longer describes it and is dropped unless
-    `int8_eval_results` gives the distilled folder's own (`occupancy eval --served OUT --onnx-precision int8`);
+    first. The folder's served evaluations (int8.eval, int8.any_rig_eval) no longer describe it and are dropped
+    unless `int8_eval_results` gives the distilled folder's own (`occupancy eval --served OUT --onnx-precision int8`);
     with `opts.encoder` the checkpoint's evaluation (`eval`) is dropped too (`occupancy record-eval --eval`)."""
     model_dir, out = Path(model_dir), Path(out)
     datasets = [Path(d) for d in ([data] if isinstance(data, str | Path) else data)]
@@ -512,8 +512,9 @@ def distill_model(
     else:
         manifest = copy.deepcopy(teacher.manifest)  # its files' checksums verified as the teacher loaded them
         manifest.pop("density_head", None)
-        if manifest.get("int8"):
-            manifest["int8"].pop("eval", None)  # the teacher's served figures do not describe the new folder
+        if manifest.get("int8"):  # the teacher's served figures do not describe the new folder
+            manifest["int8"].pop("eval", None)
+            manifest["int8"].pop("any_rig_eval", None)
         manifest["files"] = {name: entry for name, entry in manifest["files"].items() if name != DENSITY_HEAD_FILE}
         for name in manifest["files"]:
             shutil.copyfile(model_dir / name, out / name)
@@ -598,7 +599,10 @@ def _read_results(path: str | Path) -> dict:
 
 
 def _model_rows(results: Path, evaluation: dict) -> list[dict]:
-    rows = [row for row in evaluation.get("rows", []) if row.get("predictor") == "model"]
+    rows = evaluation.get("rows", [])
+    if not isinstance(rows, list) or not all(isinstance(row, dict) for row in rows):
+        raise ValueError(f"{results}: 'rows' must be a list of result objects")
+    rows = [row for row in rows if row.get("predictor") == "model"]
     if not rows:
         raise ValueError(f"{results}: has no rows of the model (predictor 'model')")
     return rows
@@ -644,7 +648,13 @@ def record_eval(
             manifest_int8 = manifest.get("int8")
             if not manifest_int8:
                 raise ValueError(f"{model_dir}: has no int8 graphs, so no served int8 evaluation to record")
-            manifest_int8[key] = json_safe(_served_int8_results(model_dir, results))
+            evaluation = _served_int8_results(model_dir, results)
+            if key == "any_rig_eval" and not any(e["rig_family_file"] for e in accuracy_summary({"eval": evaluation})):
+                raise ValueError(
+                    f"{results}: no dataset of it was drawn from a rig family (its datasets' rig_family_file); "
+                    "evaluate the default rig's scenes and a held-out rig set's together"
+                )
+            manifest_int8[key] = json_safe(evaluation)
     _write_manifest(model_dir, manifest)
     return model_dir / "manifest.json"
 

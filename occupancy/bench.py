@@ -51,6 +51,18 @@ def cpu_description() -> str:
     return f"{name}, {os.cpu_count()} cores; flags: {' '.join(has) or '-'}; lacks: {' '.join(lacks) or '-'}"
 
 
+def matmul_gflops(size: int = 2048, repeats: int = 10) -> float:
+    """GFLOP/s of a size x size fp32 matrix product in torch on its current threads: how fast the host runs now
+    (shared hosts drift; the bench prints it at its start and end)."""
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    for _ in range(2):
+        a @ b
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    return 2 * size**3 * repeats / (time.perf_counter() - t0) / 1e9
+
+
 def _stats(values: list[float]) -> str:
     a = np.asarray(values)
     return f"median {np.median(a):8.1f} ms   p95 {np.percentile(a, 95):8.1f} ms"
@@ -91,6 +103,9 @@ def standard_request(engine: OccupancyEngine, views, depth_cam, points, referenc
 
 
 BENCH_SCENES = 12  # the standard request on the first, the varied requests on the others
+# the standard request is timed after this many seconds of it: a new process's first requests ran slower (the first
+# 10 of 60 at 182 against 150-160 ms median after them, in one of two processes)
+WARM_UP_S = 3.0
 
 
 def bench_scenes(data: str | None, workdir: Path) -> tuple[list, str]:
@@ -183,12 +198,18 @@ def _run_bench(
         f"sample spacing {1000 * engine.sample_spacing:.0f} mm; scene {scene.root.name} of {source}"
     )
     print(f"CPU: {cpu_description()}")
+    threads_now = torch.get_num_threads()
+    print(f"matmul (2048x2048 fp32, {threads_now} torch threads) at the start: {matmul_gflops():.0f} GFLOP/s")
     print(f"OpenMP wait policy: {os.environ.get('OMP_WAIT_POLICY', 'unset (the workers spin between stages)')}")
 
-    standard_request(engine, request, depth_cam, points)  # warm-up
+    warm_up_until = time.perf_counter() + WARM_UP_S
+    warm_ups = 0
+    while warm_ups == 0 or time.perf_counter() < warm_up_until:
+        standard_request(engine, request, depth_cam, points)
+        warm_ups += 1
     fast = [standard_request(engine, request, depth_cam, points)[0] for _ in range(runs)]
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(f"\nstandard request, fast path ({runs} runs):")
+    print(f"\nstandard request, fast path ({runs} runs, after {warm_ups} warm-up requests):")
     for stage in (*STAGES, "total"):
         print(f"  {stage:11s} {_stats([t.get(stage, 0.0) for t in fast])}")
     print(f"  peak RSS    {rss_mb:.0f} MiB")
@@ -267,6 +288,7 @@ def _run_bench(
             g = engine.voxels(engine.encode(views), voxel_size=size)
             times.append(1000 * (time.perf_counter() - t0))
         print(f"  {100 * size:.1f} cm ({np.prod(g.grid.shape)} voxels): {_stats(times)}")
+    print(f"\nmatmul (2048x2048 fp32) at the end: {matmul_gflops():.0f} GFLOP/s")
 
 
 def _in_turn(

@@ -258,7 +258,7 @@ def dataset_rig_family(root: Path | str) -> str | None:
     dataset.json), or None: one rig for every scene, or a dataset without a readable dataset.json (recorded)."""
     try:
         summary = json.loads((Path(root) / "dataset.json").read_text())
-    except (OSError, json.JSONDecodeError):
+    except (OSError, ValueError):  # unreadable, not UTF-8, not JSON
         return None
     family = summary.get("rig_family_file") if isinstance(summary, dict) else None
     return str(family) if family else None

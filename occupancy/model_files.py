@@ -77,31 +77,43 @@ SGBM_PREDICTOR_PREFIX = "OpenCV StereoSGBM"  # the eval's StereoSGBM rows (occup
 
 
 def accuracy_summary(manifest: dict) -> list[dict]:
-    """The depth errors recorded in a model folder's manifest, one entry per evaluated dataset: those of int8.eval
-    (the folder as served, on the default rig's eval scenes) and of int8.any_rig_eval (the default rig and a
-    held-out rig set: 1 to 8 views, static cameras only, pose error); without int8 figures, the checkpoint's
-    (`eval`). Each entry: {"evaluation": the manifest key, "data", "rig_family_file" (None: one rig), "scenes",
-    "settings": {setting: {"model_mae_depth_m", "model_mae_occluded_m", "model_iou", "sgbm_mae_depth_m"}}} in
-    metres, None where the evaluation holds no such figure."""
-    int8 = manifest.get("int8") or {}
+    """The figures recorded in a model folder's manifest, one entry per evaluated dataset: those of int8.eval (the
+    folder as served, on the default rig's eval scenes) and of int8.any_rig_eval (the default rig and a held-out
+    rig set: 1 to 8 views, static cameras only, pose error); without int8 figures, the checkpoint's (`eval`).
+    Each entry: {"evaluation": the manifest key, "data", "rig_family_file" (None: one rig), "scenes",
+    "settings": {setting: {"model_mae_depth_m", "model_mae_occluded_m", "model_iou", "sgbm_mae_depth_m"}}}, the
+    errors in metres, None where the evaluation holds no such figure (SGBM always reads the mid-pose eye pair, so
+    its figure is the same in every setting of a dataset). Parts of the manifest that are not shaped as `occupancy
+    eval` writes them are left out: GET /model reports this for any folder the engine loads."""
+    int8 = manifest.get("int8") if isinstance(manifest.get("int8"), dict) else {}
     sources = [("int8.eval", int8.get("eval")), ("int8.any_rig_eval", int8.get("any_rig_eval"))]
-    if not any(results for _, results in sources):
+    if not any(isinstance(results, dict) for _, results in sources):
         sources = [("eval", manifest.get("eval"))]
-    return [entry for key, results in sources if results for entry in _dataset_figures(key, results)]
+    return [entry for key, results in sources if isinstance(results, dict) for entry in _dataset_figures(key, results)]
 
 
 def _dataset_figures(key: str, results: dict) -> list[dict]:
-    metas = {meta.get("data"): meta for meta in results.get("datasets") or [] if isinstance(meta, dict)}
-    entries: dict = {}
-    for row in results.get("rows") or []:
-        data, setting, predictor = row.get("data"), row.get("setting"), str(row.get("predictor"))
+    datasets, rows = results.get("datasets"), results.get("rows")
+    metas = {
+        str(meta.get("data")): meta
+        for meta in (datasets if isinstance(datasets, list) else [])
+        if isinstance(meta, dict)
+    }
+    entries: dict[str, dict] = {}
+    for row in rows if isinstance(rows, list) else []:
+        if not isinstance(row, dict):
+            continue
+        data, setting, predictor = row.get("data"), str(row.get("setting")), str(row.get("predictor"))
+        meta = metas.get(str(data), {})
         entry = entries.setdefault(
-            data,
+            str(data),
             {
                 "evaluation": key,
-                "data": data,
-                "rig_family_file": metas.get(data, {}).get("rig_family_file"),
-                "scenes": metas.get(data, {}).get("scenes", row.get("scenes")),
+                "data": data if data is None else str(data),
+                "rig_family_file": meta.get("rig_family_file")
+                if isinstance(meta.get("rig_family_file"), str)
+                else None,
+                "scenes": meta.get("scenes", row.get("scenes")),
                 "settings": {},
             },
         )

@@ -171,7 +171,8 @@ def skip_samples(active: torch.Tensor, voxel_size: float, spacing: float) -> tor
 MARCH_GRID, MARCH_COLLECT, MARCH_EXACT = 0, 1, 2
 EXACT_PER_ROUND = 16  # at most this many unsettled samples per ray and round
 # unsettled samples collected past where the grid's own alpha crosses: none in the first round; one more in later
-# rounds, for rays that read less alpha than the grid promised (fewer rounds: 5 against 9 on the bench's request)
+# rounds, for rays still live (they read less alpha than the grid promised, or filled a round): 5 rounds against 9
+# on the bench's request
 EXACT_PAST_ESTIMATE_FIRST, EXACT_PAST_ESTIMATE_LATER = 0, 1
 
 

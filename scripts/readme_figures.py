@@ -27,9 +27,10 @@ START, END = "<!-- figures:start -->", "<!-- figures:end -->"
 SETTINGS = ("left_mid", "stereo_mid", "left_lmr")  # the table's columns
 BENCH_SETTING = "left_lmr"  # the source views of the bench's standard request
 SGBM = "OpenCV StereoSGBM (eye pair, mid)"
-FAST_BLOCK = re.compile(r"^standard request, fast path \((\d+) runs\):$")
+FAST_BLOCK = re.compile(r"^standard request, fast path \((\d+) runs(?:, after \d+ warm-up requests)?\):$")
 STAGE_LINE = re.compile(r"^\s+(\S+)\s+median\s+([\d.]+) ms\s+p95\s+([\d.]+) ms\s*$")
 MODEL_LINE = re.compile(r"^model (\S+) (\S+) from ")
+MATMUL_START = re.compile(r"^matmul \(2048x2048 fp32.*\) at the start: (\d+) GFLOP/s$")
 
 
 class ReportFormatError(ValueError):
@@ -37,8 +38,9 @@ class ReportFormatError(ValueError):
 
 
 def bench_latency(path: Path = BENCH) -> dict:
-    """The bench's model, CPU, threads and its fast-path total: {"model": (name, version), "cpu": str,
-    "threads": int | None, "runs": int, "median_ms": float, "p95_ms": float}."""
+    """The bench's model, CPU, threads, the host's matmul rate and its fast-path total: {"model": (name, version),
+    "cpu": str, "threads": int | None, "matmul_gflops": int | None, "runs": int, "median_ms": float,
+    "p95_ms": float}."""
     try:
         lines = path.read_text().splitlines()
     except FileNotFoundError:
@@ -51,6 +53,8 @@ def bench_latency(path: Path = BENCH) -> dict:
             found["cpu"] = line.removeprefix("CPU: ").strip()
         elif (m := re.search(r"\bthreads: (\d+)", line)) and "threads" not in found:
             found["threads"] = int(m[1])
+        elif m := MATMUL_START.match(line):
+            found["matmul_gflops"] = int(m[1])
     for key, expected in (("model", "model NAME VERSION from DIR"), ("cpu", "CPU: ...")):
         if key not in found:
             raise ReportFormatError(f"{path}: expected a line '{expected}'")
@@ -61,7 +65,14 @@ def bench_latency(path: Path = BENCH) -> dict:
     for line in lines[start + 1 : end]:
         if (m := STAGE_LINE.match(line)) and m[1] == "total":
             runs = int(FAST_BLOCK.match(lines[start])[1])
-            return {"threads": None, **found, "runs": runs, "median_ms": float(m[2]), "p95_ms": float(m[3])}
+            return {
+                "threads": None,
+                "matmul_gflops": None,
+                **found,
+                "runs": runs,
+                "median_ms": float(m[2]),
+                "p95_ms": float(m[3]),
+            }
     raise ReportFormatError(
         f"{path}: expected a line '  total  median X ms   p95 Y ms' in the block 'standard request, fast path' "
         f"(lines {start + 1}-{end})"
@@ -119,6 +130,8 @@ def headline_table(manifest: dict, bench: dict, manifest_path: Path, bench_path:
         ("latency, median / p95 (ms)", [latency if s == BENCH_SETTING else "-" for s in SETTINGS]),
     ]
     threads = f", {bench['threads']} threads" if bench["threads"] else ""
+    if bench["matmul_gflops"]:
+        threads += f" (a 2048x2048 fp32 matrix product at {bench['matmul_gflops']} GFLOP/s as the run began)"
     lines = [
         f"Model / SGBM: {name} {version} ({served}) against OpenCV StereoSGBM on the eye pair, on {scenes} "
         f"simulated eval scenes. Latency: one request (3 views, the 1 cm workspace grid, one depth map, 10k query "

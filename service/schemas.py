@@ -631,10 +631,10 @@ class ModelInfo(BaseModel):
     eval: dict[str, Any] | None = None
     accuracy: list[dict[str, Any]] = Field(
         default_factory=list,
-        description="depth errors (m) recorded for this folder, one entry per evaluated dataset: the default rig's "
+        description="the figures recorded for this folder, one entry per evaluated dataset: the default rig's "
         "eval scenes as served, then the default rig and a held-out rig set (rig_family_file) at 1 to 8 views, "
-        "static cameras only and pose error; per setting the model's depth and occluded-surface MAE, IoU and "
-        "StereoSGBM's depth MAE on the same scenes",
+        "static cameras only and pose error; per setting the model's depth and occluded-surface MAE (m) and "
+        "IoU, and StereoSGBM's depth MAE (m) on the same scenes (it reads the mid-pose eye pair in every setting)",
     )
     limits: dict[str, int | float] = Field(
         description="enforced limits (body bytes, views, pixels, voxels, points, ..., request_timeout_s)"

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import subprocess
 import sys
 
@@ -49,9 +50,11 @@ def test_bench_runs_on_a_one_scene_dataset(tmp_path):
     cmd = [sys.executable, "-m", "occupancy_cli", "bench", "--data", str(root), "--runs", "1", "--threads", "2"]
     out = subprocess.run([*cmd, "--against", str(DEFAULT_MODEL_DIR)], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert "standard request, fast path (1 runs)" in out.stdout
+    assert re.search(r"^standard request, fast path \(1 runs, after \d+ warm-up requests\):$", out.stdout, re.M)
     assert "no other scene to vary the request over" in out.stdout
     assert "V=8 minus V=1" in out.stdout
+    rates = re.findall(r"^matmul \(2048x2048 fp32.*at the (start|end): (\d+) GFLOP/s$", out.stdout, re.M)
+    assert [where for where, _ in rates] == ["start", "end"] and all(int(rate) > 0 for _, rate in rates)
     # the shipped model has a density head: the bench pairs it with its teacher, fast and reference
     assert "in turn with the renderer MLP's own density (the head's teacher), 1 pairs:" in out.stdout
     assert "density from the renderer MLP; fast path MLP in " in out.stdout

@@ -298,6 +298,7 @@ def test_record_eval_writes_the_folders_own_figures_and_refuses_others(distilled
         ("--int8-eval", "no rows of the model", {"predictor": "sgbm"}),
         ("--any-rig-eval", "evaluate", {"model_path": str(distilled)}),
         ("--any-rig-eval", "served in", {"onnx_precision": "fp32"}),
+        ("--any-rig-eval", "drawn from a rig family", {}),  # no dataset of a rig family: not an any-rig eval
         ("--eval", "evaluate", {"model_path": str(model)}),
         ("--eval", "of a served folder", {"model_path": str(model / "model.pt"), "onnx_precision": "fp32"}),
     ):
@@ -307,6 +308,9 @@ def test_record_eval_writes_the_folders_own_figures_and_refuses_others(distilled
             occupancy_main(["record-eval", "--model", str(model), flag, str(bad)])
         message = str(refused.value.code)
         assert message.startswith("occupancy record-eval: ") and problem in message and "bad.json" in message, flag
+    bad.write_text(json.dumps({"rows": [served[0], "not a row"]}))
+    with pytest.raises(SystemExit, match="'rows' must be a list of result objects"):
+        occupancy_main(["record-eval", "--model", str(model), "--int8-eval", str(bad)])
     with pytest.raises(SystemExit) as refused:
         occupancy_main(["record-eval", "--model", str(model)])
     assert "give --eval, --int8-eval, --any-rig-eval or several" in str(refused.value.code)

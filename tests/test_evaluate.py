@@ -345,6 +345,27 @@ def test_run_eval_one_block_per_dataset(tiny_datasets, tmp_path):
         run_eval(None, [default, default], settings=["left_mid"], progress=False)
 
 
+@pytest.mark.parametrize(
+    "manifest",
+    [
+        {},
+        {"int8": 3},
+        {"int8": {"eval": 3}, "eval": [1]},
+        {"int8": {"eval": {"rows": {"a": 1}, "datasets": 3}}},
+        {"int8": {"eval": {"rows": [3, {"data": [1], "setting": {"x": 1}, "predictor": None}]}}},
+        {"eval": {"rows": [{"data": "d"}], "datasets": [{"data": [1], "rig_family_file": 5}, 5]}},
+    ],
+)
+def test_accuracy_summary_of_any_manifest_is_a_list_of_entries(manifest):
+    """GET /model summarises whatever evaluations a loadable folder's manifest holds: malformed parts are left out,
+    never raised on."""
+    summary = accuracy_summary(manifest)
+    assert isinstance(summary, list)
+    for entry in summary:
+        assert entry["rig_family_file"] is None and isinstance(entry["settings"], dict)
+        json.dumps(entry)
+
+
 def test_single_dataset_results_keep_their_shape(tiny_datasets):
     results = run_eval(None, tiny_datasets[0], settings=["left_mid"], progress=False)
     assert {"rows", "sample_spacing_m", "metric_voxel_size_m", "split"} <= set(results)

@@ -263,6 +263,22 @@ def test_frozen_field_pads_batches_without_changing_alpha(tiny_net, dtype):
             assert (part - whole[:n]).abs().max().item() < (1e-6 if dtype == torch.float32 else 2e-3)
 
 
+def test_frozen_field_reads_the_images_of_each_call(tiny_colour_net):
+    """The channels-last copy of the source images is made once per images tensor: a call with other views reads
+    those, and going back reads the first ones again, each as a field that never saw the others."""
+    net = tiny_colour_net
+    pts = torch.rand(2000, 3) * torch.tensor([0.6, 0.8, 0.3]) + torch.tensor([-0.3, -0.4, 0.0])
+    with torch.inference_mode():
+        views_a, views_b = _views(net, 2, seed=0), _views(net, 2, seed=1)
+        volume = net.encode_volume(views_a).float()
+        shared = FrozenField(net.field, torch.float32)
+        answers = [shared.alpha(volume, pts, v) for v in (views_a, views_b, views_a)]
+        fresh = [FrozenField(net.field, torch.float32).alpha(volume, pts, v) for v in (views_a, views_b)]
+    assert not torch.equal(fresh[0], fresh[1])  # the colours matter to this field
+    for got, want in zip(answers, (fresh[0], fresh[1], fresh[0]), strict=True):
+        assert torch.equal(got, want)
+
+
 def _uniform_views(colours_rgb: list[tuple[int, int, int]], width: int = 64, height: int = 48):
     """Views from x = -1 m looking along +x at (0, 0, 0), one uniformly coloured image each, side by side in y."""
     K = intrinsics_from_fov(width, height, 40.0, width / 2, height / 2)
@@ -481,6 +497,31 @@ def test_march_with_the_exact_field_gives_the_per_sample_d_rule():
     t_grid, hit_grid, _ = march_alpha_grid(alpha, grid, origins, dirs, 0.005)
     both = hit_grid & hit_ref
     assert (t_grid[both] - t_ref[both]).abs().mean() > 5e-4
+
+
+def test_later_rounds_collecting_past_the_grids_estimate_change_no_depth(monkeypatch):
+    """A field fainter than its grid (half the ball's alpha) keeps rays live for rounds; how many samples the later
+    rounds collect past the grid's estimate changes how many rounds there are, never where a ray hits."""
+    from occupancy import render
+    from occupancy.grid import WorkspaceGrid
+
+    grid = WorkspaceGrid((-0.3, -0.4, 0.0), (0.3, 0.4, 0.3), 0.01)
+    alpha = _ball_field(torch.from_numpy(grid.centers()).float()).view(grid.shape)
+    origins, dirs = _camera_rays(2000)
+    answers, rounds = [], []
+    for later in (0, 1, 4):
+        monkeypatch.setattr(render, "EXACT_PAST_ESTIMATE_LATER", later)
+        calls = []
+
+        def faint(points, calls=calls):
+            calls.append(len(points))
+            return 0.5 * _ball_field(points)
+
+        answers.append(march_alpha_grid(alpha, grid, origins, dirs, 0.005, faint)[0].numpy())
+        rounds.append(len(calls))
+    assert rounds[0] > rounds[2] >= 2 and np.isfinite(answers[0]).sum() > 200
+    for other in answers[1:]:
+        np.testing.assert_array_equal(other, answers[0])
 
 
 def _d_rule_on_all_lookups(alpha, grid, origins, dirs, spacing=0.005):

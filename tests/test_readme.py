@@ -198,10 +198,16 @@ def test_bench_parsing_names_the_file_and_the_line_it_expected(tmp_path):
         "model": ("workspace-occupancy-cpu", "0.10.0"),
         "cpu": "AMD EPYC (avx512_bf16)",
         "threads": 2,
+        "matmul_gflops": None,
         "runs": 3,
         "median_ms": 261.8,
         "p95_ms": 281.6,
     }
+    matmul = "matmul (2048x2048 fp32, 2 torch threads) at the start: 152 GFLOP/s\n"
+    warmed = "\nstandard request, fast path (3 runs, after 20 warm-up requests):\n"
+    bench.write_text(header + matmul + warmed + "  total       median    261.8 ms   p95    281.6 ms\n")
+    found = readme_figures.bench_latency(bench)
+    assert (found["matmul_gflops"], found["runs"], found["median_ms"]) == (152, 3, 261.8)
     bench.write_text(header + block + "  decode  median 5.7 ms   p95 5.8 ms\n\n  total    median 1 ms   p95 2 ms\n")
     with pytest.raises(readme_figures.ReportFormatError, match=r"bench\.txt: expected a line '  total .*lines 5-6"):
         readme_figures.bench_latency(bench)

@@ -316,7 +316,7 @@ class FrozenField:
 
     def images_channels_last(self, images: torch.Tensor) -> np.ndarray:
         """The float32 (V, H, W, 3) copy of source images (V, 3, H, W) that `mlp_input_rows` reads, made once per
-        images tensor (the last one is kept), as `volume_channels_last`."""
+        images tensor (the last one is kept; a scene's images are not changed in place once prepared)."""
         cached = self._images_last
         if cached is not None and cached[0] is images:
             return cached[1]

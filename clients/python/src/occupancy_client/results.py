@@ -336,8 +336,8 @@ class ModelInfo:
     max_views: int
     limits: dict
     eval: dict | None
-    accuracy: list[dict]  # per evaluated dataset (default rig, held-out rigs): depth errors in m, by setting
     raw: dict
+    accuracy: list[dict] = field(default_factory=list)  # per evaluated dataset (default, held-out rigs), by setting
 
     @classmethod
     def from_json(cls, body: dict) -> ModelInfo:
