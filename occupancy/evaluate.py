@@ -43,6 +43,7 @@ from occupancy.grid import WorkspaceGrid
 from occupancy.model import load_checkpoint
 from occupancy.model.network import OccupancyNet, SourceViews, prepare_views
 from occupancy.model.renderer import FrozenField, NeuralField
+from occupancy.model_files import SGBM_PREDICTOR
 from occupancy.pose_refinement import PosePrior, refine_views
 from occupancy.precision import autocast, inference_dtype, resolve_precision
 from occupancy.render import AlphaGridMarch, render_rays, sample_rays
@@ -203,7 +204,7 @@ class StereoSGBMPredictor(OccupancyGridPredictor):
     Points below 1 cm (the table, background by construction for every predictor) are dropped.
     """
 
-    name = "OpenCV StereoSGBM (eye pair, mid)"
+    name = SGBM_PREDICTOR
 
     def predict(self, scene, sources, metric_grid, cameras=None):
         mid = head_pose_index(scene, "mid")

@@ -73,7 +73,7 @@ def load_manifest(model_dir: Path | str) -> dict:
     return manifest
 
 
-SGBM_PREDICTOR_PREFIX = "OpenCV StereoSGBM"  # the eval's StereoSGBM rows (occupancy.evaluate)
+SGBM_PREDICTOR = "OpenCV StereoSGBM (eye pair, mid)"  # the predictor of occupancy.evaluate's StereoSGBM rows
 
 
 def accuracy_summary(manifest: dict) -> list[dict]:
@@ -125,6 +125,6 @@ def _dataset_figures(key: str, results: dict) -> list[dict]:
             figures["model_mae_depth_m"] = row.get("mae_depth_m")
             figures["model_mae_occluded_m"] = row.get("mae_occluded_m")
             figures["model_iou"] = row.get("iou")
-        elif predictor.startswith(SGBM_PREDICTOR_PREFIX):
+        elif predictor == SGBM_PREDICTOR:
             figures["sgbm_mae_depth_m"] = row.get("mae_depth_m")
     return list(entries.values())

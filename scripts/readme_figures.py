@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 
 from occupancy.evaluate import SETTING_LABELS
-from occupancy.model_files import DEFAULT_MODEL_DIR
+from occupancy.model_files import DEFAULT_MODEL_DIR, SGBM_PREDICTOR
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
@@ -26,7 +26,7 @@ BENCH = ROOT / "reports" / "bench.txt"
 START, END = "<!-- figures:start -->", "<!-- figures:end -->"
 SETTINGS = ("left_mid", "stereo_mid", "left_lmr")  # the table's columns
 BENCH_SETTING = "left_lmr"  # the source views of the bench's standard request
-SGBM = "OpenCV StereoSGBM (eye pair, mid)"
+SGBM = SGBM_PREDICTOR
 FAST_BLOCK = re.compile(r"^standard request, fast path \((\d+) runs(?:, after \d+ warm-up requests)?\):$")
 STAGE_LINE = re.compile(r"^\s+(\S+)\s+median\s+([\d.]+) ms\s+p95\s+([\d.]+) ms\s*$")
 MODEL_LINE = re.compile(r"^model (\S+) (\S+) from ")

@@ -162,13 +162,14 @@ def _project(p, x, y, z):  # pragma: no cover - compiled; covered through cost_v
 
 
 @compiled
-def _tap_sum(values, offsets, weights):  # pragma: no cover - compiled; covered through its callers
-    """The bilinear value of a flat single-channel map at the 4 corners `_bilinear_taps` gave."""
+def _tap_sum(values, offsets, weights, channel):  # pragma: no cover - compiled; covered through its callers
+    """The bilinear value of channel `channel` of a flat map at the 4 corners `_bilinear_taps` gave (offsets of
+    each corner's first channel)."""
     return (
-        weights[0] * values[offsets[0]]
-        + weights[1] * values[offsets[1]]
-        + weights[2] * values[offsets[2]]
-        + weights[3] * values[offsets[3]]
+        weights[0] * values[offsets[0] + channel]
+        + weights[1] * values[offsets[1] + channel]
+        + weights[2] * values[offsets[2] + channel]
+        + weights[3] * values[offsets[3] + channel]
     )
 
 
@@ -228,7 +229,7 @@ def _cost_volume_at(
             _bilinear_taps(((gu + one) * iw - one) / two, ((gv + one) * ih - one) / two,
                            image_hw[0], image_hw[1], 1, offsets, weights)  # fmt: skip
             for c in range(3):
-                samples[v, n_feat + c] = _tap_sum(images[v, c], offsets, weights)
+                samples[v, n_feat + c] = _tap_sum(images[v, c], offsets, weights, 0)
         denom = max(count, one)
         seen = one if count > zero else zero
         # masked_mean_var's sums, in its order of views
@@ -364,12 +365,8 @@ def _mlp_rows_at(
                     gv = (two * (v_px + taps[k, 1]) + one) / size_v - one
                     _bilinear_taps(((gu + one) * iw - one) / two, ((gv + one) * ih - one) / two,
                                    image_hw[0], image_hw[1], 3, offsets, weights)  # fmt: skip
-                    o0, o1, o2, o3 = offsets[0], offsets[1], offsets[2], offsets[3]
-                    w0, w1, w2, w3 = weights[0], weights[1], weights[2], weights[3]
-                    for c in range(3):  # `_tap_sum`'s order of sums
-                        samples[v, c * n_taps + k] = (
-                            w0 * image[o0 + c] + w1 * image[o1 + c] + w2 * image[o2 + c] + w3 * image[o3 + c]
-                        )
+                    for c in range(3):
+                        samples[v, c * n_taps + k] = _tap_sum(image, offsets, weights, c)
             denom = max(count, one)
             for s in range(n_stats):  # masked_mean_var's sums, in its order of views
                 total = zero
