@@ -78,8 +78,8 @@ def test_model_reports_limits(strict_server):
 
 
 def test_model_reports_the_held_out_figures_next_to_the_default_rigs(strict_server):
-    """The shipped model's recorded accuracy: the default rig as served, then the default rig and a held-out rig
-    family at 1 to 8 views with StereoSGBM on the same scenes."""
+    """The shipped model's recorded accuracy: the default rig as served, then the default rig, the rig family it
+    was trained on and the held-out rig family at 1 to 8 views with StereoSGBM on the same scenes."""
     info = httpx.get(strict_server.url + "/model", headers={"Authorization": f"Bearer {TEST_API_KEY}"}).json()
     entries = {(e["evaluation"], e["rig_family_file"]): e for e in info["accuracy"]}
     served = entries[("int8.eval", None)]["settings"]["left_lmr"]
@@ -89,9 +89,10 @@ def test_model_reports_the_held_out_figures_next_to_the_default_rigs(strict_serv
         if r["predictor"] == "model" and r["setting"] == "left_lmr"
     )
     default = entries[("int8.any_rig_eval", None)]
-    held_out = [e for (key, family), e in entries.items() if key == "int8.any_rig_eval" and family]
-    assert held_out and held_out[0]["scenes"] >= 10
-    for entry in (default, *held_out):
+    family = entries[("int8.any_rig_eval", "occupancy/sim/rig_family.json")]
+    held_out = entries[("int8.any_rig_eval", "occupancy/sim/rig_family_heldout.json")]
+    for entry in (default, family, held_out):
+        assert entry["scenes"] >= 10
         assert set(entry["settings"]) >= {"left_n1", "left_n3", "left_n8", "static_only", "left_lmr_pose_error"}
         three = entry["settings"]["left_n3"]
         assert 0 < three["model_mae_depth_m"] and 0 < three["sgbm_mae_depth_m"]
