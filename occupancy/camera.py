@@ -90,8 +90,17 @@ class FrameTransform:
 
     @classmethod
     def from_request(cls, frame_id: str, T_frame_workspace, field_name: str = "T_frame_workspace") -> FrameTransform:
-        """CameraError naming `field_name` unless the matrix is finite and rigid (`validate_pose`)."""
-        return cls(frame_id, validate_pose(np.asarray(T_frame_workspace, dtype=np.float64), field_name))
+        """CameraError naming `field_name` unless the matrix is finite and rigid (`validate_pose`) and its
+        translation within MAX_FRAME_OFFSET_M: float32 outputs in a frame 10 km away are 0.5 mm off."""
+        T = validate_pose(np.asarray(T_frame_workspace, dtype=np.float64), field_name)
+        offset = float(np.linalg.norm(T[:3, 3]))
+        if offset > MAX_FRAME_OFFSET_M:
+            raise CameraError(
+                field_name,
+                f"puts the workspace {offset:.6g} m from the frame's origin, over the limit of "
+                f"{MAX_FRAME_OFFSET_M:g} m (points are answered in float32); give poses in a frame nearer the robot",
+            )
+        return cls(frame_id, T)
 
     @property
     def is_identity(self) -> bool:
@@ -174,6 +183,7 @@ PRINCIPAL_POINT_MARGIN = 2.0  # cx in [-m W, (1 + m) W], cy likewise: m image si
 MAX_SKEW_RATIO = 1.0  # |s| <= fx
 MAX_WINDOW_ZOOM = 4.0  # workspace_window: the smallest window is the image over this, per axis
 MAX_RADIAL_COEFF = 100.0  # |k1|..|k6|
+MAX_FRAME_OFFSET_M = 1e4  # |translation| of a request's T_frame_workspace
 MAX_TANGENTIAL_COEFF = 1.0  # |p1|, |p2|
 
 
@@ -231,26 +241,136 @@ def validate_distortion(distortion, field_name: str = "distortion") -> np.ndarra
     return d if np.any(d) else None
 
 
-def _distort_normalized(xy: np.ndarray, dist: np.ndarray) -> np.ndarray:
-    """Apply OpenCV's radial-tangential model to normalised coordinates (N, 2)."""
+def _coefficients(dist: np.ndarray) -> np.ndarray:
     k = np.zeros(8)
     k[: len(dist)] = dist
-    k1, k2, p1, p2, k3, k4, k5, k6 = k
-    x, y = xy[:, 0], xy[:, 1]
+    return k
+
+
+UNDISTORT_ITERATIONS = 30  # Newton steps at most, from the distorted point and in each homotopy stage
+UNDISTORT_STAGES = 64  # homotopy stages from the optical axis, where Newton from the distorted point fails
+UNDISTORT_TOLERANCE = 1e-10  # normalised units (1e-7 px at f = 1000 px)
+UNFOLDED_CHECKS = 8  # points between the axis and a solution where the lens model must keep its orientation
+
+
+@compiled
+def _lens_model(x, y, k):  # pragma: no cover - compiled
+    """OpenCV's model at (x, y) with coefficients k (8,): distorted (xd, yd), the Jacobian (jxx, jxy, jyy; it is
+    symmetric) and the rational term's denominator."""
+    k1, k2, p1, p2, k3, k4, k5, k6 = k[0], k[1], k[2], k[3], k[4], k[5], k[6], k[7]
     r2 = x * x + y * y
-    radial = (1 + k1 * r2 + k2 * r2**2 + k3 * r2**3) / (1 + k4 * r2 + k5 * r2**2 + k6 * r2**3)
-    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-    return np.stack([xd, yd], axis=1)
+    num = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    den = 1.0 + r2 * (k4 + r2 * (k5 + r2 * k6))
+    radial = num / den
+    slope = ((k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)) * den - num * (k4 + r2 * (2.0 * k5 + 3.0 * k6 * r2))) / (den * den)
+    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    jxx = radial + 2.0 * x * x * slope + 2.0 * p1 * y + 6.0 * p2 * x
+    jxy = 2.0 * x * y * slope + 2.0 * p1 * x + 2.0 * p2 * y
+    jyy = radial + 2.0 * y * y * slope + 6.0 * p1 * y + 2.0 * p2 * x
+    return xd, yd, jxx, jxy, jyy, den
 
 
-def _undistort_normalized(xy_d: np.ndarray, dist: np.ndarray, iterations: int = 30) -> np.ndarray:
-    """Invert `_distort_normalized` by fixed-point iteration, as cv2.undistortPoints does."""
-    xy = xy_d.copy()
-    for _ in range(iterations):
-        delta = _distort_normalized(xy, dist) - xy
-        xy = xy_d - delta
+@compiled
+def _newton(x, y, tx, ty, k, tolerance, iterations):  # pragma: no cover - compiled
+    """Newton's method for model(x, y) = (tx, ty) from (x, y): (x, y, converged)."""
+    for _ in range(iterations + 1):
+        xd, yd, jxx, jxy, jyy, den = _lens_model(x, y, k)
+        ex, ey = xd - tx, yd - ty
+        if abs(ex) < tolerance and abs(ey) < tolerance:
+            return x, y, True
+        det = jxx * jyy - jxy * jxy
+        if not (det != 0.0 and np.isfinite(det)):
+            break
+        x -= (jyy * ex - jxy * ey) / det
+        y -= (jxx * ey - jxy * ex) / det
+    return x, y, False
+
+
+@compiled
+def _unfolded(x, y, k, checks):  # pragma: no cover - compiled
+    """Whether the model keeps its orientation (Jacobian determinant and denominator > 0) at `checks` points of
+    the segment from the optical axis to (x, y), its end included."""
+    for i in range(1, checks + 1):
+        s = i / checks
+        _, _, jxx, jxy, jyy, den = _lens_model(s * x, s * y, k)
+        if not (jxx * jyy - jxy * jxy > 0.0 and den > 0.0):
+            return False
+    return True
+
+
+@compiled
+def _undistort_newton(xy_d, k, tolerance, iterations, stages, checks, xy):  # pragma: no cover - compiled
+    """xy (N, 2) <- the undistorted coordinates of xy_d (N, 2) under OpenCV's model with coefficients k (8,) on
+    the model's unfolded part around the optical axis: Newton from xy_d, and where that fails or lands past a fold,
+    a homotopy from the axis (the target moved out in `stages` steps, Newton at each); NaN where neither finds one."""
+    for i in range(xy_d.shape[0]):
+        tx, ty = xy_d[i, 0], xy_d[i, 1]
+        x, y, ok = _newton(tx, ty, tx, ty, k, tolerance, iterations)
+        ok = ok and _unfolded(x, y, k, checks)
+        if not ok:
+            x, y, ok = 0.0, 0.0, True
+            for stage in range(1, stages + 1):
+                s = stage / stages
+                x, y, ok = _newton(x, y, s * tx, s * ty, k, tolerance, iterations)
+                if not (ok and _unfolded(x, y, k, checks)):
+                    ok = False
+                    break
+        xy[i, 0] = x if ok else np.nan
+        xy[i, 1] = y if ok else np.nan
+
+
+@compiled
+def _distort_points(xy, k, xy_d):  # pragma: no cover - compiled; covered through Camera.project
+    """xy_d (N, 2) <- OpenCV's model (`_lens_model`) at the normalised coordinates xy (N, 2)."""
+    for i in range(xy.shape[0]):
+        xy_d[i, 0], xy_d[i, 1], _, _, _, _ = _lens_model(xy[i, 0], xy[i, 1], k)
+
+
+def _distort_normalized(xy: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Apply OpenCV's radial-tangential model to normalised coordinates (N, 2)."""
+    xy = np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 2)
+    xy_d = np.empty_like(xy)
+    _distort_points(xy, _coefficients(dist), xy_d)
+    return xy_d
+
+
+def _undistort_normalized(xy_d: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Invert `_distort_normalized` (N, 2) (`_undistort_newton`); NaN where there is no preimage within
+    UNDISTORT_TOLERANCE on the model's unfolded part around the optical axis."""
+    xy_d = np.ascontiguousarray(xy_d, dtype=np.float64)
+    xy = np.empty_like(xy_d)
+    _undistort_newton(
+        xy_d, _coefficients(dist), UNDISTORT_TOLERANCE, UNDISTORT_ITERATIONS, UNDISTORT_STAGES, UNFOLDED_CHECKS, xy
+    )
     return xy
+
+
+def compile_undistort() -> None:
+    """Compile `_undistort_newton` and `_distort_points` (about 1 s, once per process) on one point, so that a
+    server's first camera with a lens model does not pay for it."""
+    _distort_normalized(_undistort_normalized(np.zeros((1, 2)), np.array([0.1, 0.0, 0.0, 0.0])), np.zeros(4))
+
+
+DISTORTION_CHECK_PIXELS = 33  # per image side: the pixels where a request's lens model must invert
+
+
+def check_distortion_inverts(K: np.ndarray, width: int, height: int, dist: np.ndarray, field_name: str) -> None:
+    """CameraError unless `_undistort_normalized` inverts the lens model at a DISTORTION_CHECK_PIXELS^2 lattice of
+    pixels over the whole width x height image, corners included: a model that folds inside the image (a
+    polynomial fitted to a smaller field of view) has pixels with no ray."""
+    side = DISTORTION_CHECK_PIXELS
+    u, v = np.meshgrid(np.linspace(-0.5, width - 0.5, side), np.linspace(-0.5, height - 0.5, side))
+    y = (v.ravel() - K[1, 2]) / K[1, 1]
+    x = (u.ravel() - K[0, 2] - K[0, 1] * y) / K[0, 0]
+    xy = _undistort_normalized(np.stack([x, y], axis=1), dist)
+    bad = np.flatnonzero(~np.all(np.isfinite(xy), axis=1))
+    if len(bad):
+        raise CameraError(
+            field_name,
+            f"the lens model does not invert over the image: pixel ({u.ravel()[bad[0]]:.1f}, {v.ravel()[bad[0]]:.1f}) "
+            f"and {len(bad) - 1} more of {u.size} checked have no ray (the model folds back inside the image)",
+        )
 
 
 @dataclass(frozen=True)
@@ -276,6 +396,8 @@ class Camera:
         object.__setattr__(self, "height", int(self.height))
         if self.distortion is not None:
             object.__setattr__(self, "distortion", validate_distortion(self.distortion))
+        if self.distortion is not None:
+            check_distortion_inverts(self.K, self.width, self.height, self.distortion, "distortion")
 
     @classmethod
     def from_T_cam_world(cls, K, width, height, T_cam_world, distortion=None, name="") -> Camera:

@@ -39,7 +39,7 @@ import torch
 import torch.nn.functional as F
 from threadpoolctl import threadpool_limits
 
-from occupancy.camera import Camera, CameraError, lattice_view_count, most_spread_views
+from occupancy.camera import Camera, CameraError, compile_undistort, lattice_view_count, most_spread_views
 from occupancy.config import ModelConfig
 from occupancy.deadline import NO_DEADLINE, Deadline
 from occupancy.esdf import DistanceField, compile_esdf, signed_distance
@@ -290,6 +290,7 @@ class OccupancyEngine:
         self.std = np.asarray(self.manifest["image"]["std"], np.float32).reshape(1, 3, 1, 1)
         self.sample_spacing = float(self.manifest["sample_spacing"])
         compile_march()
+        compile_undistort()
         compile_esdf()
         compile_cost_volume()
         lattice_view_count([np.zeros(1)] * 3, np.zeros((1, 3, 4)), np.ones((1, 2)))  # compile it (0.7 s) now
@@ -570,12 +571,34 @@ class OccupancyEngine:
         return scene.cache[key]
 
     def fast_alpha(self, scene: EncodedScene, grid: WorkspaceGrid) -> tuple[torch.Tensor, torch.Tensor]:
-        """alpha_grid on `grid`, from the request's cache when it is the whole workspace at a cached level."""
+        """alpha_grid on `grid`, from the request's cache when it is the whole workspace at a cached level; voxels
+        whose centres lie beyond the workspace (`beyond_workspace`) unseen, alpha 0."""
         is_level = any(np.isclose(grid.voxel_size, level) for level in WORKSPACE_LEVELS)
         if is_level and grid == self.workspace.sub_grid(voxel_size=grid.voxel_size):
             alpha, seen, _ = self.workspace_alpha(scene, grid.voxel_size)
             return alpha, seen
-        return self.alpha_grid(scene, grid)
+        return self.unseen_beyond_workspace(grid, *self.alpha_grid(scene, grid))
+
+    def beyond_workspace(self, grid: WorkspaceGrid) -> torch.Tensor | None:
+        """(nx, ny, nz) bool: voxels of `grid` whose centres lie beyond the workspace box (the last layer of a grid
+        whose voxel size does not divide the box); None where there are none."""
+        lo, hi = self.workspace.bounds_min, self.workspace.bounds_max
+        beyond = [torch.from_numpy((c < lo[a] - 1e-9) | (c > hi[a] + 1e-9)) for a, c in enumerate(grid.axis_centers())]
+        if not any(b.any() for b in beyond):
+            return None
+        return beyond[0][:, None, None] | beyond[1][None, :, None] | beyond[2][None, None, :]
+
+    def unseen_beyond_workspace(
+        self, grid: WorkspaceGrid, alpha: torch.Tensor, seen: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """alpha and view count (nx, ny, nz) of `grid` with its voxels beyond the workspace at 0: nothing is known
+        there (a point query beyond the box answers alpha 0, inside false)."""
+        beyond = self.beyond_workspace(grid)
+        if beyond is not None:
+            alpha, seen = alpha.clone(), seen.clone()
+            alpha[beyond] = 0.0
+            seen[beyond] = 0
+        return alpha, seen
 
     # ---- outputs ----
 
@@ -622,8 +645,9 @@ class OccupancyEngine:
         timing = scene.timing_ms
         with _Timer(timing, "voxels"):
             if reference:
-                alpha = self.alpha_grid_reference(scene, grid)
-                seen = self.view_count(scene, grid)
+                alpha, seen = self.unseen_beyond_workspace(
+                    grid, self.alpha_grid_reference(scene, grid), self.view_count(scene, grid)
+                )
             else:
                 alpha, seen = self.fast_alpha(scene, grid)
             occupied = alpha >= threshold
@@ -647,7 +671,11 @@ class OccupancyEngine:
         if "visibility_u8" in encodings:
             scene.deadline.check("visibility")
             with _Timer(timing, "visibility"):
-                out.visibility = self.visibility(scene, grid).astype(np.uint8)
+                visibility = self.visibility(scene, grid).astype(np.uint8)
+                beyond = self.beyond_workspace(grid)
+                if beyond is not None:
+                    visibility[beyond.numpy()] = 0
+                out.visibility = visibility
         return out
 
     def check_voxels(

@@ -239,7 +239,7 @@ def intrinsics(draw, width: int, height: int, prefix: str, grades: Grades, wild:
 
 
 @st.composite
-def distortions(draw, prefix: str, grades: Grades, wild: int) -> list[float] | None:
+def distortions(draw, K, width: int, height: int, prefix: str, grades: Grades, wild: int) -> list[float] | None:
     kind = _pick(draw, wild, ["none"] * 4 + ["zeros", "small"], ["strong", "limit"])
     if kind == "none":
         return None
@@ -261,8 +261,79 @@ def distortions(draw, prefix: str, grades: Grades, wild: int) -> list[float] | N
     for i, v in enumerate(d):
         limit = MAX_TANGENTIAL if i in (2, 3) else MAX_RADIAL
         g = max(g, _grade(abs(v), -1.0, limit, 1e-9))
+    if g != BAD and any(d):
+        # a strong model folds somewhere for most images: whether inside this one is left to the server
+        g = max(g, EDGE if kind == "strong" else _fold_grade(np.asarray(K, float), width, height, np.asarray(d, float)))
     grades.add(g, prefix + "distortion")
     return d
+
+
+def _distorted(xy: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """OpenCV's lens model on normalised points (..., 2): the oracle's own copy."""
+    k1, k2, p1, p2, k3, k4, k5, k6 = np.concatenate([d, np.zeros(8 - len(d))])
+    x, y = xy[..., 0], xy[..., 1]
+    r2 = x * x + y * y
+    radial = (1 + k1 * r2 + k2 * r2**2 + k3 * r2**3) / (1 + k4 * r2 + k5 * r2**2 + k6 * r2**3)
+    return np.stack(
+        [x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x), y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y], -1
+    )
+
+
+def _fold_grade(K: np.ndarray, width: int, height: int, d: np.ndarray) -> int:
+    """Whether every pixel of the image has a ray under the lens model, from the forward model alone: along 360 rays
+    from the optical axis in undistorted coordinates the model is followed outwards until its Jacobian turns
+    (a fold) or radius 1e3; the distorted image of those end points bounds what has a preimage. OK where the image
+    border lies inside that outline by > 1 px, BAD where some border pixel lies outside it by more than 1/8 of
+    the image's larger side (the server checks a 33 x 33 pixel lattice), EDGE between."""
+    angles = np.linspace(0.0, 2 * np.pi, 360, endpoint=False)
+    radii = np.geomspace(1e-4, 1e3, 1500)
+    xy = np.stack([np.cos(angles)[:, None] * radii, np.sin(angles)[:, None] * radii], -1)  # (360, 1500, 2)
+    with np.errstate(all="ignore"):
+        out = _distorted(xy, d)
+        step = np.diff(out, axis=1)
+        tangent = np.stack([-np.sin(angles), np.cos(angles)], -1)[:, None] * radii[None, :-1, None] * 1e-4
+        side = _distorted(xy[:, :-1] + tangent, d) - out[:, :-1]
+        det = step[..., 0] * side[..., 1] - step[..., 1] * side[..., 0]
+    bad = ~(det > 0) | ~np.all(np.isfinite(step), -1)
+    last = np.where(bad.any(1), bad.argmax(1), radii.size - 1)
+    outline = out[np.arange(len(angles)), last]  # (360, 2), normalised distorted coordinates
+    if not np.all(np.isfinite(outline)):
+        return EDGE
+    u = np.concatenate(
+        [
+            np.linspace(-0.5, width - 0.5, 200),
+            np.full(200, width - 0.5),
+            np.linspace(-0.5, width - 0.5, 200),
+            np.full(200, -0.5),
+        ]
+    )
+    v = np.concatenate(
+        [
+            np.full(200, -0.5),
+            np.linspace(-0.5, height - 0.5, 200),
+            np.full(200, height - 0.5),
+            np.linspace(-0.5, height - 0.5, 200),
+        ]
+    )
+    y = (v - K[1, 2]) / K[1, 1]
+    border = np.stack([(u - K[0, 2] - K[0, 1] * y) / K[0, 0], y], -1)
+    ring = np.vstack([outline, outline[:1]])
+    a, b = ring[:-1], ring[1:]
+    inside = np.zeros(len(border), bool)  # even-odd rule against the outline polygon
+    for (ax, ay), (bx, by) in zip(a, b, strict=True):
+        crosses = (ay > border[:, 1]) != (by > border[:, 1])
+        with np.errstate(all="ignore"):
+            at = ax + (border[:, 1] - ay) * (bx - ax) / (by - ay)
+        inside ^= crosses & (border[:, 0] < at)
+    seg = b - a
+    t = np.clip(((border[:, None] - a[None]) * seg[None]).sum(-1) / np.maximum((seg**2).sum(-1), 1e-300)[None], 0, 1)
+    gap_px = np.linalg.norm(border[:, None] - (a[None] + t[..., None] * seg[None]), axis=-1).min(1) * K[0, 0]
+    if np.all(inside & (gap_px > 1.0)):
+        # past about 170 deg the server's solver may not reach every corner of the image (a clear refusal)
+        return OK if np.abs(border).max() < 10.0 else EDGE
+    if np.any(~inside & (gap_px > max(width, height) / 8)):
+        return BAD
+    return EDGE
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, roll: float) -> np.ndarray:
@@ -346,7 +417,7 @@ def poses(draw, prefix: str, grades: Grades, wild: int) -> dict:
 def cameras(draw, width: int, height: int, prefix: str, grades: Grades, wild: int) -> dict:
     cam = {"K": draw(intrinsics(width, height, prefix, grades, wild)), "width": width, "height": height}
     cam.update(draw(poses(prefix, grades, wild)))
-    d = draw(distortions(prefix, grades, wild))
+    d = draw(distortions(cam["K"], width, height, prefix, grades, wild))
     if d is not None:
         cam["distortion"] = d
     return cam

@@ -244,6 +244,12 @@ CASES = [
         r"^outputs\.points\.data$",
     ),
     (
+        "points_shape_wraps_around",  # 2**64 elements: an int64 product would be 0
+        with_outputs(points={"dtype": "float32", "shape": [2**31, 2**31, 4], "data": ""}),
+        422,
+        r"^outputs\.points\.data$",
+    ),
+    (
         "points_rank_8",
         with_outputs(points={"dtype": "float32", "shape": [1] * 8, "data": b64(b"\0" * 4)}),
         422,

@@ -6,6 +6,7 @@ from __future__ import annotations
 import io
 import threading
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -18,7 +19,7 @@ from occupancy.grid import WorkspaceGrid
 from occupancy.images import MAX_JPEG_SCANS, ImageError, decode_rgb, jpeg_scan_count
 from occupancy.model_files import DEFAULT_MODEL_DIR
 from occupancy.render import AlphaGridMarch, max_samples_per_ray, sample_rays
-from occupancy_client.protocol import look_at
+from occupancy_client.protocol import ArrayError, decode_array, header_size, look_at
 
 W, H = 64, 36
 
@@ -204,6 +205,70 @@ def test_jpeg_scans_are_capped_before_decoding():
     bomb = progressive[:-2] + progressive[last:-2] * MAX_JPEG_SCANS + b"\xff\xd9"
     with pytest.raises(ImageError, match="scans, over the limit"):
         decode_rgb(bomb, 10**6)
+
+
+def _segments(jpeg: bytes) -> list[bytes]:
+    """The marker segments of an encoder's JPEG up to SOS, then SOS with the scan and EOI as one piece."""
+    out, i = [], 2
+    while jpeg[i + 1] != 0xDA:
+        length = int.from_bytes(jpeg[i + 2 : i + 4], "big")
+        out.append(jpeg[i : i + 2 + length])
+        i += 2 + length
+    return [*out, jpeg[i:]]
+
+
+def _smuggled_jpeg(width: int, height: int) -> bytes:
+    """A JPEG whose frame is width x height, laid out so that a reader taking FF 00 for a marker with a length
+    jumps over the frame header into a comment holding a 64 x 36 one; libjpeg skips FF 00 and decodes the frame."""
+    real = _segments(_jpeg(np.zeros((36, 64, 3), np.uint8)))
+    sof = next(s for s in real if s[1] == 0xC0)
+    sizes = ((width, height), (64, 36))
+    big, decoy = (sof[:5] + h.to_bytes(2, "big") + w.to_bytes(2, "big") + sof[9:] for w, h in sizes)
+    head = b"\xff\xd8\xff\x00" + big  # "FF 00" read as a marker: its length 0xFFC0 lands 0xFFC0 + 4 bytes in
+    comment = bytearray(0xFFFF - 2)
+    at = 4 + 0xFFC0 - (len(head) + 4)
+    comment[at : at + len(decoy)] = decoy
+    return head + b"\xff\xfe\xff\xff" + bytes(comment) + b"".join(s for s in real if s[1] not in (0xC0, 0xE0))
+
+
+def test_a_jpeg_frame_hidden_behind_stuffed_bytes_is_measured_as_libjpeg_decodes_it():
+    data = _smuggled_jpeg(640, 480)
+    decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    assert decoded.shape[:2] == (480, 640)  # what the decoder allocates
+    assert header_size(data) == (640, 480)
+    with pytest.raises(ImageError, match="640x480 = 307200 pixels, over the limit of 100000"):
+        decode_rgb(data, 100_000)
+
+
+@pytest.mark.parametrize(
+    "mangle",
+    [
+        lambda j: j[:2] + b"\xff" * 100 + j[2:],  # fill bytes before a marker
+        lambda j: j[:2] + b"\xff\x00" + j[2:],  # a stuffed pair between markers
+        lambda j: b"".join(s + b"junk" for s in _segments(j)[:-1]) + _segments(j)[-1],  # bytes between segments
+        lambda j: j[:2] + b"\xff\xd8" + j[2:],  # a second SOI
+        lambda j: j[:2] + b"\xff\x02\x00\x04ab" + j[2:],  # an unknown marker
+        lambda j: j[:2] + b"\xff" * 5000 + j[2:],  # more fill than MAX_JPEG_GAP
+        lambda j: j[:2] + b"\xff\xfe\x00\x02" * 2000 + j[2:],  # more segments than MAX_JPEG_SEGMENTS
+    ],
+)
+def test_the_jpeg_header_size_is_the_decoders_or_none(mangle):
+    data = mangle(_jpeg(np.zeros((36, 64, 3), np.uint8)))
+    size = header_size(data)
+    if size is not None:
+        decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        assert decoded is not None and (decoded.shape[1], decoded.shape[0]) == size
+
+
+def test_a_long_run_of_fill_bytes_is_refused_from_the_header():
+    with pytest.raises(ImageError, match="header is truncated or unreadable"):
+        decode_rgb(b"\xff\xd8" + b"\xff" * 20_000_000 + _jpeg(np.zeros((36, 64, 3), np.uint8))[2:], 10**6)
+
+
+def test_an_array_shape_whose_size_wraps_around_int64_is_refused():
+    with pytest.raises(ArrayError, match="needs 73786976294838206464") as e:
+        decode_array({"dtype": "float32", "shape": [2**31, 2**31, 4], "data": ""})
+    assert e.value.field == "data"
 
 
 def test_images_over_the_pixel_limit_are_refused_from_the_header():

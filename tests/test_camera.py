@@ -295,6 +295,30 @@ def test_undistort_image_puts_a_blob_where_the_pinhole_camera_projects_it(dist_k
     np.testing.assert_allclose(_centroid(cam.undistort_image(distorted)), uv_pinhole, atol=0.02)
 
 
+@pytest.mark.parametrize(
+    "coefficients",
+    [[-0.4, 0.2, 0.0, 0.0], [0.5, 0.0, 0.0, 0.0], [100.0, 0.0, 0.0, 0.0], [-0.3, 0.1, 0.001, -0.002, 0.02]],
+)
+def test_strong_lens_models_invert_exactly_at_every_pixel(coefficients):
+    """Newton's method (with a homotopy from the axis) where fixed-point iteration, OpenCV's, is pixels off."""
+    cam = Camera(intrinsics_from_fov(320, 240, 100.0, 160.0, 120.0), 320, 240, np.eye(4), np.array(coefficients))
+    v, u = np.mgrid[0:240, 0:320].astype(np.float64)
+    uv = np.stack([u.ravel(), v.ravel()], axis=1)
+    uv_back, _ = cam.project(cam.backproject(uv, np.ones(len(uv))))
+    np.testing.assert_allclose(uv_back, uv, atol=1e-5)
+
+
+@pytest.mark.parametrize("coefficients", [[-0.4, 0.0, 0.0, 0.0], [0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 100.0]])
+def test_a_lens_model_that_folds_inside_the_image_is_refused(coefficients):
+    K = intrinsics_from_fov(320, 240, 100.0, 160.0, 120.0)
+    with pytest.raises(CameraError, match="does not invert over the image") as e:
+        Camera(K, 320, 240, np.eye(4), np.array(coefficients))
+    assert e.value.field == "distortion"
+    centre = K.copy()
+    centre[:2, 2] = [20.0, 15.0]
+    Camera(centre, 40, 30, np.eye(4), np.array(coefficients))  # the image's centre, where the model has not folded
+
+
 @pytest.mark.parametrize("bad", [np.zeros(3), np.zeros(6), np.array([0.1, np.nan, 0, 0])])
 def test_bad_distortion_rejected(bad):
     with pytest.raises(CameraError) as e:

@@ -20,7 +20,7 @@ from occupancy.model.network import prepare_views
 from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError, load_manifest
 from occupancy.precision import resolve_precision
 from occupancy_cli.main import main as occupancy_main
-from occupancy_client.protocol import look_at
+from occupancy_client.protocol import STATE_UNKNOWN, look_at
 
 SOURCE_POSES = (0, 7, 14, 3, 10)
 
@@ -430,6 +430,26 @@ def test_engine_serves_a_model_that_reads_the_source_colours(tmp_path, scene, co
     cam = scene.camera(scene.find("head_rgbd", 7)[0]).resized(80, 60)
     assert engine.depth(encoded, cam, rgb=True).depth_m.shape == (60, 80)
     assert engine.voxels(encoded, encodings=("state_u8",), voxel_size=0.02).state.shape == (30, 40, 15)
+
+
+@pytest.mark.parametrize("reference", [False, True])
+def test_voxels_whose_centres_lie_beyond_the_workspace_are_unknown(shipped, scene, reference):
+    """A voxel size that does not divide the box rounds the grid up: the last layer's centres lie past the
+    workspace, where nothing is known (a point query there answers alpha 0, inside false), so they are unknown."""
+    _, engine = shipped
+    encoded = engine.encode(_sources(scene, 3))
+    size = 0.6 / 8.2  # 9 x 11 x 5 voxels: the last centres at x 0.322 and z 0.329 (y 0.368 is inside)
+    out = engine.voxels(
+        encoded, voxel_size=size, encodings=("state_u8", "alpha_f16", "visibility_u8"), reference=reference
+    )
+    assert out.state.shape == (9, 11, 5)
+    beyond = np.zeros(out.state.shape, bool)
+    beyond[-1], beyond[:, :, -1] = True, True
+    assert np.all(out.state[beyond] == STATE_UNKNOWN)
+    assert np.all(out.alpha[beyond] == 0) and np.all(out.visibility[beyond] == 0)
+    assert np.any(out.state[~beyond] != STATE_UNKNOWN)
+    centres = out.grid.centers().reshape(*out.grid.shape, 3)[beyond]
+    assert not engine.query(encoded, centres)[1].any()
 
 
 def test_int8_export_is_checksummed_close_to_fp32_and_chosen_by_auto(tmp_path, sim_dataset, tiny_export):

@@ -155,6 +155,12 @@ def test_a_scene_answers_in_its_frame(service_url, world_answer):
     httpx.delete(f"{service_url}/scenes/{sid}", timeout=30)
 
 
+def _moved_by(translation) -> np.ndarray:
+    moved = np.eye(4)
+    moved[:3, 3] = translation
+    return moved
+
+
 @pytest.mark.parametrize(
     ("change", "field"),
     [
@@ -162,6 +168,7 @@ def test_a_scene_answers_in_its_frame(service_url, world_answer):
         ({"frame_id": "world", "T_frame_workspace": T.tolist()}, "frame_id"),  # the model's frame, moved
         ({"frame_id": "base_link", "T_frame_workspace": (2 * T).tolist()}, "T_frame_workspace"),  # not rigid
         ({"frame_id": "base_link", "T_frame_workspace": [[1, 0, 0], [0, 1, 0]]}, "T_frame_workspace"),
+        ({"frame_id": "utm", "T_frame_workspace": _moved_by([5e5, 5e6, 0.0]).tolist()}, "T_frame_workspace"),  # 5000 km
     ],
 )
 def test_bad_frames_name_the_field(service_url, change, field):

@@ -453,6 +453,20 @@ EXTREME = [
     ("skew_huge", _set("views.0.K.0.1", 1e300), 422, r"^views\[0\]\.K$"),
     ("distortion_huge", _set("views.0.distortion", [1e300, -1e300, 1e10, 1e10, 1e300]), 422, "distortion"),
     ("distortion_8_huge", _set("views.0.distortion", [1e300] * 8), 422, r"^views\[0\]\.distortion$"),
+    # k1 = -0.4 folds back at 0.61 of the focal length from the axis, inside the corners of this 65 deg view
+    ("distortion_folds", _set("views.0.distortion", [-0.4, 0.0, 0.0, 0.0]), 422, r"^views\[0\]\.distortion$"),
+    (
+        "depth_distortion_folds",
+        _mut(lambda r: r.update(_depth(width=CAM["width"], height=CAM["height"], distortion=[-0.4, 0.0, 0.0, 0.0]))),
+        422,
+        r"^outputs\.depth\[0\]\.distortion$",
+    ),
+    (
+        "depth_distortion_strong_but_unfolded",  # k2 = 0.2 keeps it monotonic: every pixel has its ray
+        _mut(lambda r: r.update(_depth(width=CAM["width"], height=CAM["height"], distortion=[-0.4, 0.2, 0.0, 0.0]))),
+        200,
+        None,
+    ),
     ("translation_huge", _set("views.0.T_world_cam", _translated([1e300, -1e300, 1e300])), 422, "T_world_cam"),
     ("camera_inside_workspace", _set("views.0.T_world_cam", _translated([0.0, 0.0, 0.1])), 200, None),
     (

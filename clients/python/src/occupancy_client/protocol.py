@@ -19,6 +19,8 @@ from __future__ import annotations
 import base64
 import binascii
 import json
+import math
+import re
 import struct
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -91,7 +93,7 @@ def decode_array(obj: Mapping) -> np.ndarray:
         raise ArrayError("data", f"must be base64 text, got {type(obj['data']).__name__}")
     raw = b64decode(obj["data"], "data")
     dt = np.dtype(dtype).newbyteorder("<")
-    count = int(np.prod(dims, dtype=np.int64))
+    count = math.prod(dims)  # Python integers: no product of huge sizes wraps around to a small one
     if count * dt.itemsize != len(raw):
         needs = count * dt.itemsize
         raise ArrayError("data", f"holds {len(raw)} bytes, but dtype {dtype} with shape {dims} needs {needs}")
@@ -163,7 +165,10 @@ def image_format(data: bytes) -> str | None:
 
 
 def header_size(data: bytes) -> tuple[int, int] | None:
-    """(width, height) in px from a PNG IHDR or a JPEG SOF segment; None when there is no readable header."""
+    """(width, height) in px from a PNG IHDR or a JPEG SOF segment; None when there is no readable header.
+
+    A JPEG's frame header is found as libjpeg finds it (`_jpeg_frame_size`), so that the size read here is the size
+    the decoder will allocate."""
     fmt = image_format(data)
     if fmt == "png":
         if len(data) < 24 or data[12:16] != b"IHDR":
@@ -171,28 +176,45 @@ def header_size(data: bytes) -> tuple[int, int] | None:
         width, height = struct.unpack(">II", data[16:24])
         return int(width), int(height)
     if fmt == "jpeg":
-        i, n = 2, len(data)
-        while i + 4 <= n:
-            if data[i] != 0xFF:
+        return _jpeg_frame_size(data)
+    return None
+
+
+# a marker as libjpeg's next_marker reads it: an FF followed by any byte but 00 and FF (bytes between markers, FF
+# fill and stuffed FF 00 pairs are skipped); one C-speed search however long the run of skipped bytes
+_JPEG_NEXT_MARKER = re.compile(rb"\xff[^\x00\xff]")
+# segments with a length that libjpeg reads or skips before the frame header: DHT, DAC, DNL, DQT, DRI, APPn, COM
+_JPEG_SEGMENTS = {0xC4, 0xCC, 0xDC, 0xDB, 0xDD, *range(0xE0, 0xF0), 0xFE}
+_JPEG_NO_LENGTH = {0x01, *range(0xD0, 0xD8)}  # TEM, RST0-7
+MAX_JPEG_SEGMENTS = 1024  # before the frame header; an encoder writes about 10
+MAX_JPEG_GAP = 4096  # bytes skipped before one marker (an encoder writes none): the search's window
+
+
+def _jpeg_frame_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) of the first SOF segment after SOI, reached as libjpeg's read_markers reaches it; None where
+    libjpeg would stop first (a second SOI, SOS or EOI before any frame header, an unknown marker, a truncated
+    segment), after MAX_JPEG_SEGMENTS segments or more than MAX_JPEG_GAP bytes before a marker."""
+    i, n = 2, len(data)
+    for _ in range(MAX_JPEG_SEGMENTS):
+        found = _JPEG_NEXT_MARKER.search(data, i, i + MAX_JPEG_GAP + 2)
+        if found is None:
+            return None
+        marker, i = data[found.start() + 1], found.end()
+        if marker in _JPEG_NO_LENGTH:
+            continue
+        if i + 2 > n:
+            return None
+        (seg_len,) = struct.unpack(">H", data[i : i + 2])
+        if seg_len < 2:
+            return None
+        if marker in _JPEG_SOF:
+            if i + 7 > n:
                 return None
-            marker = data[i + 1]
-            if marker == 0xFF:  # fill byte
-                i += 1
-                continue
-            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:  # markers without a length
-                i += 2
-                continue
-            (seg_len,) = struct.unpack(">H", data[i + 2 : i + 4])
-            if seg_len < 2:
-                return None
-            if marker in _JPEG_SOF:
-                if i + 9 > n:
-                    return None
-                height, width = struct.unpack(">HH", data[i + 5 : i + 9])
-                return int(width), int(height)
-            if marker == 0xDA:  # start of scan before any frame header
-                return None
-            i += 2 + seg_len
+            height, width = struct.unpack(">HH", data[i + 3 : i + 7])
+            return int(width), int(height)
+        if marker not in _JPEG_SEGMENTS:
+            return None
+        i += seg_len
     return None
 
 
