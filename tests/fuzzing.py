@@ -328,9 +328,11 @@ def _fold_grade(K: np.ndarray, width: int, height: int, d: np.ndarray) -> int:
     seg = b - a
     t = np.clip(((border[:, None] - a[None]) * seg[None]).sum(-1) / np.maximum((seg**2).sum(-1), 1e-300)[None], 0, 1)
     gap_px = np.linalg.norm(border[:, None] - (a[None] + t[..., None] * seg[None]), axis=-1).min(1) * K[0, 0]
+    if np.abs(border).max() >= 3.0:
+        # past about 140 deg this outline is too coarse and the server's solver may not reach every corner
+        return EDGE
     if np.all(inside & (gap_px > 1.0)):
-        # past about 170 deg the server's solver may not reach every corner of the image (a clear refusal)
-        return OK if np.abs(border).max() < 10.0 else EDGE
+        return OK
     if np.any(~inside & (gap_px > max(width, height) / 8)):
         return BAD
     return EDGE
