@@ -183,8 +183,8 @@ PRINCIPAL_POINT_MARGIN = 2.0  # cx in [-m W, (1 + m) W], cy likewise: m image si
 MAX_SKEW_RATIO = 1.0  # |s| <= fx
 MAX_WINDOW_ZOOM = 4.0  # workspace_window: the smallest window is the image over this, per axis
 MAX_RADIAL_COEFF = 100.0  # |k1|..|k6|
-MAX_FRAME_OFFSET_M = 1e4  # |translation| of a request's T_frame_workspace
 MAX_TANGENTIAL_COEFF = 1.0  # |p1|, |p2|
+MAX_FRAME_OFFSET_M = 1e4  # |translation| of a request's T_frame_workspace
 
 
 def validate_intrinsics(K: np.ndarray, width: int, height: int, field_name: str = "K") -> np.ndarray:
