@@ -623,8 +623,8 @@ def record_eval(
     eval_results: `occupancy eval --model DIR/model.pt`'s results.json, the checkpoint's evaluation with its
     baselines (manifest `eval`, as `occupancy export --eval` records it). int8_eval_results: `occupancy eval
     --served DIR --onnx-precision int8`'s, the folder as served (manifest int8.eval, what the README's figures and
-    GET /model report). any_rig_eval_results: the same on the default rig's and a held-out rig set's scenes with
-    the `views` settings (manifest int8.any_rig_eval; GET /model's `accuracy` reports both). A release evaluates
+    GET /model report). any_rig_eval_results: the same on the default rig's and rig-family sets' scenes with
+    the `views` settings (manifest int8.any_rig_eval; GET /model's `accuracy` reports each). A release evaluates
     the folder where it lies, then records the figures. Refused: results whose model rows evaluate another
     checkpoint or folder (a relative model_path read from the current directory, as eval wrote it), or served ones
     in another precision."""

@@ -352,25 +352,7 @@ def compile_undistort() -> None:
     _distort_normalized(_undistort_normalized(np.zeros((1, 2)), np.array([0.1, 0.0, 0.0, 0.0])), np.zeros(4))
 
 
-DISTORTION_CHECK_PIXELS = 33  # per image side: the pixels where a request's lens model must invert
-
-
-def check_distortion_inverts(K: np.ndarray, width: int, height: int, dist: np.ndarray, field_name: str) -> None:
-    """CameraError unless `_undistort_normalized` inverts the lens model at a DISTORTION_CHECK_PIXELS^2 lattice of
-    pixels over the whole width x height image, corners included: a model that folds inside the image (a
-    polynomial fitted to a smaller field of view) has pixels with no ray."""
-    side = DISTORTION_CHECK_PIXELS
-    u, v = np.meshgrid(np.linspace(-0.5, width - 0.5, side), np.linspace(-0.5, height - 0.5, side))
-    y = (v.ravel() - K[1, 2]) / K[1, 1]
-    x = (u.ravel() - K[0, 2] - K[0, 1] * y) / K[0, 0]
-    xy = _undistort_normalized(np.stack([x, y], axis=1), dist)
-    bad = np.flatnonzero(~np.all(np.isfinite(xy), axis=1))
-    if len(bad):
-        raise CameraError(
-            field_name,
-            f"the lens model does not invert over the image: pixel ({u.ravel()[bad[0]]:.1f}, {v.ravel()[bad[0]]:.1f}) "
-            f"and {len(bad) - 1} more of {u.size} checked have no ray (the model folds back inside the image)",
-        )
+DISTORTION_CHECK_PIXELS = 33  # per image side: the pixels where a camera's lens model must invert
 
 
 @dataclass(frozen=True)
@@ -396,8 +378,23 @@ class Camera:
         object.__setattr__(self, "height", int(self.height))
         if self.distortion is not None:
             object.__setattr__(self, "distortion", validate_distortion(self.distortion))
-        if self.distortion is not None:
-            check_distortion_inverts(self.K, self.width, self.height, self.distortion, "distortion")
+        if self.distortion is not None:  # all-zero coefficients are None by now
+            self._check_distortion_inverts()
+
+    def _check_distortion_inverts(self) -> None:
+        """CameraError naming distortion unless `pixels_to_normalized` inverts the lens model at a
+        DISTORTION_CHECK_PIXELS^2 lattice of pixels over the whole image, corners included: a model that folds
+        inside the image (a polynomial fitted to a smaller field of view) has pixels with no ray."""
+        side = DISTORTION_CHECK_PIXELS
+        u, v = np.meshgrid(np.linspace(-0.5, self.width - 0.5, side), np.linspace(-0.5, self.height - 0.5, side))
+        uv = np.stack([u.ravel(), v.ravel()], axis=1)
+        bad = np.flatnonzero(~np.all(np.isfinite(self.pixels_to_normalized(uv)), axis=1))
+        if len(bad):
+            raise CameraError(
+                "distortion",
+                f"the lens model does not invert over the image: pixel ({uv[bad[0], 0]:.1f}, {uv[bad[0], 1]:.1f}) "
+                f"and {len(bad) - 1} more of {len(uv)} checked have no ray (the model folds back inside the image)",
+            )
 
     @classmethod
     def from_T_cam_world(cls, K, width, height, T_cam_world, distortion=None, name="") -> Camera:

@@ -580,10 +580,11 @@ class OccupancyEngine:
         return self.unseen_beyond_workspace(grid, *self.alpha_grid(scene, grid))
 
     def beyond_workspace(self, grid: WorkspaceGrid) -> torch.Tensor | None:
-        """(nx, ny, nz) bool: voxels of `grid` whose centres lie beyond the workspace box (the last layer of a grid
-        whose voxel size does not divide the box); None where there are none."""
+        """(nx, ny, nz) bool: voxels of `grid` whose centres lie beyond the workspace box, by the rule of a point
+        query (`WorkspaceGrid.contains`): the last layer of a grid whose voxel size does not divide the box; None
+        where there are none."""
         lo, hi = self.workspace.bounds_min, self.workspace.bounds_max
-        beyond = [torch.from_numpy((c < lo[a] - 1e-9) | (c > hi[a] + 1e-9)) for a, c in enumerate(grid.axis_centers())]
+        beyond = [torch.from_numpy((c < lo[a]) | (c > hi[a])) for a, c in enumerate(grid.axis_centers())]
         if not any(b.any() for b in beyond):
             return None
         return beyond[0][:, None, None] | beyond[1][None, :, None] | beyond[2][None, None, :]

@@ -78,13 +78,14 @@ SGBM_PREDICTOR = "OpenCV StereoSGBM (eye pair, mid)"  # the predictor of occupan
 
 def accuracy_summary(manifest: dict) -> list[dict]:
     """The figures recorded in a model folder's manifest, one entry per evaluated dataset: those of int8.eval (the
-    folder as served, on the default rig's eval scenes) and of int8.any_rig_eval (the default rig and a held-out
-    rig set: 1 to 8 views, static cameras only, pose error); without int8 figures, the checkpoint's (`eval`).
-    Each entry: {"evaluation": the manifest key, "data", "rig_family_file" (None: one rig), "scenes",
-    "settings": {setting: {"model_mae_depth_m", "model_mae_occluded_m", "model_iou", "sgbm_mae_depth_m"}}}, the
-    errors in metres, None where the evaluation holds no such figure (SGBM always reads the mid-pose eye pair, so
-    its figure is the same in every setting of a dataset). Parts of the manifest that are not shaped as `occupancy
-    eval` writes them are left out: GET /model reports this for any folder the engine loads."""
+    folder as served, on the default rig's eval scenes) and of int8.any_rig_eval (the default rig and rig-family
+    sets, held-out ones among them: 1 to 8 views, static cameras only, pose error); without int8 figures, the
+    checkpoint's (`eval`). Each entry: {"evaluation": the manifest key, "data", "rig_family_file" (None: one
+    rig), "scenes", "settings": {setting: {"model_mae_depth_m", "model_mae_occluded_m", "model_iou",
+    "sgbm_mae_depth_m"}}}, the errors in metres, None where the evaluation holds no such figure (SGBM always reads
+    the mid-pose eye pair, so its figure is the same in every setting of a dataset). Parts of the manifest that are
+    not shaped as `occupancy eval` writes them are left out: GET /model reports this for any folder the engine
+    loads."""
     int8 = manifest.get("int8") if isinstance(manifest.get("int8"), dict) else {}
     sources = [("int8.eval", int8.get("eval")), ("int8.any_rig_eval", int8.get("any_rig_eval"))]
     if not any(isinstance(results, dict) for _, results in sources):

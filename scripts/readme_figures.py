@@ -26,7 +26,6 @@ BENCH = ROOT / "reports" / "bench.txt"
 START, END = "<!-- figures:start -->", "<!-- figures:end -->"
 SETTINGS = ("left_mid", "stereo_mid", "left_lmr")  # the table's columns
 BENCH_SETTING = "left_lmr"  # the source views of the bench's standard request
-SGBM = SGBM_PREDICTOR
 FAST_BLOCK = re.compile(r"^standard request, fast path \((\d+) runs(?:, after \d+ warm-up requests)?\):$")
 STAGE_LINE = re.compile(r"^\s+(\S+)\s+median\s+([\d.]+) ms\s+p95\s+([\d.]+) ms\s*$")
 MODEL_LINE = re.compile(r"^model (\S+) (\S+) from ")
@@ -110,7 +109,7 @@ def headline_table(manifest: dict, bench: dict, manifest_path: Path, bench_path:
         )
     model_rows, served = _rows(manifest, manifest_path)
     model = _by_setting(model_rows, "model", manifest_path)
-    sgbm = _by_setting((manifest.get("eval") or {}).get("rows", []), SGBM, manifest_path)
+    sgbm = _by_setting((manifest.get("eval") or {}).get("rows", []), SGBM_PREDICTOR, manifest_path)
     scenes = model[SETTINGS[0]]["scenes"]
 
     def cells(key: str, fmt) -> list[str]:

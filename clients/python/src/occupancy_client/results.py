@@ -337,7 +337,7 @@ class ModelInfo:
     limits: dict
     eval: dict | None
     raw: dict
-    accuracy: list[dict] = field(default_factory=list)  # per evaluated dataset (default, held-out rigs), by setting
+    accuracy: list[dict] = field(default_factory=list)  # per evaluated dataset (default rig, rig families), by setting
 
     @classmethod
     def from_json(cls, body: dict) -> ModelInfo:
