@@ -352,6 +352,11 @@ class TrainOptions(FrozenConfig):
     augment_yaw_deg: Annotated[float, Field(ge=0.0, le=180.0)] = Field(
         description="per step, the scene is turned about the z axis by up to this (deg); 0: not at all"
     )
+    augment_source_scale_min: Annotated[float, Field(gt=0.0, le=1.0)] = Field(
+        description="per step, the source images are shrunk by a factor drawn from [this, 1] and enlarged back to "
+        "their size (INTER_AREA, then bilinear), as a camera with fewer pixels on the workspace would see the "
+        "scene; 1: never"
+    )
     ema_decay: Annotated[float, Field(ge=0.0, lt=1.0)] = Field(
         description="validation, best.pt and model.pt read an exponential moving average of the weights with this "
         "per-step decay (train.WeightAverage); 0: the trained weights themselves"

@@ -253,15 +253,19 @@ def load_split(root: Path | str) -> dict[str, list[str]]:
     return split
 
 
-def dataset_rig_family(root: Path | str) -> str | None:
-    """The rig family file a simulated dataset's scenes were drawn from (`occupancy simulate --rig-family`, in its
-    dataset.json), or None: one rig for every scene, or a dataset without a readable dataset.json (recorded)."""
+def dataset_origin(root: Path | str) -> tuple[str | None, int | None]:
+    """(rig family file, seed) of a simulated dataset, from its dataset.json (`occupancy simulate`): the file its
+    scenes' rigs were drawn from (None: one rig for every scene) and the seed of its scenes. Datasets of the
+    default and the held-out family with the same seed hold the same objects, layouts and head placements
+    (`family.draw_rig` draws alike from both). (None, None) without a readable dataset.json (recorded)."""
     try:
         summary = json.loads((Path(root) / "dataset.json").read_text())
     except (OSError, ValueError):  # unreadable, not UTF-8, not JSON
-        return None
-    family = summary.get("rig_family_file") if isinstance(summary, dict) else None
-    return str(family) if family else None
+        return None, None
+    if not isinstance(summary, dict):
+        return None, None
+    family, seed = summary.get("rig_family_file"), summary.get("seed")
+    return (str(family) if family else None), (seed if isinstance(seed, int) and not isinstance(seed, bool) else None)
 
 
 def load_dataset(root: Path | str, split: str, limit: int | None = None, check_images: bool = True) -> list[Scene]:

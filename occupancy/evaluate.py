@@ -31,7 +31,7 @@ from occupancy.data import (
     POSE_ERROR_M,
     DataError,
     Scene,
-    dataset_rig_family,
+    dataset_origin,
     expand_settings,
     head_pose_index,
     load_dataset,
@@ -533,8 +533,8 @@ def run_eval(
 
     data: a dataset folder, or several (e.g. the default rig's eval scenes, then held-out rigs'): each is evaluated
     on its own, one block; every row names its dataset ("data"), and "datasets" lists the blocks in order, each with
-    its rig family file (`data.dataset_rig_family`) and settings (definition, source view counts, rows). The first
-    dataset is the in-distribution reference of `acceptance_lines`.
+    its rig family file and seed (`data.dataset_origin`) and settings (definition, source view counts, rows). The
+    first dataset is the in-distribution reference of `acceptance_lines`.
 
     settings: names of `data.EVAL_SETTINGS` and presets (`data.EVAL_SETTING_PRESETS`: "views"); default the paper's
     three (left_mid, stereo_mid, left_lmr).
@@ -561,13 +561,15 @@ def run_eval(
         scenes = load_dataset(root, split, limit=limit)
         block_rows, info = evaluate_dataset(scenes, predictors, settings, spacing, progress, root, psnr=psnr)
         rows += [{**r, "data": root} for r in block_rows]
+        family, seed = dataset_origin(root)
         blocks.append(
             {
                 "data": root,
                 "split": split,
                 "scenes": len(scenes),
                 "scene_names": [scene.root.name for scene in scenes],
-                "rig_family_file": dataset_rig_family(root),
+                "rig_family_file": family,
+                "seed": seed,
                 "settings": info,
             }
         )

@@ -81,7 +81,8 @@ def accuracy_summary(manifest: dict) -> list[dict]:
     folder as served, on the default rig's eval scenes) and of int8.any_rig_eval (the default rig and rig-family
     sets, held-out ones among them: 1 to 8 views, static cameras only, pose error); without int8 figures, the
     checkpoint's (`eval`). Each entry: {"evaluation": the manifest key, "data", "rig_family_file" (None: one
-    rig), "scenes", "settings": {setting: {"model_mae_depth_m", "model_mae_occluded_m", "model_iou",
+    rig), "seed" (of the simulated scenes; a default-family set with a held-out set's seed holds the same scenes
+    through in-family rigs), "scenes", "settings": {setting: {"model_mae_depth_m", "model_mae_occluded_m", "model_iou",
     "sgbm_mae_depth_m"}}}, the errors in metres, None where the evaluation holds no such figure (SGBM always reads
     the mid-pose eye pair, so its figure is the same in every setting of a dataset). Parts of the manifest that are
     not shaped as `occupancy eval` writes them are left out: GET /model reports this for any folder the engine
@@ -114,6 +115,7 @@ def _dataset_figures(key: str, results: dict) -> list[dict]:
                 "rig_family_file": meta.get("rig_family_file")
                 if isinstance(meta.get("rig_family_file"), str)
                 else None,
+                "seed": meta.get("seed") if isinstance(meta.get("seed"), int) else None,
                 "scenes": meta.get("scenes", row.get("scenes")),
                 "settings": {},
             },

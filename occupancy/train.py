@@ -59,13 +59,16 @@ class Augmentation:
     shift_m (3,): then the world moved by this x/y translation (z = 0), so objects sit elsewhere in the volume;
     gain (3,): every image's RGB scaled by these factors (sources, target and empty-scene image alike);
     yaw_rad: before the shift, the world turned by this angle about the z axis (the table's normal), so the
-    cameras look through the volume at other angles; small angles keep them on the robot's side.
+    cameras look through the volume at other angles; small angles keep them on the robot's side;
+    source_scale: the source images (not the target's) shrunk by this factor and enlarged back, so they carry
+    the detail of a camera with fewer pixels on the workspace.
     """
 
     mirror: bool = False
     shift_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     gain: tuple[float, float, float] = (1.0, 1.0, 1.0)
     yaw_rad: float = 0.0
+    source_scale: float = 1.0
 
     @classmethod
     def draw(cls, rng: np.random.Generator, cfg: TrainOptions, can_mirror: bool) -> Augmentation:
@@ -76,7 +79,9 @@ class Augmentation:
         gain = tuple(float(x) for x in rng.uniform(1 - g, 1 + g, 3))
         yaw_deg = cfg.augment_yaw_deg  # drawn only when on, so configs without a yaw keep their random streams
         yaw = float(np.deg2rad(rng.uniform(-yaw_deg, yaw_deg))) if yaw_deg > 0 else 0.0
-        return cls(mirror, (float(dx), float(dy), 0.0), gain, yaw)
+        scale_min = cfg.augment_source_scale_min  # drawn only when on, as the yaw
+        scale = float(rng.uniform(scale_min, 1.0)) if scale_min < 1.0 else 1.0
+        return cls(mirror, (float(dx), float(dy), 0.0), gain, yaw, scale)
 
     def T_new_world(self) -> np.ndarray:
         """(4, 4) rigid: points of the (mirrored) scene world -> the augmented world, the yaw then the shift."""
@@ -94,6 +99,15 @@ class Augmentation:
         """(H, W, 3) uint8 -> the augmented image, uint8."""
         rgb = rgb[:, ::-1] if self.mirror else rgb
         return np.clip(rgb * np.asarray(self.gain, np.float32) + 0.5, 0, 255).astype(np.uint8)
+
+    def source_image(self, rgb: np.ndarray) -> np.ndarray:
+        """(H, W, 3) uint8 source image -> `image`, then shrunk by source_scale and enlarged back, uint8."""
+        out = self.image(rgb)
+        if self.source_scale >= 1.0:
+            return out
+        h, w = out.shape[:2]
+        small = (max(round(w * self.source_scale), 1), max(round(h * self.source_scale), 1))
+        return cv2.resize(cv2.resize(out, small, interpolation=cv2.INTER_AREA), (w, h), interpolation=cv2.INTER_LINEAR)
 
     def colours(self, rgb: torch.Tensor) -> torch.Tensor:
         """(N, 3) colours in [0, 1] -> scaled by the gain, clamped to [0, 1]."""
@@ -405,7 +419,7 @@ def step_views(batch: TrainBatch, net: OccupancyNet, exact_poses: bool = False) 
     cameras = [scene.camera(n) for n in batch.source_names]
     if batch.source_pose_errors is not None and not exact_poses:
         cameras = [c.perturbed(e) for c, e in zip(cameras, batch.source_pose_errors, strict=True)]
-    images = [aug.image(scene.rgb(n)) for n in batch.source_names]
+    images = [aug.source_image(scene.rgb(n)) for n in batch.source_names]
     cfg = net.config
     cameras = [aug.camera(c) for c in cameras]
     return prepare_views(cameras, images, cfg.image_width, cfg.image_height, net.grid)

@@ -632,9 +632,10 @@ class ModelInfo(BaseModel):
     accuracy: list[dict[str, Any]] = Field(
         default_factory=list,
         description="the figures recorded for this folder, one entry per evaluated dataset: the default rig's "
-        "eval scenes as served, then the default rig and a held-out rig set (rig_family_file) at 1 to 8 views, "
-        "static cameras only and pose error; per setting the model's depth and occluded-surface MAE (m) and "
-        "IoU, and StereoSGBM's depth MAE (m) on the same scenes (it reads the mid-pose eye pair in every setting)",
+        "eval scenes as served, then the default rig and rig-family sets (rig_family_file; seed: of the simulated "
+        "scenes, shared by a held-out set and its in-family twin) at 1 to 8 views, static cameras only and pose "
+        "error; per setting the model's depth and occluded-surface MAE (m) and IoU, and StereoSGBM's depth MAE "
+        "(m) on the same scenes (it reads the mid-pose eye pair in every setting)",
     )
     limits: dict[str, int | float] = Field(
         description="enforced limits (body bytes, views, pixels, voxels, points, ..., request_timeout_s)"

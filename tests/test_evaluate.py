@@ -281,14 +281,15 @@ def test_predictors_get_the_perturbed_poses_and_the_true_ones_define_occlusion(t
 def test_run_eval_one_block_per_dataset(tiny_datasets, tmp_path):
     default, heldout = tiny_datasets
     settings = ["left_n3", "left_n8", "static_only", "left_lmr"]
-    (heldout / "dataset.json").write_text(json.dumps({"rig_family_file": "held_out_family.json"}))
+    (heldout / "dataset.json").write_text(json.dumps({"rig_family_file": "held_out_family.json", "seed": 22}))
     results = run_eval(None, [default, heldout], settings=settings, progress=False)
     assert [b["data"] for b in results["datasets"]] == [str(default), str(heldout)]
     assert [b["rig_family_file"] for b in results["datasets"]] == [None, "held_out_family.json"]
+    assert [b["seed"] for b in results["datasets"]] == [None, 22]  # the first has no dataset.json
     summary = accuracy_summary({"eval": results})  # what GET /model reports of a folder with these figures
-    assert [(e["data"], e["rig_family_file"], e["scenes"]) for e in summary] == [
-        (str(default), None, 1),
-        (str(heldout), "held_out_family.json", 1),
+    assert [(e["data"], e["rig_family_file"], e["seed"], e["scenes"]) for e in summary] == [
+        (str(default), None, None, 1),
+        (str(heldout), "held_out_family.json", 22, 1),
     ]
     for entry, (_, rows) in zip(summary, dataset_blocks(results), strict=True):
         assert list(entry["settings"]) == settings
@@ -362,7 +363,7 @@ def test_accuracy_summary_of_any_manifest_is_a_list_of_entries(manifest):
     summary = accuracy_summary(manifest)
     assert isinstance(summary, list)
     for entry in summary:
-        assert entry["rig_family_file"] is None and isinstance(entry["settings"], dict)
+        assert entry["rig_family_file"] is None and entry["seed"] is None and isinstance(entry["settings"], dict)
         json.dumps(entry)
 
 

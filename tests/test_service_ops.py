@@ -79,19 +79,25 @@ def test_model_reports_limits(strict_server):
 
 def test_model_reports_the_held_out_figures_next_to_the_default_rigs(strict_server):
     """The shipped model's recorded accuracy: the default rig as served, then the default rig, the rig family it
-    was trained on and the held-out rig family at 1 to 8 views with StereoSGBM on the same scenes."""
+    was trained on, the held-out scenes through in-family rigs and the held-out rig family at 1 to 8 views with
+    StereoSGBM on the same scenes."""
     info = httpx.get(strict_server.url + "/model", headers={"Authorization": f"Bearer {TEST_API_KEY}"}).json()
-    entries = {(e["evaluation"], e["rig_family_file"]): e for e in info["accuracy"]}
-    served = entries[("int8.eval", None)]["settings"]["left_lmr"]
+    entries = {(e["evaluation"], e["data"]): e for e in info["accuracy"]}
+    served = entries[("int8.eval", "data/sim")]["settings"]["left_lmr"]
     assert served["model_mae_depth_m"] == next(
         r["mae_depth_m"]
         for r in info["manifest"]["int8"]["eval"]["rows"]
         if r["predictor"] == "model" and r["setting"] == "left_lmr"
     )
-    default = entries[("int8.any_rig_eval", None)]
-    family = entries[("int8.any_rig_eval", "occupancy/sim/rig_family.json")]
-    held_out = entries[("int8.any_rig_eval", "occupancy/sim/rig_family_heldout.json")]
-    for entry in (default, family, held_out):
+    default = entries[("int8.any_rig_eval", "data/sim")]
+    family = entries[("int8.any_rig_eval", "data/rigs")]
+    twin = entries[("int8.any_rig_eval", "data/heldout3_family")]
+    held_out = entries[("int8.any_rig_eval", "data/heldout3")]
+    assert default["rig_family_file"] is None
+    assert family["rig_family_file"] == twin["rig_family_file"] == "occupancy/sim/rig_family.json"
+    assert held_out["rig_family_file"] == "occupancy/sim/rig_family_heldout.json"
+    assert twin["seed"] == held_out["seed"] and twin["scenes"] == held_out["scenes"]  # the same scenes
+    for entry in (default, family, twin, held_out):
         assert entry["scenes"] >= 10
         assert set(entry["settings"]) >= {"left_n1", "left_n3", "left_n8", "static_only", "left_lmr_pose_error"}
         three = entry["settings"]["left_n3"]

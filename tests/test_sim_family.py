@@ -167,6 +167,22 @@ def test_family_object_draw_widens_the_set():
 
 # ---------------------------------------------------------------- the held-out family
 
+
+def test_heldout_and_default_families_draw_the_same_scenes_for_a_seed():
+    """A held-out scene and the default family's scene of the same seed and index share the random stream after
+    the rig (objects, layout, light: the matched in-family twin of docs/results.md) and every draw whose range the
+    two families share (the head's placement and poses, the static cameras' count, image sizes and targets)."""
+    for seed, index in ((22, 0), (22, 17), (5, 3)):
+        rng_default, rng_heldout = np.random.default_rng([seed, index]), np.random.default_rng([seed, index])
+        default, heldout = draw_rig(FAMILY, rng_default), draw_rig(HELDOUT, rng_heldout)
+        assert rng_default.bit_generator.state == rng_heldout.bit_generator.state
+        assert default["head"] == heldout["head"]
+        ds, hs = default["static_cameras"]["cameras"], heldout["static_cameras"]["cameras"]
+        shared = [(c["width"], c["height"], c["target"]) for c in ds]
+        assert shared == [(c["width"], c["height"], c["target"]) for c in hs]
+        assert all(d["hfov_deg"] != h["hfov_deg"] and d["eye"] != h["eye"] for d, h in zip(ds, hs, strict=True))
+
+
 HELDOUT_DIMENSIONS = {  # documented in rig_family_heldout.json's _doc_heldout
     "static camera distance": ("static_cameras", "distance_m"),
     "static lens FOV": ("static_cameras", "lens", "hfov_deg"),

@@ -213,6 +213,26 @@ def test_augmentation_draw_turns_only_when_asked_and_within_the_range():
     assert (yaws < 0).any() and (yaws > 0).any()
 
 
+def test_source_scale_is_drawn_only_when_asked_and_blurs_only_the_sources():
+    cfg = TINY.train.updated({"augment_mirror_probability": 0.5, "augment_shift_m": 0.05, "augment_colour_gain": 0.1})
+    assert cfg.augment_source_scale_min == 1.0
+    off_rng, by_hand = np.random.default_rng(4), np.random.default_rng(4)
+    assert Augmentation.draw(off_rng, cfg, True).source_scale == 1.0
+    by_hand.random(1 + 2 + 3)
+    assert off_rng.random() == by_hand.random()  # no draw for the scale: older configs keep their random streams
+    shrinking = cfg.updated({"augment_source_scale_min": 0.5})
+    rng = np.random.default_rng(4)
+    scales = np.array([Augmentation.draw(rng, shrinking, True).source_scale for _ in range(200)])
+    assert scales.min() >= 0.5 and scales.max() <= 1.0 and scales.min() < 0.55 and scales.max() > 0.95
+    checker = (255 * (np.indices((48, 64)).sum(0) % 2)[..., None].repeat(3, -1)).astype(np.uint8)  # 1 px squares
+    aug = Augmentation(source_scale=0.5)
+    blurred = aug.source_image(checker)
+    assert blurred.shape == checker.shape and blurred.dtype == np.uint8
+    assert np.abs(blurred.astype(int) - 127.5).max() <= 1  # half the pixels cannot hold 1 px squares
+    np.testing.assert_array_equal(aug.image(checker), checker)  # the target's image keeps its detail
+    np.testing.assert_array_equal(Augmentation().source_image(checker), checker)
+
+
 def test_termination_window_holds_the_samples_near_an_object_surface_only():
     t = [0.1025 + 0.005 * k for k in range(40)]
     samples = _one_ray_samples(t)
