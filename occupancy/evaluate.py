@@ -745,13 +745,26 @@ ACCEPTANCE = {
 }
 
 
+def _same_scenes(a: dict, b: dict) -> bool:
+    """Whether two dataset blocks of `run_eval` hold the same simulated scenes through different rigs: the same
+    seed and scene names, another rig family file."""
+    return (
+        a.get("seed") is not None
+        and a.get("seed") == b.get("seed")
+        and a.get("scene_names") == b.get("scene_names")
+        and a.get("rig_family_file") != b.get("rig_family_file")
+    )
+
+
 def acceptance_lines(results: dict, thresholds: dict | None = None) -> list[str]:
     """The issue's acceptance questions, one line each ("PASS" / "FAIL", "N/A" where a figure is missing or not
     finite), from the model rows ("model") of `results`, for every dataset block whose settings allow them:
 
     * held-out rigs (every block after the first, which is the in-distribution reference): 3-view depth MAE
       (left_lmr, else left_n3) held-out / in-distribution <= 1.25 ("held_out_ratio_max"); SGBM's same ratio is
-      printed beside it (how much harder the held-out scenes are by themselves);
+      printed beside it (how much harder the held-out scenes are by themselves); and again against an earlier
+      block of the same scenes through other rigs (the same seed and scene names, another rig family file: a
+      held-out set's in-family twin), where the scenes' own difficulty cancels;
     * 3-view depth MAE below SGBM's (eye pair, mid pose) on the same scenes and targets;
     * 3-view occluded-surface MAE <= 0.7 x SGBM's;
     * left_lmr_pose_error MAE / 3-view MAE <= 1.15;
@@ -774,29 +787,31 @@ def acceptance_lines(results: dict, thresholds: dict | None = None) -> list[str]
     def mm(v):
         return "-" if v is None else f"{1000 * v:.2f} mm"
 
-    ref = None
+    def held_out_ratio(name, base, m, g, reference, what):
+        ref_name, ref_m, ref_g = reference
+        ratio = m / ref_m if m is not None and ref_m else None
+        sgbm_ratio = g / ref_g if g is not None and ref_g else None
+        bound = limits["held_out_ratio_max"]
+        check(
+            name,
+            None if ratio is None else ratio <= bound,
+            f"held-out / {what} ({ref_name}) 3-view ({base}) depth MAE {mm(m)} / {mm(ref_m)} = "
+            f"{'-' if ratio is None else f'{ratio:.2f}'}; SGBM's {mm(g)} / {mm(ref_g)} = "
+            f"{'-' if sgbm_ratio is None else f'{sgbm_ratio:.2f}'} (needs the model's ratio <= {bound:g})",
+        )
+
+    earlier: list[tuple[dict, tuple]] = []  # (meta, (name, 3-view MAE, SGBM's)) of the blocks before
     for index, (meta, rows) in enumerate(dataset_blocks(results)):
         name = meta["data"] if meta else "results"
         base = next((s for s in THREE_VIEW_SETTINGS if row(rows, s)), None)
         model3, sgbm3 = (row(rows, base), row(rows, base, SGBM_NAME)) if base else (None, None)
         m, g = value(model3, "mae_depth_m"), value(sgbm3, "mae_depth_m")
-        if index == 0:
-            ref = (name, m, g)
-        elif base and ref is not None:
-            ok = None
-            ratio = m / ref[1] if m is not None and ref[1] else None
-            sgbm_ratio = g / ref[2] if g is not None and ref[2] else None
-            bound = limits["held_out_ratio_max"]
-            needed = f"{bound:g}"
-            if ratio is not None:
-                ok = ratio <= bound
-            check(
-                name,
-                ok,
-                f"held-out / in-distribution ({ref[0]}) 3-view ({base}) depth MAE {mm(m)} / {mm(ref[1])} = "
-                f"{'-' if ratio is None else f'{ratio:.2f}'}; SGBM's {mm(g)} / {mm(ref[2])} = "
-                f"{'-' if sgbm_ratio is None else f'{sgbm_ratio:.2f}'} (needs the model's ratio <= {needed})",
-            )
+        if index > 0 and base and earlier:
+            held_out_ratio(name, base, m, g, earlier[0][1], "in-distribution")
+            twin = next((ref for other, ref in earlier if meta and _same_scenes(other, meta)), None)
+            if twin is not None:
+                held_out_ratio(name, base, m, g, twin, "the same scenes through other rigs")
+        earlier.append((meta or {}, (name, m, g)))
         if base and sgbm3 is not None:
             check(
                 name,

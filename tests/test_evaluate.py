@@ -457,6 +457,26 @@ def test_acceptance_lines_each_check():
     assert any("1: 20.00 -> 2: 16.00 -> 3: 12.00 -> 5: 11.00 -> 8: 10.00" in line for line in lines)
 
 
+def test_acceptance_lines_compare_a_held_out_set_with_its_in_family_twin():
+    """A block with an earlier block's seed and scene names but another rig family file holds the same scenes
+    through other rigs: its 3-view MAE is compared with that block's as well as with the first block's."""
+    results = fake_results(heldout_lmr=20.0)  # 2.0x the first block's 10 mm
+    results["rows"] += [{**r, "data": "twin"} for r in fake_results(heldout_lmr=17.0)["rows"] if r["data"] == "out"]
+    scenes = ["scene_0020", "scene_0021"]
+    results["datasets"] = [
+        {"data": "in", "seed": 0, "scene_names": scenes, "rig_family_file": None},
+        {"data": "twin", "seed": 22, "scene_names": scenes, "rig_family_file": "family.json"},
+        {"data": "out", "seed": 22, "scene_names": scenes, "rig_family_file": "held_out.json"},
+    ]
+    ratios = [line for line in acceptance_lines(results) if "held-out /" in line]
+    assert [line.split()[:2] for line in ratios] == [["FAIL", "twin:"], ["FAIL", "out:"], ["PASS", "out:"]]
+    assert "the same scenes through other rigs (twin)" in ratios[2] and "= 1.18;" in ratios[2]  # 20 / 17
+    for other in ({"seed": 23}, {"scene_names": scenes[:1]}, {"rig_family_file": "family.json"}, {"seed": None}):
+        results["datasets"][2] = {**results["datasets"][2], **other}
+        results["datasets"][1]["seed"] = 22 if other != {"seed": None} else None
+        assert len([line for line in acceptance_lines(results) if "held-out /" in line]) == 2  # no twin
+
+
 def test_acceptance_lines_need_their_settings():
     results = fake_results()
     results["rows"] = [r for r in results["rows"] if r["setting"] in ("left_lmr",)]
