@@ -14,7 +14,10 @@ import zlib
 import httpx
 import numpy as np
 import pytest
-from service_fixtures import STRICT_LIMITS, TEST_API_KEY, json_view, synthetic_view
+from service_fixtures import STRICT_LIMITS, TEST_API_KEY, ServerProcess, json_view, synthetic_view
+
+from occupancy.limits import EngineLimits
+from occupancy_service.routes import json_structure_limits
 
 AUTH = {"Authorization": f"Bearer {TEST_API_KEY}"}
 PNG, CAM = synthetic_view(64, 36, seed=1)
@@ -399,6 +402,47 @@ def _raw_http(port: int, head: bytes, chunks, read_timeout: float = 30) -> bytes
         except (ConnectionResetError, TimeoutError):
             pass
     return data
+
+
+@pytest.fixture(scope="module")
+def roomy_server(service_logs):
+    """The default limits with a 40 MiB body: room for bodies beyond the JSON structure limits."""
+    server = ServerProcess(service_logs, ["--max-body-bytes", str(40 * 1024 * 1024)], name="roomy").start()
+    yield server
+    server.stop()
+
+
+def _post_json_text(url: str, body: str) -> httpx.Response:
+    return httpx.post(url, content=body.encode(), headers={"Content-Type": "application/json"}, timeout=120)
+
+
+@pytest.mark.parametrize("where", ["points", "encoding", "scene_query"])
+def test_bodies_with_more_arrays_or_values_than_the_limits_allow_are_refused_before_parsing(roomy_server, where):
+    """A body of tiny nested points or a long flat list costs the JSON parser far more than its bytes suggest (the
+    whole list is built before its length rule runs); the server counts arrays and commas first."""
+    max_arrays, max_values = json_structure_limits(EngineLimits.max_points, EngineLimits.max_spheres)
+    if where == "encoding":  # one flat list of more values than a request may hold
+        what, outputs = "commas", '"voxels": {"encoding": [' + ",".join(["0"] * (max_values + 2)) + "]}"
+    else:  # more nested points than two point lists and the spheres may hold
+        what, outputs = "JSON arrays", '"points": [' + ",".join(["[0,0,0]"] * (max_arrays + 1)) + "]"
+    view = json.dumps(base_request()["views"][0])
+    url, body = roomy_server.url + "/occupancy", '{"views": [' + view + '], "outputs": {' + outputs + "}}"
+    if where == "scene_query":
+        created = httpx.post(roomy_server.url + "/scenes", json={"views": base_request()["views"]}, timeout=60)
+        assert created.status_code in (200, 201), created.text[:500]
+        url, body = f"{roomy_server.url}/scenes/{created.json()['scene_id']}/query", '{"outputs": {' + outputs + "}}"
+    r = _post_json_text(url, body)
+    assert r.status_code == 422, r.text[:500]
+    (detail,) = r.json()["detail"]
+    assert detail["field"] == "body" and what in detail["problem"] and "over the limit" in detail["problem"]
+
+
+def test_a_body_within_the_structure_limits_gets_the_schemas_own_error(roomy_server):
+    points = '"points": [' + ",".join(["[0,0,0]"] * (EngineLimits.max_points + 1)) + "]"
+    body = '{"views": [' + json.dumps(base_request()["views"][0]) + '], "outputs": {' + points + "}}"
+    r = _post_json_text(roomy_server.url + "/occupancy", body)
+    assert r.status_code == 422, r.text[:500]
+    assert [d["field"] for d in r.json()["detail"]] == ["outputs.points"]
 
 
 def test_body_limit_enforced_while_streaming(strict_server):
