@@ -378,8 +378,8 @@ class Camera:
         object.__setattr__(self, "height", int(self.height))
         if self.distortion is not None:
             object.__setattr__(self, "distortion", validate_distortion(self.distortion))
-        if self.distortion is not None:  # all-zero coefficients are None by now
-            self._check_distortion_inverts()
+            if self.distortion is not None:  # all-zero coefficients are None by now
+                self._check_distortion_inverts()
 
     def _check_distortion_inverts(self) -> None:
         """CameraError naming distortion unless `pixels_to_normalized` inverts the lens model at a

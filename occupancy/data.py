@@ -265,7 +265,7 @@ def dataset_origin(root: Path | str) -> tuple[str | None, int | None]:
     if not isinstance(summary, dict):
         return None, None
     family, seed = summary.get("rig_family_file"), summary.get("seed")
-    return (str(family) if family else None), (seed if isinstance(seed, int) and not isinstance(seed, bool) else None)
+    return (str(family) if family else None), (seed if type(seed) is int else None)
 
 
 def load_dataset(root: Path | str, split: str, limit: int | None = None, check_images: bool = True) -> list[Scene]:

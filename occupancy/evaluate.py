@@ -801,12 +801,12 @@ def acceptance_lines(results: dict, thresholds: dict | None = None) -> list[str]
         )
 
     earlier: list[tuple[dict, tuple]] = []  # (meta, (name, 3-view MAE, SGBM's)) of the blocks before
-    for index, (meta, rows) in enumerate(dataset_blocks(results)):
+    for meta, rows in dataset_blocks(results):
         name = meta["data"] if meta else "results"
         base = next((s for s in THREE_VIEW_SETTINGS if row(rows, s)), None)
         model3, sgbm3 = (row(rows, base), row(rows, base, SGBM_NAME)) if base else (None, None)
         m, g = value(model3, "mae_depth_m"), value(sgbm3, "mae_depth_m")
-        if index > 0 and base and earlier:
+        if base and earlier:  # every block after the first
             held_out_ratio(name, base, m, g, earlier[0][1], "in-distribution")
             twin = next((ref for other, ref in earlier if meta and _same_scenes(other, meta)), None)
             if twin is not None:

@@ -115,7 +115,7 @@ def _dataset_figures(key: str, results: dict) -> list[dict]:
                 "rig_family_file": meta.get("rig_family_file")
                 if isinstance(meta.get("rig_family_file"), str)
                 else None,
-                "seed": meta.get("seed") if isinstance(meta.get("seed"), int) else None,
+                "seed": meta.get("seed") if type(meta.get("seed")) is int else None,
                 "scenes": meta.get("scenes", row.get("scenes")),
                 "settings": {},
             },

@@ -25,6 +25,8 @@ from occupancy_service.errors import ApiError, request_id_of, validation_items
 from occupancy_service.limiter import AtCapacity, Ticket
 from occupancy_service.responses import NPZ_MEDIA_TYPE, render_json, render_npz, wants_npz
 from occupancy_service.schemas import (
+    JSON_MAX_ARRAYS,
+    JSON_MAX_COMMAS,
     ErrorResponse,
     HealthResponse,
     ModelInfo,
@@ -47,10 +49,6 @@ bearer = HTTPBearer(
 )
 
 JSON_TYPES = ("application/json",)
-# arrays and commas of a request besides its point and sphere lists (at most 8 views and 16 depth cameras with
-# their matrices, boxes, encodings, names): several times what a valid request can hold
-JSON_OTHER_ARRAYS = 16_384
-JSON_OTHER_VALUES = 16_384
 MULTIPART_TYPES = ("multipart/form-data",)
 
 
@@ -312,32 +310,21 @@ async def _admitted(svc: ServiceState, handler):
             raise _past_deadline(svc, e) from None
 
 
-def json_structure_limits(max_points: int, max_spheres: int) -> tuple[int, int]:
-    """(arrays, separators) a JSON request body may hold: both point lists (`outputs.points`, `outputs.esdf.points`)
-    at max_points in the nested form (one array and three separators a point) and the collision spheres at
-    max_spheres (five separators a sphere), plus JSON_OTHER_ARRAYS and JSON_OTHER_VALUES."""
-    arrays = 2 * max_points + max_spheres + JSON_OTHER_ARRAYS
-    return arrays, 6 * max_points + 5 * max_spheres + JSON_OTHER_VALUES
-
-
-def parse_json_body(model, body: bytes | str, svc: ServiceState, loc: str):
-    """model.model_validate_json(body), after counting its arrays ("[") and separators (",") against
-    `json_structure_limits` of the larger of the server's and the schema's point and sphere limits. The parser
-    builds every list in full before a length rule can refuse it (a 30 MiB body of 4M nested points took 13 s and
-    1.7 GB to be refused); with the count, no body costs more to refuse than the largest one the schema accepts,
-    and a body within it gets the schema's own error, naming its field. ApiError 422 at `loc` over the limits, the
-    validation error's otherwise."""
+def parse_json_body(model, body: bytes | str, loc: str):
+    """model.model_validate_json(body), after counting its arrays ("[") and commas against the schema's
+    JSON_MAX_ARRAYS and JSON_MAX_COMMAS. The parser builds every list in full before a length rule can refuse it
+    (a 30 MiB body of 4M nested points took 13 s and 1.7 GB to be refused); with the count, no body costs more to
+    refuse than the largest one the schema accepts, and a body within it gets the schema's own error, naming its
+    field. ApiError 422 at `loc` over the counts, the validation error's otherwise."""
     data = body.encode("utf-8") if isinstance(body, str) else body
-    points = max(svc.settings.max_points, EngineLimits.max_points)
-    spheres = max(svc.settings.max_spheres, EngineLimits.max_spheres)
-    max_arrays, max_values = json_structure_limits(points, spheres)
-    for count, limit, what in ((data.count(b"["), max_arrays, "JSON arrays"), (data.count(b","), max_values, "commas")):
+    counts = ((data.count(b"["), JSON_MAX_ARRAYS, "JSON arrays"), (data.count(b","), JSON_MAX_COMMAS, "commas"))
+    for count, limit, what in counts:
         if count > limit:
             raise ApiError(
                 422,
                 loc,
-                f"holds {count} {what}, over the limit of {limit} (for {points} points in each of two lists and "
-                f"{spheres} spheres); send large point sets in the array form",
+                f"holds {count} {what}, over the limit of {limit} (two lists of {EngineLimits.max_points} points "
+                f"and {EngineLimits.max_spheres} spheres); send large point sets in the array form",
                 "invalid_input",
             )
     try:
@@ -351,7 +338,7 @@ async def _read_views(request: Request, svc: ServiceState, deadline: Deadline, m
     if media in JSON_TYPES:
         body = await _within(request.body(), deadline, "the request body")
         # off the event loop: a big body takes a while to validate, /healthz must not wait for it
-        return await run_in_threadpool(parse_json_body, json_model, body, svc, "body"), None
+        return await run_in_threadpool(parse_json_body, json_model, body, "body"), None
     return await _within(_parse_multipart(request, svc, multipart_model), deadline, "the multipart body")
 
 
@@ -426,7 +413,7 @@ async def _parse_multipart(request: Request, svc: ServiceState, model=OccupancyM
             raise ApiError(422, "request", "missing: the JSON part describing the views", "invalid_input")
         raw = parts.pop("request")
         text = await raw.read() if isinstance(raw, UploadFile) else raw.encode("utf-8")
-        req = await run_in_threadpool(parse_json_body, model, text, svc, "request")
+        req = await run_in_threadpool(parse_json_body, model, text, "request")
         images = []
         for i in range(len(req.views)):
             part = parts.pop(f"image_{i}", None)
@@ -618,7 +605,7 @@ async def query_scene(request: Request, scene_id: str):
 async def _query_scene(request: Request, svc: ServiceState, ticket: Ticket, deadline: Deadline, entry, t_arrival):
     t0 = time.perf_counter()
     body = await _within(request.body(), deadline, "the request body")
-    req = await run_in_threadpool(parse_json_body, SceneQueryRequest, body, svc, "body")
+    req = await run_in_threadpool(parse_json_body, SceneQueryRequest, body, "body")
     del body
     parse_ms = 1000.0 * (time.perf_counter() - t0)
     adapter = svc.adapter

@@ -162,6 +162,14 @@ Points = Annotated[
     Discriminator(lambda v: "array_form" if isinstance(v, dict) else "nested_list"),
 ]
 
+# A JSON body's arrays ("[") and commas, counted before it is parsed (routes.parse_json_body): both point lists
+# (outputs.points, outputs.esdf.points) at their nested-form limit (an array and three commas a point), the
+# collision spheres at theirs (five commas a sphere), and JSON_OTHER for the rest of a request (8 views and 16
+# depth cameras with their matrices, boxes, encodings and names: several times what a valid request can hold).
+JSON_OTHER = 16_384
+JSON_MAX_ARRAYS = 2 * EngineLimits.max_points + EngineLimits.max_spheres + JSON_OTHER
+JSON_MAX_COMMAS = 6 * EngineLimits.max_points + 5 * EngineLimits.max_spheres + JSON_OTHER
+
 
 UnknownAs = Literal[UNKNOWN_POLICIES]
 MaxDistance = Annotated[FiniteFloat, Field(ge=MIN_MAX_DISTANCE, le=MAX_MAX_DISTANCE)]

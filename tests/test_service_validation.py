@@ -17,7 +17,7 @@ import pytest
 from service_fixtures import STRICT_LIMITS, TEST_API_KEY, ServerProcess, json_view, synthetic_view
 
 from occupancy.limits import EngineLimits
-from occupancy_service.routes import json_structure_limits
+from occupancy_service.schemas import JSON_MAX_ARRAYS, JSON_MAX_COMMAS
 
 AUTH = {"Authorization": f"Bearer {TEST_API_KEY}"}
 PNG, CAM = synthetic_view(64, 36, seed=1)
@@ -420,11 +420,10 @@ def _post_json_text(url: str, body: str) -> httpx.Response:
 def test_bodies_with_more_arrays_or_values_than_the_limits_allow_are_refused_before_parsing(roomy_server, where):
     """A body of tiny nested points or a long flat list costs the JSON parser far more than its bytes suggest (the
     whole list is built before its length rule runs); the server counts arrays and commas first."""
-    max_arrays, max_values = json_structure_limits(EngineLimits.max_points, EngineLimits.max_spheres)
     if where == "encoding":  # one flat list of more values than a request may hold
-        what, outputs = "commas", '"voxels": {"encoding": [' + ",".join(["0"] * (max_values + 2)) + "]}"
+        what, outputs = "commas", '"voxels": {"encoding": [' + ",".join(["0"] * (JSON_MAX_COMMAS + 2)) + "]}"
     else:  # more nested points than two point lists and the spheres may hold
-        what, outputs = "JSON arrays", '"points": [' + ",".join(["[0,0,0]"] * (max_arrays + 1)) + "]"
+        what, outputs = "JSON arrays", '"points": [' + ",".join(["[0,0,0]"] * (JSON_MAX_ARRAYS + 1)) + "]"
     view = json.dumps(base_request()["views"][0])
     url, body = roomy_server.url + "/occupancy", '{"views": [' + view + '], "outputs": {' + outputs + "}}"
     if where == "scene_query":
