@@ -145,11 +145,31 @@ class _Calibration:
         return next(self.feeds, None)
 
 
+CONVOLUTIONS = ("Conv", "ConvTranspose")
+
+
+def last_convolutions(graph_file: Path) -> list[str]:
+    """Names of the convolutions of an onnx graph after which no other convolution runs (the U-Net's head, 16 -> 8
+    channels, then only the crop to the workspace: its int8 kernel took 9-13 ms in onnxruntime, its fp32 one 4-6).
+    The graph's nodes are in topological order, as onnx requires."""
+    reaching_a_convolution: set[str] = set()  # tensors from which a later convolution is reached
+    last = []
+    for node in reversed(onnx.load(str(graph_file)).graph.node):
+        downstream = bool(reaching_a_convolution & set(node.output))
+        is_convolution = node.op_type in CONVOLUTIONS
+        if is_convolution and not downstream:
+            last.append(node.name)
+        if is_convolution or downstream:
+            reaching_a_convolution.update(node.input)
+    return last
+
+
 def quantize_int8(out: Path, net: OccupancyNet, data: str | Path, scenes: int) -> dict:
     """Write the int8 copies of INT8_FILES next to the fp32 files of `out`: static int8 quantisation (QDQ;
-    per-channel int8 weights, uint8 activations with min/max ranges) of every Conv and ConvTranspose, calibrated
-    on the first `scenes` training scenes of dataset `data` under each of the three evaluation source settings.
-    The cost-volume sampling and aggregation stay fp32. Returns the manifest's description.
+    per-channel int8 weights, uint8 activations with min/max ranges) of every Conv and ConvTranspose but the last
+    (`last_convolutions`), calibrated on the first `scenes` training scenes of dataset `data` under each of the
+    three evaluation source settings. The cost-volume sampling and aggregation stay fp32. Returns the manifest's
+    description.
     """
     import onnxruntime as ort
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
@@ -181,6 +201,7 @@ def quantize_int8(out: Path, net: OccupancyNet, data: str | Path, scenes: int) -
     for fp32_name, int8_name in INT8_FILES.items():
         prepared = out / f"{int8_name}.prepared"
         quant_pre_process(str(out / fp32_name), str(prepared), skip_symbolic_shape=True)
+        kept_fp32 = last_convolutions(prepared)
         quantize_static(
             str(prepared),
             str(out / int8_name),
@@ -189,14 +210,15 @@ def quantize_int8(out: Path, net: OccupancyNet, data: str | Path, scenes: int) -
             per_channel=True,
             activation_type=QuantType.QUInt8,
             weight_type=QuantType.QInt8,
-            op_types_to_quantize=["Conv", "ConvTranspose"],
+            op_types_to_quantize=list(CONVOLUTIONS),
+            nodes_to_exclude=kept_fp32,
             calibrate_method=CalibrationMethod.MinMax,
         )
         prepared.unlink()
     return {
         "files": dict(INT8_FILES),
         "method": "onnxruntime static QDQ: per-channel int8 weights, uint8 activations (min/max calibration), "
-        "Conv and ConvTranspose only; the graphs not listed stay fp32",
+        "Conv and ConvTranspose only, less the last (the U-Net's head); the graphs not listed stay fp32",
         "calibration": {"split": "train", "scenes": scenes, "settings": list(EVAL_SOURCE_SETTINGS)},
     }
 
