@@ -21,7 +21,7 @@ from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError, load_manife
 from occupancy.precision import resolve_precision
 from occupancy_cli.main import main as occupancy_main
 from occupancy_client.protocol import STATE_UNKNOWN, look_at
-from occupancy_export.onnx_export import last_convolutions
+from occupancy_export.onnx_export import CONVOLUTIONS, last_convolutions
 
 SOURCE_POSES = (0, 7, 14, 3, 10)
 
@@ -476,7 +476,7 @@ def test_int8_export_is_checksummed_close_to_fp32_and_chosen_by_auto(tmp_path, s
     int8_nodes = onnx.load(str(out / "volume.int8.onnx")).graph.node
     assert {"QuantizeLinear", "DequantizeLinear", "Conv"} <= {n.op_type for n in int8_nodes}
     # every convolution reads dequantised int8 weights but the U-Net's head, which reads its fp32 weights
-    weights = {n.name: n.input[1] for n in int8_nodes if n.op_type in ("Conv", "ConvTranspose")}
+    weights = {n.name: n.input[1] for n in int8_nodes if n.op_type in CONVOLUTIONS}
     fp32_weights = {name: w for name, w in weights.items() if not w.endswith("_DequantizeLinear_Output")}
     last = last_convolutions(out / "volume.onnx")
     assert fp32_weights == dict.fromkeys(last, "unet.head.weight") and len(weights) > len(last) == 1
