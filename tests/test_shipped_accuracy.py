@@ -24,7 +24,7 @@ SCENES = 4
 SETTING = "left_n3"  # the left eye at three evenly spaced head poses (L+M+R on the default rig)
 # served in int8, default rig / held-out rigs: 0.11.0 19.3 / 76.6 mm, 0.12.0 19.4 / 76.7 mm (SGBM 24.7 / 128.7);
 # 0.12.0 with the source views cropped to the workspace 19.4 / 78.0 mm (these 4 scenes; on 30 others 47.3 -> 34.9);
-# 0.14.0 18.6 / 66.4 mm; 0.14.1 18.5 / 66.8 mm
+# 0.14.0 18.6 / 66.4 mm; 0.14.1 18.5 / 66.8 mm; 0.14.2 18.5 / 67.1 mm
 BOUND_MM = {"default_rig": 25.0, "heldout_rigs": 90.0}
 # left_lmr_pose_error with pose_refinement / left_lmr on the 4 fresh default-rig scenes: 0.12.0 21.4 / 19.4 mm = 1.11;
 # with the table plane too: 20.9 / 19.4 mm = 1.08
