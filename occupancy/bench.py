@@ -8,7 +8,8 @@ path (the MLP in fp32 at every voxel and every ray sample) compares a reference 
 just before it. Where the model folder has a distilled density head, the pairs are repeated against the reference
 of the renderer MLP it was distilled from, which shows the head's lever; where the fast path's MLP runs in bf16,
 against a bf16 reference, which separates the bf16 lever from the others. With `against`, another model folder (a
-distilled network's teacher, the release before) serves the same request in turn with this one, stage by stage.
+distilled network's teacher, the release before) serves the same request in turn with this one, stage by stage
+(`in_turn`: each folder first in every other pair).
 """
 
 from __future__ import annotations
@@ -134,6 +135,14 @@ def bench_scenes(data: str | None, workdir: Path) -> tuple[list, str]:
 DEPTH_SIZE = (320, 240)  # the standard request's depth map, width x height
 
 
+def standard_inputs(engine: OccupancyEngine, scene) -> tuple[list[tuple[bytes, Camera]], Camera, np.ndarray]:
+    """The standard request's inputs on `scene`: its source views as PNG bytes (`request_cameras`, `png_views`),
+    its depth camera and its 10k query points (m, world), uniform in the engine's workspace (seed 0)."""
+    names, depth_cam = request_cameras(scene)
+    lo, hi = np.asarray(engine.workspace.bounds_min), np.asarray(engine.workspace.bounds_max)
+    return png_views(scene, names), depth_cam, np.random.default_rng(0).uniform(lo, hi, (10_000, 3))
+
+
 def request_cameras(scene, setting: str = "left_lmr") -> tuple[list[str], Camera]:
     """Source camera names and the depth camera of the standard request on `scene`: the eval `setting`'s views and
     the head RGB-D camera at the mid pose on the simulated rig; on any other rig its first three cameras (by name)
@@ -185,12 +194,8 @@ def _run_bench(
 ) -> None:
     engine = OccupancyEngine(model_dir, threads=threads, precision=precision, onnx_precision=onnx_precision)
     scene = scenes[0]
-    names, depth_cam = request_cameras(scene)
-    request = png_views(scene, names)
+    request, depth_cam, points = standard_inputs(engine, scene)
     views = decoded(request)
-    rng = np.random.default_rng(0)
-    lo, hi = np.asarray(engine.workspace.bounds_min), np.asarray(engine.workspace.bounds_max)
-    points = rng.uniform(lo, hi, (10_000, 3))
     print(f"model {engine.manifest['name']} {engine.manifest['version']} from {model_dir}")
     print(
         f"precision of the renderer MLP: {engine.precision}; onnxruntime serves {engine.served_graphs}; "
@@ -231,14 +236,14 @@ def _run_bench(
         )
         print(f"  in turn with the renderer MLP's own density (the head's teacher), {runs} pairs:")
         stages = ("voxels", "visibility", "depth", "queries")
-        _in_turn(engine, teacher, request, depth_cam, points, runs, stages, ("head", "MLP"))
+        in_turn(engine, teacher, request, depth_cam, points, runs, stages, ("head", "MLP"))
     if against is not None:
         other = OccupancyEngine(against, threads=threads, precision=precision, onnx_precision=onnx_precision)
         print(
             f"  in turn with {other.manifest['name']} {other.manifest['version']} from {against} "
             f"(its {other.onnx_precision} graphs), {runs} pairs:"
         )
-        _in_turn(engine, other, request, depth_cam, points, runs, STAGES, ("this", "other"))
+        in_turn(engine, other, request, depth_cam, points, runs, STAGES, ("this", "other"))
     _speed_ups(engine, request, views, depth_cam, points, pair_count, runs)
     if teacher is not None:
         # the same pairs against the reference of the renderer MLP the head was distilled from
@@ -291,26 +296,24 @@ def _run_bench(
     print(f"\nmatmul (2048x2048 fp32) at the end: {matmul_gflops():.0f} GFLOP/s")
 
 
-def _in_turn(
-    engine: OccupancyEngine, other: OccupancyEngine, request, depth_cam, points, runs: int, stages, labels
-) -> None:
-    """Print the stage times of `engine` and `other` (labelled `labels`) on the standard request, each run of one
-    right after the other's, and their per-pair ratios."""
+def in_turn(engine: OccupancyEngine, other: OccupancyEngine, request, depth_cam, points, runs: int, stages, labels):
+    """Print the stage times of `engine` and `other` (labelled `labels`) on the standard request over `runs` pairs,
+    each pair one run of each, `engine` first in even pairs and `other` first in odd ones (neither always runs
+    right after the other), and the median of the pairs' ratios."""
     standard_request(other, request, depth_cam, points)  # warm-up
-    pairs = [
-        (
-            standard_request(engine, request, depth_cam, points)[0],
-            standard_request(other, request, depth_cam, points)[0],
-        )
-        for _ in range(runs)
-    ]
+    pairs = []
+    for i in range(runs):
+        first, second = (engine, other) if i % 2 == 0 else (other, engine)
+        a = standard_request(first, request, depth_cam, points)[0]
+        b = standard_request(second, request, depth_cam, points)[0]
+        pairs.append((a, b) if i % 2 == 0 else (b, a))
     mine, theirs_label = labels
     for stage in (*stages, "total"):
         ours, theirs = [a[stage] for a, _ in pairs], [b[stage] for _, b in pairs]
         ratio = np.median([b / a for a, b in zip(ours, theirs, strict=True)])
         print(
             f"    {stage:11s} {mine} median {np.median(ours):7.1f} ms, {theirs_label} median "
-            f"{np.median(theirs):7.1f} ms; {theirs_label} / {mine} {ratio:.2f}x"
+            f"{np.median(theirs):7.1f} ms; {theirs_label} / {mine} {ratio:.3f}x"
         )
 
 
