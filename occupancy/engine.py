@@ -64,6 +64,8 @@ from occupancy.render import (
     compile_march,
     composite,
     depth_rule,
+    fill_off_lattice,
+    image_lattice,
     sample_rays,
     settled_upsampling,
 )
@@ -96,6 +98,9 @@ DEPTH_GRID_VOXEL_SIZE = 0.01
 # depth samples whose trilinear grid alpha is below this keep it (no MLP): on 4 eval scenes 13 % fewer MLP points
 # for the standard depth map (51.3k -> 44.5k), mean |depth - reference| 0.18 -> 0.22 mm
 DEPTH_MIN_EXACT_ALPHA = 0.01
+# depth-map pixels between marched ones whose z-depths lie within this many sample spacings of each other take
+# their interpolation (`render.fill_off_lattice`)
+DEPTH_FILL_TOLERANCE_SPACINGS = 2.0
 WORKSPACE_LEVELS = (0.02, 0.01, 0.005)  # cached full-workspace alpha grids, each refined from the next coarser
 MESH_VOXEL_SIZE = 0.01  # m: `mesh_ply` marches the whole workspace at this resolution
 MLP_CHUNK_POINTS = 65536  # the renderer MLP runs in chunks of this many points, checking the deadline between
@@ -770,19 +775,41 @@ class OccupancyEngine:
         self.validate_depth_cameras([camera], [rgb])
         scene.deadline.check("depth")
         timing = scene.timing_ms
-        origins, dirs, z_scale = camera.rays()
         with _Timer(timing, "depth"):
             if reference:
-                t_hit = self._depth_reference(scene, origins, dirs)
+                origins, dirs, z_scale = camera.rays()
+                depth = (self._depth_reference(scene, origins, dirs).numpy() * z_scale).reshape(
+                    camera.height, camera.width
+                )
             else:
-                marcher, exact = self.depth_field(scene)
-                t_hit, _, _ = marcher.march(origins, dirs, exact, DEPTH_MIN_EXACT_ALPHA)
-            depth = (t_hit.numpy() * z_scale).astype(np.float32).reshape(camera.height, camera.width)
-        out = DepthResult(depth)
+                depth = self._depth_marched(scene, camera)
+        out = DepthResult(depth.astype(np.float32))
         if rgb:
             with _Timer(timing, "render_rgb"):
+                origins, dirs, _ = camera.rays()
                 out.rgb = self._render_rgb(scene, origins, dirs).reshape(camera.height, camera.width, 3)
         return out
+
+    def _depth_marched(self, scene: EncodedScene, camera: Camera) -> np.ndarray:
+        """z-depth (H, W) float64 by the D rule marched through the depth field (`depth_field`) at the pixels of
+        `render.image_lattice`; each other pixel between lattice pixels on one surface takes their interpolation,
+        between misses a miss, and is marched itself otherwise (`render.fill_off_lattice`)."""
+        marcher, exact = self.depth_field(scene)
+        uv = camera.pixel_grid()
+        flat = np.full(camera.height * camera.width, np.nan)
+
+        def march(pixels: np.ndarray) -> None:
+            if len(pixels):
+                origins, dirs, z_scale = camera.rays(uv[pixels])
+                t_hit, _, _ = marcher.march(origins, dirs, exact, DEPTH_MIN_EXACT_ALPHA)
+                flat[pixels] = t_hit.numpy() * z_scale
+
+        march(np.flatnonzero(image_lattice(camera.height, camera.width)))
+        undecided = fill_off_lattice(
+            flat.reshape(camera.height, camera.width), DEPTH_FILL_TOLERANCE_SPACINGS * self.sample_spacing
+        )
+        march(np.flatnonzero(undecided))
+        return flat.reshape(camera.height, camera.width)
 
     @torch.inference_mode()
     def _depth_reference(self, scene: EncodedScene, origins: np.ndarray, dirs: np.ndarray, chunk: int = 8192):

@@ -12,9 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import torch.nn.functional as F
-from scipy import ndimage
 
-from occupancy.compiled import compiled, run_in_parts
+from occupancy.compiled import compiled, run_in_parts, side_by_side
 from occupancy.grid import WorkspaceGrid
 
 DEPTH_THRESHOLD = 0.5
@@ -157,15 +156,73 @@ def settled_upsampling(coarse_alpha: torch.Tensor, fine_shape: tuple[int, int, i
 SKIP_MARGIN_VOXELS = 1.5  # per axis: a sample's nearest voxel is within 0.5, its trilinear lookup within 1 more
 
 
+@compiled
+def _chessboard_pass(dist, strides, axis, first, last):  # pragma: no cover - compiled; covered through skip_samples
+    """One separable step of the chessboard distance transform (Meijster et al. 2000, the L-infinity case):
+    each row of `dist` (nx, ny, nz) int32 along `axis` becomes, at i, the min over the row's j of
+    max(|i - j|, dist[j]), in linear time. Rows whose index along the next axis lies in [first, last); strides:
+    the array's element strides."""
+    shape = dist.shape
+    flat = dist.reshape(-1)
+    n = shape[axis]
+    a1, a2 = (axis + 1) % 3, (axis + 2) % 3
+    g = np.empty(n, np.int32)
+    s = np.empty(n, np.int64)  # the envelope's rows, and from where each one is the minimum
+    t = np.empty(n, np.int64)
+    for i1 in range(first, last):
+        for i2 in range(shape[a2]):
+            base = i1 * strides[a1] + i2 * strides[a2]
+            for i in range(n):
+                g[i] = flat[base + i * strides[axis]]
+            q = 0
+            s[0] = 0
+            t[0] = 0
+            for u in range(1, n):
+                while q >= 0 and max(abs(t[q] - s[q]), g[s[q]]) > max(abs(t[q] - u), g[u]):
+                    q -= 1
+                if q < 0:
+                    q = 0
+                    s[0] = u
+                else:
+                    i = s[q]
+                    if g[i] <= g[u]:
+                        w = 1 + max(i + g[u], (i + u) // 2)
+                    else:
+                        w = 1 + min(u - g[i], (i + u) // 2)
+                    if w < n:
+                        q += 1
+                        s[q] = u
+                        t[q] = w
+            for u in range(n - 1, -1, -1):
+                flat[base + u * strides[axis]] = max(abs(u - s[q]), g[s[q]])
+                if u == t[q]:
+                    q -= 1
+
+
+def chessboard_distance(active: np.ndarray) -> np.ndarray:
+    """(nx, ny, nz) int32: the chessboard (L-infinity) distance in voxels from each voxel to the nearest True of
+    `active` (nx, ny, nz) bool, which must hold one; the values of scipy's distance_transform_cdt(~active,
+    "chessboard") in three separable passes, each on torch's thread count: 2-4x faster on the workspace grid."""
+    dist = np.where(active, 0, sum(active.shape) + 1).astype(np.int32)
+    strides = tuple(s // dist.itemsize for s in dist.strides)
+    for axis in (2, 1, 0):
+        rows = dist.shape[(axis + 1) % 3]
+        bounds = np.linspace(0, rows, max(min(torch.get_num_threads(), rows), 1) + 1).astype(int)
+        side_by_side(
+            _chessboard_pass, [(dist, strides, axis, a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+        )
+    return dist
+
+
 def skip_samples(active: torch.Tensor, voxel_size: float, spacing: float) -> torch.Tensor:
     """(nx, ny, nz) float: ray samples that may be skipped from any point whose nearest voxel is this one.
 
-    From the chessboard distance transform of ~`active` (voxels), a lower bound of the Euclidean one and 5x
-    cheaper: the samples a jump passes over lie less than (distance - 1) voxels from the nearest voxel along
-    every axis, so the 8 voxels of each one's trilinear lookup lie nearer than `distance` and are inactive.
+    From the chessboard distance of ~`active` (voxels) to `active`, a lower bound of the Euclidean one: the
+    samples a jump passes over lie less than (distance - 1) voxels from the nearest voxel along every axis, so the
+    8 voxels of each one's trilinear lookup lie nearer than `distance` and are inactive.
     """
-    dist = ndimage.distance_transform_cdt(~active.numpy(), metric="chessboard").astype(np.float32)
-    return torch.from_numpy(np.floor(np.maximum(dist - SKIP_MARGIN_VOXELS, 0.0) * (voxel_size / spacing)))
+    dist = torch.from_numpy(chessboard_distance(active.numpy())).float()
+    return torch.floor((dist - SKIP_MARGIN_VOXELS).clamp_(min=0.0) * (voxel_size / spacing))
 
 
 MARCH_GRID, MARCH_COLLECT, MARCH_EXACT = 0, 1, 2
@@ -361,9 +418,57 @@ class AlphaGridMarch:
         return torch.from_numpy(t_hit).float(), torch.from_numpy(np.isfinite(t_hit)), t_exit_out
 
 
+def image_lattice(height: int, width: int) -> np.ndarray:
+    """(H, W) bool: the pixels a depth map is marched at first, every other row and column from the first, and
+    the last row and column; every other pixel lies between two of them along its row or column, or four
+    diagonally (`fill_off_lattice`)."""
+    rows = np.zeros(height, bool)
+    cols = np.zeros(width, bool)
+    rows[::2] = rows[-1] = True
+    cols[::2] = cols[-1] = True
+    return rows[:, None] & cols[None, :]
+
+
+@compiled
+def _fill_off_lattice(z, tolerance, undecided):  # pragma: no cover - compiled; covered through fill_off_lattice
+    """`fill_off_lattice` on z (H, W) float64 and undecided (H, W) bool, in place."""
+    height, width = z.shape
+    for v in range(height):
+        row_on = v % 2 == 0 or v == height - 1
+        v0, v1 = (v, v) if row_on else (v - 1, v + 1)
+        for u in range(width):
+            col_on = u % 2 == 0 or u == width - 1
+            if row_on and col_on:
+                continue
+            u0, u1 = (u, u) if col_on else (u - 1, u + 1)
+            hits = 0
+            lo, hi, inverse = np.inf, -np.inf, 0.0
+            for corner in range(4):
+                zc = z[v0 if corner < 2 else v1, u0 if corner % 2 == 0 else u1]
+                if zc == zc:  # a hit (not NaN)
+                    hits += 1
+                    lo, hi = min(lo, zc), max(hi, zc)
+                    inverse += 1.0 / zc
+            if hits == 4 and hi - lo <= tolerance:
+                z[v, u] = 4.0 / inverse
+            elif hits > 0:
+                undecided[v, u] = True
+
+
+def fill_off_lattice(z: np.ndarray, tolerance: float) -> np.ndarray:
+    """Complete a z-depth map z (H, W) float64 (m; NaN: no hit), known at `image_lattice`'s pixels and NaN at the
+    others, in place, from
+    the lattice pixels each other pixel lies between: where all of them hit within `tolerance` (m) of each other
+    (one surface), the mean of their inverse depths, inverted (exact on a plane); where none hits, no hit. Returns
+    (H, W) bool: the pixels neither rule decides (an edge, or a hit beside a miss), which need a march of their own."""
+    undecided = np.zeros(z.shape, bool)
+    _fill_off_lattice(z, float(tolerance), undecided)
+    return undecided
+
+
 def compile_march() -> None:
-    """Compile `_march_rays` and the slab test (about 2 s, once per process) by marching one ray through a tiny
-    grid, so that a server's first request does not pay for it."""
+    """Compile `_march_rays`, the slab test and `_fill_off_lattice` (about 2 s, once per process) by marching one
+    ray through a tiny grid, so that a server's first request does not pay for it."""
     grid = WorkspaceGrid((0.0, 0.0, 0.0), (0.04, 0.04, 0.04), 0.01)
     alpha = torch.zeros(grid.shape)
     alpha[2:, :, :] = 0.5
@@ -371,6 +476,7 @@ def compile_march() -> None:
     origins, dirs = np.array([[-0.1, 0.02, 0.02]]), np.array([[1.0, 0.0, 0.0]])
     march.march(origins, dirs)
     march.march(origins, dirs, lambda points: torch.full((len(points),), 0.5))
+    fill_off_lattice(np.full((3, 3), np.nan), 0.01)
 
 
 def march_alpha_grid(

@@ -13,12 +13,21 @@ import torch
 
 from occupancy.camera import Camera
 from occupancy.data import Scene
-from occupancy.engine import EngineError, OccupancyEngine, SourceView, camera_from_request, decode_image
+from occupancy.engine import (
+    DEPTH_FILL_TOLERANCE_SPACINGS,
+    DEPTH_MIN_EXACT_ALPHA,
+    EngineError,
+    OccupancyEngine,
+    SourceView,
+    camera_from_request,
+    decode_image,
+)
 from occupancy.limits import EngineLimits
 from occupancy.model import load_checkpoint
 from occupancy.model.network import prepare_views
 from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError, load_manifest
 from occupancy.precision import resolve_precision
+from occupancy.render import image_lattice
 from occupancy_cli.main import main as occupancy_main
 from occupancy_client.protocol import STATE_UNKNOWN, look_at
 from occupancy_export.onnx_export import CONVOLUTIONS, last_convolutions
@@ -209,6 +218,25 @@ def test_fast_paths_agree_with_the_reference(shipped, scene, precision):
     both = np.isfinite(d_fast) & np.isfinite(d_ref)
     assert both.sum() > 100
     assert np.abs(d_fast[both] - d_ref[both]).mean() <= 0.002
+
+
+def test_depth_map_marches_its_lattice_and_fills_the_pixels_between_within_the_tolerance(shipped, scene):
+    _, engine = shipped
+    encoded = engine.encode(_sources(scene, 3))
+    cam = scene.camera(scene.find("head_rgbd", 7)[0])
+    depth = engine.depth(encoded, cam).depth_m
+    marcher, exact = engine.depth_field(encoded)
+    origins, dirs, z_scale = cam.rays()
+    t_hit, _, _ = marcher.march(origins, dirs, exact, DEPTH_MIN_EXACT_ALPHA)
+    every_pixel = (t_hit.numpy() * z_scale).reshape(cam.height, cam.width).astype(np.float32)
+    lattice = image_lattice(cam.height, cam.width)
+    np.testing.assert_array_equal(depth[lattice], every_pixel[lattice])
+    hit = np.isfinite(depth)
+    assert (hit == np.isfinite(every_pixel)).mean() >= 0.999
+    diff = np.abs(depth - every_pixel)[hit & np.isfinite(every_pixel)]
+    assert (diff > 0).sum() > 100  # interpolated pixels
+    assert diff.mean() <= 0.001
+    assert diff.max() <= 2 * DEPTH_FILL_TOLERANCE_SPACINGS * engine.sample_spacing
 
 
 @pytest.mark.skipif(resolve_precision("auto", torch.device("cpu")) != "bf16", reason="the CPU has no native bf16")

@@ -16,7 +16,16 @@ from occupancy.model.cost_volume import (
 )
 from occupancy.model.network import SourceViews, prepare_views
 from occupancy.model.renderer import FrozenField, linear_relu, padded_rows
-from occupancy.render import composite, depth_rule, march_alpha_grid, sample_rays, skip_samples
+from occupancy.render import (
+    chessboard_distance,
+    composite,
+    depth_rule,
+    fill_off_lattice,
+    image_lattice,
+    march_alpha_grid,
+    sample_rays,
+    skip_samples,
+)
 from occupancy_client.protocol import look_at
 
 
@@ -587,6 +596,59 @@ def test_skipped_samples_read_only_inactive_voxels(spacing):
             lo = np.floor(u).astype(int)
             corners = [np.minimum(lo + c, shape - 1) for c in np.ndindex(2, 2, 2)]
             assert not any(active[tuple(c)] for c in corners)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_chessboard_distance_is_scipys(threads):
+    from scipy import ndimage
+
+    rng = np.random.default_rng(5)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        for _ in range(300):
+            shape = tuple(int(n) for n in rng.integers(1, 13, 3))
+            active = rng.random(shape) < rng.choice([0.002, 0.02, 0.1, 0.5])
+            active.flat[rng.integers(active.size)] = True
+            expected = ndimage.distance_transform_cdt(~active, metric="chessboard")
+            np.testing.assert_array_equal(chessboard_distance(active), expected)
+    finally:
+        torch.set_num_threads(before)
+
+
+@pytest.mark.parametrize("shape", [(7, 9), (6, 8), (1, 5), (2, 2)])
+def test_image_lattice_puts_every_other_pixel_between_marched_ones(shape):
+    lattice = image_lattice(*shape)
+    assert lattice[0, 0] and lattice[-1, -1] and lattice[0, -1] and lattice[-1, 0]
+    rows, cols = lattice.any(1), lattice.any(0)
+    assert np.array_equal(lattice, rows[:, None] & cols[None, :])
+    for on in (rows, cols):  # an off-lattice row or column lies between two marched ones
+        off = np.flatnonzero(~on)
+        assert on[off - 1].all() and on[off + 1].all()
+
+
+def test_fill_off_lattice_interpolates_one_plane_exactly_and_leaves_its_edges_and_holes_to_the_march():
+    height, width = 9, 12
+    # the plane z = 0.8 + 0.1 x (camera frame) through a pinhole of fx = 10 px, cx = 5.5: z = 0.8 / (1 - 0.1 xn) at
+    # xn = (u - cx) / fx, so 1 / z is linear in the pixel
+    xn = np.broadcast_to((np.arange(width) - 5.5) / 10.0, (height, width))
+    plane = 0.8 / (1.0 - 0.1 * xn)
+    lattice = image_lattice(height, width)
+    z = np.where(lattice, plane, np.nan)
+    assert not fill_off_lattice(z, 0.05).any()
+    np.testing.assert_allclose(z, plane, rtol=1e-12)
+
+    scene = plane.copy()
+    scene[:, 7:] = np.nan  # the surface ends: beyond it the rays miss
+    scene[:4, :4] = 1.0 / (1.0 - 0.1 * xn[:4, :4])  # a step of about 20 cm to another plane
+    z = np.where(lattice, scene, np.nan)
+    undecided = fill_off_lattice(z, 0.05)
+    marched_or_undecided = lattice | undecided
+    assert undecided[:, 7].any() and undecided[3, :4].any() and undecided[:4, 3].any()
+    assert np.isnan(z[:, 9:][~marched_or_undecided[:, 9:]]).all()  # between misses: a miss
+    decided = ~marched_or_undecided & np.isfinite(z)
+    np.testing.assert_allclose(z[decided], scene[decided], rtol=1e-12)  # on one plane, each side of the step
+    assert (decided[:4, :3].any(), decided[5:, :6].any()) == (True, True)
 
 
 def test_point_sampling_split_over_threads_matches_one_batch():
