@@ -64,8 +64,7 @@ from occupancy.render import (
     compile_march,
     composite,
     depth_rule,
-    fill_off_lattice,
-    image_lattice,
+    lattice_depth_map,
     sample_rays,
     settled_upsampling,
 )
@@ -792,24 +791,15 @@ class OccupancyEngine:
 
     def _depth_marched(self, scene: EncodedScene, camera: Camera) -> np.ndarray:
         """z-depth (H, W) float64 by the D rule marched through the depth field (`depth_field`) at the pixels of
-        `render.image_lattice`; each other pixel between lattice pixels on one surface takes their interpolation,
-        between misses a miss, and is marched itself otherwise (`render.fill_off_lattice`)."""
+        `render.image_lattice`; each other pixel between lattice pixels on one surface (within
+        DEPTH_FILL_TOLERANCE_SPACINGS sample spacings) takes their interpolation, between misses a miss, and is
+        marched itself otherwise (`render.lattice_depth_map`)."""
         marcher, exact = self.depth_field(scene)
-        uv = camera.pixel_grid()
-        flat = np.full(camera.height * camera.width, np.nan)
 
-        def march(pixels: np.ndarray) -> None:
-            if len(pixels):
-                origins, dirs, z_scale = camera.rays(uv[pixels])
-                t_hit, _, _ = marcher.march(origins, dirs, exact, DEPTH_MIN_EXACT_ALPHA)
-                flat[pixels] = t_hit.numpy() * z_scale
+        def march(origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+            return marcher.march(origins, dirs, exact, DEPTH_MIN_EXACT_ALPHA)[0].numpy()
 
-        march(np.flatnonzero(image_lattice(camera.height, camera.width)))
-        undecided = fill_off_lattice(
-            flat.reshape(camera.height, camera.width), DEPTH_FILL_TOLERANCE_SPACINGS * self.sample_spacing
-        )
-        march(np.flatnonzero(undecided))
-        return flat.reshape(camera.height, camera.width)
+        return lattice_depth_map(camera, march, DEPTH_FILL_TOLERANCE_SPACINGS * self.sample_spacing)
 
     @torch.inference_mode()
     def _depth_reference(self, scene: EncodedScene, origins: np.ndarray, dirs: np.ndarray, chunk: int = 8192):

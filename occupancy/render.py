@@ -457,13 +457,30 @@ def _fill_off_lattice(z, tolerance, undecided):  # pragma: no cover - compiled; 
 
 def fill_off_lattice(z: np.ndarray, tolerance: float) -> np.ndarray:
     """Complete a z-depth map z (H, W) float64 (m; NaN: no hit), known at `image_lattice`'s pixels and NaN at the
-    others, in place, from
-    the lattice pixels each other pixel lies between: where all of them hit within `tolerance` (m) of each other
-    (one surface), the mean of their inverse depths, inverted (exact on a plane); where none hits, no hit. Returns
-    (H, W) bool: the pixels neither rule decides (an edge, or a hit beside a miss), which need a march of their own."""
+    others, in place, from the lattice pixels each other pixel lies between: where all of them hit within
+    `tolerance` (m) of each other (one surface), the mean of their inverse depths, inverted (exact on a plane);
+    where none hits, no hit. Returns (H, W) bool: the pixels neither rule decides (an edge, or a hit beside a
+    miss), which need a march of their own."""
     undecided = np.zeros(z.shape, bool)
     _fill_off_lattice(z, float(tolerance), undecided)
     return undecided
+
+
+def lattice_depth_map(camera, march_rays, tolerance: float) -> np.ndarray:
+    """z-depth map (H, W) float64 (m; NaN: no hit) of `camera` (a `Camera`), whose rays march_rays(origins (N, 3),
+    dirs (N, 3), world) -> t_hit (N,) (m along the unit rays; NaN: no hit) marches: first at `image_lattice`'s
+    pixels, then at those `fill_off_lattice` leaves undecided (`tolerance`, m)."""
+    pixel_uv = camera.pixel_grid()
+    z = np.full((camera.height, camera.width), np.nan)
+
+    def march(pixels: np.ndarray) -> None:
+        if len(pixels):
+            origins, dirs, z_scale = camera.rays(pixel_uv[pixels])
+            z.reshape(-1)[pixels] = np.asarray(march_rays(origins, dirs)) * z_scale
+
+    march(np.flatnonzero(image_lattice(camera.height, camera.width)))
+    march(np.flatnonzero(fill_off_lattice(z, tolerance)))
+    return z
 
 
 def compile_march() -> None:
