@@ -29,7 +29,7 @@ import torch
 from occupancy.camera import Camera
 from occupancy.compiled import map_side_by_side
 from occupancy.data import DataError, head_pose_index, load_dataset, load_split, setting_cameras
-from occupancy.engine import OccupancyEngine, SourceView, decode_image
+from occupancy.engine import DEPTH_MIN_EXACT_ALPHA, OccupancyEngine, SourceView, decode_image
 from occupancy.model_files import DEFAULT_MODEL_DIR
 from occupancy.precision import autocast
 
@@ -226,6 +226,7 @@ def _run_bench(
         )
     else:
         print("  (no other scene to vary the request over: the dataset has one)")
+    _depth_alone(engine, views, depth_cam, runs)
 
     pair_count = max(3, runs // 2)
     teacher = None
@@ -398,6 +399,39 @@ def _voxels_alone(
             e.voxels(scene, voxel_size=0.01, encodings=("state_u8", "alpha_f16"), reference=reference)
             times[reference].append(scene.timing_ms["voxels"])
     return times[False], times[True]
+
+
+def _depth_alone(engine: OccupancyEngine, views, depth_cam: Camera, runs: int) -> None:
+    """Print the standard depth map of one encoded request as served (its lattice first, `render.lattice_depth_map`)
+    and with every pixel marched, in turn over `runs` pairs: ms and MLP points of each, and how far the maps differ."""
+    scene = engine.encode(views)
+    marcher, exact = engine.depth_field(scene)
+
+    def every_pixel() -> np.ndarray:
+        origins, dirs, z_scale = depth_cam.rays()
+        t_hit = marcher.march(origins, dirs, exact, DEPTH_MIN_EXACT_ALPHA)[0].numpy()
+        return (t_hit * z_scale).reshape(depth_cam.height, depth_cam.width)
+
+    ways = {"lattice": lambda: engine.depth(scene, depth_cam).depth_m, "every pixel": every_pixel}
+    times: dict[str, list[float]] = {name: [] for name in ways}
+    points, maps = {}, {}
+    for i in range(runs):
+        for name in list(ways) if i % 2 == 0 else list(ways)[::-1]:
+            before = scene.mlp_points
+            t0 = time.perf_counter()
+            maps[name] = ways[name]()
+            times[name].append(1000 * (time.perf_counter() - t0))
+            points[name] = scene.mlp_points - before
+    lattice, every = maps["lattice"], maps["every pixel"]
+    both = np.isfinite(lattice) & np.isfinite(every)
+    ratio = np.median(np.divide(times["every pixel"], times["lattice"]))
+    print(
+        f"  the depth map alone, in turn ({runs} pairs): its lattice first (as served) median "
+        f"{np.median(times['lattice']):.1f} ms, {points['lattice']} MLP points; every pixel marched median "
+        f"{np.median(times['every pixel']):.1f} ms, {points['every pixel']} points; every pixel / lattice "
+        f"{ratio:.2f}x; the maps {1000 * np.abs(lattice - every)[both].mean():.3f} mm apart where both hit, "
+        f"hit/no-hit disagreement on {100 * np.mean(np.isfinite(lattice) != np.isfinite(every)):.3f}% of pixels"
+    )
 
 
 def _varied_requests(engine: OccupancyEngine, scenes: list, points: np.ndarray) -> list[float]:
