@@ -29,7 +29,13 @@ import torch
 from occupancy.camera import Camera
 from occupancy.compiled import map_side_by_side
 from occupancy.data import DataError, head_pose_index, load_dataset, load_split, setting_cameras
-from occupancy.engine import DEPTH_MIN_EXACT_ALPHA, OccupancyEngine, SourceView, decode_image
+from occupancy.engine import (
+    DEPTH_GRID_VOXEL_SIZE,
+    DEPTH_MIN_EXACT_ALPHA,
+    OccupancyEngine,
+    SourceView,
+    decode_image,
+)
 from occupancy.model_files import DEFAULT_MODEL_DIR
 from occupancy.precision import autocast
 
@@ -402,8 +408,9 @@ def _voxels_alone(
 
 
 def _depth_alone(engine: OccupancyEngine, views, depth_cam: Camera, runs: int) -> None:
-    """Print the standard depth map of one encoded request as served (its lattice first, `render.lattice_depth_map`)
-    and with every pixel marched, in turn over `runs` pairs: ms and MLP points of each, and how far the maps differ."""
+    """Print the standard depth map of one encoded request as served (its lattice first where its pixels are fine
+    enough, `OccupancyEngine.lattice_spacing`) and with every pixel marched, in turn over `runs` pairs: ms and MLP
+    points of each, and how far the maps differ."""
     scene = engine.encode(views)
     marcher, exact = engine.depth_field(scene)
 
@@ -412,6 +419,8 @@ def _depth_alone(engine: OccupancyEngine, views, depth_cam: Camera, runs: int) -
         t_hit = marcher.march(origins, dirs, exact, DEPTH_MIN_EXACT_ALPHA)[0].numpy()
         return (t_hit * z_scale).reshape(depth_cam.height, depth_cam.width)
 
+    spacing_mm = 1000 * engine.lattice_spacing(depth_cam)
+    served = "its lattice first" if spacing_mm <= 1000 * DEPTH_GRID_VOXEL_SIZE else "every pixel: its pixels too coarse"
     ways = {"lattice": lambda: engine.depth(scene, depth_cam).depth_m, "every pixel": every_pixel}
     times: dict[str, list[float]] = {name: [] for name in ways}
     points, maps = {}, {}
@@ -426,9 +435,10 @@ def _depth_alone(engine: OccupancyEngine, views, depth_cam: Camera, runs: int) -
     both = np.isfinite(lattice) & np.isfinite(every)
     ratio = np.median(np.divide(times["every pixel"], times["lattice"]))
     print(
-        f"  the depth map alone, in turn ({runs} pairs): its lattice first (as served) median "
+        f"  the depth map alone, in turn ({runs} pairs; two pixels span {spacing_mm:.1f} mm at most in the workspace): "
+        f"as served ({served}) median "
         f"{np.median(times['lattice']):.1f} ms, {points['lattice']} MLP points; every pixel marched median "
-        f"{np.median(times['every pixel']):.1f} ms, {points['every pixel']} points; every pixel / lattice "
+        f"{np.median(times['every pixel']):.1f} ms, {points['every pixel']} points; every pixel / as served "
         f"{ratio:.2f}x; the maps {1000 * np.abs(lattice - every)[both].mean():.3f} mm apart where both hit, "
         f"hit/no-hit disagreement on {100 * np.mean(np.isfinite(lattice) != np.isfinite(every)):.3f}% of pixels"
     )

@@ -29,6 +29,7 @@ oracle of tests and the baseline of benchmarks):
 from __future__ import annotations
 
 import io
+import itertools
 import logging
 import time
 from dataclasses import dataclass, field
@@ -98,7 +99,7 @@ DEPTH_GRID_VOXEL_SIZE = 0.01
 # for the standard depth map (51.3k -> 44.5k), mean |depth - reference| 0.18 -> 0.22 mm
 DEPTH_MIN_EXACT_ALPHA = 0.01
 # depth-map pixels between marched ones whose z-depths lie within this many sample spacings of each other take
-# their interpolation (`render.fill_off_lattice`)
+# their interpolation (`render.fill_off_lattice`), where the lattice's rays lie within DEPTH_GRID_VOXEL_SIZE
 DEPTH_FILL_TOLERANCE_SPACINGS = 2.0
 WORKSPACE_LEVELS = (0.02, 0.01, 0.005)  # cached full-workspace alpha grids, each refined from the next coarser
 MESH_VOXEL_SIZE = 0.01  # m: `mesh_ply` marches the whole workspace at this resolution
@@ -790,16 +791,31 @@ class OccupancyEngine:
         return out
 
     def _depth_marched(self, scene: EncodedScene, camera: Camera) -> np.ndarray:
-        """z-depth (H, W) float64 by the D rule marched through the depth field (`depth_field`) at the pixels of
-        `render.image_lattice`; each other pixel between lattice pixels on one surface (within
+        """z-depth (H, W) float64 by the D rule marched through the depth field (`depth_field`). Where two pixels
+        span at most a depth-grid voxel anywhere in the workspace (`lattice_spacing`), at the pixels of
+        `render.image_lattice` first: each other pixel between lattice pixels on one surface (within
         DEPTH_FILL_TOLERANCE_SPACINGS sample spacings) takes their interpolation, between misses a miss, and is
-        marched itself otherwise (`render.lattice_depth_map`)."""
+        marched itself otherwise (`render.lattice_depth_map`); elsewhere at every pixel."""
         marcher, exact = self.depth_field(scene)
 
         def march(origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
             return marcher.march(origins, dirs, exact, DEPTH_MIN_EXACT_ALPHA)[0].numpy()
 
-        return lattice_depth_map(camera, march, DEPTH_FILL_TOLERANCE_SPACINGS * self.sample_spacing)
+        if self.lattice_spacing(camera) <= DEPTH_GRID_VOXEL_SIZE:
+            return lattice_depth_map(camera, march, DEPTH_FILL_TOLERANCE_SPACINGS * self.sample_spacing)
+        origins, dirs, z_scale = camera.rays()
+        return (march(origins, dirs) * z_scale).reshape(camera.height, camera.width)
+
+    def lattice_spacing(self, camera: Camera) -> float:
+        """m: how far apart the rays of two pixels (the spacing of `render.image_lattice`) lie at most in the
+        workspace: at the z-depth of its corner farthest from `camera`, by the smaller focal length (inf where the
+        whole box lies behind the camera). Where that exceeds a voxel, a hit between lattice rays could be missed."""
+        corners = np.array(
+            list(itertools.product(*zip(self.workspace.bounds_min, self.workspace.bounds_max, strict=True)))
+        )
+        T = camera.T_cam_world
+        z_far = float((corners @ T[2, :3] + T[2, 3]).max())
+        return 2.0 * z_far / min(camera.K[0, 0], camera.K[1, 1]) if z_far > 0 else float("inf")
 
     @torch.inference_mode()
     def _depth_reference(self, scene: EncodedScene, origins: np.ndarray, dirs: np.ndarray, chunk: int = 8192):

@@ -53,8 +53,10 @@ def test_bench_runs_on_a_one_scene_dataset(tmp_path):
     assert re.search(r"^standard request, fast path \(1 runs, after \d+ warm-up requests\):$", out.stdout, re.M)
     assert "no other scene to vary the request over" in out.stdout
     assert "V=8 minus V=1" in out.stdout
-    alone = re.search(r"the depth map alone, in turn \(1 pairs\): .* (\d+) MLP points; .* (\d+) points;", out.stdout)
-    assert alone and 0 < int(alone[1]) < int(alone[2])  # the lattice's MLP points, fewer than every pixel's
+    alone = re.search(
+        r"the depth map alone, in turn \(1 pairs; .*as served .* (\d+) MLP points; .* (\d+) points;", out.stdout
+    )
+    assert alone and int(alone[1]) <= int(alone[2])  # as served, at most every pixel's MLP points
     rates = re.findall(r"^matmul \(2048x2048 fp32.*at the (start|end): (\d+) GFLOP/s$", out.stdout, re.M)
     assert [where for where, _ in rates] == ["start", "end"] and all(int(rate) > 0 for _, rate in rates)
     # the shipped model has a density head: the bench pairs it with its teacher, fast and reference

@@ -229,6 +229,7 @@ def test_depth_map_marches_its_lattice_and_fills_the_pixels_between_within_the_t
     origins, dirs, z_scale = cam.rays()
     t_hit, _, _ = marcher.march(origins, dirs, exact, DEPTH_MIN_EXACT_ALPHA)
     every_pixel = (t_hit.numpy() * z_scale).reshape(cam.height, cam.width).astype(np.float32)
+    assert engine.lattice_spacing(cam) <= 0.01
     lattice = image_lattice(cam.height, cam.width)
     np.testing.assert_array_equal(depth[lattice], every_pixel[lattice])
     hit = np.isfinite(depth)
@@ -237,6 +238,24 @@ def test_depth_map_marches_its_lattice_and_fills_the_pixels_between_within_the_t
     assert (diff > 0).sum() > 100  # interpolated pixels
     assert diff.mean() <= 0.001
     assert diff.max() <= 2 * DEPTH_FILL_TOLERANCE_SPACINGS * engine.sample_spacing
+
+
+def test_a_depth_camera_whose_pixels_span_more_than_a_voxel_marches_every_pixel(shipped, scene):
+    _, engine = shipped
+    encoded = engine.encode(_sources(scene, 3))
+    cam = scene.camera(scene.find("head_rgbd", 7)[0])
+    coarse = cam.resized(cam.width // 4, cam.height // 4)
+    assert engine.lattice_spacing(coarse) > 0.01
+    marcher, exact = engine.depth_field(encoded)
+    origins, dirs, z_scale = coarse.rays()
+    t_hit, _, _ = marcher.march(origins, dirs, exact, DEPTH_MIN_EXACT_ALPHA)
+    every_pixel = (t_hit.numpy() * z_scale).reshape(coarse.height, coarse.width).astype(np.float32)
+    assert np.isfinite(every_pixel).sum() > 20
+    np.testing.assert_array_equal(engine.depth(encoded, coarse).depth_m, every_pixel)
+    behind = Camera(
+        cam.K, cam.width, cam.height, look_at((0.0, 0.0, 2.0), (0.0, 0.0, 3.0), (0.0, 1.0, 0.0))
+    )  # box behind
+    assert engine.lattice_spacing(behind) == float("inf")
 
 
 @pytest.mark.skipif(resolve_precision("auto", torch.device("cpu")) != "bf16", reason="the CPU has no native bf16")
