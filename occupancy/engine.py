@@ -101,6 +101,7 @@ DEPTH_MIN_EXACT_ALPHA = 0.01
 # depth-map pixels between marched ones whose z-depths lie within this many sample spacings of each other take
 # their interpolation (`render.fill_off_lattice`), where the lattice's rays lie within DEPTH_GRID_VOXEL_SIZE
 DEPTH_FILL_TOLERANCE_SPACINGS = 2.0
+LATTICE_SPACING_SAMPLES = 17  # per image axis: the pixels `lattice_spacing` measures the lattice's spacing at
 WORKSPACE_LEVELS = (0.02, 0.01, 0.005)  # cached full-workspace alpha grids, each refined from the next coarser
 MESH_VOXEL_SIZE = 0.01  # m: `mesh_ply` marches the whole workspace at this resolution
 MLP_CHUNK_POINTS = 65536  # the renderer MLP runs in chunks of this many points, checking the deadline between
@@ -807,15 +808,29 @@ class OccupancyEngine:
         return (march(origins, dirs) * z_scale).reshape(camera.height, camera.width)
 
     def lattice_spacing(self, camera: Camera) -> float:
-        """m: how far apart the rays of two pixels (the spacing of `render.image_lattice`) lie at most in the
-        workspace: at the z-depth of its corner farthest from `camera`, by the smaller focal length (inf where the
-        whole box lies behind the camera). Where that exceeds a voxel, a hit between lattice rays could be missed."""
+        """m: how far apart the rays of two pixels two apart along a row or a column of `camera` (the spacing of
+        `render.image_lattice`; diagonally the gap is up to sqrt(2) times that) lie at most in the workspace: at
+        the z-depth of its corner farthest from the camera, over a grid of the image's pixels, lens distortion
+        included (0 where the lattice holds every pixel, inf where the whole box lies behind the camera)."""
         corners = np.array(
             list(itertools.product(*zip(self.workspace.bounds_min, self.workspace.bounds_max, strict=True)))
         )
         T = camera.T_cam_world
         z_far = float((corners @ T[2, :3] + T[2, 3]).max())
-        return 2.0 * z_far / min(camera.K[0, 0], camera.K[1, 1]) if z_far > 0 else float("inf")
+        if z_far <= 0:
+            return float("inf")
+        steps = []
+        for axis, size in enumerate((camera.width, camera.height)):
+            if size < 3:  # every row (column) on the lattice
+                continue
+            u = np.linspace(0.0, camera.width - 1 - 2 * (axis == 0), LATTICE_SPACING_SAMPLES)
+            v = np.linspace(0.0, camera.height - 1 - 2 * (axis == 1), LATTICE_SPACING_SAMPLES)
+            uv = np.stack(np.meshgrid(u, v), axis=-1).reshape(-1, 2)
+            step = np.zeros(2)
+            step[axis] = 2.0
+            xy = camera.pixels_to_normalized(uv)
+            steps.append(np.linalg.norm(camera.pixels_to_normalized(uv + step) - xy, axis=1).max())
+        return z_far * max(steps, default=0.0)
 
     @torch.inference_mode()
     def _depth_reference(self, scene: EncodedScene, origins: np.ndarray, dirs: np.ndarray, chunk: int = 8192):

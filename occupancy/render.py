@@ -160,8 +160,8 @@ SKIP_MARGIN_VOXELS = 1.5  # per axis: a sample's nearest voxel is within 0.5, it
 def _chessboard_pass(dist, strides, axis, first, last):  # pragma: no cover - compiled; covered through skip_samples
     """One separable step of the chessboard distance transform (Meijster et al. 2000, the L-infinity case):
     each row of `dist` (nx, ny, nz) int32 along `axis` becomes, at i, the min over the row's j of
-    max(|i - j|, dist[j]), in linear time. Rows whose index along the next axis lies in [first, last); strides:
-    the array's element strides."""
+    max(|i - j|, dist[j]), in linear time, in place (`dist` C-contiguous). Rows whose index along the next axis
+    lies in [first, last); strides: the array's element strides."""
     shape = dist.shape
     flat = dist.reshape(-1)
     n = shape[axis]
@@ -203,6 +203,8 @@ def chessboard_distance(active: np.ndarray) -> np.ndarray:
     """(nx, ny, nz) int32: the chessboard (L-infinity) distance in voxels from each voxel to the nearest True of
     `active` (nx, ny, nz) bool, which must hold one; the values of scipy's distance_transform_cdt(~active,
     "chessboard") in three separable passes, each on torch's thread count: 2-4x faster on the workspace grid."""
+    if not active.any():
+        raise ValueError("chessboard_distance needs at least one True voxel")
     dist = np.where(active, 0, sum(active.shape) + 1).astype(np.int32)
     strides = tuple(s // dist.itemsize for s in dist.strides)
     for axis in (2, 1, 0):
@@ -418,26 +420,31 @@ class AlphaGridMarch:
         return torch.from_numpy(t_hit).float(), torch.from_numpy(np.isfinite(t_hit)), t_exit_out
 
 
+def lattice_lines(n: int) -> np.ndarray:
+    """(n,) bool: the rows (or columns) of an image n pixels high (or wide) on `image_lattice`: every other one from
+    the first, and the last; each other one lies between two of them."""
+    on = np.zeros(n, bool)
+    on[::2] = True
+    on[-1:] = True
+    return on
+
+
 def image_lattice(height: int, width: int) -> np.ndarray:
-    """(H, W) bool: the pixels a depth map is marched at first, every other row and column from the first, and
-    the last row and column; every other pixel lies between two of them along its row or column, or four
-    diagonally (`fill_off_lattice`)."""
-    rows = np.zeros(height, bool)
-    cols = np.zeros(width, bool)
-    rows[::2] = rows[-1] = True
-    cols[::2] = cols[-1] = True
-    return rows[:, None] & cols[None, :]
+    """(H, W) bool: the pixels a depth map is marched at first, on `lattice_lines` both ways; every other pixel lies
+    between two of them along its row or column, or four diagonally (`fill_off_lattice`)."""
+    return lattice_lines(height)[:, None] & lattice_lines(width)[None, :]
 
 
 @compiled
-def _fill_off_lattice(z, tolerance, undecided):  # pragma: no cover - compiled; covered through fill_off_lattice
-    """`fill_off_lattice` on z (H, W) float64 and undecided (H, W) bool, in place."""
+def _fill_off_lattice(z, rows_on, cols_on, tolerance, undecided):  # pragma: no cover - compiled; via fill_off_lattice
+    """`fill_off_lattice` on z (H, W) float64 and undecided (H, W) bool, in place; rows_on (H,) and cols_on (W,)
+    bool: `lattice_lines`."""
     height, width = z.shape
     for v in range(height):
-        row_on = v % 2 == 0 or v == height - 1
+        row_on = rows_on[v]
         v0, v1 = (v, v) if row_on else (v - 1, v + 1)
         for u in range(width):
-            col_on = u % 2 == 0 or u == width - 1
+            col_on = cols_on[u]
             if row_on and col_on:
                 continue
             u0, u1 = (u, u) if col_on else (u - 1, u + 1)
@@ -462,7 +469,7 @@ def fill_off_lattice(z: np.ndarray, tolerance: float) -> np.ndarray:
     where none hits, no hit. Returns (H, W) bool: the pixels neither rule decides (an edge, or a hit beside a
     miss), which need a march of their own."""
     undecided = np.zeros(z.shape, bool)
-    _fill_off_lattice(z, float(tolerance), undecided)
+    _fill_off_lattice(z, lattice_lines(z.shape[0]), lattice_lines(z.shape[1]), float(tolerance), undecided)
     return undecided
 
 

@@ -231,7 +231,8 @@ def test_depth_map_marches_its_lattice_and_fills_the_pixels_between_within_the_t
     every_pixel = (t_hit.numpy() * z_scale).reshape(cam.height, cam.width).astype(np.float32)
     assert engine.lattice_spacing(cam) <= 0.01
     lattice = image_lattice(cam.height, cam.width)
-    np.testing.assert_array_equal(depth[lattice], every_pixel[lattice])
+    same = (depth == every_pixel) | (np.isnan(depth) & np.isnan(every_pixel))
+    assert same[lattice].mean() >= 0.999  # the same rays (MLP batches of other sizes may round otherwise)
     hit = np.isfinite(depth)
     assert (hit == np.isfinite(every_pixel)).mean() >= 0.999
     diff = np.abs(depth - every_pixel)[hit & np.isfinite(every_pixel)]
@@ -252,10 +253,21 @@ def test_a_depth_camera_whose_pixels_span_more_than_a_voxel_marches_every_pixel(
     every_pixel = (t_hit.numpy() * z_scale).reshape(coarse.height, coarse.width).astype(np.float32)
     assert np.isfinite(every_pixel).sum() > 20
     np.testing.assert_array_equal(engine.depth(encoded, coarse).depth_m, every_pixel)
-    behind = Camera(
-        cam.K, cam.width, cam.height, look_at((0.0, 0.0, 2.0), (0.0, 0.0, 3.0), (0.0, 1.0, 0.0))
-    )  # box behind
-    assert engine.lattice_spacing(behind) == float("inf")
+    behind = look_at((0.0, 0.0, 2.0), (0.0, 0.0, 3.0), (0.0, 1.0, 0.0))  # the workspace box lies behind it
+    assert engine.lattice_spacing(Camera(cam.K, cam.width, cam.height, behind)) == float("inf")
+
+
+def test_lattice_spacing_is_two_pixels_at_the_farthest_corner_and_grows_with_barrel_distortion(shipped, scene):
+    _, engine = shipped
+    cam = scene.camera(scene.find("head_rgbd", 7)[0])
+    lo, hi = engine.workspace.bounds_min, engine.workspace.bounds_max
+    corners = np.stack(np.meshgrid(*zip(lo, hi, strict=True), indexing="ij"), axis=-1).reshape(-1, 3)
+    z_far = (np.c_[corners, np.ones(8)] @ np.linalg.inv(cam.T_world_cam)[2]).max()
+    assert cam.distortion is None and cam.K[0, 1] == 0.0
+    np.testing.assert_allclose(engine.lattice_spacing(cam), 2.0 * z_far / min(cam.K[0, 0], cam.K[1, 1]), rtol=1e-6)
+    barrel = Camera(cam.K, cam.width, cam.height, cam.T_world_cam, np.array([-0.1, 0.0, 0.0, 0.0, 0.0]))
+    assert engine.lattice_spacing(barrel) > 1.1 * engine.lattice_spacing(cam)  # the corners' pixels spread
+    assert engine.lattice_spacing(cam.resized(2, 2)) == 0.0  # every pixel on the lattice
 
 
 @pytest.mark.skipif(resolve_precision("auto", torch.device("cpu")) != "bf16", reason="the CPU has no native bf16")

@@ -627,20 +627,29 @@ def test_image_lattice_puts_every_other_pixel_between_marched_ones(shape):
         assert on[off - 1].all() and on[off + 1].all()
 
 
-def test_fill_off_lattice_interpolates_one_plane_exactly_and_leaves_its_edges_and_holes_to_the_march():
-    height, width = 9, 12
-    # the plane z = 0.8 + 0.1 x (camera frame) through a pinhole of fx = 10 px, cx = 5.5: z = 0.8 / (1 - 0.1 xn) at
-    # xn = (u - cx) / fx, so 1 / z is linear in the pixel
-    xn = np.broadcast_to((np.arange(width) - 5.5) / 10.0, (height, width))
-    plane = 0.8 / (1.0 - 0.1 * xn)
-    lattice = image_lattice(height, width)
+def _plane_depth(height, width):
+    """z-depth (H, W) of the plane z = 0.8 + 0.1 x + 0.05 y (camera frame) through a pinhole of f = 10 px centred on
+    (5.5, 4): z = 0.8 / (1 - 0.1 xn - 0.05 yn), so 1 / z is linear in the pixel."""
+    yn, xn = np.meshgrid((np.arange(height) - 4.0) / 10.0, (np.arange(width) - 5.5) / 10.0, indexing="ij")
+    return 0.8 / (1.0 - 0.1 * xn - 0.05 * yn), xn, yn
+
+
+@pytest.mark.parametrize("shape", [(9, 12), (8, 11), (1, 7), (7, 1), (2, 3), (3, 2)])
+def test_fill_off_lattice_interpolates_one_plane_exactly(shape):
+    plane, _, _ = _plane_depth(*shape)
+    lattice = image_lattice(*shape)
     z = np.where(lattice, plane, np.nan)
     assert not fill_off_lattice(z, 0.05).any()
     np.testing.assert_allclose(z, plane, rtol=1e-12)
 
+
+def test_fill_off_lattice_leaves_edges_and_holes_to_the_march():
+    height, width = 9, 12
+    plane, xn, yn = _plane_depth(height, width)
+    lattice = image_lattice(height, width)
     scene = plane.copy()
     scene[:, 7:] = np.nan  # the surface ends: beyond it the rays miss
-    scene[:4, :4] = 1.0 / (1.0 - 0.1 * xn[:4, :4])  # a step of about 20 cm to another plane
+    scene[:4, :4] = 1.0 / (1.0 - 0.1 * xn[:4, :4] - 0.05 * yn[:4, :4])  # a step of about 20 cm to another plane
     z = np.where(lattice, scene, np.nan)
     undecided = fill_off_lattice(z, 0.05)
     marched_or_undecided = lattice | undecided
@@ -649,6 +658,11 @@ def test_fill_off_lattice_interpolates_one_plane_exactly_and_leaves_its_edges_an
     decided = ~marched_or_undecided & np.isfinite(z)
     np.testing.assert_allclose(z[decided], scene[decided], rtol=1e-12)  # on one plane, each side of the step
     assert (decided[:4, :3].any(), decided[5:, :6].any()) == (True, True)
+
+
+def test_chessboard_distance_refuses_a_grid_without_an_active_voxel():
+    with pytest.raises(ValueError, match="at least one True voxel"):
+        chessboard_distance(np.zeros((3, 4, 5), bool))
 
 
 def test_point_sampling_split_over_threads_matches_one_batch():
