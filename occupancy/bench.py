@@ -29,13 +29,7 @@ import torch
 from occupancy.camera import Camera
 from occupancy.compiled import map_side_by_side
 from occupancy.data import DataError, head_pose_index, load_dataset, load_split, setting_cameras
-from occupancy.engine import (
-    DEPTH_GRID_VOXEL_SIZE,
-    DEPTH_MIN_EXACT_ALPHA,
-    OccupancyEngine,
-    SourceView,
-    decode_image,
-)
+from occupancy.engine import DEPTH_MIN_EXACT_ALPHA, OccupancyEngine, SourceView, decode_image
 from occupancy.model_files import DEFAULT_MODEL_DIR
 from occupancy.precision import autocast
 
@@ -420,7 +414,7 @@ def _depth_alone(engine: OccupancyEngine, views, depth_cam: Camera, runs: int) -
         return (t_hit * z_scale).reshape(depth_cam.height, depth_cam.width)
 
     spacing_mm = 1000 * engine.lattice_spacing(depth_cam)
-    served = "its lattice first" if spacing_mm <= 1000 * DEPTH_GRID_VOXEL_SIZE else "every pixel: its pixels too coarse"
+    served = "its lattice first" if engine.depth_lattice(depth_cam) else "every pixel: its pixels too coarse"
     ways = {"lattice": lambda: engine.depth(scene, depth_cam).depth_m, "every pixel": every_pixel}
     times: dict[str, list[float]] = {name: [] for name in ways}
     points, maps = {}, {}
@@ -435,7 +429,8 @@ def _depth_alone(engine: OccupancyEngine, views, depth_cam: Camera, runs: int) -
     both = np.isfinite(lattice) & np.isfinite(every)
     ratio = np.median(np.divide(times["every pixel"], times["lattice"]))
     print(
-        f"  the depth map alone, in turn ({runs} pairs; two pixels span {spacing_mm:.1f} mm at most in the workspace): "
+        f"  the depth map alone, in turn ({runs} pairs; its lattice's rays {spacing_mm:.1f} mm apart at most in the "
+        f"workspace): "
         f"as served ({served}) median "
         f"{np.median(times['lattice']):.1f} ms, {points['lattice']} MLP points; every pixel marched median "
         f"{np.median(times['every pixel']):.1f} ms, {points['every pixel']} points; every pixel / as served "

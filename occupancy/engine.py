@@ -792,20 +792,26 @@ class OccupancyEngine:
         return out
 
     def _depth_marched(self, scene: EncodedScene, camera: Camera) -> np.ndarray:
-        """z-depth (H, W) float64 by the D rule marched through the depth field (`depth_field`). Where two pixels
-        span at most a depth-grid voxel anywhere in the workspace (`lattice_spacing`), at the pixels of
-        `render.image_lattice` first: each other pixel between lattice pixels on one surface (within
-        DEPTH_FILL_TOLERANCE_SPACINGS sample spacings) takes their interpolation, between misses a miss, and is
-        marched itself otherwise (`render.lattice_depth_map`); elsewhere at every pixel."""
+        """z-depth (H, W) float64 by the D rule marched through the depth field (`depth_field`). Where the camera's
+        pixels are fine enough (`depth_lattice`), at the pixels of `render.image_lattice` first: each other pixel
+        between lattice pixels on one surface (within DEPTH_FILL_TOLERANCE_SPACINGS sample spacings) takes their
+        interpolation, between misses a miss, and is marched itself otherwise (`render.lattice_depth_map`);
+        elsewhere at every pixel."""
         marcher, exact = self.depth_field(scene)
 
         def march(origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
             return marcher.march(origins, dirs, exact, DEPTH_MIN_EXACT_ALPHA)[0].numpy()
 
-        if self.lattice_spacing(camera) <= DEPTH_GRID_VOXEL_SIZE:
+        if self.depth_lattice(camera):
             return lattice_depth_map(camera, march, DEPTH_FILL_TOLERANCE_SPACINGS * self.sample_spacing)
         origins, dirs, z_scale = camera.rays()
         return (march(origins, dirs) * z_scale).reshape(camera.height, camera.width)
+
+    def depth_lattice(self, camera: Camera) -> bool:
+        """Whether `camera`'s depth maps are marched on `render.image_lattice` first: where its lattice's rays lie
+        at most a depth-grid voxel apart in the workspace (`lattice_spacing`), so that what falls between them is
+        finer than the grid the march reads."""
+        return self.lattice_spacing(camera) <= DEPTH_GRID_VOXEL_SIZE
 
     def lattice_spacing(self, camera: Camera) -> float:
         """m: how far apart the rays of two pixels two apart along a row or a column of `camera` (the spacing of

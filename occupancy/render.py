@@ -202,7 +202,8 @@ def _chessboard_pass(dist, strides, axis, first, last):  # pragma: no cover - co
 def chessboard_distance(active: np.ndarray) -> np.ndarray:
     """(nx, ny, nz) int32: the chessboard (L-infinity) distance in voxels from each voxel to the nearest True of
     `active` (nx, ny, nz) bool, which must hold one; the values of scipy's distance_transform_cdt(~active,
-    "chessboard") in three separable passes, each on torch's thread count: 2-4x faster on the workspace grid."""
+    "chessboard") in three separable passes, each on torch's thread count, faster than scipy's on the workspace
+    grid (docs/engine.md)."""
     if not active.any():
         raise ValueError("chessboard_distance needs at least one True voxel")
     dist = np.where(active, 0, sum(active.shape) + 1).astype(np.int32)

@@ -229,7 +229,7 @@ def test_depth_map_marches_its_lattice_and_fills_the_pixels_between_within_the_t
     origins, dirs, z_scale = cam.rays()
     t_hit, _, _ = marcher.march(origins, dirs, exact, DEPTH_MIN_EXACT_ALPHA)
     every_pixel = (t_hit.numpy() * z_scale).reshape(cam.height, cam.width).astype(np.float32)
-    assert engine.lattice_spacing(cam) <= 0.01
+    assert engine.depth_lattice(cam) and engine.lattice_spacing(cam) <= 0.01
     lattice = image_lattice(cam.height, cam.width)
     same = (depth == every_pixel) | (np.isnan(depth) & np.isnan(every_pixel))
     assert same[lattice].mean() >= 0.999  # the same rays (MLP batches of other sizes may round otherwise)
@@ -246,7 +246,7 @@ def test_a_depth_camera_whose_pixels_span_more_than_a_voxel_marches_every_pixel(
     encoded = engine.encode(_sources(scene, 3))
     cam = scene.camera(scene.find("head_rgbd", 7)[0])
     coarse = cam.resized(cam.width // 4, cam.height // 4)
-    assert engine.lattice_spacing(coarse) > 0.01
+    assert not engine.depth_lattice(coarse) and engine.lattice_spacing(coarse) > 0.01
     marcher, exact = engine.depth_field(encoded)
     origins, dirs, z_scale = coarse.rays()
     t_hit, _, _ = marcher.march(origins, dirs, exact, DEPTH_MIN_EXACT_ALPHA)
