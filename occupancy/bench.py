@@ -29,7 +29,7 @@ import torch
 from occupancy.camera import Camera
 from occupancy.compiled import map_side_by_side
 from occupancy.data import DataError, head_pose_index, load_dataset, load_split, setting_cameras
-from occupancy.engine import DEPTH_MIN_EXACT_ALPHA, OccupancyEngine, SourceView, decode_image
+from occupancy.engine import OccupancyEngine, SourceView, decode_image
 from occupancy.model_files import DEFAULT_MODEL_DIR
 from occupancy.precision import autocast
 
@@ -406,16 +406,13 @@ def _depth_alone(engine: OccupancyEngine, views, depth_cam: Camera, runs: int) -
     enough, `OccupancyEngine.lattice_spacing`) and with every pixel marched, in turn over `runs` pairs: ms and MLP
     points of each, and how far the maps differ."""
     scene = engine.encode(views)
-    marcher, exact = engine.depth_field(scene)
-
-    def every_pixel() -> np.ndarray:
-        origins, dirs, z_scale = depth_cam.rays()
-        t_hit = marcher.march(origins, dirs, exact, DEPTH_MIN_EXACT_ALPHA)[0].numpy()
-        return (t_hit * z_scale).reshape(depth_cam.height, depth_cam.width)
-
+    engine.depth_field(scene)  # the grid both read, built before either is timed
     spacing_mm = 1000 * engine.lattice_spacing(depth_cam)
     served = "its lattice first" if engine.depth_lattice(depth_cam) else "every pixel: its pixels too coarse"
-    ways = {"lattice": lambda: engine.depth(scene, depth_cam).depth_m, "every pixel": every_pixel}
+    ways = {
+        "lattice": lambda: engine.depth(scene, depth_cam).depth_m,
+        "every pixel": lambda: engine.depth_every_pixel(scene, depth_cam),
+    }
     times: dict[str, list[float]] = {name: [] for name in ways}
     points, maps = {}, {}
     for i in range(runs):

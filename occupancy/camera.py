@@ -574,6 +574,12 @@ class Camera:
         return out
 
 
+def box_corners(bounds_min, bounds_max) -> np.ndarray:
+    """The 8 corners (8, 3) float64 (m) of the axis-aligned box [bounds_min, bounds_max] (3,) each."""
+    return np.array([[x, y, z] for x in (bounds_min[0], bounds_max[0]) for y in (bounds_min[1], bounds_max[1])
+                     for z in (bounds_min[2], bounds_max[2])], dtype=np.float64)  # fmt: skip
+
+
 def workspace_window(
     camera: Camera, bounds_min, bounds_max, aspect: float, max_zoom: float = MAX_WINDOW_ZOOM
 ) -> tuple[int, int, int, int] | None:
@@ -584,9 +590,7 @@ def workspace_window(
     the image."""
     if camera.distortion is not None:
         raise CameraError("distortion", "the workspace window is only defined for undistorted cameras")
-    corners = np.array([[x, y, z] for x in (bounds_min[0], bounds_max[0]) for y in (bounds_min[1], bounds_max[1])
-                        for z in (bounds_min[2], bounds_max[2])])  # fmt: skip
-    uv, z = camera.project(corners)
+    uv, z = camera.project(box_corners(bounds_min, bounds_max))
     if np.any(z <= MIN_DEPTH_M):
         return None
     size = np.array([camera.width, camera.height], dtype=np.float64)

@@ -29,7 +29,6 @@ oracle of tests and the baseline of benchmarks):
 from __future__ import annotations
 
 import io
-import itertools
 import logging
 import time
 from dataclasses import dataclass, field
@@ -40,7 +39,14 @@ import torch
 import torch.nn.functional as F
 from threadpoolctl import threadpool_limits
 
-from occupancy.camera import Camera, CameraError, compile_undistort, lattice_view_count, most_spread_views
+from occupancy.camera import (
+    Camera,
+    CameraError,
+    box_corners,
+    compile_undistort,
+    lattice_view_count,
+    most_spread_views,
+)
 from occupancy.config import ModelConfig
 from occupancy.deadline import NO_DEADLINE, Deadline
 from occupancy.esdf import DistanceField, compile_esdf, signed_distance
@@ -797,15 +803,23 @@ class OccupancyEngine:
         between lattice pixels on one surface (within DEPTH_FILL_TOLERANCE_SPACINGS sample spacings) takes their
         interpolation, between misses a miss, and is marched itself otherwise (`render.lattice_depth_map`);
         elsewhere at every pixel."""
-        marcher, exact = self.depth_field(scene)
-
-        def march(origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
-            return marcher.march(origins, dirs, exact, DEPTH_MIN_EXACT_ALPHA)[0].numpy()
-
         if self.depth_lattice(camera):
+            march = self._depth_field_march(scene)
             return lattice_depth_map(camera, march, DEPTH_FILL_TOLERANCE_SPACINGS * self.sample_spacing)
+        return self.depth_every_pixel(scene, camera)
+
+    def depth_every_pixel(self, scene: EncodedScene, camera: Camera) -> np.ndarray:
+        """z-depth (H, W) float64 by the D rule marched through the depth field at every pixel of `camera`: what
+        `depth` answers where the camera is too coarse for the lattice (`depth_lattice`), and the bench's measure
+        of the lattice where it is not."""
         origins, dirs, z_scale = camera.rays()
-        return (march(origins, dirs) * z_scale).reshape(camera.height, camera.width)
+        return (self._depth_field_march(scene)(origins, dirs) * z_scale).reshape(camera.height, camera.width)
+
+    def _depth_field_march(self, scene: EncodedScene):
+        """origins, dirs (N, 3) world, unit dirs -> t_hit (N,) float32 (m; NaN: no hit): the D rule marched through
+        the depth field (`depth_field`), the MLP at the samples the grid leaves unsettled."""
+        marcher, exact = self.depth_field(scene)
+        return lambda origins, dirs: marcher.march(origins, dirs, exact, DEPTH_MIN_EXACT_ALPHA)[0].numpy()
 
     def depth_lattice(self, camera: Camera) -> bool:
         """Whether `camera`'s depth maps are marched on `render.image_lattice` first: where its lattice's rays lie
@@ -818,11 +832,7 @@ class OccupancyEngine:
         `render.image_lattice`; diagonally the gap is up to sqrt(2) times that) lie at most in the workspace: at
         the z-depth of its corner farthest from the camera, over a grid of the image's pixels, lens distortion
         included (0 where the lattice holds every pixel, inf where the whole box lies behind the camera)."""
-        corners = np.array(
-            list(itertools.product(*zip(self.workspace.bounds_min, self.workspace.bounds_max, strict=True)))
-        )
-        T = camera.T_cam_world
-        z_far = float((corners @ T[2, :3] + T[2, 3]).max())
+        z_far = float(camera.project(box_corners(self.workspace.bounds_min, self.workspace.bounds_max))[1].max())
         if z_far <= 0:
             return float("inf")
         steps = []

@@ -1,5 +1,6 @@
 """The standard request in turn with the two engine functions 0.14.2 shipped with (commit 7d35705), in one process:
-the jump field from scipy's distance_transform_cdt and the depth map marched at every pixel, against the current
+the jump field from scipy's distance_transform_cdt and the depth map marched at every pixel
+(`OccupancyEngine.depth_every_pixel`), against the current
 `render.skip_samples` and `OccupancyEngine._depth_marched`. On each of the first N eval scenes of data/sim, 2
 warm-up requests, then 6 pairs, the order alternating; prints the medians and the median of the pairs' ratios.
 
@@ -19,7 +20,7 @@ from scipy import ndimage  # noqa: E402
 
 from occupancy import bench, render  # noqa: E402
 from occupancy.data import load_dataset  # noqa: E402
-from occupancy.engine import DEPTH_MIN_EXACT_ALPHA, OccupancyEngine  # noqa: E402
+from occupancy.engine import OccupancyEngine  # noqa: E402
 from occupancy.model_files import DEFAULT_MODEL_DIR  # noqa: E402
 
 
@@ -28,17 +29,10 @@ def skip_samples_0_14_2(active: torch.Tensor, voxel_size: float, spacing: float)
     return torch.from_numpy(np.floor(np.maximum(dist - render.SKIP_MARGIN_VOXELS, 0.0) * (voxel_size / spacing)))
 
 
-def depth_marched_0_14_2(engine: OccupancyEngine, scene, camera) -> np.ndarray:
-    marcher, exact = engine.depth_field(scene)
-    origins, dirs, z_scale = camera.rays()
-    t_hit = marcher.march(origins, dirs, exact, DEPTH_MIN_EXACT_ALPHA)[0].numpy()
-    return (t_hit * z_scale).reshape(camera.height, camera.width)
-
-
 def main(scene_count: int) -> None:
     engine = OccupancyEngine(DEFAULT_MODEL_DIR, threads=2)
     versions = {
-        "0.14.2": (skip_samples_0_14_2, depth_marched_0_14_2),
+        "0.14.2": (skip_samples_0_14_2, OccupancyEngine.depth_every_pixel),  # 0.14.2 marched every pixel
         "now": (render.skip_samples, OccupancyEngine._depth_marched),
     }
     totals: dict[str, list[float]] = {name: [] for name in versions}
