@@ -187,19 +187,23 @@ MAX_TANGENTIAL_COEFF = 1.0  # |p1|, |p2|
 MAX_FRAME_OFFSET_M = 1e4  # |translation| of a request's T_frame_workspace
 
 
+K_ROW_TOLERANCE = 1e-12  # K's last row may be [0, 0, 1] up to float rounding (then taken as exactly that), no more
+
+
 def validate_intrinsics(K: np.ndarray, width: int, height: int, field_name: str = "K") -> np.ndarray:
     """Check K (3, 3) of a width x height image: finite, of the form [[fx, s, cx], [0, fy, cy], [0, 0, 1]], and
     physically plausible: both fields of view in [MIN_FOV_DEG, MAX_FOV_DEG], the principal point within
-    PRINCIPAL_POINT_MARGIN image sizes of the image, |s| <= MAX_SKEW_RATIO fx. Returns K as float64."""
-    K = np.asarray(K, dtype=np.float64)
+    PRINCIPAL_POINT_MARGIN image sizes of the image, |s| <= MAX_SKEW_RATIO fx. Returns K as a float64 copy."""
+    K = np.array(K, dtype=np.float64)
     if K.shape != (3, 3):
         raise CameraError(field_name, f"must be a 3x3 matrix, got shape {list(K.shape)}")
     if not np.all(np.isfinite(K)):
         raise CameraError(field_name, "contains non-finite values")
     if K[0, 0] <= 0 or K[1, 1] <= 0:
         raise CameraError(field_name, f"focal lengths must be > 0, got fx={K[0, 0]}, fy={K[1, 1]}")
-    if not np.allclose(K[2], [0.0, 0.0, 1.0]) or K[1, 0] != 0:
+    if np.any(np.abs(K[2] - [0.0, 0.0, 1.0]) > K_ROW_TOLERANCE) or K[1, 0] != 0:
         raise CameraError(field_name, "must have the form [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
+    K[2] = [0.0, 0.0, 1.0]
     if int(width) <= 0 or int(height) <= 0:
         raise CameraError("width" if int(width) <= 0 else "height", "must be a positive integer")
     for axis, (f, size, c) in enumerate(((K[0, 0], width, K[0, 2]), (K[1, 1], height, K[1, 2]))):
@@ -256,11 +260,14 @@ UNFOLDED_CHECKS = 8  # points between the axis and a solution where the lens mod
 @compiled
 def _lens_model(x, y, k):  # pragma: no cover - compiled
     """OpenCV's model at (x, y) with coefficients k (8,): distorted (xd, yd), the Jacobian (jxx, jxy, jyy; it is
-    symmetric) and the rational term's denominator."""
+    symmetric) and the rational term's denominator. Where the denominator is 0 (the model's pole) every value
+    but the denominator is NaN."""
     k1, k2, p1, p2, k3, k4, k5, k6 = k[0], k[1], k[2], k[3], k[4], k[5], k[6], k[7]
     r2 = x * x + y * y
     num = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
     den = 1.0 + r2 * (k4 + r2 * (k5 + r2 * k6))
+    if den == 0.0:  # compiled division by zero raises
+        return np.nan, np.nan, np.nan, np.nan, np.nan, den
     radial = num / den
     slope = ((k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)) * den - num * (k4 + r2 * (2.0 * k5 + 3.0 * k6 * r2))) / (den * den)
     xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)

@@ -52,7 +52,7 @@ from occupancy.deadline import NO_DEADLINE, Deadline
 from occupancy.esdf import DistanceField, compile_esdf, signed_distance
 from occupancy.formats import PointCloud2, octomap_available, octomap_bt, octomap_grid_problem, pointcloud2
 from occupancy.grid import GridError, WorkspaceGrid
-from occupancy.images import ImageError, decode_rgb, inspect_image
+from occupancy.images import ImageError, decode_passes, decode_rgb, inspect_image
 from occupancy.limits import EngineLimits
 from occupancy.model.cost_volume import compile_cost_volume, cost_volume_channels, cost_volume_numpy
 from occupancy.model.network import SourceViews, prepare_views
@@ -491,14 +491,28 @@ class OccupancyEngine:
                 f"{e.problem} after resizing to the model's {self.image_width}x{self.image_height}",
             ) from None
 
-    def check_image(self, data: bytes, camera: Camera, loc: Loc | str = "image") -> None:
+    def check_image(self, data: bytes, camera: Camera, loc: Loc | str = "image") -> int:
         """EngineError at `loc` unless `data` is a PNG or JPEG whose header passes `inspect_image` (format, pixel
-        limit, JPEG scans) and gives the camera's size; nothing is decoded."""
+        limit, JPEG scans) and gives the camera's size; nothing is decoded. Returns what decoding it costs, its
+        pixels times `decode_passes`, for `check_decode_work`."""
         try:
             size = inspect_image(data, self.limits.max_image_pixels)
         except ImageError as e:
             raise EngineError(loc, e.problem) from None
         self._check_image_size(size, camera, loc)
+        return size[0] * size[1] * decode_passes(data)
+
+    def check_decode_work(self, pixel_passes: int, loc: Loc | str = "views") -> None:
+        """EngineError at `loc` when a request's images together (the sum of `check_image`'s values) cost more to
+        decode than `EngineLimits.max_decode_pixel_passes`: eight progressive JPEGs of 63 tiny scans each decode
+        for about 1 s apiece."""
+        limit = self.limits.max_decode_pixel_passes
+        if pixel_passes > limit:
+            raise EngineError(
+                loc,
+                f"the images take {pixel_passes} pixel passes to decode (pixels times JPEG scans), over the limit "
+                f"of {limit}: send fewer scans (a baseline JPEG has 1) or smaller images",
+            )
 
     @staticmethod
     def _check_image_size(size: tuple[int, int], camera: Camera, loc: Loc | str) -> None:

@@ -3,7 +3,8 @@
 
 Reading the size from the header rejects an image whose declared size or pixel count is wrong before memory is
 spent on it (a small PNG can decode to gigabytes). A progressive JPEG may hold any number of scans, each decoded
-over the whole image, so decode time is bounded only with a cap on the scans (MAX_JPEG_SCANS). Pixels are taken as
+over the whole image, so decode time is bounded only with a cap on the scans (MAX_JPEG_SCANS per image; a request's
+pixels times passes, `decode_passes`, against `EngineLimits.max_decode_pixel_passes`). Pixels are taken as
 stored: an EXIF orientation tag is ignored, since a posed camera's K describes the stored pixel grid.
 """
 
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+import simplejpeg
 
 from occupancy_client.protocol import header_size, image_format
 
@@ -33,6 +35,12 @@ class ImageError(ValueError):
         self.problem = problem
 
 
+def decode_passes(data: bytes) -> int:
+    """How many times decoding goes over the image's pixels: a JPEG's scans (`jpeg_scan_count`; a scan of a few
+    bytes still costs a pass over the whole image), 1 for a PNG."""
+    return jpeg_scan_count(data) if image_format(data) == "jpeg" else 1
+
+
 def inspect_image(data: bytes, max_pixels: int) -> tuple[int, int]:
     """(width, height) of PNG or JPEG bytes from the header, after the checks that need no decoding: the format,
     the pixel count against `max_pixels` and a JPEG's scans against MAX_JPEG_SCANS. ImageError otherwise."""
@@ -53,11 +61,20 @@ def inspect_image(data: bytes, max_pixels: int) -> tuple[int, int]:
 
 def decode_rgb(data: bytes, max_pixels: int) -> np.ndarray:
     """PNG or JPEG bytes -> RGB uint8 (H, W, 3), pixels as stored (EXIF orientation ignored), after the checks of
-    `inspect_image`; ImageError for those and for bytes that do not decode to the header's size."""
+    `inspect_image`; ImageError for those and for bytes that do not decode to the header's size. A JPEG is decoded
+    by libjpeg-turbo through simplejpeg with its warnings as errors: damaged entropy-coded data decodes with a
+    warning only ("Corrupt JPEG data: premature end of data segment"), to pixels that are mostly wrong."""
     size = inspect_image(data, max_pixels)
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
-    if img is None:
-        raise ImageError("image bytes are not a decodable PNG or JPEG")
-    if (img.shape[1], img.shape[0]) != size:
-        raise ImageError(f"decodes to {img.shape[1]}x{img.shape[0]} but its header says {size[0]}x{size[1]}")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    if image_format(data) == "jpeg":
+        try:
+            rgb = simplejpeg.decode_jpeg(data, colorspace="RGB", strict=True)
+        except ValueError as e:
+            raise ImageError(f"is a damaged JPEG ({e})") from None
+    else:
+        bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise ImageError("image bytes are not a decodable PNG or JPEG")
+        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    if (rgb.shape[1], rgb.shape[0]) != size:
+        raise ImageError(f"decodes to {rgb.shape[1]}x{rgb.shape[0]} but its header says {size[0]}x{size[1]}")
+    return rgb

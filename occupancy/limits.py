@@ -7,6 +7,8 @@ from dataclasses import dataclass
 
 from occupancy_client.protocol import MAX_VIEWS
 
+DECODE_PASSES_PER_VIEW = 12  # see EngineLimits.max_decode_pixel_passes
+
 
 @dataclass(frozen=True)
 class EngineLimits:
@@ -15,8 +17,17 @@ class EngineLimits:
     max_voxels: int = 2_000_000
     max_points: int = 1_000_000
     max_depth_pixels: int = 4 * 1280 * 1024
-    max_rgb_pixels: int = 320 * 240  # depth pixels with rgb: true (each renders every ray sample)
+    # depth pixels with rgb: true; colour runs the full MLP at every ray sample, about 0.19 ms a pixel on 2 cores: a
+    # 320 x 240 map took 11.5 s, past the service's 5 s deadline, this one 1.7 s
+    max_rgb_pixels: int = 128 * 96
     max_spheres: int = 10_000  # collision spheres of one request
 
+    @property
+    def max_decode_pixel_passes(self) -> int:
+        """Pixels times decode passes (a JPEG's scans, a PNG's one) over a request's images: every view at the
+        pixel limit as a progressive JPEG of DECODE_PASSES_PER_VIEW scans (libjpeg's have 10)."""
+        return self.max_views * self.max_image_pixels * DECODE_PASSES_PER_VIEW
+
     def to_dict(self) -> dict:
-        return dict(self.__dict__)
+        """The limits by name, the derived one included."""
+        return {**self.__dict__, "max_decode_pixel_passes": self.max_decode_pixel_passes}

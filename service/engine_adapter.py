@@ -243,6 +243,7 @@ class EngineAdapter:
         with engine_errors():
             self.engine.check_view_count(len(req.views))
         views = []
+        pixel_passes = 0
         for i, v in enumerate(req.views):
             cam, given = self._camera(v, ("views", i), frame)
             image_loc = ("views", i, "image") if images is None else (f"image_{i}",)
@@ -257,8 +258,10 @@ class EngineAdapter:
             else:
                 data = images[i]
             with engine_errors(renames=renames):
-                self.engine.check_image(data, cam, ("views", i, "image"))
+                pixel_passes += self.engine.check_image(data, cam, ("views", i, "image"))
             views.append(PreparedView(i, v.name, data, cam, given, image_loc))
+        with engine_errors():
+            self.engine.check_decode_work(pixel_passes)
         spec = req.pose_refinement
         prior = None
         if spec is not None:
@@ -426,13 +429,13 @@ class EngineAdapter:
         timing = dict(req.timing_ms)
         eng = self.engine
         t0 = time.perf_counter()
-        deadline.check("decode")
 
         def decode(v) -> np.ndarray:
+            deadline.check("decode")
             with engine_errors(renames=v.renames):
                 return decode_image(v.image, ("views", v.index, "image"), self.limits.max_image_pixels)
 
-        images = map_side_by_side(decode, req.views)  # the decoders release the GIL
+        images = map_side_by_side(decode, req.views)  # the decoders release the GIL; a deadline check before each
         sources = [SourceView(rgb, v.camera) for rgb, v in zip(images, req.views, strict=True)]
         timing["decode"] = timing.get("decode", 0.0) + 1000.0 * (time.perf_counter() - t0)
         try:

@@ -37,9 +37,15 @@ def format_loc(loc) -> str:
     return field_path(part for part in loc if part not in _UNION_TAGS) or "body"
 
 
+MAX_LISTED_PROBLEMS = 20  # problems an answer lists; past them one item counts the rest
+
+
 def validation_items(exc: ValidationError | RequestValidationError, prefix: str = "") -> list[tuple[str, str]]:
+    """(field, problem) of the first MAX_LISTED_PROBLEMS errors of `exc`, then one ("body", "... more") item for the
+    rest, if any: an answer's size does not grow with the body's (a list of a million malformed points)."""
+    errors = exc.errors(include_url=False, include_input=False) if isinstance(exc, ValidationError) else exc.errors()
     items = []
-    for e in exc.errors():
+    for e in errors[:MAX_LISTED_PROBLEMS]:
         loc = tuple(e.get("loc", ()))
         if loc and loc[0] in ("body",) and isinstance(exc, RequestValidationError):
             loc = loc[1:]
@@ -50,6 +56,8 @@ def validation_items(exc: ValidationError | RequestValidationError, prefix: str 
         if e.get("type") == "json_invalid":
             msg = f"is not valid JSON ({e.get('ctx', {}).get('error', msg)})"
         items.append((path, msg))
+    if len(errors) > MAX_LISTED_PROBLEMS:
+        items.append((prefix or "body", f"{len(errors) - MAX_LISTED_PROBLEMS} more problems not listed"))
     return items
 
 

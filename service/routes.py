@@ -26,6 +26,7 @@ from occupancy_service.limiter import AtCapacity, Ticket
 from occupancy_service.responses import NPZ_MEDIA_TYPE, render_json, render_npz, wants_npz
 from occupancy_service.schemas import (
     JSON_MAX_ARRAYS,
+    JSON_MAX_COLONS,
     JSON_MAX_COMMAS,
     ErrorResponse,
     HealthResponse,
@@ -311,22 +312,30 @@ async def _admitted(svc: ServiceState, handler):
 
 
 def parse_json_body(model, body: bytes | str, loc: str):
-    """model.model_validate_json(body), after counting its arrays ("[") and commas against the schema's
-    JSON_MAX_ARRAYS and JSON_MAX_COMMAS. The parser builds every list in full before a length rule can refuse it
-    (a 30 MiB body of 4M nested points took 13 s and 1.7 GB to be refused); with the count, no body costs more to
-    refuse than the largest one the schema accepts, and a body within it gets the schema's own error, naming its
-    field. ApiError 422 at `loc` over the counts, the validation error's otherwise."""
+    """model.model_validate_json(body), after counting its arrays ("["), commas and colons against the schema's
+    JSON_MAX_ARRAYS, JSON_MAX_COMMAS and JSON_MAX_COLONS. The parser builds every list in full before a length
+    rule can refuse it (a 30 MiB body of 4M nested points took 13 s and 1.7 GB to be refused), and each unknown
+    key is an error of its own; with the counts, no body costs more to refuse than the largest one the schema
+    accepts, and a body within them gets the schema's own error, naming its field (the lists stop at their
+    first bad item: `fail_fast`). ApiError 422 at `loc` over the counts, the validation error's otherwise."""
     data = body.encode("utf-8") if isinstance(body, str) else body
-    counts = ((data.count(b"["), JSON_MAX_ARRAYS, "JSON arrays"), (data.count(b","), JSON_MAX_COMMAS, "commas"))
-    for count, limit, what in counts:
+    lists = (
+        f"({EngineLimits.max_points} nested points in all and {EngineLimits.max_spheres} spheres); send large point "
+        "sets in the array form"
+    )
+    counts = (
+        (data.count(b"["), JSON_MAX_ARRAYS, "JSON arrays", lists),
+        (data.count(b","), JSON_MAX_COMMAS, "commas", lists),
+        (
+            data.count(b":"),
+            JSON_MAX_COLONS,
+            "colons",
+            f"(object keys: two per sphere, {EngineLimits.max_spheres} spheres)",
+        ),
+    )
+    for count, limit, what, why in counts:
         if count > limit:
-            raise ApiError(
-                422,
-                loc,
-                f"holds {count} {what}, over the limit of {limit} (two lists of {EngineLimits.max_points} points "
-                f"and {EngineLimits.max_spheres} spheres); send large point sets in the array form",
-                "invalid_input",
-            )
+            raise ApiError(422, loc, f"holds {count} {what}, over the limit of {limit} {why}", "invalid_input")
     try:
         return model.model_validate_json(data)
     except ValidationError as e:

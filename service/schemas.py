@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, field_validator
 
 from occupancy.limits import EngineLimits
 from occupancy_client.protocol import (
@@ -51,11 +51,13 @@ EXAMPLE_T_WORLD_CAM = [
 ]
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
-Vec3 = Annotated[list[FiniteFloat], Field(min_length=3, max_length=3, description="(x, y, z) in metres")]
-Row3 = Annotated[list[FiniteFloat], Field(min_length=3, max_length=3)]
-Row4 = Annotated[list[FiniteFloat], Field(min_length=4, max_length=4)]
-Matrix3 = Annotated[list[Row3], Field(min_length=3, max_length=3)]
-Matrix4 = Annotated[list[Row4], Field(min_length=4, max_length=4)]
+Vec3 = Annotated[
+    list[FiniteFloat], Field(fail_fast=True, min_length=3, max_length=3, description="(x, y, z) in metres")
+]
+Row3 = Annotated[list[FiniteFloat], Field(fail_fast=True, min_length=3, max_length=3)]
+Row4 = Annotated[list[FiniteFloat], Field(fail_fast=True, min_length=4, max_length=4)]
+Matrix3 = Annotated[list[Row3], Field(fail_fast=True, min_length=3, max_length=3)]
+Matrix4 = Annotated[list[Row4], Field(fail_fast=True, min_length=4, max_length=4)]
 
 
 class ApiModel(BaseModel):
@@ -74,7 +76,7 @@ class ArrayInput(ApiModel):
         json_schema_extra={"examples": [{"dtype": "float32", "shape": [1, 3], "data": "AAAAAAAAAAAAAIA+"}]}
     )
     dtype: Literal[DTYPES] = Field(description="numpy dtype name")
-    shape: list[Annotated[int, Field(ge=0, le=2**31)]] = Field(max_length=8, description="array shape")
+    shape: list[Annotated[int, Field(ge=0, le=2**31)]] = Field(fail_fast=True, max_length=8, description="array shape")
     data: str = Field(description="base64 of the little-endian C-order bytes")
 
 
@@ -100,6 +102,7 @@ class CameraSpec(ApiModel):
     )
     distortion: list[FiniteFloat] | None = Field(
         default=None,
+        fail_fast=True,
         min_length=4,
         max_length=8,
         description="OpenCV coefficients (k1, k2, p1, p2[, k3[, k4, k5, k6]]): 4, 5 or 8 numbers",
@@ -139,6 +142,7 @@ class VoxelsSpec(ApiModel):
     )
     encoding: list[Literal[VOXEL_ENCODINGS]] = Field(
         default=["state_u8"],
+        fail_fast=True,
         min_length=1,
         max_length=len(VOXEL_ENCODINGS),
         description="alpha_f16: alpha float16 (nx, ny, nz); state_u8: 0 free, 1 occupied, 255 unknown; "
@@ -157,18 +161,21 @@ class DepthSpec(CameraSpec):
 
 
 Points = Annotated[
-    Annotated[list[Vec3], Field(max_length=EngineLimits.max_points), Tag("nested_list")]
+    Annotated[list[Vec3], Field(fail_fast=True, max_length=EngineLimits.max_points), Tag("nested_list")]
     | Annotated[ArrayInput, Tag("array_form")],
     Discriminator(lambda v: "array_form" if isinstance(v, dict) else "nested_list"),
 ]
 
-# A JSON body's arrays ("[") and commas, counted before it is parsed (routes.parse_json_body): both point lists
-# (outputs.points, outputs.esdf.points) at their nested-form limit (an array and three commas a point), the
-# collision spheres at theirs (five commas a sphere), and JSON_OTHER for the rest of a request (8 views and 16
-# depth cameras with their matrices, boxes, encodings and names: several times what a valid request can hold).
+# A JSON body's arrays ("[") and commas, counted before it is parsed (routes.parse_json_body): max_points points in
+# the nested form, in outputs.points and outputs.esdf.points together (an array and three commas a point; the parser
+# takes 1.7 s for a million of them on 2 cores, and two million ran past the 5 s deadline), the collision spheres
+# at their limit (five commas a sphere), and JSON_OTHER for the rest of a request (8 views and 16 depth cameras
+# with their matrices, boxes, encodings and names: several times what a valid request can hold).
 JSON_OTHER = 16_384
-JSON_MAX_ARRAYS = 2 * EngineLimits.max_points + EngineLimits.max_spheres + JSON_OTHER
-JSON_MAX_COMMAS = 6 * EngineLimits.max_points + 5 * EngineLimits.max_spheres + JSON_OTHER
+JSON_MAX_ARRAYS = EngineLimits.max_points + EngineLimits.max_spheres + JSON_OTHER
+JSON_MAX_COMMAS = 3 * EngineLimits.max_points + 5 * EngineLimits.max_spheres + JSON_OTHER
+# and its colons: an object's every key has one (two keys a sphere); a refused unknown key costs an error each
+JSON_MAX_COLONS = 2 * EngineLimits.max_spheres + JSON_OTHER
 
 
 UnknownAs = Literal[UNKNOWN_POLICIES]
@@ -199,6 +206,7 @@ class EsdfSpec(ApiModel):
     )
     encoding: list[Literal[ESDF_ENCODINGS]] = Field(
         default=list(ESDF_ENCODINGS),
+        fail_fast=True,
         max_length=len(ESDF_ENCODINGS),
         description="distance_f32: signed distance float32 (nx, ny, nz) in metres; gradient_f32: float32 "
         "(nx, ny, nz, 3), the unit direction of increasing distance (0 where capped); [] for point queries only",
@@ -223,6 +231,7 @@ class CollisionSpec(ApiModel):
     whole workspace), else to that section's defaults."""
 
     spheres: list[Sphere] = Field(
+        fail_fast=True,
         min_length=1,
         max_length=EngineLimits.max_spheres,
         description=f"1..max_spheres ({EngineLimits.max_spheres:,} by default) spheres",
@@ -237,7 +246,9 @@ class OutputsSpec(ApiModel):
     """What to compute from the encoded views. Everything is optional; an empty object asks only for the echo."""
 
     voxels: VoxelsSpec | None = Field(default=None, description="a voxel grid")
-    depth: list[DepthSpec] = Field(default=[], max_length=MAX_DEPTH_CAMERAS, description="depth maps, one per camera")
+    depth: list[DepthSpec] = Field(
+        default=[], fail_fast=True, max_length=MAX_DEPTH_CAMERAS, description="depth maps, one per camera"
+    )
     points: Points | None = Field(
         default=None,
         description="points (N x 3, the request's frame) to query alpha at: a nested list or the array form with "
@@ -264,6 +275,13 @@ class FrameSpec(ApiModel):
         "frame, where grids are axis-aligned (each answer grid carries T_frame_grid)",
     )
 
+    @field_validator("frame_id")
+    @classmethod
+    def _frame_name(cls, frame_id: str) -> str:
+        if not all("!" <= c <= "~" for c in frame_id):
+            raise ValueError("must be printable ASCII without spaces or control characters (a frame name: base_link)")
+        return frame_id
+
 
 class PoseRefinementSpec(ApiModel):
     """Refine the source poses from the images before encoding: SIFT matches between the views and each view's
@@ -286,6 +304,7 @@ class PoseRefinementSpec(ApiModel):
     )
     table_plane: list[Annotated[FiniteFloat, Field(ge=-1000.0, le=1000.0)]] | None = Field(
         default=None,
+        fail_fast=True,
         min_length=4,
         max_length=4,
         description="the table top the views see, as the plane a x + b y + c z = d of the request's frame: [a, b, "
@@ -335,7 +354,10 @@ class OccupancyRequest(OccupancyRequestBase):
         }
     )
     views: list[View] = Field(
-        min_length=MIN_VIEWS, max_length=MAX_VIEWS, description=f"{MIN_VIEWS}..{MAX_VIEWS} posed source images"
+        fail_fast=True,
+        min_length=MIN_VIEWS,
+        max_length=MAX_VIEWS,
+        description=f"{MIN_VIEWS}..{MAX_VIEWS} posed source images",
     )
 
 
@@ -344,7 +366,10 @@ class OccupancyMultipartRequest(OccupancyRequestBase):
     the file part `image_<i>`."""
 
     views: list[ViewSpec] = Field(
-        min_length=MIN_VIEWS, max_length=MAX_VIEWS, description=f"{MIN_VIEWS}..{MAX_VIEWS} views, without images"
+        fail_fast=True,
+        min_length=MIN_VIEWS,
+        max_length=MAX_VIEWS,
+        description=f"{MIN_VIEWS}..{MAX_VIEWS} views, without images",
     )
 
 
@@ -371,7 +396,10 @@ class SceneRequest(SourcesSpec):
         }
     )
     views: list[View] = Field(
-        min_length=MIN_VIEWS, max_length=MAX_VIEWS, description=f"{MIN_VIEWS}..{MAX_VIEWS} posed source images"
+        fail_fast=True,
+        min_length=MIN_VIEWS,
+        max_length=MAX_VIEWS,
+        description=f"{MIN_VIEWS}..{MAX_VIEWS} posed source images",
     )
 
 
@@ -380,7 +408,10 @@ class SceneMultipartRequest(SourcesSpec):
     file part `image_<i>`."""
 
     views: list[ViewSpec] = Field(
-        min_length=MIN_VIEWS, max_length=MAX_VIEWS, description=f"{MIN_VIEWS}..{MAX_VIEWS} views, without images"
+        fail_fast=True,
+        min_length=MIN_VIEWS,
+        max_length=MAX_VIEWS,
+        description=f"{MIN_VIEWS}..{MAX_VIEWS} views, without images",
     )
 
 

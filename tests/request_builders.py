@@ -145,6 +145,28 @@ def scan_bomb_jpeg(copies: int) -> bytes:
     return data[:-2] + data[last_scan:-2] * copies + b"\xff\xd9"
 
 
+def damaged_jpeg(width: int, height: int) -> bytes:
+    """A JPEG whose entropy-coded data has a run of zeroed bytes: libjpeg decodes it with a warning only."""
+    y, x = np.mgrid[0:height, 0:width]
+    data = jpeg_bytes(np.stack([x * 4 % 256, y * 7 % 256, x * y % 256], axis=-1).astype(np.uint8), quality=95)
+    start = data.rindex(b"\xff\xda") + 20
+    return data[:start] + bytes(len(data) // 4) + data[start + len(data) // 4 :]
+
+
+def many_scans_views(count: int, width: int, height: int, scans: int) -> dict:
+    """`count` views, each a flat grey progressive JPEG of width x height with `scans` scans (its last one repeated:
+    a few bytes each, every one decoded over the whole image)."""
+    data = jpeg_bytes(np.full((height, width, 3), 128, np.uint8), progressive=True, quality=90)
+    last_scan = data.rindex(b"\xff\xda")
+    data = data[:-2] + data[last_scan:-2] * (scans - data.count(b"\xff\xda")) + b"\xff\xd9"
+    r = view_of(data, width, height)
+    eyes = [(-0.7, y, 0.55) for y in np.linspace(-0.3, 0.3, count)]
+    r["views"] = [
+        r["views"][0] | {"T_world_cam": look_at(np.array(eye), np.array([0.0, 0.0, 0.1])).tolist()} for eye in eyes
+    ]
+    return r
+
+
 def view_of(image: bytes, width: int, height: int) -> dict:
     f = 0.5 * width / np.tan(np.deg2rad(30))
     r = base()
@@ -176,6 +198,7 @@ def socket_case(kind: str):
 CASES = [
     # absurd intrinsics of a source view
     ("src_fx_zero", with_view(K=K(fx=0.0)), 422, r"^views\[0\]\.K$"),
+    ("src_K_last_row_off", with_view(K=K()[:2] + [[1e-9, 0.0, 1.000001]]), 422, r"^views\[0\]\.K$"),
     ("src_fx_negative", with_view(K=K(fx=-50.0)), 422, r"^views\[0\]\.K$"),
     ("src_fx_1e-30", with_view(K=K(fx=1e-30)), 422, r"^views\[0\]\.K$"),
     ("src_fx_1e30", with_view(K=K(fx=1e30)), 422, r"^views\[0\]\.K$"),
@@ -264,6 +287,9 @@ CASES = [
     ("image_size_mismatch", with_view(width=63, K=K(w=63)), 422, r"^views\[0\]\.image$"),
     ("image_over_pixel_limit", view_of(png_bomb(), 400, 300), 422, r"^views\[0\]\.image$"),
     ("image_jpeg_scan_bomb", view_of(scan_bomb_jpeg(400), 64, 36), 422, r"^views\[0\]\.image$"),
+    ("image_jpeg_damaged", view_of(damaged_jpeg(64, 36), 64, 36), 422, r"^views\[0\]\.image$"),
+    # 8 images at the pixel limit, 63 scans each: each within its own limits, together 5x the decode work allowed
+    ("images_decode_work", many_scans_views(8, 400, 250, 63), 422, r"^views$"),
     ("image_jpeg_exif_rotated_ok", view_of(exif_rotated_jpeg(64, 36), 64, 36), 200, None),
     ("image_jpeg_exif_square_ok", view_of(exif_rotated_jpeg(40, 40), 40, 40), 200, None),
     ("image_gif", with_view(image=b64(b"GIF89a" + b"\0" * 30)), 422, r"^views\[0\]\.image$"),
@@ -272,6 +298,7 @@ CASES = [
     ("nine_views", base() | {"views": base()["views"] * 9}, 422, r"^views$"),
     ("unknown_field", base() | {"outptus": {}}, 422, r"outptus"),
     ("wrong_frame", base() | {"frame_id": "base_link"}, 422, r"^frame_id$"),
+    ("frame_id_control_characters", base() | {"frame_id": "base\nlink\x00"}, 422, r"^frame_id$"),
     ("name_too_long", with_view(name="x" * 201), 422, r"^views\[0\]\.name$"),
     ("deeply_nested", raw(b'{"views": ' + b"[" * 20000 + b"]" * 20000 + b"}"), 422, r"^body$"),
     ("not_json", raw(b"{nope"), 422, r"^body$"),
@@ -297,7 +324,14 @@ CASES = [
 
 # statuses that hold only under the HOSTILE_SERVER_* limits (a server with its default limits may answer 200)
 LIMIT_DEPENDENT = frozenset(
-    {"depth_pixels_over", "depth_rgb_over", "voxels_over_limit", "points_over_limit", "image_over_pixel_limit"}
+    {
+        "depth_pixels_over",
+        "depth_rgb_over",
+        "voxels_over_limit",
+        "points_over_limit",
+        "image_over_pixel_limit",
+        "images_decode_work",
+    }
 )
 AUTH_CASES = frozenset(name for name, request, _, _ in CASES if isinstance(request, tuple) and request[0] == "auth")
 

@@ -17,6 +17,7 @@ from occupancy.deadline import Deadline, DeadlineExceeded
 from occupancy.engine import MAX_CAMERA_DISTANCE_M, EngineError, OccupancyEngine, SourceView
 from occupancy.grid import WorkspaceGrid
 from occupancy.images import MAX_JPEG_SCANS, ImageError, decode_rgb, jpeg_scan_count
+from occupancy.limits import DECODE_PASSES_PER_VIEW
 from occupancy.model_files import DEFAULT_MODEL_DIR
 from occupancy.render import AlphaGridMarch, max_samples_per_ray, sample_rays
 from occupancy_client.protocol import ArrayError, decode_array, header_size, look_at
@@ -205,6 +206,33 @@ def test_jpeg_scans_are_capped_before_decoding():
     bomb = progressive[:-2] + progressive[last:-2] * MAX_JPEG_SCANS + b"\xff\xd9"
     with pytest.raises(ImageError, match="scans, over the limit"):
         decode_rgb(bomb, 10**6)
+
+
+def test_a_jpeg_with_damaged_data_is_refused_not_decoded_to_wrong_pixels():
+    """Zeroed entropy-coded bytes decode with a libjpeg warning only; most pixels then come out wrong."""
+    y, x = np.mgrid[0:216, 0:384]
+    rgb = np.stack([x * 255 // 383, y * 255 // 215, (x + y) % 64 * 4], axis=-1).astype(np.uint8)
+    good = _jpeg(rgb)
+    start = good.rindex(b"\xff\xda") + 20
+    damaged = good[:start] + bytes(len(good) // 4) + good[start + len(good) // 4 :]
+    assert np.abs(decode_rgb(good, 10**6).astype(int) - rgb).mean() < 3
+    with pytest.raises(ImageError, match="damaged JPEG"):
+        decode_rgb(damaged, 10**6)
+
+
+def test_a_requests_decode_work_is_counted_before_decoding(engine):
+    """Pixels times scans: each image within its own limits, eight of them over the request's."""
+    rgb = np.full((36, 64, 3), 128, np.uint8)
+    progressive = _jpeg(rgb, progressive=True)
+    cam = Camera(_K(), W, H, look_at(np.array([-0.7, 0.0, 0.55]), np.array([0.0, 0.0, 0.1])))
+    assert engine.check_image(progressive, cam) == W * H * jpeg_scan_count(progressive)
+    assert engine.check_image(cv2.imencode(".png", rgb)[1].tobytes(), cam) == W * H
+    limit = engine.limits.max_decode_pixel_passes
+    assert limit == engine.limits.max_views * engine.limits.max_image_pixels * DECODE_PASSES_PER_VIEW
+    engine.check_decode_work(limit)
+    with pytest.raises(EngineError, match="pixel passes to decode") as e:
+        engine.check_decode_work(limit + 1)
+    assert e.value.loc == ("views",)
 
 
 def _segments(jpeg: bytes) -> list[bytes]:

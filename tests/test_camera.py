@@ -319,6 +319,18 @@ def test_a_lens_model_that_folds_inside_the_image_is_refused(coefficients):
     Camera(centre, 40, 30, np.eye(4), np.array(coefficients))  # the image's centre, where the model has not folded
 
 
+def test_a_pixel_on_the_rational_models_pole_still_gets_its_ray():
+    """k4 = -100 puts the rational term's pole at r = 0.1, where pixel (74, 48) lies: Newton's first guess (the
+    distorted point itself) meets the pole, and the homotopy from the axis finds the ray inside it."""
+    cam = Camera(np.array([[100.0, 0, 64], [0, 100.0, 48], [0, 0, 1]]), 128, 96, np.eye(4), [0, 0, 0, 0, 0, -100, 0, 0])
+    _, dirs, _ = cam.rays()
+    assert np.all(np.isfinite(dirs))
+    uv = np.array([[74.0, 48.0]])
+    xy = cam.pixels_to_normalized(uv)
+    assert 0.0 < xy[0, 0] < 0.1 and xy[0, 1] == 0.0
+    np.testing.assert_allclose(cam.project(cam.backproject(uv, np.ones(1)))[0], uv, atol=1e-6)
+
+
 @pytest.mark.parametrize("bad", [np.zeros(3), np.zeros(6), np.array([0.1, np.nan, 0, 0])])
 def test_bad_distortion_rejected(bad):
     with pytest.raises(CameraError) as e:
@@ -783,3 +795,13 @@ def test_most_spread_views_keeps_every_view_when_there_are_few_and_never_repeats
     assert most_spread_views(cameras, np.zeros(3), 1) == [0]
     with pytest.raises(ValueError, match="count"):
         most_spread_views(cameras, np.zeros(3), 0)
+
+
+def test_the_last_row_of_K_is_0_0_1_up_to_float_rounding_and_then_exactly():
+    K = K0.copy()
+    K[2] = [1e-15, 0.0, 1.0 + 1e-15]
+    np.testing.assert_array_equal(validate_intrinsics(K, W, H)[2], [0.0, 0.0, 1.0])
+    assert K[2, 0] == 1e-15  # the caller's matrix is left as it was
+    K[2] = [1e-9, 0.0, 1.000001]
+    with pytest.raises(CameraError, match=r"must have the form"):
+        validate_intrinsics(K, W, H)

@@ -17,7 +17,8 @@ import pytest
 from service_fixtures import STRICT_LIMITS, TEST_API_KEY, ServerProcess, json_view, synthetic_view
 
 from occupancy.limits import EngineLimits
-from occupancy_service.schemas import JSON_MAX_ARRAYS, JSON_MAX_COMMAS
+from occupancy_service.errors import MAX_LISTED_PROBLEMS
+from occupancy_service.schemas import JSON_MAX_ARRAYS, JSON_MAX_COLONS, JSON_MAX_COMMAS
 
 AUTH = {"Authorization": f"Bearer {TEST_API_KEY}"}
 PNG, CAM = synthetic_view(64, 36, seed=1)
@@ -416,12 +417,15 @@ def _post_json_text(url: str, body: str) -> httpx.Response:
     return httpx.post(url, content=body.encode(), headers={"Content-Type": "application/json"}, timeout=120)
 
 
-@pytest.mark.parametrize("where", ["points", "encoding", "scene_query"])
+@pytest.mark.parametrize("where", ["points", "encoding", "keys", "scene_query"])
 def test_bodies_with_more_arrays_or_values_than_the_limits_allow_are_refused_before_parsing(roomy_server, where):
     """A body of tiny nested points or a long flat list costs the JSON parser far more than its bytes suggest (the
-    whole list is built before its length rule runs); the server counts arrays and commas first."""
+    whole list is built before its length rule runs), and so do unknown keys (an error each); the server counts
+    arrays, commas and colons first."""
     if where == "encoding":  # one flat list of more values than a request may hold
         what, outputs = "commas", '"voxels": {"encoding": [' + ",".join(["0"] * (JSON_MAX_COMMAS + 2)) + "]}"
+    elif where == "keys":  # more keys than a request may hold, all of them unknown
+        what, outputs = "colons", ", ".join(f'"k{i}": 1' for i in range(JSON_MAX_COLONS + 1))
     else:  # more nested points than two point lists and the spheres may hold
         what, outputs = "JSON arrays", '"points": [' + ",".join(["[0,0,0]"] * (JSON_MAX_ARRAYS + 1)) + "]"
     view = json.dumps(base_request()["views"][0])
@@ -442,6 +446,26 @@ def test_a_body_within_the_structure_limits_gets_the_schemas_own_error(roomy_ser
     r = _post_json_text(roomy_server.url + "/occupancy", body)
     assert r.status_code == 422, r.text[:500]
     assert [d["field"] for d in r.json()["detail"]] == ["outputs.points"]
+
+
+@pytest.mark.parametrize("where", ["points", "keys"])
+def test_the_answer_to_many_bad_values_lists_the_first_problems_and_counts_the_rest(roomy_server, where):
+    """A million points of strings (three errors each, had every one been listed: a 255 MB answer after 34 s) stop
+    at the first bad point; unknown keys are listed up to MAX_LISTED_PROBLEMS, then counted."""
+    if where == "points":
+        outputs = '"points": [' + ",".join(['["a","a","a"]'] * EngineLimits.max_points) + "]"
+    else:
+        outputs = ", ".join(f'"k{i}": 1' for i in range(1000))
+    body = '{"views": [' + json.dumps(base_request()["views"][0]) + '], "outputs": {' + outputs + "}}"
+    r = _post_json_text(roomy_server.url + "/occupancy", body)
+    assert r.status_code == 422, r.text[:500]
+    detail = r.json()["detail"]
+    if where == "points":
+        assert [d["field"] for d in detail] == ["outputs.points[0][0]"], detail
+    else:
+        assert len(detail) == MAX_LISTED_PROBLEMS + 1
+        assert [d["field"] for d in detail[:2]] == ["outputs.k0", "outputs.k1"]
+        assert detail[-1] == {"field": "body", "problem": f"{1000 - MAX_LISTED_PROBLEMS} more problems not listed"}
 
 
 def test_body_limit_enforced_while_streaming(strict_server):

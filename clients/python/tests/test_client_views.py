@@ -48,6 +48,12 @@ def test_bad_shapes_are_caught_client_side(rgb):
         View(image=encode_png(rgb), K=K, width=40, height=27, T_world_cam=np.eye(4))
 
 
+@pytest.mark.parametrize("width", [True, "48", 48.5, 0, None])
+def test_an_image_size_that_is_not_a_positive_integer_is_refused(width):
+    with pytest.raises(ValueError, match="width must be a positive integer"):
+        Camera(K=K, width=width, height=27, T_world_cam=np.eye(4))
+
+
 def test_from_array_png_is_lossless_and_bgr_flag(rgb):
     v = View.from_array(rgb, K, T_world_cam=np.eye(4))
     assert v.media_type == "image/png" and (v.width, v.height) == (48, 27)

@@ -8,6 +8,7 @@ keyword: ``T_world_cam`` (camera -> world, ``p_world = T_world_cam @ p_cam``) or
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -60,7 +61,7 @@ class Camera:
         object.__setattr__(self, "T_cam_world", cw)
         for name in ("width", "height"):
             v = getattr(self, name)
-            if int(v) != v or int(v) <= 0:
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or int(v) != v or int(v) <= 0:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
             object.__setattr__(self, name, int(v))
         if self.distortion is not None:
