@@ -69,7 +69,7 @@ from occupancy.precision import COMPUTE_PRECISIONS, ONNX_PRECISIONS, autocast, i
 from occupancy.render import (
     AlphaGridMarch,
     compile_march,
-    composite,
+    composite_weights,
     depth_rule,
     lattice_depth_map,
     sample_rays,
@@ -101,6 +101,7 @@ log = logging.getLogger(__name__)
 VISIBILITY_DOWNSCALE = 4
 VISIBILITY_VOXEL_SIZE = 0.01
 DEPTH_GRID_VOXEL_SIZE = 0.01
+RGB_MIN_WEIGHT = 1e-5  # a colour sample's compositing weight below which its colour is left out (`_render_rgb`)
 # depth samples whose trilinear grid alpha is below this keep it (no MLP): on 4 eval scenes 13 % fewer MLP points
 # for the standard depth map (51.3k -> 44.5k), mean |depth - reference| 0.18 -> 0.22 mm
 DEPTH_MIN_EXACT_ALPHA = 0.01
@@ -875,22 +876,31 @@ class OccupancyEngine:
         return torch.cat(hits)
 
     @torch.inference_mode()
-    def _render_rgb(self, scene: EncodedScene, origins: np.ndarray, dirs: np.ndarray, chunk: int = 1024):
-        """Rendered colour (N, 3) uint8 of the changed scene content over a black background."""
+    def _render_rgb(self, scene: EncodedScene, origins: np.ndarray, dirs: np.ndarray, chunk: int = 4096):
+        """Rendered colour (N, 3) uint8 of the changed scene content over a black background: the MLP's colours
+        at the ray samples, composited with their alpha (`composite_weights`). A sample the depth march takes as
+        empty (the 1 cm workspace grid's jump field, `AlphaGridMarch.may_hold_alpha`) has alpha 0, the others the
+        served alpha (`alpha_at`); the colour, the full MLP's, is evaluated only where a sample's weight (alpha
+        times the transmittance before it) is at least RGB_MIN_WEIGHT, so the samples left out add at most
+        RGB_MIN_WEIGHT each to a pixel."""
+        march = self.workspace_march(scene, DEPTH_GRID_VOXEL_SIZE)
         out = []
-        volume = scene.volume
         for s in range(0, len(origins), chunk):
             scene.deadline.check("render_rgb")
             samples = sample_rays(origins[s : s + chunk], dirs[s : s + chunk], self.workspace, self.sample_spacing)
-            d = torch.from_numpy(dirs[s : s + chunk]).float()[:, None].expand_as(samples.points)
+            live = samples.valid & torch.from_numpy(march.may_hold_alpha(samples.points.numpy()))
             alpha = torch.zeros(samples.valid.shape)
-            color = torch.zeros(*samples.valid.shape, 3)
-            with autocast(self.precision, torch.device("cpu")):
-                sigma, rgb = self.field.radiance(volume, samples.points[samples.valid], d[samples.valid], scene.views)
-            alpha[samples.valid] = 1.0 - torch.exp(-sigma.float())
-            color[samples.valid] = rgb.float()
-            pixel, _ = composite(alpha, color, torch.zeros(len(alpha), 3))
-            out.append(pixel)
+            if live.any():
+                alpha[live] = self.alpha_at(scene, samples.points[live])
+            weights = composite_weights(alpha)
+            needed = weights >= RGB_MIN_WEIGHT
+            color = torch.zeros(*alpha.shape, 3)
+            if needed.any():
+                d = torch.from_numpy(dirs[s : s + chunk]).float()[:, None].expand_as(samples.points)
+                with autocast(self.precision, torch.device("cpu")):
+                    _, rgb = self.field.radiance(scene.volume, samples.points[needed], d[needed], scene.views)
+                color[needed] = rgb.float()
+            out.append((weights[..., None] * color).sum(1))
         return (torch.cat(out).clamp(0, 1) * 255).round().to(torch.uint8).numpy()
 
     def query(

@@ -17,9 +17,9 @@ class EngineLimits:
     max_voxels: int = 2_000_000
     max_points: int = 1_000_000
     max_depth_pixels: int = 4 * 1280 * 1024
-    # depth pixels with rgb: true; colour runs the full MLP at every ray sample, about 0.19 ms a pixel on 2 cores: a
-    # 320 x 240 map took 11.5 s, past the service's 5 s deadline, this one 1.7 s
-    max_rgb_pixels: int = 128 * 96
+    # depth pixels with rgb: true; colour runs the full MLP at every ray sample that can show (`_render_rgb`): a
+    # 320 x 240 map took 1.6-2.1 s on 2 cores (every sample: 11.5 s)
+    max_rgb_pixels: int = 320 * 240
     max_spheres: int = 10_000  # collision spheres of one request
 
     @property

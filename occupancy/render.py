@@ -78,10 +78,15 @@ def sample_rays(
     return RaySamples(t, valid, points, torch.from_numpy(t_exit).float())
 
 
+def composite_weights(alpha: torch.Tensor) -> torch.Tensor:
+    """alpha (R, S) -> each sample's weight in its pixel (R, S): its alpha times the transmittance before it."""
+    trans = torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1.0 - alpha[:, :-1] + 1e-10], dim=1), dim=1)
+    return alpha * trans
+
+
 def composite(alpha: torch.Tensor, rgb: torch.Tensor, background: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """alpha (R, S), rgb (R, S, 3), background (R, 3) -> pixel colour (R, 3) and accumulated opacity (R,)."""
-    trans = torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1.0 - alpha[:, :-1] + 1e-10], dim=1), dim=1)
-    weights = alpha * trans
+    weights = composite_weights(alpha)
     opacity = weights.sum(1)
     color = (weights[..., None] * rgb).sum(1) + (1.0 - opacity)[:, None] * background
     return color, opacity
@@ -365,6 +370,18 @@ class AlphaGridMarch:
 
     def _run(self, rays: np.ndarray, *args) -> None:
         run_in_parts(_march_rays, rays, *args, interleaved=True)
+
+    def may_hold_alpha(self, points_world: np.ndarray) -> np.ndarray:
+        """(...,) bool at world points (..., 3): False where the march takes alpha 0 without looking (the nearest
+        voxel's jump is over 0 samples: more than a voxel per axis from any alpha > ALPHA_SKIP), as `_march_rays`
+        reads the jump field."""
+        if self.empty:
+            return np.zeros(points_world.shape[:-1], bool)
+        lo = np.asarray(self.grid.bounds_min, np.float64)
+        shape = np.asarray(self.alpha.shape)
+        u = np.clip((np.asarray(points_world, np.float64) - lo) / self.grid.voxel_size - 0.5, 0.0, shape - 1.0)
+        i = np.rint(u).astype(np.int64)
+        return self.skip[i[..., 0], i[..., 1], i[..., 2]] == 0
 
     def march(
         self, origins: np.ndarray, dirs: np.ndarray, exact_alpha=None, min_exact_alpha: float = 0.0

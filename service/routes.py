@@ -627,12 +627,11 @@ async def _query_scene(request: Request, svc: ServiceState, ticket: Ticket, dead
         if not entry.lock.acquire(timeout=max(deadline.remaining(), 0.0)):  # a query on this scene still runs
             raise DeadlineExceeded("scene_lock")
         try:
-            result = adapter.query(entry.scene, prepared, entry.cameras, deadline)
+            return adapter.query(entry.scene, prepared, entry.cameras, deadline)
+        finally:  # what the query cached counts, whether it answered or not (a deadline after its first field)
             if not svc.scenes.account(entry, adapter.scene_cache_nbytes(entry.scene)):
                 adapter.drop_scene_cache(entry.scene)  # its grids alone would pass the memory bound
-        finally:
             entry.lock.release()
-        return result
 
     try:
         return await _compute_and_answer(request, svc, ticket, deadline, compute, parse_ms, t_arrival, "scene query")

@@ -27,7 +27,7 @@ from occupancy.model import load_checkpoint
 from occupancy.model.network import prepare_views
 from occupancy.model_files import DEFAULT_MODEL_DIR, ModelFileError, load_manifest
 from occupancy.precision import resolve_precision
-from occupancy.render import image_lattice
+from occupancy.render import image_lattice, render_rays, sample_rays
 from occupancy_cli.main import main as occupancy_main
 from occupancy_client.protocol import STATE_UNKNOWN, look_at
 from occupancy_export.onnx_export import CONVOLUTIONS, last_convolutions
@@ -239,6 +239,24 @@ def test_depth_map_marches_its_lattice_and_fills_the_pixels_between_within_the_t
     assert (diff > 0).sum() > 100  # interpolated pixels
     assert diff.mean() <= 0.001
     assert diff.max() <= 2 * DEPTH_FILL_TOLERANCE_SPACINGS * engine.sample_spacing
+
+
+def test_colour_renders_only_the_samples_that_can_show_and_matches_every_sample_rendered(shipped, scene):
+    """`rgb: true` against the colour of every ray sample through the full MLP (`render_rays`, the eval's): the
+    samples the depth march takes as empty and those of weight below RGB_MIN_WEIGHT left out change a pixel by a
+    few 8-bit levels at most."""
+    _, engine = shipped
+    encoded = engine.encode(_sources(scene, 3))
+    cam = scene.camera(scene.find("head_rgbd", 7)[0]).resized(64, 48)
+    fast = engine.depth(encoded, cam, rgb=True).rgb.reshape(-1, 3).astype(int)
+    origins, dirs, _ = cam.rays()
+    samples = sample_rays(origins, dirs, engine.workspace, engine.sample_spacing)
+    with torch.inference_mode():
+        every = render_rays(engine.field, encoded.volume, samples, dirs, torch.zeros(len(origins), 3), encoded.views)
+    every = (every["rgb"].clamp(0, 1) * 255).round().numpy().astype(int)
+    assert every.max() > 100  # the objects and the table are seen
+    diff = np.abs(fast - every)
+    assert diff.mean() <= 0.2 and diff.max() <= 8 and (diff.max(1) > 1).mean() <= 0.02
 
 
 def test_a_depth_camera_whose_pixels_span_more_than_a_voxel_marches_every_pixel(shipped, scene):

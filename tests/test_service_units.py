@@ -12,6 +12,7 @@ import pytest
 from fastapi.testclient import TestClient
 from service_fixtures import json_view, synthetic_view
 
+from occupancy.deadline import DeadlineExceeded
 from occupancy_client.protocol import ArrayError, b64decode, decode_array, encode_array, header_size, image_format
 from occupancy_service.app import create_app
 from occupancy_service.errors import format_loc
@@ -29,6 +30,27 @@ def client():
                 break
             time.sleep(0.05)
         yield c
+
+
+def test_what_a_scene_query_cached_counts_even_when_it_ends_past_its_deadline(client, monkeypatch):
+    """A query that caches a distance field, then passes its deadline before the next one: the field stays on the
+    scene, so the store counts it (it once counted only after a query that answered)."""
+    state = client.app.state.service
+    png, cam = synthetic_view()
+    created = client.post("/scenes", json={"views": [json_view(png, cam)]})
+    assert created.status_code == 201, created.text[:300]
+    scene_id = created.json()["scene_id"]
+    before = state.scenes.memory_bytes
+
+    def cache_then_time_out(scene, prepared, cameras, deadline):
+        scene.cache["field"] = np.zeros(1_000_000, np.float32)
+        raise DeadlineExceeded("esdf")
+
+    monkeypatch.setattr(state.adapter, "query", cache_then_time_out)
+    r = client.post(f"/scenes/{scene_id}/query", json={"outputs": {"points": [[0.0, 0.0, 0.1]]}})
+    assert r.status_code == 503, r.text[:300]
+    assert state.scenes.memory_bytes == before + 4_000_000
+    assert client.delete(f"/scenes/{scene_id}").status_code == 204
 
 
 def test_internal_error_is_500_with_request_id(client, caplog, monkeypatch):
