@@ -13,9 +13,27 @@ from occupancy.config import DEVICES
 from occupancy.precision import ONNX_PRECISIONS, PRECISIONS
 
 
+def _results_file(path: str) -> dict:
+    """An `occupancy eval` results.json (--include); DataError naming the file otherwise."""
+    import json
+
+    from occupancy.data import DataError
+
+    try:
+        results = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as e:
+        raise DataError(path, f"--include: not a readable results.json ({e})") from None
+    if not (isinstance(results, dict) and isinstance(results.get("rows"), list)):
+        raise DataError(path, "--include: not an occupancy eval results.json (no rows)")
+    return results
+
+
 def _simulate(args: argparse.Namespace) -> None:
+    from occupancy.data import DataError
     from occupancy.sim.generate import generate_dataset
 
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        raise DataError(args.out, "--out: a file, not a dataset folder")
     generate_dataset(
         Path(args.out),
         args.scenes,
@@ -67,10 +85,10 @@ def _eval(args: argparse.Namespace) -> None:
     from occupancy.openmp import prefer_passive_workers
 
     prefer_passive_workers()  # before torch loads
-    import json
 
     from occupancy.evaluate import merge_results, results_markdown, run_eval, write_results
 
+    included = [_results_file(f) for f in args.include]  # before the evaluation: a bad file costs nothing
     results = run_eval(
         args.model,
         args.data,
@@ -84,7 +102,7 @@ def _eval(args: argparse.Namespace) -> None:
         pose_prior=_eval_pose_prior(args),
         psnr=not args.no_psnr,
     )
-    results = merge_results(results, [json.loads(Path(f).read_text()) for f in args.include])
+    results = merge_results(results, included)
     if args.out:
         write_results(results, Path(args.out))
         if args.figures and args.model:
@@ -286,15 +304,30 @@ def _add_setting_flags(p: argparse.ArgumentParser) -> None:
         p.add_argument(*flags, dest=name, default=None, help=help_text, **options)
 
 
+def _count(minimum: int):
+    """An argparse type: an integer of at least `minimum`."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
+        return value
+
+    return parse
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="occupancy", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("simulate", help="render a simulated dataset of the NICOL-like rig")
     p.add_argument("--out", required=True, help="dataset folder to write")
-    p.add_argument("--scenes", type=int, default=60)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=0, help="processes (0: one per CPU core)")
+    p.add_argument("--scenes", type=_count(1), default=60)
+    p.add_argument("--seed", type=_count(0), default=0)
+    p.add_argument("--workers", type=_count(0), default=0, help="processes (0: one per CPU core)")
     p.add_argument("--preview", action="store_true", help="also write preview/<scene>.png contact sheets")
     p.add_argument("--shadows", action="store_true", help="render cast shadows (off by default)")
     rig = p.add_mutually_exclusive_group()
@@ -478,7 +511,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="dataset folder: its first eval scene, and up to 11 more for varied requests "
         "(default: one scene simulated with the shipped rig)",
     )
-    p.add_argument("--runs", type=int, default=10)
+    p.add_argument("--runs", type=_count(1), default=10)
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--precision", choices=PRECISIONS, default="auto", help="of the renderer MLP")
     p.add_argument(
@@ -512,9 +545,10 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"unrecognized arguments: {' '.join(unknown)}")
     from occupancy.config import ConfigError  # after parsing: --help and usage errors need no torch
     from occupancy.data import DataError
+    from occupancy.model_files import ModelFileError
     from occupancy.sim.schema import RigError
 
     try:
         args.func(args)
-    except (DataError, ConfigError, RigError) as e:  # a broken dataset, config value or rig file: the message names it
+    except (DataError, ConfigError, RigError, ModelFileError) as e:  # a broken dataset, config, rig or model file
         sys.exit(f"occupancy: error: {e}")

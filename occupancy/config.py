@@ -128,6 +128,8 @@ def read_json(path: Path | str) -> dict:
         raise ConfigError(path, [("(file)", f"cannot be read ({e})")]) from None
     except json.JSONDecodeError as e:
         raise ConfigError(path, [("(file)", f"not valid JSON ({e})")]) from None
+    except RecursionError:
+        raise ConfigError(path, [("(file)", "nested too deeply to be a config or rig file")]) from None
 
 
 def merge(base: dict, over: Mapping) -> dict:

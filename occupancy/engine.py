@@ -207,6 +207,17 @@ def decode_image(data: bytes, loc: Loc | str = "image", max_pixels: int = Engine
         raise EngineError(loc, e.problem) from None
 
 
+def _loaded(path: Path, load):
+    """load(path), with a file that does not load (truncated, not what its name says) as a ModelFileError naming
+    it: checksums catch a damaged copy, not a folder written wrong."""
+    try:
+        return load(path)
+    except ModelFileError:
+        raise
+    except Exception as e:  # noqa: BLE001 - onnxruntime's, onnx's and torch's load errors share no base class
+        raise ModelFileError(path, f"does not load ({type(e).__name__}: {str(e)[:300]})") from None
+
+
 def _centers_where(grid: WorkspaceGrid, mask: torch.Tensor) -> torch.Tensor:
     """Centres (M, 3) float32 of the voxels where mask (nx, ny, nz) bool is set, in C order (as mask indexing)."""
     return torch.from_numpy(grid.index_to_world(mask.nonzero().numpy())).float()
@@ -251,7 +262,10 @@ class OccupancyEngine:
         self.onnx_precision = "int8" if onnx_precision == "int8" or (onnx_precision == "auto" and int8) else "fp32"
         self.limits = limits or EngineLimits()
         self.model_max_views = self.check_max_views(self.manifest, self.limits.max_views)
-        self.scene_views = self.check_scene_views(self.manifest, self.model_max_views)
+        try:
+            self.scene_views = self.check_scene_views(self.manifest, self.model_max_views)
+        except EngineError as e:  # the folder's own value, not an argument
+            raise ModelFileError(self.model_dir / "manifest.json", f"{e.field}: {e.problem}") from None
         if threads:
             torch.set_num_threads(threads)
         self.threads = torch.get_num_threads()
@@ -265,7 +279,7 @@ class OccupancyEngine:
         # (a 320x240 depth map after Camera.rays: 128 -> 79 ms at 2 threads)
         threadpool_limits(1, user_api="blas")
         self.onnx_files = {n: self.onnx_file(n, self.onnx_precision) for n in ("encoder.onnx", "volume.onnx")}
-        self.encoder = self.onnx_session("encoder.onnx", self.onnx_precision)
+        self.encoder = _loaded(self.model_dir / self.onnx_files["encoder.onnx"], self.onnx_session_of)
         ws = self.manifest["workspace"]
         self.workspace = WorkspaceGrid(
             tuple(ws["bounds_min"]), tuple(ws["bounds_max"]), self.manifest["cost_volume_voxel_size"]
@@ -277,10 +291,10 @@ class OccupancyEngine:
         self.cost_volume_max_views = model_config.max_views  # the view-count channel is a share of it
         volume_file = self.model_dir / self.onnx_files["volume.onnx"]
         cost_shape = (1, cost_volume_channels(model_config.feature_channels), *self.workspace.shape)
-        self.unet = self.onnx_session_of(unet_graph(volume_file, cost_shape))
+        self.unet = _loaded(volume_file, lambda f: self.onnx_session_of(unet_graph(f, cost_shape)))
         self.unet_input_name = self.unet.get_inputs()[0].name
         self.field = NeuralField.from_config(model_config)
-        self.field.load_state_dict(torch.load(self.model_dir / "renderer.pt", weights_only=True))
+        _loaded(self.model_dir / "renderer.pt", lambda f: self.field.load_state_dict(torch.load(f, weights_only=True)))
         head = load_density_head(self.model_dir, self.manifest, self.field.mlp.in_channels) if density_head else None
         if head is not None:
             self.field.use_density_head(head)
@@ -354,10 +368,6 @@ class OccupancyEngine:
         """The file that serves exported graph `name` (encoder.onnx or volume.onnx) in `onnx_precision`: in int8
         the graph's int8 copy where the folder has one, else the graph itself."""
         return (self.manifest.get("int8") or {}).get("files", {}).get(name, name) if onnx_precision == "int8" else name
-
-    def onnx_session(self, name: str, onnx_precision: str):
-        """An onnxruntime session of `onnx_file(name, onnx_precision)` (`onnx_session_of`)."""
-        return self.onnx_session_of(self.onnx_file(name, onnx_precision))
 
     def onnx_session_of(self, file: str | bytes):
         """An onnxruntime session of the folder's graph `file` (or of a serialized graph), tuned for this engine:

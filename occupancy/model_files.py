@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from importlib import resources
 from pathlib import Path
 
@@ -40,17 +41,64 @@ def file_entry(path: Path) -> dict:
     return {"sha256": sha256_file(path), "bytes": path.stat().st_size}
 
 
+def _positive_number(value) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value) and value > 0
+
+
+def check_manifest(path: Path, manifest) -> None:
+    """ModelFileError at `path` unless the manifest has the shape the engine reads: an object whose `files` name
+    files of the folder itself, each with a sha256; `model_config`; a workspace box (3 finite numbers per corner,
+    bounds_min below bounds_max); positive `sample_spacing` and `cost_volume_voxel_size`; an image size of
+    positive integers; `max_views` and `scene_views`, where given, positive integers."""
+    if not isinstance(manifest, dict):
+        raise ModelFileError(path, f"must hold a JSON object, got {type(manifest).__name__}")
+    files = manifest.get("files")
+    if not isinstance(files, dict):
+        raise ModelFileError(path, "files: must be an object of file name -> {sha256, bytes}")
+    for name, entry in files.items():
+        if name in ("", ".", "..") or Path(name).name != name:
+            raise ModelFileError(path, f"files: {name!r} is not the name of a file in the model folder")
+        if not (isinstance(entry, dict) and isinstance(entry.get("sha256"), str)):
+            raise ModelFileError(path, f"files.{name}: must be an object with a sha256 string")
+    if not isinstance(manifest.get("model_config"), dict):
+        raise ModelFileError(path, "model_config: missing or not an object")
+    for key in ("sample_spacing", "cost_volume_voxel_size"):
+        if not _positive_number(manifest.get(key)):
+            raise ModelFileError(path, f"{key}: must be a positive number of metres, got {manifest.get(key)!r}")
+    workspace = manifest.get("workspace")
+    corners = [workspace.get(k) if isinstance(workspace, dict) else None for k in ("bounds_min", "bounds_max")]
+    if not all(
+        isinstance(c, list) and len(c) == 3 and all(isinstance(v, int | float) and math.isfinite(v) for v in c)
+        for c in corners
+    ) or not all(lo < hi for lo, hi in zip(*corners, strict=True)):
+        problem = f"workspace: must hold bounds_min below bounds_max, 3 numbers each, got {workspace!r}"
+        raise ModelFileError(path, problem)
+    image = manifest.get("image")
+    sizes = [image.get(k) if isinstance(image, dict) else None for k in ("width", "height")]
+    if not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in sizes):
+        raise ModelFileError(path, f"image: must hold a width and a height in pixels; got {image!r}")
+    for key in ("max_views", "scene_views"):
+        views = manifest.get(key)
+        if views is not None and not (isinstance(views, int) and not isinstance(views, bool) and views >= 1):
+            raise ModelFileError(path, f"{key}: must be a positive integer, got {views!r}")
+
+
 def load_manifest(model_dir: Path | str) -> dict:
-    """Read manifest.json and verify the sha256 of every listed file."""
+    """Read manifest.json, check its shape (`check_manifest`) and verify the sha256 of every listed file."""
     model_dir = Path(model_dir)
     path = model_dir / "manifest.json"
+    if model_dir.exists() and not model_dir.is_dir():
+        raise ModelFileError(model_dir, "is a file, not a model folder")
     try:
         manifest = json.loads(path.read_text())
     except FileNotFoundError:
         raise ModelFileError(path, "missing: not a model folder (expected manifest.json)") from None
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
         raise ModelFileError(path, f"invalid JSON ({e})") from None
-    files = manifest.get("files", {})
+    except OSError as e:
+        raise ModelFileError(path, f"cannot be read ({e.strerror or e})") from None
+    check_manifest(path, manifest)
+    files = manifest["files"]
     if "file" in (manifest.get("distilled_encoder") or {}):
         raise ModelFileError(
             path,
@@ -63,8 +111,8 @@ def load_manifest(model_dir: Path | str) -> dict:
             raise ModelFileError(path, f"lists no sha256 for {name}")
     for name, entry in files.items():
         f = model_dir / name
-        if not f.exists():
-            raise ModelFileError(f, "missing")
+        if not f.is_file():
+            raise ModelFileError(f, "missing" if not f.exists() else "not a file")
         digest = sha256_file(f)
         if digest != entry["sha256"]:
             raise ModelFileError(

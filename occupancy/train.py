@@ -33,7 +33,7 @@ from occupancy.data import EVAL_SOURCE_SETTINGS, RGBD_ROLES, DataError, Scene, l
 from occupancy.evaluate import json_safe, validate
 from occupancy.metrics import OBJECT_MIN_HEIGHT_M
 from occupancy.model import build_model
-from occupancy.model.network import OccupancyNet, SourceViews, prepare_views
+from occupancy.model.network import OccupancyNet, SourceViews, prepare_views, read_checkpoint
 from occupancy.model.renderer import NeuralField
 from occupancy.precision import autocast, resolve_precision
 from occupancy.render import RaySamples, render_rays, sample_rays
@@ -728,9 +728,7 @@ def train(
     ckpt_path = out_dir / "checkpoint.pt"
     init_info = None
     if init is not None:
-        if not Path(init).is_file():
-            raise DataError(init, "--init: no such model file")
-        init_ckpt = torch.load(init, map_location="cpu", weights_only=True)
+        init_ckpt = read_checkpoint(init)
         init_size = [init_ckpt.get("model_config", {}).get(k) for k in WEIGHT_FREE_MODEL_KEYS]
         if anchor_list and anchor_model is None and init_size != [getattr(mcfg, k) for k in WEIGHT_FREE_MODEL_KEYS]:
             raise DataError(
@@ -742,7 +740,7 @@ def train(
     best = {"step": None, "mae_depth_m": math.inf}
     if ckpt_path.exists():
         # on the CPU: the RNG states must stay CPU tensors; load_state_dict copies weights and Adam's state over
-        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+        ckpt = read_checkpoint(ckpt_path)
         net.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         start = ckpt["step"]

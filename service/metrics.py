@@ -30,6 +30,7 @@ REJECT_REASONS = (
     "timeout",
     "deadline",
     "scene_not_found",
+    "client_closed",
 )
 
 

@@ -9,6 +9,8 @@ import re
 import time
 import uuid
 
+from starlette.requests import ClientDisconnect
+
 from occupancy_service.errors import ApiError
 from occupancy_service.metrics import REJECT_REASONS, ServiceMetrics
 
@@ -16,6 +18,7 @@ access_log = logging.getLogger("occupancy.access")
 error_log = logging.getLogger("occupancy.service")
 
 REQUEST_ID_PATTERN = re.compile(r"^[A-Za-z0-9._:\-]{1,128}$")
+CLIENT_CLOSED = 499  # the status logged and counted for a request whose client went away (nginx's), never sent
 
 
 class BodyTooLarge(ApiError):
@@ -86,6 +89,10 @@ class RequestContextMiddleware:
                 )
             else:
                 await self.app(scope, receive_wrapper, send_wrapper)
+        except ClientDisconnect:  # the client went away mid-body: nothing to answer, no fault of the server's
+            status["code"] = CLIENT_CLOSED
+            state["error"] = ("body", "the client closed the connection before sending all of it")
+            state["reject_reason"] = "client_closed"
         except Exception as exc:  # noqa: BLE001 - the last resort: never leak a traceback to the client
             error_log.exception("unhandled error", extra={"fields": {"request_id": request_id}})
             state["error"] = ("server", f"{type(exc).__name__}")

@@ -54,7 +54,7 @@ class Settings(BaseSettings):
 
     model_dir: str | None = Field(None, description="exported model folder; unset: the shipped model")
     host: str = Field("127.0.0.1", description="bind address")
-    port: int = Field(8000, ge=1, description="port")
+    port: int = Field(8000, ge=1, le=65535, description="port")
     workers: int = Field(1, ge=1, description="worker processes")
     concurrency: int = Field(
         default_factory=_default_concurrency,

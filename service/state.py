@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import signal
 import time
 
 from occupancy_service.engine_adapter import EngineAdapter
@@ -26,6 +27,7 @@ class ServiceState:
         self.adapter: EngineAdapter | None = None
         self.ready = False
         self.status = "starting"
+        self.load_failed: str | None = None  # why the model did not load (`load`), if it did not
         self.retry_after = settings.retry_after_s
         self._health: dict[str, str] = {}
 
@@ -42,6 +44,8 @@ class ServiceState:
 
     def liveness(self) -> str | None:
         """None while alive, else why the process should be restarted."""
+        if self.load_failed:
+            return self.load_failed
         busy = self.limiter.oldest_busy_s()
         if busy > self.settings.liveness_timeout_s:
             return f"a compute slot has been busy {busy:.1f} s (liveness timeout {self.settings.liveness_timeout_s} s)"
@@ -96,6 +100,10 @@ class ServiceState:
                     }
                 },
             )
-        except Exception as e:  # noqa: BLE001 - reported by /readyz and the log
+        except Exception as e:  # noqa: BLE001 - reported by the log, /readyz and /healthz
             self.status = f"failed: {e}"
-            log.exception("model load or warm-up failed")
+            self.load_failed = f"the model did not load ({e})"
+            log.exception("model load or warm-up failed: the server stops")
+            # a server that can never be ready stops, and /healthz says so until it has: waiting would leave it up
+            # and never ready (a folder whose checksums pass but whose files do not load)
+            signal.raise_signal(signal.SIGTERM)

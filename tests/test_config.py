@@ -139,6 +139,25 @@ def test_train_options_go_through_the_config_validation(tmp_path, capsys):
     assert not run.exists()  # refused before anything was written
 
 
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["simulate", "--out", "{tmp}/sim", "--seed", "-1"], "argument --seed: must be >= 0, got -1"),
+        (["simulate", "--out", "{tmp}/sim", "--scenes", "0"], "argument --scenes: must be >= 1, got 0"),
+        (["simulate", "--out", "{tmp}/a_file", "--scenes", "1"], "a_file: --out: a file, not a dataset folder"),
+        (["bench", "--runs", "0"], "argument --runs: must be >= 1, got 0"),
+        (["eval", "--data", "{tmp}", "--include", "{tmp}/a_file"], "a_file: --include: not a readable results.json"),
+        (["export", "--model", "{tmp}/a_file", "--out", "{tmp}/export"], "a_file: is not a model file"),
+    ],
+)
+def test_bad_command_line_values_and_files_are_named_not_a_traceback(tmp_path, capsys, argv, message):
+    (tmp_path / "a_file").write_text("{not json")
+    with pytest.raises(SystemExit) as e:
+        main([a.format(tmp=tmp_path) for a in argv])
+    assert message in f"{e.value.code} {capsys.readouterr().err}"
+    assert not (tmp_path / "sim").exists()
+
+
 def test_the_shipped_models_config_loads_and_model_configs_reject_unknown_keys():
     manifest = json.loads(SHIPPED_MANIFEST.read_text())
     shipped = ModelConfig.from_dict(manifest["model_config"])

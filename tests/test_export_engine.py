@@ -202,6 +202,52 @@ def test_loader_refuses_corrupted_files(tmp_path, victim):
         load_manifest(model)
 
 
+MANIFEST_DAMAGE = [
+    (lambda m: [m], r"must hold a JSON object, got list"),
+    (lambda m: m | {"files": [1]}, r"files: must be an object"),
+    (lambda m: m | {"files": m["files"] | {"../manifest.json": m["files"]["renderer.pt"]}}, r"not the name of a file"),
+    (lambda m: m | {"files": m["files"] | {"encoder.onnx": "abc"}}, r"files.encoder.onnx: must be an object"),
+    (lambda m: {k: v for k, v in m.items() if k != "model_config"}, r"model_config: missing"),
+    (lambda m: m | {"sample_spacing": -0.01}, r"sample_spacing: must be a positive number"),
+    (lambda m: m | {"image": "big"}, r"image: must hold a width and a height"),
+    (lambda m: m | {"workspace": {"bounds_min": [0, 0, 0], "bounds_max": [-1, 1, 1]}}, r"workspace: must hold"),
+    (lambda m: m | {"max_views": 0}, r"max_views: must be a positive integer"),
+]
+
+
+@pytest.mark.parametrize(("damage", "problem"), MANIFEST_DAMAGE)
+def test_a_manifest_of_the_wrong_shape_is_refused_naming_it_and_the_key(tmp_path, damage, problem):
+    model = tmp_path / "model"
+    shutil.copytree(DEFAULT_MODEL_DIR, model)
+    manifest = json.loads((model / "manifest.json").read_text())
+    (model / "manifest.json").write_text(json.dumps(damage(manifest)))
+    with pytest.raises(ModelFileError, match=problem) as e:
+        load_manifest(model)
+    assert e.value.path.endswith("manifest.json")
+
+
+@pytest.mark.parametrize("victim", ["encoder.onnx", "volume.int8.onnx", "renderer.pt"])
+def test_a_file_that_matches_its_checksum_but_does_not_load_is_refused_naming_it(tmp_path, victim):
+    """Checksums catch a damaged copy; a folder written wrong (its files truncated, then hashed) fails to load."""
+    model = tmp_path / "model"
+    shutil.copytree(DEFAULT_MODEL_DIR, model)
+    data = (model / victim).read_bytes()
+    (model / victim).write_bytes(data[: len(data) // 2])
+    manifest = json.loads((model / "manifest.json").read_text())
+    manifest["files"][victim] = {"sha256": hashlib.sha256(data[: len(data) // 2]).hexdigest()}
+    (model / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ModelFileError, match=f"{victim}: does not load"):
+        OccupancyEngine(model)
+
+
+def test_a_file_that_is_not_a_model_file_is_refused_naming_it(tmp_path):
+    (tmp_path / "notes.txt").write_text("not a checkpoint")
+    with pytest.raises(ModelFileError, match=r"notes.txt: is not a model file"):
+        load_checkpoint(tmp_path / "notes.txt")
+    with pytest.raises(ModelFileError, match=r"missing.pt: no such model file"):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_fast_paths_agree_with_the_reference(shipped, scene, precision):
     engine = OccupancyEngine(DEFAULT_MODEL_DIR, precision=precision)
@@ -615,5 +661,5 @@ def test_a_scene_is_built_from_the_most_spread_views_up_to_the_folders_scene_vie
     assert uncapped.scene_views == 8
     assert uncapped.encode(sources).source_indices == tuple(range(len(sources)))
     (folder / "manifest.json").write_text(json.dumps({**manifest, "scene_views": 9}))
-    with pytest.raises(EngineError, match="scene_views: must be an integer in 1..8, got 9"):
+    with pytest.raises(ModelFileError, match=r"manifest.json: scene_views: must be an integer in 1..8, got 9"):
         OccupancyEngine(folder)

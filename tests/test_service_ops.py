@@ -3,6 +3,7 @@ request ids, structured logs and metrics."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 import shutil
@@ -217,6 +218,22 @@ def test_refuses_corrupted_model(tmp_path):
     proc = subprocess.run(cmd, cwd=REPO, env=clean_env(), capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0
     assert str(bad / "volume.onnx") in proc.stderr and "corrupted" in proc.stderr
+
+
+def test_a_model_whose_files_pass_their_checksums_but_do_not_load_stops_the_server(tmp_path):
+    """Truncated, then hashed into the manifest: the checks before start pass, the load fails; the server logs the
+    file and stops, instead of staying up and never ready."""
+    bad = tmp_path / "model"
+    shutil.copytree(MODEL_DIR, bad)
+    data = (bad / "encoder.onnx").read_bytes()[:50_000]
+    (bad / "encoder.onnx").write_bytes(data)
+    manifest = json.loads((bad / "manifest.json").read_text())
+    manifest["files"]["encoder.onnx"] = {"sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data)}
+    (bad / "manifest.json").write_text(json.dumps(manifest))
+    cmd = [sys.executable, "-m", "occupancy_cli", "serve", "--model", str(bad), "--port", str(free_port())]
+    proc = subprocess.run(cmd, cwd=REPO, env=clean_env(), capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0
+    assert "model load or warm-up failed" in proc.stderr and "encoder.onnx: does not load" in proc.stderr
 
 
 def test_refuses_corrupted_model_in_app_startup(tmp_path):

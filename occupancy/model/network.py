@@ -20,6 +20,7 @@ from occupancy.model.cost_volume import CostVolume, cost_volume_channels
 from occupancy.model.encoder import build_encoder
 from occupancy.model.renderer import NeuralField
 from occupancy.model.unet import UNet3D
+from occupancy.model_files import ModelFileError
 
 
 @dataclass
@@ -131,11 +132,28 @@ def build_model(config: ModelConfig) -> OccupancyNet:
     return OccupancyNet(config)
 
 
+def read_checkpoint(path: str | Path) -> dict:
+    """A training checkpoint or model file (model.pt) as its dict, weights only; ModelFileError naming the file
+    where it is missing, not a torch file or not one of this project's (no model_config and model)."""
+    if not Path(path).is_file():
+        raise ModelFileError(path, "no such model file" if not Path(path).exists() else "not a file")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - torch's unpickling and zip errors share no base class
+        raise ModelFileError(path, f"is not a model file ({type(e).__name__}: {str(e)[:200]})") from None
+    if not (isinstance(ckpt, dict) and all(isinstance(ckpt.get(k), dict) for k in ("model_config", "model"))):
+        raise ModelFileError(path, "is not a model file of this project: no model_config and model in it")
+    return ckpt
+
+
 def load_checkpoint(path: str | Path, map_location: str = "cpu") -> tuple[OccupancyNet, dict]:
     """Load a training checkpoint or shipped model file -> (model in eval mode, metadata dict)."""
-    ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    ckpt = read_checkpoint(path)
     config = ModelConfig.from_dict(ckpt["model_config"], f"{path}: model_config")
     model = build_model(config)
-    model.load_state_dict(ckpt["model"])
+    try:
+        model.load_state_dict(ckpt["model"])
+    except RuntimeError as e:
+        raise ModelFileError(path, f"its weights do not fit its model_config ({str(e)[:200]})") from None
     model.eval()
     return model, ckpt

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import pybullet as p
 
-from occupancy.data import SceneCamera, write_depth, write_labels, write_rgb
+from occupancy.data import DataError, SceneCamera, write_depth, write_labels, write_rgb
 from occupancy.grid import WorkspaceGrid
 from occupancy.sim import objects as so
 from occupancy.sim.render import Lighting, render
@@ -399,7 +399,10 @@ def generate_dataset(
         family, rig = load_family(family_path), None
     else:
         rig = load_rig(rig_path)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise DataError(out, f"cannot make the dataset folder ({e.strerror or e})") from None
     workers = workers or os.cpu_count() or 1
     jobs = [(str(out), i, seed, rig, shadows, preview, family) for i in range(scenes)]
     results: list[dict] = []
