@@ -197,6 +197,19 @@ def test_a_misspelt_key_in_a_rig_file_names_the_file_and_the_key(tmp_path):
     assert f"{bad}: objects.per_scenes: unknown key; did you mean 'per_scene'?" in str(e.value), e.value
 
 
+def test_a_rig_whose_workspace_holds_too_many_voxels_or_that_nests_too_deep_is_refused_naming_the_file(tmp_path):
+    """A 50 m box at 1 mm had passed, to fail allocating 115 TiB after the first scene rendered."""
+    rig = json.loads(DEFAULT_RIG.read_text())
+    rig["workspace"] |= {"bounds_max": [50.0, 50.0, 50.0], "voxel_size": 0.001}
+    bad = _config_file(tmp_path, rig, "rig.json")
+    with pytest.raises(RigError, match=rf"{bad}: workspace: .*voxels of 0.001 m, over the limit"):
+        load_rig(bad)
+    deep = tmp_path / "deep.json"
+    deep.write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(ConfigError, match="nested too deeply"):
+        load_rig(deep)
+
+
 def _serve_parser() -> argparse.ArgumentParser:
     sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
     return sub.choices["serve"]

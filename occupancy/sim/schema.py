@@ -15,13 +15,14 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationInfo, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from occupancy import config
 from occupancy.config import ConfigError
 from occupancy_client.protocol import MAX_CAMERA_DISTANCE_M
 
 MAX_IMAGE_PX = 4096
+MAX_WORKSPACE_VOXELS = 16_000_000  # ground-truth voxels of a rig's workspace (the shipped rig's: 144,000)
 HEAD_CAMERA_KINDS = ("eye_left", "eye_right", "head_rgbd")
 
 
@@ -89,6 +90,17 @@ class Workspace(_Model):
     bounds_max: Vec3
     voxel_size: _num(gt=0.0, le=0.1)
     check_bounds = field_validator("bounds_max")(_above("bounds_min"))
+
+    @model_validator(mode="after")
+    def _voxel_count(self) -> Workspace:
+        counts = np.ceil((np.subtract(self.bounds_max, self.bounds_min)) / self.voxel_size - 1e-9)
+        total = float(np.prod(np.maximum(counts, 1.0)))
+        if total > MAX_WORKSPACE_VOXELS:
+            raise ValueError(
+                f"the box holds {total:.3g} voxels of {self.voxel_size:g} m, over the limit of "
+                f"{MAX_WORKSPACE_VOXELS:,} (every scene's ground-truth grid): a coarser voxel_size or a smaller box"
+            )
+        return self
 
 
 class Table(_Model):
