@@ -204,6 +204,7 @@ def _serve(args: argparse.Namespace) -> None:
         sys.exit(f"occupancy serve: {e}; pass a smaller --max-views or OCCUPANCY_MAX_VIEWS")
     import uvicorn
 
+    from occupancy_service.http_protocol import HeaderTimeoutH11Protocol
     from occupancy_service.logs import logging_config
 
     os.environ.update(settings.to_env())  # workers build their app from the environment
@@ -218,6 +219,7 @@ def _serve(args: argparse.Namespace) -> None:
         timeout_graceful_shutdown=settings.graceful_timeout_s,
         limit_concurrency=settings.max_connections,
         timeout_keep_alive=settings.keep_alive_s,
+        http=HeaderTimeoutH11Protocol,
         server_header=False,
     )
 

@@ -8,6 +8,7 @@ import json
 import re
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -121,6 +122,24 @@ def test_api_key_file(tmp_path, service_logs):
     try:
         assert httpx.get(server.url + "/model").status_code == 401
         assert httpx.get(server.url + "/model", headers={"Authorization": "Bearer file-key-42"}).status_code == 200
+    finally:
+        server.stop()
+
+
+def test_connections_that_send_no_request_are_closed_and_cannot_hold_the_server(service_logs):
+    """More idle sockets than max_connections (some silent, some dripping a request head) are closed after
+    keep_alive_s; the server answers others meanwhile once they are gone, and /healthz stays reachable."""
+    args = ["--no-warmup", "--max-connections", "8", "--keep-alive-s", "1"]
+    server = ServerProcess(service_logs, args, name="idle").start()
+    try:
+        sockets = [socket.create_connection(("127.0.0.1", server.port), timeout=10) for _ in range(10)]
+        for s in sockets[::2]:
+            s.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")  # a head that never ends
+        time.sleep(2.5)
+        for s in sockets:
+            assert s.recv(1024) == b""  # closed by the server
+            s.close()
+        assert httpx.get(server.url + "/healthz", timeout=10).status_code == 200
     finally:
         server.stop()
 
