@@ -210,6 +210,40 @@ def test_a_rig_whose_workspace_holds_too_many_voxels_or_that_nests_too_deep_is_r
         load_rig(deep)
 
 
+@pytest.mark.parametrize(
+    ("change", "key", "problem"),
+    [
+        (lambda r: r["head"].update(pivot=[-0.9, 0.0, -5.0]), "head.pivot", "not above the table top"),
+        (
+            lambda r: r["static_cameras"]["cameras"][0].update(eye=[0.7, 0.2, -0.02]),
+            "static_cameras.cameras[0].eye",
+            "not above the table top",
+        ),
+        (
+            lambda r: r["static_cameras"]["cameras"][0].update(target=[0.0, 0.0, 50.0]),
+            "static_cameras.cameras[0]",
+            "sees none of the workspace box",
+        ),
+        (lambda r: r["render"].update(near=0.99, far=1.0), "head_cameras.eye_left", "outside render near 0.99"),
+    ],
+)
+def test_a_rig_whose_cameras_cannot_see_the_workspace_is_refused(tmp_path, change, key, problem):
+    """Such rigs had rendered white images, 0 depth or 99 % invalid pixels without a word."""
+    rig = json.loads(DEFAULT_RIG.read_text())
+    change(rig)
+    bad = _config_file(tmp_path, rig, "rig.json")
+    with pytest.raises(RigError, match=re.escape(f"{bad}: {key}: ") + ".*" + problem):
+        load_rig(bad)
+
+
+def test_a_family_whose_aspect_ratios_make_images_too_tall_is_refused_naming_its_key(tmp_path):
+    family = json.loads(DEFAULT_FAMILY.read_text())
+    family["head"]["eyes"]["aspect_ratios"] = ["1:99"]
+    bad = _config_file(tmp_path, family, "family.json")
+    with pytest.raises(RigError, match=re.escape(f"{bad}: head.eyes.aspect_ratios: '1:99' makes images up to")):
+        load_family(bad)
+
+
 def _serve_parser() -> argparse.ArgumentParser:
     sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
     return sub.choices["serve"]

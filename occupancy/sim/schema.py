@@ -22,6 +22,7 @@ from occupancy.config import ConfigError
 from occupancy_client.protocol import MAX_CAMERA_DISTANCE_M
 
 MAX_IMAGE_PX = 4096
+SIGHT_SAMPLES = 9  # per axis: the points of the workspace box a rig camera must see one of
 MAX_WORKSPACE_VOXELS = 16_000_000  # ground-truth voxels of a rig's workspace (the shipped rig's: 144,000)
 HEAD_CAMERA_KINDS = ("eye_left", "eye_right", "head_rgbd")
 
@@ -283,6 +284,19 @@ class Lens(_Model):
             raise ValueError(f"no multiple of {v} lies in width_px {w}")
         return v
 
+    @field_validator("aspect_ratios")
+    @classmethod
+    def _heights(cls, v, info: ValidationInfo):
+        w = info.data.get("width_px")
+        for ratio in v if w is not None else ():
+            aw, ah = (int(x) for x in ratio.split(":"))
+            if round(w[1] * ah / aw) > MAX_IMAGE_PX:
+                raise ValueError(
+                    f"{ratio!r} makes images up to {round(w[1] * ah / aw)} px high at width_px {w[1]}, over "
+                    f"{MAX_IMAGE_PX}"
+                )
+        return v
+
 
 class FamilyHead(_Model):
     pivot_x: _range()
@@ -381,19 +395,33 @@ def validate_rig(rig: dict, path: Path | str | None = None) -> dict:
         except CameraError as e:
             raise RigError(path, [(key, f"not a usable camera: {e}")]) from None
         centre = cam.center_world
+        where = "head.pivot" if key.startswith("head_cameras") else f"{key}.eye"
         distance = float(np.linalg.norm(centre - np.clip(centre, lo, hi)))
         if distance > MAX_CAMERA_DISTANCE_M:
-            where = "head.pivot" if key.startswith("head_cameras") else f"{key}.eye"
-            raise RigError(
-                path,
-                [
-                    (
-                        where,
-                        f"camera centre lies {distance:.3g} m from the workspace box (max {MAX_CAMERA_DISTANCE_M:g})",
-                    )
-                ],
-            )
+            problem = f"camera centre lies {distance:.3g} m from the workspace box (max {MAX_CAMERA_DISTANCE_M:g})"
+            raise RigError(path, [(where, problem)])
+        problem = _sight_problem(cam, lo, hi, rig["render"])
+        if problem:
+            raise RigError(path, [(where if "table top" in problem else key, problem)])
     return rig
+
+
+def _sight_problem(cam, lo: np.ndarray, hi: np.ndarray, render: dict) -> str | None:
+    """Why a rig camera would render nothing of the workspace box [lo, hi] (its floor is the table top), or None:
+    its centre at or below the table top, none of SIGHT_SAMPLES^3 points spread over the box in its image in front
+    of it, or the box centre's depth outside the renderer's [near, far]."""
+    if cam.center_world[2] <= lo[2]:
+        return f"camera centre lies at z = {cam.center_world[2]:.3g} m, not above the table top (z = {lo[2]:g} m)"
+    axes = [np.linspace(a, b, SIGHT_SAMPLES) for a, b in zip(lo, hi, strict=True)]
+    points = np.vstack([np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3), (lo + hi) / 2])
+    uv, z = cam.project(points)
+    inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] <= cam.height)
+    if not inside.any():
+        return f"sees none of the workspace box (none of {len(points)} points spread over it in the image)"
+    if not render["near"] < z[-1] < render["far"]:
+        near, far = render["near"], render["far"]
+        return f"the workspace centre lies {z[-1]:.3g} m deep, outside render near {near:g} .. far {far:g} m"
+    return None
 
 
 def validate_family(family: dict, path: Path | str | None = None) -> dict:
