@@ -19,6 +19,7 @@ from occupancy.config import DEPTH_LABEL_SOURCES, ConfigError, ModelConfig, load
 from occupancy.data import DataError, Scene, load_split, setting_cameras, trained_view_count
 from occupancy.model import build_model
 from occupancy.model.network import load_checkpoint, prepare_views
+from occupancy.model_files import ModelFileError
 from occupancy.render import RaySamples, render_rays
 from occupancy.train import (
     FREE_MARGIN_M,
@@ -342,7 +343,7 @@ def test_init_starts_a_fresh_run_from_a_model_and_refuses_another_model_config(s
     (tmp_path / "wide.json").write_text(json.dumps(wide.to_dict()))
     with pytest.raises(DataError, match="--init"):
         train(str(tmp_path / "wide.json"), str(sim_dataset), str(tmp_path / "wide"), steps=1, init=str(base))
-    with pytest.raises(DataError, match="no such model file"):
+    with pytest.raises(ModelFileError, match="missing.pt: no such model file"):
         train("tiny", str(sim_dataset), str(tmp_path / "none"), steps=1, init=str(tmp_path / "missing.pt"))
 
 
