@@ -9,6 +9,7 @@ import json
 import re
 import socket
 import struct
+import time
 import zlib
 
 import httpx
@@ -481,6 +482,29 @@ def test_body_limit_enforced_while_streaming(strict_server):
     data = _raw_http(port, head, [chunk] * n)
     assert data.startswith(b"HTTP/1.1 413"), data[:300]
     assert b'"field": "body"' in data or b'"field":"body"' in data
+
+
+def _metric(url: str, line: str) -> float:
+    found = re.search(rf"^{re.escape(line)} (\S+)$", httpx.get(url + "/metrics", headers=AUTH, timeout=10).text, re.M)
+    return float(found.group(1)) if found else 0.0
+
+
+def test_a_client_that_closes_mid_body_is_counted_as_client_closed_not_as_a_server_error(strict_server):
+    closed = 'occupancy_rejected_requests_total{reason="client_closed"}'
+    errors = 'occupancy_http_requests_total{route="/occupancy",method="POST",status="500"}'
+    before = (_metric(strict_server.url, closed), _metric(strict_server.url, errors))
+    head = (
+        f"POST /occupancy HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+        f"Authorization: Bearer {TEST_API_KEY}\r\nContent-Length: 100000\r\n\r\n"
+    ).encode()
+    with socket.create_connection(("127.0.0.1", strict_server.port), timeout=10) as s:
+        s.sendall(head + b'{"views": [')
+    for _ in range(100):  # the server notices when it next reads the body
+        if _metric(strict_server.url, closed) > before[0]:
+            break
+        time.sleep(0.1)
+    assert _metric(strict_server.url, closed) == before[0] + 1
+    assert _metric(strict_server.url, errors) == before[1]
 
 
 def test_content_length_checked_before_reading(strict_server):
