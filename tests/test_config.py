@@ -204,6 +204,11 @@ def test_a_rig_whose_workspace_holds_too_many_voxels_or_that_nests_too_deep_is_r
     bad = _config_file(tmp_path, rig, "rig.json")
     with pytest.raises(RigError, match=rf"{bad}: workspace: .*voxels of 0.001 m, over the limit"):
         load_rig(bad)
+    rig = json.loads(DEFAULT_RIG.read_text())
+    rig["workspace"]["bounds_max"][2] = 1e-9
+    thin = _config_file(tmp_path, rig, "thin.json")
+    with pytest.raises(RigError, match=rf"{thin}: workspace: every side of the box must hold a voxel"):
+        load_rig(thin)
     deep = tmp_path / "deep.json"
     deep.write_text("[" * 100_000 + "]" * 100_000)
     with pytest.raises(ConfigError, match="nested too deeply"):

@@ -96,6 +96,8 @@ def test_settings_from_env():
         Settings.from_env({"OCCUPANCY_MAX_VOXELS": "lots"})
     with pytest.raises(SettingsError, match="OCCUPANCY_CONCURRENCY"):
         Settings.from_env({"OCCUPANCY_CONCURRENCY": "0"})
+    with pytest.raises(SettingsError, match="OCCUPANCY_PORT must be <= 65535, got 70000"):
+        Settings.from_env({"OCCUPANCY_PORT": "70000"})
     with pytest.raises(SettingsError, match="MAX_VIEWS"):
         Settings(max_views=9)
     assert Settings.from_env({"OCCUPANCY_ONNX_PRECISION": "fp32"}).onnx_precision == "fp32"

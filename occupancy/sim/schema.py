@@ -94,7 +94,12 @@ class Workspace(_Model):
 
     @model_validator(mode="after")
     def _voxel_count(self) -> Workspace:
-        counts = np.ceil((np.subtract(self.bounds_max, self.bounds_min)) / self.voxel_size - 1e-9)
+        sides = np.subtract(self.bounds_max, self.bounds_min)
+        if np.any(sides < self.voxel_size):
+            raise ValueError(
+                f"every side of the box must hold a voxel of {self.voxel_size:g} m, got sides {sides.tolist()}"
+            )
+        counts = np.ceil(sides / self.voxel_size - 1e-9)
         total = float(np.prod(np.maximum(counts, 1.0)))
         if total > MAX_WORKSPACE_VOXELS:
             raise ValueError(
