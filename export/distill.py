@@ -39,7 +39,7 @@ from occupancy.engine import EncodedScene, OccupancyEngine, SourceView
 from occupancy.evaluate import json_safe
 from occupancy.grid import WorkspaceGrid
 from occupancy.model import load_checkpoint
-from occupancy.model.network import OccupancyNet, SourceViews, prepare_views
+from occupancy.model.network import OccupancyNet, SourceViews, prepare_views, read_checkpoint
 from occupancy.model.renderer import DensityMLP, FrozenField
 from occupancy.model_files import DENSITY_HEAD_FILE, accuracy_summary, file_entry, load_manifest
 from occupancy_export.onnx_export import CHECKPOINT_FILE, export_model
@@ -439,7 +439,7 @@ def write_student(
     the teacher's sha256 from its verified `teacher_manifest`), exported as `occupancy export` exports, its int8
     U-Net calibrated on the first dataset where the teacher has one. Returns the new manifest (its `eval` empty
     until `occupancy record-eval --eval`)."""
-    ckpt = torch.load(model_dir / CHECKPOINT_FILE, map_location="cpu", weights_only=True)
+    ckpt = read_checkpoint(model_dir / CHECKPOINT_FILE)
     if isinstance(ckpt.get("config"), dict) and isinstance(ckpt["config"].get("model"), dict):
         # the training config's model section describes the network the folder holds
         cfg = student.config

@@ -13,7 +13,6 @@ import hashlib
 import json
 import math
 import os
-import pickle
 import shutil
 import time
 from collections.abc import Sequence
@@ -35,6 +34,7 @@ from occupancy.metrics import OBJECT_MIN_HEIGHT_M
 from occupancy.model import build_model
 from occupancy.model.network import OccupancyNet, SourceViews, prepare_views, read_checkpoint
 from occupancy.model.renderer import NeuralField
+from occupancy.model_files import ModelFileError
 from occupancy.precision import autocast, resolve_precision
 from occupancy.render import RaySamples, render_rays, sample_rays
 
@@ -606,11 +606,11 @@ def anchor_teacher(path: str, config: ModelConfig) -> OccupancyNet:
     """The frozen model of a model file whose alpha the anchor term fits (`--anchor-model`). Its model config must
     equal `config` but for the encoder (`ENCODER_MODEL_KEYS`): it answers at the run's rays, samples and images."""
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        ckpt = read_checkpoint(path)
         src = ModelConfig.from_dict(ckpt["model_config"])
-        state = ckpt["model"]
-    except (OSError, KeyError, TypeError, ValueError, ConfigError, RuntimeError, pickle.UnpicklingError) as err:
+    except (ModelFileError, ConfigError) as err:
         raise DataError(path, f"--anchor-model is not a model file of this project: {err}") from None
+    state = ckpt["model"]
     if src.model_copy(update={k: getattr(config, k) for k in ENCODER_MODEL_KEYS}) != config:
         raise DataError(
             path, "--anchor-model holds a model of another model config than --config's but for the encoder"
