@@ -34,7 +34,7 @@ def _simulate(args: argparse.Namespace) -> None:
 
     if Path(args.out).exists() and not Path(args.out).is_dir():
         raise DataError(args.out, "--out: a file, not a dataset folder")
-    generate_dataset(
+    summary = generate_dataset(
         Path(args.out),
         args.scenes,
         args.seed,
@@ -44,6 +44,16 @@ def _simulate(args: argparse.Namespace) -> None:
         rig_path=args.rig,
         family_path=args.rig_family,
     )
+    short = summary["scenes_short_of_objects"]
+    if short:
+        listed = ", ".join(f"{s['scene']} {s['objects']} of {s['asked']}" for s in short[:10])
+        more = f" and {len(short) - 10} more" if len(short) > 10 else ""
+        print(
+            f"occupancy simulate: warning: {len(short)} scene(s) hold fewer objects than asked, because objects kept "
+            f"leaving the workspace box until physics.max_attempts ran out: {listed}{more} "
+            f"({Path(args.out) / 'dataset.json'}: scenes_short_of_objects)",
+            file=sys.stderr,
+        )
 
 
 def _train(args: argparse.Namespace) -> None:

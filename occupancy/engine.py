@@ -279,7 +279,8 @@ class OccupancyEngine:
         # (a 320x240 depth map after Camera.rays: 128 -> 79 ms at 2 threads)
         threadpool_limits(1, user_api="blas")
         self.onnx_files = {n: self.onnx_file(n, self.onnx_precision) for n in ("encoder.onnx", "volume.onnx")}
-        self.encoder = _loaded(self.model_dir / self.onnx_files["encoder.onnx"], self.onnx_session_of)
+        encoder_file = self.onnx_files["encoder.onnx"]
+        self.encoder = _loaded(self.model_dir / encoder_file, lambda _: self.onnx_session_of(encoder_file))
         ws = self.manifest["workspace"]
         self.workspace = WorkspaceGrid(
             tuple(ws["bounds_min"]), tuple(ws["bounds_max"]), self.manifest["cost_volume_voxel_size"]

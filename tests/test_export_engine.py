@@ -226,6 +226,14 @@ def test_a_manifest_of_the_wrong_shape_is_refused_naming_it_and_the_key(tmp_path
     assert e.value.path.endswith("manifest.json")
 
 
+def test_a_model_folder_given_by_a_relative_path_loads(monkeypatch):
+    """`occupancy bench --model occupancy/models/default` from the repository root: every file is read once
+    from the folder, not from the folder joined to itself."""
+    monkeypatch.chdir(DEFAULT_MODEL_DIR.parent)
+    engine = OccupancyEngine(DEFAULT_MODEL_DIR.name, onnx_precision="int8")
+    assert engine.served_graphs.startswith("encoder.onnx")
+
+
 @pytest.mark.parametrize("victim", ["encoder.onnx", "volume.int8.onnx", "renderer.pt"])
 def test_a_file_that_matches_its_checksum_but_does_not_load_is_refused_naming_it(tmp_path, victim):
     """Checksums catch a damaged copy; a folder written wrong (its files truncated, then hashed) fails to load."""

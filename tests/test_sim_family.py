@@ -262,6 +262,8 @@ def test_rig_errors_name_file_key_and_problem():
     assert e.key == "workspace.bounds_max" and "must exceed bounds_min" in e.problem, e
     e = _rig_error(lambda r: r["lighting"].update(ambient=[0.7, 0.5]))
     assert e.key == "lighting.ambient" and "low <= high" in e.problem, e
+    e = _rig_error(lambda r: r["physics"].update(objects_per_scene=50, max_attempts=1))
+    assert e.key == "physics.objects_per_scene" and "must be <= max_attempts (1)" in e.problem, e
     e = _rig_error(lambda r: r.update(comment="x"))
     assert e.key == "comment" and "unknown key" in e.problem
     # physical limits: a valid horizontal FOV on a 1:10 image gives a vertical FOV over 179 deg
@@ -285,6 +287,8 @@ def test_family_errors_name_file_key_and_problem():
     assert e.key == "objects.types" and "anvil" in e.problem
     e = _rig_error(lambda f: f.pop("calibration_error"), validate_family, FAMILY)
     assert (e.key, e.problem) == ("calibration_error", "missing key")
+    e = _rig_error(lambda f: f["physics"].update(max_attempts=3), validate_family, FAMILY)
+    assert e.key == "objects" and "per_scene's largest count 8 exceeds physics.max_attempts (3)" in e.problem, e
 
 
 def test_simulate_rejects_a_bad_rig_file_by_name(tmp_path, capsys):
@@ -361,6 +365,22 @@ def test_simulate_rig_family_end_to_end(tmp_path):
         np.testing.assert_allclose(got.camera.T_world_cam, sc.camera.T_world_cam, atol=1e-8)
         assert scene.rgb(sc.name).shape == (sc.camera.height, sc.camera.width, 3)
     assert 1 <= len(scene.objects) <= 2 and scene.num_head_poses == 3
+
+
+def test_scenes_whose_objects_all_leave_the_box_are_listed_and_warned_about(tmp_path, capsys):
+    from occupancy_cli.main import main
+
+    fam = _tiny_family()
+    fam["objects"]["per_scene"] = [2, 2]
+    fam["physics"].update(max_attempts=2, drop_footprint_min=[0.8, 0.8], drop_footprint_max=[0.9, 0.9])
+    path = tmp_path / "outside.json"
+    path.write_text(json.dumps(fam))
+    out = tmp_path / "data"
+    main(["simulate", "--rig-family", str(path), "--out", str(out), "--scenes", "1", "--seed", "3", "--workers", "1"])
+    summary = json.loads((out / "dataset.json").read_text())
+    assert summary["scenes_short_of_objects"] == [{"scene": "scene_0000", "objects": 0, "asked": 2}]
+    err = capsys.readouterr().err
+    assert "warning: 1 scene(s) hold fewer objects than asked" in err and "scene_0000 0 of 2" in err, err
 
 
 def test_off_axis_principal_point_renders_where_K_says(tmp_path):

@@ -356,6 +356,7 @@ def generate_scene(
     return {
         "scene": name,
         "attempts": attempts,
+        "objects_asked": int(rig["physics"]["objects_per_scene"]),
         "objects": [{"type": r["type"], "kind": r["kind"], "textured": r["texture"] is not None} for r in records],
         "occupied_voxels": int((labels > 0).sum()),
     }
@@ -386,7 +387,8 @@ def generate_dataset(
 
     rig_path: a rig file (None: the shipped rig.json); family_path: a rig-family file instead, one rig drawn per
     scene (written to the scene's rig.json; dataset.json records the family). workers: processes (0:
-    os.cpu_count(); 1: in this process). Returns dataset.json's content. Unusable rig files raise RigError."""
+    os.cpu_count(); 1: in this process). Returns dataset.json's content, whose `scenes_short_of_objects` lists the
+    scenes whose objects kept leaving the box until `max_attempts` ran out. Unusable rig files raise RigError."""
     from tqdm import tqdm
 
     if rig_path is not None and family_path is not None:
@@ -432,6 +434,11 @@ def generate_dataset(
         "object_counts": dict(sorted(counts.items())),
         "objects_total": total,
         "textured_share": round(textured / max(total, 1), 4),
+        "scenes_short_of_objects": [
+            {"scene": r["scene"], "objects": len(r["objects"]), "asked": r["objects_asked"]}
+            for r in results
+            if len(r["objects"]) < r["objects_asked"]
+        ],
     }
     if family is None:
         summary["rig"] = rig

@@ -180,6 +180,14 @@ ObjectTypes = Annotated[dict[str, _num(gt=0.0)], AfterValidator(_object_types)]
 class Physics(_PhysicsBase):
     objects_per_scene: Annotated[int, Field(ge=0, le=50)]
 
+    @field_validator("objects_per_scene")
+    @classmethod
+    def _within_attempts(cls, v, info: ValidationInfo):
+        attempts = info.data.get("max_attempts")
+        if attempts is not None and v > attempts:
+            raise ValueError(f"must be <= max_attempts ({attempts}): every object dropped takes one draw, got {v}")
+        return v
+
 
 class Head(_Model):
     pivot: Vec3
@@ -352,6 +360,17 @@ class Family(_Model):
     static_cameras: FamilyStatic
     objects: FamilyObjects
     calibration_error: CalibrationError
+
+    @field_validator("objects")
+    @classmethod
+    def _within_attempts(cls, v: FamilyObjects, info: ValidationInfo):
+        physics = info.data.get("physics")
+        if physics is not None and v.per_scene[1] > physics.max_attempts:
+            raise ValueError(
+                f"per_scene's largest count {v.per_scene[1]} exceeds physics.max_attempts ({physics.max_attempts}): "
+                "every object dropped takes one draw"
+            )
+        return v
 
 
 # ---------------------------------------------------------------- validation with readable errors
