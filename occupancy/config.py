@@ -314,6 +314,11 @@ class TrainOptions(FrozenConfig):
         "target is a head RGB-D camera), summing to at most 1; the other steps draw 1..max_source_views views from "
         "source_pool (train.TrainSampler)"
     )
+    served_views: Annotated[int, Field(ge=0)] = Field(
+        description="a step with more source views than this keeps the ones the engine would build a scene from: "
+        "the this many spread out the most around the scene's workspace centre (camera.most_spread_views; the "
+        "served model's manifest scene_views); 0: every view"
+    )
     source_pool: Literal[SOURCE_POOLS] = Field(
         description="where the steps outside eval_setting_shares draw their source views: eyes (the eye cameras at "
         "any head pose), or any (every camera's colour image: eyes, head RGB-D colour, static colour; the target "

@@ -26,7 +26,7 @@ import torch.distributed as dist
 from torch import nn
 from tqdm import tqdm
 
-from occupancy.camera import Camera, in_image_mask, pose_error, project_points_torch
+from occupancy.camera import Camera, in_image_mask, most_spread_views, pose_error, project_points_torch
 from occupancy.config import ConfigError, ModelConfig, TrainingConfig, TrainOptions, load_config
 from occupancy.data import EVAL_SOURCE_SETTINGS, RGBD_ROLES, DataError, Scene, load_dataset, setting_cameras
 from occupancy.evaluate import json_safe, validate
@@ -151,6 +151,7 @@ class TrainSampler:
     ):
         """options: the train config. Its eval_setting_shares give the share of steps whose source views are each
         evaluation setting (TRAIN_SETTINGS); the other steps draw 1..max_source_views views from its source_pool.
+        With served_views, a step keeps at most that many of its views, those the engine would build a scene from.
         Source poses get its augment_pose_error_* on augment_pose_error_share of the steps; with `augment`, each
         step also draws an Augmentation from its augment_* keys. anchor_scenes: the folders (str) of the scenes
         whose steps with one of EVAL_SOURCE_SETTINGS are `anchored`: those at exact poses, and with
@@ -203,6 +204,10 @@ class TrainSampler:
             rgbd = ["head"] + scene.find("static_rgbd")
             pick = rgbd[self.rng.integers(len(rgbd))]
             target = str(self.rng.choice(scene.find("head_rgbd")) if pick == "head" else pick)
+        served = self.options.served_views
+        if served and len(sources) > served:
+            centre = (np.asarray(scene.grid.bounds_min) + np.asarray(scene.grid.bounds_max)) / 2
+            sources = [sources[i] for i in most_spread_views([scene.camera(n) for n in sources], centre, served)]
         errors = None
         max_m, max_deg = self.options.augment_pose_error_m, self.options.augment_pose_error_deg
         share = self.options.augment_pose_error_share

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from occupancy.camera import Camera, intrinsics_from_fov, rotation_angle_deg
+from occupancy.camera import Camera, intrinsics_from_fov, most_spread_views, rotation_angle_deg
 from occupancy.config import DEPTH_LABEL_SOURCES, ConfigError, ModelConfig, load_config
 from occupancy.data import DataError, Scene, load_split, setting_cameras, trained_view_count
 from occupancy.model import build_model
@@ -595,6 +595,27 @@ def test_occupied_weight_scales_only_the_occupied_part_of_the_depth_term(sim_dat
         d0, d1, d3 = (RenderLoss(net, 0.1, 1.0, w)(*inputs)[3].item() for w in (0.0, 1.0, 3.0))
     assert d1 > d0 > 0
     assert d3 - d0 == pytest.approx(3 * (d1 - d0), rel=1e-4)
+
+
+def test_sampler_keeps_the_views_the_engine_would_serve(sim_dataset):
+    """served_views 3: the left eye at 8 head poses becomes the 3 that `most_spread_views` picks, as the engine
+    builds its scene; fewer views stay as drawn."""
+    scene = Scene.load(sim_dataset / "scene_0000")
+    cfg = TINY.train.updated(
+        {
+            "eval_setting_shares": {"left_n8": 0.5, "left_mid": 0.5, "stereo_mid": 0.0, "left_lmr": 0.0},
+            "served_views": 3,
+        }
+    )
+    sampler = TrainSampler([scene], cfg, seed=0, augment=False)
+    n8 = setting_cameras(scene, "left_n8")
+    centre = (np.asarray(scene.grid.bounds_min) + np.asarray(scene.grid.bounds_max)) / 2
+    served = [n8[i] for i in most_spread_views([scene.camera(n) for n in n8], centre, 3)]
+    assert len(n8) == 8 and len(served) == 3
+    drawn = [sampler.draw().source_names for _ in range(40)]
+    assert {tuple(d) for d in drawn} == {tuple(served), tuple(setting_cameras(scene, "left_mid"))}
+    every = TrainSampler([scene], cfg.updated({"served_views": 0}), seed=0, augment=False)
+    assert max(len(every.draw().source_names) for _ in range(40)) == 8
 
 
 def test_sampler_draws_the_evaluation_settings_at_their_shares(sim_dataset):
