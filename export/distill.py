@@ -608,6 +608,11 @@ def _model_rows(results: Path, evaluation: dict) -> list[dict]:
     return rows
 
 
+RELATIVE_HINT = (
+    " (a relative model_path is read from the current directory, as eval wrote it: run record-eval where eval ran)"
+)
+
+
 def _evaluated_paths(rows: list[dict]) -> set[str]:
     return {str(Path(str(row.get("model_path"))).resolve()) for row in rows}  # relative to this directory
 
@@ -638,7 +643,7 @@ def record_eval(
         if _evaluated_paths(rows) != {str((model_dir / CHECKPOINT_FILE).resolve())}:
             raise ValueError(
                 f"{eval_results}: its model rows evaluate {sorted(_evaluated_paths(rows))}, not "
-                f"{model_dir / CHECKPOINT_FILE}"
+                f"{model_dir / CHECKPOINT_FILE}{RELATIVE_HINT}"
             )
         if any("onnx_precision" in row for row in rows):
             raise ValueError(f"{eval_results}: its model rows are of a served folder, not of the checkpoint")
@@ -664,7 +669,9 @@ def _served_int8_results(model_dir: Path, results: str | Path) -> dict:
     evaluation = _read_results(results)
     rows = _model_rows(Path(results), evaluation)
     if _evaluated_paths(rows) != {str(model_dir.resolve())}:
-        raise ValueError(f"{results}: its model rows evaluate {sorted(_evaluated_paths(rows))}, not {model_dir}")
+        raise ValueError(
+            f"{results}: its model rows evaluate {sorted(_evaluated_paths(rows))}, not {model_dir}{RELATIVE_HINT}"
+        )
     precisions = {row.get("onnx_precision") for row in rows}
     if precisions != {"int8"}:
         raise ValueError(f"{results}: its model rows were served in {sorted(map(str, precisions))}, not int8")

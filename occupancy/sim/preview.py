@@ -46,21 +46,21 @@ def label_topdown(labels: np.ndarray) -> np.ndarray:
 
 
 def contact_sheet(views: dict[str, tuple[np.ndarray, np.ndarray]], labels: np.ndarray, meta: dict) -> np.ndarray:
-    """Source views (left eye right/mid/left head pose, right eye mid), targets (head_rgbd mid, static_0) with
-    their depth, and the ground-truth top-down label projection, as one RGB image."""
-    mid = len({c["head_pose"] for c in meta["cameras"] if c["head_pose"] is not None}) // 2
-    last = 2 * mid
-    tiles = []
-    for name in ("eye_left_00", f"eye_left_{mid:02d}", f"eye_left_{last:02d}", f"eye_right_{mid:02d}"):
-        tiles.append((name, views[name][0]))
-    for name in (f"head_rgbd_{mid:02d}", "static_0"):
-        tiles.append((name, views[name][0]))
-    for name in (f"head_rgbd_{mid:02d}", "static_0"):
-        tiles.append((f"{name} depth", colorize_depth(views[name][1])))
+    """The scene at a glance, as one RGB image of tiles in rows of 4: the left eye at the first, middle and last head
+    poses and the right eye at the middle one; the head RGB-D camera at the middle pose and every static camera, each
+    beside its depth; the ground-truth top-down label projection. views: camera name -> (RGB (H, W, 3) uint8, z-depth
+    (H, W) m); meta: the scene's cameras.json content. Cameras a rig lacks are left out."""
+    cameras = meta["cameras"]
+    name_of = {(c["role"], c["head_pose"]): c["name"] for c in cameras}
+    poses = sorted({c["head_pose"] for c in cameras if c["head_pose"] is not None})
+    mid = poses[len(poses) // 2] if poses else None
+    eye_keys = [("eye_left", p) for p in dict.fromkeys(poses[:1] + [mid] + poses[-1:]) if p is not None]
+    eyes = [name_of.get(key) for key in [*eye_keys, ("eye_right", mid)]]
+    rgbd = [name_of.get(("head_rgbd", mid)), *(c["name"] for c in cameras if c["role"] == "static_rgbd")]
+    tiles = [(name, views[name][0]) for name in eyes if name is not None]
+    for name in (n for n in rgbd if n is not None):
+        tiles += [(name, views[name][0]), (f"{name} depth", colorize_depth(views[name][1]))]
     tiles.append(("GT top-down (far side up)", label_topdown(labels)))
-    for name in ("static_1", "static_2"):
-        tiles.append((name, views[name][0]))
-    tiles.append(("static_2 depth", colorize_depth(views["static_2"][1])))
     imgs = []
     for title, img in tiles:
         t = _fit(img)
@@ -68,5 +68,6 @@ def contact_sheet(views: dict[str, tuple[np.ndarray, np.ndarray]], labels: np.nd
         t[: th + 8, : tw + 8] //= 3  # darken behind the title
         cv2.putText(t, title, (4, th + 3), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
         imgs.append(t)
+    imgs += [np.zeros_like(imgs[0])] * (-len(imgs) % 4)
     rows = [np.concatenate(imgs[i : i + 4], axis=1) for i in range(0, len(imgs), 4)]
     return np.concatenate(rows, axis=0)
