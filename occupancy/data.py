@@ -323,7 +323,8 @@ def setting_view_count(setting: str) -> int | None:
 def trained_view_count(train_options: dict, max_views: int) -> int:
     """The most source views a training step of a train config (`TrainingConfig.to_dict()["train"]`) gives:
     max_source_views, or an evaluation setting's among its eval_setting_shares with more (static_only, every static
-    camera of a scene, and settings of no fixed count: max_views)."""
+    camera of a scene, and settings of no fixed count: max_views); at most served_views where the config has it (a
+    step keeps that many, configs before it: every view)."""
     counts = [int(train_options["max_source_views"])]
     for setting, share in train_options.get("eval_setting_shares", {}).items():
         if share > 0:
@@ -331,7 +332,9 @@ def trained_view_count(train_options: dict, max_views: int) -> int:
                 len(EVAL_SOURCE_SETTINGS[setting]) if setting in EVAL_SOURCE_SETTINGS else setting_view_count(setting)
             )
             counts.append(max_views if fixed is None else fixed)
-    return min(max(counts), max_views)
+    most = min(max(counts), max_views)
+    served = int(train_options.get("served_views", 0))
+    return min(most, served) if served else most
 
 
 def setting_cameras(scene: Scene, setting: str) -> list[str]:

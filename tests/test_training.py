@@ -924,3 +924,6 @@ def test_the_most_views_a_training_step_gives():
     assert trained_view_count({**base, "eval_setting_shares": {"left_n5": 0.1}}, 8) == 5
     assert trained_view_count({**base, "eval_setting_shares": {"static_only": 0.1}}, 8) == 8
     assert trained_view_count({**base, "max_source_views": 6}, 4) == 4
+    # a step keeps at most served_views; a config from before the key reads every view
+    assert trained_view_count({**base, "eval_setting_shares": {"static_only": 0.1}, "served_views": 3}, 8) == 3
+    assert trained_view_count({k: v for k, v in base.items() if k != "served_views"}, 8) == 3
