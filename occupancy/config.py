@@ -315,9 +315,9 @@ class TrainOptions(FrozenConfig):
         "source_pool (train.TrainSampler)"
     )
     served_views: Annotated[int, Field(ge=0)] = Field(
-        description="a step with more source views than this keeps the ones the engine would build a scene from: "
-        "the this many spread out the most around the scene's workspace centre (camera.most_spread_views; the "
-        "served model's manifest scene_views); 0: every view"
+        description="a step with more source views than this keeps those the engine would build a scene from, the "
+        "served_views spread out the most around the scene's workspace centre (camera.most_spread_views; set it to "
+        "the served model's manifest scene_views); 0: every view"
     )
     source_pool: Literal[SOURCE_POOLS] = Field(
         description="where the steps outside eval_setting_shares draw their source views: eyes (the eye cameras at "
