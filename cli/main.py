@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import types
@@ -140,7 +141,9 @@ def _export(args: argparse.Namespace) -> None:
         )
     except ValueError as e:
         sys.exit(f"occupancy export: {e}")
-    print(path)
+    version = json.loads(path.read_text())["version"]
+    origin = "" if args.version else ", the training config's: --version sets the release's"
+    print(f"{path} (version {version}{origin})")
 
 
 def _distill(args: argparse.Namespace) -> None:

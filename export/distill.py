@@ -608,9 +608,14 @@ def _model_rows(results: Path, evaluation: dict) -> list[dict]:
     return rows
 
 
-RELATIVE_HINT = (
-    " (a relative model_path is read from the current directory, as eval wrote it: run record-eval where eval ran)"
-)
+def _relative_path_hint(rows: list[dict]) -> str:
+    """What to do when a mismatch may come from a relative model_path of `rows`, else ''."""
+    if any(not Path(str(row.get("model_path"))).is_absolute() for row in rows):
+        return (
+            " (a relative model_path is read from the current directory, as eval wrote it: run record-eval where "
+            "eval ran)"
+        )
+    return ""
 
 
 def _evaluated_paths(rows: list[dict]) -> set[str]:
@@ -643,7 +648,7 @@ def record_eval(
         if _evaluated_paths(rows) != {str((model_dir / CHECKPOINT_FILE).resolve())}:
             raise ValueError(
                 f"{eval_results}: its model rows evaluate {sorted(_evaluated_paths(rows))}, not "
-                f"{model_dir / CHECKPOINT_FILE}{RELATIVE_HINT}"
+                f"{model_dir / CHECKPOINT_FILE}{_relative_path_hint(rows)}"
             )
         if any("onnx_precision" in row for row in rows):
             raise ValueError(f"{eval_results}: its model rows are of a served folder, not of the checkpoint")
@@ -670,7 +675,8 @@ def _served_int8_results(model_dir: Path, results: str | Path) -> dict:
     rows = _model_rows(Path(results), evaluation)
     if _evaluated_paths(rows) != {str(model_dir.resolve())}:
         raise ValueError(
-            f"{results}: its model rows evaluate {sorted(_evaluated_paths(rows))}, not {model_dir}{RELATIVE_HINT}"
+            f"{results}: its model rows evaluate {sorted(_evaluated_paths(rows))}, not {model_dir}"
+            f"{_relative_path_hint(rows)}"
         )
     precisions = {row.get("onnx_precision") for row in rows}
     if precisions != {"int8"}:

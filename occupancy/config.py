@@ -402,6 +402,8 @@ class TrainingConfig(FrozenConfig):
         model = info.data.get("model")
         if model is not None and train.max_source_views > model.max_views:
             raise ValueError(f"max_source_views {train.max_source_views} exceeds model.max_views {model.max_views}")
+        if model is not None and train.served_views > model.max_views:
+            raise ValueError(f"served_views {train.served_views} exceeds model.max_views {model.max_views}")
         return train
 
 

@@ -148,10 +148,13 @@ class TrainSampler:
         seed: int,
         augment: bool = True,
         anchor_scenes: frozenset[str] = frozenset(),
+        workspace_centre: np.ndarray | None = None,
     ):
         """options: the train config. Its eval_setting_shares give the share of steps whose source views are each
         evaluation setting (TRAIN_SETTINGS); the other steps draw 1..max_source_views views from its source_pool.
-        With served_views, a step keeps at most that many of its views, those the engine would build a scene from.
+        With served_views, a step keeps at most that many of its views, those the engine would build a scene from:
+        spread out the most around workspace_centre (3,) (m, world; the model's box centre, as the engine's; None:
+        each scene's own box centre).
         Source poses get its augment_pose_error_* on augment_pose_error_share of the steps; with `augment`, each
         step also draws an Augmentation from its augment_* keys. anchor_scenes: the folders (str) of the scenes
         whose steps with one of EVAL_SOURCE_SETTINGS are `anchored`: those at exact poses, and with
@@ -170,6 +173,7 @@ class TrainSampler:
         self.options = options
         self.augment = augment
         self.anchor_scenes = anchor_scenes
+        self.workspace_centre = workspace_centre
         self.rng = np.random.default_rng(seed)
         self.masks: dict[tuple[str, str], np.ndarray] = {}
         self.sensors: dict[str, DepthSensors] = {}
@@ -206,7 +210,9 @@ class TrainSampler:
             target = str(self.rng.choice(scene.find("head_rgbd")) if pick == "head" else pick)
         served = self.options.served_views
         if served and len(sources) > served:
-            centre = (np.asarray(scene.grid.bounds_min) + np.asarray(scene.grid.bounds_max)) / 2
+            centre = self.workspace_centre
+            if centre is None:
+                centre = (np.asarray(scene.grid.bounds_min) + np.asarray(scene.grid.bounds_max)) / 2
             sources = [sources[i] for i in most_spread_views([scene.camera(n) for n in sources], centre, served)]
         errors = None
         max_m, max_deg = self.options.augment_pose_error_m, self.options.augment_pose_error_deg
@@ -784,7 +790,13 @@ def train(
         if Path(d).resolve() in anchor_dirs:
             anchor_scenes |= {str(sc.root) for sc in loaded}
     val_scenes = load_dataset(val, "all") if val is not None and rank == 0 else []
-    sampler = TrainSampler(scenes, tcfg, tcfg.seed * 1000 + rank + 7919 * start, anchor_scenes=frozenset(anchor_scenes))
+    sampler = TrainSampler(
+        scenes,
+        tcfg,
+        tcfg.seed * 1000 + rank + 7919 * start,
+        anchor_scenes=frozenset(anchor_scenes),
+        workspace_centre=(np.asarray(mcfg.bounds_min) + np.asarray(mcfg.bounds_max)) / 2,
+    )
     gen = torch.Generator().manual_seed(tcfg.seed * 1000 + rank + 7919 * start)
     saved_rngs = ckpt.get("rng_per_rank") if ckpt_path.exists() else None
     if saved_rngs is not None and len(saved_rngs) == world:

@@ -308,6 +308,10 @@ def test_record_eval_writes_the_folders_own_figures_and_refuses_others(distilled
             occupancy_main(["record-eval", "--model", str(model), flag, str(bad)])
         message = str(refused.value.code)
         assert message.startswith("occupancy record-eval: ") and problem in message and "bad.json" in message, flag
+        assert "current directory" not in message  # every model_path here is absolute
+    bad.write_text(json.dumps({"rows": [{**served[0], "model_path": "runs/elsewhere"}]}))
+    with pytest.raises(SystemExit, match="a relative model_path is read from the current directory"):
+        occupancy_main(["record-eval", "--model", str(model), "--int8-eval", str(bad)])
     bad.write_text(json.dumps({"rows": [served[0], "not a row"]}))
     with pytest.raises(SystemExit, match="'rows' must be a list of result objects"):
         occupancy_main(["record-eval", "--model", str(model), "--int8-eval", str(bad)])

@@ -523,11 +523,16 @@ def test_export_cli_writes_a_checksummed_model_whose_graphs_take_one_to_eight_vi
     assert engine.encode(sources).views.images.shape[0] == trained
 
 
-def test_export_scene_views_is_a_choice_in_one_to_max_views(tiny_export, tmp_path):
+def test_export_scene_views_is_a_choice_in_one_to_max_views(tiny_export, tmp_path, capsys):
     """`occupancy export --scene-views N` writes N (a cap chosen on validation scenes) in place of the trained view
-    count; outside 1..max_views it stops with the option and the range before it writes a file."""
+    count; outside 1..max_views it stops with the option and the range before it writes a file. It prints the
+    version it wrote and where it came from."""
+    from occupancy.config import load_config
+
     checkpoint, _ = tiny_export
     occupancy_main(["export", "--model", str(checkpoint), "--out", str(tmp_path / "two"), "--scene-views", "2"])
+    version = load_config("tiny").version
+    assert f"manifest.json (version {version}, the training config's: --version sets" in capsys.readouterr().out
     assert load_manifest(tmp_path / "two")["scene_views"] == 2
     assert OccupancyEngine(tmp_path / "two", precision="fp32", onnx_precision="fp32").scene_views == 2
     with pytest.raises(SystemExit, match=r"scene_views: must be in 1\.\.8 \(the model's max_views\), got 9"):

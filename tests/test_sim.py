@@ -228,13 +228,17 @@ def test_mesh_voxelisation_is_cached_on_disk(tmp_path, monkeypatch):
 def test_contact_sheet_shows_the_cameras_a_rig_has():
     """Any rig's scene previews: static cameras of any names and count, an even number of head poses, no right
     eye; 4 tiles a row, the last padded."""
-    from occupancy.sim.preview import TILE, contact_sheet
+    from occupancy.sim.preview import TILE, contact_sheet, sheet_cameras
 
     cameras = [{"name": f"eye_left_{p:02d}", "role": "eye_left", "head_pose": p} for p in range(4)]
     cameras += [{"name": f"head_rgbd_{p:02d}", "role": "head_rgbd", "head_pose": p} for p in range(4)]
     cameras += [{"name": n, "role": "static_rgbd", "head_pose": None} for n in ("static_left", "static_right")]
     views = {c["name"]: (np.full((40, 64, 3), 128, np.uint8), np.full((40, 64), 0.8)) for c in cameras}
     labels = np.zeros((8, 8, 4), np.uint8)
+    assert sheet_cameras(cameras) == (
+        ["eye_left_00", "eye_left_02", "eye_left_03"],
+        ["head_rgbd_02", "static_left", "static_right"],
+    )
     sheet = contact_sheet(views, labels, {"cameras": cameras})
     # eye_left at poses 0, 2, 3; head_rgbd at 2 and both static cameras, each with its depth; the top-down labels
     tiles = 3 + 2 * 3 + 1

@@ -288,7 +288,7 @@ def test_family_errors_name_file_key_and_problem():
     e = _rig_error(lambda f: f.pop("calibration_error"), validate_family, FAMILY)
     assert (e.key, e.problem) == ("calibration_error", "missing key")
     e = _rig_error(lambda f: f["physics"].update(max_attempts=3), validate_family, FAMILY)
-    assert e.key == "objects" and "per_scene's largest count 8 exceeds physics.max_attempts (3)" in e.problem, e
+    assert e.key == "objects" and "per_scene: its largest count 8 exceeds physics.max_attempts (3)" in e.problem, e
 
 
 def test_simulate_rejects_a_bad_rig_file_by_name(tmp_path, capsys):

@@ -926,4 +926,5 @@ def test_the_most_views_a_training_step_gives():
     assert trained_view_count({**base, "max_source_views": 6}, 4) == 4
     # a step keeps at most served_views; a config from before the key reads every view
     assert trained_view_count({**base, "eval_setting_shares": {"static_only": 0.1}, "served_views": 3}, 8) == 3
-    assert trained_view_count({k: v for k, v in base.items() if k != "served_views"}, 8) == 3
+    static = {k: v for k, v in base.items() if k != "served_views"} | {"eval_setting_shares": {"static_only": 0.1}}
+    assert trained_view_count(static, 8) == 8

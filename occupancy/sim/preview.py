@@ -45,20 +45,26 @@ def label_topdown(labels: np.ndarray) -> np.ndarray:
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
-def contact_sheet(views: dict[str, tuple[np.ndarray, np.ndarray]], labels: np.ndarray, meta: dict) -> np.ndarray:
-    """The scene at a glance, as one RGB image of tiles in rows of 4: the left eye at the first, middle and last head
-    poses and the right eye at the middle one; the head RGB-D camera at the middle pose and every static camera, each
-    beside its depth; the ground-truth top-down label projection. views: camera name -> (RGB (H, W, 3) uint8, z-depth
-    (H, W) m); meta: the scene's cameras.json content. Cameras a rig lacks are left out."""
-    cameras = meta["cameras"]
+def sheet_cameras(cameras: list[dict]) -> tuple[list[str], list[str]]:
+    """The cameras a contact sheet shows, from cameras.json's `cameras` entries: the colour views (the left eye at
+    the first, middle and last head poses, the right eye at the middle one) and the cameras shown beside their depth
+    (the head RGB-D camera at the middle pose, every static camera). Cameras a rig lacks are left out."""
     name_of = {(c["role"], c["head_pose"]): c["name"] for c in cameras}
     poses = sorted({c["head_pose"] for c in cameras if c["head_pose"] is not None})
     mid = poses[len(poses) // 2] if poses else None
     eye_keys = [("eye_left", p) for p in dict.fromkeys(poses[:1] + [mid] + poses[-1:]) if p is not None]
-    eyes = [name_of.get(key) for key in [*eye_keys, ("eye_right", mid)]]
-    rgbd = [name_of.get(("head_rgbd", mid)), *(c["name"] for c in cameras if c["role"] == "static_rgbd")]
-    tiles = [(name, views[name][0]) for name in eyes if name is not None]
-    for name in (n for n in rgbd if n is not None):
+    colour = [name_of.get(key) for key in [*eye_keys, ("eye_right", mid)]]
+    with_depth = [name_of.get(("head_rgbd", mid)), *(c["name"] for c in cameras if c["role"] == "static_rgbd")]
+    return [n for n in colour if n is not None], [n for n in with_depth if n is not None]
+
+
+def contact_sheet(views: dict[str, tuple[np.ndarray, np.ndarray]], labels: np.ndarray, meta: dict) -> np.ndarray:
+    """The scene at a glance, as one RGB image of tiles in rows of 4: `sheet_cameras`, each depth camera beside its
+    depth, then the ground-truth top-down label projection. views: camera name -> (RGB (H, W, 3) uint8, z-depth
+    (H, W) m); meta: the scene's cameras.json content."""
+    colour, with_depth = sheet_cameras(meta["cameras"])
+    tiles = [(name, views[name][0]) for name in colour]
+    for name in with_depth:
         tiles += [(name, views[name][0]), (f"{name} depth", colorize_depth(views[name][1]))]
     tiles.append(("GT top-down (far side up)", label_topdown(labels)))
     imgs = []

@@ -367,8 +367,8 @@ class Family(_Model):
         physics = info.data.get("physics")
         if physics is not None and v.per_scene[1] > physics.max_attempts:
             raise ValueError(
-                f"per_scene's largest count {v.per_scene[1]} exceeds physics.max_attempts ({physics.max_attempts}): "
-                "every object dropped takes one draw"
+                f"per_scene: its largest count {v.per_scene[1]} exceeds physics.max_attempts "
+                f"({physics.max_attempts}); every object dropped takes one draw"
             )
         return v
 
