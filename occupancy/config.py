@@ -316,8 +316,8 @@ class TrainOptions(FrozenConfig):
     )
     served_views: Annotated[int, Field(ge=0)] = Field(
         description="a step with more source views than this keeps those the engine would build a scene from, the "
-        "served_views spread out the most around the scene's workspace centre (camera.most_spread_views; set it to "
-        "the served model's manifest scene_views); 0: every view"
+        "served_views spread out the most around the model's workspace centre (camera.most_spread_views, as the "
+        "engine; set it to the served model's manifest scene_views); 0: every view"
     )
     source_pool: Literal[SOURCE_POOLS] = Field(
         description="where the steps outside eval_setting_shares draw their source views: eyes (the eye cameras at "
