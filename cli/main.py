@@ -16,8 +16,6 @@ from occupancy.precision import ONNX_PRECISIONS, PRECISIONS
 
 def _results_file(path: str) -> dict:
     """An `occupancy eval` results.json (--include); DataError naming the file otherwise."""
-    import json
-
     from occupancy.data import DataError
 
     try:

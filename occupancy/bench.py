@@ -481,7 +481,7 @@ def _onnx_vs_torch(engine: OccupancyEngine, model_dir: Path, views, runs: int) -
     for name, feed in feeds.items():
         # the fp32 graph, and the int8 copy that serves it where there is one
         for file in sorted({name, engine.onnx_file(name, "fp32"), engine.onnx_file(name, "int8")}):
-            session = engine.onnx_session_of(file)
+            session = engine.onnx_session_of(engine.model_dir / file)
             times = timed(lambda s=session, f=feed: s.run(None, f))
             print(f"  {file:22s} onnxruntime {_stats(times)}")
     served = timed(lambda: engine.neural_volume(feats.numpy(), **inputs))

@@ -279,8 +279,7 @@ class OccupancyEngine:
         # (a 320x240 depth map after Camera.rays: 128 -> 79 ms at 2 threads)
         threadpool_limits(1, user_api="blas")
         self.onnx_files = {n: self.onnx_file(n, self.onnx_precision) for n in ("encoder.onnx", "volume.onnx")}
-        encoder_file = self.onnx_files["encoder.onnx"]
-        self.encoder = _loaded(self.model_dir / encoder_file, lambda _: self.onnx_session_of(encoder_file))
+        self.encoder = _loaded(self.model_dir / self.onnx_files["encoder.onnx"], self.onnx_session_of)
         ws = self.manifest["workspace"]
         self.workspace = WorkspaceGrid(
             tuple(ws["bounds_min"]), tuple(ws["bounds_max"]), self.manifest["cost_volume_voxel_size"]
@@ -370,8 +369,8 @@ class OccupancyEngine:
         the graph's int8 copy where the folder has one, else the graph itself."""
         return (self.manifest.get("int8") or {}).get("files", {}).get(name, name) if onnx_precision == "int8" else name
 
-    def onnx_session_of(self, file: str | bytes):
-        """An onnxruntime session of the folder's graph `file` (or of a serialized graph), tuned for this engine:
+    def onnx_session_of(self, graph: Path | bytes):
+        """An onnxruntime session of the graph file at `graph` (or of a serialized graph), tuned for this engine:
         full graph optimisation, the engine's threads, no spin-waiting."""
         import onnxruntime as ort
 
@@ -381,8 +380,9 @@ class OccupancyEngine:
         opts.inter_op_num_threads = 1
         # no spin-waiting after a run: spinning onnxruntime threads would compete with the torch stages that follow
         opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        graph = file if isinstance(file, bytes) else str(self.model_dir / file)
-        return ort.InferenceSession(graph, opts, providers=["CPUExecutionProvider"])
+        return ort.InferenceSession(
+            graph if isinstance(graph, bytes) else str(graph), opts, providers=["CPUExecutionProvider"]
+        )
 
     def neural_volume(
         self, features: np.ndarray, images: np.ndarray, projection: np.ndarray, image_size: np.ndarray

@@ -45,6 +45,10 @@ def _positive_number(value) -> bool:
     return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value) and value > 0
 
 
+def _positive_integer(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value > 0
+
+
 def check_manifest(path: Path, manifest) -> None:
     """ModelFileError at `path` unless the manifest has the shape the engine reads: an object whose `files` name
     files of the folder itself, each with a sha256; `model_config`; a workspace box (3 finite numbers per corner,
@@ -75,11 +79,11 @@ def check_manifest(path: Path, manifest) -> None:
         raise ModelFileError(path, problem)
     image = manifest.get("image")
     sizes = [image.get(k) if isinstance(image, dict) else None for k in ("width", "height")]
-    if not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in sizes):
+    if not all(_positive_integer(v) for v in sizes):
         raise ModelFileError(path, f"image: must hold a width and a height in pixels; got {image!r}")
     for key in ("max_views", "scene_views"):
         views = manifest.get(key)
-        if views is not None and not (isinstance(views, int) and not isinstance(views, bool) and views >= 1):
+        if views is not None and not _positive_integer(views):
             raise ModelFileError(path, f"{key}: must be a positive integer, got {views!r}")
 
 

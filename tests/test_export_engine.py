@@ -79,7 +79,7 @@ def test_onnx_matches_torch(shipped, scene, views):
         "projection": sv.projection.numpy(),
         "image_size": sv.image_size.numpy(),
     }
-    vol_o = teacher.onnx_session_of("volume.onnx").run(None, feeds)[0]
+    vol_o = teacher.onnx_session_of(teacher.model_dir / "volume.onnx").run(None, feeds)[0]
     assert np.abs(vol_o - vol_t.numpy()).max() <= 1e-4
     # what the engine serves: the compiled cost volume, then the graph's U-Net
     assert np.abs(teacher.neural_volume(**feeds) - vol_t.numpy()).max() <= 1e-4
@@ -142,7 +142,7 @@ def test_the_engine_serves_volume_onnx_cut_at_its_cost_volume(shipped, scene, on
         "projection": sv.projection.numpy(),
         "image_size": sv.image_size.numpy(),
     }
-    whole = engine.onnx_session_of(engine.onnx_files["volume.onnx"]).run(None, feeds)[0]
+    whole = engine.onnx_session_of(engine.model_dir / engine.onnx_files["volume.onnx"]).run(None, feeds)[0]
     served = engine.neural_volume(**feeds)
     # fp32: float rounding only; int8: a cost-volume value on a quantisation step's edge may round the other way
     assert np.abs(served - whole).max() <= (1e-5 if onnx_precision == "fp32" else 0.1) * np.abs(whole).max()
