@@ -239,6 +239,10 @@ EXACT_PER_ROUND = 16  # at most this many unsettled samples per ray and round
 # rounds, for rays still live (they read less alpha than the grid promised, or filled a round): 5 rounds against 9
 # on the bench's request
 EXACT_PAST_ESTIMATE_FIRST, EXACT_PAST_ESTIMATE_LATER = 0, 1
+# later rounds collect up to about this many samples in all past the estimate, shared among the live rays (at least
+# EXACT_PAST_ESTIMATE_LATER each): a few live rays end in one round instead of a tail of tiny ones, each of which
+# costs about 0.7 ms (19 against 22 ms for the bench's depth map, the same depths)
+EXACT_ROUND_POINTS = 2048
 
 
 @compiled
@@ -394,8 +398,8 @@ class AlphaGridMarch:
         the grid could be off; with `min_exact_alpha` > 0, those whose trilinear alpha is below it keep the grid's
         (a tolerance: fewer field evaluations where a sample adds little to the cumulative alpha). The field runs
         in rounds, each on the unsettled samples of every live ray up to where the grid's alpha would hit (and
-        EXACT_PAST_ESTIMATE_FIRST samples past it; EXACT_PAST_ESTIMATE_LATER in later rounds); rays the exact
-        alpha does not stop go on next round.
+        EXACT_PAST_ESTIMATE_FIRST samples past it; in later rounds EXACT_PAST_ESTIMATE_LATER, or more where few rays
+        are live: EXACT_ROUND_POINTS shared among them); rays the exact alpha does not stop go on next round.
         Returns t_hit (R,) (NaN where D never reaches 0.5), hit (R,) bool, t_exit (R,) where rays leave the box.
         """
         origins = np.asarray(origins, np.float64)
@@ -425,7 +429,6 @@ class AlphaGridMarch:
         past_estimate = EXACT_PAST_ESTIMATE_FIRST
         while len(rays):  # rays not yet ended
             self._run(rays, *fixed, MARCH_COLLECT, past_estimate, k_state, cum_state, counts, collected, t_hit)
-            past_estimate = EXACT_PAST_ESTIMATE_LATER
             rays = rays[counts[rays] > 0]  # the others ended without needing the field
             if not len(rays):
                 break
@@ -435,6 +438,8 @@ class AlphaGridMarch:
             _scatter_collected(rays, counts, alpha, collected)
             self._run(rays, *fixed, MARCH_EXACT, 0, k_state, cum_state, counts, collected, t_hit)
             rays = rays[counts[rays] == -1]
+            shared = EXACT_ROUND_POINTS // max(len(rays), 1)
+            past_estimate = min(max(shared, EXACT_PAST_ESTIMATE_LATER), EXACT_PER_ROUND)
         return torch.from_numpy(t_hit).float(), torch.from_numpy(np.isfinite(t_hit)), t_exit_out
 
 

@@ -15,7 +15,7 @@ from occupancy.model.cost_volume import (
     point_colour_stats,
 )
 from occupancy.model.network import SourceViews, prepare_views
-from occupancy.model.renderer import FrozenField, linear_relu, padded_rows
+from occupancy.model.renderer import FUSED_MIN_ROWS_FP32, FrozenField, linear_relu, padded_rows
 from occupancy.render import (
     chessboard_distance,
     composite,
@@ -415,9 +415,13 @@ def test_volume_lookups_stay_float32_under_bf16_autocast(tiny_net):
 
 
 def test_fused_linear_relu_matches_linear_then_relu():
-    x, w, b = torch.randn(300, 11), torch.randn(64, 11), torch.randn(64)
+    """Below and from FUSED_MIN_ROWS_FP32 rows (F.linear, then oneDNN's fused kernel where there is one)."""
+    w, b = torch.randn(64, 11), torch.randn(64)
     with torch.inference_mode():
-        torch.testing.assert_close(linear_relu(x, w, b), torch.relu(torch.nn.functional.linear(x, w, b)))
+        for rows in (300, FUSED_MIN_ROWS_FP32):
+            x = torch.randn(rows, 11)
+            torch.testing.assert_close(linear_relu(x, w, b), torch.relu(torch.nn.functional.linear(x, w, b)))
+        x = torch.randn(300, 11)
         xb, wb, bb = x.bfloat16(), w.bfloat16(), b.bfloat16()
         torch.testing.assert_close(linear_relu(xb, wb, bb), torch.relu(torch.nn.functional.linear(xb, wb, bb)))
 
@@ -510,7 +514,8 @@ def test_march_with_the_exact_field_gives_the_per_sample_d_rule():
 
 def test_later_rounds_collecting_past_the_grids_estimate_change_no_depth(monkeypatch):
     """A field fainter than its grid (half the ball's alpha) keeps rays live for rounds; how many samples the later
-    rounds collect past the grid's estimate changes how many rounds there are, never where a ray hits."""
+    rounds collect past the grid's estimate (per ray, or shared among the live rays) changes how many rounds there
+    are, never where a ray hits."""
     from occupancy import render
     from occupancy.grid import WorkspaceGrid
 
@@ -518,8 +523,9 @@ def test_later_rounds_collecting_past_the_grids_estimate_change_no_depth(monkeyp
     alpha = _ball_field(torch.from_numpy(grid.centers()).float()).view(grid.shape)
     origins, dirs = _camera_rays(2000)
     answers, rounds = [], []
-    for later in (0, 1, 4):
+    for later, round_points in ((0, 0), (1, 0), (4, 0), (1, render.EXACT_ROUND_POINTS), (0, 10**6)):
         monkeypatch.setattr(render, "EXACT_PAST_ESTIMATE_LATER", later)
+        monkeypatch.setattr(render, "EXACT_ROUND_POINTS", round_points)
         calls = []
 
         def faint(points, calls=calls):
@@ -529,6 +535,7 @@ def test_later_rounds_collecting_past_the_grids_estimate_change_no_depth(monkeyp
         answers.append(march_alpha_grid(alpha, grid, origins, dirs, 0.005, faint)[0].numpy())
         rounds.append(len(calls))
     assert rounds[0] > rounds[2] >= 2 and np.isfinite(answers[0]).sum() > 200
+    assert rounds[1] > rounds[3] >= 2 and rounds[4] < rounds[0]  # few live rays: fewer, larger rounds
     for other in answers[1:]:
         np.testing.assert_array_equal(other, answers[0])
 

@@ -26,6 +26,9 @@ INFERENCE_CHUNK = 16384  # points per MLP batch at inference: the activations st
 FUSED_LINEAR_RELU = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
 # oneDNN's bf16 inner product needs avx512_bf16 / AMX; elsewhere it has no kernel for bf16 and raises.
 FUSED_LINEAR_RELU_BF16 = FUSED_LINEAR_RELU and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+# fp32 batches up to this many rows take F.linear: oneDNN's fused kernel costs about 50 us a call more on 2 AVX2 cores
+# (64 rows: 77 against 198 us for the 3-layer head), and is faster from about 4,096 rows (16,384: 1.2 against 3.8 ms)
+FUSED_MIN_ROWS_FP32 = 2049
 
 
 def thread_batches(volume: torch.Tensor) -> torch.Tensor:
@@ -141,8 +144,10 @@ def padded_rows(n: int) -> int:
 
 def linear_relu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
     """relu(x weight^T + bias) without autograd: one oneDNN kernel on the CPU where this torch build and CPU have it
-    for x's dtype (the kernel torch's own compiler emits), else F.linear + in-place ReLU. Same numbers either way."""
-    fused = FUSED_LINEAR_RELU_BF16 if x.dtype == torch.bfloat16 else FUSED_LINEAR_RELU
+    for x's dtype (the kernel torch's own compiler emits) and, in fp32, x has FUSED_MIN_ROWS_FP32 rows or more; else
+    F.linear + in-place ReLU. Same numbers either way."""
+    bf16 = x.dtype == torch.bfloat16
+    fused = FUSED_LINEAR_RELU_BF16 if bf16 else FUSED_LINEAR_RELU and len(x) >= FUSED_MIN_ROWS_FP32
     if fused and x.device.type == "cpu":
         return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "relu", [], "")
     return F.linear(x, weight, bias).relu_()
