@@ -71,7 +71,7 @@ from occupancy.render import (
     compile_march,
     composite_weights,
     depth_rule,
-    lattice_depth_map,
+    lattice_depth_maps,
     sample_rays,
     settled_upsampling,
 )
@@ -804,40 +804,56 @@ class OccupancyEngine:
             )
 
     def depth(self, scene: EncodedScene, camera: Camera, rgb: bool = False, reference: bool = False) -> DepthResult:
-        """z-depth (H, W) float32 of `camera` by the D rule at the model's sample spacing (NaN: no hit)."""
+        """z-depth (H, W) float32 of `camera` by the D rule at the model's sample spacing (NaN: no hit); with
+        `reference`, by the reference path (the MLP at every ray sample), else `depth_maps` of the one camera."""
+        if not reference:
+            return self.depth_maps(scene, [camera], [rgb])[0]
         self.validate_depth_cameras([camera], [rgb])
         scene.deadline.check("depth")
         timing = scene.timing_ms
         with _Timer(timing, "depth"):
-            if reference:
-                origins, dirs, z_scale = camera.rays()
-                depth = (self._depth_reference(scene, origins, dirs).numpy() * z_scale).reshape(
-                    camera.height, camera.width
-                )
-            else:
-                depth = self._depth_marched(scene, camera)
+            origins, dirs, z_scale = camera.rays()
+            depth = (self._depth_reference(scene, origins, dirs).numpy() * z_scale).reshape(camera.height, camera.width)
         out = DepthResult(depth.astype(np.float32))
         if rgb:
-            with _Timer(timing, "render_rgb"):
-                origins, dirs, _ = camera.rays()
-                out.rgb = self._render_rgb(scene, origins, dirs).reshape(camera.height, camera.width, 3)
+            self._add_rgb(scene, camera, out)
         return out
 
-    def _depth_marched(self, scene: EncodedScene, camera: Camera) -> np.ndarray:
-        """z-depth (H, W) float64 by the D rule marched through the depth field (`depth_field`). Where the camera's
-        pixels are fine enough (`depth_lattice`), at the pixels of `render.image_lattice` first: each other pixel
+    def depth_maps(
+        self, scene: EncodedScene, cameras: list[Camera], rgb: list[bool] | None = None
+    ) -> list[DepthResult]:
+        """z-depth (H, W) float32 of each of `cameras` by the D rule at the model's sample spacing (NaN: no hit),
+        with its colours where rgb[i], marched together through the depth field (`depth_field`): where a camera's
+        pixels are fine enough (`depth_lattice`), at the pixels of `render.image_lattice` first; each other pixel
         between lattice pixels on one surface (within DEPTH_FILL_TOLERANCE_SPACINGS sample spacings) takes their
-        interpolation, between misses a miss, and is marched itself otherwise (`render.lattice_depth_map`);
-        elsewhere at every pixel."""
-        if self.depth_lattice(camera):
-            march = self._depth_field_march(scene)
-            return lattice_depth_map(camera, march, DEPTH_FILL_TOLERANCE_SPACINGS * self.sample_spacing)
-        return self.depth_every_pixel(scene, camera)
+        interpolation, between misses a miss, and is marched itself otherwise; elsewhere at every pixel
+        (`render.lattice_depth_maps`). One march per pass for all cameras: the MLP rounds of the march are shared."""
+        rgb = [False] * len(cameras) if rgb is None else rgb
+        self.validate_depth_cameras(cameras, rgb)
+        scene.deadline.check("depth")
+        with _Timer(scene.timing_ms, "depth"):
+            maps = lattice_depth_maps(
+                cameras,
+                [self.depth_lattice(c) for c in cameras],
+                self._depth_field_march(scene),
+                DEPTH_FILL_TOLERANCE_SPACINGS * self.sample_spacing,
+            )
+        out = [DepthResult(depth.astype(np.float32)) for depth in maps]
+        for camera, result, with_rgb in zip(cameras, out, rgb, strict=True):
+            if with_rgb:
+                self._add_rgb(scene, camera, result)
+        return out
+
+    def _add_rgb(self, scene: EncodedScene, camera: Camera, result: DepthResult) -> None:
+        """result.rgb <- the rendered colours (H, W, 3) uint8 of `camera` (timed as render_rgb)."""
+        with _Timer(scene.timing_ms, "render_rgb"):
+            origins, dirs, _ = camera.rays()
+            result.rgb = self._render_rgb(scene, origins, dirs).reshape(camera.height, camera.width, 3)
 
     def depth_every_pixel(self, scene: EncodedScene, camera: Camera) -> np.ndarray:
         """z-depth (H, W) float64 by the D rule marched through the depth field at every pixel of `camera`: what
-        `depth` answers where the camera is too coarse for the lattice (`depth_lattice`), and the bench's measure
-        of the lattice where it is not."""
+        `depth_maps` answers where the camera is too coarse for the lattice (`depth_lattice`), and the bench's
+        measure of the lattice where it is not."""
         origins, dirs, z_scale = camera.rays()
         return (self._depth_field_march(scene)(origins, dirs) * z_scale).reshape(camera.height, camera.width)
 

@@ -241,7 +241,7 @@ EXACT_PER_ROUND = 16  # at most this many unsettled samples per ray and round
 EXACT_PAST_ESTIMATE_FIRST, EXACT_PAST_ESTIMATE_LATER = 0, 1
 # later rounds collect up to about this many samples in all past the estimate, shared among the live rays (at least
 # EXACT_PAST_ESTIMATE_LATER each): a few live rays end in one round instead of a tail of tiny ones, each of which
-# costs about 0.7 ms (19 against 22 ms for the bench's depth map, the same depths)
+# costs about 0.7 ms (the bench's depth map 0.86x the time in turn, the same depths)
 EXACT_ROUND_POINTS = 2048
 
 
@@ -496,21 +496,38 @@ def fill_off_lattice(z: np.ndarray, tolerance: float) -> np.ndarray:
     return undecided
 
 
-def lattice_depth_map(camera, march_rays, tolerance: float) -> np.ndarray:
-    """z-depth map (H, W) float64 (m; NaN: no hit) of `camera` (a `Camera`), whose rays march_rays(origins (N, 3),
-    dirs (N, 3), world) -> t_hit (N,) (m along the unit rays; NaN: no hit) marches: first at `image_lattice`'s
-    pixels, then at those `fill_off_lattice` leaves undecided (`tolerance`, m)."""
-    pixel_uv = camera.pixel_grid()
-    z = np.full((camera.height, camera.width), np.nan)
+def lattice_depth_maps(cameras, on_lattice, march_rays, tolerance: float) -> list[np.ndarray]:
+    """z-depth maps (H, W) float64 (m; NaN: no hit) of `cameras` (`Camera`s), whose rays march_rays(origins (N, 3),
+    dirs (N, 3), world) -> t_hit (N,) (m along the unit rays; NaN: no hit) marches, the rays of every camera in one
+    call per pass: first at `image_lattice`'s pixels of the cameras with on_lattice[i] and at every pixel of the
+    others, then at the pixels `fill_off_lattice` leaves undecided (`tolerance`, m)."""
+    pixel_uv = [camera.pixel_grid() for camera in cameras]
+    maps = [np.full((camera.height, camera.width), np.nan) for camera in cameras]
 
-    def march(pixels: np.ndarray) -> None:
-        if len(pixels):
-            origins, dirs, z_scale = camera.rays(pixel_uv[pixels])
-            z.reshape(-1)[pixels] = np.asarray(march_rays(origins, dirs)) * z_scale
+    def march(pixels: list[np.ndarray]) -> None:
+        if not sum(len(p) for p in pixels):
+            return
+        rays = [camera.rays(uv[p]) for camera, uv, p in zip(cameras, pixel_uv, pixels, strict=True)]
+        t_hit = np.asarray(march_rays(np.concatenate([r[0] for r in rays]), np.concatenate([r[1] for r in rays])))
+        ends = np.cumsum([len(p) for p in pixels])
+        for z, p, (_, _, z_scale), t in zip(maps, pixels, rays, np.split(t_hit, ends[:-1]), strict=True):
+            z.reshape(-1)[p] = t * z_scale
 
-    march(np.flatnonzero(image_lattice(camera.height, camera.width)))
-    march(np.flatnonzero(fill_off_lattice(z, tolerance)))
-    return z
+    march(
+        [
+            np.flatnonzero(image_lattice(camera.height, camera.width))
+            if on
+            else np.arange(camera.width * camera.height)
+            for camera, on in zip(cameras, on_lattice, strict=True)
+        ]
+    )
+    march(
+        [
+            np.flatnonzero(fill_off_lattice(z, tolerance)) if on else np.zeros(0, np.int64)
+            for z, on in zip(maps, on_lattice, strict=True)
+        ]
+    )
+    return maps
 
 
 def compile_march() -> None:

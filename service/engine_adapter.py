@@ -491,12 +491,11 @@ class EngineAdapter:
                     "pointcloud2": vr.pointcloud2,
                     "octomap_bt": vr.octomap_bt,
                 }
-            for j, (cam, rgb) in enumerate(req.depth):
-                with engine_errors(
-                    renames=[(("cameras", 0), ("outputs", "depth", j)), (("cameras",), ("outputs", "depth"))]
-                ):
-                    d = eng.depth(scene, cam, rgb=rgb)
-                result.depth.append({"index": j, "camera": cam, "depth": d.depth_m, "rgb": d.rgb})
+            if req.depth:
+                with engine_errors(renames=[(("cameras",), ("outputs", "depth"))]):
+                    maps = eng.depth_maps(scene, [cam for cam, _ in req.depth], [rgb for _, rgb in req.depth])
+                for j, ((cam, _), d) in enumerate(zip(req.depth, maps, strict=True)):
+                    result.depth.append({"index": j, "camera": cam, "depth": d.depth_m, "rgb": d.rgb})
             if req.points is not None:
                 with engine_errors(("outputs",)):
                     result.points_alpha, result.points_inside = eng.query(scene, req.points)

@@ -295,6 +295,34 @@ def test_depth_map_marches_its_lattice_and_fills_the_pixels_between_within_the_t
     assert diff.max() <= 2 * DEPTH_FILL_TOLERANCE_SPACINGS * engine.sample_spacing
 
 
+def test_depth_maps_of_several_cameras_march_together_and_answer_as_each_alone(shipped, scene, monkeypatch):
+    """`depth_maps` marches the rays of all its cameras in one march per pass (the lattice's, then the undecided
+    pixels'), a camera too coarse for the lattice at every pixel in the first; each map and colour image is the
+    one `depth` gives that camera alone (up to MLP batches of other sizes rounding otherwise)."""
+    from occupancy import render
+
+    _, engine = shipped
+    encoded = engine.encode(_sources(scene, 3))
+    head, other_pose = (scene.camera(scene.find("head_rgbd", pose)[0]) for pose in (7, 3))
+    static = scene.camera(sorted(n for n in scene.cameras if scene.cameras[n].role == "static_rgbd")[0])
+    coarse = head.resized(head.width // 4, head.height // 4)
+    cameras, rgb = [head, coarse, other_pose, static], [False, True, False, False]
+    assert [engine.depth_lattice(c) for c in cameras] == [True, False, True, False]
+    alone = [engine.depth(encoded, c, rgb=r) for c, r in zip(cameras, rgb, strict=True)]
+    marches = []
+    march = render.AlphaGridMarch.march
+    monkeypatch.setattr(render.AlphaGridMarch, "march", lambda self, *a, **k: marches.append(1) or march(self, *a, **k))
+    together = engine.depth_maps(encoded, cameras, rgb)
+    assert len(marches) == 2
+    for a, t in zip(alone, together, strict=True):
+        assert a.depth_m.shape == t.depth_m.shape and np.isfinite(t.depth_m).sum() > 100
+        same = (a.depth_m == t.depth_m) | (np.isnan(a.depth_m) & np.isnan(t.depth_m))
+        assert same.mean() >= 0.999
+        assert (a.rgb is None) == (t.rgb is None)
+        if a.rgb is not None:
+            assert np.abs(a.rgb.astype(int) - t.rgb.astype(int)).max() <= 1
+
+
 def test_colour_renders_only_the_samples_that_can_show_and_matches_every_sample_rendered(shipped, scene):
     """`rgb: true` against the colour of every ray sample through the full MLP (`render_rays`, the eval's): the
     samples the depth march takes as empty and those of weight below RGB_MIN_WEIGHT left out change a pixel by a
