@@ -54,7 +54,12 @@ from occupancy.formats import PointCloud2, octomap_available, octomap_bt, octoma
 from occupancy.grid import GridError, WorkspaceGrid
 from occupancy.images import ImageError, decode_passes, decode_rgb, inspect_image
 from occupancy.limits import EngineLimits
-from occupancy.model.cost_volume import compile_cost_volume, cost_volume_channels, cost_volume_numpy
+from occupancy.model.cost_volume import (
+    compile_cost_volume,
+    cost_volume_channels,
+    cost_volume_numpy,
+    point_colour_channels,
+)
 from occupancy.model.network import SourceViews, prepare_views
 from occupancy.model.renderer import DensityMLP, FrozenField, NeuralField
 from occupancy.model_files import (
@@ -191,6 +196,9 @@ class EncodedScene:
     deadline: Deadline = NO_DEADLINE  # checked at stage and chunk boundaries (DeadlineExceeded)
     pose_refinement: PoseRefinement | None = None  # what refining the source poses did, when asked
     source_indices: tuple[int, ...] = ()  # the given views `views` holds (OccupancyEngine.encode), in order
+    # (nx * ny * nz, K) float32: the MLP's colour columns at the neural volume's voxel centres, from the cost volume
+    # (`OccupancyEngine.voxel_colour_columns`); None where the model's columns are not among the cost volume's
+    voxel_colours: np.ndarray | None = None
 
     @property
     def cameras(self) -> list[Camera]:
@@ -391,7 +399,15 @@ class OccupancyEngine:
         model size, projection (V, 3, 4) in their pixels, image_size (V, 2) as (W, H) -> the neural volume
         (1, volume_channels, nx, ny, nz); the cost volume in one compiled pass (`cost_volume_numpy`), then the
         graph's U-Net."""
-        cost = cost_volume_numpy(
+        return self.unet.run(None, {self.unet_input_name: self.cost_volume(features, images, projection, image_size)})[
+            0
+        ]
+
+    def cost_volume(
+        self, features: np.ndarray, images: np.ndarray, projection: np.ndarray, image_size: np.ndarray
+    ) -> np.ndarray:
+        """The cost volume (1, cost_volume_channels, nx, ny, nz) float32 of `neural_volume`'s inputs."""
+        return cost_volume_numpy(
             features,
             images,
             projection,
@@ -400,7 +416,33 @@ class OccupancyEngine:
             self.workspace.shape,
             self.cost_volume_max_views,
         )
-        return self.unet.run(None, {self.unet_input_name: cost})[0]
+
+    @property
+    def voxel_colour_width(self) -> int | None:
+        """How many colour columns the renderer MLP reads, where the cost volume holds them at its voxels
+        (`voxel_colour_columns`): 0 for a model that reads no colours; None for other columns (more taps, the
+        view share)."""
+        field = self.field
+        if not field.point_colours:
+            return 0
+        if field.point_colour_patch_px != 0 or field.point_colour_share_of > 0:
+            return None
+        return point_colour_channels()
+
+    def voxel_colour_columns(self, cost: np.ndarray) -> np.ndarray | None:
+        """The renderer MLP's colour columns at the centres of the cost volume's voxels (nx * ny * nz, K) float32,
+        C order, read from `cost` (1, 2 (C + 3) + 2, nx, ny, nz): with one tap and no view share,
+        `point_colour_stats` at a point is the masked mean and variance of the views' RGB there, which the cost
+        volume holds for its voxels by the same projection, bilinear rule and sums (K = 0 for a model that reads no
+        colours). None for other colour columns (more taps, the view share)."""
+        n = int(np.prod(self.workspace.shape))
+        if self.voxel_colour_width is None:
+            return None
+        if self.voxel_colour_width == 0:
+            return np.zeros((n, 0), np.float32)
+        c = (cost.shape[1] - 2) // 2 - 3  # feature channels; the RGB mean follows them, the variances start at C + 3
+        rgb = [c, c + 1, c + 2, 2 * c + 3, 2 * c + 4, 2 * c + 5]
+        return np.ascontiguousarray(cost[0, rgb].reshape(len(rgb), n).T)
 
     # ---- source views ----
 
@@ -425,7 +467,9 @@ class OccupancyEngine:
     ) -> EncodedScene:
         """Undistort/resize the views to the model size, with `pose_prior` refine their poses from the images
         (`pose_refinement`), run encoder.onnx and `neural_volume` once. The returned scene carries `deadline` into
-        every later output.
+        every later output. The scene keeps the cost volume's colour columns at its voxels
+        (`voxel_colour_columns`, 0.4 MB for the shipped model), which the coarsest alpha level reads instead of
+        lookups, in a cached scene as in a request's, so that both answer alike.
 
         Every view is checked, but a scene is built from at most `scene_views` of them: with more, from the
         `camera.most_spread_views` around the workspace centre (the scene's `source_indices`). The shipped
@@ -461,7 +505,9 @@ class OccupancyEngine:
             features = self.encoder.run(None, {"images": (images - self.mean) / self.std})[0]
         deadline.check("volume")
         with _Timer(timing, "volume"):
-            volume = self.neural_volume(features, images, sv.projection.numpy(), sv.image_size.numpy())
+            cost = self.cost_volume(features, images, sv.projection.numpy(), sv.image_size.numpy())
+            volume = self.unet.run(None, {self.unet_input_name: cost})[0]
+            colours = self.voxel_colour_columns(cost)
         return EncodedScene(
             torch.from_numpy(volume),
             sv,
@@ -469,13 +515,15 @@ class OccupancyEngine:
             deadline=deadline,
             pose_refinement=refinement,
             source_indices=tuple(source_indices),
+            voxel_colours=colours,
         )
 
     def scene_nbytes_estimate(self, n_views: int) -> int:
         """`scene_nbytes` of a scene of `n_views` views, known before encoding: the float32 volume (channels x
-        the cost-volume grid) and per view an RGB float32 image at the model's size, its 3x4 projection and size."""
+        the cost-volume grid) and its voxels' colour columns (`voxel_colour_columns`), and per view an RGB float32
+        image at the model's size, its 3x4 projection and size."""
         channels = int(self.manifest["model_config"]["volume_channels"])
-        volume = 4 * channels * int(np.prod(self.workspace.shape))
+        volume = 4 * (channels + (self.voxel_colour_width or 0)) * int(np.prod(self.workspace.shape))
         per_view = 4 * (3 * self.image_width * self.image_height + 12 + 2)
         return volume + n_views * per_view
 
@@ -560,10 +608,17 @@ class OccupancyEngine:
 
     def seen_alpha(self, scene: EncodedScene, grid: WorkspaceGrid) -> tuple[torch.Tensor, torch.Tensor]:
         """The MLP at every voxel centre a source view sees: alpha (nx, ny, nz) float32 (0 where unseen) and the
-        frustum view count (nx, ny, nz) int."""
+        frustum view count (nx, ny, nz) int. On the neural volume's own grid, the MLP's input rows come from its
+        voxels and the cost volume's colour columns (`FrozenField.alpha_at_voxels`) instead of lookups."""
         seen = self.view_count(scene, grid)
-        alpha = torch.zeros(grid.shape)
-        alpha[seen > 0] = self.alpha_at(scene, _centers_where(grid, seen > 0))
+        if scene.voxel_colours is not None and grid == self.workspace:  # the neural volume's own voxels, all of them
+            scene.deadline.check("renderer")
+            scene.mlp_points += grid.num_voxels
+            alpha = self.frozen.alpha_at_voxels(scene.volume, self.cost_volume_centers, scene.voxel_colours)
+            alpha = alpha.view(grid.shape).masked_fill(seen == 0, 0.0)
+        else:
+            alpha = torch.zeros(grid.shape)
+            alpha[seen > 0] = self.alpha_at(scene, _centers_where(grid, seen > 0))
         return alpha, seen
 
     def alpha_grid(
@@ -1221,10 +1276,11 @@ def _nbytes(obj, depth: int = 0) -> int:
 
 
 def scene_nbytes(scene: EncodedScene) -> int:
-    """What a cached scene holds for good: the neural volume and the source views (images at the model's size,
-    projections), measured from the tensors."""
+    """What a cached scene holds for good: the neural volume, its voxels' colour columns and the source views
+    (images at the model's size, projections), measured from the arrays."""
     v = scene.views
-    return _nbytes(scene.volume) + _nbytes(v.images) + _nbytes(v.projection) + _nbytes(v.image_size)
+    held = (scene.volume, scene.voxel_colours, v.images, v.projection, v.image_size)
+    return sum(_nbytes(x) for x in held)
 
 
 def scene_cache_nbytes(scene: EncodedScene) -> int:

@@ -21,6 +21,7 @@ from occupancy.engine import (
     SourceView,
     camera_from_request,
     decode_image,
+    scene_nbytes,
 )
 from occupancy.limits import EngineLimits
 from occupancy.model import load_checkpoint
@@ -595,6 +596,25 @@ def test_engine_serves_a_model_that_reads_the_source_colours(tmp_path, scene, co
     cam = scene.camera(scene.find("head_rgbd", 7)[0]).resized(80, 60)
     assert engine.depth(encoded, cam, rgb=True).depth_m.shape == (60, 80)
     assert engine.voxels(encoded, encodings=("state_u8",), voxel_size=0.02).state.shape == (30, 40, 15)
+    # the cost volume holds the colour columns at its voxels for one tap without the view share, not for these
+    assert (encoded.voxel_colours is None) == bool(colour_options)
+    assert scene_nbytes(encoded) == engine.scene_nbytes_estimate(3)
+
+
+def test_alpha_at_the_volumes_voxels_reads_its_rows_from_the_volume_and_the_cost_volume(shipped, tiny_export, scene):
+    """On the neural volume's own grid (the coarsest workspace level), the MLP's input rows come from the voxels
+    and the cost volume's colour columns: the alpha of the lookups at the same centres to float rounding, for the
+    shipped model (colours at one tap) and one that reads no colours."""
+    _, engine = shipped
+    for model in (engine, OccupancyEngine(tiny_export[1], precision="fp32", onnx_precision="fp32")):
+        encoded = model.encode(_sources(scene, 3))
+        assert encoded.voxel_colours is not None and encoded.voxel_colours.shape[1] == model.voxel_colour_width
+        assert scene_nbytes(encoded) == model.scene_nbytes_estimate(3)
+        grid = model.workspace.sub_grid(voxel_size=model.workspace.voxel_size)
+        alpha, seen = model.seen_alpha(encoded, grid)
+        looked_up = model.alpha_at(encoded, torch.from_numpy(grid.centers()).float()).view(grid.shape)
+        assert (seen > 0).sum() > 1000 and (alpha[seen == 0] == 0).all()
+        assert (alpha - looked_up)[seen > 0].abs().max() <= 1e-5
 
 
 @pytest.mark.parametrize("reference", [False, True])

@@ -21,9 +21,10 @@ A = {"Authorization": f"Bearer {KEY_A}"}
 B = {"Authorization": f"Bearer {KEY_B}"}
 TTL_S = 6.0
 MAX_SCENES = 3
-# one 1-view scene holds 1.57 MB (volume 576 kB + one 384 x 216 float32 RGB view 995 kB), a 2-view scene 2.57 MB:
-# three 1-view scenes fit, two 2-view scenes fit, a 2-view pair plus one more does not, 8 views never do
-MAX_SCENE_BYTES = 5_500_000
+# one 1-view scene holds 2.00 MB (volume 576 kB, its voxels' colour columns 432 kB, one 384 x 216 float32 RGB view
+# 995 kB), a 2-view scene 3.00 MB: three 1-view scenes fit, two 2-view scenes fit, a 2-view pair plus one more does
+# not, 8 views never do
+MAX_SCENE_BYTES = 6_500_000
 PNG, CAM = synthetic_view(64, 36, seed=0)
 PNG2, CAM2 = synthetic_view(64, 36, seed=1, eye=(0.0, -0.8, 0.6))
 
@@ -85,7 +86,7 @@ def test_create_query_delete(server):
     assert r.headers["x-occupancy-instance"] == "scenes-test-1"
     assert r.headers["location"] == f"/scenes/{body['scene_id']}"
     assert body["ttl_s"] == TTL_S and body["expires_at"].endswith("Z")
-    assert 1_000_000 < body["memory_bytes"] < 2_000_000, body["memory_bytes"]
+    assert 1_500_000 < body["memory_bytes"] < 2_500_000, body["memory_bytes"]
     assert body["timing_ms"]["encoder"] > 0 and len(body["cameras"]) == 1
     sid = body["scene_id"]
     pts = [[0.0, 0.0, 0.05], [0.1, 0.1, 0.1], [1.0, 0.0, 0.0]]

@@ -330,6 +330,26 @@ class FrozenField:
         return hwc
 
     @torch.inference_mode()
+    def alpha_at_voxels(
+        self, volume: torch.Tensor, centres_world: np.ndarray, colour_columns: np.ndarray
+    ) -> torch.Tensor:
+        """alpha (nx * ny * nz,) float32 at the centres of every voxel of the volume, C order, where the trilinear
+        lookup reads the voxel itself (up to float rounding of the centre): the input rows are the voxels' channels,
+        colour_columns ((nx * ny * nz, K): the colour columns at the centres) and the normalised positions of
+        centres_world (nx * ny * nz, 3) float32 (m, world), as `alpha` would build them with its lookups."""
+        xyzc = self.volume_channels_last(volume)
+        lo, size = self.field.volume_origin.numpy(), self.field.volume_extent.numpy()
+        position = (np.asarray(centres_world, np.float32) - lo) / size * np.float32(2.0) - np.float32(1.0)
+        rows = np.concatenate([xyzc.reshape(-1, xyzc.shape[-1]), colour_columns, position], axis=1, dtype=np.float32)
+        if rows.shape[1] != self.n_inputs:
+            raise ValueError(f"the rows have {rows.shape[1]} columns, the MLP reads {self.n_inputs}")
+        out = torch.empty(len(rows), dtype=torch.float32)
+        for s in range(0, len(rows), INFERENCE_CHUNK):
+            chunk = rows[s : s + INFERENCE_CHUNK]
+            out[s : s + len(chunk)] = 1.0 - torch.exp(-self.density_of_rows(chunk, len(chunk)))
+        return out
+
+    @torch.inference_mode()
     def alpha(self, volume: torch.Tensor, points_world: torch.Tensor, views=None) -> torch.Tensor:
         """alpha (N,) float32 at world points (N, 3) of a float32 volume (1, C, nx, ny, nz) (and the source `views`
         where the field reads their colours). CPU tensors only."""
