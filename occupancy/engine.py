@@ -421,8 +421,12 @@ class OccupancyEngine:
     def voxel_colour_width(self) -> int | None:
         """How many colour columns the renderer MLP reads, where the cost volume holds them at its voxels
         (`voxel_colour_columns`): 0 for a model that reads no colours; None for other columns (more taps, the
-        view share)."""
+        view share), or where the renderer's volume box is not the cost volume's grid."""
         field = self.field
+        volume_box = (field.volume_origin.numpy(), field.volume_extent.numpy())
+        workspace_box = (self.workspace.origin, np.asarray(self.workspace.shape) * self.workspace.voxel_size)
+        if not all(np.allclose(a, b, rtol=0.0, atol=1e-6) for a, b in zip(volume_box, workspace_box, strict=True)):
+            return None  # the renderer's volume is not the cost volume's grid: its voxels are not those centres
         if not field.point_colours:
             return 0
         if field.point_colour_patch_px != 0 or field.point_colour_share_of > 0:
@@ -608,8 +612,9 @@ class OccupancyEngine:
 
     def seen_alpha(self, scene: EncodedScene, grid: WorkspaceGrid) -> tuple[torch.Tensor, torch.Tensor]:
         """The MLP at every voxel centre a source view sees: alpha (nx, ny, nz) float32 (0 where unseen) and the
-        frustum view count (nx, ny, nz) int. On the neural volume's own grid, the MLP's input rows come from its
-        voxels and the cost volume's colour columns (`FrozenField.alpha_at_voxels`) instead of lookups."""
+        frustum view count (nx, ny, nz) int. On the neural volume's own grid, the MLP runs at every voxel, its input
+        rows from the voxels and the cost volume's colour columns (`FrozenField.alpha_at_voxels`) instead of
+        lookups, and the unseen ones are set to 0."""
         seen = self.view_count(scene, grid)
         if scene.voxel_colours is not None and grid == self.workspace:  # the neural volume's own voxels, all of them
             scene.deadline.check("renderer")
@@ -627,7 +632,7 @@ class OccupancyEngine:
         """Fast alpha (nx, ny, nz) float32 and frustum view count (nx, ny, nz) int on `grid`, coarse to fine.
 
         coarse_alpha: alpha on the 2x coarser grid with the same origin, when already known (else computed with
-        the MLP at its seen voxel centres).
+        `seen_alpha` on it).
         """
         seen_count = self.view_count(scene, grid)
         coarse = WorkspaceGrid(grid.bounds_min, tuple(grid.extent_max), 2 * grid.voxel_size)
@@ -885,6 +890,8 @@ class OccupancyEngine:
         (`render.lattice_depth_maps`). One march per pass for all cameras: the MLP rounds of the march are shared."""
         rgb = [False] * len(cameras) if rgb is None else rgb
         self.validate_depth_cameras(cameras, rgb)
+        if not cameras:
+            return []
         scene.deadline.check("depth")
         with _Timer(scene.timing_ms, "depth"):
             maps = lattice_depth_maps(

@@ -500,24 +500,40 @@ def lattice_depth_maps(cameras, on_lattice, march_rays, tolerance: float) -> lis
     """z-depth maps (H, W) float64 (m; NaN: no hit) of `cameras` (`Camera`s), whose rays march_rays(origins (N, 3),
     dirs (N, 3), world) -> t_hit (N,) (m along the unit rays; NaN: no hit) marches, the rays of every camera in one
     call per pass: first at `image_lattice`'s pixels of the cameras with on_lattice[i] and at every pixel of the
-    others, then at the pixels `fill_off_lattice` leaves undecided (`tolerance`, m)."""
-    pixel_uv = [camera.pixel_grid() for camera in cameras]
+    others, then at the pixels `fill_off_lattice` leaves undecided (`tolerance`, m). The rays of one camera go to
+    the march as they come; those of several are copied into one array a camera at a time, so a pass holds at most
+    one camera's rays twice."""
     maps = [np.full((camera.height, camera.width), np.nan) for camera in cameras]
 
-    def march(pixels: list[np.ndarray]) -> None:
-        if not sum(len(p) for p in pixels):
+    def rays_of(camera, pixels: np.ndarray | None):  # pixels: flat indices, None for every pixel
+        return camera.rays(None if pixels is None else camera.pixel_grid()[pixels])
+
+    def march(pixels: list[np.ndarray | None]) -> None:
+        counts = [c.width * c.height if p is None else len(p) for c, p in zip(cameras, pixels, strict=True)]
+        marched = [i for i, n in enumerate(counts) if n]
+        if not marched:
             return
-        rays = [camera.rays(uv[p]) for camera, uv, p in zip(cameras, pixel_uv, pixels, strict=True)]
-        t_hit = np.asarray(march_rays(np.concatenate([r[0] for r in rays]), np.concatenate([r[1] for r in rays])))
-        ends = np.cumsum([len(p) for p in pixels])
-        for z, p, (_, _, z_scale), t in zip(maps, pixels, rays, np.split(t_hit, ends[:-1]), strict=True):
-            z.reshape(-1)[p] = t * z_scale
+        if len(marched) == 1:
+            origins, dirs, z_scale = rays_of(cameras[marched[0]], pixels[marched[0]])
+            z_scales = {marched[0]: z_scale}
+        else:
+            origins, dirs, z_scales, start = np.empty((sum(counts), 3)), np.empty((sum(counts), 3)), {}, 0
+            for i in marched:
+                end = start + counts[i]
+                origins[start:end], dirs[start:end], z_scales[i] = rays_of(cameras[i], pixels[i])
+                start = end
+        t_hit = np.asarray(march_rays(origins, dirs))
+        del origins, dirs
+        start = 0
+        for i in marched:
+            end = start + counts[i]
+            z = maps[i].reshape(-1)
+            z[slice(None) if pixels[i] is None else pixels[i]] = t_hit[start:end] * z_scales[i]
+            start = end
 
     march(
         [
-            np.flatnonzero(image_lattice(camera.height, camera.width))
-            if on
-            else np.arange(camera.width * camera.height)
+            np.flatnonzero(image_lattice(camera.height, camera.width)) if on else None
             for camera, on in zip(cameras, on_lattice, strict=True)
         ]
     )

@@ -601,12 +601,24 @@ def test_engine_serves_a_model_that_reads_the_source_colours(tmp_path, scene, co
     assert scene_nbytes(encoded) == engine.scene_nbytes_estimate(3)
 
 
-def test_alpha_at_the_volumes_voxels_reads_its_rows_from_the_volume_and_the_cost_volume(shipped, tiny_export, scene):
+def test_alpha_at_the_volumes_voxels_reads_its_rows_from_the_volume_and_the_cost_volume(
+    shipped, tiny_export, scene, monkeypatch
+):
     """On the neural volume's own grid (the coarsest workspace level), the MLP's input rows come from the voxels
     and the cost volume's colour columns: the alpha of the lookups at the same centres to float rounding, for the
-    shipped model (colours at one tap) and one that reads no colours."""
+    shipped model (colours at one tap) in fp32 and bf16, and one that reads no colours."""
+    from occupancy.model.renderer import FrozenField
+
     _, engine = shipped
-    for model in (engine, OccupancyEngine(tiny_export[1], precision="fp32", onnx_precision="fp32")):
+    calls = []
+    at_voxels = FrozenField.alpha_at_voxels
+    monkeypatch.setattr(FrozenField, "alpha_at_voxels", lambda *a: calls.append(1) or at_voxels(*a))
+    models = (
+        engine,
+        OccupancyEngine(DEFAULT_MODEL_DIR, precision="bf16", onnx_precision="fp32"),
+        OccupancyEngine(tiny_export[1], precision="fp32", onnx_precision="fp32"),
+    )
+    for model in models:
         encoded = model.encode(_sources(scene, 3))
         assert encoded.voxel_colours is not None and encoded.voxel_colours.shape[1] == model.voxel_colour_width
         assert scene_nbytes(encoded) == model.scene_nbytes_estimate(3)
@@ -614,7 +626,9 @@ def test_alpha_at_the_volumes_voxels_reads_its_rows_from_the_volume_and_the_cost
         alpha, seen = model.seen_alpha(encoded, grid)
         looked_up = model.alpha_at(encoded, torch.from_numpy(grid.centers()).float()).view(grid.shape)
         assert (seen > 0).sum() > 1000 and (alpha[seen == 0] == 0).all()
-        assert (alpha - looked_up)[seen > 0].abs().max() <= 1e-5
+        # inputs a float rounding apart: in bf16 an input can round to the next bf16 value
+        assert (alpha - looked_up)[seen > 0].abs().max() <= (1e-3 if model.precision == "bf16" else 1e-5)
+    assert len(calls) == len(models)  # each took the voxels' rows, not the lookups
 
 
 @pytest.mark.parametrize("reference", [False, True])

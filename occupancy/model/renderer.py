@@ -26,8 +26,9 @@ INFERENCE_CHUNK = 16384  # points per MLP batch at inference: the activations st
 FUSED_LINEAR_RELU = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
 # oneDNN's bf16 inner product needs avx512_bf16 / AMX; elsewhere it has no kernel for bf16 and raises.
 FUSED_LINEAR_RELU_BF16 = FUSED_LINEAR_RELU and torch.ops.mkldnn._is_mkldnn_bf16_supported()
-# fp32 batches up to this many rows take F.linear: oneDNN's fused kernel costs about 50 us a call more on 2 AVX2 cores
-# (64 rows: 77 against 198 us for the 3-layer head), and is faster from about 4,096 rows (16,384: 1.2 against 3.8 ms)
+# fp32 batches of fewer rows than this take F.linear: oneDNN's fused kernel costs about 50 us a call more on 2 AVX2
+# cores (64 rows: 77 against 198 us for the 3-layer head), and is faster from about 4,096 rows (16,384: 1.2 against
+# 3.8 ms)
 FUSED_MIN_ROWS_FP32 = 2049
 
 
