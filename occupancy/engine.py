@@ -399,9 +399,11 @@ class OccupancyEngine:
         model size, projection (V, 3, 4) in their pixels, image_size (V, 2) as (W, H) -> the neural volume
         (1, volume_channels, nx, ny, nz); the cost volume in one compiled pass (`cost_volume_numpy`), then the
         graph's U-Net."""
-        return self.unet.run(None, {self.unet_input_name: self.cost_volume(features, images, projection, image_size)})[
-            0
-        ]
+        return self.unet_volume(self.cost_volume(features, images, projection, image_size))
+
+    def unet_volume(self, cost: np.ndarray) -> np.ndarray:
+        """The graph's U-Net: a cost volume (`cost_volume`) -> the neural volume (1, volume_channels, nx, ny, nz)."""
+        return self.unet.run(None, {self.unet_input_name: cost})[0]
 
     def cost_volume(
         self, features: np.ndarray, images: np.ndarray, projection: np.ndarray, image_size: np.ndarray
@@ -438,7 +440,7 @@ class OccupancyEngine:
         C order, read from `cost` (1, 2 (C + 3) + 2, nx, ny, nz): with one tap and no view share,
         `point_colour_stats` at a point is the masked mean and variance of the views' RGB there, which the cost
         volume holds for its voxels by the same projection, bilinear rule and sums (K = 0 for a model that reads no
-        colours). None for other colour columns (more taps, the view share)."""
+        colours). None where `voxel_colour_width` is."""
         n = int(np.prod(self.workspace.shape))
         if self.voxel_colour_width is None:
             return None
@@ -510,7 +512,7 @@ class OccupancyEngine:
         deadline.check("volume")
         with _Timer(timing, "volume"):
             cost = self.cost_volume(features, images, sv.projection.numpy(), sv.image_size.numpy())
-            volume = self.unet.run(None, {self.unet_input_name: cost})[0]
+            volume = self.unet_volume(cost)
             colours = self.voxel_colour_columns(cost)
         return EncodedScene(
             torch.from_numpy(volume),
