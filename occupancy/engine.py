@@ -294,7 +294,7 @@ class OccupancyEngine:
         )
         manifest_path = self.model_dir / "manifest.json"
         model_config = ModelConfig.from_dict(self.manifest["model_config"], f"{manifest_path}: model_config")
-        self.workspace_centre = (np.asarray(self.workspace.bounds_min) + np.asarray(self.workspace.bounds_max)) / 2
+        self.workspace_centre = self.workspace.centre
         self.cost_volume_centers = self.workspace.centers().astype(np.float32)  # the voxels of OccupancyNet.grid
         self.cost_volume_max_views = model_config.max_views  # the view-count channel is a share of it
         volume_file = self.model_dir / self.onnx_files["volume.onnx"]

@@ -86,6 +86,11 @@ class WorkspaceGrid:
         return nx * ny * nz
 
     @property
+    def centre(self) -> np.ndarray:
+        """(3,) the centre of the box bounds_min .. bounds_max (m, world)."""
+        return (np.asarray(self.bounds_min, dtype=np.float64) + np.asarray(self.bounds_max, dtype=np.float64)) / 2
+
+    @property
     def extent_max(self) -> np.ndarray:
         """Max corner (3,) of the last voxel (>= bounds_max)."""
         return self.origin + np.asarray(self.shape) * self.voxel_size

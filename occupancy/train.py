@@ -210,9 +210,7 @@ class TrainSampler:
             target = str(self.rng.choice(scene.find("head_rgbd")) if pick == "head" else pick)
         served = self.options.served_views
         if served and len(sources) > served:
-            centre = self.workspace_centre
-            if centre is None:
-                centre = (np.asarray(scene.grid.bounds_min) + np.asarray(scene.grid.bounds_max)) / 2
+            centre = scene.grid.centre if self.workspace_centre is None else self.workspace_centre
             sources = [sources[i] for i in most_spread_views([scene.camera(n) for n in sources], centre, served)]
         errors = None
         max_m, max_deg = self.options.augment_pose_error_m, self.options.augment_pose_error_deg
@@ -795,7 +793,7 @@ def train(
         tcfg,
         tcfg.seed * 1000 + rank + 7919 * start,
         anchor_scenes=frozenset(anchor_scenes),
-        workspace_centre=(np.asarray(mcfg.bounds_min) + np.asarray(mcfg.bounds_max)) / 2,
+        workspace_centre=net.grid.centre,
     )
     gen = torch.Generator().manual_seed(tcfg.seed * 1000 + rank + 7919 * start)
     saved_rngs = ckpt.get("rng_per_rank") if ckpt_path.exists() else None

@@ -290,3 +290,9 @@ def test_ray_intersect_on_a_face_is_finite(grid):
 def test_ray_intersect_accepts_lists(grid):
     t_near, t_far, hit = grid.ray_intersect([[-1.0, 0.0, 0.1]], [[1.0, 0.0, 0.0]])
     assert hit[0] and t_near[0] == pytest.approx(0.7) and t_far[0] == pytest.approx(1.3)
+
+
+def test_centre_is_the_middle_of_the_box_not_of_the_rounded_up_grid():
+    grid = WorkspaceGrid((-0.3, -0.4, 0.0), (0.3, 0.4, 0.3), 0.07)  # 0.07 divides no side: the grid reaches past
+    np.testing.assert_allclose(grid.centre, (0.0, 0.0, 0.15))
+    assert (grid.extent_max > np.asarray(grid.bounds_max)).all()
