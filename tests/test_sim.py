@@ -199,6 +199,50 @@ def test_mug_interior_stays_free():
     assert occ[wall].mean() > 0.5
 
 
+@pytest.mark.parametrize("mesh_file", ["objects/mug.obj", "lego/lego.obj", "random_urdfs/123/123.obj"])
+def test_mesh_voxelisation_gives_trimeshs_voxels(mesh_file, tmp_path, monkeypatch):
+    """The compiled subdivision marks the voxels trimesh's voxelize_subdivide marks, and the filled occupancy is
+    trimesh's voxelized().fill() (at a coarser pitch than the simulator's, for time)."""
+    pytest.importorskip("pybullet")
+    import trimesh
+
+    from occupancy.sim import objects as so
+    from occupancy.sim.surface_voxels import surface_voxels
+
+    per_extent = 32
+    md = so.mesh_asset(mesh_file)
+    mesh = trimesh.Trimesh(md.vertices, md.faces, process=True)
+    expected = mesh.voxelized(1.0 / per_extent)
+    surface, origin_index = surface_voxels(mesh.vertices, mesh.faces, 1.0 / per_extent)
+    np.testing.assert_array_equal(surface, expected.matrix)
+    np.testing.assert_array_equal(origin_index / per_extent, expected.transform[:3, 3])
+    monkeypatch.setenv(so.FINE_OCCUPANCY_CACHE_ENV, str(tmp_path))
+    monkeypatch.setattr(so, "MESH_VOXELS_PER_EXTENT", per_extent)
+    so.mesh_fine_occupancy.cache_clear()
+    try:
+        matrix, origin, pitch = so.mesh_fine_occupancy(mesh_file)
+    finally:
+        so.mesh_fine_occupancy.cache_clear()
+    filled = expected.fill()
+    assert pitch == 1.0 / per_extent and matrix.sum() > surface.sum()
+    np.testing.assert_array_equal(matrix, filled.matrix)
+    np.testing.assert_array_equal(origin, filled.transform[:3, 3])
+
+
+def test_mesh_voxelisation_refuses_a_mesh_its_rounds_cannot_refine():
+    import trimesh
+
+    from occupancy.sim.surface_voxels import surface_voxels
+
+    triangle = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]), np.array([[0, 1, 2]])
+    with pytest.raises(ValueError, match="max_iter"):
+        trimesh.Trimesh(*triangle).voxelized(0.01, max_iter=3)
+    with pytest.raises(ValueError, match="max_iter"):
+        surface_voxels(*triangle, 0.01, max_iter=3)
+    surface, _ = surface_voxels(*triangle, 0.25, max_iter=4)  # the long edge needs 4 rounds to reach 0.125
+    np.testing.assert_array_equal(surface, trimesh.Trimesh(*triangle).voxelized(0.25, max_iter=4).matrix)
+
+
 def test_mesh_voxelisation_is_cached_on_disk(tmp_path, monkeypatch):
     pytest.importorskip("pybullet")
     from occupancy.sim import objects as so

@@ -18,9 +18,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from scipy import ndimage
 
 from occupancy.data import write_rgb
 from occupancy.grid import WorkspaceGrid
+from occupancy.sim.surface_voxels import surface_voxels
 
 # name -> (kind, weight). Primitives sum to 0.7, meshes to 0.3.
 OBJECT_TYPES: dict[str, tuple[str, float]] = {
@@ -431,10 +433,10 @@ def fine_occupancy_cache_dir() -> Path:
 def mesh_fine_occupancy(mesh_file: str) -> tuple[np.ndarray, np.ndarray, float]:
     """Solid occupancy of a normalised mesh asset: (matrix (a, b, c) bool, centre of voxel [0,0,0] (3,), pitch).
 
-    trimesh's surface voxelisation at `1 / MESH_VOXELS_PER_EXTENT`, then fill(): only cavities enclosed by the
-    surface are filled, so a mug's open interior stays free. A few seconds per asset (up to 10 s), so the result
-    is kept per process and on disk (`fine_occupancy_cache_dir`), keyed by the asset's bytes, the pitch and the
-    trimesh version; a missing, unreadable or unwritable cache only costs the computation.
+    trimesh's surface voxelisation at `1 / MESH_VOXELS_PER_EXTENT` (`surface_voxels`: the same voxels, faster), then
+    its fill (scipy's binary_fill_holes): only cavities enclosed by the surface are filled, so a mug's open interior
+    stays free. The result is kept per process and on disk (`fine_occupancy_cache_dir`), keyed by the asset's
+    bytes, the pitch and the trimesh version; a missing, unreadable or unwritable cache only costs the computation.
     """
     import trimesh
 
@@ -451,8 +453,8 @@ def mesh_fine_occupancy(mesh_file: str) -> tuple[np.ndarray, np.ndarray, float]:
         pass
     md = mesh_asset(mesh_file)
     m = trimesh.Trimesh(md.vertices, md.faces, process=True)
-    vox = m.voxelized(pitch).fill()
-    matrix, origin = np.asarray(vox.matrix, bool), np.asarray(vox.transform[:3, 3], float)
+    surface, origin_index = surface_voxels(m.vertices, m.faces, pitch)
+    matrix, origin = ndimage.binary_fill_holes(surface), origin_index * pitch
     partial = None
     try:
         cached.parent.mkdir(parents=True, exist_ok=True)
