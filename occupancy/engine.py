@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import io
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -224,6 +225,12 @@ def _loaded(path: Path, load):
         raise
     except Exception as e:  # noqa: BLE001 - onnxruntime's, onnx's and torch's load errors share no base class
         raise ModelFileError(path, f"does not load ({type(e).__name__}: {str(e)[:300]})") from None
+
+
+def _is_workspace_level(voxel_size: float) -> bool:
+    """Whether `voxel_size` (m) is one of WORKSPACE_LEVELS, up to float rounding (math.isclose: np.isclose costs
+    about 20 us a call)."""
+    return any(math.isclose(voxel_size, level, rel_tol=1e-5, abs_tol=1e-8) for level in WORKSPACE_LEVELS)
 
 
 def _centers_where(grid: WorkspaceGrid, mask: torch.Tensor) -> torch.Tensor:
@@ -663,7 +670,7 @@ class OccupancyEngine:
         if key not in scene.cache:
             grid = self.workspace.sub_grid(voxel_size=voxel_size)
             coarser = 2 * voxel_size
-            if any(np.isclose(coarser, level) for level in WORKSPACE_LEVELS):
+            if _is_workspace_level(coarser):
                 alpha, seen = self.alpha_grid(scene, grid, self.workspace_alpha(scene, coarser)[0])
             else:
                 alpha, seen = self.seen_alpha(scene, grid)
@@ -673,8 +680,7 @@ class OccupancyEngine:
     def fast_alpha(self, scene: EncodedScene, grid: WorkspaceGrid) -> tuple[torch.Tensor, torch.Tensor]:
         """alpha_grid on `grid`, from the request's cache when it is the whole workspace at a cached level; voxels
         whose centres lie beyond the workspace (`beyond_workspace`) unseen, alpha 0."""
-        is_level = any(np.isclose(grid.voxel_size, level) for level in WORKSPACE_LEVELS)
-        if is_level and grid == self.workspace.sub_grid(voxel_size=grid.voxel_size):
+        if _is_workspace_level(grid.voxel_size) and grid == self.workspace.sub_grid(voxel_size=grid.voxel_size):
             alpha, seen, _ = self.workspace_alpha(scene, grid.voxel_size)
             return alpha, seen
         return self.unseen_beyond_workspace(grid, *self.alpha_grid(scene, grid))

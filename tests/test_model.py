@@ -9,7 +9,6 @@ from occupancy.config import ModelConfig, load_config
 from occupancy.model import build_model
 from occupancy.model.cost_volume import (
     cost_volume_numpy,
-    images_channels_last,
     mlp_input_rows,
     point_colour_channels,
     point_colour_stats,
@@ -347,11 +346,7 @@ def test_compiled_mlp_rows_are_the_fields_features_and_position(tiny_net, tiny_c
         pos = field.normalized_position(points)
         expected = torch.cat([field.point_features(volume, pos, points, views), pos], dim=-1).numpy()
     xyzc = np.ascontiguousarray(volume[0].permute(1, 2, 3, 0).numpy())
-    colour_args = (
-        (images_channels_last(views.images.numpy()), views.projection.numpy(), views.image_size.numpy())
-        if colours
-        else ()
-    )
+    colour_args = (views.images.numpy(), views.projection.numpy(), views.image_size.numpy()) if colours else ()
     rows = mlp_input_rows(
         points.numpy(),
         xyzc,

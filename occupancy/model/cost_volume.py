@@ -304,9 +304,9 @@ def _mlp_rows_at(
     (nx, ny, nz, C) channels-last over the box lo (3,) + size (3,) (grid_sample's trilinear rule, border padding,
     align_corners=False),
     then with V > 0 views `point_colour_stats`' columns at the K pixel offsets `taps` (K, 2), then the position
-    normalised to [-1, 1] over the box. images (V, H * W * 3) flat channels-last (a tap's 3 colours side by side)
-    with image_hw their (H, W), projection (V, 3, 4) in pixels of the (W, H) of image_size (V, 2). float32
-    throughout, in the torch path's order of operations."""
+    normalised to [-1, 1] over the box. images (V, 3, H * W) flat per channel with image_hw their (H, W),
+    projection (V, 3, 4) in pixels of the (W, H) of image_size (V, 2). float32 throughout, in the torch path's order
+    of operations."""
     nx, ny, nz, n_ch = volume.shape
     flat = volume.reshape(-1)
     n_views, n_taps = projection.shape[0], taps.shape[0]
@@ -364,9 +364,9 @@ def _mlp_rows_at(
                     gu = (two * (u_px + taps[k, 0]) + one) / size_u - one
                     gv = (two * (v_px + taps[k, 1]) + one) / size_v - one
                     _bilinear_taps(((gu + one) * iw - one) / two, ((gv + one) * ih - one) / two,
-                                   image_hw[0], image_hw[1], 3, offsets, weights)  # fmt: skip
+                                   image_hw[0], image_hw[1], 1, offsets, weights)  # fmt: skip
                     for c in range(3):
-                        samples[v, c * n_taps + k] = _tap_sum(image, offsets, weights, c)
+                        samples[v, c * n_taps + k] = _tap_sum(image[c], offsets, weights, 0)
             denom = max(count, one)
             for s in range(n_stats):  # masked_mean_var's sums, in its order of views
                 total = zero
@@ -395,7 +395,7 @@ def mlp_input_rows(
     volume_xyzc: np.ndarray,
     lo: np.ndarray,
     size: np.ndarray,
-    images_hwc: np.ndarray | None = None,
+    images: np.ndarray | None = None,
     projection: np.ndarray | None = None,
     image_size: np.ndarray | None = None,
     patch_px: float = 0.0,
@@ -404,12 +404,12 @@ def mlp_input_rows(
 ) -> np.ndarray:
     """The renderer MLP's input rows at world points (N, 3), in one compiled pass (`compiled.run_in_parts`): the
     trilinear features of the neural volume as `NeuralField.sample_volume` reads them, from its channels-last copy
-    volume_xyzc (nx, ny, nz, C) over the box lo + size (m, world); with images_hwc (V, H, W, 3) in [0, 1] (the
-    source images channels-last, `images_channels_last`), projection (V, 3, 4) and image_size (V, 2),
+    volume_xyzc (nx, ny, nz, C) over the box lo + size (m, world); with images (V, 3, H, W) in [0, 1] (the source
+    images), projection (V, 3, 4) and image_size (V, 2),
     `point_colour_stats(patch_px, share_of_views)`; then the position normalised to [-1, 1] -> (N, C [+ colour
     columns] + 3) float32, the first N rows of `rows` where given."""
-    colours = images_hwc is not None
-    n_views = len(images_hwc) if colours else 0
+    colours = images is not None
+    n_views = len(images) if colours else 0
     taps = np.array(point_colour_taps(patch_px) if colours else np.zeros((0, 2)), np.float32).reshape(-1, 2)
     n_cols = volume_xyzc.shape[3] + (point_colour_channels(patch_px, share_of_views > 0) if colours else 0) + 3
     points = np.ascontiguousarray(points_world, np.float32)
@@ -417,14 +417,14 @@ def mlp_input_rows(
     if out.shape[0] < len(points) or out.shape[1] != n_cols or out.dtype != np.float32 or not out.flags.c_contiguous:
         raise ValueError(f"rows must be C-contiguous float32 (>= {len(points)}, {n_cols}), got {out.dtype} {out.shape}")
     if colours:
-        if images_hwc.ndim != 4 or images_hwc.shape[3] != 3:
-            raise ValueError(f"images_hwc must be (V, H, W, 3), got {images_hwc.shape}")
-        images_flat = np.ascontiguousarray(images_hwc, np.float32).reshape(n_views, -1)
-        image_hw = np.array(images_hwc.shape[1:3], np.int64)
+        if images.ndim != 4 or images.shape[1] != 3:
+            raise ValueError(f"images must be (V, 3, H, W), got {images.shape}")
+        images_flat = np.ascontiguousarray(images, np.float32).reshape(n_views, 3, -1)
+        image_hw = np.array(images.shape[2:4], np.int64)
         projection = np.ascontiguousarray(projection, np.float32)
         image_size = np.ascontiguousarray(image_size, np.float32)
     else:
-        images_flat, image_hw = np.zeros((0, 3), np.float32), np.ones(2, np.int64)
+        images_flat, image_hw = np.zeros((0, 3, 1), np.float32), np.ones(2, np.int64)
         projection, image_size = np.zeros((0, 3, 4), np.float32), np.zeros((0, 2), np.float32)
     run_in_parts(
         _mlp_rows_at,
@@ -445,11 +445,6 @@ def mlp_input_rows(
     return out[: len(points)]
 
 
-def images_channels_last(images: np.ndarray) -> np.ndarray:
-    """Source images (V, 3, H, W) -> the contiguous float32 (V, H, W, 3) copy `mlp_input_rows` reads."""
-    return np.ascontiguousarray(np.asarray(images, np.float32).transpose(0, 2, 3, 1))
-
-
 def compile_cost_volume() -> None:
     """Compile `_cost_volume_at` and `_mlp_rows_at` (a few seconds, once per process) on a one-voxel volume, so that a
     server's first request does not pay for them."""
@@ -458,7 +453,7 @@ def compile_cost_volume() -> None:
         np.zeros((1, 1, 1, 1), np.float32),
         np.zeros(3, np.float32),
         np.ones(3, np.float32),
-        np.zeros((1, 2, 2, 3), np.float32),
+        np.zeros((1, 3, 2, 2), np.float32),
         np.array([[[1.0, 0.0, 1.0, 0.0], [0.0, 1.0, 1.0, 0.0], [0.0, 0.0, 1.0, 0.0]]], np.float32),
         np.array([[2.0, 2.0]], np.float32),
     )

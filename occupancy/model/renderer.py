@@ -13,7 +13,6 @@ from torch import nn
 from occupancy.config import ModelConfig
 from occupancy.grid import WorkspaceGrid
 from occupancy.model.cost_volume import (
-    images_channels_last,
     mlp_input_rows,
     point_colour_channels,
     point_colour_names,
@@ -290,7 +289,6 @@ class FrozenField:
         self.sigma = (mlp.sigma.weight.detach().to(dtype).contiguous(), mlp.sigma.bias.detach().to(dtype))
         self.n_inputs = mlp.in_channels
         self._channels_last: tuple[torch.Tensor, np.ndarray] | None = None  # the last volume and its copy
-        self._images_last: tuple[torch.Tensor, np.ndarray] | None = None  # the last source images and their copy
 
     def density(self, features: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
         """features (N, C) float32, position (N, 3) in [-1, 1] -> sigma (N,) float32 >= 0."""
@@ -319,16 +317,6 @@ class FrozenField:
         xyzc = np.ascontiguousarray(volume[0].detach().float().permute(1, 2, 3, 0).numpy())
         self._channels_last = (volume, xyzc)
         return xyzc
-
-    def images_channels_last(self, images: torch.Tensor) -> np.ndarray:
-        """The float32 (V, H, W, 3) copy of source images (V, 3, H, W) that `mlp_input_rows` reads, made once per
-        images tensor (the last one is kept; a scene's images are not changed in place once prepared)."""
-        cached = self._images_last
-        if cached is not None and cached[0] is images:
-            return cached[1]
-        hwc = images_channels_last(images.detach().numpy())
-        self._images_last = (images, hwc)
-        return hwc
 
     @torch.inference_mode()
     def alpha_at_voxels(
@@ -359,7 +347,7 @@ class FrozenField:
             raise ValueError("this field reads the source views' colours at every point: pass the source views")
         xyzc = self.volume_channels_last(volume)
         colours = (
-            (self.images_channels_last(views.images), views.projection.numpy(), views.image_size.numpy())
+            (views.images.detach().numpy(), views.projection.numpy(), views.image_size.numpy())
             if field.point_colours
             else ()
         )
