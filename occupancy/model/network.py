@@ -54,8 +54,9 @@ def prepare_views(
     to the window of its image that holds the box (`camera.workspace_window`, at the model's aspect ratio), so that
     a far or wide-angle camera shows the box at the scale of one that frames it; a view that frames the box already
     is left whole. None: whole images."""
-    tensors, projections, model_cams = [], [], []
-    for cam, rgb in zip(cameras, images_rgb, strict=True):
+    images = torch.empty((len(cameras), 3, height, width))
+    projections, model_cams = [], []
+    for i, (cam, rgb) in enumerate(zip(cameras, images_rgb, strict=True)):
         rgb = cam.undistort_image(rgb)
         cam = cam.undistorted()
         window = None
@@ -72,11 +73,11 @@ def prepare_views(
             interp = cv2.INTER_AREA if width < cam.width else cv2.INTER_LINEAR
             rgb = cv2.resize(np.ascontiguousarray(rgb), (width, height), interpolation=interp)
             cam = cam.resized(width, height)
-        tensors.append(torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float() / 255.0)
+        images[i].copy_(torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1))  # uint8 -> float, exact
         projections.append(torch.from_numpy(cam.projection_matrix).float())
         model_cams.append(cam)
     size = torch.tensor([[width, height]] * len(cameras), dtype=torch.float32)
-    return SourceViews(torch.stack(tensors), torch.stack(projections), size, model_cams)
+    return SourceViews(images.div_(255.0), torch.stack(projections), size, model_cams)
 
 
 class OccupancyNet(nn.Module):
