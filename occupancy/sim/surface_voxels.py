@@ -1,4 +1,4 @@
-"""Surface voxelisation of a triangle mesh by edge subdivision, as trimesh's `voxelize_subdivide` computes it, in a
+"""Surface voxelisation of a triangle mesh by edge subdivision, as trimesh 5.2's `voxelize_subdivide` computes it, in a
 compiled loop over the triangles instead of whole-mesh array passes (a normalised pybullet asset at 96 voxels per
 extent: about 9 s in trimesh 5.2, a fraction of a second here).
 
