@@ -230,7 +230,7 @@ def test_mesh_voxelisation_gives_trimeshs_voxels(mesh_file, tmp_path, monkeypatc
 
 
 def test_mesh_voxelisation_refuses_a_mesh_its_rounds_cannot_refine():
-    import trimesh
+    trimesh = pytest.importorskip("trimesh")
 
     from occupancy.sim.surface_voxels import surface_voxels
 

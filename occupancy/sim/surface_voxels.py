@@ -2,8 +2,8 @@
 compiled loop over the triangles instead of whole-mesh array passes (a normalised pybullet asset at 96 voxels per
 extent: about 9 s in trimesh 5.2, a fraction of a second here).
 
-trimesh bisects every edge longer than the largest edge at its midpoint, at most `max_iter` times, and marks the
-voxel of every vertex it ends with. An edge's split and its midpoint depend on the edge alone, so each triangle can
+trimesh bisects every edge longer than pitch / edge_factor at its midpoint, in at most `max_iter` rounds, and marks
+the voxel of every vertex it ends with. An edge's split and its midpoint depend on the edge alone, so each triangle can
 be refined on its own: the same vertices come out, hence the same voxels (tests/test_sim.py holds the two equal).
 """
 
