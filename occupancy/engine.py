@@ -88,9 +88,11 @@ from occupancy_client.protocol import (
     DEFAULT_UNKNOWN_AS,
     MAX_CAMERA_DISTANCE_M,
     MAX_MAX_DISTANCE,
+    MAX_POINT_DISTANCE_M,
     MAX_VIEWS,
     MIN_ESDF_VOXEL_SIZE,
     MIN_MAX_DISTANCE,
+    MIN_THRESHOLD,
     MIN_VIEWS,
     MIN_VOXEL_SIZE,
     STATE_FREE,
@@ -225,6 +227,26 @@ def _loaded(path: Path, load):
         raise
     except Exception as e:  # noqa: BLE001 - onnxruntime's, onnx's and torch's load errors share no base class
         raise ModelFileError(path, f"does not load ({type(e).__name__}: {str(e)[:300]})") from None
+
+
+def _farthest_beyond(points: np.ndarray, limit_m: float) -> tuple[int, str] | None:
+    """(index, how far it lies) of the first of finite points (N, 3) farther than limit_m from the origin; None
+    when none is."""
+    with np.errstate(over="ignore"):  # coordinates near the float64 limit: the norm is inf, beyond any limit
+        distance = np.linalg.norm(points, axis=1)
+    far = np.flatnonzero(distance > limit_m)
+    if not len(far):
+        return None
+    i = int(far[0])
+    d = distance[i]
+    return i, f"{d:.3g} m" if np.isfinite(d) else f"over {np.abs(points[i]).max():.3g} m"
+
+
+def check_threshold(threshold: float) -> None:
+    """EngineError for an occupancy threshold outside [MIN_THRESHOLD, 1] (alpha is float32: a smaller threshold
+    would count alpha 0 as occupied)."""
+    if not (np.isfinite(threshold) and MIN_THRESHOLD <= threshold <= 1.0):
+        raise EngineError("threshold", f"must be in [{MIN_THRESHOLD:g}, 1], got {threshold}")
 
 
 def _is_workspace_level(voxel_size: float) -> bool:
@@ -794,12 +816,11 @@ class OccupancyEngine:
         encodings=(),
     ) -> WorkspaceGrid:
         """The grid `voxels` computes on; EngineError for an unknown encoding (one of VOXEL_ENCODINGS), a threshold
-        outside (0, 1], a box or voxel size `voxel_grid` refuses, or a grid octomap_bt cannot encode."""
+        outside [MIN_THRESHOLD, 1], a box or voxel size `voxel_grid` refuses, or a grid octomap_bt cannot encode."""
         unknown = [e for e in encodings if e not in VOXEL_ENCODINGS]
         if unknown:
             raise EngineError("encoding", f"unknown encoding {unknown[0]!r}; choose from {list(VOXEL_ENCODINGS)}")
-        if not (np.isfinite(threshold) and 0.0 < threshold <= 1.0):
-            raise EngineError("threshold", f"must be in (0, 1], got {threshold}")
+        check_threshold(threshold)
         grid = self.voxel_grid(bounds_min, bounds_max, voxel_size)
         if "octomap_bt" in encodings:
             self.check_octomap(grid)
@@ -895,7 +916,8 @@ class OccupancyEngine:
         pixels are fine enough (`depth_lattice`), at the pixels of `render.image_lattice` first; each other pixel
         between lattice pixels on one surface (within DEPTH_FILL_TOLERANCE_SPACINGS sample spacings) takes their
         interpolation, between misses a miss, and is marched itself otherwise; elsewhere at every pixel
-        (`render.lattice_depth_maps`). One march per pass for all cameras: the MLP rounds of the march are shared."""
+        (`render.lattice_depth_maps`). The cameras' rays march together, in calls of up to MARCH_CHUNK_RAYS rays
+        (the MLP rounds of a call are shared), with the deadline checked between cameras and calls."""
         rgb = [False] * len(cameras) if rgb is None else rgb
         self.validate_depth_cameras(cameras, rgb)
         if not cameras:
@@ -907,6 +929,7 @@ class OccupancyEngine:
                 [self.depth_lattice(c) for c in cameras],
                 self._depth_field_march(scene),
                 DEPTH_FILL_TOLERANCE_SPACINGS * self.sample_spacing,
+                lambda: scene.deadline.check("depth"),
             )
         out = [DepthResult(depth.astype(np.float32)) for depth in maps]
         for camera, result, with_rgb in zip(cameras, out, rgb, strict=True):
@@ -1018,8 +1041,7 @@ class OccupancyEngine:
 
     def check_field_options(self, threshold: float, max_distance: float, unknown_as: str) -> None:
         """EngineError for a distance field's threshold, cap or unknown-voxel policy out of range."""
-        if not (np.isfinite(threshold) and 0.0 < threshold <= 1.0):
-            raise EngineError("threshold", f"must be in (0, 1], got {threshold}")
+        check_threshold(threshold)
         self._check_max_distance(max_distance)
         if unknown_as not in UNKNOWN_POLICIES:
             raise EngineError("unknown_as", f"must be one of {list(UNKNOWN_POLICIES)}, got {unknown_as!r}")
@@ -1113,7 +1135,8 @@ class OccupancyEngine:
         return field
 
     def check_points(self, points: np.ndarray, loc: Loc | str = "points") -> np.ndarray:
-        """Query points as float64 (N, 3); EngineError at `loc` unless N x 3, finite, N <= max_points."""
+        """Query points as float64 (N, 3); EngineError at `loc` unless N x 3, finite, within MAX_POINT_DISTANCE_M of
+        the origin, N <= max_points."""
         pts = np.asarray(points, dtype=np.float64)
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise EngineError(loc, f"must be an N x 3 array, got shape {list(pts.shape)}")
@@ -1121,6 +1144,10 @@ class OccupancyEngine:
             raise EngineError(loc, f"{len(pts)} points, over the limit of {self.limits.max_points}")
         if not np.all(np.isfinite(pts)):
             raise EngineError(loc, "contains non-finite values")
+        far = _farthest_beyond(pts, MAX_POINT_DISTANCE_M)
+        if far is not None:
+            raise EngineError(loc, f"point {far[0]} lies {far[1]} from the origin, over the limit of "
+                              f"{MAX_POINT_DISTANCE_M:g} m")  # fmt: skip
         return pts
 
     def esdf_at(
@@ -1146,6 +1173,10 @@ class OccupancyEngine:
         bad = np.flatnonzero(~np.all(np.isfinite(c), axis=1))
         if len(bad):
             raise EngineError(("spheres", int(bad[0]), "center"), "must be 3 finite numbers")
+        far = _farthest_beyond(c, MAX_POINT_DISTANCE_M)
+        if far is not None:
+            raise EngineError(("spheres", far[0], "center"), f"lies {far[1]} from the origin, over the limit of "
+                              f"{MAX_POINT_DISTANCE_M:g} m")  # fmt: skip
         bad = np.flatnonzero(~(np.isfinite(r) & (r >= 0)))
         if len(bad):
             raise EngineError(("spheres", int(bad[0]), "radius"), f"must be a finite number >= 0 m, got {r[bad[0]]}")

@@ -39,7 +39,14 @@ from scipy.spatial.transform import Rotation
 from occupancy.camera import Camera
 from occupancy.deadline import NO_DEADLINE, Deadline
 from occupancy.model.network import SourceViews
-from occupancy_client.protocol import DEFAULT_POSE_SIGMA_DEG, DEFAULT_POSE_SIGMA_M, MAX_POSE_SIGMA_DEG, MAX_POSE_SIGMA_M
+from occupancy_client.protocol import (
+    DEFAULT_POSE_SIGMA_DEG,
+    DEFAULT_POSE_SIGMA_M,
+    MAX_POSE_SIGMA_DEG,
+    MAX_POSE_SIGMA_M,
+    MIN_POSE_SIGMA_DEG,
+    MIN_POSE_SIGMA_M,
+)
 
 MAX_FEATURES = 1000  # SIFT features per view
 SIFT_CONTRAST_THRESHOLD = 0.02  # OpenCV's default 0.04 finds a third as many on a 384 x 216 table scene
@@ -60,20 +67,20 @@ CONSISTENT_RATIO = 3.0  # given poses whose residual is within 3x the fit's are 
 class PosePrior:
     """The expected calibration error of every source pose: the RMS size of its position error (m) and of its
     rotation error (degrees), per view (the prior's standard deviation per axis is these over sqrt 3); ValueError
-    outside (0, MAX_POSE_SIGMA_M] and (0, MAX_POSE_SIGMA_DEG]. table_plane_world: the table top the views see,
-    the world plane n . X = d as (n_x, n_y, n_z, d) with n unit, or None."""
+    outside [MIN_POSE_SIGMA_M, MAX_POSE_SIGMA_M] and [MIN_POSE_SIGMA_DEG, MAX_POSE_SIGMA_DEG]. table_plane_world:
+    the table top the views see, the world plane n . X = d as (n_x, n_y, n_z, d) with n unit, or None."""
 
     position_m: float = DEFAULT_POSE_SIGMA_M
     rotation_deg: float = DEFAULT_POSE_SIGMA_DEG
     table_plane_world: tuple[float, float, float, float] | None = None
 
     def __post_init__(self) -> None:
-        for name, value, top in (
-            ("position_m", self.position_m, MAX_POSE_SIGMA_M),
-            ("rotation_deg", self.rotation_deg, MAX_POSE_SIGMA_DEG),
+        for name, value, bottom, top in (
+            ("position_m", self.position_m, MIN_POSE_SIGMA_M, MAX_POSE_SIGMA_M),
+            ("rotation_deg", self.rotation_deg, MIN_POSE_SIGMA_DEG, MAX_POSE_SIGMA_DEG),
         ):
-            if not (np.isfinite(value) and 0 < value <= top):
-                raise ValueError(f"PosePrior.{name}: must be in (0, {top:g}], got {value!r}")
+            if not (np.isfinite(value) and bottom <= value <= top):
+                raise ValueError(f"PosePrior.{name}: must be in [{bottom:g}, {top:g}], got {value!r}")
         if self.table_plane_world is not None:
             plane = np.asarray(self.table_plane_world, dtype=np.float64)
             if plane.shape != (4,) or not np.all(np.isfinite(plane)) or abs(np.linalg.norm(plane[:3]) - 1) > 1e-6:

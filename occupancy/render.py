@@ -496,44 +496,67 @@ def fill_off_lattice(z: np.ndarray, tolerance: float) -> np.ndarray:
     return undecided
 
 
-def lattice_depth_maps(cameras, on_lattice, march_rays, tolerance: float) -> list[np.ndarray]:
+MARCH_CHUNK_RAYS = (
+    1 << 18
+)  # rays per march call: bounds a pass's arrays (about 300 B a ray) and its time between checks
+
+
+def lattice_depth_maps(cameras, on_lattice, march_rays, tolerance: float, check=None) -> list[np.ndarray]:
     """z-depth maps (H, W) float64 (m; NaN: no hit) of `cameras` (`Camera`s), whose rays march_rays(origins (N, 3),
-    dirs (N, 3), world) -> t_hit (N,) (m along the unit rays; NaN: no hit) marches, the rays of every camera in one
-    call per pass: first at `image_lattice`'s pixels of the cameras with on_lattice[i] and at every pixel of the
-    others, then at the pixels `fill_off_lattice` leaves undecided (`tolerance`, m). The rays of one camera go to
-    the march as they come; those of several are copied into one array a camera at a time, so a pass holds at most
-    one camera's rays twice."""
+    dirs (N, 3), world) -> t_hit (N,) (m along the unit rays; NaN: no hit) marches: first at `image_lattice`'s
+    pixels of the cameras with on_lattice[i] and at every pixel of the others, then at the pixels
+    `fill_off_lattice` leaves undecided (`tolerance`, m). Each pass marches the cameras' rays together, in calls of
+    at most MARCH_CHUNK_RAYS rays; `check()`, where given, runs before each camera's share of a call is built (a
+    lens model's inversion costs about 1 s per megapixel) and before each march (a deadline)."""
     maps = [np.full((camera.height, camera.width), np.nan) for camera in cameras]
 
-    def rays_of(camera, pixels: np.ndarray | None):  # pixels: flat indices, None for every pixel
-        return camera.rays(None if pixels is None else camera.pixel_grid()[pixels])
+    def rays_at(camera, flat: np.ndarray):  # the rays of the pixels at flat indices, row-major
+        uv = np.empty((len(flat), 2))
+        uv[:, 0], uv[:, 1] = flat % camera.width, flat // camera.width
+        return camera.rays(uv)
 
-    def march(pixels: list[np.ndarray | None]) -> None:
-        counts = [c.width * c.height if p is None else len(p) for c, p in zip(cameras, pixels, strict=True)]
-        marched = [i for i, n in enumerate(counts) if n]
-        if not marched:
-            return
-        if len(marched) == 1:
-            origins, dirs, z_scale = rays_of(cameras[marched[0]], pixels[marched[0]])
-            z_scales = {marched[0]: z_scale}
+    def march_batch(batch: list[tuple[int, np.ndarray]]) -> None:
+        if len(batch) == 1:  # one camera's rays go to the march as they come
+            if check is not None:
+                check()
+            origins, dirs, z_scale = rays_at(cameras[batch[0][0]], batch[0][1])
         else:
-            origins, dirs, z_scales, start = np.empty((sum(counts), 3)), np.empty((sum(counts), 3)), {}, 0
-            for i in marched:
-                end = start + counts[i]
-                origins[start:end], dirs[start:end], z_scales[i] = rays_of(cameras[i], pixels[i])
+            n = sum(len(flat) for _, flat in batch)
+            origins, dirs, z_scale, start = np.empty((n, 3)), np.empty((n, 3)), np.empty(n), 0
+            for i, flat in batch:
+                if check is not None:
+                    check()
+                end = start + len(flat)
+                origins[start:end], dirs[start:end], z_scale[start:end] = rays_at(cameras[i], flat)
                 start = end
+        if check is not None:
+            check()
         t_hit = np.asarray(march_rays(origins, dirs))
         del origins, dirs
         start = 0
-        for i in marched:
-            end = start + counts[i]
-            z = maps[i].reshape(-1)
-            z[slice(None) if pixels[i] is None else pixels[i]] = t_hit[start:end] * z_scales[i]
+        for i, flat in batch:
+            end = start + len(flat)
+            maps[i].reshape(-1)[flat] = t_hit[start:end] * z_scale[start:end]
             start = end
+
+    def march(pixels: list[np.ndarray]) -> None:  # flat pixel indices per camera
+        batch, size = [], 0
+        for i, flat in enumerate(pixels):
+            for first in range(0, len(flat), MARCH_CHUNK_RAYS):
+                piece = flat[first : first + MARCH_CHUNK_RAYS]
+                if batch and size + len(piece) > MARCH_CHUNK_RAYS:
+                    march_batch(batch)
+                    batch, size = [], 0
+                batch.append((i, piece))
+                size += len(piece)
+        if batch:
+            march_batch(batch)
 
     march(
         [
-            np.flatnonzero(image_lattice(camera.height, camera.width)) if on else None
+            np.flatnonzero(image_lattice(camera.height, camera.width))
+            if on
+            else np.arange(camera.width * camera.height)
             for camera, on in zip(cameras, on_lattice, strict=True)
         ]
     )

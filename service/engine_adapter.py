@@ -398,11 +398,11 @@ class EngineAdapter:
             setting("unknown_as", DEFAULT_UNKNOWN_AS),
             prefix,
         )
-        centers = frame.points_in(np.array([s.center for s in spec.spheres], np.float64).reshape(-1, 3))
+        centers = np.array([s.center for s in spec.spheres], np.float64).reshape(-1, 3)
         radii = np.array([s.radius for s in spec.spheres], np.float64)
-        with engine_errors(prefix):
+        with engine_errors(prefix):  # in the request's frame, before the transform
             self.engine.check_spheres(centers, radii, field_plan.max_distance)
-        return CollisionPlan(field_plan, centers, radii)
+        return CollisionPlan(field_plan, frame.points_in(centers), radii)
 
     def _points(self, points, loc: Loc, frame: FrameTransform) -> np.ndarray:
         """Points (N, 3) float64 in the workspace frame from the request's (a nested list or the array form, in the

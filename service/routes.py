@@ -501,11 +501,6 @@ def _scene_not_found(svc: ServiceState, scene_id: str) -> ApiError:
     )
 
 
-def _scene_gauges(svc: ServiceState) -> None:
-    svc.metrics.scenes_cached.set(len(svc.scenes))
-    svc.metrics.scene_memory.set(svc.scenes.memory_bytes)
-
-
 @router.post(
     "/scenes",
     tags=["scenes"],
@@ -558,7 +553,6 @@ async def _create_scene(request: Request, svc: ServiceState, ticket: Ticket, dea
         raise ApiError(500, "server", "internal error; the request id is in the server log", "internal") from None
     cameras = svc.adapter.echoes(prepared, scene)
     entry = svc.scenes.add(request.state.key_owner, scene, prepared.frame, cameras, svc.adapter.scene_nbytes(scene))
-    _scene_gauges(svc)
     timing["total"] = 1000.0 * (time.perf_counter() - t_arrival)
     request.scope["state"]["timing_ms"] = timing
     svc.metrics.observe_stages(timing)
@@ -633,10 +627,7 @@ async def _query_scene(request: Request, svc: ServiceState, ticket: Ticket, dead
                 adapter.drop_scene_cache(entry.scene)  # its grids alone would pass the memory bound
             entry.lock.release()
 
-    try:
-        return await _compute_and_answer(request, svc, ticket, deadline, compute, parse_ms, t_arrival, "scene query")
-    finally:
-        _scene_gauges(svc)
+    return await _compute_and_answer(request, svc, ticket, deadline, compute, parse_ms, t_arrival, "scene query")
 
 
 @router.delete(
@@ -652,5 +643,4 @@ async def delete_scene(request: Request, scene_id: str):
     svc = service(request)
     if not svc.scenes.delete(scene_id, request.state.key_owner):
         raise _scene_not_found(svc, scene_id)
-    _scene_gauges(svc)
     return Response(status_code=204)

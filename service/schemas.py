@@ -31,6 +31,9 @@ from occupancy_client.protocol import (
     MAX_VIEWS,
     MIN_ESDF_VOXEL_SIZE,
     MIN_MAX_DISTANCE,
+    MIN_POSE_SIGMA_DEG,
+    MIN_POSE_SIGMA_M,
+    MIN_THRESHOLD,
     MIN_VIEWS,
     MIN_VOXEL_SIZE,
     UNKNOWN_POLICIES,
@@ -58,6 +61,7 @@ Row3 = Annotated[list[FiniteFloat], Field(fail_fast=True, min_length=3, max_leng
 Row4 = Annotated[list[FiniteFloat], Field(fail_fast=True, min_length=4, max_length=4)]
 Matrix3 = Annotated[list[Row3], Field(fail_fast=True, min_length=3, max_length=3)]
 Matrix4 = Annotated[list[Row4], Field(fail_fast=True, min_length=4, max_length=4)]
+Threshold = Annotated[FiniteFloat, Field(ge=MIN_THRESHOLD, le=1)]
 
 
 class ApiModel(BaseModel):
@@ -137,9 +141,7 @@ class VoxelsSpec(ApiModel):
         description=f"edge length (m), {MIN_VOXEL_SIZE:g} .. the workspace's largest side; default: the model's native "
         "resolution",
     )
-    threshold: FiniteFloat = Field(
-        default=DEFAULT_THRESHOLD, gt=0, le=1, description="alpha at or above which a voxel is occupied"
-    )
+    threshold: Threshold = Field(default=DEFAULT_THRESHOLD, description="alpha at or above which a voxel is occupied")
     encoding: list[Literal[VOXEL_ENCODINGS]] = Field(
         default=["state_u8"],
         fail_fast=True,
@@ -180,7 +182,6 @@ JSON_MAX_COLONS = 2 * EngineLimits.max_spheres + JSON_OTHER
 
 UnknownAs = Literal[UNKNOWN_POLICIES]
 MaxDistance = Annotated[FiniteFloat, Field(ge=MIN_MAX_DISTANCE, le=MAX_MAX_DISTANCE)]
-Threshold = Annotated[FiniteFloat, Field(gt=0, le=1)]
 EsdfVoxelSize = Annotated[FiniteFloat, Field(ge=MIN_ESDF_VOXEL_SIZE)]
 
 
@@ -292,13 +293,13 @@ class PoseRefinementSpec(ApiModel):
 
     position_sigma_m: FiniteFloat = Field(
         default=DEFAULT_POSE_SIGMA_M,
-        gt=0.0,
+        ge=MIN_POSE_SIGMA_M,
         le=MAX_POSE_SIGMA_M,
         description="RMS size of each source position's error (m)",
     )
     rotation_sigma_deg: FiniteFloat = Field(
         default=DEFAULT_POSE_SIGMA_DEG,
-        gt=0.0,
+        ge=MIN_POSE_SIGMA_DEG,
         le=MAX_POSE_SIGMA_DEG,
         description="RMS angle of each source rotation's error (degrees)",
     )

@@ -23,6 +23,9 @@ class ServiceState:
         self.scenes = SceneStore(settings.max_scenes, settings.max_scene_memory_bytes, settings.scene_ttl_s)
         self.instance_id = settings.instance_id
         self.metrics = ServiceMetrics()
+        # read at every scrape, so that scenes past their TTL leave the gauges when they expire
+        self.metrics.scenes_cached.set_function(lambda: len(self.scenes))
+        self.metrics.scene_memory.set_function(lambda: self.scenes.memory_bytes)
         self.limiter = InferenceLimiter(settings.concurrency, settings.queue)
         self.adapter: EngineAdapter | None = None
         self.ready = False

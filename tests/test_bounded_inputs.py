@@ -134,6 +134,50 @@ def test_an_expired_deadline_stops_encoding(engine):
     assert err.value.stage == "preprocess"
 
 
+def test_a_deadline_passing_while_depth_rays_are_built_stops_before_the_next_camera_and_march(engine):
+    """A lens model's inversion costs about 1 s per megapixel: the deadline is checked before each camera's rays
+    and before each march, so 16 large distorted cameras stop at the check after the one that passes it."""
+    ticks = iter(range(10**6))
+    clock = lambda: float(next(ticks))  # noqa: E731 - one tick per check
+    scene = engine.encode([_view()])
+    f = _focal_for_fov(120, 560)
+    wide = Camera(_K(fx=f, fy=f, cx=280, cy=280), 560, 560, look_at(np.array([0.0, -0.9, 0.6]), np.array([0, 0, 0.1])),
+                  distortion=np.array([0.1, 0.01, 0.0, 0.0, 0.0]))  # fmt: skip
+    assert not engine.depth_lattice(wide)  # too coarse for the lattice: every pixel is marched
+    marched = []
+    march = engine.workspace_march(scene, 0.01).march
+    engine.workspace_march(scene, 0.01).march = lambda *a, **k: marched.append(len(a[0])) or march(*a, **k)
+    scene.deadline = Deadline(3.0, clock=clock)  # the third check: depth's, the first call's rays', its march's
+    with pytest.raises(DeadlineExceeded) as err:
+        engine.depth_maps(scene, [wide] * 16)
+    assert err.value.stage == "depth" and not marched
+
+
+def test_occupancy_thresholds_below_float32s_resolution_of_alpha_are_refused(engine):
+    scene = engine.encode([_view()])
+    for threshold in (1e-300, 1e-7, 0.0, 1.5):
+        with pytest.raises(EngineError) as err:
+            engine.voxels(scene, voxel_size=0.05, threshold=threshold, encodings=("occupied_points",))
+        assert err.value.field == "threshold"
+        with pytest.raises(EngineError):
+            engine.esdf(scene, voxel_size=0.05, threshold=threshold)
+    every = engine.voxels(scene, voxel_size=0.05, threshold=1e-6, encodings=("state_u8", "occupied_points"))
+    assert len(every.occupied_points) == int((every.state == 1).sum())  # unseen voxels are never occupied
+
+
+def test_query_points_and_sphere_centres_lie_within_a_bound_of_the_origin(engine):
+    scene = engine.encode([_view()])
+    alpha, inside = engine.query(scene, np.array([[0.0, 0.0, 0.1], [0.0, 9.9e5, 0.0]]))
+    assert inside.tolist() == [True, False] and alpha[1] == 0
+    with pytest.raises(EngineError, match="point 1 lies 2e\\+06 m from the origin"):
+        engine.query(scene, np.array([[0.0, 0.0, 0.1], [0.0, 2e6, 0.0]]))
+    with pytest.raises(EngineError, match="point 0 lies over 1.7e\\+308 m from the origin"):
+        engine.query(scene, np.array([[1.7e308, 1.7e308, 1.7e308]]))
+    with pytest.raises(EngineError) as err:
+        engine.check_spheres(np.array([[0.0, 0.0, 0.1], [1.7e308, 0.0, 0.0]]), np.array([0.01, 0.01]), 0.2)
+    assert err.value.loc == ("spheres", 1, "center")
+
+
 def test_a_cancelled_deadline_stops_the_next_output(engine):
     cancel = threading.Event()
     scene = engine.encode([_view()], deadline=Deadline(None, cancel))

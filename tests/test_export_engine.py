@@ -298,8 +298,9 @@ def test_depth_map_marches_its_lattice_and_fills_the_pixels_between_within_the_t
 
 def test_depth_maps_of_several_cameras_march_together_and_answer_as_each_alone(shipped, scene, monkeypatch):
     """`depth_maps` marches the rays of all its cameras in one march per pass (the lattice's, then the undecided
-    pixels'), a camera too coarse for the lattice at every pixel in the first; each map and colour image is the
-    one `depth` gives that camera alone (up to MLP batches of other sizes rounding otherwise)."""
+    pixels'), a camera too coarse for the lattice at every pixel in the first, or in calls of at most
+    MARCH_CHUNK_RAYS rays; each map and colour image is the one `depth` gives that camera alone (up to MLP batches of
+    other sizes rounding otherwise)."""
     from occupancy import render
 
     _, engine = shipped
@@ -315,13 +316,22 @@ def test_depth_maps_of_several_cameras_march_together_and_answer_as_each_alone(s
     monkeypatch.setattr(render.AlphaGridMarch, "march", lambda self, *a, **k: marches.append(1) or march(self, *a, **k))
     together = engine.depth_maps(encoded, cameras, rgb)
     assert len(marches) == 2
-    for a, t in zip(alone, together, strict=True):
+    # in calls of at most MARCH_CHUNK_RAYS rays: more marches, each within the bound, the same maps
+    sizes = []
+    monkeypatch.setattr(render, "MARCH_CHUNK_RAYS", 4096)
+    monkeypatch.setattr(
+        render.AlphaGridMarch, "march", lambda self, o, *a, **k: sizes.append(len(o)) or march(self, o, *a, **k)
+    )
+    chunked = engine.depth_maps(encoded, cameras, rgb)
+    assert len(sizes) > 2 and max(sizes) <= 4096
+    for a, t, c in zip(alone, together, chunked, strict=True):
         assert a.depth_m.shape == t.depth_m.shape and np.isfinite(t.depth_m).sum() > 100
-        same = (a.depth_m == t.depth_m) | (np.isnan(a.depth_m) & np.isnan(t.depth_m))
-        assert same.mean() >= 0.999
-        assert (a.rgb is None) == (t.rgb is None)
-        if a.rgb is not None:
-            assert np.abs(a.rgb.astype(int) - t.rgb.astype(int)).max() <= 1
+        for other in (t, c):
+            same = (a.depth_m == other.depth_m) | (np.isnan(a.depth_m) & np.isnan(other.depth_m))
+            assert same.mean() >= 0.999
+            assert (a.rgb is None) == (other.rgb is None)
+            if a.rgb is not None:
+                assert np.abs(a.rgb.astype(int) - other.rgb.astype(int)).max() <= 1
 
 
 def test_colour_renders_only_the_samples_that_can_show_and_matches_every_sample_rendered(shipped, scene):

@@ -96,7 +96,9 @@ def test_a_fit_beyond_the_prior_keeps_every_given_pose(lmr_views):
     ("kwargs", "field"),
     [
         ({"position_m": 0.0}, "position_m"),
+        ({"position_m": 5e-324}, "position_m"),  # 1 / sigma overflows: the least-squares fit would fail
         ({"position_m": 0.05}, "position_m"),
+        ({"rotation_deg": 1e-300}, "rotation_deg"),
         ({"rotation_deg": -0.1}, "rotation_deg"),
         ({"rotation_deg": float("nan")}, "rotation_deg"),
         ({"rotation_deg": 5.0}, "rotation_deg"),

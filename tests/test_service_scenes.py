@@ -175,9 +175,12 @@ def test_scoped_to_the_key_and_unknown_ids(server):
 
 
 def test_expiry(server):
+    """An expired scene answers 404, and the scene gauges stop counting it when it expires, not at the next call."""
     sid = created(server)["scene_id"]
     assert query(server, sid, {"points": [[0, 0, 0.1]]}).status_code == 200
+    assert gauge(server, "occupancy_scenes_cached") >= 1 and gauge(server, "occupancy_scene_memory_bytes") > 0
     time.sleep(TTL_S + 0.5)
+    assert gauge(server, "occupancy_scenes_cached") == 0 and gauge(server, "occupancy_scene_memory_bytes") == 0
     r = query(server, sid, {"points": [[0, 0, 0.1]]})
     assert r.status_code == 404 and r.json()["detail"][0]["field"] == "scene_id"
 

@@ -112,6 +112,8 @@ DEFAULT_UNKNOWN_AS = "occupied"
 # a state grid: free, occupied (alpha >= threshold), unknown (outside every source view's frustum)
 STATE_FREE, STATE_OCCUPIED, STATE_UNKNOWN = 0, 1, 255
 DEFAULT_THRESHOLD = 0.5  # alpha at or above which a voxel is occupied
+# the smallest threshold: below float32's resolution of alpha, alpha 0 would count as occupied
+MIN_THRESHOLD = 1e-6
 
 # ---------------------------------------------------------------- bounds every server enforces
 
@@ -119,6 +121,9 @@ MIN_VIEWS, MAX_VIEWS = 1, 8  # source views of one request; a server may allow f
 MAX_IMAGE_SIDE = 16384  # px, width and height of any camera
 MAX_DEPTH_CAMERAS = 16  # outputs.depth
 MAX_CAMERA_DISTANCE_M = 10.0  # camera centres lie within this distance of the workspace box
+# query points and sphere centres lie within this distance of their frame's origin (farther ones are nowhere near a
+# workspace, and a frame's transform of them stays finite)
+MAX_POINT_DISTANCE_M = 1e6
 MIN_VOXEL_SIZE = 0.002  # m, outputs.voxels.voxel_size
 MIN_ESDF_VOXEL_SIZE = 0.005  # m, outputs.esdf.voxel_size and outputs.collision.voxel_size
 DEFAULT_ESDF_VOXEL_SIZE = 0.01  # m
@@ -126,9 +131,9 @@ MIN_MAX_DISTANCE = 0.001  # m; every |distance| is at least half a voxel (>= 2.5
 MAX_MAX_DISTANCE = 10.0  # m; larger caps change nothing in a workspace this size
 DEFAULT_MAX_DISTANCE = 0.2  # m
 # pose_refinement: the expected calibration error of each source pose (standard deviations); it corrects a few mm
-# and tenths of a degree, not unknown poses
-DEFAULT_POSE_SIGMA_M, MAX_POSE_SIGMA_M = 0.002, 0.01
-DEFAULT_POSE_SIGMA_DEG, MAX_POSE_SIGMA_DEG = 0.3, 1.0
+# and tenths of a degree, not unknown poses; the smallest sigmas keep the poses as given (1 um, 1e-6 degrees)
+DEFAULT_POSE_SIGMA_M, MIN_POSE_SIGMA_M, MAX_POSE_SIGMA_M = 0.002, 1e-6, 0.01
+DEFAULT_POSE_SIGMA_DEG, MIN_POSE_SIGMA_DEG, MAX_POSE_SIGMA_DEG = 0.3, 1e-6, 1.0
 
 # ---------------------------------------------------------------- error locations
 
