@@ -279,7 +279,8 @@ CASES = [
         r"^outputs\.points",
     ),
     ("points_row_of_4", with_outputs(points=[[0, 0, 0, 0]]), 422, r"^outputs\.points"),
-    ("points_far_away_ok", with_outputs(points=[[1e300, -1e300, 1e300]]), 200, None),
+    ("points_far_away", with_outputs(points=[[1e300, -1e300, 1e300]]), 422, r"^outputs\.points$"),
+    ("points_far_within_the_bound_ok", with_outputs(points=[[9e5, 0, 0], [0, 0, 0.1]]), 200, None),
     # images
     ("image_bad_base64", with_view(image="@@@@"), 422, r"^views\[0\]\.image$"),
     ("image_garbage", with_view(image=b64(b"\x89PNG\r\n\x1a\n" + b"\0" * 40)), 422, r"^views\[0\]\.image$"),
