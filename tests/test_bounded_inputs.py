@@ -161,8 +161,13 @@ def test_occupancy_thresholds_below_float32s_resolution_of_alpha_are_refused(eng
         assert err.value.field == "threshold"
         with pytest.raises(EngineError):
             engine.esdf(scene, voxel_size=0.05, threshold=threshold)
-    every = engine.voxels(scene, voxel_size=0.05, threshold=1e-6, encodings=("state_u8", "occupied_points"))
-    assert len(every.occupied_points) == int((every.state == 1).sum())  # unseen voxels are never occupied
+    every = engine.voxels(
+        scene, voxel_size=0.05, threshold=1e-6, encodings=("state_u8", "alpha_f16", "occupied_points")
+    )
+    unseen = every.state == 255
+    assert unseen.any() and np.all(every.alpha[unseen] == 0)
+    # at the smallest threshold the unseen voxels' alpha 0 is not occupied: the points are the seen occupied voxels
+    assert len(every.occupied_points) == int((every.state == 1).sum()) == int((every.alpha >= 1e-6).sum())
 
 
 def test_query_points_and_sphere_centres_lie_within_a_bound_of_the_origin(engine):

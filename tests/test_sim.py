@@ -239,6 +239,11 @@ def test_mesh_voxelisation_refuses_a_mesh_its_rounds_cannot_refine():
         trimesh.Trimesh(*triangle).voxelized(0.01, max_iter=3)
     with pytest.raises(ValueError, match="max_iter"):
         surface_voxels(*triangle, 0.01, max_iter=3)
+    for bad in ((np.array([[0.0, 0.0, np.nan]] * 3), triangle[1]), (triangle[0], np.array([[0, 1, 3]]))):
+        with pytest.raises(ValueError):  # the compiled loop would read or write out of bounds
+            surface_voxels(*bad, 0.25)
+    with pytest.raises(ValueError, match="pitch"):
+        surface_voxels(*triangle, 0.0)
     surface, _ = surface_voxels(*triangle, 0.25, max_iter=4)  # the long edge needs 4 rounds to reach 0.125
     np.testing.assert_array_equal(surface, trimesh.Trimesh(*triangle).voxelized(0.25, max_iter=4).matrix)
 

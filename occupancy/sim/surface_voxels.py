@@ -105,8 +105,15 @@ def surface_voxels(
     too long, as trimesh."""
     vertices = np.ascontiguousarray(vertices, np.float64)
     faces = np.ascontiguousarray(faces, np.int64)
-    if len(vertices) == 0:
-        raise ValueError("the mesh has no vertices")
+    # the compiled loop reads and writes without bounds checks: what it indexes is checked here
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or len(vertices) == 0 or not np.all(np.isfinite(vertices)):
+        raise ValueError(f"vertices must be (N >= 1, 3) finite numbers, got shape {vertices.shape}")
+    if faces.ndim != 2 or faces.shape[1] != 3 or (len(faces) and (faces.min() < 0 or faces.max() >= len(vertices))):
+        raise ValueError(f"faces must be (F, 3) indices into the {len(vertices)} vertices")
+    if not (np.isfinite(pitch) and pitch > 0 and np.all(np.abs(vertices) / pitch < 2**62)):
+        raise ValueError(f"pitch must be a positive number at which the vertices' voxel indices fit, got {pitch}")
+    if not (isinstance(max_iter, int) and max_iter >= 0):
+        raise ValueError(f"max_iter must be an integer >= 0, got {max_iter!r}")
     hit = np.round(vertices / pitch).astype(np.int64)
     lo, hi = hit.min(axis=0), hit.max(axis=0)  # midpoints lie between their edge's ends, so within these too
     marks = np.zeros(tuple(hi - lo + 1), bool)
