@@ -229,17 +229,17 @@ def _loaded(path: Path, load):
         raise ModelFileError(path, f"does not load ({type(e).__name__}: {str(e)[:300]})") from None
 
 
-def _farthest_beyond(points: np.ndarray, limit_m: float) -> tuple[int, str] | None:
-    """(index, how far it lies) of the first of finite points (N, 3) farther than limit_m from the origin; None
-    when none is."""
+def _beyond_reach(points: np.ndarray) -> tuple[int, str] | None:
+    """(index, problem) of the first of finite points (N, 3) farther than MAX_POINT_DISTANCE_M from the origin;
+    None when none is."""
     with np.errstate(over="ignore"):  # coordinates near the float64 limit: the norm is inf, beyond any limit
         distance = np.linalg.norm(points, axis=1)
-    far = np.flatnonzero(distance > limit_m)
+    far = np.flatnonzero(distance > MAX_POINT_DISTANCE_M)
     if not len(far):
         return None
-    i = int(far[0])
-    d = distance[i]
-    return i, f"{d:.3g} m" if np.isfinite(d) else f"over {np.abs(points[i]).max():.3g} m"
+    i, d = int(far[0]), distance[far[0]]
+    how_far = f"{d:.3g} m" if np.isfinite(d) else f"over {np.abs(points[i]).max():.3g} m"
+    return i, f"lies {how_far} from the origin, over the limit of {MAX_POINT_DISTANCE_M:g} m"
 
 
 def check_threshold(threshold: float) -> None:
@@ -1144,10 +1144,9 @@ class OccupancyEngine:
             raise EngineError(loc, f"{len(pts)} points, over the limit of {self.limits.max_points}")
         if not np.all(np.isfinite(pts)):
             raise EngineError(loc, "contains non-finite values")
-        far = _farthest_beyond(pts, MAX_POINT_DISTANCE_M)
+        far = _beyond_reach(pts)
         if far is not None:
-            raise EngineError(loc, f"point {far[0]} lies {far[1]} from the origin, over the limit of "
-                              f"{MAX_POINT_DISTANCE_M:g} m")  # fmt: skip
+            raise EngineError(loc, f"point {far[0]} {far[1]}")
         return pts
 
     def esdf_at(
@@ -1173,10 +1172,9 @@ class OccupancyEngine:
         bad = np.flatnonzero(~np.all(np.isfinite(c), axis=1))
         if len(bad):
             raise EngineError(("spheres", int(bad[0]), "center"), "must be 3 finite numbers")
-        far = _farthest_beyond(c, MAX_POINT_DISTANCE_M)
+        far = _beyond_reach(c)
         if far is not None:
-            raise EngineError(("spheres", far[0], "center"), f"lies {far[1]} from the origin, over the limit of "
-                              f"{MAX_POINT_DISTANCE_M:g} m")  # fmt: skip
+            raise EngineError(("spheres", far[0], "center"), far[1])
         bad = np.flatnonzero(~(np.isfinite(r) & (r >= 0)))
         if len(bad):
             raise EngineError(("spheres", int(bad[0]), "radius"), f"must be a finite number >= 0 m, got {r[bad[0]]}")

@@ -496,9 +496,8 @@ def fill_off_lattice(z: np.ndarray, tolerance: float) -> np.ndarray:
     return undecided
 
 
-MARCH_CHUNK_RAYS = (
-    1 << 18
-)  # rays per march call: bounds a pass's arrays (about 300 B a ray) and its time between checks
+# rays per march call: bounds a pass's arrays (about 300 B a ray) and its time between checks
+MARCH_CHUNK_RAYS = 1 << 18
 
 
 def lattice_depth_maps(cameras, on_lattice, march_rays, tolerance: float, check=None) -> list[np.ndarray]:
