@@ -1242,7 +1242,11 @@ class OccupancyEngine:
             if a.max() < threshold:
                 mesh = trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64))
             else:
-                verts, faces, _, _ = marching_cubes(a, level=threshold, spacing=(grid.voxel_size,) * 3)
+                # alpha rises into the objects: "ascent" winds the faces counter-clockwise seen from outside, so
+                # their normals point out of the occupied space and a closed mesh has a positive volume
+                verts, faces, _, _ = marching_cubes(
+                    a, level=threshold, spacing=(grid.voxel_size,) * 3, gradient_direction="ascent"
+                )
                 verts = verts + grid.origin + (0.5 - 1.0) * grid.voxel_size
                 if transform is not None:
                     verts = verts @ transform[:3, :3].T + transform[:3, 3]

@@ -255,7 +255,11 @@ class OutputsSpec(ApiModel):
         description="points (N x 3, the request's frame) to query alpha at: a nested list or the array form with "
         "shape [N, 3]",
     )
-    mesh: bool = Field(default=False, description="marching-cubes mesh of alpha = 0.5 at 1 cm, binary PLY")
+    mesh: bool = Field(
+        default=False,
+        description="marching-cubes mesh of alpha = 0.5 at 1 cm, binary PLY, vertices in the request's frame; faces "
+        "wound counter-clockwise seen from outside (normals point out of the occupied space)",
+    )
     esdf: EsdfSpec | None = Field(default=None, description="a signed distance field and point queries on it")
     collision: CollisionSpec | None = Field(default=None, description="sphere clearances against a distance field")
 

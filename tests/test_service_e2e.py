@@ -272,6 +272,7 @@ def test_mesh_and_rgb(service_url, standard, http_answer):
     """The mesh is a PLY surface around the occupied voxels of the same request's grid, and the rendered colour
     image is an image of the scene (not a constant fill)."""
     trimesh = pytest.importorskip("trimesh")
+    from scipy.ndimage import map_coordinates
     from scipy.spatial import cKDTree
 
     body = json.loads(json.dumps(standard["body"]))
@@ -288,6 +289,18 @@ def test_mesh_and_rgb(service_url, standard, http_answer):
     occupied = g.index_to_world(np.argwhere(_array(http_answer.json()["voxels"]["state"]) == 1))
     distance, _ = cKDTree(occupied).query(mesh.vertices)
     assert np.mean(distance <= 0.02) > 0.99, np.percentile(distance, [50, 99])
+    # the faces point out of the objects: a closed surface encloses a positive volume near the occupied voxels',
+    # and 5 mm along a face's normal the grid is emptier than 5 mm against it
+    voxel = g.voxel_size**3
+    assert mesh.is_watertight and 0.5 * len(occupied) * voxel < mesh.volume < 1.5 * len(occupied) * voxel
+    alpha = _array(http_answer.json()["voxels"]["alpha"]).astype(np.float32)
+    along, against = (
+        map_coordinates(
+            alpha, ((mesh.triangles_center + s * mesh.face_normals - g.origin) / g.voxel_size - 0.5).T, order=1
+        )
+        for s in (0.005, -0.005)
+    )
+    assert np.mean(along < against) > 0.95, (np.median(along), np.median(against))
     rgb = _array(j["depth"][0]["rgb"])
     assert rgb.shape == (60, 80, 3) and rgb.dtype == np.uint8
     assert rgb.reshape(-1, 3).std(0).min() > 5
