@@ -342,6 +342,28 @@ def _distort_normalized(xy: np.ndarray, dist: np.ndarray) -> np.ndarray:
     return xy_d
 
 
+@compiled
+def _remap_tables(rows, K, k, width, height, steps, bits, whole, fraction):  # pragma: no cover - compiled
+    """For each pixel of the image rows `rows` of an undistorted camera with intrinsics K (3, 3) (skew
+    included), where the lens model with coefficients k (8,) puts its ray in the distorted image, as cv2.remap's
+    fixed-point map: whole (H, W, 2) int16 <- the pixel in `steps` (2**bits) steps, rounded to even as cv2 rounds,
+    shifted down by `bits`; fraction (H, W) uint16 <- its table index (v steps * `steps` + u steps). Points beyond
+    the image (or NaN, at a rational model's pole) land two pixels outside it, where cv2 reads its zero border."""
+    fx, s, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
+    for v in rows:
+        y = (v - cy) / fy
+        for u in range(width):
+            xd, yd, _, _, _, _ = _lens_model((u - cx - s * y) / fx, y, k)
+            ud, vd = fx * xd + s * yd + cx, fy * yd + cy
+            ud = ud if ud > -2.0 else -2.0  # also NaN
+            ud = ud if ud < width + 1.0 else width + 1.0
+            vd = vd if vd > -2.0 else -2.0
+            vd = vd if vd < height + 1.0 else height + 1.0
+            iu, iv = int(np.rint(ud * steps)), int(np.rint(vd * steps))
+            whole[v, u, 0], whole[v, u, 1] = iu >> bits, iv >> bits
+            fraction[v, u] = (iv & (steps - 1)) * steps + (iu & (steps - 1))
+
+
 def _undistort_normalized(xy_d: np.ndarray, dist: np.ndarray) -> np.ndarray:
     """Invert `_distort_normalized` (N, 2) (`_undistort_newton`); NaN where there is no preimage within
     UNDISTORT_TOLERANCE on the model's unfolded part around the optical axis."""
@@ -561,12 +583,30 @@ class Camera:
         return Camera(self.K, self.width, self.height, self.T_world_cam, None, self.name)
 
     def undistort_image(self, image: np.ndarray) -> np.ndarray:
-        """Remove lens distortion from an image (H, W[, C]) keeping K, with cv2."""
+        """Remove lens distortion from an image (H, W[, C]) keeping K: each pixel of the result is the image
+        sampled bilinearly (cv2.remap, 1/32-pixel steps, zero outside) where this camera's lens model (`project`'s:
+        the skew applied after the distortion) puts the pixel's ray. Without skew this is cv2.undistort with K as
+        the new camera matrix; cv2's map leaves a skew's term out of the distorted pixel."""
         import cv2
 
         if self.distortion is None:
             return image
-        return cv2.undistort(image, self.K, self.distortion)
+        whole = np.empty((self.height, self.width, 2), np.int16)
+        fraction = np.empty((self.height, self.width), np.uint16)
+        run_in_parts(
+            _remap_tables,
+            np.arange(self.height),
+            self.K,
+            _coefficients(self.distortion),
+            self.width,
+            self.height,
+            cv2.INTER_TAB_SIZE,
+            cv2.INTER_BITS,
+            whole,
+            fraction,
+            min_part=16,
+        )
+        return cv2.remap(image, whole, fraction, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
 
     def to_dict(self) -> dict:
         out = {

@@ -5,7 +5,9 @@ Reading the size from the header rejects an image whose declared size or pixel c
 spent on it (a small PNG can decode to gigabytes). A progressive JPEG may hold any number of scans, each decoded
 over the whole image, so decode time is bounded only with a cap on the scans (MAX_JPEG_SCANS per image; a request's
 pixels times passes, `decode_passes`, against `EngineLimits.max_decode_pixel_passes`). Pixels are taken as
-stored: an EXIF orientation tag is ignored, since a posed camera's K describes the stored pixel grid.
+stored: an EXIF orientation tag is ignored (a JPEG's EXIF segment or a PNG's eXIf chunk), since a posed camera's K
+describes the stored pixel grid. The model reads colour: a grey image (one channel, with or without alpha) is
+refused, a 16-bit PNG is read at its high byte (full-range data: value / 256) and an alpha channel is dropped.
 """
 
 from __future__ import annotations
@@ -59,19 +61,39 @@ def inspect_image(data: bytes, max_pixels: int) -> tuple[int, int]:
     return size
 
 
+PNG_COLOUR_TYPE_OFFSET = 25  # IHDR's colour type: signature (8), chunk length and type (8), width, height, bit depth
+PNG_GREY_TYPES = (0, 4)  # grey, grey with alpha
+GREY_IMAGE = "is a grey (single-channel) image: the model reads colour (RGB) images"
+
+
+def is_grey(data: bytes) -> bool:
+    """Whether PNG or JPEG bytes (header checked by `inspect_image`) hold a grey image: the PNG's colour type, the
+    JPEG's colour space. A colour image whose three channels happen to be equal is not grey here."""
+    if image_format(data) == "jpeg":
+        try:
+            return simplejpeg.decode_jpeg_header(data)[2] == "Gray"
+        except ValueError:
+            return False  # unreadable: decoding says why
+    return len(data) > PNG_COLOUR_TYPE_OFFSET and data[PNG_COLOUR_TYPE_OFFSET] in PNG_GREY_TYPES
+
+
 def decode_rgb(data: bytes, max_pixels: int) -> np.ndarray:
     """PNG or JPEG bytes -> RGB uint8 (H, W, 3), pixels as stored (EXIF orientation ignored), after the checks of
-    `inspect_image`; ImageError for those and for bytes that do not decode to the header's size. A JPEG is decoded
-    by libjpeg-turbo through simplejpeg with its warnings as errors: damaged entropy-coded data decodes with a
-    warning only ("Corrupt JPEG data: premature end of data segment"), to pixels that are mostly wrong."""
+    `inspect_image`; ImageError for those, for a grey image (`is_grey`) and for bytes that do not decode to the
+    header's size. A JPEG is decoded by libjpeg-turbo through simplejpeg with its warnings as errors: damaged
+    entropy-coded data decodes with a warning only ("Corrupt JPEG data: premature end of data segment"), to pixels
+    that are mostly wrong. A PNG is decoded by OpenCV, which would apply an eXIf chunk's orientation without
+    IMREAD_IGNORE_ORIENTATION."""
     size = inspect_image(data, max_pixels)
+    if is_grey(data):
+        raise ImageError(GREY_IMAGE)
     if image_format(data) == "jpeg":
         try:
             rgb = simplejpeg.decode_jpeg(data, colorspace="RGB", strict=True)
         except ValueError as e:
             raise ImageError(f"is a damaged JPEG ({e})") from None
     else:
-        bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
         if bgr is None:
             raise ImageError("image bytes are not a decodable PNG or JPEG")
         rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)

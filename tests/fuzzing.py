@@ -4,10 +4,10 @@ what their answers must be; and the schemathesis command line (every check, test
 Shared by tests/test_service_fuzz.py and tests/test_service_schemathesis.py (CI-sized) and scripts/fuzz_service.py
 (long runs; it puts tests/ on sys.path), so no pytest here.
 
-The requests get past image decoding: real PNG and JPEG images (baseline, progressive, grey, RGBA, 16-bit, palette,
-with an EXIF orientation tag), intrinsics around a plausible field of view and at or just past the documented limits
-(docs/api.md, "Cameras"), look-at poses around the workspace box (some slightly non-rigid or far), voxel grids over
-sub-boxes, small depth cameras and query points, sent as JSON or multipart.
+The requests get past image decoding: real PNG and JPEG images (baseline, progressive, RGBA, 16-bit, palette, with an
+EXIF orientation tag; grey ones, which must be refused), intrinsics around a plausible field of view and at or just
+past the documented limits (docs/api.md, "Cameras"), look-at poses around the workspace box (some slightly non-rigid
+or far), voxel grids over sub-boxes, small depth cameras and query points, sent as JSON or multipart.
 
 Every generated part is graded against the documented rules: `ok` (must be accepted), `edge` (within rounding of a
 limit: either answer is right) or `bad` (must be refused). A case with a `bad` part must get 422 naming one of its
@@ -175,6 +175,7 @@ IMAGE_FORMATS = (
     "jpeg_gray",
     "jpeg_exif_rotated",
 )
+GREY_FORMATS = ("png_gray", "jpeg_gray")
 
 
 @st.composite
@@ -191,8 +192,9 @@ def image_sizes(draw, max_pixels: int, big: bool, wild: int) -> tuple[int, int]:
 
 
 @st.composite
-def images(draw, width: int, height: int, wild: int) -> tuple[bytes, str, str]:
-    """(bytes, content type, corruption) of a width x height image; corruption "" or "truncated"."""
+def images(draw, width: int, height: int, wild: int) -> tuple[bytes, str, str, bool]:
+    """(bytes, content type, corruption, grey) of a width x height image; corruption "" or "truncated"; grey: a
+    single-channel image (GREY_FORMATS), which the model does not read."""
     seed = draw(st.integers(0, 2**32 - 1))
     content = draw(st.sampled_from(["noise", "smooth", "smooth", "flat"] if width * height <= 10_000 else ["smooth"]))
     fmt = draw(st.sampled_from(IMAGE_FORMATS))
@@ -200,7 +202,7 @@ def images(draw, width: int, height: int, wild: int) -> tuple[bytes, str, str]:
     corruption = _pick(draw, wild // 4, [""], ["truncated"])
     if corruption:
         data = data[: max(40, len(data) // 2)]
-    return data, ctype, corruption
+    return data, ctype, corruption, fmt in GREY_FORMATS
 
 
 # ---------------------------------------------------------------- cameras
@@ -560,9 +562,11 @@ def fuzz_cases(draw, limits: dict) -> FuzzCase:
         prefix = f"views[{i}]."
         image_field = prefix + "image" if transport == "json" else f"image_{i}"
         w, h = draw(image_sizes(limits["max_image_pixels"], n_views == 1, wild))
-        data, ctype, corruption = draw(images(w, h, wild))
+        data, ctype, corruption, grey = draw(images(w, h, wild))
         if corruption:
             grades.add(EDGE, image_field)  # a truncated JPEG may still decode
+        if grey:
+            grades.add(BAD, image_field)
         grades.add(BAD if w * h > limits["max_image_pixels"] else OK, image_field)
         declared_w = w
         if _pick(draw, wild // 4, [False], [True]):  # the declared size differs from the image's

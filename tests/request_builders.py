@@ -136,6 +136,24 @@ def exif_rotated_jpeg(width: int, height: int) -> bytes:
     return jpeg_bytes(rgb, exif=exif.tobytes())
 
 
+def exif_rotated_png(width: int, height: int) -> bytes:
+    """A PNG with an eXIf chunk (orientation 3: rotate 180 degrees to display), which OpenCV would apply."""
+    exif = Image.Exif()
+    exif[0x0112] = 3
+    buf = io.BytesIO()
+    Image.fromarray(np.random.default_rng(0).integers(0, 256, (height, width, 3), dtype=np.uint8)).save(
+        buf, "PNG", exif=exif.tobytes()
+    )
+    return buf.getvalue()
+
+
+def grey_image(fmt: str, width: int, height: int) -> bytes:
+    """A single-channel PNG or JPEG of noise."""
+    buf = io.BytesIO()
+    Image.fromarray(np.random.default_rng(0).integers(0, 256, (height, width), dtype=np.uint8)).save(buf, fmt)
+    return buf.getvalue()
+
+
 def scan_bomb_jpeg(copies: int) -> bytes:
     """A progressive JPEG whose last scan is repeated `copies` times (each scan is decoded over the whole image)."""
     rgb = np.random.default_rng(1).integers(0, 256, (36, 64, 3), dtype=np.uint8)
@@ -293,6 +311,9 @@ CASES = [
     ("images_decode_work", many_scans_views(8, 400, 250, 63), 422, r"^views$"),
     ("image_jpeg_exif_rotated_ok", view_of(exif_rotated_jpeg(64, 36), 64, 36), 200, None),
     ("image_jpeg_exif_square_ok", view_of(exif_rotated_jpeg(40, 40), 40, 40), 200, None),
+    ("image_png_exif_rotated_ok", view_of(exif_rotated_png(64, 36), 64, 36), 200, None),
+    ("image_png_grey", view_of(grey_image("PNG", 64, 36), 64, 36), 422, r"^views\[0\]\.image$"),
+    ("image_jpeg_grey", view_of(grey_image("JPEG", 64, 36), 64, 36), 422, r"^views\[0\]\.image$"),
     ("image_gif", with_view(image=b64(b"GIF89a" + b"\0" * 30)), 422, r"^views\[0\]\.image$"),
     # request shape
     ("no_views", with_outputs() | {"views": []}, 422, r"^views$"),

@@ -233,17 +233,43 @@ def _jpeg(rgb: np.ndarray, **save) -> bytes:
     return buf.getvalue()
 
 
-def test_exif_orientation_is_ignored_pixels_are_taken_as_stored():
+def _png(rgb: np.ndarray, **save) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, "PNG", **save)
+    return buf.getvalue()
+
+
+@pytest.mark.parametrize(("encode", "tag"), [(_jpeg, b"Exif"), (_png, b"eXIf")])
+@pytest.mark.parametrize("orientation", [3, 6])
+def test_exif_orientation_is_ignored_pixels_are_taken_as_stored(encode, tag, orientation):
+    """JPEG's EXIF segment and PNG's eXIf chunk alike (OpenCV applies the PNG's unless told not to)."""
     rgb = np.zeros((36, 64, 3), np.uint8)
     rgb[:, :32] = 255  # left half white: a rotation would move it
     exif = Image.Exif()
-    exif[0x0112] = 6
-    plain, rotated = _jpeg(rgb), _jpeg(rgb, exif=exif.tobytes())
-    assert b"Exif" in rotated and b"Exif" not in plain
+    exif[0x0112] = orientation
+    plain, rotated = encode(rgb), encode(rgb, exif=exif.tobytes())
+    assert tag in rotated and tag not in plain
     out = decode_rgb(rotated, 10**6)
     assert out.shape == (36, 64, 3)
     np.testing.assert_array_equal(out, decode_rgb(plain, 10**6))
     assert out[:, :30].min() > 200 and out[:, 34:].max() < 50
+
+
+@pytest.mark.parametrize(("encode", "mode"), [(_jpeg, "L"), (_png, "L"), (_png, "LA")])
+def test_grey_images_are_refused(encode, mode):
+    rgb = np.random.default_rng(0).integers(0, 256, (36, 64, 3), dtype=np.uint8)
+    with pytest.raises(ImageError, match="grey"):
+        decode_rgb(encode(np.asarray(Image.fromarray(rgb).convert(mode))), 10**6)
+
+
+def test_colour_pngs_with_alpha_or_a_palette_are_read_as_their_colours():
+    rgb = np.random.default_rng(0).integers(0, 256, (36, 64, 3), dtype=np.uint8)
+    np.testing.assert_array_equal(decode_rgb(_png(rgb), 10**6), rgb)
+    np.testing.assert_array_equal(decode_rgb(_png(np.asarray(Image.fromarray(rgb).convert("RGBA"))), 10**6), rgb)
+    palette = Image.fromarray(rgb).convert("P")
+    buf = io.BytesIO()
+    palette.save(buf, "PNG")
+    np.testing.assert_array_equal(decode_rgb(buf.getvalue(), 10**6), np.asarray(palette.convert("RGB")))
 
 
 def test_jpeg_scans_are_capped_before_decoding():

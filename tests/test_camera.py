@@ -281,15 +281,20 @@ def test_undistort_image_is_cv2_undistort_keeping_k(dist_key):
     assert Camera(K0, W, H, np.eye(4), np.zeros(5)).distortion is None
 
 
+@pytest.mark.parametrize("skew", [0.0, 40.0])
 @pytest.mark.parametrize("dist_key", DISTORTED)
-def test_undistort_image_puts_a_blob_where_the_pinhole_camera_projects_it(dist_key):
+def test_undistort_image_puts_a_blob_where_the_pinhole_camera_projects_it(dist_key, skew):
     """A blob rendered through the lens model (each distorted pixel shows the point its ray undistorts to) sits, after
-    `undistort_image`, at the undistorted camera's pinhole projection; before, the lens moves it by pixels."""
-    cam = Camera(K0, W, H, np.eye(4), DISTORTIONS[dist_key])
+    `undistort_image`, at the undistorted camera's pinhole projection; before, the lens moves it by pixels. With a
+    skew too: the source images and the depth cameras read one lens model (cv2.undistort's map leaves the skew's
+    term out of the distorted pixel, up to 14 px at s = 40 here)."""
+    K = K0.copy()
+    K[0, 1] = skew
+    cam = Camera(K, W, H, np.eye(4), DISTORTIONS[dist_key])
     uv_pinhole = np.array([520.3, 371.8])
     v, u = np.mgrid[0:H, 0:W].astype(np.float64)
     xy = cam.pixels_to_normalized(np.stack([u.ravel(), v.ravel()], axis=1))
-    uv_seen = (xy @ K0[:2, :2].T + K0[:2, 2]).reshape(H, W, 2)
+    uv_seen = (xy @ K[:2, :2].T + K[:2, 2]).reshape(H, W, 2)
     distorted = np.exp(-0.5 * ((uv_seen - uv_pinhole) ** 2).sum(-1) / 3.0**2).astype(np.float32)
     assert np.linalg.norm(_centroid(distorted) - uv_pinhole) > 2.0
     np.testing.assert_allclose(_centroid(cam.undistort_image(distorted)), uv_pinhole, atol=0.02)
