@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 import types
 import typing
@@ -219,6 +220,10 @@ def _serve(args: argparse.Namespace) -> None:
     from occupancy_service.logs import logging_config
 
     os.environ.update(settings.to_env())  # workers build their app from the environment
+    # uvicorn raises the signal it drained on again once it has stopped: a drained SIGTERM then ends the process
+    # with status 0, not as killed by the signal (a server that stopped itself, or abandoned a computation, exits 1
+    # before that: occupancy_service.app.lifespan); before uvicorn takes the signal over, it stops the process
+    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(0))
     uvicorn.run(
         "occupancy_service.app:app_from_env",
         factory=True,

@@ -71,6 +71,9 @@ async def lifespan(app: FastAPI):
             )
             logging.shutdown()
             os._exit(1)
+        if state.load_failed:  # the server stopped itself (`ServiceState.load`): a failure, whatever the signal
+            logging.shutdown()
+            os._exit(1)
 
 
 def is_loopback(host: str) -> bool:

@@ -3,6 +3,7 @@ and the last-resort 500 (with the request id; the traceback goes to the log)."""
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 import re
@@ -23,7 +24,10 @@ CLIENT_CLOSED = 499  # the status logged and counted for a request whose client 
 
 class BodyTooLarge(ApiError):
     def __init__(self, limit: int):
-        super().__init__(413, "body", f"request body is over the limit of {limit} bytes", "body_too_large")
+        # the rest of the body is not read: the connection closes after the answer
+        super().__init__(
+            413, "body", f"request body is over the limit of {limit} bytes", "body_too_large", {"Connection": "close"}
+        )
 
 
 class RequestContextMiddleware:
@@ -89,6 +93,14 @@ class RequestContextMiddleware:
                 )
             else:
                 await self.app(scope, receive_wrapper, send_wrapper)
+        except asyncio.CancelledError:
+            # uvicorn cancels the requests still running when its graceful shutdown times out: they get a 503 (a
+            # retry reaches another instance) instead of a closed connection, and the task ends here
+            state["error"] = ("server", "the server is shutting down")
+            if not status["started"]:
+                await self._send_error(
+                    send_wrapper, request_id, 503, "server", "the server is shutting down; retry later", None, state
+                )
         except ClientDisconnect:  # the client went away mid-body: nothing to answer, no fault of the server's
             status["code"] = CLIENT_CLOSED
             state["error"] = ("body", "the client closed the connection before sending all of it")

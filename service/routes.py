@@ -45,8 +45,8 @@ log = logging.getLogger("occupancy.service")
 router = APIRouter()
 bearer = HTTPBearer(
     auto_error=False,
-    description="`Authorization: Bearer <key>`; enforced on /occupancy, /model and /metrics only when the server "
-    "has a key (OCCUPANCY_API_KEY or OCCUPANCY_API_KEY_FILE)",
+    description="`Authorization: Bearer <key>`; enforced on /occupancy, /scenes, /model and /metrics only when the "
+    "server has a key (OCCUPANCY_API_KEY or OCCUPANCY_API_KEY_FILE)",
 )
 
 JSON_TYPES = ("application/json",)
@@ -220,7 +220,8 @@ def _at_capacity(svc: ServiceState) -> ApiError:
     return ApiError(
         503,
         "server",
-        f"at capacity ({lim.concurrency} inferences running, {lim.queue} more admitted); retry later",
+        f"at capacity: all {lim.concurrency + lim.queue} admission tickets ({lim.concurrency} to compute, {lim.queue} "
+        "to wait) are held by requests; retry later",
         "at_capacity",
         {"Retry-After": str(svc.retry_after)},
     )

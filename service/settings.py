@@ -6,6 +6,7 @@ flag but `api_key`. Every limit here is enforced by the service and reported by 
 
 from __future__ import annotations
 
+import difflib
 import os
 import secrets
 import socket
@@ -20,6 +21,8 @@ from occupancy.limits import EngineLimits
 from occupancy.precision import ONNX_PRECISIONS, PRECISIONS
 
 ENV_PREFIX = "OCCUPANCY_"
+# the project's OCCUPANCY_* variables that are no service setting: the simulator's cache folder (occupancy.sim.objects)
+OTHER_VARIABLES = ("OCCUPANCY_SIM_CACHE_DIR",)
 MiB = 1024 * 1024
 INSTANCE_ID_PATTERN = r"^[A-Za-z0-9._:\-]{1,128}$"
 DAY_S = 86400.0
@@ -27,6 +30,14 @@ DAY_S = 86400.0
 
 class SettingsError(ValueError):
     """A bad setting; the message names the environment variable."""
+
+
+def _did_you_mean(name: str, names: set[str]) -> str:
+    """The setting whose name (after the prefix) is closest to the variable `name`'s, as a hint."""
+    close = difflib.get_close_matches(
+        name.removeprefix(ENV_PREFIX), sorted(n.removeprefix(ENV_PREFIX) for n in names), 1, 0.7
+    )
+    return f" (did you mean {ENV_PREFIX}{close[0]}?)" if close else ""
 
 
 def cpu_count() -> int:
@@ -169,10 +180,18 @@ class Settings(BaseSettings):
     @classmethod
     def from_env(cls, environ: Mapping[str, str] | None = None, **overrides) -> Settings:
         """The OCCUPANCY_* variables of `environ` (default: os.environ), then `overrides` (None: not given). An empty
-        variable counts as unset, but an empty OCCUPANCY_API_KEY is an error; unknown OCCUPANCY_* are ignored."""
+        variable counts as unset, but an empty OCCUPANCY_API_KEY is an error. Any other OCCUPANCY_* variable
+        (names case-insensitive) is an error too, since a misspelt one would leave its setting at the default (an
+        OCCUPANCY_APIKEY, a server without a key), unless it is one of OTHER_VARIABLES."""
+        environ = os.environ if environ is None else environ
+        names = {ENV_PREFIX + field.upper() for field in cls.model_fields}
+        unknown = sorted(
+            k for k in environ if k.upper().startswith(ENV_PREFIX) and k.upper() not in names | set(OTHER_VARIABLES)
+        )
+        if unknown:
+            raise SettingsError("; ".join(f"{k}: no such setting{_did_you_mean(k.upper(), names)}" for k in unknown))
         source = EnvSettingsSource(cls)
-        if environ is not None:
-            source.env_vars = {k.lower(): v for k, v in environ.items()}  # case-insensitive, as for os.environ
+        source.env_vars = {k.lower(): v for k, v in environ.items()}  # case-insensitive, as for os.environ
         values = {k: v for k, v in source().items() if v != "" or k == "api_key"}
         values.update({k: v for k, v in overrides.items() if v is not None})
         return cls(**values)

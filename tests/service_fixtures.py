@@ -21,7 +21,7 @@ from request_builders import json_view, png_bytes, synthetic_view  # noqa: F401 
 REPO = Path(__file__).resolve().parent.parent
 MODEL_DIR = REPO / "occupancy" / "models" / "default"
 TEST_API_KEY = "test-key-0123456789"
-START_TIMEOUT_S = float(os.environ.get("OCCUPANCY_TEST_START_TIMEOUT", "180"))
+START_TIMEOUT_S = float(os.environ.get("TEST_SERVER_START_TIMEOUT_S", "180"))
 
 
 def free_port() -> int:

@@ -13,10 +13,11 @@ from pydantic import ValidationError
 
 from occupancy.config import CONFIG_DIR, ConfigError, ModelConfig, TrainingConfig, load_config
 from occupancy.sim.family import DEFAULT_FAMILY, load_family
+from occupancy.sim.objects import FINE_OCCUPANCY_CACHE_ENV
 from occupancy.sim.rig import DEFAULT_RIG, load_rig
 from occupancy.sim.schema import RigError
 from occupancy_cli.main import build_parser, main
-from occupancy_service.settings import Settings, SettingsError
+from occupancy_service.settings import OTHER_VARIABLES, Settings, SettingsError
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED_MANIFEST = ROOT / "occupancy" / "models" / "default" / "manifest.json"
@@ -289,9 +290,17 @@ def test_serve_flags_go_through_the_settings_validation(capsys):
     assert "LIVENESS_TIMEOUT_S (31.0) must exceed" in str(e.value.code)
 
 
-def test_settings_ignore_unknown_variables_treat_empty_ones_as_unset_and_are_frozen():
-    s = Settings.from_env({"OCCUPANCY_NO_SUCH_SETTING": "1", "OCCUPANCY_PORT": "9001", "OCCUPANCY_MODEL_DIR": ""})
+def test_settings_refuse_unknown_variables_treat_empty_ones_as_unset_and_are_frozen():
+    s = Settings.from_env({"OCCUPANCY_SIM_CACHE_DIR": "/tmp", "OCCUPANCY_PORT": "9001", "OCCUPANCY_MODEL_DIR": ""})
     assert s.port == 9001 and s.model_dir is None
+    # a misspelt variable would leave its setting at the default: OCCUPANCY_APIKEY, a server without a key
+    with pytest.raises(SettingsError, match=r"OCCUPANCY_APIKEY: no such setting \(did you mean OCCUPANCY_API_KEY\?\)"):
+        Settings.from_env({"OCCUPANCY_APIKEY": "secret", "OCCUPANCY_PORT": "9001"})
+    with pytest.raises(SettingsError, match=r"occupancy_request_timeout: .*OCCUPANCY_REQUEST_TIMEOUT_S\?"):
+        Settings.from_env({"occupancy_request_timeout": "30"})
+    with pytest.raises(SettingsError, match=r"^OCCUPANCY_NO_SUCH_SETTING: no such setting$"):
+        Settings.from_env({"OCCUPANCY_NO_SUCH_SETTING": "1"})
+    assert OTHER_VARIABLES == (FINE_OCCUPANCY_CACHE_ENV,)
     assert Settings.from_env({"OCCUPANCY_PORT": "9001"}, port=9002).port == 9002  # arguments win
     with pytest.raises(SettingsError, match="OCCUPANCY_NO_SUCH_SETTING: no such setting"):
         Settings(no_such_setting=1)  # an argument is no environment: a misspelt one is an error

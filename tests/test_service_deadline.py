@@ -167,6 +167,6 @@ def test_sigterm_during_a_request_exits_within_the_grace_period(service_logs, gr
     server.stop()
     print(f"\nSIGTERM during a request: exit {code} after {exited:.2f} s, the request got {answer}")
     assert exited <= grace_s + THREAD_EXIT_GRACE_S + 1.0
-    assert answer in (503, "closed")
-    assert code in (0, -signal.SIGTERM)  # the computation saw its cancelled deadline: no forced exit
+    assert answer == 503  # cancelled at the graceful timeout: "the server is shutting down", not a closed connection
+    assert code == 0  # the computation saw its cancelled deadline: no forced exit
     assert "still running after the shutdown grace" not in server.log_text()

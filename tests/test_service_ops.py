@@ -214,7 +214,7 @@ def test_graceful_shutdown_finishes_in_flight(service_logs):
         server.proc.send_signal(signal.SIGTERM)
         r = fut.result()
     assert r.status_code == 200
-    assert server.proc.wait(60) in (0, -signal.SIGTERM)  # uvicorn re-raises the signal once it has drained
+    assert server.proc.wait(60) == 0  # drained: uvicorn's re-raised SIGTERM ends it with status 0
     server.stop()
     assert "Finished server process" in server.log_text()
 
@@ -251,7 +251,7 @@ def test_a_model_whose_files_pass_their_checksums_but_do_not_load_stops_the_serv
     (bad / "manifest.json").write_text(json.dumps(manifest))
     cmd = [sys.executable, "-m", "occupancy_cli", "serve", "--model", str(bad), "--port", str(free_port())]
     proc = subprocess.run(cmd, cwd=REPO, env=clean_env(), capture_output=True, text=True, timeout=120)
-    assert proc.returncode != 0
+    assert proc.returncode == 1
     assert "model load or warm-up failed" in proc.stderr and "encoder.onnx: does not load" in proc.stderr
 
 

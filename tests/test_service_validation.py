@@ -494,6 +494,7 @@ def test_body_limit_enforced_while_streaming(strict_server):
     data = _raw_http(port, head, [chunk] * n)
     assert data.startswith(b"HTTP/1.1 413"), data[:300]
     assert b'"field": "body"' in data or b'"field":"body"' in data
+    assert b"\r\nconnection: close\r\n" in data.split(b"\r\n\r\n")[0].lower() + b"\r\n"  # the rest is not read
 
 
 def _metric(url: str, line: str) -> float:
