@@ -297,6 +297,36 @@ def test_cli_against_the_server(service_url, views, tmp_path, capsys):
     assert err.count("WARNING") == 2 and "inverted" in err
 
 
+@pytest.mark.parametrize(
+    "encodings", [["occupied_points"], ["octomap_bt"], ["state_u8", "octomap_bt", "occupied_points_pc2"]]
+)
+def test_cli_writes_every_encoding_it_offers(service_url, views, tmp_path, capsys, encodings):
+    """Without state or alpha the summary counts the listed points; the OctoMap and the PointCloud2 are written."""
+    scene = _write_scene(tmp_path / "scene", views)
+    out = tmp_path / "out"
+    args = [
+        str(scene),
+        "--url",
+        service_url,
+        "--out",
+        str(out),
+        "--voxel-size",
+        "0.05",
+        "--no-mesh",
+    ]  # OctoMap's lattice
+    assert client_cli.main([*args, "--depth-cameras", "--encoding", *encodings]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    with np.load(out / "occupancy.npz") as z:
+        if "occupied_points" in encodings:
+            assert z["occupied_points"].shape[1] == 3 and summary["occupied_voxels"] == len(z["occupied_points"])
+        if "occupied_points_pc2" in encodings:
+            assert z["occupied_points_pc2_xyz"].shape == (int((z["state"] == 1).sum()), 3)
+            assert z["occupied_points_pc2_alpha"].min() >= 0.5
+    if "octomap_bt" in encodings:
+        assert "occupancy.bt" in summary["files"] and (out / "occupancy.bt").read_bytes().startswith(b"# Octomap")
+    assert ("occupied voxels" in capsys.readouterr().out) == ("octomap_bt" not in encodings[:1])
+
+
 def _perturbed_lmr_views(sim_dataset) -> tuple[list[View], list[np.ndarray]]:
     """The left eye at three head poses of a simulated scene, each pose off by 2 mm / 0.3 deg; and the given poses."""
     from occupancy.camera import pose_error

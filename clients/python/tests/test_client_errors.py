@@ -304,3 +304,37 @@ def test_async_client_retries_a_timed_out_post_only_when_asked(view, retry_timeo
     with pytest.raises(TransportError, match="ReadTimeout"):
         asyncio.run(go())
     assert len(rec.requests) == attempts and len(slept) == attempts - 1
+
+
+@pytest.mark.parametrize("damage", ["half", "flipped", "empty"])
+def test_a_truncated_or_damaged_npz_answer_is_a_protocol_error(make_client, view, damage):
+    """A proxy or a dropped connection can cut the body: an OccupancyError like any unreadable answer."""
+    answered = []
+    make_client(lambda request: answered.append(answer(request)) or answered[-1]).occupancy(view)
+    good = answered[0]
+    assert good.headers["content-type"] == "application/x-npz"
+    data = good.content
+    data = {"half": data[: len(data) // 2], "flipped": data[:200] + bytes([data[200] ^ 0xFF]) + data[201:]}.get(
+        damage, b""
+    )
+    bad = httpx.Response(200, content=data, headers={**good.headers, "content-length": str(len(data))})
+    client = make_client(Recorder(bad))
+    with pytest.raises(ProtocolError, match="cannot read the application/x-npz response"):
+        client.occupancy(view)
+
+
+def test_408_is_a_retryable_transport_error_even_for_a_post(make_client, view):
+    """The body did not reach the server in time: nothing was computed, so sending it again is safe."""
+    client = make_client(Recorder(error(408, field="body", problem="the body did not arrive"), error(408)))
+    with pytest.raises(TransportError) as info:
+        make_client(Recorder(*[error(408)] * 3), retries=0).occupancy(view)
+    assert info.value.status_code == 408 and not info.value.may_have_reached_server
+    assert client.occupancy(view).grid is not None  # two 408s, then the answer
+    assert len(client.slept) == 2
+
+
+def test_a_closed_client_raises_an_occupancy_error(make_client, view):
+    client = make_client(Recorder())
+    client.close()
+    with pytest.raises(TransportError, match="this client is closed"):
+        client.occupancy(view)

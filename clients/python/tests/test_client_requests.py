@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from client_fakes import CENTRE, EYE, K, Recorder, parse_request
 
-from occupancy_client import AsyncOccupancyClient, Camera, View, Voxels, invert_pose, look_at
+from occupancy_client import AsyncOccupancyClient, Camera, OccupancyClient, View, Voxels, invert_pose, look_at
 
 cv2 = pytest.importorskip("cv2")
 
@@ -202,6 +202,22 @@ def test_async_client_same_wire_format(view):
     assert r.format == "npz" and r.request_id == "a-1" and r.grid.visibility is not None
     body = json.loads(rec.requests[0].content)
     assert body["outputs"]["voxels"]["encoding"] == ["state_u8", "alpha_f16", "visibility_u8"]
+
+
+def test_the_callers_headers_go_with_every_request_but_cannot_replace_the_protocols(view):
+    extra = {"X-Trace-Id": "abc123", "Accept": "text/html", "X-Request-ID": "not-this"}
+    rec = Recorder()
+    with OccupancyClient("http://test.invalid", transport=httpx.MockTransport(rec), headers=extra) as client:
+        client.occupancy(view, request_id="r-1")
+
+    async def go():
+        async with AsyncOccupancyClient("http://test.invalid", transport=httpx.MockTransport(rec), headers=extra) as c:
+            await c.occupancy(view, request_id="r-2")
+
+    asyncio.run(go())
+    assert [r.headers["x-trace-id"] for r in rec.requests] == ["abc123"] * 2
+    assert [r.headers["x-request-id"] for r in rec.requests] == ["r-1", "r-2"]
+    assert all(r.headers["accept"] == "application/x-npz" for r in rec.requests)
 
 
 def test_model_ready_and_wait(make_client):

@@ -1,9 +1,12 @@
 """``python -m occupancy_client SCENE_DIR --url URL``: send a scene folder to a server and write what comes back.
 
-Writes into --out: occupancy.npz (state, alpha, visibility, origin, voxel_size), depth/<camera>.png (16-bit
-millimetres, 0 = no surface; one per source camera, or per --depth-cameras), mesh.ply and summary.json (request id,
-timing, echoed camera centres, warnings). Warns when the echoed camera poses cannot be right (camera far from the
-workspace, below the table, or looking away) and names the likely mix-up: inverted poses or OpenGL camera axes.
+Writes into --out: occupancy.npz (origin, voxel_size and the grid's encodings: state, alpha, visibility,
+occupied_points; with occupied_points_pc2 the cloud's x, y, z and alpha as occupied_points_pc2_xyz and
+occupied_points_pc2_alpha), occupancy.bt (with octomap_bt: the OctoMap binary tree as the server wrote it),
+depth/<camera>.png (16-bit millimetres, 0 = no surface; one per source camera, or per --depth-cameras), mesh.ply
+and summary.json (request id, timing, echoed camera centres, warnings). Warns when the echoed camera poses cannot
+be right (camera far from the workspace, below the table, or looking away) and names the likely mix-up: inverted
+poses or OpenGL camera axes.
 """
 
 from __future__ import annotations
@@ -80,16 +83,28 @@ def run(args: argparse.Namespace) -> int:
         arrays = {k: getattr(g, k) for k in ("state", "alpha", "visibility") if getattr(g, k) is not None}
         if g.points is not None:
             arrays["occupied_points"] = g.points
+        if g.pointcloud2 is not None:
+            arrays["occupied_points_pc2_xyz"] = g.pointcloud2.xyz()
+            arrays["occupied_points_pc2_alpha"] = np.asarray(g.pointcloud2.points["alpha"])
         np.savez_compressed(out / "occupancy.npz", origin=g.bounds_min, voxel_size=np.float64(g.voxel_size), **arrays)
         summary["files"].append("occupancy.npz")
-        occ = g.occupied
-        line = f"grid {list(g.shape)} at {g.voxel_size:g} m: {int(occ.sum())} occupied voxels"
-        if g.visibility is not None:
-            line += f" ({int((occ & (g.visibility == 0)).sum())} inferred, seen by no view)"
-        if g.state is not None:
-            line += f", {int(g.unknown.sum())} unknown"
+        if g.octomap_bt is not None:
+            (out / "occupancy.bt").write_bytes(g.octomap_bt)
+            summary["files"].append("occupancy.bt")
+        line = f"grid {list(g.shape)} at {g.voxel_size:g} m"
+        if g.state is not None or g.alpha is not None:
+            occ = g.occupied
+            line += f": {int(occ.sum())} occupied voxels"
+            if g.visibility is not None:
+                line += f" ({int((occ & (g.visibility == 0)).sum())} inferred, seen by no view)"
+            if g.state is not None:
+                line += f", {int(g.unknown.sum())} unknown"
+            summary["occupied_voxels"] = int(occ.sum())
+        elif g.points is not None or g.pointcloud2 is not None:
+            count = len(g.points) if g.points is not None else g.pointcloud2.height * g.pointcloud2.width
+            line += f": {count} occupied voxels"
+            summary["occupied_voxels"] = int(count)
         print(line)
-        summary["occupied_voxels"] = int(occ.sum())
     for name, d in zip(depth_names, result.depth, strict=True):
         path = out / "depth" / f"{name}.png"
         path.parent.mkdir(exist_ok=True)

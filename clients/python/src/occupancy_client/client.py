@@ -13,9 +13,11 @@ from collections.abc import Iterable, Sequence
 import httpx
 
 from occupancy_client.core import MULTIPART_THRESHOLD_BYTES, ClientCore, Flow, Send, Sleep
+from occupancy_client.errors import TransportError
 from occupancy_client.results import ModelInfo, OccupancyResult, SceneRef
 from occupancy_client.views import Camera, View
 
+CLOSED = "this client is closed (close() or its with block): make a new one"
 DEFAULT_TIMEOUT = 120.0  # s; a CPU inference of a full grid with visibility takes seconds
 
 
@@ -45,8 +47,9 @@ class _Options:
             backoff=backoff,
             retry_timeouts=retry_timeouts,
             multipart_threshold=multipart_threshold,
+            extra_headers=headers,
         )
-        self.http_kwargs = {"timeout": _timeout(timeout), "headers": headers or {}}
+        self.http_kwargs = {"timeout": _timeout(timeout)}
         if transport is not None:
             self.http_kwargs["transport"] = transport
 
@@ -57,15 +60,18 @@ class OccupancyClient:
     :param base_url: e.g. ``http://localhost:8000``.
     :param api_key: sent as ``Authorization: Bearer <key>`` when the server requires one.
     :param timeout: seconds per HTTP request (or an ``httpx.Timeout``).
-    :param retries: retries after the first try, only on 503 and on connection errors / timeouts; 4xx and other
-        5xx answers are never retried. A 503 waits its Retry-After (at most 60 s) plus a jitter of up to 10 % of
-        that, at most 1 s; without Retry-After, and after a connection error, the waits back off exponentially from
-        `backoff` seconds (doubling, at most 8 s, each up to 10 % shorter at random). See `RetryPolicy`.
+    :param retries: retries after the first try, only on 503, on 408 (the body did not reach the server in time,
+        so nothing was computed) and on connection errors / timeouts; other 4xx and 5xx answers are never retried.
+        A 503 waits its Retry-After (at most 60 s) plus a jitter of up to 10 % of that, at most 1 s; without
+        Retry-After, and after a connection error, the waits back off exponentially from `backoff` seconds
+        (doubling, at most 8 s, each up to 10 % shorter at random). See `RetryPolicy`.
     :param retry_timeouts: also retry a POST (``occupancy``) after a read / write timeout or a connection lost
         once the request was sent, when the server may still be computing it. Off by default: such a retry adds
         load exactly when the server is slow. Connect errors, connect and pool timeouts (the request never left)
         are retried for any method, and GETs (``model``) after timeouts too, whatever this flag says.
     :param transport: an httpx transport (e.g. ``httpx.MockTransport`` in tests).
+    :param headers: sent with every request (tracing, routing, a proxy's auth); they cannot replace the protocol's
+        own (Accept, Content-Type, the key's Authorization, X-Request-ID).
     Use it as a context manager, or call `close()`.
     """
 
@@ -98,6 +104,8 @@ class OccupancyClient:
                     outcome = None
                 else:
                     assert isinstance(op, Send)
+                    if self._http.is_closed:
+                        raise TransportError(CLOSED, retryable=False, may_have_reached_server=False)
                     try:
                         outcome = self._http.send(op.request)
                     except httpx.TransportError as e:
@@ -240,6 +248,8 @@ class AsyncOccupancyClient:
                     outcome = None
                 else:
                     assert isinstance(op, Send)
+                    if self._http.is_closed:
+                        raise TransportError(CLOSED, retryable=False, may_have_reached_server=False)
                     try:
                         outcome = await self._http.send(op.request)
                     except httpx.TransportError as e:
@@ -395,6 +405,10 @@ class AsyncSceneHandle:
     @property
     def scene_id(self) -> str:
         return self.ref.scene_id
+
+    @property
+    def expires_at(self):
+        return self.ref.expires_at
 
     async def query(self, **kw) -> OccupancyResult:
         """POST /scenes/{id}/query (the keywords of `SceneHandle.query`)."""

@@ -14,6 +14,7 @@ import json
 import random
 import time
 import uuid
+import zipfile
 from collections.abc import Callable, Generator, Iterable, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -384,6 +385,13 @@ def error_from_response(response: httpx.Response) -> OccupancyError | None:
     kw = {"status_code": status, "request_id": request_id, "errors": errors, "detail": detail}
     if status in (400, 413, 415, 422):
         return InvalidRequest(message, **kw)
+    if status == 408:  # the body did not arrive in time: nothing was computed, so any request may be sent again
+        return TransportError(
+            f"the server did not receive the whole body in time: {message}",
+            retryable=True,
+            may_have_reached_server=False,
+            **kw,
+        )
     if status in (401, 403):
         return Unauthorized(message, **kw)
     if status == 404 and any(e.field == "scene_id" for e in errors):
@@ -480,6 +488,7 @@ class ClientCore:
         clock=time.monotonic,
         retry_timeouts: bool = False,
         jitter: Jitter = random.uniform,
+        extra_headers: dict[str, str] | None = None,
     ):
         """:param clock: seconds, monotonic (`wait_flow`'s deadline).
         :param jitter: ``jitter(low, high)`` -> seconds in [low, high], the retry waits' jitter (see `RetryPolicy`);
@@ -491,11 +500,14 @@ class ClientCore:
         self.multipart_threshold = multipart_threshold
         self.clock = clock
         self.jitter = jitter
+        self.extra_headers = dict(extra_headers or {})
 
     # ---- requests
 
     def headers(self, accept: str = JSON, request_id: str | None = None) -> dict[str, str]:
-        h = {"Accept": accept, "User-Agent": f"workspace-occupancy-client/{__version__}"}
+        """Every request's headers: `extra_headers` (a caller's tracing or routing headers; they may replace the
+        User-Agent), then the protocol's own, which they cannot replace."""
+        h = {"User-Agent": f"workspace-occupancy-client/{__version__}", **self.extra_headers, "Accept": accept}
         if self.api_key:
             h["Authorization"] = f"Bearer {self.api_key}"
         if request_id:
@@ -642,7 +654,7 @@ class ClientCore:
                 result = parse_npz_result(response.content)
             else:
                 result = parse_json_result(response.json())
-        except (ValueError, KeyError, TypeError) as e:
+        except (ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as e:  # a truncated or damaged npz
             raise ProtocolError(
                 f"cannot read the {media or 'untyped'} response: {e}",
                 status_code=response.status_code,

@@ -75,7 +75,8 @@ class ServerError(OccupancyError):
 
 
 class TransportError(OccupancyError):
-    """No HTTP response: connection refused or reset, DNS failure, timeout. `retryable`: worth another try.
+    """No HTTP response (connection refused or reset, DNS failure, timeout, a closed client), or a 408: the body did
+    not reach the server within its deadline. `retryable`: worth another try.
 
     `may_have_reached_server`: False only when the request provably never left the client (connect error, connect
     timeout, pool timeout); after a read or write timeout, a read or write error or a dropped connection it is True:
