@@ -175,15 +175,20 @@ def quantize_int8(out: Path, net: OccupancyNet, data: str | Path, scenes: int) -
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
-    from occupancy.data import EVAL_SOURCE_SETTINGS, load_dataset, setting_cameras
+    from occupancy.data import EVAL_SOURCE_SETTINGS, DataError, SettingUnavailable, load_dataset, setting_cameras
     from occupancy.model.network import prepare_views
 
     cfg = net.config
     feeds = {name: [] for name in INT8_FILES}
     encoder = ort.InferenceSession(str(out / "encoder.onnx"), providers=["CPUExecutionProvider"])
-    for scene in load_dataset(data, "train", limit=scenes):
+    calibration_scenes = load_dataset(data, "train", limit=scenes)
+    source_sets = 0
+    for scene in calibration_scenes:
         for setting in EVAL_SOURCE_SETTINGS:
-            names = setting_cameras(scene, setting)
+            try:
+                names = setting_cameras(scene, setting)
+            except SettingUnavailable:  # e.g. a rig without a right eye: the other settings calibrate
+                continue
             cameras, images = [scene.camera(n) for n in names], [scene.rgb(n) for n in names]
             sv = prepare_views(cameras, images, cfg.image_width, cfg.image_height, net.grid)  # as the engine serves
             normalised = net.normalize(sv.images).numpy()
@@ -198,6 +203,11 @@ def quantize_int8(out: Path, net: OccupancyNet, data: str | Path, scenes: int) -
             }
             for name in INT8_FILES:
                 feeds[name].append(sample[name])
+            source_sets += 1
+    if not source_sets:
+        raise DataError(
+            data, f"no training scene with the cameras of {', '.join(EVAL_SOURCE_SETTINGS)} to calibrate int8"
+        )
     for fp32_name, int8_name in INT8_FILES.items():
         prepared = out / f"{int8_name}.prepared"
         quant_pre_process(str(out / fp32_name), str(prepared), skip_symbolic_shape=True)
@@ -219,7 +229,12 @@ def quantize_int8(out: Path, net: OccupancyNet, data: str | Path, scenes: int) -
         "files": dict(INT8_FILES),
         "method": "onnxruntime static QDQ: per-channel int8 weights, uint8 activations (min/max calibration), "
         "Conv and ConvTranspose only, less the last (the U-Net's head); the graphs not listed stay fp32",
-        "calibration": {"split": "train", "scenes": scenes, "settings": list(EVAL_SOURCE_SETTINGS)},
+        "calibration": {
+            "split": "train",
+            "scenes": len(calibration_scenes),
+            "settings": list(EVAL_SOURCE_SETTINGS),
+            "source_sets": source_sets,
+        },
     }
 
 

@@ -28,7 +28,7 @@ import torch
 
 from occupancy.camera import Camera
 from occupancy.compiled import map_side_by_side
-from occupancy.data import DataError, head_pose_index, load_dataset, load_split, setting_cameras
+from occupancy.data import DataError, SettingUnavailable, head_pose_index, load_dataset, load_split, setting_cameras
 from occupancy.engine import OccupancyEngine, SourceView, decode_image
 from occupancy.model_files import DEFAULT_MODEL_DIR
 from occupancy.precision import autocast
@@ -150,7 +150,7 @@ def request_cameras(scene, setting: str = "left_lmr") -> tuple[list[str], Camera
     try:
         names = setting_cameras(scene, setting)
         return names, scene.camera(scene.find("head_rgbd", head_pose_index(scene, "mid"))[0])
-    except (IndexError, KeyError):
+    except (IndexError, KeyError, SettingUnavailable):
         names = sorted(scene.cameras)[:3]
         rgbd = [n for n in sorted(scene.cameras) if scene.cameras[n].role in ("head_rgbd", "static_rgbd")]
         return names, scene.camera((rgbd or names)[0]).resized(*DEPTH_SIZE)

@@ -376,9 +376,14 @@ def _undistort_normalized(xy_d: np.ndarray, dist: np.ndarray) -> np.ndarray:
 
 
 def compile_undistort() -> None:
-    """Compile `_undistort_newton` and `_distort_points` (about 1 s, once per process) on one point, so that a
-    server's first camera with a lens model does not pay for it."""
+    """Compile `_undistort_newton`, `_distort_points` and `_remap_tables` (about 1.5 s, once per process, less with
+    numba's cache) on one point and one pixel, so that a server's first camera with a lens model does not pay for
+    it."""
     _distort_normalized(_undistort_normalized(np.zeros((1, 2)), np.array([0.1, 0.0, 0.0, 0.0])), np.zeros(4))
+    whole, fraction = np.empty((1, 1, 2), np.int16), np.empty((1, 1), np.uint16)
+    _remap_tables(
+        np.zeros(1, np.int64), np.eye(3), _coefficients(np.array([0.1, 0.0, 0.0, 0.0])), 1, 1, 32, 5, whole, fraction
+    )
 
 
 DISTORTION_CHECK_PIXELS = 33  # per image side: the pixels where a camera's lens model must invert

@@ -26,6 +26,7 @@ import numpy as np
 
 from occupancy.camera import Camera, CameraError, pose_error
 from occupancy.grid import GridError, WorkspaceGrid
+from occupancy.images import is_grey
 from occupancy_client.protocol import SCENE_FILE, SceneFile, SceneFileError, find_cameras
 
 ROLES = ("eye_left", "eye_right", "head_rgbd", "static_rgbd")
@@ -68,6 +69,11 @@ class DataError(ValueError):
     def __init__(self, path: Path | str, problem: str):
         super().__init__(f"{path}: {problem}")
         self.path = str(path)
+        self.problem = problem
+
+
+class SettingUnavailable(DataError):
+    """A scene without the cameras a source setting reads (a recorded rig without a right eye, say)."""
 
 
 @dataclass(frozen=True)
@@ -83,7 +89,7 @@ class SceneCamera:
 
 def read_rgb(path: Path) -> np.ndarray:
     """8-bit RGB image (H, W, 3) uint8."""
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)  # as the service decodes it
     if img is None:
         raise DataError(path, "missing or not a decodable image")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
@@ -156,8 +162,13 @@ class Scene:
                 raise DataError(meta.path, f"{where}.{e}") from None
             except (TypeError, ValueError) as e:
                 raise DataError(meta.path, f"{where}: malformed camera entry ({e})") from None
+            where = f"{where} ({c.name})"
             if c.role not in ROLES:
                 raise DataError(meta.path, f"{where}.role: {c.role!r} is not one of {ROLES}")
+            if c.role == "static_rgbd" and c.head_pose is not None:
+                raise DataError(meta.path, f"{where}.head_pose: a static_rgbd camera has none, got {c.head_pose}")
+            if c.role != "static_rgbd" and c.head_pose is None:
+                raise DataError(meta.path, f"{where}.head_pose: missing; a {c.role} camera needs its head pose index")
             cameras[c.name] = SceneCamera(cam, c.role, c.head_pose)
         scene = cls(root, grid, cameras, list(meta.objects))
         if check_images:
@@ -181,6 +192,10 @@ class Scene:
                         p,
                         f"image is {img.shape[1]}x{img.shape[0]}, cameras.json says {expected[1]}x{expected[0]}",
                     )
+                if p.parent.name == "depth" and (img.dtype != np.uint16 or img.ndim != 2):
+                    raise DataError(p, f"depth must be a single-channel 16-bit PNG (mm), got {img.dtype} {img.shape}")
+                if p.parent.name != "depth" and (img.ndim != 3 or is_grey(p.read_bytes())):
+                    raise DataError(p, "must be a colour image (RGB), got a grey one: the model reads colour")
         occ = self.root / "occupancy.npz"
         if occ.exists():
             try:
@@ -204,6 +219,11 @@ class Scene:
 
     def depth(self, name: str) -> np.ndarray:
         return self._cached(("depth", name), lambda: read_depth(self.root / "depth" / f"{name}.png"))
+
+    def has_depth(self, name: str) -> bool:
+        """Whether camera `name` has a depth image (every camera of a simulated scene; the RGB-D ones of a recorded
+        scene)."""
+        return (self.root / "depth" / f"{name}.png").exists()
 
     def seg(self, name: str) -> np.ndarray:
         return self._cached(("seg", name), lambda: read_labels(self.root / "seg" / f"{name}.png"))
@@ -338,14 +358,26 @@ def trained_view_count(train_options: dict, max_views: int) -> int:
 
 
 def setting_cameras(scene: Scene, setting: str) -> list[str]:
-    """Camera names of one of the evaluation's source settings (`EVAL_SETTINGS`), from this scene's own cameras."""
+    """Camera names of one of the evaluation's source settings (`EVAL_SETTINGS`), from this scene's own cameras;
+    SettingUnavailable where the scene lacks one of them."""
+
+    def one(role: str, pose: int) -> str:
+        found = scene.find(role, pose)
+        if not found:
+            raise SettingUnavailable(
+                scene.root / "cameras.json", f"has no {role} camera at head pose {pose}, which {setting} reads"
+            )
+        return found[0]
+
     if setting in EVAL_SOURCE_SETTINGS:
-        return [scene.find(role, head_pose_index(scene, pose))[0] for role, pose in EVAL_SOURCE_SETTINGS[setting]]
+        return [one(role, head_pose_index(scene, pose)) for role, pose in EVAL_SOURCE_SETTINGS[setting]]
     count = setting_view_count(setting)
     if count is not None:
         # from the left-most pose (the last) to the right, as left_lmr: left_n3 is left_lmr in the same order
-        return [scene.find("eye_left", p)[0] for p in reversed(evenly_spaced_poses(scene.num_head_poses, count))]
+        return [one("eye_left", p) for p in reversed(evenly_spaced_poses(scene.num_head_poses, count))]
     if setting == "static_only":
+        if not scene.find("static_rgbd"):
+            raise SettingUnavailable(scene.root / "cameras.json", "has no static_rgbd camera, which static_only reads")
         return scene.find("static_rgbd")
     if setting == "left_lmr_pose_error":
         return setting_cameras(scene, "left_lmr")

@@ -31,6 +31,7 @@ from occupancy.data import (
     POSE_ERROR_M,
     DataError,
     Scene,
+    SettingUnavailable,
     dataset_origin,
     expand_settings,
     head_pose_index,
@@ -208,7 +209,14 @@ class StereoSGBMPredictor(OccupancyGridPredictor):
 
     def predict(self, scene, sources, metric_grid, cameras=None):
         mid = head_pose_index(scene, "mid")
-        left, right = scene.find("eye_left", mid)[0], scene.find("eye_right", mid)[0]
+        pair = [scene.find(role, mid) for role in ("eye_left", "eye_right")]
+        if not all(pair):
+            raise SettingUnavailable(
+                scene.root / "cameras.json",
+                f"has no eye_left and eye_right pair at head pose {mid}, which the SGBM baseline reads; "
+                "--no-baselines leaves the baselines out",
+            )
+        left, right = pair[0][0], pair[1][0]
         pts = stereo_points(scene.camera(left), scene.rgb(left), scene.camera(right), scene.rgb(right))
         pts = pts[metric_grid.contains(pts) & (pts[:, 2] >= metrics.OBJECT_MIN_HEIGHT_M)]
         occupied = np.zeros(metric_grid.shape, bool)
@@ -280,7 +288,10 @@ def evaluate_prediction(
     """Add this scene's figures to `totals`; returns per-scene depth maps for figures. A scene without 3-D ground
     truth (a recorded one) adds its depth-map figures only. psnr=False skips the colour renders behind PSNR (about
     nine tenths of a served scene's time)."""
-    src = [(scene.camera(n), scene.depth(n)) for n in sources]  # the true poses: what is occluded in fact
+    # the true poses and depths: what is occluded in fact; unknown in a recorded scene whose source views are RGB
+    # only (no occluded-surface figures there)
+    known = scene.has_ground_truth or all(scene.has_depth(n) for n in sources)
+    src = [(scene.camera(n), scene.depth(n)) for n in sources] if known else None
     if scene.has_ground_truth:
         add_grid_figures(scene, src, pred, metric_grid, totals)
     depth_maps = {}
@@ -296,13 +307,14 @@ def evaluate_prediction(
         filled = metrics.depth_with_no_hit_rule(pred_depth, exit_depth)
         err = np.abs(filled - sensor)
         totals.add("mae_depth_m", float(err[obj].sum()), float(obj.sum()))
-        occluded = obj.copy()
-        obj_pts = masks["points"][obj]
-        occluded[obj] = ~metrics.visible_from_sources(obj_pts, src, OCCLUSION_TOL_M)
-        totals.add("mae_occluded_m", float(err[occluded].sum()), float(occluded.sum()))
         if head:  # the head RGB-D target alone: static_only is scored there only, so it compares with this
             totals.add("mae_depth_head_m", float(err[obj].sum()), float(obj.sum()))
-            totals.add("mae_occluded_head_m", float(err[occluded].sum()), float(occluded.sum()))
+        if src is not None:
+            occluded = obj.copy()
+            occluded[obj] = ~metrics.visible_from_sources(masks["points"][obj], src, OCCLUSION_TOL_M)
+            totals.add("mae_occluded_m", float(err[occluded].sum()), float(occluded.sum()))
+            if head:
+                totals.add("mae_occluded_head_m", float(err[occluded].sum()), float(occluded.sum()))
         totals.add("coverage", float(np.isfinite(pred_depth[obj]).sum()), float(obj.sum()))
         table = masks["table"]
         fp = metrics.free_space_false_positive_rate(cam, pred_depth, table)
@@ -475,7 +487,10 @@ def evaluate_dataset(
         metric_grid = scene.grid.sub_grid(voxel_size=METRIC_VOXEL_SIZE)
         fixed: dict[int, Prediction] = {}
         for setting in settings:
-            sources = setting_cameras(scene, setting)
+            try:
+                sources = setting_cameras(scene, setting)
+            except SettingUnavailable as e:
+                raise SettingUnavailable(e.path, f"{e.problem}; --settings picks the settings your rig has") from None
             cameras = setting_source_cameras(scene, setting)
             views[setting].append(len(sources))
             wanted = setting_view_count(setting)
@@ -711,7 +726,8 @@ def results_markdown(results: dict) -> str:
         f"Depth: D rule (cumulative alpha >= 0.5) at a fixed {1000 * results['sample_spacing_m']:.0f} mm "
         f"sample spacing, no-hit pixels scored at the workspace exit depth; 3-D metrics on the "
         f"{100 * results['metric_voxel_size_m']:.0f} cm GT grid. Occlusion is with respect to the setting's "
-        "source views (SGBM always reads the mid-pose eye pair). Targets: the static RGB-D cameras and the head RGB-D "
+        "source views (SGBM always reads the mid-pose eye pair; a recorded scene whose source views have no depth "
+        "image adds no occluded-surface figure). Targets: the static RGB-D cameras and the head RGB-D "
         "camera at the mid pose, less any source (static_only: the head camera only). Free-space FP (voxels): share "
         "of the GT-free voxels of the grid, seen or not, predicted occupied; (table px): share of the targets' "
         "bare-table pixels where the prediction hits >= 1 cm above the table.",

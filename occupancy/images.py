@@ -69,12 +69,13 @@ GREY_IMAGE = "is a grey (single-channel) image: the model reads colour (RGB) ima
 def is_grey(data: bytes) -> bool:
     """Whether PNG or JPEG bytes (header checked by `inspect_image`) hold a grey image: the PNG's colour type, the
     JPEG's colour space. A colour image whose three channels happen to be equal is not grey here."""
-    if image_format(data) == "jpeg":
+    fmt = image_format(data)
+    if fmt == "jpeg":
         try:
             return simplejpeg.decode_jpeg_header(data)[2] == "Gray"
         except ValueError:
             return False  # unreadable: decoding says why
-    return len(data) > PNG_COLOUR_TYPE_OFFSET and data[PNG_COLOUR_TYPE_OFFSET] in PNG_GREY_TYPES
+    return fmt == "png" and len(data) > PNG_COLOUR_TYPE_OFFSET and data[PNG_COLOUR_TYPE_OFFSET] in PNG_GREY_TYPES
 
 
 def decode_rgb(data: bytes, max_pixels: int) -> np.ndarray:

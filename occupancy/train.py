@@ -28,7 +28,15 @@ from tqdm import tqdm
 
 from occupancy.camera import Camera, in_image_mask, most_spread_views, pose_error, project_points_torch
 from occupancy.config import ConfigError, ModelConfig, TrainingConfig, TrainOptions, load_config
-from occupancy.data import EVAL_SOURCE_SETTINGS, RGBD_ROLES, DataError, Scene, load_dataset, setting_cameras
+from occupancy.data import (
+    EVAL_SOURCE_SETTINGS,
+    RGBD_ROLES,
+    DataError,
+    Scene,
+    SettingUnavailable,
+    load_dataset,
+    setting_cameras,
+)
 from occupancy.evaluate import json_safe, validate
 from occupancy.metrics import OBJECT_MIN_HEIGHT_M
 from occupancy.model import build_model
@@ -193,11 +201,17 @@ class TrainSampler:
         if self.options.source_pool == "any":  # the target first: an RGB-D camera, then sources from the others
             targets = scene.find("head_rgbd") + scene.find("static_rgbd")
             target = str(targets[self.rng.integers(len(targets))])
+        sources = None
+        if setting == "static_only" and not scene.find("head_rgbd"):
+            setting = None  # its target is a head RGB-D camera, which this rig has not
         if setting is not None:
-            sources = setting_cameras(scene, setting)
-        elif self.options.source_pool == "any":
+            try:
+                sources = setting_cameras(scene, setting)
+            except SettingUnavailable:  # a scene without the setting's cameras: a step as the other steps draw
+                setting = None
+        if sources is None and self.options.source_pool == "any":
             sources = self._any_sources(scene, target)
-        else:
+        elif sources is None:
             eyes = scene.find("eye_left") + scene.find("eye_right")
             k = int(self.rng.integers(1, self.options.max_source_views + 1))
             sources = [eyes[i] for i in self.rng.choice(len(eyes), size=k, replace=False)]
@@ -205,7 +219,7 @@ class TrainSampler:
             heads = scene.find("head_rgbd")
             target = str(heads[self.rng.integers(len(heads))])
         elif self.options.source_pool != "any":
-            rgbd = ["head"] + scene.find("static_rgbd")
+            rgbd = (["head"] if scene.find("head_rgbd") else []) + scene.find("static_rgbd")
             pick = rgbd[self.rng.integers(len(rgbd))]
             target = str(self.rng.choice(scene.find("head_rgbd")) if pick == "head" else pick)
         served = self.options.served_views

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import difflib
 import os
+import re
 import secrets
 import socket
 from collections.abc import Mapping
@@ -23,6 +24,8 @@ from occupancy.precision import ONNX_PRECISIONS, PRECISIONS
 ENV_PREFIX = "OCCUPANCY_"
 # the project's OCCUPANCY_* variables that are no service setting: the simulator's cache folder (occupancy.sim.objects)
 OTHER_VARIABLES = ("OCCUPANCY_SIM_CACHE_DIR",)
+# what Kubernetes injects for a Service named "occupancy" (service links), besides OCCUPANCY_PORT
+SERVICE_LINK_VARIABLES = re.compile(r"^OCCUPANCY_(SERVICE_HOST|SERVICE_PORT(_\w+)?|PORT_\d+_(TCP|UDP|SCTP)(_\w+)?)$")
 MiB = 1024 * 1024
 INSTANCE_ID_PATTERN = r"^[A-Za-z0-9._:\-]{1,128}$"
 DAY_S = 86400.0
@@ -182,11 +185,17 @@ class Settings(BaseSettings):
         """The OCCUPANCY_* variables of `environ` (default: os.environ), then `overrides` (None: not given). An empty
         variable counts as unset, but an empty OCCUPANCY_API_KEY is an error. Any other OCCUPANCY_* variable
         (names case-insensitive) is an error too, since a misspelt one would leave its setting at the default (an
-        OCCUPANCY_APIKEY, a server without a key), unless it is one of OTHER_VARIABLES."""
+        OCCUPANCY_APIKEY, a server without a key), unless it is one of OTHER_VARIABLES or a Kubernetes service link's
+        (SERVICE_LINK_VARIABLES)."""
         environ = os.environ if environ is None else environ
         names = {ENV_PREFIX + field.upper() for field in cls.model_fields}
+        known = names | set(OTHER_VARIABLES)
         unknown = sorted(
-            k for k in environ if k.upper().startswith(ENV_PREFIX) and k.upper() not in names | set(OTHER_VARIABLES)
+            k
+            for k in environ
+            if k.upper().startswith(ENV_PREFIX)
+            and k.upper() not in known
+            and not SERVICE_LINK_VARIABLES.match(k.upper())
         )
         if unknown:
             raise SettingsError("; ".join(f"{k}: no such setting{_did_you_mean(k.upper(), names)}" for k in unknown))

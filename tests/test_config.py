@@ -300,6 +300,15 @@ def test_settings_refuse_unknown_variables_treat_empty_ones_as_unset_and_are_fro
         Settings.from_env({"occupancy_request_timeout": "30"})
     with pytest.raises(SettingsError, match=r"^OCCUPANCY_NO_SUCH_SETTING: no such setting$"):
         Settings.from_env({"OCCUPANCY_NO_SUCH_SETTING": "1"})
+    links = {  # a Kubernetes Service named occupancy, the pod setting its own port
+        "OCCUPANCY_SERVICE_HOST": "10.0.0.7",
+        "OCCUPANCY_SERVICE_PORT": "8000",
+        "OCCUPANCY_SERVICE_PORT_HTTP": "8000",
+        "OCCUPANCY_PORT_8000_TCP": "tcp://10.0.0.7:8000",
+        "OCCUPANCY_PORT_8000_TCP_ADDR": "10.0.0.7",
+        "OCCUPANCY_PORT": "8000",
+    }
+    assert Settings.from_env(links).port == 8000
     assert OTHER_VARIABLES == (FINE_OCCUPANCY_CACHE_ENV,)
     assert Settings.from_env({"OCCUPANCY_PORT": "9001"}, port=9002).port == 9002  # arguments win
     with pytest.raises(SettingsError, match="OCCUPANCY_NO_SUCH_SETTING: no such setting"):

@@ -33,9 +33,15 @@ def test_own_rig_from_rig_file_to_served_model(tmp_path):
     twin = tmp_path / "my_twin"
     occupancy("simulate", "--rig", str(EXAMPLE_RIG), "--out", str(twin), "--scenes", "2", "--seed", "5",
               "--workers", "1")  # fmt: skip
-    recorded = tmp_path / "my_scenes"  # what a robot records: no occupancy.npz, no seg/
+    recorded = tmp_path / "my_scenes"  # what a robot records: no occupancy.npz, no seg/, depth at RGB-D cameras only
+
+    def unrecorded(folder: str, names: list[str]) -> list[str]:
+        depth = Path(folder).name == "depth"
+        return [n for n in names if n in ("occupancy.npz", "seg") or (depth and n.startswith("eye_"))]
+
     for name in ("scene_0000", "scene_0001"):
-        shutil.copytree(twin / name, recorded / name, ignore=shutil.ignore_patterns("occupancy.npz", "seg"))
+        shutil.copytree(twin / name, recorded / name, ignore=unrecorded)
+    assert not list(recorded.glob("*/depth/eye_*")) and list(recorded.glob("*/rgb/eye_*"))
     (recorded / "split.json").write_text(json.dumps({"train": ["scene_0000"], "eval": ["scene_0001"]}))
     scene = Scene.load(recorded / "scene_0001")
     assert not scene.has_ground_truth
@@ -43,14 +49,17 @@ def test_own_rig_from_rig_file_to_served_model(tmp_path):
     runs = tmp_path / "runs"
     occupancy("train", "--config", "tiny", "--data", str(twin), str(recorded), "--out", str(runs), "--steps", "2")
     reports = tmp_path / "reports"
-    occupancy("eval", "--model", str(runs / "model.pt"), "--data", str(recorded), "--settings", "left_lmr",
-              "--no-progress", "--no-psnr", "--out", str(reports))  # fmt: skip
+    occupancy("eval", "--model", str(runs / "model.pt"), "--data", str(recorded), "--no-progress", "--no-psnr",
+              "--out", str(reports))  # fmt: skip
     results_file = reports / "results.json"
     results = json.loads(results_file.read_text())
-    rows = {r["predictor"]: r for r in results["rows"]}
-    assert rows["model"]["scenes"] == 1 and np.isfinite(rows["model"]["mae_depth_m"])
-    assert rows["model"]["iou"] is None  # no 3-D ground truth: depth figures only (NaN is null in the file)
-    assert rows["model"]["psnr"] is None and results["psnr"] is False  # --no-psnr: no colour renders, and it says so
+    rows = {r["setting"]: r for r in results["rows"] if r["predictor"] == "model"}
+    assert set(rows) == {"left_mid", "stereo_mid", "left_lmr"}
+    lmr = rows["left_lmr"]
+    assert lmr["scenes"] == 1 and np.isfinite(lmr["mae_depth_m"])
+    assert lmr["iou"] is None  # no 3-D ground truth: depth figures only (NaN is null in the file)
+    assert lmr["mae_occluded_m"] is None  # the eyes' depth is not recorded: what they see is not known
+    assert lmr["psnr"] is None and results["psnr"] is False  # --no-psnr: no colour renders, and it says so
 
     served = tmp_path / "models" / "my_rig"
     occupancy("export", "--model", str(runs / "model.pt"), "--out", str(served), "--eval", str(results_file))

@@ -10,9 +10,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from PIL import Image
 from scipy import ndimage
 
-from occupancy.data import DataError, Scene, load_dataset, load_split
+from occupancy.data import DataError, Scene, SettingUnavailable, load_dataset, load_split, setting_cameras
+from occupancy.evaluate import StereoSGBMPredictor
 from occupancy.sim.generate import generate_scene, split_names
 from occupancy.sim.oracle import render_depth_from_labels
 from occupancy.sim.rig import load_rig, rig_cameras
@@ -155,6 +157,80 @@ def test_bad_input_names_the_file(sim_dataset, tmp_path):
     (broken / "cameras.json").write_text(json.dumps(meta))
     with pytest.raises(DataError, match=r"non_rigid/cameras.json: cameras\[5\]\.T_world_cam.*orthonormal"):
         Scene.load(broken)
+
+
+def _with_camera_edit(src, dst, edit):
+    broken = shutil.copytree(src, dst)
+    meta = json.loads((broken / "cameras.json").read_text())
+    edit(meta["cameras"])
+    (broken / "cameras.json").write_text(json.dumps(meta))
+    return broken
+
+
+@pytest.mark.parametrize(
+    ("case", "edit", "message"),
+    [
+        ("typo", lambda cams: cams[3].update(T_world_camera=cams[3].pop("T_world_cam")),
+         r"cameras\[3\] \(\w+\)\.T_world_camera: unknown key; did you mean 'T_world_cam'\?"),
+        ("string_width", lambda cams: cams[3].update(width=str(cams[3]["width"])),
+         r"cameras\[3\] \(\w+\)\.width: must be a positive integer, got '\d+'"),
+        ("duplicate", lambda cams: cams[4].update(name=cams[3]["name"]), r"cameras\[4\]\.name: '\w+' names an earlier"),
+        ("no_head_pose", lambda cams: cams[0].update(head_pose=None), r"cameras\[0\] \(\w+\)\.head_pose: missing"),
+        ("static_head_pose", lambda cams: next(c for c in cams if c["role"] == "static_rgbd").update(head_pose=2),
+         r"\.head_pose: a static_rgbd camera has none"),
+        ("flat_K", lambda cams: cams[2].update(K=sum(cams[2]["K"], [])), r"cameras\[2\] \(\w+\)\.K: must be a 3x3"),
+        ("null_K", lambda cams: cams[2].update(K=None), r"cameras\[2\] \(\w+\)\.K: is null"),
+        ("bool_head_pose", lambda cams: cams[0].update(head_pose=True), r"\.head_pose: must be an integer >= 0"),
+    ],
+)  # fmt: skip
+def test_a_cameras_json_mistake_names_the_camera_the_key_and_the_problem(sim_dataset, tmp_path, case, edit, message):
+    broken = _with_camera_edit(sim_dataset / "scene_0001", tmp_path / case, edit)
+    with pytest.raises(DataError, match=message):
+        Scene.load(broken)
+
+
+def test_depth_and_colour_images_of_the_wrong_kind_are_refused_at_load(sim_dataset, tmp_path):
+    broken = shutil.copytree(sim_dataset / "scene_0001", tmp_path / "eight_bit_depth")
+    depth = broken / "depth" / "static_2.png"
+    cv2.imwrite(str(depth), (cv2.imread(str(depth), cv2.IMREAD_UNCHANGED) // 256).astype(np.uint8))
+    with pytest.raises(DataError, match="static_2.png: depth must be a single-channel 16-bit PNG"):
+        Scene.load(broken)
+    broken = shutil.copytree(sim_dataset / "scene_0001", tmp_path / "grey")
+    rgb = broken / "rgb" / "eye_left_04.png"
+    cv2.imwrite(str(rgb), cv2.cvtColor(cv2.imread(str(rgb)), cv2.COLOR_BGR2GRAY))
+    with pytest.raises(DataError, match="eye_left_04.png: must be a colour image"):
+        Scene.load(broken)
+    broken = shutil.copytree(sim_dataset / "scene_0001", tmp_path / "grey_alpha")  # OpenCV reads it as 4 channels
+    rgb = broken / "empty" / "eye_left_04.png"
+    Image.fromarray(cv2.imread(str(rgb))[..., 0]).convert("LA").save(rgb)
+    with pytest.raises(DataError, match="empty/eye_left_04.png: must be a colour image"):
+        Scene.load(broken)
+
+
+def test_scene_images_are_read_as_stored_whatever_their_exif_orientation(sim_dataset, tmp_path):
+    """As the service decodes a request's PNG: training and evaluation see the pixels K describes."""
+    scene = Scene.load(sim_dataset / "scene_0001")
+    tagged = shutil.copytree(sim_dataset / "scene_0001", tmp_path / "tagged")
+    exif = Image.Exif()
+    exif[0x0112] = 3  # rotate 180 degrees to display
+    Image.fromarray(scene.rgb("eye_left_04")).save(tagged / "rgb" / "eye_left_04.png", exif=exif.tobytes())
+    np.testing.assert_array_equal(Scene.load(tagged).rgb("eye_left_04"), scene.rgb("eye_left_04"))
+
+
+def test_a_rig_without_a_right_eye_names_the_setting_it_cannot_give(sim_dataset, tmp_path):
+    """A recorded rig with one eye: stereo_mid is unavailable (a DataError naming the camera it lacks), the other
+    settings are not; training draws those steps' sources as its other steps do (tests/test_training.py)."""
+    one_eye = _with_camera_edit(
+        sim_dataset / "scene_0001", tmp_path / "one_eye", lambda cams: cams.__setitem__(
+            slice(None), [c for c in cams if c["role"] != "eye_right"])
+    )  # fmt: skip
+    scene = Scene.load(one_eye)
+    with pytest.raises(SettingUnavailable, match=r"has no eye_right camera at head pose \d+, which stereo_mid reads"):
+        setting_cameras(scene, "stereo_mid")
+    assert len(setting_cameras(scene, "left_lmr")) == 3 and setting_cameras(scene, "static_only")
+    grid = scene.grid.sub_grid(voxel_size=0.01)
+    with pytest.raises(SettingUnavailable, match="which the SGBM baseline reads; --no-baselines"):
+        StereoSGBMPredictor().predict(scene, setting_cameras(scene, "left_lmr"), grid)
 
 
 ORACLE_MAE_MM = 8.0  # measured 5.5 mm over 10 scenes of data/sim (median 3.9 mm; 96% of object pixels hit)

@@ -618,6 +618,32 @@ def test_sampler_keeps_the_views_the_engine_would_serve(sim_dataset):
     assert max(len(every.draw().source_names) for _ in range(40)) == 8
 
 
+def test_a_scene_without_a_settings_cameras_draws_that_step_as_the_others(sim_dataset, tmp_path):
+    """A recorded rig without a right eye: its stereo_mid steps draw their sources as the steps without a setting
+    do, instead of stopping the run."""
+    one_eye = shutil.copytree(sim_dataset / "scene_0000", tmp_path / "one_eye")
+    meta = json.loads((one_eye / "cameras.json").read_text())
+    meta["cameras"] = [c for c in meta["cameras"] if c["role"] != "eye_right"]
+    (one_eye / "cameras.json").write_text(json.dumps(meta))
+    scene = Scene.load(one_eye)
+    shares = {"left_mid": 0.0, "stereo_mid": 1.0, "left_lmr": 0.0}
+    for pool in ("any", "eyes"):
+        cfg = TINY.train.updated({"eval_setting_shares": shares, "source_pool": pool})
+        sampler = TrainSampler([scene], cfg, seed=0, augment=False)
+        drawn = [sampler.draw().source_names for _ in range(20)]
+        assert all(names and all(n in scene.cameras for n in names) for names in drawn)
+        assert len({tuple(d) for d in drawn}) > 1  # drawn, not one fixed setting
+    # nor a head RGB-D camera: static_only steps (a head target) draw their sources as the others, static targets
+    meta["cameras"] = [c for c in meta["cameras"] if c["role"] != "head_rgbd"]
+    (one_eye / "cameras.json").write_text(json.dumps(meta))
+    scene = Scene.load(one_eye)
+    for pool in ("any", "eyes"):
+        cfg = TINY.train.updated({"eval_setting_shares": {**shares, "static_only": 0.5, "stereo_mid": 0.5}})
+        sampler = TrainSampler([scene], cfg.updated({"source_pool": pool}), seed=0, augment=False)
+        batches = [sampler.draw() for _ in range(20)]
+        assert all(scene.cameras[b.target_name].role == "static_rgbd" for b in batches)
+
+
 def test_sampler_draws_the_evaluation_settings_at_their_shares(sim_dataset):
     scene = Scene.load(sim_dataset / "scene_0000")
     shares = {"left_mid": 0.0, "stereo_mid": 0.2, "left_lmr": 0.5}

@@ -218,6 +218,13 @@ class HeadCameras(_Model):
     eye_right: HeadCamera
     head_rgbd: HeadCamera
 
+    @model_validator(mode="after")
+    def _roles(self):
+        for key in ("eye_left", "eye_right", "head_rgbd"):
+            if getattr(self, key).role != key:
+                raise ValueError(f"{key}.role must be {key!r} (its key), got {getattr(self, key).role!r}")
+        return self
+
 
 class StaticCamera(_Model):
     name: CameraName

@@ -205,7 +205,7 @@ def test_async_client_same_wire_format(view):
 
 
 def test_the_callers_headers_go_with_every_request_but_cannot_replace_the_protocols(view):
-    extra = {"X-Trace-Id": "abc123", "Accept": "text/html", "X-Request-ID": "not-this"}
+    extra = {"X-Trace-Id": "abc123", "accept": "text/html", "X-REQUEST-ID": "not-this", "user-agent": "planner/1"}
     rec = Recorder()
     with OccupancyClient("http://test.invalid", transport=httpx.MockTransport(rec), headers=extra) as client:
         client.occupancy(view, request_id="r-1")
@@ -217,7 +217,9 @@ def test_the_callers_headers_go_with_every_request_but_cannot_replace_the_protoc
     asyncio.run(go())
     assert [r.headers["x-trace-id"] for r in rec.requests] == ["abc123"] * 2
     assert [r.headers["x-request-id"] for r in rec.requests] == ["r-1", "r-2"]
-    assert all(r.headers["accept"] == "application/x-npz" for r in rec.requests)
+    for r in rec.requests:  # one value each, in any case the caller wrote it
+        assert r.headers.get_list("accept") == ["application/x-npz"]
+        assert len(r.headers.get_list("x-request-id")) == 1 and r.headers.get_list("user-agent") == ["planner/1"]
 
 
 def test_model_ready_and_wait(make_client):

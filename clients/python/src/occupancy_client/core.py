@@ -14,7 +14,6 @@ import json
 import random
 import time
 import uuid
-import zipfile
 from collections.abc import Callable, Generator, Iterable, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -507,7 +506,10 @@ class ClientCore:
     def headers(self, accept: str = JSON, request_id: str | None = None) -> dict[str, str]:
         """Every request's headers: `extra_headers` (a caller's tracing or routing headers; they may replace the
         User-Agent), then the protocol's own, which they cannot replace."""
-        h = {"User-Agent": f"workspace-occupancy-client/{__version__}", **self.extra_headers, "Accept": accept}
+        own = {"accept", "authorization", "content-type", "x-request-id", INSTANCE_HEADER.lower()}
+        extra = {k: v for k, v in self.extra_headers.items() if k.lower() not in own and k.lower() != "user-agent"}
+        agent = next((v for k, v in self.extra_headers.items() if k.lower() == "user-agent"), None)
+        h = {"User-Agent": agent or f"workspace-occupancy-client/{__version__}", **extra, "Accept": accept}
         if self.api_key:
             h["Authorization"] = f"Bearer {self.api_key}"
         if request_id:
@@ -654,7 +656,7 @@ class ClientCore:
                 result = parse_npz_result(response.content)
             else:
                 result = parse_json_result(response.json())
-        except (ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as e:  # a truncated or damaged npz
+        except Exception as e:  # noqa: BLE001 - untrusted bytes: a truncated or damaged npz fails in many ways
             raise ProtocolError(
                 f"cannot read the {media or 'untyped'} response: {e}",
                 status_code=response.status_code,

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import base64
 import binascii
+import difflib
 import json
 import math
 import re
@@ -291,6 +292,55 @@ def find_cameras(cameras: Mapping[str, _HasRole], role: str, head_pose: int | No
     return [n for n, c in cameras.items() if c.role == role and (head_pose is None or c.head_pose == head_pose)]
 
 
+CAMERA_KEYS = ("name", "K", "width", "height", "T_world_cam", "distortion", "role", "head_pose")
+REQUIRED_CAMERA_KEYS = CAMERA_KEYS[:5]
+
+
+def _camera_entry(path: Path, i: int, c) -> CameraEntry:
+    """cameras.json's camera `i` as a CameraEntry; SceneFileError naming the camera (its index and name), the key
+    and the problem: an unknown key (with the closest known one), a missing one, a size that is no positive
+    integer, a matrix of the wrong shape or not numbers."""
+    if not isinstance(c, dict):
+        raise SceneFileError(path, f"cameras[{i}]: must be an object, got {type(c).__name__}")
+    where = f"cameras[{i}]" + (f" ({c['name']})" if isinstance(c.get("name"), str) else "")
+    for key in c:
+        if key not in CAMERA_KEYS:
+            close = difflib.get_close_matches(str(key), CAMERA_KEYS, n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else f" (known: {', '.join(CAMERA_KEYS)})"
+            raise SceneFileError(path, f"{where}.{key}: unknown key{hint}")
+    for key in REQUIRED_CAMERA_KEYS:
+        if c.get(key) is None:
+            raise SceneFileError(path, f"{where}.{key}: missing key" if key not in c else f"{where}.{key}: is null")
+    for key in ("width", "height"):
+        if not (isinstance(c[key], int) and not isinstance(c[key], bool) and c[key] > 0):
+            raise SceneFileError(path, f"{where}.{key}: must be a positive integer, got {c[key]!r}")
+    pose = c.get("head_pose")
+    if pose is not None and not (isinstance(pose, int) and not isinstance(pose, bool) and pose >= 0):
+        raise SceneFileError(path, f"{where}.head_pose: must be an integer >= 0 or null, got {c['head_pose']!r}")
+    arrays = {}
+    for key, shape in (("K", (3, 3)), ("T_world_cam", (4, 4)), ("distortion", None)):
+        if c.get(key) is None:
+            continue
+        try:
+            arrays[key] = np.asarray(c[key], dtype=np.float64)
+        except (TypeError, ValueError):
+            arrays[key] = None
+        a = arrays[key]
+        if a is None or (shape is not None and a.shape != shape) or (shape is None and a.ndim != 1):
+            want = f"a {shape[0]}x{shape[1]} matrix" if shape else "a list"
+            raise SceneFileError(path, f"{where}.{key}: must be {want} of numbers")
+    return CameraEntry(
+        str(c["name"]),
+        arrays["K"],
+        c["width"],
+        c["height"],
+        arrays["T_world_cam"],
+        arrays.get("distortion"),
+        c.get("role"),
+        c.get("head_pose"),
+    )
+
+
 @dataclass(frozen=True)
 class SceneFile:
     """A scene folder's cameras.json: the workspace box (m, world frame), the ground-truth grid's voxel size when the
@@ -317,28 +367,27 @@ class SceneFile:
             raise SceneFileError(path, f"invalid JSON ({e})") from None
         if not isinstance(meta, dict):
             raise SceneFileError(path, f"must hold a JSON object, got {type(meta).__name__}")
+        ws = meta.get("workspace")
+        if not isinstance(ws, dict):
+            raise SceneFileError(path, "workspace: missing, or not an object with bounds_min and bounds_max")
+        for key in ("bounds_min", "bounds_max"):
+            if key not in ws:
+                raise SceneFileError(path, f"workspace.{key}: missing key")
         try:
-            ws = meta["workspace"]
             bounds_min = tuple(float(v) for v in ws["bounds_min"])
             bounds_max = tuple(float(v) for v in ws["bounds_max"])
             voxel_size = None if ws.get("voxel_size") is None else float(ws["voxel_size"])
-        except (KeyError, TypeError, ValueError) as e:
-            raise SceneFileError(path, f"bad 'workspace' entry ({type(e).__name__}: {e})") from None
+        except (TypeError, ValueError) as e:
+            raise SceneFileError(
+                path, f"workspace: bounds_min, bounds_max and voxel_size must be numbers ({e})"
+            ) from None
+        if len(bounds_min) != 3 or len(bounds_max) != 3:
+            raise SceneFileError(path, "workspace: bounds_min and bounds_max must hold 3 numbers each (x, y, z)")
         cameras: dict[str, CameraEntry] = {}
         for i, c in enumerate(meta.get("cameras", [])):
-            try:
-                entry = CameraEntry(
-                    str(c["name"]),
-                    np.asarray(c["K"], dtype=np.float64),
-                    c["width"],
-                    c["height"],
-                    np.asarray(c["T_world_cam"], dtype=np.float64),
-                    None if c.get("distortion") is None else np.asarray(c["distortion"], dtype=np.float64),
-                    c.get("role"),
-                    c.get("head_pose"),
-                )
-            except (KeyError, TypeError, ValueError) as e:
-                raise SceneFileError(path, f"cameras[{i}]: malformed camera entry ({type(e).__name__}: {e})") from None
+            entry = _camera_entry(path, i, c)
+            if entry.name in cameras:
+                raise SceneFileError(path, f"cameras[{i}].name: {entry.name!r} names an earlier camera too")
             cameras[entry.name] = entry
         if not cameras:
             raise SceneFileError(path, "no cameras")
