@@ -94,8 +94,9 @@ class RequestContextMiddleware:
             else:
                 await self.app(scope, receive_wrapper, send_wrapper)
         except asyncio.CancelledError:
-            # uvicorn cancels the requests still running when its graceful shutdown times out: they get a 503 (a
-            # retry reaches another instance) instead of a closed connection, and the task ends here
+            # uvicorn cancels the requests still running when its graceful shutdown times out (nothing else cancels
+            # a request's task): they get a 503 (a retry reaches another instance) instead of a closed connection,
+            # and the task ends here
             state["error"] = ("server", "the server is shutting down")
             if not status["started"]:
                 await self._send_error(
