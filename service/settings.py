@@ -7,6 +7,7 @@ flag but `api_key`. Every limit here is enforced by the service and reported by 
 from __future__ import annotations
 
 import difflib
+import math
 import os
 import re
 import secrets
@@ -43,11 +44,34 @@ def _did_you_mean(name: str, names: set[str]) -> str:
     return f" (did you mean {ENV_PREFIX}{close[0]}?)" if close else ""
 
 
-def cpu_count() -> int:
+CGROUP_V2_CPU_MAX = Path("/sys/fs/cgroup/cpu.max")  # "<quota> <period>" in us, or "max <period>"
+CGROUP_V1_CPU = Path("/sys/fs/cgroup/cpu")  # cpu.cfs_quota_us (-1: none) and cpu.cfs_period_us
+
+
+def cgroup_cpu_limit() -> float | None:
+    """The CPUs a cgroup quota allows this process (a container's `--cpus`, a Kubernetes CPU limit): quota / period
+    from cgroup v2's cpu.max or v1's cfs files; None without a quota or where neither can be read."""
     try:
-        return max(1, len(os.sched_getaffinity(0)))
+        quota, period = CGROUP_V2_CPU_MAX.read_text().split()[:2]
+        return None if quota == "max" else int(quota) / int(period)
+    except (OSError, ValueError):
+        pass
+    try:
+        quota = int((CGROUP_V1_CPU / "cpu.cfs_quota_us").read_text())
+        period = int((CGROUP_V1_CPU / "cpu.cfs_period_us").read_text())
+    except (OSError, ValueError):
+        return None
+    return quota / period if quota > 0 and period > 0 else None
+
+
+def cpu_count() -> int:
+    """The CPUs this process may run on (its affinity), at most its cgroup quota rounded up."""
+    try:
+        count = max(1, len(os.sched_getaffinity(0)))
     except (AttributeError, OSError):
-        return max(1, os.cpu_count() or 1)
+        count = max(1, os.cpu_count() or 1)
+    limit = cgroup_cpu_limit()
+    return count if limit is None else max(1, min(count, math.ceil(limit)))
 
 
 def _default_concurrency() -> int:
@@ -73,12 +97,12 @@ class Settings(BaseSettings):
     concurrency: int = Field(
         default_factory=_default_concurrency,
         ge=1,
-        description="inferences computed at once (default max(1, cores // 2))",
+        description="inferences computed at once (default max(1, cpu_count() // 2): CPUs, at most the cgroup quota)",
     )
     threads: int = Field(
         default_factory=lambda data: max(1, cpu_count() // data["concurrency"]),
         ge=1,
-        description="torch / onnxruntime threads per inference (default cores // concurrency)",
+        description="torch / onnxruntime threads per inference (default cpu_count() // concurrency)",
     )
     queue: int = Field(
         default_factory=lambda data: 2 * data["concurrency"],

@@ -8,6 +8,7 @@ import json
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 from pydantic import ValidationError
 
@@ -317,3 +318,30 @@ def test_settings_refuse_unknown_variables_treat_empty_ones_as_unset_and_are_fro
         s.port = 1
     again = Settings.from_env(s.to_env())  # as the workers read them
     assert again.model_dump(exclude={"instance_id"}) == s.model_dump(exclude={"instance_id"})
+
+
+@pytest.mark.parametrize(
+    ("files", "limit"),
+    [
+        ({"cpu.max": "150000 100000\n"}, 1.5),  # cgroup v2, a container's --cpus 1.5
+        ({"cpu.max": "max 100000\n"}, None),
+        ({"cpu/cpu.cfs_quota_us": "50000\n", "cpu/cpu.cfs_period_us": "100000\n"}, 0.5),  # cgroup v1
+        ({"cpu/cpu.cfs_quota_us": "-1\n", "cpu/cpu.cfs_period_us": "100000\n"}, None),
+        ({}, None),
+    ],
+)
+def test_a_cgroup_cpu_quota_caps_the_cpu_count(tmp_path, monkeypatch, files, limit):
+    """Threads and concurrency follow a container's CPU quota, not only the CPUs the process may run on."""
+    import occupancy_service.settings as settings_module
+
+    for name, text in files.items():
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_text(text)
+    monkeypatch.setattr(settings_module, "CGROUP_V2_CPU_MAX", tmp_path / "cpu.max")
+    monkeypatch.setattr(settings_module, "CGROUP_V1_CPU", tmp_path / "cpu")
+    monkeypatch.setattr(settings_module.os, "sched_getaffinity", lambda pid: {0, 1, 2, 3})
+    assert settings_module.cgroup_cpu_limit() == limit
+    expected = 4 if limit is None else max(1, int(np.ceil(limit)))
+    assert settings_module.cpu_count() == expected
+    s = Settings()
+    assert s.concurrency == max(1, expected // 2) and s.threads == max(1, expected // s.concurrency)
