@@ -380,10 +380,7 @@ def compile_undistort() -> None:
     numba's cache) on one point and one pixel, so that a server's first camera with a lens model does not pay for
     it."""
     _distort_normalized(_undistort_normalized(np.zeros((1, 2)), np.array([0.1, 0.0, 0.0, 0.0])), np.zeros(4))
-    whole, fraction = np.empty((1, 1, 2), np.int16), np.empty((1, 1), np.uint16)
-    _remap_tables(
-        np.zeros(1, np.int64), np.eye(3), _coefficients(np.array([0.1, 0.0, 0.0, 0.0])), 1, 1, 32, 5, whole, fraction
-    )
+    Camera(np.eye(3), 1, 1, np.eye(4), np.array([0.1, 0.0, 0.0, 0.0])).undistort_image(np.zeros((1, 1, 3), np.uint8))
 
 
 DISTORTION_CHECK_PIXELS = 33  # per image side: the pixels where a camera's lens model must invert

@@ -10,7 +10,6 @@ wrong type or an out-of-range value raises `ConfigError`, naming the file, the k
 
 from __future__ import annotations
 
-import difflib
 import json
 import math
 import typing
@@ -30,6 +29,7 @@ from pydantic import (
 )
 
 from occupancy.precision import PRECISIONS
+from occupancy_client.protocol import closest_name
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 DEPTH_LABEL_SOURCES = ("target", "fused")  # train.depth_labels: occupancy.train's depth_labels or fused_depth_labels
@@ -91,8 +91,8 @@ def _problem(model: type[BaseModel], err: dict, comments: str) -> str:
     kind, loc = err["type"], err["loc"]
     if kind == "extra_forbidden":
         allowed = _allowed_keys(model, loc[:-1])
-        close = difflib.get_close_matches(str(loc[-1]), allowed, n=1)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
+        close = closest_name(str(loc[-1]), allowed)
+        hint = f"; did you mean {close!r}?" if close else ""
         return f"unknown key{hint} (allowed: {', '.join(allowed)}{comments})"
     if kind == "missing":
         return "missing key"

@@ -6,7 +6,6 @@ flag but `api_key`. Every limit here is enforced by the service and reported by 
 
 from __future__ import annotations
 
-import difflib
 import math
 import os
 import re
@@ -21,6 +20,7 @@ from pydantic_settings import BaseSettings, EnvSettingsSource, PydanticBaseSetti
 
 from occupancy.limits import EngineLimits
 from occupancy.precision import ONNX_PRECISIONS, PRECISIONS
+from occupancy_client.protocol import closest_name
 
 ENV_PREFIX = "OCCUPANCY_"
 # the project's OCCUPANCY_* variables that are no service setting: the simulator's cache folder (occupancy.sim.objects)
@@ -38,10 +38,8 @@ class SettingsError(ValueError):
 
 def _did_you_mean(name: str, names: set[str]) -> str:
     """The setting whose name (after the prefix) is closest to the variable `name`'s, as a hint."""
-    close = difflib.get_close_matches(
-        name.removeprefix(ENV_PREFIX), sorted(n.removeprefix(ENV_PREFIX) for n in names), 1, 0.7
-    )
-    return f" (did you mean {ENV_PREFIX}{close[0]}?)" if close else ""
+    close = closest_name(name.removeprefix(ENV_PREFIX), sorted(n.removeprefix(ENV_PREFIX) for n in names), 0.7)
+    return f" (did you mean {ENV_PREFIX}{close}?)" if close else ""
 
 
 CGROUP_V2_CPU_MAX = Path("/sys/fs/cgroup/cpu.max")  # "<quota> <period>" in us, or "max <period>"

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import base64
 import binascii
+import dataclasses
 import difflib
 import json
 import math
@@ -292,8 +293,15 @@ def find_cameras(cameras: Mapping[str, _HasRole], role: str, head_pose: int | No
     return [n for n, c in cameras.items() if c.role == role and (head_pose is None or c.head_pose == head_pose)]
 
 
-CAMERA_KEYS = ("name", "K", "width", "height", "T_world_cam", "distortion", "role", "head_pose")
-REQUIRED_CAMERA_KEYS = CAMERA_KEYS[:5]
+CAMERA_KEYS = tuple(f.name for f in dataclasses.fields(CameraEntry))
+REQUIRED_CAMERA_KEYS = CAMERA_KEYS[:5]  # name, K, width, height, T_world_cam
+
+
+def closest_name(name: str, names: Iterable[str], cutoff: float = 0.6) -> str | None:
+    """The one of `names` closest to a misspelt `name` (difflib's ratio at least `cutoff`), for a "did you mean"
+    hint; None when none is close."""
+    close = difflib.get_close_matches(name, list(names), n=1, cutoff=cutoff)
+    return close[0] if close else None
 
 
 def _camera_entry(path: Path, i: int, c) -> CameraEntry:
@@ -305,8 +313,8 @@ def _camera_entry(path: Path, i: int, c) -> CameraEntry:
     where = f"cameras[{i}]" + (f" ({c['name']})" if isinstance(c.get("name"), str) else "")
     for key in c:
         if key not in CAMERA_KEYS:
-            close = difflib.get_close_matches(str(key), CAMERA_KEYS, n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else f" (known: {', '.join(CAMERA_KEYS)})"
+            close = closest_name(str(key), CAMERA_KEYS)
+            hint = f"; did you mean {close!r}?" if close else f" (known: {', '.join(CAMERA_KEYS)})"
             raise SceneFileError(path, f"{where}.{key}: unknown key{hint}")
     for key in REQUIRED_CAMERA_KEYS:
         if c.get(key) is None:
